@@ -1,0 +1,1 @@
+"""Alembic migrations of the ScaleScope schema (``alembic upgrade head`` or ``scalescope db upgrade``)."""

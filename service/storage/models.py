@@ -1,0 +1,203 @@
+"""SQLAlchemy 2 models: the whole schema (datasets, meshes, spectra, descriptors, analyses, figures, api_keys).
+
+The same models run on PostgreSQL (teams, tests) and SQLite (the embedded default). Arrays are stored as raw
+little-endian bytes with their dtype fixed by the column (eigenvalues/mass/vectors float64, eigenvectors float32)
+so that a spectrum round-trips bit-exactly. ``migrations/versions/0001_initial.py`` must build exactly this
+schema (a test compares them with Alembic's autogenerate).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    CheckConstraint,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.dialects.postgresql import JSONB
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+# Stable constraint names so that migrations can refer to (and later drop) them on both backends.
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+MESH_STATUSES = ("queued", "computing", "done", "failed")
+ANALYSIS_STATUSES = ("queued", "running", "done", "failed")
+
+# JSONB on PostgreSQL (indexable, compact), plain JSON text on SQLite.
+JSONDocument = JSON().with_variant(JSONB(), "postgresql")
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+
+
+class Dataset(Base):
+    """A named collection of meshes (e.g. ``shrec11-simplified``)."""
+
+    __tablename__ = "datasets"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    meshes: Mapped[list[Mesh]] = relationship(
+        back_populates="dataset", cascade="all, delete-orphan", passive_deletes=True, order_by="Mesh.position"
+    )
+
+
+class Mesh(Base):
+    """One uploaded file: its original bytes, what it is, and where its computation stands."""
+
+    __tablename__ = "meshes"
+    __table_args__ = (
+        UniqueConstraint("dataset_id", "sha256", name="uq_meshes_dataset_sha256"),
+        UniqueConstraint("dataset_id", "position", name="uq_meshes_dataset_position"),
+        CheckConstraint("status IN ('queued', 'computing', 'done', 'failed')", name="status"),
+        Index("ix_meshes_dataset_status", "dataset_id", "status"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
+    name: Mapped[str] = mapped_column(String(500))
+    label: Mapped[str | None] = mapped_column(String(200))
+    sha256: Mapped[str] = mapped_column(String(64))
+    format: Mapped[str] = mapped_column(String(8))
+    n_vertices: Mapped[int | None] = mapped_column(Integer)  # filled when the mesh is parsed
+    n_faces: Mapped[int | None] = mapped_column(Integer)
+    area: Mapped[float | None] = mapped_column(Float)
+    data: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)  # the original file, never re-encoded
+    status: Mapped[str] = mapped_column(String(16), default="queued")
+    error: Mapped[str | None] = mapped_column(Text)
+    error_code: Mapped[str | None] = mapped_column(String(64))
+    position: Mapped[int] = mapped_column(Integer)  # upload order within the dataset: the collection order
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
+
+    dataset: Mapped[Dataset] = relationship(back_populates="meshes")
+    spectra: Mapped[list[Spectrum]] = relationship(
+        back_populates="mesh", cascade="all, delete-orphan", passive_deletes=True
+    )
+    descriptors: Mapped[list[Descriptor]] = relationship(
+        back_populates="mesh", cascade="all, delete-orphan", passive_deletes=True
+    )
+
+
+class Spectrum(Base):
+    """The K_max smallest positive eigenpairs of one mesh (any K <= k_max is a truncation)."""
+
+    __tablename__ = "spectra"
+    __table_args__ = (UniqueConstraint("mesh_id", "k_max", name="uq_spectra_mesh_kmax"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    mesh_id: Mapped[int] = mapped_column(ForeignKey("meshes.id", ondelete="CASCADE"), index=True)
+    k_max: Mapped[int] = mapped_column(Integer)
+    n_vertices: Mapped[int] = mapped_column(Integer)  # eigenvectors shape = (n_vertices, k)
+    k: Mapped[int] = mapped_column(Integer)  # number of eigenpairs actually stored (== k_max)
+    eigenvalues: Mapped[bytes] = mapped_column(LargeBinary)  # (k,) float64
+    eigenvectors: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)  # (n_vertices, k) float32, C order
+    mass: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)  # (n_vertices,) float64
+    solver: Mapped[str] = mapped_column(String(64))
+    seconds: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    mesh: Mapped[Mesh] = relationship(back_populates="spectra")
+
+
+class Descriptor(Base):
+    """One global descriptor (2T,) of one mesh for one parameter set (identified by ``key``)."""
+
+    __tablename__ = "descriptors"
+    __table_args__ = (
+        UniqueConstraint("mesh_id", "key", name="uq_descriptors_mesh_key"),
+        Index("ix_descriptors_key", "key"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    mesh_id: Mapped[int] = mapped_column(ForeignKey("meshes.id", ondelete="CASCADE"), index=True)
+    kind: Mapped[str] = mapped_column(String(16))  # HKS | WKS
+    K: Mapped[int] = mapped_column(Integer)
+    T: Mapped[int] = mapped_column(Integer)
+    hks_c: Mapped[str] = mapped_column(String(16))
+    wks_sigma: Mapped[str] = mapped_column(String(32))
+    key: Mapped[str] = mapped_column(String(128))  # DescriptorParams.key
+    vector: Mapped[bytes] = mapped_column(LargeBinary)  # (2T,) float64
+
+    mesh: Mapped[Mesh] = relationship(back_populates="descriptors")
+
+
+class Analysis(Base):
+    """One analysis run over a dataset: parameters in, results document + report + figures out."""
+
+    __tablename__ = "analyses"
+    __table_args__ = (
+        CheckConstraint("status IN ('queued', 'running', 'done', 'failed')", name="status"),
+        CheckConstraint("progress >= 0 AND progress <= 1", name="progress_range"),
+        Index("ix_analyses_dataset_status", "dataset_id", "status"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
+    parameters: Mapped[dict[str, Any]] = mapped_column(JSONDocument)
+    status: Mapped[str] = mapped_column(String(16), default="queued")
+    stage: Mapped[str | None] = mapped_column(String(64))
+    progress: Mapped[float] = mapped_column(Float, default=0.0)
+    timings: Mapped[dict[str, Any] | None] = mapped_column(JSONDocument)
+    results: Mapped[dict[str, Any] | None] = mapped_column(JSONDocument)
+    report: Mapped[str | None] = mapped_column(Text)  # report.md
+    error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+    dataset: Mapped[Dataset] = relationship()
+    figures: Mapped[list[Figure]] = relationship(
+        back_populates="analysis", cascade="all, delete-orphan", passive_deletes=True, order_by="Figure.name"
+    )
+
+
+class Figure(Base):
+    """One PNG of an analysis report (``name`` is its file name under ``figures/``)."""
+
+    __tablename__ = "figures"
+    __table_args__ = (UniqueConstraint("analysis_id", "name", name="uq_figures_analysis_name"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    analysis_id: Mapped[int] = mapped_column(ForeignKey("analyses.id", ondelete="CASCADE"))
+    name: Mapped[str] = mapped_column(String(200))
+    png: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)
+
+    analysis: Mapped[Analysis] = relationship(back_populates="figures")
+
+
+class ApiKey(Base):
+    """An API key: only its sha256 is stored; ``prefix`` (first 8 characters) identifies it in listings."""
+
+    __tablename__ = "api_keys"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    key_hash: Mapped[str] = mapped_column(String(64), unique=True)  # sha256 hex of the plaintext key
+    prefix: Mapped[str] = mapped_column(String(8))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))

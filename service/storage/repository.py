@@ -1,0 +1,511 @@
+"""Repository functions: the only code that reads or writes ScaleScope rows.
+
+Every function takes a :class:`sqlalchemy.orm.Session` and leaves committing to the caller (one unit of work
+per request / task), except where a savepoint is needed to turn a unique-constraint race into a clear error.
+Arrays go in and out as NumPy; the byte layout is fixed here (float64 / float32, C order, little-endian).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete, func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.errors import ScaleScopeError
+from service.storage.models import (
+    MESH_STATUSES,
+    Analysis,
+    ApiKey,
+    Dataset,
+    Descriptor,
+    Figure,
+    Mesh,
+    Spectrum,
+    utcnow,
+)
+
+
+class DuplicateMeshError(ScaleScopeError):
+    """The same bytes (sha256) are already in this dataset."""
+
+    code = "duplicate_mesh"
+    http_status = 409
+
+    def __init__(self, detail: str, existing_id: int):
+        super().__init__(detail)
+        self.existing_id = existing_id
+
+
+class NotFoundError(ScaleScopeError):
+    code = "not_found"
+    http_status = 404
+
+
+class DuplicateNameError(ScaleScopeError):
+    code = "duplicate_name"
+    http_status = 409
+
+
+_F64 = np.dtype("<f8")
+_F32 = np.dtype("<f4")
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+# ---------------------------------------------------------------- datasets
+
+
+def get_dataset(session: Session, name: str) -> Dataset | None:
+    return session.scalar(select(Dataset).where(Dataset.name == name))
+
+
+def require_dataset(session: Session, name: str) -> Dataset:
+    dataset = get_dataset(session, name)
+    if dataset is None:
+        raise NotFoundError(f"no dataset named {name!r}")
+    return dataset
+
+
+def get_or_create_dataset(session: Session, name: str) -> Dataset:
+    """The dataset called ``name``, created if absent (safe against a concurrent creator)."""
+    if not name or not name.strip():
+        raise ValueError("a dataset name must not be empty")
+    dataset = get_dataset(session, name)
+    if dataset is not None:
+        return dataset
+    try:
+        with session.begin_nested():
+            dataset = Dataset(name=name)
+            session.add(dataset)
+    except IntegrityError:  # created by someone else between our SELECT and INSERT
+        dataset = get_dataset(session, name)
+        assert dataset is not None
+    return dataset
+
+
+def list_datasets(session: Session) -> list[Dataset]:
+    return list(session.scalars(select(Dataset).order_by(Dataset.name)))
+
+
+def dataset_status_counts(session: Session, dataset_id: int) -> dict[str, int]:
+    """``{status: count}`` for every mesh status (zeros included)."""
+    rows = session.execute(
+        select(Mesh.status, func.count()).where(Mesh.dataset_id == dataset_id).group_by(Mesh.status)
+    ).all()
+    counts = {status: 0 for status in MESH_STATUSES}
+    counts.update({status: n for status, n in rows})
+    return counts
+
+
+# ---------------------------------------------------------------- meshes
+
+
+def find_mesh_by_sha(session: Session, dataset_id: int, sha256: str) -> Mesh | None:
+    return session.scalar(select(Mesh).where(Mesh.dataset_id == dataset_id, Mesh.sha256 == sha256))
+
+
+def add_mesh(
+    session: Session,
+    dataset: Dataset,
+    data: bytes,
+    *,
+    name: str,
+    fmt: str,
+    label: str | None = None,
+    n_vertices: int | None = None,
+    n_faces: int | None = None,
+    area: float | None = None,
+) -> Mesh:
+    """Store a mesh file as ``queued``; raises :class:`DuplicateMeshError` if its bytes are already there.
+
+    ``position`` is the next upload index in the dataset (collections are ordered by it). Counts may be given
+    when the caller already parsed the file; otherwise the compute task fills them in.
+    """
+    if not data:
+        raise ScaleScopeError("refusing to store an empty mesh file")
+    digest = sha256_hex(data)
+    existing = find_mesh_by_sha(session, dataset.id, digest)
+    if existing is not None:
+        raise DuplicateMeshError(
+            f"{name!r} has the same content (sha256 {digest[:12]}...) as mesh {existing.id} "
+            f"{existing.name!r} in dataset {dataset.name!r}",
+            existing.id,
+        )
+    try:
+        with session.begin_nested():
+            position = session.scalar(
+                select(func.coalesce(func.max(Mesh.position) + 1, 0)).where(Mesh.dataset_id == dataset.id)
+            )
+            mesh = Mesh(
+                dataset_id=dataset.id,
+                name=name,
+                label=label,
+                sha256=digest,
+                format=fmt.lower().lstrip("."),
+                n_vertices=n_vertices,
+                n_faces=n_faces,
+                area=area,
+                data=data,
+                status="queued",
+                position=position,
+            )
+            session.add(mesh)
+    except IntegrityError as exc:  # a concurrent upload of the same bytes (or the same position) won
+        existing = find_mesh_by_sha(session, dataset.id, digest)
+        if existing is not None:
+            raise DuplicateMeshError(
+                f"{name!r} has the same content as mesh {existing.id} {existing.name!r}", existing.id
+            ) from exc
+        raise
+    return mesh
+
+
+def get_mesh(session: Session, mesh_id: int) -> Mesh | None:
+    return session.get(Mesh, mesh_id)
+
+
+def require_mesh(session: Session, mesh_id: int) -> Mesh:
+    mesh = session.get(Mesh, mesh_id)
+    if mesh is None:
+        raise NotFoundError(f"no mesh with id {mesh_id}")
+    return mesh
+
+
+def list_meshes(
+    session: Session,
+    *,
+    dataset_id: int | None = None,
+    status: str | None = None,
+    label: str | None = None,
+    offset: int = 0,
+    limit: int | None = 100,
+) -> tuple[list[Mesh], int]:
+    """Meshes ordered by (dataset, position) with optional filters; returns ``(page, total matching)``."""
+    if status is not None and status not in MESH_STATUSES:
+        raise ValueError(f"unknown mesh status {status!r}; expected one of {MESH_STATUSES}")
+    if offset < 0 or (limit is not None and limit < 0):
+        raise ValueError("offset and limit must be non-negative")
+    conditions = []
+    if dataset_id is not None:
+        conditions.append(Mesh.dataset_id == dataset_id)
+    if status is not None:
+        conditions.append(Mesh.status == status)
+    if label is not None:
+        conditions.append(Mesh.label == label)
+    total = session.scalar(select(func.count()).select_from(Mesh).where(*conditions)) or 0
+    query = select(Mesh).where(*conditions).order_by(Mesh.dataset_id, Mesh.position).offset(offset)
+    if limit is not None:
+        query = query.limit(limit)
+    return list(session.scalars(query)), total
+
+
+def mesh_ids(session: Session, dataset_id: int, *, statuses: Iterable[str] | None = None) -> list[int]:
+    query = select(Mesh.id).where(Mesh.dataset_id == dataset_id).order_by(Mesh.position)
+    if statuses is not None:
+        query = query.where(Mesh.status.in_(list(statuses)))
+    return list(session.scalars(query))
+
+
+def delete_mesh(session: Session, mesh_id: int) -> None:
+    """Delete a mesh and everything derived from it (spectra, descriptors: ON DELETE CASCADE)."""
+    mesh = require_mesh(session, mesh_id)
+    session.execute(delete(Descriptor).where(Descriptor.mesh_id == mesh_id))
+    session.execute(delete(Spectrum).where(Spectrum.mesh_id == mesh_id))
+    session.delete(mesh)
+    session.flush()
+
+
+def set_mesh_status(session: Session, mesh_id: int, status: str, *, error: str | None = None,
+                    error_code: str | None = None) -> None:
+    if status not in MESH_STATUSES:
+        raise ValueError(f"unknown mesh status {status!r}")
+    session.execute(
+        update(Mesh)
+        .where(Mesh.id == mesh_id)
+        .values(status=status, error=error, error_code=error_code, updated_at=utcnow())
+    )
+
+
+def set_mesh_geometry(session: Session, mesh_id: int, *, n_vertices: int, n_faces: int, area: float) -> None:
+    session.execute(
+        update(Mesh).where(Mesh.id == mesh_id).values(n_vertices=n_vertices, n_faces=n_faces, area=float(area))
+    )
+
+
+def mesh_bytes(session: Session, mesh_id: int) -> tuple[bytes, str, str]:
+    """``(data, format, name)`` of a stored mesh."""
+    row = session.execute(select(Mesh.data, Mesh.format, Mesh.name).where(Mesh.id == mesh_id)).one_or_none()
+    if row is None:
+        raise NotFoundError(f"no mesh with id {mesh_id}")
+    return row.data, row.format, row.name
+
+
+# ---------------------------------------------------------------- spectra
+
+
+def save_spectrum(session: Session, mesh_id: int, spectrum: Any, *, k_max: int) -> Spectrum:
+    """Replace the (mesh, k_max) spectrum: delete-then-insert, so a rerun leaves one row.
+
+    ``spectrum`` is a ``service.spectrum.Spectrum`` (eigenvalues (k,), eigenvectors (n, k), mass (n,)).
+    Eigenvectors are stored as float32 (half the bytes; descriptors are computed from the float64 originals).
+    """
+    evals = np.ascontiguousarray(spectrum.eigenvalues, dtype=_F64)
+    evecs = np.ascontiguousarray(spectrum.eigenvectors, dtype=_F32)
+    mass = np.ascontiguousarray(spectrum.mass, dtype=_F64)
+    if evecs.ndim != 2 or evecs.shape[1] != evals.shape[0] or mass.shape != (evecs.shape[0],):
+        raise ValueError(
+            f"inconsistent spectrum shapes: eigenvalues {evals.shape}, eigenvectors {evecs.shape}, mass {mass.shape}"
+        )
+    session.execute(delete(Spectrum).where(Spectrum.mesh_id == mesh_id, Spectrum.k_max == k_max))
+    row = Spectrum(
+        mesh_id=mesh_id,
+        k_max=k_max,
+        n_vertices=evecs.shape[0],
+        k=evecs.shape[1],
+        eigenvalues=evals.tobytes(),
+        eigenvectors=evecs.tobytes(),
+        mass=mass.tobytes(),
+        solver=str(spectrum.solver),
+        seconds=float(spectrum.seconds),
+    )
+    session.add(row)
+    session.flush()
+    return row
+
+
+def has_spectrum(session: Session, mesh_id: int, k_max: int) -> bool:
+    return session.scalar(
+        select(func.count()).select_from(Spectrum).where(Spectrum.mesh_id == mesh_id, Spectrum.k_max == k_max)
+    ) > 0
+
+
+def load_spectrum(session: Session, mesh_id: int, k_max: int | None = None):
+    """The stored spectrum as a ``service.spectrum.Spectrum`` (eigenvectors back to float64).
+
+    With ``k_max=None`` the largest stored one. Raises :class:`NotFoundError` when there is none.
+    """
+    from service.spectrum import Spectrum as SpectrumValue
+
+    query = select(Spectrum).where(Spectrum.mesh_id == mesh_id)
+    query = query.where(Spectrum.k_max == k_max) if k_max is not None else query.order_by(Spectrum.k_max.desc())
+    row = session.scalars(query.limit(1)).first()
+    if row is None:
+        raise NotFoundError(f"mesh {mesh_id} has no stored spectrum" + (f" at k_max={k_max}" if k_max else ""))
+    evals = np.frombuffer(row.eigenvalues, dtype=_F64).copy()
+    evecs = np.frombuffer(row.eigenvectors, dtype=_F32).reshape(row.n_vertices, row.k).astype(np.float64)
+    mass = np.frombuffer(row.mass, dtype=_F64).copy()
+    return SpectrumValue(evals, evecs, mass, row.solver, row.seconds)
+
+
+# ---------------------------------------------------------------- descriptors
+
+
+def _params_fields(params: Any) -> dict[str, Any]:
+    """Columns of a descriptor row from a ``service.descriptors.DescriptorParams``."""
+    return {
+        "kind": str(params.kind),
+        "K": int(params.K),
+        "T": int(params.T),
+        "hks_c": str(params.hks_c),
+        "wks_sigma": str(params.wks_sigma),
+        "key": str(params.key),
+    }
+
+
+def save_descriptors(session: Session, mesh_id: int, descriptors: Mapping[Any, np.ndarray]) -> int:
+    """Replace the descriptors of ``mesh_id`` for the given parameter sets (delete-then-insert by key).
+
+    ``descriptors`` maps ``DescriptorParams`` -> (2T,) vector. Returns the number of rows written.
+    """
+    rows = []
+    for params, vector in descriptors.items():
+        fields = _params_fields(params)
+        vec = np.ascontiguousarray(vector, dtype=_F64)
+        if vec.shape != (2 * fields["T"],):
+            raise ValueError(f"descriptor {fields['key']} has shape {vec.shape}, expected ({2 * fields['T']},)")
+        rows.append(Descriptor(mesh_id=mesh_id, vector=vec.tobytes(), **fields))
+    keys = [row.key for row in rows]
+    if keys:
+        session.execute(delete(Descriptor).where(Descriptor.mesh_id == mesh_id, Descriptor.key.in_(keys)))
+    session.add_all(rows)
+    session.flush()
+    return len(rows)
+
+
+def descriptor_keys(session: Session, mesh_id: int) -> set[str]:
+    return set(session.scalars(select(Descriptor.key).where(Descriptor.mesh_id == mesh_id)))
+
+
+@dataclass(frozen=True)
+class DescriptorMatrices:
+    """Bulk-loaded descriptors of a dataset: rows in mesh position order, shared by every key."""
+
+    mesh_ids: list[int]
+    names: list[str]
+    labels: list[str | None]
+    positions: list[int]
+    matrices: dict[str, np.ndarray]  # key -> (N, 2T) float64
+
+
+def load_descriptor_matrices(
+    session: Session,
+    dataset_id: int,
+    keys: Sequence[str],
+    *,
+    statuses: Iterable[str] = ("done",),
+) -> DescriptorMatrices:
+    """Every requested key's (N, 2T) matrix for a dataset in ONE query (a join of meshes and descriptors).
+
+    Only meshes in ``statuses`` that have ALL requested keys are kept, so all matrices share one row order
+    (mesh position).
+    """
+    keys = list(dict.fromkeys(keys))
+    rows = session.execute(
+        select(Mesh.id, Mesh.name, Mesh.label, Mesh.position, Descriptor.key, Descriptor.vector)
+        .join(Descriptor, Descriptor.mesh_id == Mesh.id)
+        .where(Mesh.dataset_id == dataset_id, Mesh.status.in_(list(statuses)), Descriptor.key.in_(keys))
+        .order_by(Mesh.position)
+    ).all()
+    per_mesh: dict[int, dict[str, bytes]] = {}
+    info: dict[int, tuple[str, str | None, int]] = {}
+    for mesh_id, name, label, position, key, vector in rows:
+        per_mesh.setdefault(mesh_id, {})[key] = vector
+        info[mesh_id] = (name, label, position)
+    complete = [m for m in per_mesh if len(per_mesh[m]) == len(keys)]  # dict keeps position order
+    matrices = {}
+    for key in keys:
+        blob = b"".join(per_mesh[m][key] for m in complete)
+        matrix = np.frombuffer(blob, dtype=_F64).copy()
+        matrices[key] = matrix.reshape(len(complete), -1) if complete else np.zeros((0, 0))
+    return DescriptorMatrices(
+        mesh_ids=complete,
+        names=[info[m][0] for m in complete],
+        labels=[info[m][1] for m in complete],
+        positions=[info[m][2] for m in complete],
+        matrices=matrices,
+    )
+
+
+def load_descriptor_matrix(session: Session, dataset_id: int, key: str, *, statuses: Iterable[str] = ("done",)):
+    """One key's ``(mesh_ids, (N, 2T) matrix)`` in one query (see :func:`load_descriptor_matrices`)."""
+    bulk = load_descriptor_matrices(session, dataset_id, [key], statuses=statuses)
+    return bulk.mesh_ids, bulk.matrices[key]
+
+
+# ---------------------------------------------------------------- analyses
+
+
+def create_analysis(session: Session, dataset: Dataset, parameters: Mapping[str, Any]) -> Analysis:
+    analysis = Analysis(dataset_id=dataset.id, parameters=dict(parameters), status="queued", progress=0.0)
+    session.add(analysis)
+    session.flush()
+    return analysis
+
+
+def get_analysis(session: Session, analysis_id: int) -> Analysis | None:
+    return session.get(Analysis, analysis_id)
+
+
+def require_analysis(session: Session, analysis_id: int) -> Analysis:
+    analysis = session.get(Analysis, analysis_id)
+    if analysis is None:
+        raise NotFoundError(f"no analysis with id {analysis_id}")
+    return analysis
+
+
+def list_analyses(session: Session, dataset_id: int | None = None, status: str | None = None) -> list[Analysis]:
+    query = select(Analysis).order_by(Analysis.id)
+    if dataset_id is not None:
+        query = query.where(Analysis.dataset_id == dataset_id)
+    if status is not None:
+        query = query.where(Analysis.status == status)
+    return list(session.scalars(query))
+
+
+def latest_analysis(session: Session, dataset_id: int, parameters: Mapping[str, Any] | None = None,
+                    status: str | None = "done") -> Analysis | None:
+    """The newest analysis of a dataset (optionally with exactly these parameters and this status)."""
+    for analysis in reversed(list_analyses(session, dataset_id, status)):
+        if parameters is None or analysis.parameters == dict(parameters):
+            return analysis
+    return None
+
+
+def set_analysis_progress(session: Session, analysis_id: int, *, stage: str | None = None,
+                          progress: float | None = None, status: str | None = None) -> None:
+    values: dict[str, Any] = {}
+    if stage is not None:
+        values["stage"] = stage
+    if progress is not None:
+        values["progress"] = min(1.0, max(0.0, float(progress)))
+    if status is not None:
+        values["status"] = status
+    if values:
+        session.execute(update(Analysis).where(Analysis.id == analysis_id).values(**values))
+
+
+def replace_figures(session: Session, analysis_id: int, figures: Mapping[str, bytes]) -> None:
+    """Delete-then-insert the figures of an analysis (a rerun leaves one set)."""
+    session.execute(delete(Figure).where(Figure.analysis_id == analysis_id))
+    session.add_all(Figure(analysis_id=analysis_id, name=name, png=png) for name, png in figures.items())
+    session.flush()
+
+
+def figure_png(session: Session, analysis_id: int, name: str) -> bytes | None:
+    return session.scalar(select(Figure.png).where(Figure.analysis_id == analysis_id, Figure.name == name))
+
+
+def figure_names(session: Session, analysis_id: int) -> list[str]:
+    return list(session.scalars(select(Figure.name).where(Figure.analysis_id == analysis_id).order_by(Figure.name)))
+
+
+# ---------------------------------------------------------------- API keys
+
+
+def hash_api_key(plaintext: str) -> str:
+    return hashlib.sha256(plaintext.encode("utf-8")).hexdigest()
+
+
+def create_api_key(session: Session, name: str) -> tuple[ApiKey, str]:
+    """Create a key called ``name``; returns ``(row, plaintext)`` — the plaintext is never stored."""
+    if get_api_key_by_name(session, name) is not None:
+        raise DuplicateNameError(f"an API key named {name!r} already exists")
+    plaintext = "ss_" + secrets.token_urlsafe(32)
+    row = ApiKey(name=name, key_hash=hash_api_key(plaintext), prefix=plaintext[:8])
+    session.add(row)
+    session.flush()
+    return row, plaintext
+
+
+def get_api_key_by_name(session: Session, name: str) -> ApiKey | None:
+    return session.scalar(select(ApiKey).where(ApiKey.name == name))
+
+
+def find_active_api_key(session: Session, plaintext: str) -> ApiKey | None:
+    """The non-revoked key whose hash matches ``plaintext``, else None."""
+    return session.scalar(
+        select(ApiKey).where(ApiKey.key_hash == hash_api_key(plaintext), ApiKey.revoked_at.is_(None))
+    )
+
+
+def list_api_keys(session: Session) -> list[ApiKey]:
+    return list(session.scalars(select(ApiKey).order_by(ApiKey.id)))
+
+
+def revoke_api_key(session: Session, name: str) -> ApiKey:
+    row = get_api_key_by_name(session, name)
+    if row is None:
+        raise NotFoundError(f"no API key named {name!r}")
+    if row.revoked_at is None:
+        row.revoked_at = utcnow()
+        session.flush()
+    return row
