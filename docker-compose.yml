@@ -15,6 +15,7 @@ x-app-env: &app-env
   DATABASE_URL: postgresql+psycopg://${POSTGRES_USER:-scalescope}:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in .env (cp .env.example .env)}@postgres:5432/${POSTGRES_DB:-scalescope}
   CELERY_BROKER_URL: redis://redis:6379/0
   CELERY_RESULT_BACKEND: redis://redis:6379/1
+  SCALESCOPE_CELERY_QUEUE: ${SCALESCOPE_CELERY_QUEUE:-scalescope}
   SCALESCOPE_K_MAX: ${SCALESCOPE_K_MAX:-150}
   SCALESCOPE_K: ${SCALESCOPE_K:-100}
   SCALESCOPE_T: ${SCALESCOPE_T:-32}
