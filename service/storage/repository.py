@@ -509,3 +509,34 @@ def revoke_api_key(session: Session, name: str) -> ApiKey:
         row.revoked_at = utcnow()
         session.flush()
     return row
+
+
+def solvers_used(session: Session, mesh_ids: Sequence[int]) -> dict[str, int]:
+    """``{solver name: number of spectra}`` over the given meshes (one query)."""
+    if not mesh_ids:
+        return {}
+    rows = session.execute(
+        select(Spectrum.solver, func.count()).where(Spectrum.mesh_id.in_(list(mesh_ids))).group_by(Spectrum.solver)
+    ).all()
+    return {solver: n for solver, n in sorted(rows)}
+
+
+def meshes_to_compute(session: Session, dataset_id: int, keys: Sequence[str], *,
+                      statuses: Iterable[str] = ("queued", "computing")) -> list[int]:
+    """Ids (position order) of meshes in ``statuses`` plus ``done`` meshes lacking any of ``keys`` (one query)."""
+    keys = list(dict.fromkeys(keys))
+    have = (
+        select(Descriptor.mesh_id, func.count().label("n"))
+        .where(Descriptor.key.in_(keys))
+        .group_by(Descriptor.mesh_id)
+        .subquery()
+    )
+    n_have = func.coalesce(have.c.n, 0)
+    query = (
+        select(Mesh.id)
+        .outerjoin(have, have.c.mesh_id == Mesh.id)
+        .where(Mesh.dataset_id == dataset_id)
+        .where(Mesh.status.in_(list(statuses)) | ((Mesh.status == "done") & (n_have < len(keys))))
+        .order_by(Mesh.position)
+    )
+    return list(session.scalars(query))

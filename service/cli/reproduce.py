@@ -1,0 +1,55 @@
+"""``scalescope reproduce DATASET_DIR --out DIR``: ingest, compute, analyse and report through the database.
+
+Exactly the ingest / compute / analyze path of service/cli/db.py, on whatever DATABASE_URL and broker are
+configured (default: a SQLite file and the local process pool). Re-running on the same data computes no mesh
+twice: meshes are matched by sha256, spectra and descriptors already stored are reused; only the (cheap)
+analysis runs again.
+"""
+
+from __future__ import annotations
+
+import time
+
+import click
+
+from service.cli.db import HKS_CONSTANTS, analyze_dataset, compute_dataset, export_analysis, ingest_dataset
+from service.config import get_settings
+
+
+def register(group: click.Group) -> None:
+    @group.command("reproduce")
+    @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+    @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+                  help="Where results.json, report.md and figures/ go.")
+    @click.option("--K", "K", type=int, default=100, show_default=True, help="Eigenpairs per descriptor.")
+    @click.option("--T", "T", type=int, default=32, show_default=True, help="Scales per descriptor.")
+    @click.option("--hks-c", "hks_c", type=click.Choice(HKS_CONSTANTS), default="4pi2", show_default=True,
+                  help="HKS time-range constant: the paper's 4 pi^2 or Sun et al.'s 4 ln 10.")
+    @click.option("--dataset", help="Dataset name in the database (default: the folder's name).")
+    @click.option("--seed", type=int, default=0, show_default=True)
+    @click.option("--n-random", type=int, default=50, show_default=True, help="Random weight vectors (Table 5).")
+    @click.option("--quiet", is_flag=True, help="No progress bars.")
+    def reproduce(dataset_dir: str, out_dir: str, K: int, T: int, hks_c: str, dataset: str | None, seed: int,
+                  n_random: int, quiet: bool) -> None:
+        """Reproduce the paper's tables and figures on the labelled meshes of DATASET_DIR."""
+        settings = get_settings()
+        started = time.perf_counter()
+        ingested = ingest_dataset(dataset_dir, dataset=dataset, settings=settings)
+        click.echo(f"ingest: {len(ingested.added)} new mesh(es), {len(ingested.duplicates)} already stored "
+                   f"in dataset {ingested.dataset!r}", err=True)
+        computed = compute_dataset(ingested.dataset, K=K, T=T, hks_c=hks_c, settings=settings,
+                                   progress=not quiet)
+        click.echo(f"compute: {computed.submitted} mesh(es) via {computed.broker} in {computed.seconds:.1f} s, "
+                   f"{computed.failed} failed", err=True)
+        t_analysis = time.perf_counter()
+        analysis_id = analyze_dataset(ingested.dataset, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random,
+                                      settings=settings, progress=not quiet)
+        timings = {
+            "ingest_seconds": round(ingested.seconds, 3),
+            "compute_seconds": round(computed.seconds, 3),
+            "meshes_computed": computed.submitted,
+            "analysis_wall_seconds": round(time.perf_counter() - t_analysis, 3),
+            "total_seconds": round(time.perf_counter() - started, 3),
+        }
+        path = export_analysis(analysis_id, out_dir, settings=settings, extra_timings=timings)
+        click.echo(f"analysis {analysis_id}: wrote {path} and report.md in {timings['total_seconds']:.1f} s")

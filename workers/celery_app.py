@@ -1,0 +1,72 @@
+"""The Celery application, configured from :func:`service.config.get_settings` (the same settings as the API).
+
+Reliability choices (issue 4): a task is acknowledged only after it finished (``acks_late``) and is re-queued
+if its worker process dies (``task_reject_on_worker_lost``); each worker process reserves one task at a time
+(prefetch 1: mesh tasks are long and uneven); the broker's visibility timeout exceeds the task time limit, so a
+task that is merely slow is never handed to a second worker while the first still runs, while a task whose
+worker was SIGKILLed is redelivered once the timeout passes.
+
+Environment beyond service.config: ``SCALESCOPE_CELERY_QUEUE`` (default ``scalescope``) names the queue, so
+that several deployments (or test sessions) can share one Redis.
+"""
+
+from __future__ import annotations
+
+import os
+
+from celery import Celery
+from celery.signals import worker_process_init
+
+from service.config import Settings, get_settings
+
+DEFAULT_QUEUE = "scalescope"
+
+
+def visibility_timeout(settings: Settings) -> int:
+    """Seconds before an unacknowledged message is redelivered: comfortably above the hard time limit."""
+    return int(settings.task_time_limit * 1.2) + 5
+
+
+def queue_name() -> str:
+    return os.environ.get("SCALESCOPE_CELERY_QUEUE") or DEFAULT_QUEUE
+
+
+def configure(app: Celery, settings: Settings) -> Celery:
+    timeout = visibility_timeout(settings)
+    app.conf.update(
+        broker_url=settings.broker_url or "memory://",
+        result_backend=settings.result_backend,
+        task_ignore_result=settings.result_backend is None,  # progress lives in the database, not in results
+        task_serializer="json",
+        accept_content=["json"],
+        result_serializer="json",
+        task_acks_late=True,
+        task_reject_on_worker_lost=True,
+        worker_prefetch_multiplier=1,
+        task_time_limit=settings.task_time_limit,
+        task_soft_time_limit=max(1, settings.task_time_limit - 5),
+        broker_transport_options={"visibility_timeout": timeout},
+        result_backend_transport_options={"visibility_timeout": timeout},
+        broker_connection_retry_on_startup=True,
+        task_default_queue=queue_name(),
+        worker_hijack_root_logger=False,
+        worker_send_task_events=False,
+        timezone="UTC",
+    )
+    return app
+
+
+app = configure(Celery("scalescope", include=["workers.tasks"]), get_settings())
+
+
+@worker_process_init.connect
+def _one_blas_thread_per_process(**_kwargs) -> None:
+    """Each prefork child: one BLAS thread (2 cores, N processes) and no DB connection inherited from the parent."""
+    from threadpoolctl import threadpool_limits
+
+    from service.storage.db import dispose_engines
+
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    os.environ["OMP_NUM_THREADS"] = "1"
+    threadpool_limits(1)
+    dispose_engines()

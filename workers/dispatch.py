@@ -1,0 +1,106 @@
+"""Where work runs: Celery when a broker is configured, else the embedded local pool (same job functions).
+
+Callers (CLI, API) use only :func:`submit_meshes` and :func:`submit_analysis`. With ``wait=True`` both return
+when the work is finished, reading progress from the database (the single source of truth for both paths),
+so no Celery result backend is needed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+from tqdm import tqdm
+
+from service.config import Settings, get_settings
+from service.storage import repository as repo
+from service.storage.db import session_scope
+from service.storage.models import Analysis, Mesh
+
+POLL_SECONDS = 0.5
+
+
+def broker_kind(settings: Settings | None = None) -> str:
+    """``"celery"`` or ``"local"``."""
+    return "celery" if (settings or get_settings()).broker_url else "local"
+
+
+def submit_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wait: bool = True,
+                  progress: bool = True, timeout: float | None = None, hks_c: str = "4pi2",
+                  K: int | None = None, T: int | None = None) -> dict[int, str]:
+    """Compute the given meshes; ``{mesh id: status}`` (``queued`` ones only when ``wait=False`` on Celery)."""
+    settings = settings or get_settings()
+    ids = list(mesh_ids)
+    if not ids:
+        return {}
+    options = {"hks_c": hks_c, "K": K, "T": T}
+    if broker_kind(settings) == "local":
+        from workers.local import run_meshes
+
+        return run_meshes(ids, settings=settings, progress=progress, **options)
+
+    from workers.tasks import compute_mesh_task
+
+    with session_scope(settings) as session:  # visible as queued before any worker picks them up
+        for mesh_id in ids:
+            if repo.require_mesh(session, mesh_id).status != "computing":
+                repo.set_mesh_status(session, mesh_id, "queued")
+    for mesh_id in ids:
+        compute_mesh_task.apply_async(args=(mesh_id,), kwargs=options)
+    if not wait:
+        return dict.fromkeys(ids, "queued")
+    return wait_for_meshes(ids, settings=settings, progress=progress, timeout=timeout)
+
+
+def wait_for_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, progress: bool = True,
+                    timeout: float | None = None) -> dict[int, str]:
+    """Poll the database until no given mesh is queued/computing; ``{id: status}``. TimeoutError on timeout."""
+    from sqlalchemy import select
+
+    settings = settings or get_settings()
+    ids = list(mesh_ids)
+    deadline = None if timeout is None else time.monotonic() + timeout
+    with tqdm(total=len(ids), desc="meshes", unit="mesh", disable=not progress) as bar:
+        while True:
+            with session_scope(settings) as session:
+                statuses = dict(session.execute(select(Mesh.id, Mesh.status).where(Mesh.id.in_(ids))).all())
+            finished = sum(s in ("done", "failed") for s in statuses.values())
+            bar.update(finished - bar.n)
+            if finished == len(statuses):
+                return statuses
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(f"{len(statuses) - finished} mesh(es) still queued or computing after {timeout} s")
+            time.sleep(POLL_SECONDS)
+
+
+def submit_analysis(analysis_id: int, *, settings: Settings | None = None, wait: bool = True,
+                    progress: bool = True, timeout: float | None = None) -> str:
+    """Run an analysis; returns its final status (or ``queued`` when ``wait=False`` on Celery)."""
+    settings = settings or get_settings()
+    if broker_kind(settings) == "local":
+        from workers.local import run_analysis
+
+        return run_analysis(analysis_id, settings=settings)
+
+    from workers.tasks import run_analysis_task
+
+    run_analysis_task.apply_async(args=(analysis_id,))
+    if not wait:
+        return "queued"
+    deadline = None if timeout is None else time.monotonic() + timeout
+    with tqdm(total=100, desc="analysis", unit="%", disable=not progress) as bar:
+        while True:
+            with session_scope(settings) as session:
+                analysis = session.get(Analysis, analysis_id)
+                status, stage, fraction, error = analysis.status, analysis.stage, analysis.progress, analysis.error
+            bar.set_description(f"analysis: {stage or status}")
+            bar.update(int(round(100 * (fraction or 0.0))) - bar.n)
+            if status in ("done", "failed"):
+                if status == "failed":
+                    from service.errors import AnalysisError
+
+                    raise AnalysisError(f"analysis {analysis_id} failed: {error}")
+                return status
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(f"analysis {analysis_id} still {status} after {timeout} s")
+            time.sleep(POLL_SECONDS)

@@ -1,0 +1,321 @@
+"""The two jobs (one mesh; one analysis) as plain functions, and their Celery task wrappers.
+
+Both take ids and open their own sessions, and are idempotent: a mesh's spectrum, descriptors, geometry and
+``done`` status are written in ONE transaction (delete-then-insert under unique constraints), so a crash at any
+point leaves either nothing or exactly one run's rows; an analysis replaces its own results and figures.
+The embedded local pool (workers/local.py) calls the plain functions; Celery calls the tasks.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy.exc import IntegrityError, OperationalError
+
+from service.config import Settings, get_settings
+from service.errors import AnalysisError, MeshError, ScaleScopeError, SolverError
+from service.pipeline import (
+    compute_mesh,
+    descriptor_grid,
+    descriptor_keys,
+    descriptors_from_spectrum,
+    required_k_max,
+)
+from service.storage import repository as repo
+from service.storage.db import session_scope
+from service.storage.models import utcnow
+
+log = logging.getLogger(__name__)
+
+# Transient infrastructure errors: the task is retried with backoff, the mesh is not marked failed.
+TRANSIENT_ERRORS: tuple[type[BaseException], ...] = (OperationalError,)
+try:  # the broker's own connection errors (kombu is a Celery dependency)
+    from kombu.exceptions import OperationalError as BrokerOperationalError
+
+    TRANSIENT_ERRORS += (BrokerOperationalError,)
+except ImportError:  # pragma: no cover
+    pass
+
+MAX_RETRIES = 5
+
+
+# ------------------------------------------------------------------------------------------------ mesh job
+
+
+def compute_mesh_job(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None, T: int | None = None,
+                     settings: Settings | None = None) -> str:
+    """Compute (or complete) one stored mesh; returns its final status (``done``, ``failed``).
+
+    Nothing is recomputed that is already stored: with a stored spectrum only missing descriptors are derived
+    from it, and a ``done`` mesh with every descriptor of the grid returns at once.
+    """
+    settings = settings or get_settings()
+    grid = descriptor_grid(K or settings.k, T or settings.t)
+    keys = set(descriptor_keys(grid, hks_c))
+    k_max = required_k_max(grid, settings)
+
+    with session_scope(settings) as session:
+        mesh = repo.require_mesh(session, mesh_id)
+        stored_spectrum = repo.has_spectrum(session, mesh_id, k_max)
+        if mesh.status == "done" and stored_spectrum and keys <= repo.descriptor_keys(session, mesh_id):
+            return "done"
+        repo.set_mesh_status(session, mesh_id, "computing")
+
+    started = time.perf_counter()
+    computation = None
+    try:
+        if stored_spectrum:
+            with session_scope(settings) as session:
+                spectrum = repo.load_spectrum(session, mesh_id, k_max)
+            descriptors = descriptors_from_spectrum(spectrum, hks_c=hks_c, grid=grid)
+        else:
+            with session_scope(settings) as session:
+                data, fmt, name = repo.mesh_bytes(session, mesh_id)
+            computation = compute_mesh(data, fmt, k_max=k_max, hks_c=hks_c, settings=settings, grid=grid, name=name)
+            descriptors = computation.descriptors
+    except (MeshError, SolverError) as exc:  # the mesh itself is the problem: no retry, keep its reason
+        _mark_failed(settings, mesh_id, exc.detail, exc.code)
+        return "failed"
+    except TRANSIENT_ERRORS:
+        raise
+    except Exception as exc:  # a bug or an unexpected library error: record it, do not stop the other meshes
+        _mark_failed(settings, mesh_id, f"{type(exc).__name__}: {exc}", "internal_error")
+        log.exception("mesh %s failed unexpectedly", mesh_id)
+        return "failed"
+
+    try:
+        with session_scope(settings) as session:
+            if computation is not None:
+                repo.save_spectrum(session, mesh_id, computation.spectrum, k_max=k_max)
+                repo.set_mesh_geometry(session, mesh_id, n_vertices=computation.mesh.n_vertices,
+                                       n_faces=computation.mesh.n_faces, area=computation.mesh.area)
+            repo.save_descriptors(session, mesh_id, descriptors)
+            repo.set_mesh_status(session, mesh_id, "done")
+    except IntegrityError:
+        # Another worker committed the same rows between our delete and insert: its run is the one run.
+        with session_scope(settings) as session:
+            if repo.require_mesh(session, mesh_id).status == "done":
+                return "done"
+        raise
+    log.info("mesh %s done in %.2f s", mesh_id, time.perf_counter() - started)
+    return "done"
+
+
+def _mark_failed(settings: Settings, mesh_id: int, reason: str, code: str) -> None:
+    with session_scope(settings) as session:
+        repo.set_mesh_status(session, mesh_id, "failed", error=reason, error_code=code)
+
+
+# ------------------------------------------------------------------------------------------------ analysis job
+
+
+def analysis_parameters(*, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed: int = 0, n_random: int = 50,
+                        use_finished: bool = False) -> dict[str, Any]:
+    """The parameters document stored on an analysis row (and compared to find an equal earlier run)."""
+    return {"K": int(K), "T": int(T), "hks_c": str(hks_c), "seed": int(seed), "n_random": int(n_random),
+            "use_finished": bool(use_finished)}
+
+
+class _ProgressWriter:
+    """``progress(stage, fraction)`` callback writing the analysis row in its own short transaction.
+
+    Writes are throttled (at most ~4 per second) except when the stage changes.
+    """
+
+    def __init__(self, settings: Settings, analysis_id: int, span: tuple[float, float] = (0.0, 1.0)):
+        self.settings, self.analysis_id, self.span = settings, analysis_id, span
+        self._last = (None, 0.0)
+
+    def __call__(self, stage: str | float | None = None, fraction: float | None = None, *_args, **_kwargs) -> None:
+        if isinstance(stage, (int, float)) and fraction is None:  # progress(fraction) form
+            stage, fraction = None, float(stage)
+        low, high = self.span
+        overall = None if fraction is None else low + (high - low) * min(1.0, max(0.0, float(fraction)))
+        now = time.monotonic()
+        if stage == self._last[0] and now - self._last[1] < 0.25:
+            return
+        self._last = (stage, now)
+        with session_scope(self.settings) as session:
+            repo.set_analysis_progress(session, self.analysis_id, stage=stage, progress=overall)
+
+
+def run_analysis_job(analysis_id: int, *, settings: Settings | None = None) -> str:
+    """Run one stored analysis: bulk-load descriptors, ``run_analysis``, store results, report and figures.
+
+    Refuses (``AnalysisError``, analysis marked ``failed``) while meshes of its dataset are queued or computing,
+    unless its parameters say ``use_finished``.
+    """
+    settings = settings or get_settings()
+    try:
+        return _run_analysis(analysis_id, settings)
+    except TRANSIENT_ERRORS:
+        raise
+    except Exception as exc:
+        with session_scope(settings) as session:
+            analysis = repo.require_analysis(session, analysis_id)
+            analysis.status, analysis.finished_at = "failed", utcnow()
+            analysis.error = exc.detail if isinstance(exc, ScaleScopeError) else f"{type(exc).__name__}: {exc}"
+        if not isinstance(exc, ScaleScopeError):
+            log.exception("analysis %s failed", analysis_id)
+        raise
+
+
+def _run_analysis(analysis_id: int, settings: Settings) -> str:
+    from service.analysis import Collection, run_analysis
+
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    with session_scope(settings) as session:
+        analysis = repo.require_analysis(session, analysis_id)
+        params = analysis_parameters(**analysis.parameters)
+        dataset = analysis.dataset
+        dataset_id, dataset_name = dataset.id, dataset.name
+        counts = repo.dataset_status_counts(session, dataset_id)
+        pending = counts["queued"] + counts["computing"]
+        if pending and not params["use_finished"]:
+            raise AnalysisError(
+                f"dataset {dataset_name!r} still has {pending} mesh(es) queued or computing; wait for them or "
+                f"analyse the finished ones (--use-finished)"
+            )
+        analysis.status, analysis.stage, analysis.progress = "running", "loading descriptors", 0.0
+        analysis.started_at, analysis.error = utcnow(), None
+
+        grid = descriptor_grid(params["K"], params["T"])
+        keys = descriptor_keys(grid, params["hks_c"])
+        bulk = repo.load_descriptor_matrices(session, dataset_id, keys)  # ONE query
+    if len(bulk.mesh_ids) == 0:
+        raise AnalysisError(f"dataset {dataset_name!r} has no finished mesh with descriptors {keys[0]!r}...")
+    if any(label is None for label in bulk.labels):
+        raise AnalysisError(f"dataset {dataset_name!r} has meshes without a class label: retrieval needs labels")
+    timings["load_seconds"] = time.perf_counter() - t0
+
+    collection = Collection(names=bulk.names, labels=bulk.labels, descriptors=bulk.matrices, order=bulk.positions)
+    t1 = time.perf_counter()
+    results = run_analysis(collection, K=params["K"], T=params["T"], hks_c=params["hks_c"], seed=params["seed"],
+                           n_random=params["n_random"], progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
+    timings["analysis_seconds"] = time.perf_counter() - t1
+    results = dict(results)
+    results["config"] = _config_document(settings, dataset_name, params, bulk, counts)
+
+    t2 = time.perf_counter()
+    _ProgressWriter(settings, analysis_id)("writing report", 0.9)
+    report_md, figures = _render_report(results, settings, dataset_id)
+    timings["report_seconds"] = time.perf_counter() - t2
+    timings["total_seconds"] = time.perf_counter() - t0
+    results.setdefault("timings", {}).update({f"analysis_{k}": v for k, v in timings.items()})
+
+    with session_scope(settings) as session:
+        analysis = repo.require_analysis(session, analysis_id)
+        analysis.results, analysis.report, analysis.timings = results, report_md, timings
+        repo.replace_figures(session, analysis_id, figures)
+        analysis.status, analysis.stage, analysis.progress = "done", "done", 1.0
+        analysis.finished_at = utcnow()
+    return "done"
+
+
+def _config_document(settings: Settings, dataset_name: str, params: dict[str, Any], bulk, counts) -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    from service.storage.db import backend_name
+
+    versions = {}
+    for package in ("scalescope", "numpy", "scipy", "trimesh", "sqlalchemy", "celery"):
+        try:
+            versions[package] = version(package)
+        except PackageNotFoundError:
+            versions[package] = None
+    with session_scope(settings) as session:
+        solvers = repo.solvers_used(session, bulk.mesh_ids)
+    return {
+        "K": params["K"],
+        "T": params["T"],
+        "hks_c": params["hks_c"],
+        "wks_sigma": "paper",
+        "seed": params["seed"],
+        "n_random": params["n_random"],
+        "solver": solvers,
+        "versions": versions,
+        "dataset": dataset_name,
+        "n_shapes": len(bulk.mesh_ids),
+        "n_classes": len(set(bulk.labels)),
+        "n_failed": counts["failed"],
+        "database": backend_name(settings.database_url),
+        "broker": "celery" if settings.broker_url else "local",
+    }
+
+
+def _render_report(results: dict, settings: Settings, dataset_id: int) -> tuple[str, dict[str, bytes]]:
+    """``write_report`` into a temp dir; returns (report.md text, {figure name: png bytes})."""
+    from service.report import write_report
+
+    with tempfile.TemporaryDirectory(prefix="scalescope-report-") as tmp:
+        path = Path(write_report(results, tmp, mesh_provider=make_mesh_provider(settings, dataset_id)))
+        report_file = path if path.is_file() else Path(tmp) / "report.md"
+        report_md = report_file.read_text(encoding="utf-8")
+        figures = {p.name: p.read_bytes() for p in sorted((Path(tmp) / "figures").glob("*.png"))}
+    return report_md, figures
+
+
+def make_mesh_provider(settings: Settings, dataset_id: int) -> Callable[[str], Any]:
+    """``mesh_provider(class_name) -> (mesh, per-vertex WKS (n, T))`` for the report's saliency figures.
+
+    Loads the first finished mesh of that class (by position) with its stored spectrum; None if there is none.
+    """
+
+    def provider(class_name: str):
+        from service.descriptors import DescriptorParams, per_vertex
+        from service.mesh import load_mesh
+
+        with session_scope(settings) as session:
+            meshes, _ = repo.list_meshes(session, dataset_id=dataset_id, status="done", label=class_name, limit=1)
+            if not meshes:
+                return None
+            mesh_id = meshes[0].id
+            data, fmt, name = repo.mesh_bytes(session, mesh_id)
+            spectrum = repo.load_spectrum(session, mesh_id)
+        mesh = load_mesh(data, fmt=fmt, name=name)
+        params = DescriptorParams("WKS", K=min(settings.k, len(spectrum.eigenvalues)), T=settings.t)
+        return mesh, per_vertex(spectrum, params)
+
+    return provider
+
+
+# ------------------------------------------------------------------------------------------------ Celery
+
+
+def _retry_delay(retries: int) -> int:
+    return min(60, 2 ** (retries + 1))  # 2, 4, 8, 16, 32 s
+
+
+def _register_tasks():
+    from workers.celery_app import app
+
+    @app.task(bind=True, name="scalescope.compute_mesh", max_retries=MAX_RETRIES, acks_late=True)
+    def compute_mesh_task(self, mesh_id: int, hks_c: str = "4pi2", K: int | None = None, T: int | None = None):
+        try:
+            return compute_mesh_job(mesh_id, hks_c=hks_c, K=K, T=T)
+        except TRANSIENT_ERRORS as exc:
+            if self.request.retries >= self.max_retries:
+                _mark_failed(get_settings(), mesh_id, f"gave up after {self.max_retries} retries: {exc}",
+                             "transient_error")
+                raise
+            raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries))
+
+    @app.task(bind=True, name="scalescope.run_analysis", max_retries=MAX_RETRIES, acks_late=True)
+    def run_analysis_task(self, analysis_id: int):
+        try:
+            return run_analysis_job(analysis_id)
+        except TRANSIENT_ERRORS as exc:
+            raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries))
+        except ScaleScopeError as exc:  # stored on the row already; no retry for a refused analysis
+            return f"failed: {exc.detail}"
+
+    return compute_mesh_task, run_analysis_task
+
+
+compute_mesh_task, run_analysis_task = _register_tasks()
