@@ -1,0 +1,465 @@
+"""report.md: the paper's Tables 1-6 in its layout, each measured value beside the paper's, the claims and figures.
+
+Every section is built by one function from the results document; a section whose keys are missing becomes a
+one-line "skipped" note naming the key, so a partial results document still yields a report.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from service.report import claims as claims_mod
+from service.report import paper
+from service.report.claims import (
+    MissingResult,
+    Verdict,
+    fmt,
+    fmt_p,
+    group_slices,
+    lookup,
+    number,
+    retrieval_metrics,
+)
+from service.report.figures import FigureOutcome, class_order, quartile_confusions
+
+NO_PAPER = "—"  # the paper has no number for this cell
+
+
+def table(headers: Sequence[str], rows: Iterable[Sequence[Any]], align: str | None = None) -> list[str]:
+    """A GitHub markdown table; ``align`` is one character per column ("l" or "r"), numbers right by default."""
+    align = align or "l" + "r" * (len(headers) - 1)
+    marks = {"l": ":---", "r": "---:", "c": ":---:"}
+    lines = ["| " + " | ".join(headers) + " |", "| " + " | ".join(marks[a] for a in align) + " |"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return lines
+
+
+def _opt(mapping: Any, key: str, digits: int = 3, *, signed: bool = False) -> str:
+    """A measured cell: the number, or "n/a" when absent."""
+    if isinstance(mapping, Mapping) and key in mapping:
+        return fmt(mapping[key], digits, signed=signed)
+    return "n/a"
+
+
+def _paper(value: float | None, digits: int = 3, *, signed: bool = False) -> str:
+    return NO_PAPER if value is None else fmt(value, digits, signed=signed)
+
+
+# ---- header, notes, claims --------------------------------------------------------------------------------------
+def header(results: Mapping[str, Any]) -> list[str]:
+    config = results.get("config") or {}
+    lines = [
+        "# ScaleScope report",
+        "",
+        "Reproduction of J. Shen, *Frequency-Scale Saliency for Spectral Descriptor Analysis in 3D Shape "
+        "Retrieval*. Every table puts the measured value (**measured**) beside the paper's (*paper*); "
+        f"\"{NO_PAPER}\" marks a cell the paper has no number for, \"n/a\" a value missing from the results.",
+        "",
+    ]
+    if config:
+        rows = []
+        for key in ("dataset", "n_shapes", "n_classes", "K", "T", "hks_c", "solver"):
+            if key in config:
+                rows.append((key, config[key]))
+        versions = config.get("versions")
+        if isinstance(versions, Mapping):
+            rows.append(("versions", ", ".join(f"{k} {v}" for k, v in versions.items())))
+        elif versions:
+            rows.append(("versions", versions))
+        for key, value in config.items():
+            if key not in {"dataset", "n_shapes", "n_classes", "K", "T", "hks_c", "solver", "versions"}:
+                rows.append((key, value if not isinstance(value, (dict, list)) else json.dumps(value)))
+        lines += ["## Setup", "", *table(("setting", "value"), rows, "ll"), ""]
+        lines += [
+            "Paper setup: SHREC'11, 600 shapes, 30 classes, K = 100, T = 32, leave-one-out retrieval.",
+            "",
+        ]
+    notes = results.get("notes") or []
+    if notes:
+        lines += ["## Notes from the analysis", "", *[f"- {n}" for n in notes], ""]
+    return lines
+
+
+def claims_section(verdicts: Sequence[Verdict]) -> list[str]:
+    counts = {label: sum(v.label == label for v in verdicts) for label in claims_mod.VERDICT_LABELS.values()}
+    lines = [
+        "## The paper's claims on this data",
+        "",
+        f"{counts['reproduced']} reproduced, {counts['not reproduced']} not reproduced, "
+        f"{counts['not evaluated']} not evaluated (numbers missing). The rule and its threshold are given with "
+        "each claim (thresholds are defined in `service/report/claims.py`).",
+        "",
+    ]
+    for v in verdicts:
+        lines += [
+            f"- **{v.label.upper()}** — {v.claim}",
+            f"  - measured: {v.evidence}",
+            f"  - paper: {v.paper}",
+            f"  - rule: {v.rule}",
+        ]
+    return lines + [""]
+
+
+# ---- Table 1: sensitivity ---------------------------------------------------------------------------------------
+def table1_sensitivity(results: Mapping[str, Any]) -> list[str]:
+    entries = lookup(results, "sensitivity")
+    if not isinstance(entries, Sequence) or isinstance(entries, str):
+        raise MissingResult("sensitivity")
+    measured: dict[tuple[int, int], Mapping[str, Any]] = {}
+    for e in entries:
+        try:
+            measured[(int(e["K"]), int(e["T"]))] = e
+        except (KeyError, TypeError, ValueError):
+            continue
+    if not measured:
+        raise MissingResult("sensitivity[].{K, T}")
+    rows = []
+    for K, T in sorted(set(measured) | set(paper.SENSITIVITY)):
+        m, p = measured.get((K, T), {}), paper.SENSITIVITY.get((K, T), {})
+        rows.append((K, T, _opt(m, "HKS_delta", signed=True), _paper(p.get("HKS"), signed=True),
+                     _opt(m, "WKS_delta", signed=True), _paper(p.get("WKS"), signed=True)))
+    return [
+        "## Table 1: sensitivity (mAP change against K = 100, T = 32)",
+        "",
+        *table(("K", "T", "HKS Δ mAP", "HKS paper", "WKS Δ mAP", "WKS paper"), rows, "rrrrrr"),
+        "",
+    ]
+
+
+# ---- Table 2: retrieval -----------------------------------------------------------------------------------------
+def table2_retrieval(results: Mapping[str, Any]) -> list[str]:
+    table_in = lookup(results, "retrieval")
+    if not isinstance(table_in, Mapping) or not table_in:
+        raise MissingResult("retrieval")
+    methods = list(paper.RETRIEVAL)
+    canon = {"".join(m.split()).lower() for m in methods}
+    methods += [k for k in table_in if "".join(str(k).split()).lower() not in canon]  # extra measured methods
+    rows = []
+    for method in methods:
+        try:
+            m = retrieval_metrics(results, method)
+        except MissingResult:
+            m = {}
+        p = paper.RETRIEVAL.get(method, {})
+        row: list[Any] = [method]
+        for metric in paper.METRICS:
+            row += [_opt(m, metric), _paper(p.get(metric))]
+        rows.append(row)
+    return [
+        "## Table 2: retrieval (leave-one-out)",
+        "",
+        *table(("Method", "mAP", "paper", "P@5", "paper", "Top-1", "paper"), rows),
+        "",
+    ]
+
+
+# ---- Table 3: scale groups --------------------------------------------------------------------------------------
+def _n_scales(results: Mapping[str, Any]) -> int | None:
+    T = (results.get("config") or {}).get("T")
+    if T:
+        return int(T)
+    for desc in ("WKS", "HKS"):
+        s = (results.get("saliency") or {}).get(desc)
+        if s is not None:
+            return len(s)
+    return None
+
+
+def table3_scale_groups(results: Mapping[str, Any]) -> list[str]:
+    groups = lookup(results, "scale_groups")
+    if not isinstance(groups, Mapping) or not groups:
+        raise MissingResult("scale_groups")
+    T = _n_scales(results)
+    slices = group_slices(T) if T and T >= 3 else {}
+    rows = []
+    for desc in ("HKS", "WKS"):
+        for g in paper.GROUPS:
+            m = (groups.get(desc) or {}).get(g) or {}
+            sl = slices.get(g)
+            span = f"{sl.start}–{sl.stop - 1}" if sl else (f"0–{T - 1}" if T and g == "full" else "")
+            row: list[Any] = [desc, g, span]
+            for metric in paper.METRICS:
+                row += [_opt(m, metric), _paper(paper.SCALE_GROUPS[desc][g][metric])]
+            rows.append(row)
+    return [
+        "## Table 3: scale-group ablation (only the named scales kept)",
+        "",
+        *table(("Descriptor", "Scale group", "Scales", "mAP", "paper", "P@5", "paper", "Top-1", "paper"), rows,
+               "lllrrrrrr"),
+        "",
+        "Groups are thirds of the T scales (0–10, 11–21, 22–31 at T = 32, as in the paper).",
+        "",
+    ]
+
+
+# ---- Table 4: confused pairs and overlap statistics ---------------------------------------------------------------
+def table4_pairs(results: Mapping[str, Any]) -> list[str]:
+    overlap = lookup(results, "overlap")
+    top = lookup(results, "overlap.top_pairs")
+    rows = []
+    for rank, p in enumerate(top, start=1):
+        ref = paper.pair(p["a"], p["b"])
+        rows.append((rank, p["a"], p["b"], fmt(p.get("confusion")), _paper(ref and ref[0]),
+                     fmt(p.get("distance")), _paper(ref and ref[1])))
+    lines = [
+        "## Table 4: most confused class pairs",
+        "",
+        *table(("#", "Class A", "Class B", "Confusion", "paper", "Distance", "paper"), rows, "rllrrrr"),
+        "",
+    ]
+    pairs = overlap.get("pairs")
+    if pairs:
+        by_key = {frozenset((paper.paper_class_name(p["a"]), paper.paper_class_name(p["b"]))): p for p in pairs}
+        confusions = np.array([float(p["confusion"]) for p in pairs])
+        ref_rows = []
+        for a, b, conf, dist in paper.TOP_PAIRS:
+            m = by_key.get(frozenset((a, b)))
+            if m is None:
+                ref_rows.append((a, b, "n/a", fmt(conf), "n/a", fmt(dist), "n/a"))
+                continue
+            rank = int(np.sum(confusions > float(m["confusion"]))) + 1
+            ref_rows.append((a, b, fmt(m["confusion"]), fmt(conf), fmt(m["distance"]), fmt(dist),
+                             f"{rank} of {len(pairs)}"))
+        lines += [
+            "The paper's four pairs on this data:",
+            "",
+            *table(("Class A", "Class B", "Confusion", "paper", "Distance", "paper", "Confusion rank"), ref_rows,
+                   "llrrrrr"),
+            "",
+        ]
+    return lines + overlap_statistics(results)
+
+
+def overlap_statistics(results: Mapping[str, Any]) -> list[str]:
+    overlap = lookup(results, "overlap")
+    top, bottom = overlap.get("top_quartile_confusion"), overlap.get("bottom_quartile_confusion")
+    if (top is None or bottom is None) and overlap.get("pairs"):
+        pairs = overlap["pairs"]
+        top, bottom = quartile_confusions(np.array([float(p["distance"]) for p in pairs]),
+                                          np.array([float(p["confusion"]) for p in pairs]))
+    pearson, spearman = overlap.get("pearson") or {}, overlap.get("spearman") or {}
+    n_pairs = overlap.get("n_pairs", len(overlap.get("pairs") or []) or None)
+    ratio = (float(top) / float(bottom)) if top is not None and bottom not in (None, 0) else None
+    rows = [
+        ("class pairs", n_pairs if n_pairs is not None else "n/a", paper.N_PAIRS),
+        ("Pearson r (-distance vs confusion)", _opt(pearson, "r"), fmt(paper.PEARSON_R)),
+        ("Pearson p", fmt_p(pearson.get("p")), f"< {paper.PEARSON_P_BOUND:.0e}"),
+        ("Spearman rho", _opt(spearman, "rho"), fmt(paper.SPEARMAN_RHO)),
+        ("Spearman p", fmt_p(spearman.get("p")), f"< {paper.SPEARMAN_P_BOUND:.0e}"),
+        ("mean confusion, 25% closest pairs", fmt(top, 4), fmt(paper.TOP_QUARTILE_CONFUSION, 4)),
+        ("mean confusion, 25% farthest pairs", fmt(bottom, 4), fmt(paper.BOTTOM_QUARTILE_CONFUSION, 4)),
+        ("ratio closest / farthest", fmt(ratio, 1) if ratio is not None else "n/a",
+         fmt(paper.TOP_QUARTILE_CONFUSION / paper.BOTTOM_QUARTILE_CONFUSION, 1)),
+    ]
+    return [
+        "Descriptor similarity and confusion (text of Section 5.5; quartile confusions with 4 decimals since the "
+        "paper's 0.0004 would round to 0.000):",
+        "",
+        *table(("Statistic", "measured", "paper"), rows),
+        "",
+    ]
+
+
+# ---- Table 5: robustness ----------------------------------------------------------------------------------------
+def table5_robustness(results: Mapping[str, Any]) -> list[str]:
+    rob = lookup(results, "robustness")
+    if not isinstance(rob, Mapping) or not rob:
+        raise MissingResult("robustness")
+    p = paper.ROBUSTNESS
+    rnd = rob.get("random") or {}
+
+    def pm(mean_key: str, std_key: str) -> str:
+        if mean_key not in rnd:
+            return "n/a"
+        return fmt(rnd[mean_key]) + (f" ± {fmt(rnd[std_key])}" if std_key in rnd else "")
+
+    rows = [
+        ("WKS unweighted", _opt(rob.get("unweighted"), "mAP"), fmt(p["unweighted"]["mAP"]),
+         _opt(rob.get("unweighted"), "hard5_mAP"), fmt(p["unweighted"]["hard5_mAP"])),
+        ("WKS random-weighted", pm("mAP_mean", "mAP_std"), f"{fmt(p['random']['mAP_mean'])} ± "
+         f"{fmt(p['random']['mAP_std'])}", pm("hard5_mean", "hard5_std"),
+         f"{fmt(p['random']['hard5_mean'])} ± {fmt(p['random']['hard5_std'])}"),
+        ("WKS cross-fold weighted", _opt(rob.get("cross_fold"), "mAP"), fmt(p["cross_fold"]["mAP"]),
+         _opt(rob.get("cross_fold"), "hard5_mAP"), fmt(p["cross_fold"]["hard5_mAP"])),
+        ("WKS saliency-weighted", _opt(rob.get("saliency_weighted"), "mAP"), fmt(p["saliency_weighted"]["mAP"]),
+         _opt(rob.get("saliency_weighted"), "hard5_mAP"), fmt(p["saliency_weighted"]["hard5_mAP"])),
+    ]
+    if isinstance(rob.get("held_out"), Mapping):
+        rows.append(("WKS held-out weighted (beyond the paper)", _opt(rob["held_out"], "mAP"), NO_PAPER,
+                     _opt(rob["held_out"], "hard5_mAP"), NO_PAPER))
+    lines = [
+        "## Table 5: robustness of saliency-weighted WKS",
+        "",
+        *table(("Method", "Overall mAP", "paper", "Hard-5 mAP", "paper"), rows),
+        "",
+    ]
+    try:
+        gain = number(rob, "saliency_weighted.hard5_mAP") - number(rob, "unweighted.hard5_mAP")
+        gain_text = fmt(gain, signed=True)
+    except MissingResult:
+        gain_text = "n/a"
+    sp = rob.get("gain_vs_baseline_spearman") or {}
+    extra = [
+        ("hard-5 gain (saliency-weighted - unweighted)", gain_text, fmt(paper.HARD5_GAIN, signed=True)),
+        ("Spearman rho, per-class gain vs baseline WKS mAP", _opt(sp, "rho"), fmt(paper.GAIN_VS_BASELINE_SPEARMAN)),
+        ("its p", fmt_p(sp.get("p")), f"< {paper.GAIN_VS_BASELINE_P_BOUND}"),
+    ]
+    lines += [*table(("Statistic", "measured", "paper"), extra), ""]
+    hard5 = rob.get("hard5")
+    if hard5:
+        common = sorted({paper.paper_class_name(c) for c in hard5} & set(paper.PER_CLASS_HARD))
+        lines += [
+            f"Hard-5 classes (lowest unweighted WKS mAP): measured {', '.join(map(str, hard5))}; paper "
+            f"{', '.join(paper.PER_CLASS_HARD)}; in common: {', '.join(common) if common else 'none'}.",
+            "",
+        ]
+    held = rob.get("held_out")
+    if isinstance(held, Mapping):
+        others = {k: v for k, v in held.items() if k not in {"mAP", "hard5_mAP"} and not isinstance(v, (dict, list))}
+        if others:
+            lines += ["Held-out protocol, other numbers: "
+                      + ", ".join(f"{k} = {fmt(v) if isinstance(v, (int, float)) else v}" for k, v in others.items())
+                      + ".", ""]
+    return lines
+
+
+# ---- Table 6: per class -----------------------------------------------------------------------------------------
+def table6_per_class(results: Mapping[str, Any]) -> list[str]:
+    per_class = lookup(results, "per_class")
+    if not isinstance(per_class, Mapping) or not per_class:
+        raise MissingResult("per_class")
+    ranked = [c for c in class_order(results) if c in per_class]
+    ranked += sorted(c for c in per_class if c not in ranked)
+    n = len(ranked)
+    k_hard = max(1, min(5, n // 2))
+    k_easy = min(5, n - k_hard)
+    groups = [("Hard", ranked[:k_hard])] + ([("Easy", ranked[n - k_easy:])] if k_easy else [])
+    rows = []
+    for group, names in groups:
+        for j, c in enumerate(names):
+            m, ref = per_class.get(c) or {}, paper.per_class(c) or {}
+            row: list[Any] = [group if j == 0 else "", c]
+            for key in ("HKS", "WKS", "WKS-weighted"):
+                row += [_opt(m, key), _paper(ref.get(key))]
+            rows.append(row)
+    # The paper's own ten classes, whatever their rank here, so that every Table 6 number has its measured twin.
+    stored = {paper.paper_class_name(c): c for c in per_class}
+    rank = {c: i + 1 for i, c in enumerate(ranked)}
+    ref_rows = []
+    for group, names in (("Hard", paper.PER_CLASS_HARD), ("Easy", paper.PER_CLASS_EASY)):
+        for j, name in enumerate(names):
+            c = stored.get(name)
+            m, ref = (per_class.get(c) or {}) if c else {}, paper.PER_CLASS[name]
+            row = [group if j == 0 else "", c or name]
+            for key in ("HKS", "WKS", "WKS-weighted"):
+                row += [_opt(m, key), fmt(ref[key])]
+            row.append(f"{rank[c]} of {n}" if c in rank else "n/a")
+            ref_rows.append(row)
+    return [
+        f"## Table 6: per-class mAP, the {k_hard} hardest and {k_easy} easiest classes under WKS",
+        "",
+        *table(("Group", "Class", "HKS", "paper", "WKS", "paper", "WKS-weighted", "paper"), rows, "llrrrrrr"),
+        "",
+        f"{n} classes measured. The paper's ten classes on this data (rank 1 = hardest by measured WKS mAP):",
+        "",
+        *table(("Paper group", "Class", "HKS", "paper", "WKS", "paper", "WKS-weighted", "paper", "WKS rank"),
+               ref_rows, "llrrrrrrr"),
+        "",
+    ]
+
+
+# ---- beyond the paper -------------------------------------------------------------------------------------------
+def _summary_items(node: Any, prefix: str, out: list[str], limit: int = 24) -> None:
+    """Flatten a results sub-tree into "path: value" lines: scalars as numbers, numeric lists summarised."""
+    if len(out) >= limit:
+        return
+    if isinstance(node, Mapping):
+        for key, value in node.items():
+            _summary_items(value, f"{prefix}.{key}" if prefix else str(key), out, limit)
+        return
+    if isinstance(node, (int, float)) and not isinstance(node, bool):
+        out.append(f"`{prefix}` = {fmt(node, 4) if isinstance(node, float) else node}")
+        return
+    if isinstance(node, Sequence) and not isinstance(node, str):
+        arr = np.asarray(node, dtype=object)
+        try:
+            values = np.asarray(node, dtype=float)
+        except (TypeError, ValueError):
+            out.append(f"`{prefix}`: {len(node)} entries")
+            return
+        if values.ndim == 1 and values.size and np.all(np.isfinite(values)):
+            out.append(f"`{prefix}`: {values.size} values, sum {fmt(values.sum(), 4)}, max {fmt(values.max(), 4)} "
+                       f"at index {int(values.argmax())}, min {fmt(values.min(), 4)} at index {int(values.argmin())}")
+        elif values.ndim == 2:
+            out.append(f"`{prefix}`: {values.shape[0]} x {values.shape[1]} matrix, max |value| "
+                       f"{fmt(np.nanmax(np.abs(values)), 4)}")
+        else:
+            out.append(f"`{prefix}`: {arr.size} entries")
+        return
+    if isinstance(node, str):
+        out.append(f"`{prefix}`: {node}")
+
+
+def beyond_the_paper(results: Mapping[str, Any]) -> list[str]:
+    present = [k for k in ("interactions", "shapley") if results.get(k)]
+    if not present:
+        raise MissingResult("interactions / shapley")
+    lines = ["## Beyond the paper: scale interactions and Shapley values", "",
+             "The paper names single-scale masking's blindness to joint contributions as a limitation; these are "
+             "the analysis's answers (no paper column: the paper has no such numbers).", ""]
+    for key in present:
+        items: list[str] = []
+        _summary_items(results[key], key, items)
+        lines += [f"- {item}" for item in items] + [""]
+    return lines
+
+
+# ---- figures and assembly ---------------------------------------------------------------------------------------
+def figures_section(outcomes: Sequence[FigureOutcome]) -> list[str]:
+    lines = ["## Figures", ""]
+    for f in outcomes:
+        lines.append(f"### Figure {f.number}: {f.title}")
+        lines.append("")
+        if f.file:
+            lines += [f"![Figure {f.number}: {f.title}]({f.file})", "", f.caption, ""]
+        else:
+            lines += [f"*Skipped: {f.skipped}.*", ""]
+    return lines
+
+
+SECTIONS: Sequence[tuple[str, Callable[[Mapping[str, Any]], list[str]]]] = (
+    ("Table 1 (sensitivity)", table1_sensitivity),
+    ("Table 2 (retrieval)", table2_retrieval),
+    ("Table 3 (scale groups)", table3_scale_groups),
+    ("Table 4 (confused pairs)", table4_pairs),
+    ("Table 5 (robustness)", table5_robustness),
+    ("Table 6 (per class)", table6_per_class),
+    ("Beyond the paper", beyond_the_paper),
+)
+
+
+def render_markdown(results: Mapping[str, Any], verdicts: Sequence[Verdict],
+                    figures: Sequence[FigureOutcome]) -> str:
+    """The whole report.md text."""
+    lines = header(results) + claims_section(verdicts)
+    skipped: list[str] = []
+    for name, build in SECTIONS:
+        try:
+            lines += build(results)
+        except MissingResult as exc:
+            skipped.append(f"{name}: the results have no usable `{exc.key}`")
+            if not name.startswith("Beyond"):
+                lines += [f"## {name.split(' (')[0]}: skipped", "", f"*Skipped: the results have no usable "
+                          f"`{exc.key}`.*", ""]
+        except (KeyError, TypeError, ValueError) as exc:  # a malformed entry must cost one section, not the report
+            skipped.append(f"{name}: malformed results ({type(exc).__name__}: {exc})")
+            lines += [f"## {name.split(' (')[0]}: skipped", "", f"*Skipped: malformed results "
+                      f"({type(exc).__name__}: {exc}).*", ""]
+    lines += figures_section(figures)
+    skipped += [f"Figure {f.number}: {f.skipped}" for f in figures if f.skipped]
+    if skipped:
+        lines += ["## Skipped", "", *[f"- {s}" for s in skipped], ""]
+    return "\n".join(lines).rstrip() + "\n"

@@ -1,0 +1,299 @@
+"""The report: tables beside the paper's numbers, claim verdicts that follow the numbers, legible PNG figures."""
+
+from __future__ import annotations
+
+import copy
+import re
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib import image as mpimg
+
+from service.errors import AnalysisError
+from service.report import paper, write_report
+from service.report.claims import evaluate_claims, fmt, group_slices, lookup
+from service.report.figures import percentile_normalise, scale_indices
+
+CLASSES = ["dino_ske", "ants", "dinosaur", "camel", "two_balls", "flamingo"]  # hardest first; camel not in paper
+T = 32
+
+
+def make_results(seed: int = 0, classes: list[str] = CLASSES, T: int = T) -> dict:
+    """A complete, realistic results document with random numbers: paper-like structure, every key present."""
+    rng = np.random.default_rng(seed)
+    n = len(classes)
+    sl = group_slices(T)
+    saliency = {}
+    for desc in ("HKS", "WKS"):
+        s = rng.normal(0, 0.002, T)
+        s[sl["short"]] += 0.01  # short scales help, long scales hurt: the paper's shape
+        s[sl["long"]] -= 0.006
+        saliency[desc] = s.tolist()
+
+    def metrics(m: float) -> dict:
+        return {"mAP": m, "P@5": min(1.0, m + 0.1), "Top-1": min(1.0, m + 0.13)}
+
+    scale_groups = {
+        d: {"short": metrics(base - 0.01), "mid": metrics(base - 0.1), "long": metrics(base - 0.35),
+            "full": metrics(base)}
+        for d, base in (("HKS", 0.70 + rng.uniform(0, 0.02)), ("WKS", 0.80 + rng.uniform(0, 0.02)))
+    }
+    wks_map = np.sort(rng.uniform(0.35, 1.0, n))  # hardest first, as CLASSES is ordered
+    per_class = {
+        c: {"HKS": float(rng.uniform(0.3, 0.9)), "WKS": float(w), "WKS-weighted": float(min(1.0, w + 0.1))}
+        for c, w in zip(classes, wks_map)
+    }
+    pairs = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = float(rng.uniform(0.03, 0.4))
+            pairs.append({"a": classes[i], "b": classes[j], "distance": d,
+                          "confusion": float(max(0.0, 0.5 - d + rng.normal(0, 0.05)))})
+    pairs[1] = {"a": "dinosaur", "b": "dino_ske", "distance": 0.04, "confusion": 0.6}  # the paper's top pair
+    top_pairs = sorted(pairs, key=lambda p: -p["confusion"])[:10]
+    prs = {}
+    for method, m in (("HKS", 0.7), ("WKS", 0.8), ("HKS+WKS", 0.75), ("WKS saliency-weighted", 0.86)):
+        recall = np.linspace(0, 1, 21)
+        prs[method] = {"recall": recall.tolist(), "precision": (1 - (1 - m) * 2 * recall**2).clip(0, 1).tolist()}
+    return {
+        "config": {"K": 100, "T": T, "hks_c": "4pi2", "solver": "scipy-eigsh", "versions": {"numpy": "2.x"},
+                   "dataset": "fake", "n_shapes": 20 * n, "n_classes": n},
+        "retrieval": {"HKS": metrics(0.70), "WKS": metrics(0.80), "HKS+WKS": metrics(0.75),
+                      "WKS saliency-weighted": metrics(0.86)},
+        "pr_curves": prs,
+        "saliency": saliency,
+        "scale_groups": scale_groups,
+        "fingerprints": {"WKS": {c: rng.normal(0, 0.02 * (1 - w), T).tolist() for c, w in zip(classes, wks_map)}},
+        "class_order": list(classes),
+        "overlap": {"n_pairs": len(pairs), "pearson": {"r": 0.31, "p": 1e-5}, "spearman": {"rho": 0.52, "p": 2e-9},
+                    "top_quartile_confusion": 0.21, "bottom_quartile_confusion": 0.003, "top_pairs": top_pairs,
+                    "pairs": pairs},
+        "robustness": {
+            "hard5": classes[:5],
+            "unweighted": {"mAP": 0.80, "hard5_mAP": 0.52},
+            "random": {"mAP_mean": 0.79, "mAP_std": 0.01, "hard5_mean": 0.50, "hard5_std": 0.02},
+            "cross_fold": {"mAP": 0.855, "hard5_mAP": 0.66},
+            "saliency_weighted": {"mAP": 0.86, "hard5_mAP": 0.67},
+            "held_out": {"mAP": 0.84, "hard5_mAP": 0.63},
+            "gain_vs_baseline_spearman": {"rho": -0.9, "p": 0.004},
+        },
+        "per_class": per_class,
+        "sensitivity": [{"K": K, "T": t, "HKS_delta": float(rng.normal(0, 0.02)),
+                         "WKS_delta": 0.0 if (K, t) == (100, 32) else float(rng.normal(0, 0.05))}
+                        for K in (50, 100, 150) for t in (16, 32, 64)],
+        "shapley": {"WKS": {"values": rng.normal(0, 0.01, T).tolist(), "sum": 0.5, "target": 0.5}},
+        "notes": ["fake results for the report tests"],
+    }
+
+
+def sphere_provider(T: int = T):
+    """mesh_provider over a real triangulated sphere (trimesh) with a smooth per-vertex field per scale."""
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    scales = np.arange(T)[None, :]
+    wks = np.cos(v[:, :1] * (1 + scales / 4.0)) + v[:, 1:2] * 0.3  # (n, T): spatial pattern changes with scale
+
+    def provide(cls: str):
+        return None if cls == "camel" else (v, f, wks)
+
+    return provide
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp("report")
+    path = write_report(make_results(), out, mesh_provider=sphere_provider())
+    return out, path.read_text(encoding="utf-8")
+
+
+def _verdict(results: dict, key: str) -> bool | None:
+    return {v.key: v.reproduced for v in evaluate_claims(results)}[key]
+
+
+# ---- the report text --------------------------------------------------------------------------------------------
+def test_report_has_every_table_and_the_paper_numbers(rendered):
+    out, text = rendered
+    assert (out / "report.md").is_file()
+    for n in range(1, 7):
+        assert re.search(rf"^## Table {n}: ", text, re.M), f"Table {n} missing"
+    # One number from each paper table and the text figures.
+    for needle in ("-0.272", "+0.089", "0.714", "0.867", "0.836", "0.348", "0.534", "0.043", "0.487",
+                   "0.804 ± 0.017", "0.509 ± 0.020", "0.667", "0.431", "0.588", "0.395",
+                   "0.341", "0.479", "0.0550", "0.0004", "+0.156", "-0.528"):
+        assert needle in text, needle
+    assert "Skipped" not in text.split("## Figures")[0]  # a complete results document skips no table
+
+
+def test_measured_values_sit_beside_paper_values(rendered):
+    _, text = rendered
+    wks_row = next(line for line in text.splitlines() if line.startswith("| WKS | 0.800"))
+    assert wks_row.split("|")[1:-1] == [" WKS ", " 0.800 ", " 0.810 ", " 0.900 ", " 0.930 ", " 0.930 ", " 0.962 "]
+    sens = next(line for line in text.splitlines() if line.startswith("| 100 | 16 |"))
+    assert sens.rstrip().endswith("| -0.272 |") and "| -0.001 |" in sens
+
+
+def test_class_names_are_matched_to_the_paper_spelling(rendered):
+    _, text = rendered
+    dino = next(line for line in text.splitlines() if "| dino_ske |" in line and line.startswith("| Hard"))
+    cells = [c.strip() for c in dino.split("|")[1:-1]]
+    assert cells[1] == "dino_ske" and cells[3] == "0.364" and cells[5] == "0.431" and cells[7] == "0.588"
+    table6 = text.split("## Table 6")[1]
+    camel = next(line for line in table6.splitlines() if "| camel |" in line)
+    assert [c.strip() for c in camel.split("|")[1:-1]][3::2] == ["—", "—", "—"]
+    pair = next(line for line in text.splitlines() if "| dinosaur | dino_ske |" in line)
+    assert "| 0.600 | 0.534 | 0.040 | 0.043 |" in pair
+
+
+def test_report_lists_each_claim_with_a_verdict(rendered):
+    _, text = rendered
+    for claim in ("Short scales dominate", "Long scales are harmful", "WKS outperforms HKS",
+                  "Concatenating HKS and WKS", "Saliency weighting improves", "Random non-negative",
+                  "Cross-fold weights match"):
+        line = next(line for line in text.splitlines() if claim in line)
+        assert line.startswith("- **REPRODUCED**"), line
+    assert "< 0.02" in text  # the thresholds are stated
+
+
+def test_figures_are_linked_relatively(rendered):
+    out, text = rendered
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
+    assert sorted(links) == sorted(f"figures/{n}" for n in ("fig2_pr.png", "fig3_saliency.png",
+                                                            "fig4_fingerprints.png", "fig5_overlap.png",
+                                                            "fig6_wks_vertices.png"))
+    assert all((out / link).is_file() for link in links)
+
+
+# ---- the figures ------------------------------------------------------------------------------------------------
+def _png_size(path: Path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", f"{path.name} is not a PNG"
+    return struct.unpack(">II", head[16:24])
+
+
+@pytest.mark.parametrize("name", ["fig2_pr.png", "fig3_saliency.png", "fig4_fingerprints.png",
+                                  "fig5_overlap.png", "fig6_wks_vertices.png"])
+def test_figures_are_non_trivial_pngs(rendered, name):
+    out, _ = rendered
+    path = out / "figures" / name
+    width, height = _png_size(path)
+    assert width >= 600 and height >= 400  # ~130 dpi: legible, not a thumbnail
+    pixels = mpimg.imread(path)[::3, ::3, :3]  # subsampled: enough to tell content from blank
+    assert pixels.std() > 0.05  # not blank
+    assert len(np.unique((pixels * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 50  # real content, colours
+
+
+def test_fig6_shows_the_wks_pattern_per_scale():
+    # Percentile normalisation: 5th percentile -> 0, 95th -> 1, clipped; a constant field is mid-grey.
+    values = np.linspace(0, 100, 101)
+    norm = percentile_normalise(values)
+    assert norm[0] == 0 and norm[-1] == 1 and np.isclose(norm[50], 0.5)
+    assert np.all(percentile_normalise(np.ones(7)) == 0.5)
+    assert scale_indices(32) == (2, 15, 28) and scale_indices(64) == (4, 30, 56)
+
+
+# ---- robustness to missing keys ---------------------------------------------------------------------------------
+def test_missing_optional_keys_skip_their_part_with_a_note(tmp_path):
+    results = make_results(seed=3)
+    del results["overlap"], results["pr_curves"], results["sensitivity"], results["shapley"]
+    path = write_report(results, tmp_path)  # no mesh_provider: fig 6 skipped
+    text = path.read_text()
+    assert "## Table 1: skipped" in text and "`sensitivity`" in text
+    assert "## Table 4: skipped" in text and "`overlap`" in text
+    assert "Figure 6: no mesh_provider" in text
+    assert not (tmp_path / "figures" / "fig2_pr.png").exists()
+    assert (tmp_path / "figures" / "fig3_saliency.png").is_file()
+    assert "## Table 2: retrieval" in text and "## Table 6: per-class" in text
+    assert "NOT EVALUATED" in text  # the overlap claim has no numbers
+
+
+def test_an_empty_results_document_still_gives_a_report(tmp_path):
+    text = write_report({}, tmp_path).read_text()
+    assert text.count(": skipped") == 6
+    assert text.count("**NOT EVALUATED**") == len(evaluate_claims({}))
+
+
+def test_a_non_mapping_is_a_typed_error(tmp_path):
+    with pytest.raises(AnalysisError, match="mapping"):
+        write_report([1, 2, 3], tmp_path)
+
+
+def test_a_bad_mesh_provider_costs_one_row_not_the_figure(tmp_path):
+    good = sphere_provider()
+
+    def provider(cls):
+        if cls == "flamingo":  # the easiest class: wrong wks shape
+            v, f, w = good(cls)
+            return v, f, w[:-1]
+        return good(cls)
+
+    text = write_report(make_results(), tmp_path, mesh_provider=provider).read_text()
+    assert (tmp_path / "figures" / "fig6_wks_vertices.png").is_file()
+    assert "row 'easy' skipped" in text and "wks must be (n, T)" in text
+
+
+# ---- verdicts follow the numbers --------------------------------------------------------------------------------
+def _set(results: dict, path: str, value) -> dict:
+    out = copy.deepcopy(results)
+    *head, last = path.split(".")
+    node = out
+    for part in head:
+        node = node[part]
+    node[last] = value
+    return out
+
+
+@pytest.mark.parametrize(
+    "claim, path, flipped",
+    [
+        ("wks_beats_hks", "retrieval.HKS.mAP", 0.85),
+        ("concatenation_does_not_help", "retrieval.HKS+WKS.mAP", 0.81),
+        ("weighting_helps_hard_classes", "robustness.saliency_weighted.hard5_mAP", 0.50),
+        ("random_weights_do_not_help", "robustness.random.mAP_mean", 0.805),
+        ("cross_fold_matches", "robustness.cross_fold.mAP", 0.835),
+        ("short_scales_dominate", "scale_groups.WKS.short.mAP", 0.70),
+        ("long_scales_harmful", "scale_groups.HKS.long.mAP", 0.69),
+        ("similarity_predicts_confusion", "overlap.spearman.p", 0.2),
+        ("gain_concentrates_on_hard_classes", "robustness.gain_vs_baseline_spearman.rho", 0.3),
+    ],
+)
+def test_a_verdict_flips_when_its_numbers_flip(claim, path, flipped):
+    base = make_results(seed=1)
+    assert _verdict(base, claim) is True
+    assert _verdict(_set(base, path, flipped), claim) is False
+    assert _verdict(_set(base, path, None), claim) is None  # missing -> not evaluated, not a crash
+
+
+def test_long_scales_claim_needs_negative_long_saliency():
+    base = make_results(seed=2)
+    s = np.asarray(base["saliency"]["WKS"])
+    s[group_slices(T)["long"]] = np.abs(s[group_slices(T)["long"]]) + 0.001
+    assert _verdict(_set(base, "saliency.WKS", s.tolist()), "long_scales_harmful") is False
+
+
+def test_flipped_verdict_shows_in_the_report(tmp_path):
+    results = _set(make_results(), "retrieval.HKS.mAP", 0.9)
+    text = write_report(results, tmp_path).read_text()
+    line = next(line for line in text.splitlines() if "WKS outperforms HKS" in line)
+    assert line.startswith("- **NOT REPRODUCED**")
+
+
+# ---- helpers ----------------------------------------------------------------------------------------------------
+def test_paper_tables_are_complete_and_names_map():
+    assert len(paper.SENSITIVITY) == 9 and paper.SENSITIVITY[(100, 32)] == {"HKS": 0.0, "WKS": 0.0}
+    assert paper.per_class("dino_ske")["WKS"] == 0.431 and paper.per_class("two_balls")["HKS"] == 0.727
+    assert paper.per_class("camel") is None
+    assert paper.pair("dino_ske", "dinosaur") == (0.534, 0.043)
+    assert round(paper.HARD5_WEIGHTED - paper.HARD5_UNWEIGHTED, 3) == paper.HARD5_GAIN
+    hard = [paper.PER_CLASS[c]["WKS"] for c in paper.PER_CLASS_HARD]
+    assert round(float(np.mean(hard)), 3) == paper.HARD5_UNWEIGHTED  # Table 6 agrees with the text
+
+
+def test_group_slices_and_formatting():
+    assert group_slices(32) == {"short": slice(0, 11), "mid": slice(11, 22), "long": slice(22, 32)}
+    assert fmt(-0.00001, signed=True) == "+0.000" and fmt(-0.0001) == "0.000" and fmt(None) == "n/a"
+    assert fmt(0.0291, signed=True) == "+0.029"
+    assert lookup({"a": {"P@5": 1}}, "a.P@5") == 1
