@@ -1,0 +1,75 @@
+"""The ScaleScope REST API: ``create_app(settings=None)`` builds the Flask app (gunicorn: ``api.wsgi:app``)."""
+
+from __future__ import annotations
+
+from flask import Flask, request
+
+from service.config import Settings, get_settings
+
+API_VERSION = "1.0"
+# Room for the multipart envelope (boundaries, part headers, the label field) around one file at the limit.
+MULTIPART_OVERHEAD = 64 * 1024
+
+
+def _description(settings: Settings) -> str:
+    return (
+        "Frequency-scale saliency audits of HKS/WKS shape retrieval as a batch service.\n\n"
+        "Errors are RFC 9457 `application/problem+json` documents (`type`, `title`, `status`, `detail`, `code`).\n"
+        "Write operations need `Authorization: Bearer <key>` (keys from `scalescope apikey create NAME`); reads are "
+        + ("keyed too on this server.\n" if settings.read_requires_key else "open on this server.\n")
+        + f"\nLimits: a request body of at most {settings.max_upload_bytes} bytes per file "
+        f"(+{MULTIPART_OVERHEAD} bytes of multipart envelope per request, 413 beyond); at most "
+        f"{settings.max_vertices} vertices per stored mesh; `POST /api/v1/search` computes the query's spectrum on "
+        f"the spot and accepts at most {settings.search_max_vertices} vertices (413 beyond); "
+        f"{settings.upload_rate_per_minute} uploaded files per minute per key (429 beyond)."
+    )
+
+
+def create_app(settings: Settings | None = None) -> Flask:
+    """The app for ``settings`` (default: from the environment). Does not touch the database until a request."""
+    from api import analyses, datasets, health, meshes, search
+    from api.auth import make_rate_limiter
+    from api.neighbors import MatrixCache
+    from api.openapi import IdConverter, ScaleScopeApi, id_param_schema
+    from api.problems import register_error_handlers
+    from api.request_log import configure_logging, install_request_logging
+    from api.state import EXTENSION, ApiState, current_caller
+    from service.storage.db import session_factory
+
+    settings = settings or get_settings()
+    app = Flask("scalescope.api")
+    app.config.update(
+        API_TITLE="ScaleScope",
+        API_VERSION=API_VERSION,
+        OPENAPI_VERSION="3.0.3",
+        OPENAPI_URL_PREFIX="/",
+        OPENAPI_JSON_PATH="openapi.json",
+        MAX_CONTENT_LENGTH=settings.max_upload_bytes + MULTIPART_OVERHEAD,
+        JSON_SORT_KEYS=False,
+        API_SPEC_OPTIONS={
+            "info": {"description": _description(settings)},
+            "components": {"securitySchemes": {"bearerAuth": {"type": "http", "scheme": "bearer"}}},
+        },
+    )
+    configure_logging(settings.log_level)
+    app.extensions[EXTENSION] = ApiState(
+        settings=settings,
+        sessions=session_factory(settings),
+        cache=MatrixCache(),
+        limiter=make_rate_limiter(settings),
+    )
+    install_request_logging(app)
+
+    if settings.read_requires_key:
+        @app.before_request
+        def _keyed_reads() -> None:
+            if request.path.startswith("/api/"):
+                current_caller()
+
+    app.url_map.converters["id"] = IdConverter
+    api = ScaleScopeApi(app)
+    api.register_converter(IdConverter, id_param_schema)
+    for module in (health, datasets, meshes, analyses, search):
+        api.register_blueprint(module.blp)
+    register_error_handlers(app)  # after flask-smorest's: problem+json wins
+    return app

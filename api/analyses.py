@@ -1,0 +1,120 @@
+"""Analyses: start one on a dataset, follow it, read its results document, report and figures."""
+
+from __future__ import annotations
+
+import logging
+import re
+
+from flask import Response, json
+
+from api import jobs, schemas
+from api.datasets import require_dataset
+from api.openapi import BEARER, Blueprint, error_responses
+from api.problems import Problem
+from api.serialize import analysis_doc
+from api.state import db, key_required, settings
+from service.pipeline import descriptor_grid
+from service.storage import repository as repo
+from service.storage.models import Analysis
+from workers.tasks import analysis_parameters
+
+blp = Blueprint("analyses", __name__, description="Saliency analyses, their results, report and figures")
+log = logging.getLogger("api.analyses")
+_FIGURE_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,200}$")
+
+
+def require_analysis(session, analysis_id: int) -> Analysis:
+    analysis = session.get(Analysis, analysis_id)
+    if analysis is None:
+        raise Problem(404, f"analysis {analysis_id} does not exist", code="analysis_not_found")
+    return analysis
+
+
+def require_done(analysis: Analysis, what: str) -> None:
+    if analysis.status != "done":
+        detail = f"analysis {analysis.id} is {analysis.status}"
+        detail += f" ({analysis.error})" if analysis.error else f" at stage {analysis.stage!r}" if analysis.stage else ""
+        raise Problem(409, f"{detail}: its {what} exists once it is done", code="analysis_not_done")
+
+
+@blp.route("/api/v1/datasets/<id:dataset_id>/analyses", methods=["POST"])
+@key_required
+@blp.doc(security=BEARER)
+@blp.arguments(schemas.AnalysisCreate)
+@blp.response(202, schemas.Analysis, headers={"Location": {"schema": {"type": "string"}}})
+@error_responses(blp, 401, 404, 409)
+def start_analysis(body, dataset_id: int):
+    """Queue an analysis of the dataset's finished descriptors (K, T default to the server's settings).
+
+    The job refuses to run while meshes are queued or computing unless `use_finished` is true; that refusal
+    shows as status `failed` with its reason.
+    """
+    cfg = settings()
+    K, T = body.get("K") or cfg.k, body.get("T") or cfg.t
+    grid = descriptor_grid(cfg.k, cfg.t)
+    if (K, T) not in grid:
+        raise Problem(409, f"(K={K}, T={T}) is not a computed parameter set; the workers compute (K, T) in {grid}",
+                      code="parameters_not_computed")
+    parameters = analysis_parameters(K=K, T=T, hks_c=body["hks_c"], seed=body["seed"], n_random=body["n_random"],
+                                     use_finished=body["use_finished"])
+    with db() as session:
+        dataset = require_dataset(session, dataset_id)
+        analysis = repo.create_analysis(session, dataset, parameters)
+        doc = analysis_doc(analysis, [])
+    try:
+        jobs.submit_analysis(cfg, doc["id"])
+    except Exception:
+        log.exception("analysis %s stored but not dispatched", doc["id"])
+    return doc, 202, {"Location": f"/api/v1/analyses/{doc['id']}"}
+
+
+@blp.route("/api/v1/analyses/<id:analysis_id>", methods=["GET"])
+@blp.response(200, schemas.Analysis)
+@error_responses(blp, 404)
+def show_analysis(analysis_id: int):
+    """Status (queued, running, done, failed), stage, progress 0-1, timings, error, figure names."""
+    with db() as session:
+        analysis = require_analysis(session, analysis_id)
+        return analysis_doc(analysis, repo.figure_names(session, analysis_id))
+
+
+@blp.route("/api/v1/analyses/<id:analysis_id>/results", methods=["GET"])
+@blp.response(200, schemas.AnalysisResults, description="the whole results document")
+@error_responses(blp, 404, 409)
+def analysis_results(analysis_id: int):
+    """The results document: saliency, scale_groups, fingerprints, overlap, retrieval, robustness, ..."""
+    with db() as session:
+        analysis = require_analysis(session, analysis_id)
+        require_done(analysis, "results document")
+        body = json.dumps(analysis.results)
+    return Response(body, mimetype="application/json")
+
+
+@blp.route("/api/v1/analyses/<id:analysis_id>/report", methods=["GET"])
+@blp.response(200, description="report.md", content_type="text/markdown")
+@error_responses(blp, 404, 409)
+def analysis_report(analysis_id: int):
+    """The report as Markdown (figures are referenced as `figures/<name>.png`)."""
+    with db() as session:
+        analysis = require_analysis(session, analysis_id)
+        require_done(analysis, "report")
+        report = analysis.report or ""
+    return Response(report, mimetype="text/markdown")
+
+
+@blp.route("/api/v1/analyses/<id:analysis_id>/figures/<string:name>.png", methods=["GET"])
+@blp.response(200, description="the figure", content_type="image/png")
+@error_responses(blp, 404, 409)
+def analysis_figure(analysis_id: int, name: str):
+    """One figure of the report as PNG (names in the analysis document's `figures`)."""
+    with db() as session:
+        analysis = require_analysis(session, analysis_id)
+        require_done(analysis, "figures")
+        names = repo.figure_names(session, analysis_id)
+        # Stored names may carry the .png suffix or not: accept the URL either way.
+        candidates = [n for n in (name, f"{name}.png") if n in names] if _FIGURE_NAME.match(name) else []
+        png = repo.figure_png(session, analysis_id, candidates[0]) if candidates else None
+        if png is None:
+            raise Problem(404, f"analysis {analysis_id} has no figure {name!r}; it has {names}",
+                          code="figure_not_found")
+    return Response(png, mimetype="image/png")

@@ -1,0 +1,175 @@
+"""API keys (stored as sha256, compared in constant time) and the per-key upload rate limit.
+
+A key is ``ss_`` + 43 URL-safe characters (256 random bits), shown once by ``scalescope apikey create``; the
+``api_keys`` table keeps its sha256 hex and the first 8 characters (``prefix``) to recognise it in listings.
+Keys from ``SCALESCOPE_API_KEYS`` (settings.api_keys) are accepted too, hashed on use and never stored.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import logging
+import secrets
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from datetime import datetime, timezone
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from api.problems import Problem
+from service.config import Settings
+from service.storage.models import ApiKey
+
+KEY_PREFIX = "ss_"
+log = logging.getLogger("api.auth")
+
+
+def hash_key(key: str) -> str:
+    """sha256 hex of the plaintext key (64 characters): the only form that is stored."""
+    return hashlib.sha256(key.encode("utf-8")).hexdigest()
+
+
+def generate_key() -> str:
+    return KEY_PREFIX + secrets.token_urlsafe(32)
+
+
+@dataclass(frozen=True)
+class Caller:
+    """Who made an authenticated request: a key name (``env:<prefix>`` for environment keys)."""
+
+    name: str
+
+
+def create_api_key(session: Session, name: str) -> str:
+    """Store a new key under ``name`` and return its plaintext (the only time it exists)."""
+    name = name.strip()
+    if not name or len(name) > 200 or not name.isprintable():
+        raise Problem(400, "a key name is 1 to 200 printable characters", code="invalid_key_name")
+    if session.scalar(select(ApiKey.id).where(ApiKey.name == name)) is not None:
+        raise Problem(409, f"an API key named {name!r} already exists (revoke it first)", code="duplicate_key_name")
+    key = generate_key()
+    session.add(ApiKey(name=name, key_hash=hash_key(key), prefix=key[:8]))
+    try:
+        session.flush()
+    except IntegrityError as exc:  # a concurrent create with the same name
+        session.rollback()
+        raise Problem(409, f"an API key named {name!r} already exists", code="duplicate_key_name") from exc
+    return key
+
+
+def revoke_api_key(session: Session, name: str) -> bool:
+    """Mark the key ``name`` revoked; False when there is no such active key. The row stays for the audit."""
+    row = session.scalar(select(ApiKey).where(ApiKey.name == name, ApiKey.revoked_at.is_(None)))
+    if row is None:
+        return False
+    row.revoked_at = datetime.now(timezone.utc)
+    # Free the name for a replacement key while keeping the revoked row.
+    row.name = f"{name}#revoked-{row.id}"[:200]
+    return True
+
+
+def list_api_keys(session: Session) -> list[ApiKey]:
+    return list(session.scalars(select(ApiKey).order_by(ApiKey.id)))
+
+
+def authenticate(session: Session, settings: Settings, header: str | None) -> Caller:
+    """The caller behind ``Authorization: Bearer <key>``, or a 401 problem saying what is wrong."""
+    challenge = {"WWW-Authenticate": 'Bearer realm="scalescope"'}
+    if not header:
+        raise Problem(401, "this operation needs an API key: send 'Authorization: Bearer <key>'",
+                      code="missing_api_key", headers=challenge)
+    scheme, _, token = header.partition(" ")
+    token = token.strip()
+    if scheme.lower() != "bearer" or not token:
+        raise Problem(401, "the Authorization header must be 'Bearer <key>'", code="malformed_authorization",
+                      headers=challenge)
+    digest = hash_key(token)
+    for env_key in settings.api_keys:
+        if hmac.compare_digest(hash_key(env_key), digest):
+            return Caller(f"env:{env_key[:8]}")
+    row = session.scalar(select(ApiKey).where(ApiKey.key_hash == digest))
+    # The lookup is by hash (a preimage is needed to exploit its timing); confirm in constant time anyway.
+    if row is None or not hmac.compare_digest(row.key_hash, digest):
+        raise Problem(401, "invalid API key", code="invalid_api_key", headers=challenge)
+    if row.revoked_at is not None:
+        raise Problem(401, "this API key has been revoked", code="revoked_api_key", headers=challenge)
+    return Caller(row.name)
+
+
+class MemoryRateLimiter:
+    """Sliding window of ``limit`` events per ``window`` seconds per identity, inside one process."""
+
+    def __init__(self, limit: int, window: float = 60.0):
+        self.limit = limit
+        self.window = window
+        self._events: dict[str, deque[float]] = {}
+        self._lock = threading.Lock()
+
+    def hit(self, identity: str, n: int = 1) -> float | None:
+        """Record ``n`` events now; ``None`` if allowed, else the seconds to wait (nothing recorded)."""
+        now = time.monotonic()
+        with self._lock:
+            events = self._events.setdefault(identity, deque())
+            while events and events[0] <= now - self.window:
+                events.popleft()
+            if len(events) + n > self.limit:
+                oldest = events[0] if events else now
+                return max(oldest + self.window - now, 0.001)
+            events.extend([now] * n)
+            return None
+
+
+class RedisRateLimiter:
+    """The same sliding window in a Redis sorted set, shared by every gunicorn worker and API replica."""
+
+    def __init__(self, url: str, limit: int, window: float = 60.0):
+        import redis
+
+        self.limit = limit
+        self.window = window
+        self._redis = redis.Redis.from_url(url, socket_timeout=2, socket_connect_timeout=2)
+        self._script = self._redis.register_script(_SLIDING_WINDOW_LUA)
+        self._fallback = MemoryRateLimiter(limit, window)
+
+    def hit(self, identity: str, n: int = 1) -> float | None:
+        import redis
+
+        try:
+            wait = self._script(
+                keys=[f"scalescope:ratelimit:upload:{identity}"],
+                args=[time.time(), self.window, self.limit, n, secrets.token_hex(8)],
+            )
+        except redis.RedisError as exc:  # the limit must not take uploads down with the broker
+            log.warning("rate limit falls back to this process: %s", exc)
+            return self._fallback.hit(identity, n)
+        return None if wait is None else max(float(wait), 0.001)
+
+
+# Check and record atomically in Redis, so that concurrent workers cannot both pass the last slot.
+_SLIDING_WINDOW_LUA = """
+local key = KEYS[1]
+local now, window, limit, n = tonumber(ARGV[1]), tonumber(ARGV[2]), tonumber(ARGV[3]), tonumber(ARGV[4])
+redis.call('ZREMRANGEBYSCORE', key, '-inf', now - window)
+if redis.call('ZCARD', key) + n > limit then
+  local oldest = redis.call('ZRANGE', key, 0, 0, 'WITHSCORES')
+  local first = now
+  if oldest[2] then first = tonumber(oldest[2]) end
+  return tostring(first + window - now)
+end
+for i = 1, n do redis.call('ZADD', key, now, ARGV[5] .. ':' .. i) end
+redis.call('EXPIRE', key, math.ceil(window) + 1)
+return false
+"""
+
+
+def make_rate_limiter(settings: Settings) -> MemoryRateLimiter | RedisRateLimiter:
+    """Redis-backed when the broker is Redis (shared across processes), else per process."""
+    url = settings.broker_url or ""
+    if url.startswith(("redis://", "rediss://", "unix://")):
+        return RedisRateLimiter(url, settings.upload_rate_per_minute)
+    return MemoryRateLimiter(settings.upload_rate_per_minute)

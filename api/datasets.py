@@ -1,0 +1,64 @@
+"""Datasets: create, list, show (with mesh counts by status)."""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+
+from api import queries, schemas
+from api.openapi import BEARER, Blueprint, error_responses
+from api.problems import Problem
+from api.serialize import dataset_doc
+from api.state import db, key_required
+from service.storage.models import Dataset
+
+blp = Blueprint("datasets", __name__, description="Named collections of meshes")
+
+
+def require_dataset(session, dataset_id: int) -> Dataset:
+    dataset = session.get(Dataset, dataset_id)
+    if dataset is None:
+        raise Problem(404, f"dataset {dataset_id} does not exist", code="dataset_not_found")
+    return dataset
+
+
+@blp.route("/api/v1/datasets", methods=["POST"])
+@key_required
+@blp.doc(security=BEARER)
+@blp.arguments(schemas.DatasetCreate)
+@blp.response(201, schemas.Dataset, headers={"Location": {"schema": {"type": "string"}}})
+@error_responses(blp, 401, 409)
+def create_dataset(body):
+    """Create an empty dataset; 409 if the name is taken."""
+    with db() as session:
+        if session.scalar(select(Dataset.id).where(Dataset.name == body["name"])) is not None:
+            raise Problem(409, f"a dataset named {body['name']!r} already exists", code="duplicate_dataset")
+        dataset = Dataset(name=body["name"])
+        session.add(dataset)
+        try:
+            session.flush()
+        except IntegrityError as exc:  # a concurrent create won the unique name
+            raise Problem(409, f"a dataset named {body['name']!r} already exists",
+                          code="duplicate_dataset") from exc
+        doc = dataset_doc(dataset, queries.status_counts(session, [dataset.id])[dataset.id])
+    return doc, 201, {"Location": f"/api/v1/datasets/{doc['id']}"}
+
+
+@blp.route("/api/v1/datasets", methods=["GET"])
+@blp.response(200, schemas.DatasetList)
+def list_datasets():
+    """Every dataset with its mesh counts by status."""
+    with db() as session:
+        datasets = list(session.scalars(select(Dataset).order_by(Dataset.id)))
+        counts = queries.status_counts(session, [d.id for d in datasets])
+        return {"items": [dataset_doc(d, counts[d.id]) for d in datasets]}
+
+
+@blp.route("/api/v1/datasets/<id:dataset_id>", methods=["GET"])
+@blp.response(200, schemas.Dataset)
+@error_responses(blp, 404)
+def show_dataset(dataset_id: int):
+    """One dataset with its mesh counts by status (queued, computing, done, failed, total)."""
+    with db() as session:
+        dataset = require_dataset(session, dataset_id)
+        return dataset_doc(dataset, queries.status_counts(session, [dataset_id])[dataset_id])

@@ -1,0 +1,212 @@
+"""Meshes: upload (validated before anything is stored), list, show, download, delete, nearest shapes."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import re
+
+import numpy as np
+from flask import send_file
+from sqlalchemy import select
+
+from api import jobs, neighbors, queries, schemas
+from api.datasets import require_dataset
+from api.openapi import BEARER, Blueprint, error_responses
+from api.problems import Problem
+from api.serialize import mesh_doc
+from api.state import db, key_required, rate_limit_uploads, settings, state
+from service.errors import MeshError
+from service.mesh import SUPPORTED_FORMATS, load_mesh
+from service.pipeline import descriptor_grid, required_k_max
+from service.storage import repository as repo
+from service.storage.models import Mesh
+
+blp = Blueprint("meshes", __name__, description="Upload meshes, follow their computation, nearest shapes")
+log = logging.getLogger("api.meshes")
+
+MEDIA_TYPES = {"obj": "model/obj", "stl": "model/stl", "glb": "model/gltf-binary", "ply": "application/x-ply",
+               "off": "application/x-off"}
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+
+
+def require_mesh(session, mesh_id: int) -> Mesh:
+    mesh = session.get(Mesh, mesh_id)
+    if mesh is None:
+        raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
+    return mesh
+
+
+def safe_name(filename: str | None) -> str:
+    """The file's base name only (no directories: ``../../x.off`` -> ``x.off``), without control characters."""
+    base = re.split(r"[\\/]", filename or "")[-1]
+    base = _CONTROL.sub("", base).strip().lstrip(".")
+    return base[:500]
+
+
+def _format_of(name: str) -> str:
+    fmt = name.rsplit(".", 1)[-1].lower() if "." in name else ""
+    if fmt not in SUPPORTED_FORMATS:
+        shown = f"'.{fmt}'" if fmt else "no extension"
+        raise Problem(415, f"{name or 'the file'}: {shown} is not a supported mesh format; name the file with one "
+                           f"of {', '.join('.' + f for f in SUPPORTED_FORMATS)}", code="unsupported_format")
+    return fmt
+
+
+def upload_k_max() -> int:
+    """The eigenpairs the workers will solve for: a mesh needs more vertices than this."""
+    cfg = settings()
+    return required_k_max(descriptor_grid(cfg.k, cfg.t), cfg)
+
+
+def read_and_validate(upload, *, max_vertices: int, min_vertices: int) -> tuple[str, str, bytes, object]:
+    """``(name, format, bytes, Mesh)`` of one uploaded part, or the problem that rejects it (nothing stored)."""
+    cfg = settings()
+    name = safe_name(upload.filename)
+    fmt = _format_of(name)
+    data = upload.stream.read(cfg.max_upload_bytes + 1)
+    if len(data) > cfg.max_upload_bytes:
+        raise Problem(413, f"{name}: larger than the upload limit of {cfg.max_upload_bytes} bytes",
+                      code="file_too_large")
+    try:
+        mesh = load_mesh(data, fmt=fmt, name=name, max_bytes=cfg.max_upload_bytes, max_vertices=max_vertices,
+                         min_vertices=min_vertices)
+    except MeshError as exc:
+        raise Problem(exc.http_status, f"{name}: {exc.detail}", code=exc.code) from exc
+    return name, fmt, data, mesh
+
+
+@blp.route("/api/v1/datasets/<id:dataset_id>/meshes", methods=["POST"])
+@key_required
+@blp.doc(security=BEARER)
+@blp.arguments(schemas.MeshUpload, location="multipart")
+@blp.response(202, schemas.UploadAccepted, headers={"Location": {"schema": {"type": "string"}}},
+              description="stored and queued: follow Location until status is done or failed")
+@error_responses(blp, 401, 404, 409, 413, 415, 422, 429)
+def upload_meshes(form, dataset_id: int):
+    """Upload one or more mesh files (multipart `file`, repeated for several) with an optional class `label`.
+
+    Every file is parsed and validated (the core's mesh checks, the vertex limits, duplicates by sha256) before
+    anything is stored: one bad file rejects the whole request and nothing is kept. Accepted meshes are queued
+    for their spectrum and descriptors.
+    """
+    cfg = settings()
+    files = form["file"]
+    with db() as session:
+        dataset = require_dataset(session, dataset_id)
+    rate_limit_uploads(len(files))
+    min_vertices = upload_k_max() + 1  # K positive eigenpairs plus the constant mode
+    parsed = [read_and_validate(f, max_vertices=cfg.max_vertices, min_vertices=min_vertices) for f in files]
+
+    seen: dict[str, str] = {}
+    for name, _, data, _ in parsed:
+        digest = hashlib.sha256(data).hexdigest()
+        if digest in seen:
+            raise Problem(409, f"{name} has the same content as {seen[digest]} in this request",
+                          code="duplicate_mesh")
+        seen[digest] = name
+
+    with db() as session:
+        dataset = require_dataset(session, dataset_id)
+        stored = []
+        for name, fmt, data, mesh in parsed:
+            try:
+                stored.append(repo.add_mesh(session, dataset, data, name=name, fmt=fmt, label=form.get("label"),
+                                            n_vertices=mesh.n_vertices, n_faces=mesh.n_faces,
+                                            area=float(mesh.area)))
+            except repo.DuplicateMeshError as exc:
+                raise Problem(409, exc.detail, code="duplicate_mesh", existing_id=exc.existing_id) from exc
+        session.flush()
+        docs = [mesh_doc(m) for m in stored]
+    ids = [d["id"] for d in docs]
+    try:
+        jobs.submit_meshes(cfg, ids)
+    except Exception:  # stored and queued: `scalescope compute` or a re-dispatch picks them up
+        log.exception("meshes %s stored but not dispatched", ids)
+    return {"id": ids[0], "meshes": docs}, 202, {"Location": f"/api/v1/meshes/{ids[0]}"}
+
+
+@blp.route("/api/v1/datasets/<id:dataset_id>/meshes", methods=["GET"])
+@blp.arguments(schemas.MeshListQuery, location="query")
+@blp.response(200, schemas.MeshPage)
+@error_responses(blp, 404)
+def list_meshes(args, dataset_id: int):
+    """The meshes of a dataset in upload order, filtered by `class` and `status`, a page at a time."""
+    with db() as session:
+        require_dataset(session, dataset_id)
+        page, per_page = args["page"], args["per_page"]
+        rows, total = repo.list_meshes(session, dataset_id=dataset_id, status=args.get("status"),
+                                       label=args.get("label"), offset=(page - 1) * per_page, limit=per_page)
+        ids = [m.id for m in rows]
+        eigen = queries.eigen_summaries(session, ids)
+        keys = queries.descriptor_keys(session, ids)
+        items = [mesh_doc(m, eigenvalues=eigen.get(m.id), descriptors=keys[m.id]) for m in rows]
+    return {"items": items, "total": total, "page": page, "per_page": per_page}
+
+
+@blp.route("/api/v1/meshes/<id:mesh_id>", methods=["GET"])
+@blp.response(200, schemas.Mesh)
+@error_responses(blp, 404)
+def show_mesh(mesh_id: int):
+    """Status, error, vertex/face counts, area, the eigenvalue summary and the stored descriptor keys."""
+    with db() as session:
+        mesh = require_mesh(session, mesh_id)
+        return mesh_doc(mesh, eigenvalues=queries.eigen_summaries(session, [mesh_id]).get(mesh_id),
+                        descriptors=queries.descriptor_keys(session, [mesh_id])[mesh_id])
+
+
+@blp.route("/api/v1/meshes/<id:mesh_id>", methods=["DELETE"])
+@key_required
+@blp.doc(security=BEARER)
+@blp.response(204)
+@error_responses(blp, 401, 404)
+def delete_mesh(mesh_id: int):
+    """Delete a mesh with its spectrum and descriptors (its dataset's neighbour cache is invalidated)."""
+    with db() as session:
+        require_mesh(session, mesh_id)
+        repo.delete_mesh(session, mesh_id)
+    return ""
+
+
+@blp.route("/api/v1/meshes/<id:mesh_id>/file", methods=["GET"])
+@blp.response(200, description="the original file, byte for byte",
+              content_type="application/octet-stream")
+@error_responses(blp, 404)
+def download_mesh(mesh_id: int):
+    """The uploaded file exactly as stored."""
+    with db() as session:
+        row = session.execute(select(Mesh.data, Mesh.format, Mesh.name).where(Mesh.id == mesh_id)).one_or_none()
+        if row is None:
+            raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
+    return send_file(io.BytesIO(row.data), mimetype=MEDIA_TYPES.get(row.format, "application/octet-stream"),
+                     as_attachment=True, download_name=row.name or f"mesh-{mesh_id}.{row.format}")
+
+
+@blp.route("/api/v1/meshes/<id:mesh_id>/neighbors", methods=["GET"])
+@blp.arguments(schemas.NeighborsQuery, location="query")
+@blp.response(200, schemas.Neighbors)
+@error_responses(blp, 404, 409)
+def mesh_neighbors(args, mesh_id: int):
+    """The k nearest shapes of the mesh's dataset, other than the mesh itself, nearest first.
+
+    `weights`: `uniform` (squared Euclidean distance), `saliency:<analysis id>` (w_i = max(s_i, 0) / sum_j
+    max(s_j, 0) from that analysis's saliency of this descriptor) or T comma-separated non-negative numbers; the
+    weighted distance is sum_i w_i [(x_i - y_i)^2 + (x_{T+i} - y_{T+i})^2]. Ties go to the earlier upload.
+    409 when the mesh has no descriptor for this parameter set yet (still computing, failed, or another K/T).
+    """
+    cfg = settings()
+    params = neighbors.descriptor_params(args, cfg.k, cfg.t)
+    with db() as session:
+        mesh = require_mesh(session, mesh_id)
+        weights = neighbors.parse_weights(args["weights"], T=params.T, kind=params.kind, session=session)
+        matrix = state().cache.get(session, mesh.dataset_id, params)
+        rows = np.flatnonzero(matrix.ids == mesh_id)
+        if rows.size == 0:
+            raise Problem(409, f"mesh {mesh_id} has no {params.key} descriptor (status {mesh.status}); descriptors "
+                               f"exist for (K, T) in {descriptor_grid(cfg.k, cfg.t)}", code="descriptor_missing")
+        row = int(rows[0])
+        items = neighbors.neighbor_rows(matrix, matrix.X[row], weights, args["k"], exclude_row=row)
+        return neighbors.response_doc(query={"id": mesh.id, "name": mesh.name, "class": mesh.label},
+                                      dataset_id=mesh.dataset_id, params=params, weights=weights, matrix=matrix,
+                                      neighbors=items)

@@ -1,0 +1,88 @@
+"""flask-smorest wiring: the OpenAPI 3 document, problem+json error responses, 400 for malformed requests.
+
+- ``Blueprint``: request validation errors are 400 (webargs' default is 422, which this API keeps for meshes
+  that fail validation), and a ``multipart`` location that reads form fields and files together, documented
+  as one ``multipart/form-data`` request body.
+- ``ScaleScopeApi``: the documented error responses are ``application/problem+json`` :class:`api.schemas.Problem`.
+"""
+
+from __future__ import annotations
+
+import http
+
+import flask_smorest
+from flask_smorest.utils import prepare_response
+from webargs.flaskparser import FlaskParser
+from werkzeug.datastructures import CombinedMultiDict
+from werkzeug.routing import BaseConverter, ValidationError
+
+from api import schemas
+from api.problems import PROBLEM_CONTENT_TYPE
+
+BEARER = [{"bearerAuth": []}]
+
+
+class ApiParser(FlaskParser):
+    DEFAULT_VALIDATION_STATUS = 400
+    __location_map__ = dict(multipart="load_multipart", **FlaskParser.__location_map__)
+
+    def load_multipart(self, req, schema):
+        """Form fields and files of a multipart body as one multidict (``file`` parts may repeat)."""
+        return self._makeproxy(CombinedMultiDict([req.files, req.form]), schema)
+
+
+class Blueprint(flask_smorest.Blueprint):
+    ARGUMENTS_PARSER = ApiParser()
+    DEFAULT_LOCATION_CONTENT_TYPE_MAPPING = {
+        **flask_smorest.Blueprint.DEFAULT_LOCATION_CONTENT_TYPE_MAPPING,
+        "multipart": "multipart/form-data",
+    }
+
+
+class ScaleScopeApi(flask_smorest.Api):
+    ERROR_SCHEMA = schemas.Problem
+
+    def _register_responses(self):
+        # Same as flask-smorest's, with the problem+json media type for every error response.
+        for status in http.HTTPStatus:
+            response = {"description": status.phrase}
+            if status >= 400:
+                response["schema"] = self.ERROR_SCHEMA
+            prepare_response(response, self.spec, PROBLEM_CONTENT_TYPE)
+            self.spec.components.response(status.name, response, lazy=True)
+        response = {"description": "Error (RFC 9457 problem document)", "schema": self.ERROR_SCHEMA}
+        prepare_response(response, self.spec, PROBLEM_CONTENT_TYPE)
+        self.spec.components.response("DEFAULT_ERROR", response, lazy=True)
+
+
+def error_responses(blp: Blueprint, *statuses: int):
+    """Document the error statuses a view produces (each a problem document)."""
+
+    def decorator(func):
+        for status in sorted(statuses, reverse=True):
+            func = blp.alt_response(status, response=http.HTTPStatus(status).name)(func)
+        return func
+
+    return decorator
+
+
+MAX_ID = 2**31 - 1  # PostgreSQL integer: a larger id in a path is a 404, never a database error
+
+
+class IdConverter(BaseConverter):
+    """``<id:name>``: a positive 32-bit integer id."""
+
+    regex = r"[1-9][0-9]{0,9}"
+
+    def to_python(self, value: str) -> int:
+        number = int(value)
+        if number > MAX_ID:
+            raise ValidationError()
+        return number
+
+    def to_url(self, value) -> str:
+        return str(int(value))
+
+
+def id_param_schema(_converter) -> dict:
+    return {"type": "integer", "minimum": 1, "maximum": MAX_ID}

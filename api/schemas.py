@@ -1,0 +1,220 @@
+"""marshmallow schemas of every request and response: they validate input and generate /openapi.json."""
+
+from __future__ import annotations
+
+import marshmallow as ma
+from flask_smorest.fields import Upload
+from marshmallow import fields, validate
+from werkzeug.datastructures import FileStorage
+
+from service import descriptors as _descriptors
+
+DESCRIPTOR_KINDS = tuple(_descriptors.KINDS)
+HKS_CONSTANTS = tuple(_descriptors.HKS_CONSTANTS)
+WKS_SIGMA_RULES = tuple(_descriptors.WKS_SIGMA_RULES)
+MAX_K_NEIGHBORS = 1000
+
+
+class FileField(Upload):
+    """An uploaded file part; a plain text field of the same name is a 400, not a crash later."""
+
+    def _deserialize(self, value, attr, data, **kwargs):
+        if not isinstance(value, FileStorage):
+            raise ma.ValidationError("must be a file part (multipart/form-data with a filename)")
+        return value
+
+
+def _printable(value: str) -> None:
+    # Names and labels end up in reports and logs: no control characters, no surrounding blanks.
+    if not value.isprintable() or value != value.strip() or not value:
+        raise ma.ValidationError("must be non-empty printable text without leading or trailing blanks")
+
+
+class Problem(ma.Schema):
+    """RFC 9457 problem document (``application/problem+json``)."""
+
+    type = fields.String(required=True, metadata={"description": "URI naming the kind of error"})
+    title = fields.String(required=True)
+    status = fields.Integer(required=True)
+    detail = fields.String(required=True, metadata={"description": "what exactly was wrong"})
+    code = fields.String(metadata={"description": "stable machine-readable code (service.errors codes)"})
+    request_id = fields.String()
+    errors = fields.Dict(metadata={"description": "validation messages by field (400)"})
+    existing_id = fields.Integer(metadata={"description": "409 duplicate: the id of the stored mesh"})
+
+
+# ---------------------------------------------------------------- datasets
+class DatasetCreate(ma.Schema):
+    name = fields.String(required=True, validate=[validate.Length(1, 200), _printable])
+
+
+class StatusCounts(ma.Schema):
+    queued = fields.Integer(required=True)
+    computing = fields.Integer(required=True)
+    done = fields.Integer(required=True)
+    failed = fields.Integer(required=True)
+    total = fields.Integer(required=True)
+
+
+class Dataset(ma.Schema):
+    id = fields.Integer(required=True)
+    name = fields.String(required=True)
+    created_at = fields.DateTime(required=True)
+    counts = fields.Nested(StatusCounts, required=True, metadata={"description": "meshes by status"})
+
+
+class DatasetList(ma.Schema):
+    items = fields.List(fields.Nested(Dataset), required=True)
+
+
+# ---------------------------------------------------------------- meshes
+class EigenSummary(ma.Schema):
+    k_max = fields.Integer(required=True)
+    count = fields.Integer(required=True)
+    min = fields.Float(required=True)
+    max = fields.Float(required=True)
+    first = fields.List(fields.Float(), required=True, metadata={"description": "the 10 smallest eigenvalues"})
+    solver = fields.String(required=True)
+    seconds = fields.Float(required=True)
+
+
+class Mesh(ma.Schema):
+    id = fields.Integer(required=True)
+    dataset_id = fields.Integer(required=True)
+    name = fields.String(required=True)
+    label = fields.String(allow_none=True, required=True, metadata={"description": "class label"})
+    sha256 = fields.String(required=True)
+    format = fields.String(required=True)
+    status = fields.String(required=True, validate=validate.OneOf(("queued", "computing", "done", "failed")))
+    error = fields.String(allow_none=True, required=True)
+    error_code = fields.String(allow_none=True, required=True)
+    n_vertices = fields.Integer(allow_none=True, required=True)
+    n_faces = fields.Integer(allow_none=True, required=True)
+    area = fields.Float(allow_none=True, required=True)
+    position = fields.Integer(required=True, metadata={"description": "upload order within the dataset"})
+    created_at = fields.DateTime(required=True)
+    updated_at = fields.DateTime(required=True)
+    eigenvalues = fields.Nested(EigenSummary, allow_none=True, metadata={"description": "null until computed"})
+    descriptors = fields.List(fields.String(), metadata={"description": "stored descriptor parameter keys"})
+
+
+class MeshPage(ma.Schema):
+    items = fields.List(fields.Nested(Mesh), required=True)
+    total = fields.Integer(required=True)
+    page = fields.Integer(required=True)
+    per_page = fields.Integer(required=True)
+
+
+class MeshListQuery(ma.Schema):
+    page = fields.Integer(load_default=1, validate=validate.Range(min=1, max=1_000_000))
+    per_page = fields.Integer(load_default=50, validate=validate.Range(min=1, max=500))
+    label = fields.String(data_key="class", validate=validate.Length(1, 200), metadata={"description": "class"})
+    status = fields.String(validate=validate.OneOf(("queued", "computing", "done", "failed")))
+
+
+class MeshUpload(ma.Schema):
+    file = fields.List(FileField(), required=True, validate=validate.Length(min=1, max=100),
+                       metadata={"description": "one or more mesh files (OFF, OBJ, PLY, STL, GLB)"})
+    label = fields.String(validate=[validate.Length(1, 200), _printable],
+                          metadata={"description": "class label applied to every file of the request"})
+
+
+class UploadAccepted(ma.Schema):
+    id = fields.Integer(required=True, metadata={"description": "the first uploaded mesh (see Location)"})
+    meshes = fields.List(fields.Nested(Mesh), required=True)
+
+
+# ---------------------------------------------------------------- neighbours and search
+class NeighborsQuery(ma.Schema):
+    k = fields.Integer(load_default=10, validate=validate.Range(min=1, max=MAX_K_NEIGHBORS))
+    descriptor = fields.String(load_default="WKS", validate=validate.OneOf(DESCRIPTOR_KINDS))
+    weights = fields.String(
+        load_default="uniform",
+        validate=validate.Length(1, 4000),
+        metadata={"description": "`uniform`, `saliency:<analysis id>` or T comma-separated non-negative numbers"},
+    )
+    K = fields.Integer(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
+    T = fields.Integer(validate=validate.Range(min=2, max=1024), metadata={"description": "default: settings.t"})
+    hks_c = fields.String(load_default="4pi2", validate=validate.OneOf(HKS_CONSTANTS))
+    wks_sigma = fields.String(load_default="paper", validate=validate.OneOf(WKS_SIGMA_RULES))
+
+
+class SearchQuery(NeighborsQuery):
+    dataset = fields.Integer(required=True, validate=validate.Range(min=1, max=2**31 - 1),
+                             metadata={"description": "the dataset whose shapes are searched"})
+
+
+class SearchUpload(ma.Schema):
+    file = FileField(required=True, metadata={"description": "the query mesh (not stored)"})
+
+
+class Neighbor(ma.Schema):
+    rank = fields.Integer(required=True)
+    id = fields.Integer(required=True)
+    name = fields.String(required=True)
+    label = fields.String(data_key="class", allow_none=True, required=True)
+    distance = fields.Float(required=True)
+
+
+class WeightsInfo(ma.Schema):
+    kind = fields.String(required=True, validate=validate.OneOf(("uniform", "saliency", "explicit")))
+    analysis_id = fields.Integer(allow_none=True)
+    values = fields.List(fields.Float(), required=True, metadata={"description": "one weight per scale (T)"})
+
+
+class Neighbors(ma.Schema):
+    query = fields.Dict(required=True, metadata={"description": "the stored mesh id, or the uploaded file name"})
+    dataset_id = fields.Integer(required=True)
+    descriptor = fields.String(required=True)
+    parameters = fields.String(required=True, metadata={"description": "descriptor parameter key"})
+    weights = fields.Nested(WeightsInfo, required=True)
+    collection_size = fields.Integer(required=True, metadata={"description": "shapes compared"})
+    neighbors = fields.List(fields.Nested(Neighbor), required=True, metadata={"description": "nearest first"})
+
+
+# ---------------------------------------------------------------- analyses
+class AnalysisCreate(ma.Schema):
+    descriptor = fields.String(load_default="WKS", validate=validate.OneOf(DESCRIPTOR_KINDS),
+                               metadata={"description": "informative: every analysis covers both HKS and WKS"})
+    K = fields.Integer(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
+    T = fields.Integer(validate=validate.Range(min=3, max=1024), metadata={"description": "default: settings.t"})
+    hks_c = fields.String(load_default="4pi2", validate=validate.OneOf(HKS_CONSTANTS))
+    seed = fields.Integer(load_default=0, validate=validate.Range(min=0, max=2**31 - 1))
+    n_random = fields.Integer(load_default=50, validate=validate.Range(min=0, max=10_000))
+    use_finished = fields.Boolean(load_default=False,
+                                  metadata={"description": "run on the finished meshes while others compute"})
+
+
+class Analysis(ma.Schema):
+    id = fields.Integer(required=True)
+    dataset_id = fields.Integer(required=True)
+    parameters = fields.Dict(required=True)
+    status = fields.String(required=True, validate=validate.OneOf(("queued", "running", "done", "failed")))
+    stage = fields.String(allow_none=True, required=True)
+    progress = fields.Float(required=True, metadata={"description": "0 to 1"})
+    timings = fields.Dict(allow_none=True, required=True)
+    error = fields.String(allow_none=True, required=True)
+    created_at = fields.DateTime(required=True)
+    started_at = fields.DateTime(allow_none=True, required=True)
+    finished_at = fields.DateTime(allow_none=True, required=True)
+    figures = fields.List(fields.String(), required=True, metadata={"description": "figure names (PNG)"})
+
+
+class AnalysisResults(ma.Schema):
+    """The results document (see the analysis issue: saliency, scale_groups, fingerprints, ...)."""
+
+    class Meta:
+        unknown = ma.INCLUDE
+
+    saliency = fields.Dict()
+    retrieval = fields.Dict()
+
+
+# ---------------------------------------------------------------- health
+class Liveness(ma.Schema):
+    status = fields.String(required=True)
+
+
+class Readiness(ma.Schema):
+    status = fields.String(required=True, validate=validate.OneOf(("ready", "unavailable")))
+    checks = fields.Dict(keys=fields.String(), values=fields.String(), required=True)

@@ -1,0 +1,80 @@
+"""Per-app state (settings, sessions, caches, limiter) and the helpers views use to reach it."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from functools import wraps
+
+from flask import current_app, g, request
+from sqlalchemy.orm import Session, sessionmaker
+
+from api.auth import Caller, MemoryRateLimiter, RedisRateLimiter, authenticate
+from api.neighbors import MatrixCache
+from api.problems import Problem
+from service.config import Settings
+
+EXTENSION = "scalescope"
+
+
+@dataclass
+class ApiState:
+    settings: Settings
+    sessions: sessionmaker[Session]
+    cache: MatrixCache
+    limiter: MemoryRateLimiter | RedisRateLimiter
+
+
+def state() -> ApiState:
+    return current_app.extensions[EXTENSION]
+
+
+def settings() -> Settings:
+    return state().settings
+
+
+@contextmanager
+def db() -> Iterator[Session]:
+    """One unit of work for a view: commit on success, roll back on any exception (including a Problem)."""
+    session = state().sessions()
+    try:
+        yield session
+        session.commit()
+    except BaseException:
+        session.rollback()
+        raise
+    finally:
+        session.close()
+
+
+def current_caller() -> Caller:
+    """Authenticate the request's bearer key (once per request)."""
+    caller = g.get("caller")
+    if caller is None:
+        with db() as session:
+            caller = authenticate(session, settings(), request.headers.get("Authorization"))
+        g.caller = caller
+    return caller
+
+
+def key_required(func: Callable) -> Callable:
+    """Views that write: a valid, unrevoked key before anything else (so a bad body without a key is a 401)."""
+
+    @wraps(func)
+    def wrapper(*args, **kwargs):
+        current_caller()
+        return func(*args, **kwargs)
+
+    return wrapper
+
+
+def rate_limit_uploads(n_files: int) -> None:
+    """Count ``n_files`` uploads against the caller's per-minute budget; 429 with Retry-After when over."""
+    caller = current_caller()
+    wait = state().limiter.hit(caller.name, n_files)
+    if wait is not None:
+        limit = settings().upload_rate_per_minute
+        raise Problem(429, f"upload rate limit of {limit} files per minute for key {caller.name!r} reached; "
+                           f"retry in {wait:.1f} s", code="rate_limited",
+                      headers={"Retry-After": str(max(1, int(wait + 0.999)))})
