@@ -79,6 +79,7 @@ class ApiClient:
         self.session = requests.Session()
         retry = Retry(
             total=retries,
+            connect=2,  # a refused connection is rarely transient: fail within seconds with a clear message
             backoff_factor=0.5,
             status_forcelist=(429, 502, 503, 504),
             allowed_methods=None,
