@@ -297,3 +297,35 @@ def test_group_slices_and_formatting():
     assert fmt(-0.00001, signed=True) == "+0.000" and fmt(-0.0001) == "0.000" and fmt(None) == "n/a"
     assert fmt(0.0291, signed=True) == "+0.029"
     assert lookup({"a": {"P@5": 1}}, "a.P@5") == 1
+
+
+# ---- real SHREC'11 meshes ---------------------------------------------------------------------------------------
+@pytest.mark.shared
+def test_fig6_on_real_shrec11_meshes(tmp_path):
+    """Figure 6 from real meshes and their real per-vertex WKS (K=100, T=32), via the workers' (Mesh, wks) form."""
+    import csv
+
+    from service.descriptors import DescriptorParams, per_vertex
+    from service.mesh import load_mesh
+    from service.spectrum import compute_spectrum
+    from tests.conftest import shared_dataset
+
+    root = shared_dataset("shrec11-simplified")
+    with open(root / "labels.csv", newline="") as fh:
+        first = {}
+        for row in csv.DictReader(fh):
+            first.setdefault(row["class"], row["file"])
+    params = DescriptorParams("WKS", K=100, T=T)
+
+    def provider(cls: str):
+        if cls not in first:
+            return None
+        mesh = load_mesh(root / first[cls])
+        return mesh, per_vertex(compute_spectrum(mesh, 100), params)
+
+    results = make_results(classes=["dino_ske", "ants", "dinosaur", "camel", "two_balls", "flamingo"])
+    text = write_report(results, tmp_path, mesh_provider=provider).read_text()
+    png = tmp_path / "figures" / "fig6_wks_vertices.png"
+    assert "figures/fig6_wks_vertices.png" in text and "row '" not in text  # all three rows drawn
+    pixels = mpimg.imread(png)[::3, ::3, :3]
+    assert pixels.std() > 0.05

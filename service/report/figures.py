@@ -106,7 +106,7 @@ def fig2_pr(results: Mapping[str, Any], path: Path) -> str:
     if not isinstance(curves, Mapping):
         raise MissingResult("pr_curves")
     by_canon = {_canonical(k): (k, v) for k, v in curves.items()}
-    fig = Figure(figsize=(6.4, 4.8))
+    fig = Figure(figsize=(6.4, 4.8), layout="constrained")
     ax = fig.add_subplot()
     drawn = []
     for method in PR_METHODS:
@@ -143,7 +143,7 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
     if not saliency:
         raise MissingResult("saliency")
     groups = results.get("scale_groups") or {}
-    fig = Figure(figsize=(12, 4.6))
+    fig = Figure(figsize=(12, 4.6), layout="constrained")
     ax_a, ax_b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.5, 1]})
     T = max(s.size for s in saliency.values())
     for name, sl in group_slices(T).items():
@@ -206,7 +206,7 @@ def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
         return f"{c} ({float(wks):.2f})" if wks is not None else c
 
     n, T = F.shape
-    fig = Figure(figsize=(13, max(4.5, 0.27 * n + 1.8)))
+    fig = Figure(figsize=(13, max(4.5, 0.27 * n + 1.8)), layout="constrained")
     ax_a, ax_b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.25, 1]})
     vmax = float(np.abs(F).max()) or 1.0  # symmetric limits keep 0 at the colormap's centre
     im = ax_a.imshow(F, aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest")
@@ -226,7 +226,7 @@ def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
     ax_b.axhline(0, color="0.2", lw=0.8)
     ax_b.set(xlim=(-0.5, T - 0.5), xlabel="Scale index i", ylabel="F_c(i)",
              title=f"(b) The {k} hardest and {k} easiest classes")
-    ax_b.legend(loc="best")
+    ax_b.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     ax_b.grid(alpha=0.3)
     fig.suptitle("Fig. 4: WKS class spectral fingerprints")
     _save(fig, path)
@@ -256,7 +256,7 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
     top = float(overlap.get("top_quartile_confusion", computed[0]))
     bottom = float(overlap.get("bottom_quartile_confusion", computed[1]))
 
-    fig = Figure(figsize=(12, 4.8))
+    fig = Figure(figsize=(12, 4.8), layout="constrained")
     ax_a, ax_b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.5, 1]})
     order = np.argsort(distance, kind="stable")
     q = max(1, distance.size // 4)
@@ -264,9 +264,11 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
     colours[order[:q]] = "#d7301f"
     colours[order[-q:]] = "#2b8cbe"
     ax_a.scatter(distance, confusion, s=18, c=list(colours), alpha=0.8, edgecolor="none")
-    for idx in np.argsort(-confusion, kind="stable")[:4]:  # name the most confused pairs, as Table 4 does
-        ax_a.annotate(f"{names[idx][0]} / {names[idx][1]}", (distance[idx], confusion[idx]), fontsize=8.5,
-                      xytext=(5, 3), textcoords="offset points")
+    # Name the most confused pairs, as Table 4 does; labels stacked in a free column so they never overlap.
+    for k, idx in enumerate(np.argsort(-confusion, kind="stable")[:4]):
+        ax_a.annotate(f"{names[idx][0]} / {names[idx][1]} ({confusion[idx]:.2f})", (distance[idx], confusion[idx]),
+                      xytext=(0.42, 0.95 - 0.075 * k), textcoords="axes fraction", fontsize=9, va="top",
+                      arrowprops={"arrowstyle": "-", "color": "0.5", "lw": 0.7})
     stats = []
     for key, sym in (("pearson", "r"), ("spearman", "rho")):
         try:
@@ -343,7 +345,14 @@ def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, c
 
 
 def _checked_mesh(provided: Any, cls: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices (n, 3), faces (m, 3), wks (n, T)) from the provider's answer, checked.
+
+    The contract is a 3-tuple; a 2-tuple (object with ``.vertices`` and ``.faces`` such as ``service.mesh.Mesh``,
+    wks) is accepted too, since the workers' provider returns that.
+    """
     try:
+        if len(provided) == 2 and hasattr(provided[0], "vertices") and hasattr(provided[0], "faces"):
+            provided = (provided[0].vertices, provided[0].faces, provided[1])
         vertices, faces, wks = (np.asarray(a) for a in provided)
     except (TypeError, ValueError):
         raise _Skip(f"mesh_provider({cls!r}) did not return (vertices, faces, wks)") from None
@@ -393,7 +402,7 @@ def fig6_wks_vertices(results: Mapping[str, Any], path: Path, mesh_provider: Mes
     import matplotlib  # the colormap registry; no backend is touched
 
     cmap = matplotlib.colormaps["viridis"]
-    fig = Figure(figsize=(3.4 * len(scales) + 1.2, 3.2 * len(meshes) + 0.6))
+    fig = Figure(figsize=(3.4 * len(scales) + 1.2, 3.2 * len(meshes) + 0.6), layout="constrained")
     axes = np.atleast_2d(fig.subplots(len(meshes), len(scales), squeeze=False))
     for r, (role, cls, info, vertices, faces, wks) in enumerate(meshes):
         for c, (i, group) in enumerate(zip(scales, ("short", "mid", "long"))):
@@ -404,12 +413,13 @@ def fig6_wks_vertices(results: Mapping[str, Any], path: Path, mesh_provider: Mes
             if c == 0:
                 ax.set_ylabel(f"{role}:\n{cls} ({info})", fontsize=10)
     sm = matplotlib.cm.ScalarMappable(norm=Normalize(0, 1), cmap=cmap)
-    cbar = fig.colorbar(sm, ax=axes, fraction=0.03, pad=0.02)
-    cbar.set_ticks([0, 0.5, 1], labels=["5th pct", "median range", "95th pct"])
+    cbar = fig.colorbar(sm, ax=axes, fraction=0.03, pad=0.02, shrink=0.6)
+    cbar.set_ticks([0, 1], labels=["≤ 5th pct", "≥ 95th pct"])
     cbar.set_label("WKS, normalised per mesh and scale")
     fig.suptitle("Fig. 6: per-vertex WKS at short, mid and long scales")
     _save(fig, path)
-    return (" " + "; ".join(notes) + ".") if notes else ""
+    shown = "; ".join(f"{role}: {cls} ({info})" for role, cls, info, *_ in meshes)
+    return f" Rows: {shown}." + ((" " + "; ".join(notes) + ".") if notes else "")
 
 
 # ---- all figures ------------------------------------------------------------------------------------------------

@@ -119,8 +119,10 @@ def table1_sensitivity(results: Mapping[str, Any]) -> list[str]:
     rows = []
     for K, T in sorted(set(measured) | set(paper.SENSITIVITY)):
         m, p = measured.get((K, T), {}), paper.SENSITIVITY.get((K, T), {})
-        rows.append((K, T, _opt(m, "HKS_delta", signed=True), _paper(p.get("HKS"), signed=True),
-                     _opt(m, "WKS_delta", signed=True), _paper(p.get("WKS"), signed=True)))
+        baseline = (K, T) == paper.SENSITIVITY_BASELINE  # the paper prints its reference row as "±0.000"
+        ref = {d: ("±0.000" if baseline else _paper(p.get(d), signed=True)) for d in ("HKS", "WKS")}
+        rows.append((K, T, _opt(m, "HKS_delta", signed=True), ref["HKS"], _opt(m, "WKS_delta", signed=True),
+                     ref["WKS"]))
     return [
         "## Table 1: sensitivity (mAP change against K = 100, T = 32)",
         "",

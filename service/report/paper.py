@@ -27,6 +27,8 @@ SENSITIVITY: Mapping[tuple[int, int], Mapping[str, float]] = MappingProxyType(
     }
 )
 
+SENSITIVITY_BASELINE = (100, 32)
+
 # Table 2: retrieval on SHREC'11, in the paper's row order.
 RETRIEVAL: Mapping[str, Mapping[str, float]] = MappingProxyType(
     {
