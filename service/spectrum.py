@@ -1,0 +1,232 @@
+"""The K smallest positive eigenpairs of the cotangent Laplacian, L phi = lambda M phi (M lumped, diagonal).
+
+Because M is diagonal the problem is solved in its symmetric standard form A psi = lambda psi with
+A = M^-1/2 L M^-1/2 and phi = M^-1/2 psi, so eigenvectors come out exactly M-orthonormal.
+
+Solvers (``solver=``):
+
+- ``"dense"``: LAPACK ``eigh`` (MRRR, ``subset_by_index``) on the dense A. Used by ``"auto"`` up to
+  :data:`DENSE_VERTICES_PER_MODE` vertices per requested mode (1,208 vertices at K_max = 150).
+- ``"cholmod"``: shift-invert Lanczos (ARPACK) on S (L - sigma M)^-1 S, S = M^1/2, with a CHOLMOD Cholesky
+  factor (scikit-sparse, the optional ``fast`` extra). ``"auto"`` above the threshold when it is installed.
+- ``"superlu"``: the same Lanczos with SciPy's SuperLU factor (pure-SciPy fallback).
+- ``"scipy-default"``: ``eigsh(L, k, M, sigma=-0.01)`` exactly as pyFM and LaPy call it (the baseline).
+
+Threshold and parameters were measured on this machine (2-core AMD EPYC, OPENBLAS_NUM_THREADS=1) with
+``bench/eigen_threshold.py``: see :data:`DENSE_MAX_VERTICES`. The ARPACK tolerance ``LANCZOS_TOL`` = 1e-8 and
+basis size ``ncv ~ 1.5 k`` cut the Lanczos time by ~25% against ``tol=0, ncv=2k+1`` on FAUST-5k while the
+eigenvalues still agree with the baseline to ~1e-12 relative (requirement: 1e-8).
+
+BLAS threads are left to the caller (the CLI and workers pin ``OPENBLAS_NUM_THREADS=1``): a worker pool already
+uses every core, and multithreaded OpenBLAS makes these small eigenproblems much slower.
+
+Disconnected meshes: each connected component adds one zero eigenvalue; the first ``n_components`` modes are
+dropped, so the spectrum always holds K positive eigenvalues (``Spectrum.n_components`` records the count).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as la
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from service.errors import SolverError, TooFewVerticesError
+from service.laplacian import cotangent_stiffness, lumped_mass
+from service.mesh import Mesh
+
+# solver="auto" solves densely while n_vertices <= DENSE_VERTICES_PER_MODE * n_modes. Measured with
+# bench/eigen_threshold.py (tori of 192..1,584 vertices, median of 3 interleaved runs, one BLAS thread): dense
+# eigh beats CHOLMOD Lanczos up to n = 1,200 for 151 modes (K_max = 150: 0.50 s vs 0.53 s; at 1,584 0.80 s vs
+# 0.51 s) and up to n = 768 for 101 modes (0.135 s vs 0.136 s; at 1,200 0.29 s vs 0.21 s): about 8 vertices
+# per mode in both cases. DENSE_MAX_VERTICES is that bound at the default K_max.
+DENSE_VERTICES_PER_MODE = 8
+DENSE_MAX_VERTICES = DENSE_VERTICES_PER_MODE * 151
+
+LANCZOS_TOL = 1e-8
+SOLVERS = ("auto", "dense", "cholmod", "superlu", "scipy-default")
+
+# Shift for the unit sphere (area 4 pi, lambda_1 = 2); scaled by 4 pi / area so that it stays a small fraction
+# of lambda_1 whatever the mesh units (pyFM's fixed -0.01 is huge for a mesh in millimetres).
+_UNIT_SPHERE_SHIFT = -0.01
+# Retries after a failure: shifts further from zero make (L - sigma M) better conditioned.
+_RETRY_SHIFT_FACTORS = (1.0, 10.0, 100.0)
+
+
+@dataclass(frozen=True, eq=False)
+class Spectrum:
+    """K positive eigenpairs: ``eigenvalues`` (K,) ascending (1/units^2), ``eigenvectors`` (n, K) M-orthonormal,
+    ``mass`` (n,) lumped vertex areas (units^2), the ``solver`` used, its wall ``seconds`` (assembly + solve)
+    and the number of connected components whose zero modes were dropped."""
+
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+    mass: np.ndarray
+    solver: str
+    seconds: float
+    n_components: int = 1
+
+    def __post_init__(self) -> None:
+        evals = np.asarray(self.eigenvalues, dtype=np.float64)
+        evecs = np.asarray(self.eigenvectors, dtype=np.float64)
+        mass = np.asarray(self.mass, dtype=np.float64)
+        if evals.ndim != 1 or evecs.ndim != 2 or evecs.shape[1] != evals.size or mass.shape != (evecs.shape[0],):
+            raise ValueError(
+                f"inconsistent spectrum shapes: eigenvalues {evals.shape}, eigenvectors {evecs.shape}, "
+                f"mass {mass.shape}"
+            )
+        for name, arr in (("eigenvalues", evals), ("eigenvectors", evecs), ("mass", mass)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @property
+    def k(self) -> int:
+        """Number of eigenpairs held (K_max of the solve)."""
+        return int(self.eigenvalues.size)
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.eigenvectors.shape[0])
+
+    def truncate(self, k: int) -> "Spectrum":
+        """The first ``k`` eigenpairs (1 <= k <= self.k): the same solve serves every K <= K_max."""
+        if not 1 <= k <= self.k:
+            raise ValueError(f"cannot truncate a spectrum of {self.k} eigenpairs to k={k}")
+        return Spectrum(
+            self.eigenvalues[:k], self.eigenvectors[:, :k], self.mass, self.solver, self.seconds, self.n_components
+        )
+
+
+def compute_spectrum(mesh: Mesh, k: int, *, solver: str = "auto") -> Spectrum:
+    """The ``k`` smallest positive eigenpairs of the mesh's cotangent Laplacian (see the module docstring).
+
+    Raises :class:`TooFewVerticesError` if the mesh has fewer than k + n_components vertices, ``ValueError`` for
+    an unknown solver or k < 1, and :class:`SolverError` when every retry of the eigensolver failed.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}: expected one of {', '.join(SOLVERS)}")
+    if k < 1:
+        raise ValueError(f"k must be at least 1, got {k}")
+    start = time.perf_counter()
+    n_components = mesh.n_components
+    n_modes = k + n_components
+    if mesh.n_vertices < n_modes:
+        raise TooFewVerticesError(
+            f"the mesh has {mesh.n_vertices} vertices; {n_modes} are needed for K={k} "
+            f"({n_components} zero mode{'s' if n_components > 1 else ''} dropped)"
+        )
+    stiffness = cotangent_stiffness(mesh.vertices, mesh.faces)
+    mass = lumped_mass(mesh.vertices, mesh.faces)
+    shift = _UNIT_SPHERE_SHIFT * 4.0 * np.pi / float(mass.sum())
+    evals, evecs, used = solve_eigenproblem(stiffness, mass, n_modes, solver=solver, shift=shift)
+
+    zero, kept = evals[:n_components], evals[n_components:]
+    if np.any(np.abs(zero) > 1e-6 * kept[0]) or kept[0] <= 0:
+        raise SolverError(
+            f"{used}: expected {n_components} zero eigenvalue(s) below positive ones, got "
+            f"{evals[: n_components + 1].tolist()}"
+        )
+    evecs = _fix_signs(evecs[:, n_components:])
+    return Spectrum(kept, evecs, mass, used, time.perf_counter() - start, n_components)
+
+
+def solve_eigenproblem(
+    stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int, *, solver: str = "auto", shift: float = -0.01
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """The ``n_modes`` smallest eigenpairs of ``stiffness`` phi = lambda diag(``mass``) phi.
+
+    Returns (eigenvalues (n_modes,) ascending, eigenvectors (n, n_modes) M-orthonormal, solver name).
+    ``shift`` (< 0) is the first Lanczos shift; failures retry with shifts 10x and 100x further from zero.
+    """
+    n = stiffness.shape[0]
+    if solver == "auto":
+        solver = "dense" if n <= DENSE_VERTICES_PER_MODE * n_modes or n_modes >= n - 1 else _best_sparse()
+    if solver == "dense":
+        return (*_dense(stiffness, mass, n_modes), "dense-eigh")
+    if n_modes >= n:
+        raise TooFewVerticesError(f"Lanczos needs more vertices ({n}) than modes ({n_modes}); use the dense solver")
+    if solver == "scipy-default":
+        evals, evecs = sla.eigsh(stiffness, n_modes, sp.diags(mass, format="csc"), sigma=-0.01)
+        order = np.argsort(evals)
+        return evals[order], evecs[:, order], "scipy-eigsh-default"
+
+    errors = []
+    for factor in _RETRY_SHIFT_FACTORS:
+        sigma = shift * factor
+        try:
+            evals, evecs = _shift_invert_lanczos(stiffness, mass, n_modes, sigma, solver)
+            return evals, evecs, f"lanczos-{solver}"
+        except (sla.ArpackNoConvergence, sla.ArpackError, RuntimeError, ValueError) as exc:
+            # RuntimeError: SuperLU "factor is exactly singular"; CHOLMOD errors derive from it too
+            errors.append(f"sigma={sigma:.3g}: {type(exc).__name__}: {exc}")
+    raise SolverError(f"lanczos-{solver} failed for {n_modes} modes on {n} vertices: " + "; ".join(errors))
+
+
+def _best_sparse() -> str:
+    return "cholmod" if cholmod_available() else "superlu"
+
+
+def cholmod_available() -> bool:
+    """Whether scikit-sparse's CHOLMOD binding (the ``fast`` extra) is importable."""
+    try:
+        import sksparse.cholmod  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _dense(stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int) -> tuple[np.ndarray, np.ndarray]:
+    inv_sqrt = 1.0 / np.sqrt(mass)
+    a = stiffness.toarray()
+    a *= inv_sqrt[:, None]
+    a *= inv_sqrt[None, :]
+    try:
+        evals, psi = la.eigh(a, subset_by_index=[0, n_modes - 1], driver="evr", overwrite_a=True)
+    except la.LinAlgError as exc:
+        raise SolverError(f"dense-eigh failed for {n_modes} modes on {len(mass)} vertices: {exc}") from exc
+    return evals, psi * inv_sqrt[:, None]
+
+
+def _shift_invert_lanczos(
+    stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int, sigma: float, backend: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Largest eigenvalues theta = 1 / (lambda - sigma) of the SPD operator S (L - sigma M)^-1 S, S = M^1/2."""
+    n = stiffness.shape[0]
+    shifted = (stiffness - sigma * sp.diags(mass)).tocsc()
+    solve = _factorize(shifted, backend)
+    sqrt_mass = np.sqrt(mass)
+
+    def matvec(x: np.ndarray) -> np.ndarray:
+        return sqrt_mass * solve(sqrt_mass * x.ravel())
+
+    operator = sla.LinearOperator((n, n), matvec=matvec, dtype=np.float64)
+    ncv = min(n - 1, max(n_modes + 20, int(1.5 * n_modes) + 10))
+    # fixed start vector: reproducible results (not the constant mode itself, which would stall Lanczos)
+    v0 = np.random.default_rng(0).standard_normal(n)
+    theta, psi = sla.eigsh(operator, n_modes, which="LA", tol=LANCZOS_TOL, ncv=ncv, v0=v0, maxiter=20 * n)
+    evals = sigma + 1.0 / theta
+    order = np.argsort(evals)
+    return evals[order], psi[:, order] / sqrt_mass[:, None]
+
+
+def _factorize(matrix: sp.csc_matrix, backend: str):
+    """x -> matrix^-1 x for the SPD ``matrix`` with the chosen sparse direct backend."""
+    if backend == "cholmod":
+        from sksparse.cholmod import cholesky
+
+        factor = cholesky(matrix)
+        return factor
+    if backend == "superlu":
+        # MMD on A^T + A exploits the symmetric pattern; measured against COLAMD in bench/eigen_threshold.py
+        lu = sla.splu(matrix, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        return lu.solve
+    raise ValueError(f"unknown sparse backend {backend!r}")
+
+
+def _fix_signs(evecs: np.ndarray) -> np.ndarray:
+    """Flip each eigenvector so its largest-magnitude entry is positive: the same sign from every solver."""
+    peak = evecs[np.argmax(np.abs(evecs), axis=0), np.arange(evecs.shape[1])]
+    return evecs * np.where(peak < 0, -1.0, 1.0)[None, :]
