@@ -1,0 +1,79 @@
+"""Failure diagnosis: cross-class confusion against the distance between class-mean descriptors.
+
+confusion(A, B) = 1/2 [mean over A's queries of the fraction of their first tier (the |A| - 1 nearest shapes)
+that lies in B  +  the same from B to A]; distance(A, B) = L2 distance between the class-mean descriptors, each
+mean renormalised to unit norm.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from service.retrieval import SortedRanking
+
+
+def confusion_matrix(ranking: SortedRanking, codes: np.ndarray, n_classes: int) -> np.ndarray:
+    """Directed first-tier confusion (C, C): row A = mean over A's scored queries of the class histogram of their
+    |A| - 1 nearest shapes, divided by |A| - 1. ``ranking`` holds the (N, N) leave-one-out ranking."""
+    n = codes.shape[0]
+    tier = ranking.n_rel  # |A| - 1 for each query
+    width = int(tier.max()) if tier.size else 0
+    out = np.zeros((n_classes, n_classes))
+    scored = tier > 0
+    if width == 0:
+        return out
+    retrieved = codes[ranking.columns(width, n)]  # (N, width)
+    inside = np.arange(width)[None, :] < tier[:, None]
+    share = np.where(inside & scored[:, None], 1.0 / np.maximum(tier, 1)[:, None], 0.0)
+    flat = codes[:, None] * n_classes + retrieved
+    out = np.bincount(flat.ravel(), weights=share.ravel(), minlength=n_classes * n_classes)
+    out = out.reshape(n_classes, n_classes)
+    n_queries = np.bincount(codes[scored], minlength=n_classes)
+    return out / np.maximum(n_queries, 1)[:, None]
+
+
+def class_mean_distances(X: np.ndarray, codes: np.ndarray, n_classes: int) -> np.ndarray:
+    """(C, C) L2 distances between class-mean descriptors, each mean renormalised to unit norm."""
+    sums = np.zeros((n_classes, X.shape[1]))
+    np.add.at(sums, codes, X)
+    means = sums / np.bincount(codes, minlength=n_classes)[:, None]
+    means /= np.linalg.norm(means, axis=1, keepdims=True)
+    sq = np.square(means[:, None, :] - means[None, :, :]).sum(axis=2)
+    return np.sqrt(sq)
+
+
+def _corr(fn: Any, x: np.ndarray, y: np.ndarray, name: str) -> dict[str, float | None]:
+    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:  # undefined for constant inputs
+        return {name: None, "p": None}
+    res = fn(x, y)
+    stat, p = float(res[0]), float(res[1])
+    return {name: stat if np.isfinite(stat) else None, "p": p if np.isfinite(p) else None}
+
+
+def overlap(ranking: SortedRanking, X: np.ndarray, codes: np.ndarray, classes: np.ndarray, *, n_top: int = 10
+            ) -> dict[str, Any]:
+    """The results.json ``overlap`` document, plus ``pairs`` (every class pair, for the scatter)."""
+    C = classes.shape[0]
+    directed = confusion_matrix(ranking, codes, C)
+    sym = 0.5 * (directed + directed.T)
+    dist = class_mean_distances(X, codes, C)
+    a, b = np.triu_indices(C, k=1)
+    conf, d = sym[a, b], dist[a, b]
+    n_pairs = int(a.size)
+    quarter = max(1, n_pairs // 4)
+    by_distance = np.argsort(d, kind="stable")
+    by_confusion = np.lexsort((np.arange(n_pairs), -conf))[: min(n_top, n_pairs)]
+    pair = lambda k: {"a": str(classes[a[k]]), "b": str(classes[b[k]]), "confusion": float(conf[k]),  # noqa: E731
+                      "distance": float(d[k])}
+    return {
+        "n_pairs": n_pairs,
+        "pearson": _corr(stats.pearsonr, -d, conf, "r"),
+        "spearman": _corr(stats.spearmanr, -d, conf, "rho"),
+        "top_quartile_confusion": float(conf[by_distance[:quarter]].mean()) if n_pairs else None,
+        "bottom_quartile_confusion": float(conf[by_distance[-quarter:]].mean()) if n_pairs else None,
+        "top_pairs": [pair(k) for k in by_confusion],
+        "pairs": [pair(k) for k in range(n_pairs)],
+    }

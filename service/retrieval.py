@@ -1,0 +1,349 @@
+"""Leave-one-out retrieval over global descriptors: distances, ranking, AP/mAP, P@5, Top-1 and PR curves.
+
+Ranking rule (binding for the whole project): gallery items are ordered by ascending squared distance, ties
+broken by ascending index (a stable ranking). The query itself and items outside the gallery are never
+retrieved. A query with no relevant item (same label) in its gallery has AP = NaN and is left out of every mean.
+
+How ranking is made fast: each distance of a row is packed with its column index into ONE int64 sort key. A
+non-negative float64 viewed as an int64 orders exactly like the float, so clearing its lowest ``b`` bits and
+writing ``(index << 1) | irrelevant`` there gives unique keys whose order is (distance, index) -- the stable
+ranking -- with the relevance flag riding along. One row sort then gives every relevant item's rank at once; no
+argsort, no gather of labels. Distances closer than 2**-(52 - b) relative (b = bit length of N, plus 1; about
+1e-12 at N = 600) count as ties: they are below the rounding noise of any distance computation anyway.
+
+Shapes: descriptors X (N, D) with D = 2T for a single kind (scale i owns dimensions i and T + i); labels (N,);
+distances (Q, N) for Q queries (rows) against N gallery columns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+# Exponent bits all ones: any key OR-ed with this sorts after every finite distance (excluded items).
+_EXCLUDED = np.int64(0x7FF0_0000_0000_0000)
+DEFAULT_RECALL_LEVELS = np.linspace(0.0, 1.0, 11)  # the standard 11-point interpolated PR grid
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Input checks
+
+
+def _descriptors(X: Any, name: str = "X") -> np.ndarray:
+    arr = np.asarray(X, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"{name} must be a non-empty (N, D) matrix of descriptors, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return arr
+
+
+def _scale_weights(weights: Any, dims: int) -> np.ndarray:
+    """(T,) non-negative per-scale weights -> (2T,) per-dimension weights (scale i owns dims i and T + i)."""
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim != 1 or 2 * w.shape[0] != dims:
+        raise ValueError(
+            f"weights must hold one value per scale: {dims // 2} for {dims}-dimensional descriptors, got shape "
+            f"{w.shape} (weights apply to single-kind HKS or WKS descriptors only)"
+        )
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValueError("weights must be finite and non-negative")
+    return np.concatenate([w, w])
+
+
+def label_codes(labels: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Labels (N,) of any hashable kind -> (codes (N,) int64, classes (C,)) with ``classes[codes] == labels``."""
+    arr = np.asarray(labels)
+    if arr.ndim != 1 or arr.shape[0] == 0:
+        raise ValueError(f"labels must be a non-empty 1-D sequence, got shape {arr.shape}")
+    classes, codes = np.unique(arr, return_inverse=True)
+    return codes.astype(np.int64), classes
+
+
+def _mask(mask: Any, n: int, name: str) -> np.ndarray:
+    if mask is None:
+        return np.ones(n, dtype=bool)
+    m = np.asarray(mask)
+    if m.dtype != bool or m.shape != (n,):
+        raise ValueError(f"{name} must be a boolean array of shape ({n},), got {m.dtype} {m.shape}")
+    return m
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Distances
+
+
+def squared_distances(X: Any, Y: Any = None, weights: Any = None) -> np.ndarray:
+    """Squared Euclidean distances (N, M) between rows of X (N, D) and Y (M, D) (Y defaults to X).
+
+    With ``weights`` (T,) for D = 2T: d_w(x, y) = sum_i w_i [(x_i - y_i)^2 + (x_{T+i} - y_{T+i})^2].
+    Computed as |x|^2 + |y|^2 - 2 x.y (one BLAS product, clipped at 0): identical gallery rows give bit-identical
+    distances, so exact ties stay ties.
+    """
+    A = _descriptors(X, "X")
+    B = A if Y is None else _descriptors(Y, "Y")
+    if B.shape[1] != A.shape[1]:
+        raise ValueError(f"X and Y must have the same number of columns, got {A.shape[1]} and {B.shape[1]}")
+    if weights is not None:
+        root = np.sqrt(_scale_weights(weights, A.shape[1]))  # d_w is the plain distance of sqrt(w)-scaled rows
+        A = A * root
+        B = A if Y is None else B * root
+    sq_a = np.einsum("ij,ij->i", A, A)
+    sq_b = sq_a if B is A else np.einsum("ij,ij->i", B, B)
+    D = A @ B.T
+    D *= -2.0
+    D += sq_a[:, None]
+    D += sq_b[None, :]
+    np.maximum(D, 0.0, out=D)
+    return D
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Ranking kernel
+
+
+def index_bits(n_columns: int) -> int:
+    """Low bits of a sort key that hold ``(column << 1) | irrelevant`` for ``n_columns`` columns."""
+    return max(1, int(n_columns - 1).bit_length()) + 1
+
+
+def sort_tags(codes: np.ndarray, rows: np.ndarray, gallery: np.ndarray, columns: np.ndarray | None = None) -> np.ndarray:
+    """Low-bit tags (Q, C) for query ``rows`` (Q,) against gallery ``columns`` (C,) (default: all N).
+
+    Tag = (global column index << 1) | (1 if not relevant); excluded items (the query itself, columns outside
+    ``gallery`` (N,) bool) also get the exponent bits set so that they sort after every finite distance.
+    """
+    cols = np.arange(codes.shape[0]) if columns is None else np.asarray(columns)
+    irrelevant = codes[rows][:, None] != codes[cols][None, :]
+    excluded = (rows[:, None] == cols[None, :]) | ~gallery[cols][None, :]
+    tags = (cols.astype(np.int64) << 1)[None, :] | irrelevant | excluded
+    tags[excluded] |= _EXCLUDED
+    return tags
+
+
+def relevant_counts(codes: np.ndarray, rows: np.ndarray, gallery: np.ndarray) -> np.ndarray:
+    """Number of relevant gallery items (same code, not the query itself) of each query row: (Q,) int64."""
+    per_class = np.bincount(codes[gallery], minlength=int(codes.max()) + 1)
+    return per_class[codes[rows]] - gallery[rows].astype(np.int64)
+
+
+@dataclass
+class SortedRanking:
+    """Rows of sorted keys and what AP/P@5/Top-1 need from them. ``keys`` (R, C) int64 sorted per row."""
+
+    keys: np.ndarray
+    n_rel: np.ndarray  # (R,)
+
+    @property
+    def relevant(self) -> np.ndarray:
+        """(R, C) bool: is the item at each rank position relevant (excluded items never are)."""
+        return (self.keys & 1) == 0
+
+    def columns(self, width: int, n_columns: int) -> np.ndarray:
+        """Global column indices (R, width) of the first ``width`` ranked items."""
+        bits = index_bits(n_columns)
+        return (self.keys[:, :width] & ((1 << bits) - 1)) >> 1
+
+    def relevant_precisions(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(row, k, precision) of every relevant item: row-major, k = 1..n_rel[row], precision = k / rank."""
+        width = self.keys.shape[1]
+        pos = np.flatnonzero(self.relevant)
+        row = pos // width
+        rank = pos - row * width + 1
+        starts = np.concatenate([[0], np.cumsum(self.n_rel)[:-1]])
+        k = np.arange(pos.shape[0]) - np.repeat(starts, self.n_rel) + 1
+        return row, k, k / rank
+
+    def average_precision(self) -> np.ndarray:
+        """AP (R,): mean precision at the ranks of the relevant items; NaN when a row has none."""
+        row, _, precision = self.relevant_precisions()
+        total = np.bincount(row, weights=precision, minlength=self.keys.shape[0])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.n_rel > 0, total / self.n_rel, np.nan)
+
+    def precision_at(self, k: int) -> np.ndarray:
+        """Fraction of relevant items among the first k retrieved (R,); NaN for rows without relevant items."""
+        hits = self.relevant[:, :k].sum(axis=1) / k
+        return np.where(self.n_rel > 0, hits, np.nan)
+
+    def interpolated_pr(self, levels: np.ndarray) -> np.ndarray:
+        """Interpolated precision (R, L) at recall ``levels``: max precision at any recall >= level."""
+        n_rows = self.keys.shape[0]
+        out = np.full((n_rows, levels.shape[0]), np.nan)
+        has = self.n_rel > 0
+        if not np.any(has):
+            return out
+        row, k, precision = self.relevant_precisions()
+        width = int(self.n_rel.max())
+        table = np.zeros((n_rows, width))
+        table[row, k - 1] = precision
+        # Running max from the deepest relevant item back: precision interpolated to the right.
+        table = np.maximum.accumulate(table[:, ::-1], axis=1)[:, ::-1]
+        n_rel = np.maximum(self.n_rel, 1)
+        need = np.clip(np.ceil(levels[None, :] * n_rel[:, None] - 1e-9).astype(np.int64), 1, None)  # smallest k
+        vals = np.take_along_axis(table, need - 1, axis=1)
+        out[has] = vals[has]
+        return out
+
+
+def rank_rows(distances: np.ndarray, tags: np.ndarray, n_rel: np.ndarray, n_columns: int, *,
+              out: np.ndarray | None = None) -> SortedRanking:
+    """Sort rows of ``distances`` (..., C) float64 with their ``tags`` (broadcastable to it) into keys.
+
+    ``n_rel`` (Q,) relevant counts of the Q rows of one matrix (a stack (S, Q, C) repeats them); ``n_columns``
+    the number N of global column indices the tags can hold (see :func:`index_bits`).
+
+    ``distances`` may carry tiny negative rounding residue (e.g. D_full - D_i): it ranks as 0. ``out`` is an
+    optional int64 buffer of the same shape (reused across calls to avoid page-faulting fresh memory).
+    """
+    D = np.ascontiguousarray(distances, dtype=np.float64)
+    shape = D.shape
+    width = shape[-1]
+    clear = ~np.int64((1 << index_bits(n_columns)) - 1)
+    keys = np.empty(shape, dtype=np.int64) if out is None else out.reshape(shape)
+    np.bitwise_and(D.view(np.int64), clear, out=keys)
+    np.maximum(keys, 0, out=keys)  # negative residue and -0.0 (sign bit set) rank as distance 0
+    np.bitwise_or(keys, tags, out=keys)
+    keys.sort(axis=-1)
+    keys2 = keys.reshape(-1, width)
+    reps = keys2.shape[0] // n_rel.shape[0]
+    return SortedRanking(keys2, np.tile(n_rel, reps))
+
+
+def average_precision(distances: Any, relevant: Any, *, valid: Any = None) -> np.ndarray:
+    """AP of each row of ``distances`` (Q, N) given ``relevant`` (Q, N) bool; ``valid`` (Q, N) bool marks the
+    retrievable items (default all). Ties broken by column index. Rows without a relevant item get NaN.
+    """
+    D = np.asarray(distances, dtype=np.float64)
+    rel = np.asarray(relevant, dtype=bool)
+    if D.ndim != 2 or rel.shape != D.shape:
+        raise ValueError(f"distances and relevant must be (Q, N) of the same shape, got {D.shape} and {rel.shape}")
+    ok = np.ones_like(rel) if valid is None else np.asarray(valid, dtype=bool)
+    if ok.shape != D.shape:
+        raise ValueError(f"valid must have shape {D.shape}, got {ok.shape}")
+    if not np.all(np.isfinite(D[ok])):
+        raise ValueError("distances of retrievable items must be finite")
+    rel = rel & ok
+    cols = np.arange(D.shape[1], dtype=np.int64)
+    tags = (cols << 1)[None, :] | ~rel
+    tags = np.where(ok, tags, tags | _EXCLUDED)
+    return rank_rows(D, tags, rel.sum(axis=1), D.shape[1]).average_precision()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Leave-one-out evaluation
+
+
+@dataclass
+class RetrievalResult:
+    """Leave-one-out retrieval figures. Per-query arrays are (N,), NaN for shapes that were not scored queries."""
+
+    mAP: float
+    p_at_5: float
+    top1: float
+    ap: np.ndarray
+    p5: np.ndarray = field(repr=False)
+    top1_hits: np.ndarray = field(repr=False)
+    n_queries: int = 0
+    n_without_relevant: int = 0
+    recall: np.ndarray = field(default_factory=lambda: DEFAULT_RECALL_LEVELS.copy(), repr=False)
+    precision: np.ndarray = field(default_factory=lambda: np.full(11, np.nan), repr=False)
+
+    def metrics(self) -> dict[str, float | None]:
+        """The results.json triple {"mAP", "P@5", "Top-1"} (None when no query could be scored)."""
+        return {"mAP": _finite(self.mAP), "P@5": _finite(self.p_at_5), "Top-1": _finite(self.top1)}
+
+    def per_class(self, labels: Any) -> dict[str, float | None]:
+        """Mean AP of the scored queries of each class (None when none was scored)."""
+        return per_class_map(self.ap, labels)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _nanmean(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else float("nan")
+
+
+def per_class_map(ap: np.ndarray, labels: Any) -> dict[str, float | None]:
+    """Mean of the finite AP values (N,) of each class, classes in sorted order."""
+    codes, classes = label_codes(labels)
+    ok = np.isfinite(ap)
+    sums = np.bincount(codes[ok], weights=ap[ok], minlength=classes.shape[0])
+    counts = np.bincount(codes[ok], minlength=classes.shape[0])
+    return {str(c): (float(s / n) if n else None) for c, s, n in zip(classes, sums, counts)}
+
+
+def evaluate(
+    X: Any,
+    labels: Any,
+    weights: Any = None,
+    *,
+    query_mask: Any = None,
+    gallery_mask: Any = None,
+    block_size: int = 256,
+    recall_levels: Any = None,
+) -> RetrievalResult:
+    """Leave-one-out retrieval of descriptors X (N, D) with ``labels`` (N,).
+
+    Each query (``query_mask``, default all) ranks the gallery (``gallery_mask``, default all) minus itself by
+    squared (optionally per-scale ``weights`` (T,)) distance. Queries are processed ``block_size`` rows at a time,
+    so at most (block_size, N) distances exist at once. The PR curve is the mean over scored queries of the
+    interpolated precision at ``recall_levels`` (default the 11-point grid 0, 0.1, ..., 1).
+    """
+    A = _descriptors(X)
+    n = A.shape[0]
+    codes, _ = label_codes(labels)
+    if codes.shape[0] != n:
+        raise ValueError(f"{n} descriptors but {codes.shape[0]} labels")
+    if not isinstance(block_size, (int, np.integer)) or block_size < 1:
+        raise ValueError(f"block_size must be a positive integer, got {block_size!r}")
+    queries = np.flatnonzero(_mask(query_mask, n, "query_mask"))
+    gallery = _mask(gallery_mask, n, "gallery_mask")
+    levels = DEFAULT_RECALL_LEVELS if recall_levels is None else np.asarray(recall_levels, dtype=np.float64)
+    if levels.ndim != 1 or levels.size == 0 or np.any((levels < 0) | (levels > 1)):
+        raise ValueError("recall_levels must be a non-empty 1-D array of values in [0, 1]")
+    if weights is not None:
+        A = A * np.sqrt(_scale_weights(weights, A.shape[1]))
+
+    ap = np.full(n, np.nan)
+    p5 = np.full(n, np.nan)
+    hit1 = np.full(n, np.nan)
+    pr_sum = np.zeros(levels.shape[0])
+    n_scored = 0
+    gallery_idx = np.flatnonzero(gallery)
+    G = A[gallery_idx]
+    k5 = min(5, max(1, gallery_idx.shape[0]))
+    for start in range(0, queries.shape[0], block_size):
+        rows = queries[start:start + block_size]
+        D = squared_distances(A[rows], G)
+        tags = sort_tags(codes, rows, gallery, gallery_idx)
+        ranking = rank_rows(D, tags, relevant_counts(codes, rows, gallery), n)
+        ap[rows] = ranking.average_precision()
+        p5[rows] = ranking.precision_at(k5)
+        hit1[rows] = ranking.precision_at(1)
+        pr = ranking.interpolated_pr(levels)
+        scored = ranking.n_rel > 0
+        pr_sum += pr[scored].sum(axis=0)
+        n_scored += int(scored.sum())
+    n_without = int(queries.shape[0] - n_scored)
+    precision = pr_sum / n_scored if n_scored else np.full(levels.shape[0], np.nan)
+    return RetrievalResult(
+        mAP=_nanmean(ap), p_at_5=_nanmean(p5), top1=_nanmean(hit1), ap=ap, p5=p5, top1_hits=hit1,
+        n_queries=int(queries.shape[0]), n_without_relevant=n_without, recall=levels.copy(), precision=precision,
+    )
+
+
+def pr_curve(X: Any, labels: Any, weights: Any = None, *, recall_levels: Any = None, **masks: Any
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolated precision-recall curve (recall (L,), precision (L,)) of leave-one-out retrieval.
+
+    Precision at recall r = max precision at any rank whose recall >= r, averaged over scored queries; default
+    grid: the standard 11 points 0, 0.1, ..., 1. Non-increasing in recall by construction.
+    """
+    res = evaluate(X, labels, weights, recall_levels=recall_levels, **masks)
+    return res.recall, res.precision
