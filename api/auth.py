@@ -1,7 +1,7 @@
 """API keys (stored as sha256, compared in constant time) and the per-key upload rate limit.
 
-A key is ``ss_`` + 43 URL-safe characters (256 random bits), shown once by ``scalescope apikey create``; the
-``api_keys`` table keeps its sha256 hex and the first 8 characters (``prefix``) to recognise it in listings.
+Keys are created by ``scalescope apikey create`` (``service.storage.repository.create_api_key``: ``ss_`` + 256
+random bits, shown once); the ``api_keys`` table keeps only their sha256 hex and an 8-character ``prefix``.
 Keys from ``SCALESCOPE_API_KEYS`` (settings.api_keys) are accepted too, hashed on use and never stored.
 """
 
@@ -15,27 +15,20 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from datetime import datetime, timezone
 
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from api.problems import Problem
 from service.config import Settings
 from service.storage.models import ApiKey
 
-KEY_PREFIX = "ss_"
 log = logging.getLogger("api.auth")
 
 
 def hash_key(key: str) -> str:
-    """sha256 hex of the plaintext key (64 characters): the only form that is stored."""
+    """sha256 hex of the plaintext key (64 characters): the only form that is stored (as the repository's)."""
     return hashlib.sha256(key.encode("utf-8")).hexdigest()
-
-
-def generate_key() -> str:
-    return KEY_PREFIX + secrets.token_urlsafe(32)
 
 
 @dataclass(frozen=True)
@@ -43,38 +36,6 @@ class Caller:
     """Who made an authenticated request: a key name (``env:<prefix>`` for environment keys)."""
 
     name: str
-
-
-def create_api_key(session: Session, name: str) -> str:
-    """Store a new key under ``name`` and return its plaintext (the only time it exists)."""
-    name = name.strip()
-    if not name or len(name) > 200 or not name.isprintable():
-        raise Problem(400, "a key name is 1 to 200 printable characters", code="invalid_key_name")
-    if session.scalar(select(ApiKey.id).where(ApiKey.name == name)) is not None:
-        raise Problem(409, f"an API key named {name!r} already exists (revoke it first)", code="duplicate_key_name")
-    key = generate_key()
-    session.add(ApiKey(name=name, key_hash=hash_key(key), prefix=key[:8]))
-    try:
-        session.flush()
-    except IntegrityError as exc:  # a concurrent create with the same name
-        session.rollback()
-        raise Problem(409, f"an API key named {name!r} already exists", code="duplicate_key_name") from exc
-    return key
-
-
-def revoke_api_key(session: Session, name: str) -> bool:
-    """Mark the key ``name`` revoked; False when there is no such active key. The row stays for the audit."""
-    row = session.scalar(select(ApiKey).where(ApiKey.name == name, ApiKey.revoked_at.is_(None)))
-    if row is None:
-        return False
-    row.revoked_at = datetime.now(timezone.utc)
-    # Free the name for a replacement key while keeping the revoked row.
-    row.name = f"{name}#revoked-{row.id}"[:200]
-    return True
-
-
-def list_api_keys(session: Session) -> list[ApiKey]:
-    return list(session.scalars(select(ApiKey).order_by(ApiKey.id)))
 
 
 def authenticate(session: Session, settings: Settings, header: str | None) -> Caller:

@@ -1,0 +1,83 @@
+"""``scalescope serve`` (the API for local use) and ``scalescope apikey create|revoke|list``."""
+
+from __future__ import annotations
+
+import click
+
+
+def register(group: click.Group) -> None:
+    group.add_command(serve)
+    group.add_command(apikey)
+
+
+@click.command()
+@click.option("--host", default="127.0.0.1", show_default=True, help="Interface to listen on.")
+@click.option("--port", default=8000, show_default=True, type=click.IntRange(0, 65535))
+@click.option("--debug", is_flag=True, help="Flask's debugger and reloader (never in deployment).")
+def serve(host: str, port: int, debug: bool) -> None:
+    """Run the REST API locally (threaded Werkzeug server; deployments use `gunicorn api.wsgi:app`)."""
+    from api import create_app
+    from service.config import get_settings
+    from service.storage.db import ensure_schema
+
+    settings = get_settings()
+    ensure_schema(settings)  # a fresh SQLite file or database works without a separate migrate step
+    app = create_app(settings)
+    click.echo(f"ScaleScope API on http://{host}:{port} (OpenAPI at /openapi.json)", err=True)
+    app.run(host=host, port=port, debug=debug, threaded=True, use_reloader=debug)
+
+
+@click.group()
+def apikey() -> None:
+    """Manage API keys (stored as sha256; the key itself is printed once, at creation)."""
+
+
+def _session():
+    from service.config import get_settings
+    from service.storage.db import ensure_schema, session_scope
+
+    settings = get_settings()
+    ensure_schema(settings)
+    return session_scope(settings)
+
+
+@apikey.command("create")
+@click.argument("name")
+def apikey_create(name: str) -> None:
+    """Create a key called NAME and print it (only now: it cannot be shown again)."""
+    from service.storage import repository as repo
+
+    name = name.strip()
+    if not name or len(name) > 200 or not name.isprintable():
+        raise click.BadParameter("a key name is 1 to 200 printable characters", param_hint="NAME")
+    with _session() as session:
+        _, plaintext = repo.create_api_key(session, name)
+    click.echo(plaintext)
+    click.echo(f"key {name!r} created; store it now, it is not shown again", err=True)
+
+
+@apikey.command("revoke")
+@click.argument("name")
+def apikey_revoke(name: str) -> None:
+    """Revoke the key NAME (requests with it get 401 from now on)."""
+    from service.storage import repository as repo
+
+    with _session() as session:
+        row = repo.revoke_api_key(session, name)
+        when = row.revoked_at
+    click.echo(f"key {name!r} revoked at {when.isoformat()}")
+
+
+@apikey.command("list")
+def apikey_list() -> None:
+    """Name, prefix, creation time and state of every key (never the key itself)."""
+    from service.storage import repository as repo
+
+    with _session() as session:
+        rows = [(k.name, k.prefix, k.created_at, k.revoked_at) for k in repo.list_api_keys(session)]
+    if not rows:
+        click.echo("no API keys")
+        return
+    for name, prefix, created, revoked in rows:
+        state = f"revoked {revoked:%Y-%m-%d %H:%M}" if revoked else "active"
+        click.echo(f"{name}\t{prefix}...\tcreated {created:%Y-%m-%d %H:%M}\t{state}")
