@@ -83,9 +83,26 @@ def make_results(seed: int = 0, classes: list[str] = CLASSES, T: int = T) -> dic
         "sensitivity": [{"K": K, "T": t, "HKS_delta": float(rng.normal(0, 0.02)),
                          "WKS_delta": 0.0 if (K, t) == (100, 32) else float(rng.normal(0, 0.05))}
                         for K in (50, 100, 150) for t in (16, 32, 64)],
-        "shapley": {"WKS": {"values": rng.normal(0, 0.01, T).tolist(), "sum": 0.5, "target": 0.5}},
+        "shapley": {"WKS": _shapley(rng, T)},
+        "interactions": {"WKS": _interactions(rng, T)},
+        "timings": {"terms": 0.4, "saliency": 1.1},
         "notes": ["fake results for the report tests"],
     }
+
+
+def _shapley(rng, T: int) -> dict:
+    phi = rng.normal(0.01, 0.01, T)
+    return {"values": phi.tolist(), "stderr": np.full(T, 0.002).tolist(), "n_permutations": 200,
+            "sum": float(phi.sum()), "mAP_full": 0.05 + float(phi.sum()), "mAP_none": 0.05}
+
+
+def _interactions(rng, T: int) -> dict:
+    M = rng.normal(0, 0.001, (T, T))
+    M = np.triu(M, 1) + np.triu(M, 1).T
+    I, J = np.triu_indices(T, 1)
+    order = np.argsort(-np.abs(M[I, J]))[:10]
+    return {"n_pairs": int(I.size), "matrix": M.tolist(),
+            "strongest": [{"i": int(I[k]), "j": int(J[k]), "interaction": float(M[I[k], J[k]])} for k in order]}
 
 
 def sphere_provider(T: int = T):
@@ -329,3 +346,19 @@ def test_fig6_on_real_shrec11_meshes(tmp_path):
     assert "figures/fig6_wks_vertices.png" in text and "row '" not in text  # all three rows drawn
     pixels = mpimg.imread(png)[::3, ::3, :3]
     assert pixels.std() > 0.05
+
+
+def test_beyond_the_paper_sections(rendered):
+    _, text = rendered
+    section = text.split("## Beyond the paper")[1].split("## Figures")[0]
+    assert "Shapley values of the WKS scales" in section and "(equal)" in section
+    assert "Pairwise masking interactions of the WKS scales" in section and "496 pairs" in section
+    assert section.count("| short |") == 1 and "| scale i | scale j | I_ij |" in section
+    assert "analysis time | 1.5 s" in text
+
+
+def test_shapley_sum_mismatch_is_reported(tmp_path):
+    results = make_results()
+    results["shapley"]["WKS"]["mAP_none"] = 0.2
+    text = write_report(results, tmp_path).read_text()
+    assert "(NOT equal)" in text

@@ -72,6 +72,11 @@ def header(results: Mapping[str, Any]) -> list[str]:
         for key, value in config.items():
             if key not in {"dataset", "n_shapes", "n_classes", "K", "T", "hks_c", "solver", "versions"}:
                 rows.append((key, value if not isinstance(value, (dict, list)) else json.dumps(value)))
+        timings = results.get("timings")
+        if isinstance(timings, Mapping) and timings:
+            total = sum(float(v) for v in timings.values() if isinstance(v, (int, float)))
+            rows.append(("analysis time", f"{total:.1f} s (" + ", ".join(
+                f"{k} {float(v):.1f} s" for k, v in timings.items() if isinstance(v, (int, float))) + ")"))
         lines += ["## Setup", "", *table(("setting", "value"), rows, "ll"), ""]
         lines += [
             "Paper setup: SHREC'11, 600 shapes, 30 classes, K = 100, T = 32, leave-one-out retrieval.",
@@ -405,17 +410,72 @@ def _summary_items(node: Any, prefix: str, out: list[str], limit: int = 24) -> N
         out.append(f"`{prefix}`: {node}")
 
 
+def _shapley_lines(results: Mapping[str, Any], desc: str, doc: Mapping[str, Any]) -> list[str]:
+    """Shapley values per scale group beside the single-scale saliency, the strongest scales, the sum check."""
+    phi = np.asarray(doc["values"], dtype=float)
+    se = np.asarray(doc.get("stderr") or np.full(phi.size, np.nan), dtype=float)
+    sal = (results.get("saliency") or {}).get(desc)
+    sal = np.asarray(sal, dtype=float) if sal is not None and len(sal) == phi.size else None
+    rows = []
+    for g, sl in group_slices(phi.size).items():
+        rows.append((g, f"{sl.start}–{sl.stop - 1}", fmt(phi[sl].sum(), 4, signed=True),
+                     fmt(float(np.sqrt(np.nansum(se[sl] ** 2))), 4),
+                     fmt(sal[sl].sum(), 4, signed=True) if sal is not None else "n/a"))
+    order = np.argsort(-phi, kind="stable")
+    top = ", ".join(f"{i} ({fmt(phi[i], 4, signed=True)} ± {fmt(se[i], 4)})" for i in order[:3])
+    low = ", ".join(f"{i} ({fmt(phi[i], 4, signed=True)} ± {fmt(se[i], 4)})" for i in order[::-1][:3])
+    lines = [f"**Shapley values of the {desc} scales for mAP** ({doc.get('n_permutations', '?')} sampled "
+             "permutations):", "",
+             *table(("Scale group", "Scales", "sum of Shapley values", "its s.e.", "sum of saliency s_i"), rows,
+                    "llrrr"), "",
+             f"Largest: scales {top}. Smallest: scales {low}."]
+    if "mAP_full" in doc and "mAP_none" in doc:
+        target = float(doc["mAP_full"]) - float(doc["mAP_none"])
+        lines.append(f"Efficiency check: the values sum to {fmt(phi.sum(), 4)}; mAP_full - mAP_none = "
+                     f"{fmt(doc['mAP_full'], 4)} - {fmt(doc['mAP_none'], 4)} = {fmt(target, 4)} "
+                     f"({'equal' if abs(phi.sum() - target) < 1e-9 else 'NOT equal'}).")
+    return lines + [""]
+
+
+def _interaction_lines(desc: str, doc: Mapping[str, Any]) -> list[str]:
+    """The strongest pairwise-masking interactions of one descriptor."""
+    rows = [(e["i"], e["j"], fmt(e["interaction"], 4, signed=True)) for e in doc["strongest"]]
+    lines = [f"**Pairwise masking interactions of the {desc} scales** (I_ij = drop(i, j) - drop(i) - drop(j); "
+             f"{doc.get('n_pairs', '?')} pairs), strongest first:", "",
+             *table(("scale i", "scale j", "I_ij"), rows, "rrr"), ""]
+    matrix = doc.get("matrix")
+    if matrix is not None:
+        M = np.asarray(matrix, dtype=float)
+        off = M[~np.eye(M.shape[0], dtype=bool)] if M.ndim == 2 and M.shape[0] == M.shape[1] else M.ravel()
+        if off.size:
+            lines += [f"Over all pairs: mean I_ij {fmt(off.mean(), 4, signed=True)}, {int((off > 0).sum() // 2)} "
+                      f"pairs > 0 (masking both hurts more than the sum), {int((off < 0).sum() // 2)} pairs < 0 "
+                      "(each scale partly carries the other's information).", ""]
+    return lines
+
+
 def beyond_the_paper(results: Mapping[str, Any]) -> list[str]:
-    present = [k for k in ("interactions", "shapley") if results.get(k)]
+    present = [k for k in ("shapley", "interactions") if results.get(k)]
     if not present:
         raise MissingResult("interactions / shapley")
-    lines = ["## Beyond the paper: scale interactions and Shapley values", "",
+    lines = ["## Beyond the paper: Shapley values and scale interactions", "",
              "The paper names single-scale masking's blindness to joint contributions as a limitation; these are "
              "the analysis's answers (no paper column: the paper has no such numbers).", ""]
     for key in present:
-        items: list[str] = []
-        _summary_items(results[key], key, items)
-        lines += [f"- {item}" for item in items] + [""]
+        node = results[key]
+        for desc, doc in (node.items() if isinstance(node, Mapping) else []):
+            try:
+                if key == "shapley" and isinstance(doc, Mapping) and "values" in doc:
+                    lines += _shapley_lines(results, str(desc), doc)
+                    continue
+                if key == "interactions" and isinstance(doc, Mapping) and "strongest" in doc:
+                    lines += _interaction_lines(str(desc), doc)
+                    continue
+            except (KeyError, TypeError, ValueError):
+                pass  # an unexpected layout: fall back to the generic summary below
+            items: list[str] = []
+            _summary_items(doc, f"{key}.{desc}", items)
+            lines += [f"- {item}" for item in items] + [""]
     return lines
 
 
