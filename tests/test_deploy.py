@@ -346,10 +346,13 @@ def throwaway_database() -> Iterator[str]:
 
 @contextmanager
 def redis_database() -> Iterator[int]:
-    """An empty Redis database number (claimed with a marker key), flushed afterwards."""
+    """An empty Redis database number in 1-7 (claimed with a marker key), flushed afterwards.
+
+    0 is a developer's own stack and 8-15 belong to tests/conftest.py's Celery fixtures: never touched here.
+    """
     import redis
 
-    numbers = list(range(4, 16))
+    numbers = list(range(1, 8))
     random.shuffle(numbers)
     for number in numbers:
         client = redis.Redis(host=REDIS_HOST, port=REDIS_PORT, db=number)
@@ -359,7 +362,7 @@ def redis_database() -> Iterator[int]:
             finally:
                 client.flushdb()
             return
-    pytest.skip("no empty Redis database number 4-15 is free")
+    pytest.skip("no empty Redis database number 1-7 is free")
 
 
 @contextmanager
@@ -397,16 +400,18 @@ def local_service_env(compose_service: dict[str, Any], database_url: str, redis_
 
 
 def write_meshes(folder: Path) -> int:
-    """Two small labelled meshes (642 vertices each), made here so that the test needs no dataset."""
+    """Six small labelled meshes (642 vertices; two classes of three, enough for the three analysis folds),
+    made here so that the test needs no dataset."""
     import numpy as np
     import trimesh
 
     folder.mkdir()
     rng = np.random.default_rng(6)
+    sphere = trimesh.creation.icosphere(subdivisions=3)
     rows = ["file,class"]
-    for i, label in enumerate(("round", "squashed")):
-        sphere = trimesh.creation.icosphere(subdivisions=3)
-        vertices = sphere.vertices * (1.0, 1.0, 1.0 - 0.4 * i) + rng.normal(scale=1e-3, size=sphere.vertices.shape)
+    for i in range(6):
+        label, squash = ("round", 0.0) if i % 2 == 0 else ("squashed", 0.5)
+        vertices = sphere.vertices * (1.0, 1.0 + 0.05 * i, 1.0 - squash) + rng.normal(scale=1e-3, size=sphere.vertices.shape)
         trimesh.Trimesh(vertices, sphere.faces, process=False).export(folder / f"shape{i}.off")
         rows.append(f"shape{i}.off,{label}")
     (folder / "labels.csv").write_text("\n".join(rows) + "\n")
@@ -499,6 +504,21 @@ def test_stack_runs_as_compose_says(compose, tmp_path):
             (dataset,) = [d for d in datasets if d["name"] == "deploy"]
             assert dataset["counts"]["done"] == dataset["counts"]["total"] == n_meshes
             meshes = requests.get(f"{url}/api/v1/datasets/{dataset['id']}/meshes", timeout=10).json()["items"]
-            assert sorted(m["label"] for m in meshes) == ["round", "squashed"]
+            assert [m["label"] for m in meshes] == ["round", "squashed"] * 3  # labels.csv order
             assert all(m["n_vertices"] == 642 and m["eigenvalues"]["k_max"] == 150 for m in meshes)
+            # An analysis through the worker, then its report, with the remote helpers.
+            analyzed = subprocess.run(
+                [str(BIN / "scalescope"), "remote", "analyze", "deploy", "--url", url, "--key", key,
+                 "--timeout", "120"], env=client_env, capture_output=True, text=True, timeout=180,
+            )
+            assert analyzed.returncode == 0, analyzed.stdout + analyzed.stderr + logs[1].read_text()[-3000:]
+            analysis_id = re.search(r"analysis (\d+) done", analyzed.stdout).group(1)
+            report = tmp_path / "report.md"
+            reported = subprocess.run(
+                [str(BIN / "scalescope"), "remote", "report", analysis_id, "--url", url, "--out", str(report)],
+                env=client_env, capture_output=True, text=True, timeout=60,
+            )
+            assert reported.returncode == 0, reported.stderr
+            assert report.read_text() == requests.get(f"{url}/api/v1/analyses/{analysis_id}/report", timeout=10).text
+            assert "WKS" in report.read_text()
             assert api.poll() is None and worker.poll() is None
