@@ -154,15 +154,26 @@ def solve_eigenproblem(
         return evals[order], evecs[:, order], "scipy-eigsh-default"
 
     errors = []
+    retryable = _retryable_errors()
     for factor in _RETRY_SHIFT_FACTORS:
         sigma = shift * factor
         try:
             evals, evecs = _shift_invert_lanczos(stiffness, mass, n_modes, sigma, solver)
             return evals, evecs, f"lanczos-{solver}"
-        except (sla.ArpackNoConvergence, sla.ArpackError, RuntimeError, ValueError) as exc:
-            # RuntimeError: SuperLU "factor is exactly singular"; CHOLMOD errors derive from it too
+        except retryable as exc:
             errors.append(f"sigma={sigma:.3g}: {type(exc).__name__}: {exc}")
     raise SolverError(f"lanczos-{solver} failed for {n_modes} modes on {n} vertices: " + "; ".join(errors))
+
+
+def _retryable_errors() -> tuple[type[BaseException], ...]:
+    """Failures worth another shift: ARPACK (RuntimeError subclasses), SuperLU "exactly singular"
+    (RuntimeError), CHOLMOD "not positive definite" (CholmodError, a plain Exception), NaN checks (ValueError)."""
+    caught: list[type[BaseException]] = [RuntimeError, ValueError, np.linalg.LinAlgError]
+    if cholmod_available():
+        from sksparse.cholmod import CholmodError
+
+        caught.append(CholmodError)
+    return tuple(caught)
 
 
 def _best_sparse() -> str:
@@ -193,23 +204,67 @@ def _dense(stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int) -> tuple[np.n
 def _shift_invert_lanczos(
     stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int, sigma: float, backend: str
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Largest eigenvalues theta = 1 / (lambda - sigma) of the SPD operator S (L - sigma M)^-1 S, S = M^1/2."""
+    """Largest eigenvalues theta = 1 / (lambda - sigma) of the SPD operator S (L - sigma M)^-1 S, S = M^1/2.
+
+    Lanczos can miss copies of a multiple eigenvalue (a Krylov space holds one vector per distinct eigenvalue in
+    exact arithmetic; icospheres and two identical components show it). Sylvester's law of inertia counts the
+    eigenvalues below the largest one found (negative pivots of an LDL^T of L - mu M); missing ones are then
+    found by Lanczos on the operator deflated by the eigenvectors already known, until the count matches.
+    """
     n = stiffness.shape[0]
     shifted = (stiffness - sigma * sp.diags(mass)).tocsc()
     solve = _factorize(shifted, backend)
     sqrt_mass = np.sqrt(mass)
-
-    def matvec(x: np.ndarray) -> np.ndarray:
-        return sqrt_mass * solve(sqrt_mass * x.ravel())
-
-    operator = sla.LinearOperator((n, n), matvec=matvec, dtype=np.float64)
+    rng = np.random.default_rng(0)  # fixed start vectors: reproducible results
     ncv = min(n - 1, max(n_modes + 20, int(1.5 * n_modes) + 10))
-    # fixed start vector: reproducible results (not the constant mode itself, which would stall Lanczos)
-    v0 = np.random.default_rng(0).standard_normal(n)
-    theta, psi = sla.eigsh(operator, n_modes, which="LA", tol=LANCZOS_TOL, ncv=ncv, v0=v0, maxiter=20 * n)
+    theta, psi = _lanczos(lambda x: sqrt_mass * solve(sqrt_mass * x), n, n_modes, ncv, rng, None)
     evals = sigma + 1.0 / theta
-    order = np.argsort(evals)
+
+    mu = float(evals.max()) * (1.0 + 1e-8)
+    expected = _count_below(stiffness, mass, mu, backend)
+    for _ in range(n_modes):
+        missing = expected - int(np.sum(evals <= mu))
+        if missing <= 0:
+            break
+        extra = min(missing + 2, n - psi.shape[1] - 1)
+        t2, p2 = _lanczos(lambda x: sqrt_mass * solve(sqrt_mass * x), n, extra, min(n - 1, 2 * extra + 20), rng, psi)
+        evals = np.concatenate([evals, sigma + 1.0 / t2])
+        psi = np.concatenate([psi, p2], axis=1)
+    else:
+        raise SolverError(f"lanczos-{backend}: could not recover all {expected} eigenvalues below {mu:.6g}")
+    order = np.argsort(evals)[:n_modes]
     return evals[order], psi[:, order] / sqrt_mass[:, None]
+
+
+def _lanczos(apply, n: int, k: int, ncv: int, rng: np.random.Generator, deflate: np.ndarray | None):
+    """ARPACK on x -> apply(x) (SPD), optionally restricted to the complement of the orthonormal ``deflate``."""
+    if deflate is None:
+        matvec = lambda x: apply(x.ravel())  # noqa: E731
+    else:
+        def project(x: np.ndarray) -> np.ndarray:
+            return x - deflate @ (deflate.T @ x)
+
+        matvec = lambda x: project(apply(project(x.ravel())))  # noqa: E731
+    operator = sla.LinearOperator((n, n), matvec=matvec, dtype=np.float64)
+    v0 = rng.standard_normal(n)
+    if deflate is not None:
+        v0 -= deflate @ (deflate.T @ v0)
+    return sla.eigsh(operator, k, which="LA", tol=LANCZOS_TOL, ncv=max(ncv, k + 2), v0=v0, maxiter=20 * n)
+
+
+def _count_below(stiffness: sp.spmatrix, mass: np.ndarray, mu: float, backend: str) -> int:
+    """Number of eigenvalues of L phi = lambda M phi below ``mu``: negative pivots of LDL^T(L - mu M)."""
+    indefinite = (stiffness - mu * sp.diags(mass)).tocsc()
+    if backend == "cholmod":
+        from sksparse.cholmod import cholesky
+
+        # simplicial LDL^T accepts indefinite matrices; a symmetric permutation keeps the inertia
+        return int(np.sum(cholesky(indefinite, mode="simplicial").D() < 0))
+    # SuperLU with diagonal pivots only is a symmetric LDU, so sign(U_ii) = sign(D_ii)
+    lu = sla.splu(indefinite, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        raise SolverError("superlu: off-diagonal pivoting, the eigenvalue count check is not possible")
+    return int(np.sum(lu.U.diagonal() < 0))
 
 
 def _factorize(matrix: sp.csc_matrix, backend: str):
@@ -218,6 +273,9 @@ def _factorize(matrix: sp.csc_matrix, backend: str):
         from sksparse.cholmod import cholesky
 
         factor = cholesky(matrix)
+        # CHOLMOD may pick an LDL^T that silently accepts indefinite matrices: L - sigma M must be SPD here
+        if not np.all(factor.D() > 0):
+            raise ValueError("L - sigma M is not positive definite (CHOLMOD found non-positive pivots)")
         return factor
     if backend == "superlu":
         # MMD on A^T + A exploits the symmetric pattern; measured against COLAMD in bench/eigen_threshold.py

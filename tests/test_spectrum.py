@@ -1,0 +1,166 @@
+"""Eigenpairs of the cotangent Laplacian: analytic sphere spectrum, LaPy agreement, every solver path."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from service import spectrum as spectrum_module
+from service.errors import SolverError, TooFewVerticesError
+from service.laplacian import cotangent_stiffness, lumped_mass
+from service.mesh import Mesh, load_mesh
+from service.spectrum import Spectrum, compute_spectrum, solve_eigenproblem
+from tests.meshgen import icosphere, shared_datasets, torus, two_spheres
+
+SPARSE = ["superlu"] + (["cholmod"] if spectrum_module.cholmod_available() else [])
+ALL = ["dense", "scipy-default", *SPARSE]
+
+
+@pytest.fixture(scope="module")
+def sphere() -> Mesh:
+    return Mesh(*icosphere(3))  # 642 vertices
+
+
+@pytest.fixture(scope="module")
+def bumpy_torus() -> Mesh:
+    """A torus with small random bumps: no symmetry, so every eigenvalue is simple."""
+    vertices, faces = torus(24, 12)
+    rng = np.random.default_rng(3)
+    return Mesh(vertices * (1 + 0.03 * rng.standard_normal((len(vertices), 1))), faces)
+
+
+def _lapy_eigenvalues(mesh: Mesh, k: int) -> np.ndarray:
+    from lapy import Solver, TriaMesh
+
+    evals, _ = Solver(TriaMesh(mesh.vertices, mesh.faces), lump=True).eigs(k=k + 1)
+    return np.sort(evals)[1:]
+
+
+def _relative_error(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b) / np.abs(b)))
+
+
+@pytest.mark.parametrize("solver", ["dense", *SPARSE])
+def test_sphere_spectrum_is_l_times_l_plus_one_with_multiplicity(sphere, solver):
+    # Lanczos alone misses copies of multiple eigenvalues here: this also tests the inertia-count recovery
+    spec = compute_spectrum(sphere, 15, solver=solver)
+    evals = spec.eigenvalues
+    for l in (1, 2, 3):
+        exact = l * (l + 1)
+        near = np.abs(evals / exact - 1) < 0.03  # discretisation error of a 642-vertex sphere is ~1.5% at l=3
+        assert near.sum() == 2 * l + 1, (l, evals)
+        start = l * l - 1  # eigenvalues of degree l occupy positions l^2 - 1 .. l^2 + 2l - 1
+        assert near[start : start + 2 * l + 1].all()
+    # the bands are separated by real gaps, not blurred together
+    assert evals[3] / evals[2] > 2.5 and evals[8] / evals[7] > 1.8
+
+
+@pytest.mark.parametrize("solver", ALL)
+def test_every_solver_matches_lapy(bumpy_torus, solver):
+    spec = compute_spectrum(bumpy_torus, 40, solver=solver)
+    assert spec.k == 40 and spec.eigenvalues.shape == (40,) and spec.eigenvectors.shape == (288, 40)
+    assert _relative_error(spec.eigenvalues, _lapy_eigenvalues(bumpy_torus, 40)) < 1e-8
+    assert np.all(np.diff(spec.eigenvalues) > 0) and spec.eigenvalues[0] > 0
+    assert spec.seconds > 0 and spec.solver
+    phi = spec.eigenvectors
+    assert np.abs(phi.T @ (spec.mass[:, None] * phi) - np.eye(40)).max() < 1e-9  # M-orthonormal
+
+
+@pytest.mark.parametrize("solver", SPARSE)
+def test_dense_and_sparse_give_the_same_eigenpairs(bumpy_torus, solver):
+    dense = compute_spectrum(bumpy_torus, 30, solver="dense")
+    sparse = compute_spectrum(bumpy_torus, 30, solver=solver)
+    assert dense.solver == "dense-eigh" and sparse.solver == f"lanczos-{solver}"
+    assert _relative_error(sparse.eigenvalues, dense.eigenvalues) < 1e-10
+    # simple eigenvalues: eigenvectors equal, and with the same sign thanks to the sign convention
+    assert np.abs(sparse.eigenvectors - dense.eigenvectors).max() < 1e-6
+    L = cotangent_stiffness(bumpy_torus.vertices, bumpy_torus.faces)
+    residual = L @ sparse.eigenvectors - sparse.mass[:, None] * sparse.eigenvectors * sparse.eigenvalues
+    assert np.abs(residual).max() < 1e-8 * sparse.eigenvalues.max()
+
+
+def test_auto_picks_dense_for_small_meshes_and_lanczos_for_large(sphere):
+    assert compute_spectrum(Mesh(*torus(20, 10)), 50).solver == "dense-eigh"  # 200 <= 8 * 51
+    assert compute_spectrum(sphere, 20).solver.startswith("lanczos-")  # 642 > 8 * 21
+
+
+def test_superlu_fallback_when_cholmod_is_absent(monkeypatch, bumpy_torus):
+    monkeypatch.setitem(sys.modules, "sksparse.cholmod", None)  # what an install without the fast extra sees
+    monkeypatch.setitem(sys.modules, "sksparse", None)
+    assert not spectrum_module.cholmod_available()
+    spec = compute_spectrum(bumpy_torus, 10, solver="auto")
+    assert spec.solver == "lanczos-superlu"
+
+
+def test_truncation_equals_the_prefix_of_one_solve(bumpy_torus):
+    full = compute_spectrum(bumpy_torus, 60)
+    for k in (10, 30, 60):
+        part = full.truncate(k)
+        assert part.k == k and part.eigenvectors.shape == (bumpy_torus.n_vertices, k)
+        assert np.array_equal(part.eigenvalues, full.eigenvalues[:k])
+        assert np.array_equal(part.eigenvectors, full.eigenvectors[:, :k])
+    assert _relative_error(compute_spectrum(bumpy_torus, 30).eigenvalues, full.eigenvalues[:30]) < 1e-10
+    for bad in (0, 61):
+        with pytest.raises(ValueError, match="truncate"):
+            full.truncate(bad)
+
+
+@pytest.mark.parametrize("solver", ["dense", *SPARSE])
+def test_disconnected_mesh_drops_one_zero_mode_per_component(solver):
+    mesh = Mesh(*two_spheres(2))
+    spec = compute_spectrum(mesh, 12, solver=solver)
+    assert spec.n_components == 2
+    single = compute_spectrum(Mesh(*icosphere(2)), 6).eigenvalues
+    # two identical spheres: every eigenvalue of one sphere appears twice, and no zero is kept
+    assert np.allclose(spec.eigenvalues, np.repeat(single, 2), rtol=1e-9)
+
+
+def test_eigenvalues_scale_with_inverse_area(bumpy_torus):
+    big = Mesh(bumpy_torus.vertices * 1000.0, bumpy_torus.faces)  # millimetres instead of metres
+    for solver in ("dense", SPARSE[-1]):
+        ratio = compute_spectrum(big, 20, solver=solver).eigenvalues / compute_spectrum(bumpy_torus, 20).eigenvalues
+        assert np.allclose(ratio, 1e-6, rtol=1e-9)
+
+
+def test_results_are_deterministic(bumpy_torus):
+    a = compute_spectrum(bumpy_torus, 20, solver=SPARSE[-1])
+    b = compute_spectrum(bumpy_torus, 20, solver=SPARSE[-1])
+    assert np.array_equal(a.eigenvectors, b.eigenvectors)
+
+
+def test_bad_arguments():
+    mesh = Mesh(*icosphere(1))  # 42 vertices
+    with pytest.raises(TooFewVerticesError, match="42 vertices; 51 are needed"):
+        compute_spectrum(mesh, 50)
+    with pytest.raises(ValueError, match="unknown solver"):
+        compute_spectrum(mesh, 5, solver="magic")
+    with pytest.raises(ValueError, match="at least 1"):
+        compute_spectrum(mesh, 0)
+    with pytest.raises(ValueError, match="inconsistent"):
+        Spectrum(np.ones(3), np.ones((5, 2)), np.ones(5), "x", 0.0)
+
+
+@pytest.mark.skipif("cholmod" not in SPARSE, reason="scikit-sparse (the fast extra) is not installed")
+def test_solver_failure_retries_then_raises_solver_error():
+    vertices, faces = icosphere(2)
+    # a negative definite "stiffness": (L - sigma M) is indefinite for every shift, so Cholesky always fails
+    stiffness = -cotangent_stiffness(vertices, faces)
+    with pytest.raises(SolverError, match="lanczos-cholmod failed") as info:
+        solve_eigenproblem(stiffness, lumped_mass(vertices, faces), 10, solver="cholmod", shift=-0.01)
+    assert info.value.detail.count("sigma=") == 3  # three shifts were tried
+    assert info.value.code == "solver_failed"
+
+
+@pytest.mark.shared
+def test_shrec11_mesh_matches_lapy_at_k100():
+    root = shared_datasets()
+    if root is None or not (root / "shrec11-simplified").is_dir():
+        pytest.skip("shared SHREC'11 dataset not found beside the repo (set SCALESCOPE_SHARED)")
+    mesh = load_mesh(root / "shrec11-simplified" / "meshes" / "T0.obj")
+    spec = compute_spectrum(mesh, 100)
+    assert spec.solver == "dense-eigh"
+    assert _relative_error(spec.eigenvalues, _lapy_eigenvalues(mesh, 100)) < 1e-8
+    phi = spec.eigenvectors
+    assert np.abs(phi.T @ (spec.mass[:, None] * phi) - np.eye(100)).max() < 1e-9
