@@ -26,13 +26,15 @@ def confusion_matrix(ranking: SortedRanking, codes: np.ndarray, n_classes: int) 
     if width == 0:
         return out
     retrieved = codes[ranking.columns(width, n)]  # (N, width)
-    inside = np.arange(width)[None, :] < tier[:, None]
-    share = np.where(inside & scored[:, None], 1.0 / np.maximum(tier, 1)[:, None], 0.0)
-    flat = codes[:, None] * n_classes + retrieved
-    out = np.bincount(flat.ravel(), weights=share.ravel(), minlength=n_classes * n_classes)
-    out = out.reshape(n_classes, n_classes)
+    inside = (np.arange(width)[None, :] < tier[:, None]) & scored[:, None]
+    # Integer counts first, one division per class: equal counts give bit-equal rates (ties stay ties).
+    flat = (codes[:, None] * n_classes + retrieved)[inside]
+    counts = np.bincount(flat, minlength=n_classes * n_classes).reshape(n_classes, n_classes)
+    tier_sum = np.bincount(codes[scored], weights=tier[scored], minlength=n_classes)  # sum of |A| - 1
     n_queries = np.bincount(codes[scored], minlength=n_classes)
-    return out / np.maximum(n_queries, 1)[:, None]
+    # mean over queries of count_q / (|A| - 1): every query of A has the same |A| - 1.
+    per_query_tier = np.where(n_queries > 0, tier_sum / np.maximum(n_queries, 1), 1.0)
+    return counts / (np.maximum(n_queries, 1) * per_query_tier)[:, None]
 
 
 def class_mean_distances(X: np.ndarray, codes: np.ndarray, n_classes: int) -> np.ndarray:

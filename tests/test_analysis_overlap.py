@@ -1,0 +1,71 @@
+"""Confusion and class-mean distances against direct computations on hand-made collections."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from service.analysis.overlap import confusion_matrix, overlap
+from service.analysis.terms import ScaleTerms
+from service.retrieval import label_codes
+
+
+def _line(points):
+    """Descriptors (N, 2) on a line: scale 0's mean dim holds the position (T = 1)."""
+    return np.column_stack([np.asarray(points, float), np.zeros(len(points))])
+
+
+def test_confusion_of_a_hand_made_ranking():
+    # a: 0, 1, 2   b: 2.5, 3, 8   c: 8.5, 9, 9.5
+    X = _line([0, 1, 2, 2.5, 3, 8, 8.5, 9, 9.5])
+    labels = np.array(list("aaabbbccc"))
+    codes, classes = label_codes(labels)
+    terms = ScaleTerms(X, codes)
+    M = confusion_matrix(terms.rank(terms.full), codes, 3)
+    # First tiers (2 nearest): a0 -> a1,a2; a1 -> a0,a2; a2 -> b2.5, a1 (0.5 < 1);
+    # b2.5 -> a2, b3; b3 -> b2.5, a2; b8 -> c8.5, c9; c8.5 -> c9, b8 (0.5 tie: index 5 < 7); c9 -> c8.5, c9.5;
+    # c9.5 -> c9, c8.5.
+    expected = np.array([[5 / 6, 1 / 6, 0], [2 / 6, 2 / 6, 2 / 6], [0, 1 / 6, 5 / 6]])
+    np.testing.assert_allclose(M, expected, atol=1e-12)
+    doc = overlap(terms.rank(terms.full), X, codes, classes)
+    sym = {("a", "b"): (1 / 6 + 2 / 6) / 2, ("a", "c"): 0.0, ("b", "c"): (2 / 6 + 1 / 6) / 2}
+    got = {(p["a"], p["b"]): p["confusion"] for p in doc["pairs"]}
+    assert got == pytest.approx(sym)
+    assert doc["n_pairs"] == 3 and [(p["a"], p["b"]) for p in doc["top_pairs"]][2] == ("a", "c")
+
+
+def test_distances_and_statistics_are_direct():
+    rng = np.random.default_rng(5)
+    X = np.abs(rng.normal(size=(40, 8)))
+    labels = np.repeat(list("abcdefgh"), 5)
+    codes, classes = label_codes(labels)
+    terms = ScaleTerms(X, codes)
+    doc = overlap(terms.rank(terms.full), X, codes, classes)
+    means = {c: X[labels == c].mean(axis=0) for c in classes}
+    means = {c: m / np.linalg.norm(m) for c, m in means.items()}
+    # Direct confusion: loops over queries and their first tiers.
+    D = ((X[:, None] - X[None]) ** 2).sum(-1)
+    directed = {}
+    for q in range(40):
+        tier = sorted((j for j in range(40) if j != q), key=lambda j: (D[q, j], j))[:4]
+        for j in tier:
+            directed[(labels[q], labels[j])] = directed.get((labels[q], labels[j]), 0) + 1 / 4 / 5
+    conf, dist = [], []
+    for p in doc["pairs"]:
+        a, b = p["a"], p["b"]
+        assert p["distance"] == pytest.approx(np.linalg.norm(means[a] - means[b]), abs=1e-12)
+        ref = 0.5 * (directed.get((a, b), 0) + directed.get((b, a), 0))
+        assert p["confusion"] == pytest.approx(ref, abs=1e-12)
+        conf.append(p["confusion"])  # the statistics below use the checked values, so ties stay exact
+        dist.append(p["distance"])
+    conf, dist = np.array(conf), np.array(dist)
+    assert doc["n_pairs"] == 28
+    assert doc["pearson"]["r"] == pytest.approx(stats.pearsonr(-dist, conf)[0])
+    assert doc["spearman"]["rho"] == pytest.approx(stats.spearmanr(-dist, conf)[0])
+    assert doc["spearman"]["p"] == pytest.approx(stats.spearmanr(-dist, conf)[1])
+    order = np.argsort(dist)
+    assert doc["top_quartile_confusion"] == pytest.approx(conf[order[:7]].mean())
+    assert doc["bottom_quartile_confusion"] == pytest.approx(conf[order[-7:]].mean())
+    top = sorted(range(28), key=lambda k: -conf[k])[:10]
+    assert [p["confusion"] for p in doc["top_pairs"]] == pytest.approx(list(conf[top]))
