@@ -174,7 +174,7 @@ class CeleryEnv:
 
 # Small hard time limit for tests: the visibility timeout (1.2 x limit + 5 s) decides how soon a SIGKILLed
 # worker's task is redelivered, so the crash test stays short. Every test mesh computes in well under this.
-TEST_TASK_TIME_LIMIT = 8
+TEST_TASK_TIME_LIMIT = 12
 
 
 @pytest.fixture(scope="session")

@@ -44,13 +44,16 @@ def configure(app: Celery, settings: Settings) -> Celery:
         task_reject_on_worker_lost=True,
         worker_prefetch_multiplier=1,
         task_time_limit=settings.task_time_limit,
-        task_soft_time_limit=max(1, settings.task_time_limit - 5),
+        # The soft limit lets a task record "time limit exceeded" on its mesh before the hard kill.
+        task_soft_time_limit=max(1, int(settings.task_time_limit * 0.9)),
         broker_transport_options={
             "visibility_timeout": timeout,
             # Sweep for abandoned (unacked) messages every few seconds, scanning on every sweep: kombu's
             # defaults (10 s x throttle 10) would leave a killed worker's task waiting ~100 s beyond the timeout.
             "unacked_restore_interval": max(1, min(10, timeout // 10)),
             "unacked_restore_throttle": 1,
+            # A worker killed during a sweep leaves kombu's restore mutex behind until it expires.
+            "unacked_mutex_expire": min(300, timeout),
         },
         result_backend_transport_options={"visibility_timeout": timeout},
         broker_connection_retry_on_startup=True,

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy.exc import IntegrityError, OperationalError
 
 from service.config import Settings, get_settings
@@ -83,6 +84,10 @@ def compute_mesh_job(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None,
         return "failed"
     except TRANSIENT_ERRORS:
         raise
+    except SoftTimeLimitExceeded:
+        _mark_failed(settings, mesh_id, f"time limit of {settings.task_time_limit} s exceeded "
+                     "(SCALESCOPE_TASK_TIME_LIMIT)", "time_limit")
+        return "failed"
     except Exception as exc:  # a bug or an unexpected library error: record it, do not stop the other meshes
         _mark_failed(settings, mesh_id, f"{type(exc).__name__}: {exc}", "internal_error")
         log.exception("mesh %s failed unexpectedly", mesh_id)
