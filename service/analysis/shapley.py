@@ -21,7 +21,7 @@ from service.analysis.terms import ScaleTerms
 from service.errors import AnalysisError
 
 
-def shapley(terms: ScaleTerms, *, n_permutations: int = 200, n_blocks: int = 10, seed: int = 0,
+def shapley(terms: ScaleTerms, *, n_permutations: int = 200, n_blocks: int = 20, seed: int = 0,
             progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """Shapley values (T,) of the scales with standard errors and the efficiency check."""
     if not isinstance(n_permutations, (int, np.integer)) or n_permutations < 2:
