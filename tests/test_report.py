@@ -15,6 +15,7 @@ from service.errors import AnalysisError
 from service.report import paper, write_report
 from service.report.claims import evaluate_claims, fmt, group_slices, lookup
 from service.report.figures import percentile_normalise, scale_indices
+from service.report.markdown import render_markdown
 
 CLASSES = ["dino_ske", "ants", "dinosaur", "camel", "two_balls", "flamingo"]  # hardest first; camel not in paper
 T = 32
@@ -238,6 +239,12 @@ def test_a_non_mapping_is_a_typed_error(tmp_path):
         write_report([1, 2, 3], tmp_path)
 
 
+def _fig6_only(results: dict) -> dict:
+    """Just the keys Figure 6 reads (class ranking and confusions), so the other figures are skipped: fast."""
+    return {"config": results["config"], "class_order": results["class_order"], "per_class": results["per_class"],
+            "overlap": {"top_pairs": results["overlap"]["top_pairs"]}}
+
+
 def test_a_bad_mesh_provider_costs_one_row_not_the_figure(tmp_path):
     good = sphere_provider()
 
@@ -247,7 +254,7 @@ def test_a_bad_mesh_provider_costs_one_row_not_the_figure(tmp_path):
             return v, f, w[:-1]
         return good(cls)
 
-    text = write_report(make_results(), tmp_path, mesh_provider=provider).read_text()
+    text = write_report(_fig6_only(make_results()), tmp_path, mesh_provider=provider).read_text()
     assert (tmp_path / "figures" / "fig6_wks_vertices.png").is_file()
     assert "row 'easy' skipped" in text and "wks must be (n, T)" in text
 
@@ -291,9 +298,9 @@ def test_long_scales_claim_needs_negative_long_saliency():
     assert _verdict(_set(base, "saliency.WKS", s.tolist()), "long_scales_harmful") is False
 
 
-def test_flipped_verdict_shows_in_the_report(tmp_path):
+def test_flipped_verdict_shows_in_the_report():
     results = _set(make_results(), "retrieval.HKS.mAP", 0.9)
-    text = write_report(results, tmp_path).read_text()
+    text = render_markdown(results, evaluate_claims(results), [])  # text only: no figures needed
     line = next(line for line in text.splitlines() if "WKS outperforms HKS" in line)
     assert line.startswith("- **NOT REPRODUCED**")
 
@@ -340,7 +347,7 @@ def test_fig6_on_real_shrec11_meshes(tmp_path):
         mesh = load_mesh(root / first[cls])
         return mesh, per_vertex(compute_spectrum(mesh, 100), params)
 
-    results = make_results(classes=["dino_ske", "ants", "dinosaur", "camel", "two_balls", "flamingo"])
+    results = _fig6_only(make_results(classes=["dino_ske", "ants", "dinosaur", "camel", "two_balls", "flamingo"]))
     text = write_report(results, tmp_path, mesh_provider=provider).read_text()
     png = tmp_path / "figures" / "fig6_wks_vertices.png"
     assert "figures/fig6_wks_vertices.png" in text and "row '" not in text  # all three rows drawn
@@ -357,8 +364,17 @@ def test_beyond_the_paper_sections(rendered):
     assert "analysis time | 1.5 s" in text
 
 
-def test_shapley_sum_mismatch_is_reported(tmp_path):
+def test_shapley_sum_mismatch_is_reported():
     results = make_results()
     results["shapley"]["WKS"]["mAP_none"] = 0.2
-    text = write_report(results, tmp_path).read_text()
+    text = render_markdown(results, evaluate_claims(results), [])
     assert "(NOT equal)" in text
+
+
+def test_tiny_long_scale_saliency_keeps_its_sign_in_the_evidence():
+    results = make_results()
+    s = np.asarray(results["saliency"]["HKS"])
+    s[group_slices(T)["long"]] = -2e-5
+    verdict = next(v for v in evaluate_claims(_set(results, "saliency.HKS", s.tolist()))
+                   if v.key == "long_scales_harmful")
+    assert verdict.reproduced is True and "-2.0e-05" in verdict.evidence

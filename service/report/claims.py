@@ -125,6 +125,12 @@ def fmt(value: Any, digits: int = 3, *, signed: bool = False) -> str:
     return text
 
 
+def fmt_small(value: float) -> str:
+    """A signed number that may be tiny: 4 decimals, scientific below 1e-3 so its sign stays visible."""
+    x = float(value)
+    return f"{x:+.4f}" if x == 0 or abs(x) >= 1e-3 else f"{x:+.1e}"
+
+
 def fmt_p(value: Any) -> str:
     """A p-value: scientific notation below 0.001 (the paper quotes bounds such as 1e-25)."""
     if value is None:
@@ -181,7 +187,7 @@ def _long_harmful(results: Mapping[str, Any]) -> tuple[bool, str]:
         ok &= lowest and long_mean < 0
         parts.append(
             f"{desc}: long-only mAP {fmt(m['long'])} (lowest group: {'yes' if lowest else 'no'}), "
-            f"mean long-scale saliency {fmt(long_mean, 4, signed=True)}"
+            f"mean long-scale saliency {fmt_small(long_mean)}"
         )
     return ok, "; ".join(parts)
 

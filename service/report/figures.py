@@ -413,7 +413,7 @@ def fig6_wks_vertices(results: Mapping[str, Any], path: Path, mesh_provider: Mes
             if c == 0:
                 ax.set_ylabel(f"{role}:\n{cls} ({info})", fontsize=10)
     sm = matplotlib.cm.ScalarMappable(norm=Normalize(0, 1), cmap=cmap)
-    cbar = fig.colorbar(sm, ax=axes, fraction=0.03, pad=0.02, shrink=0.6)
+    cbar = fig.colorbar(sm, ax=axes, fraction=0.03, pad=0.02, shrink=0.45)
     cbar.set_ticks([0, 1], labels=["≤ 5th pct", "≥ 95th pct"])
     cbar.set_label("WKS, normalised per mesh and scale")
     fig.suptitle("Fig. 6: per-vertex WKS at short, mid and long scales")

@@ -60,10 +60,15 @@ def header(results: Mapping[str, Any]) -> list[str]:
         "",
     ]
     if config:
+        def cell(value: Any) -> str:
+            if isinstance(value, Mapping):  # e.g. solver {"dense-eigh": 600}
+                return ", ".join(f"{k}: {v}" for k, v in value.items())
+            return json.dumps(value) if isinstance(value, list) else str(value)
+
         rows = []
         for key in ("dataset", "n_shapes", "n_classes", "K", "T", "hks_c", "solver"):
             if key in config:
-                rows.append((key, config[key]))
+                rows.append((key, cell(config[key])))
         versions = config.get("versions")
         if isinstance(versions, Mapping):
             rows.append(("versions", ", ".join(f"{k} {v}" for k, v in versions.items())))
@@ -71,7 +76,7 @@ def header(results: Mapping[str, Any]) -> list[str]:
             rows.append(("versions", versions))
         for key, value in config.items():
             if key not in {"dataset", "n_shapes", "n_classes", "K", "T", "hks_c", "solver", "versions"}:
-                rows.append((key, value if not isinstance(value, (dict, list)) else json.dumps(value)))
+                rows.append((key, cell(value)))
         timings = results.get("timings")
         if isinstance(timings, Mapping) and timings:
             total = sum(float(v) for v in timings.values() if isinstance(v, (int, float)))
