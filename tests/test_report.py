@@ -378,3 +378,12 @@ def test_tiny_long_scale_saliency_keeps_its_sign_in_the_evidence():
     verdict = next(v for v in evaluate_claims(_set(results, "saliency.HKS", s.tolist()))
                    if v.key == "long_scales_harmful")
     assert verdict.reproduced is True and "-2.0e-05" in verdict.evidence
+
+
+def test_round_off_long_scale_saliency_is_zero_not_harmful():
+    results = make_results()
+    s = np.asarray(results["saliency"]["HKS"])
+    s[group_slices(T)["long"]] = -1.1e-16  # what masking a scale that changes no ranking yields
+    verdict = next(v for v in evaluate_claims(_set(results, "saliency.HKS", s.tolist()))
+                   if v.key == "long_scales_harmful")
+    assert verdict.reproduced is False and "round-off" in verdict.evidence

@@ -22,6 +22,7 @@ CONCAT_TOLERANCE = 0.0  # HKS+WKS mAP may exceed WKS mAP by at most this and sti
 HARD5_GAIN_MIN = 0.0  # hard-5 gain (weighted - unweighted) must exceed this
 RANDOM_TOLERANCE = 0.0  # random-weight mean mAP may exceed the unweighted mAP by at most this
 CROSS_FOLD_TOLERANCE = 0.02  # |cross-fold mAP - saliency-weighted mAP| must be below this
+SALIENCY_ZERO_TOL = 1e-9  # |mean saliency| below this is float round-off (masking changed no ranking), i.e. 0
 SIGNIFICANCE = 0.01  # p-value bound of the two correlation claims (the paper states p < 0.01 or smaller)
 
 DESCRIPTORS = ("HKS", "WKS")
@@ -128,7 +129,9 @@ def fmt(value: Any, digits: int = 3, *, signed: bool = False) -> str:
 def fmt_small(value: float) -> str:
     """A signed number that may be tiny: 4 decimals, scientific below 1e-3 so its sign stays visible."""
     x = float(value)
-    return f"{x:+.4f}" if x == 0 or abs(x) >= 1e-3 else f"{x:+.1e}"
+    if abs(x) < SALIENCY_ZERO_TOL:
+        return f"0 (|{x:.1e}| < {SALIENCY_ZERO_TOL:.0e}: round-off, masking changed nothing)"
+    return f"{x:+.4f}" if abs(x) >= 1e-3 else f"{x:+.1e}"
 
 
 def fmt_p(value: Any) -> str:
@@ -184,7 +187,7 @@ def _long_harmful(results: Mapping[str, Any]) -> tuple[bool, str]:
         s = vector(results, f"saliency.{desc}")
         long_mean = float(s[group_slices(s.size)["long"]].mean())
         lowest = m["long"] < min(m["short"], m["mid"])
-        ok &= lowest and long_mean < 0
+        ok &= lowest and long_mean < -SALIENCY_ZERO_TOL
         parts.append(
             f"{desc}: long-only mAP {fmt(m['long'])} (lowest group: {'yes' if lowest else 'no'}), "
             f"mean long-scale saliency {fmt_small(long_mean)}"
@@ -262,7 +265,8 @@ CLAIMS: Sequence[_Claim] = (
     _Claim(
         "long_scales_harmful",
         "Long scales are harmful (for HKS and WKS).",
-        "for both descriptors the long group has the lowest mAP and the mean saliency over the long scales is < 0",
+        f"for both descriptors the long group has the lowest mAP and the mean saliency over the long scales is "
+        f"< -{SALIENCY_ZERO_TOL:.0e} (below that it is round-off, i.e. 0)",
         "HKS long 0.348, WKS long 0.362 (lowest groups); long-scale saliency negative in Fig. 3",
         _long_harmful,
     ),
