@@ -130,7 +130,7 @@ def fmt_small(value: float) -> str:
     """A signed number that may be tiny: 4 decimals, scientific below 1e-3 so its sign stays visible."""
     x = float(value)
     if abs(x) < SALIENCY_ZERO_TOL:
-        return f"0 (|{x:.1e}| < {SALIENCY_ZERO_TOL:.0e}: round-off, masking changed nothing)"
+        return f"0 ({x:.1e} is round-off: masking changed no ranking)"
     return f"{x:+.4f}" if abs(x) >= 1e-3 else f"{x:+.1e}"
 
 
