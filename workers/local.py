@@ -57,6 +57,7 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
     from service.storage.db import dispose_engines
 
     dispose_engines()  # before fork: children open their own connections
+    _preload()  # import the heavy modules once here, not once per forked child
     context = multiprocessing.get_context("fork")
     statuses: dict[int, str] = {}
     with ProcessPoolExecutor(max_workers=n, mp_context=context, initializer=_init_worker) as pool:
@@ -69,6 +70,13 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
                 if status == "failed":
                     bar.set_postfix(failed=sum(s == "failed" for s in statuses.values()))
     return statuses
+
+
+def _preload() -> None:
+    import service.descriptors  # noqa: F401
+    import service.mesh  # noqa: F401
+    import service.spectrum  # noqa: F401
+    import trimesh  # noqa: F401
 
 
 def _init_blas_only() -> None:

@@ -197,13 +197,13 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
         raise AnalysisError(f"dataset {dataset_name!r} has no finished mesh with descriptors {keys[0]!r}...")
     if any(label is None for label in bulk.labels):
         raise AnalysisError(f"dataset {dataset_name!r} has meshes without a class label: retrieval needs labels")
-    timings["load_seconds"] = time.perf_counter() - t0
+    timings["load_descriptors_seconds"] = time.perf_counter() - t0
 
     collection = Collection(names=bulk.names, labels=bulk.labels, descriptors=bulk.matrices, order=bulk.positions)
     t1 = time.perf_counter()
     results = run_analysis(collection, K=params["K"], T=params["T"], hks_c=params["hks_c"], seed=params["seed"],
                            n_random=params["n_random"], progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
-    timings["analysis_seconds"] = time.perf_counter() - t1
+    timings["run_analysis_seconds"] = time.perf_counter() - t1
     results = dict(results)
     results["config"] = _config_document(settings, dataset_name, params, bulk, counts)
 
@@ -211,8 +211,8 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
     _ProgressWriter(settings, analysis_id)("writing report", 0.9)
     report_md, figures = _render_report(results, settings, dataset_id)
     timings["report_seconds"] = time.perf_counter() - t2
-    timings["total_seconds"] = time.perf_counter() - t0
-    results.setdefault("timings", {}).update({f"analysis_{k}": v for k, v in timings.items()})
+    timings["analysis_job_seconds"] = time.perf_counter() - t0
+    results["timings"] = {**results.get("timings", {}), **timings}
 
     with session_scope(settings) as session:
         analysis = repo.require_analysis(session, analysis_id)

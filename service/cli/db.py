@@ -44,7 +44,7 @@ def ingest_dataset(dataset_dir: str | Path, *, dataset: str | None = None,
     with session_scope(settings) as session:
         ds = repo.get_or_create_dataset(session, summary.dataset)
         for entry in entries:
-            name = Path(entry.path).relative_to(root).as_posix()
+            name = _mesh_name(Path(entry.path), root)
             data = Path(entry.path).read_bytes()
             try:
                 mesh = repo.add_mesh(session, ds, data, name=name, fmt=Path(entry.path).suffix, label=entry.label)
@@ -54,6 +54,14 @@ def ingest_dataset(dataset_dir: str | Path, *, dataset: str | None = None,
             summary.added.append(mesh.id)
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+def _mesh_name(path: Path, root: Path) -> str:
+    """The file's path inside the dataset folder (just its name when labels.csv points through a symlink)."""
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        return path.name
 
 
 @dataclass
