@@ -1,7 +1,10 @@
 """The embedded default: the same job functions as the Celery tasks, in a local process pool.
 
-One BLAS thread per process (the pool already uses every core; threaded BLAS on top makes small
-eigenproblems much slower), no database connection inherited across fork, and a tqdm progress bar.
+``compute_mesh_job`` is claim -> compute -> store; here the pool processes run the numerical ``compute_work``
+while this process claims and stores. One writer means no lock waits on SQLite (two processes committing
+into one SQLite file serialise on its write lock and sleep in its busy handler), and the rows written are
+exactly those of the Celery path. One BLAS thread per process, no database connection inherited across fork,
+a tqdm progress bar.
 """
 
 from __future__ import annotations
@@ -9,7 +12,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from tqdm import tqdm
 
@@ -27,51 +30,6 @@ def _init_worker() -> None:
     dispose_engines()  # the parent's pooled connections must not be shared with a forked child
 
 
-def _compute_one(mesh_id: int, settings: Settings, options: dict) -> tuple[int, str]:
-    from workers.tasks import compute_mesh_job
-
-    return mesh_id, compute_mesh_job(mesh_id, settings=settings, **options)
-
-
-def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, workers: int | None = None,
-               progress: bool = True, **options) -> dict[int, str]:
-    """Compute every mesh id in a process pool of ``workers`` (default settings.workers); ``{id: status}``.
-
-    ``options`` are passed to ``compute_mesh_job`` (hks_c, K, T). A mesh error marks that mesh failed and
-    the others go on; an infrastructure error (database down) propagates.
-    """
-    settings = settings or get_settings()
-    ids = list(mesh_ids)
-    if not ids:
-        return {}
-    n = max(1, min(workers or settings.workers, len(ids)))
-    if n == 1:  # no pool to start for one process: same function, same process
-        _init_blas_only()
-        from workers.tasks import compute_mesh_job
-
-        statuses = {}
-        for mesh_id in tqdm(ids, desc="meshes", unit="mesh", disable=not progress):
-            statuses[mesh_id] = compute_mesh_job(mesh_id, settings=settings, **options)
-        return statuses
-
-    from service.storage.db import dispose_engines
-
-    dispose_engines()  # before fork: children open their own connections
-    _preload()  # import the heavy modules once here, not once per forked child
-    context = multiprocessing.get_context("fork")
-    statuses: dict[int, str] = {}
-    with ProcessPoolExecutor(max_workers=n, mp_context=context, initializer=_init_worker) as pool:
-        futures = [pool.submit(_compute_one, mesh_id, settings, options) for mesh_id in ids]
-        with tqdm(total=len(ids), desc="meshes", unit="mesh", disable=not progress) as bar:
-            for future in as_completed(futures):
-                mesh_id, status = future.result()
-                statuses[mesh_id] = status
-                bar.update(1)
-                if status == "failed":
-                    bar.set_postfix(failed=sum(s == "failed" for s in statuses.values()))
-    return statuses
-
-
 def _preload() -> None:
     import service.descriptors  # noqa: F401
     import service.mesh  # noqa: F401
@@ -79,14 +37,71 @@ def _preload() -> None:
     import trimesh  # noqa: F401
 
 
-def _init_blas_only() -> None:
+def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, workers: int | None = None,
+               progress: bool = True, **options) -> dict[int, str]:
+    """Compute every mesh id with ``workers`` processes (default settings.workers); returns ``{id: status}``.
+
+    ``options`` (hks_c, K, T) are those of ``compute_mesh_job``. A bad mesh is marked failed and the others
+    go on; an infrastructure error (database down) propagates.
+    """
     from threadpoolctl import threadpool_limits
 
-    threadpool_limits(1)
+    from service.storage.db import dispose_engines
+    from workers.tasks import claim_mesh, compute_work, store_outcome
+
+    settings = settings or get_settings()
+    ids = list(mesh_ids)
+    statuses: dict[int, str] = {}
+    if not ids:
+        return statuses
+    n = max(1, min(workers or settings.workers, len(ids)))
+    bar = tqdm(total=len(ids), desc="meshes", unit="mesh", disable=not progress)
+
+    def finish(mesh_id: int, status: str) -> None:
+        statuses[mesh_id] = status
+        bar.update(1)
+        failed = sum(s == "failed" for s in statuses.values())
+        if failed:
+            bar.set_postfix(failed=failed)
+
+    try:
+        if n == 1:  # no pool for one process: same functions, this process
+            with threadpool_limits(1):
+                for mesh_id in ids:
+                    work = claim_mesh(mesh_id, settings=settings, **options)
+                    finish(mesh_id, "done" if work is None else store_outcome(compute_work(work), settings))
+            return statuses
+
+        _preload()  # import the heavy modules once here, not once per forked child
+        dispose_engines()  # before fork: children must open their own connections (they open none here)
+        pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork"),
+                                   initializer=_init_worker)
+        with pool:
+            pending = iter(ids)
+            in_flight = {}
+            while True:
+                # keep 2 meshes per process queued: claimed (marked computing) just before they are needed
+                while len(in_flight) < 2 * n:
+                    mesh_id = next(pending, None)
+                    if mesh_id is None:
+                        break
+                    work = claim_mesh(mesh_id, settings=settings, **options)
+                    if work is None:
+                        finish(mesh_id, "done")
+                        continue
+                    in_flight[pool.submit(compute_work, work)] = mesh_id
+                if not in_flight:
+                    return statuses
+                done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+                for future in done:
+                    mesh_id = in_flight.pop(future)
+                    finish(mesh_id, store_outcome(future.result(), settings))
+    finally:
+        bar.close()
 
 
 def run_analysis(analysis_id: int, *, settings: Settings | None = None) -> str:
-    """Run an analysis in this process (it is cheap, vectorised, and single-threaded by design)."""
+    """Run an analysis in this process (vectorised and cheap next to the meshes)."""
     from workers.tasks import run_analysis_job
 
     return run_analysis_job(analysis_id, settings=settings)

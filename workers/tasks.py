@@ -12,6 +12,7 @@ import logging
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,58 +49,95 @@ MAX_RETRIES = 5
 # ------------------------------------------------------------------------------------------------ mesh job
 
 
-def compute_mesh_job(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None, T: int | None = None,
-                     settings: Settings | None = None) -> str:
-    """Compute (or complete) one stored mesh; returns its final status (``done``, ``failed``).
+@dataclass
+class MeshWork:
+    """Everything the computation of one mesh needs, read from the database (picklable: sent to pool processes)."""
 
-    Nothing is recomputed that is already stored: with a stored spectrum only missing descriptors are derived
-    from it, and a ``done`` mesh with every descriptor of the grid returns at once.
+    mesh_id: int
+    hks_c: str
+    grid: list[tuple[int, int]]
+    k_max: int
+    settings: Settings
+    data: bytes | None = None  # the file, when the spectrum must be computed
+    fmt: str = ""
+    name: str = ""
+    spectrum: Any = None  # the stored spectrum, when only descriptors are missing
+
+
+@dataclass
+class MeshOutcome:
+    """The result of :func:`compute_work`: a computation, or descriptors from a stored spectrum, or an error."""
+
+    mesh_id: int
+    k_max: int
+    computation: Any = None  # service.pipeline.MeshComputation
+    descriptors: dict | None = None
+    error: str | None = None
+    error_code: str | None = None
+    seconds: float = 0.0
+
+
+def claim_mesh(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None, T: int | None = None,
+               settings: Settings | None = None) -> MeshWork | None:
+    """Mark a mesh ``computing`` and read what its computation needs; None when it is already complete.
+
+    Nothing stored is recomputed: with a stored spectrum only the missing descriptors are derived from it.
     """
     settings = settings or get_settings()
     grid = descriptor_grid(K or settings.k, T or settings.t)
     keys = set(descriptor_keys(grid, hks_c))
     k_max = required_k_max(grid, settings)
-
     with session_scope(settings) as session:
         mesh = repo.require_mesh(session, mesh_id)
         stored_spectrum = repo.has_spectrum(session, mesh_id, k_max)
         if mesh.status == "done" and stored_spectrum and keys <= repo.descriptor_keys(session, mesh_id):
-            return "done"
-        repo.set_mesh_status(session, mesh_id, "computing")
-
-    started = time.perf_counter()
-    computation = None
-    try:
+            return None
+        work = MeshWork(mesh_id, hks_c, grid, k_max, settings)
         if stored_spectrum:
-            with session_scope(settings) as session:
-                spectrum = repo.load_spectrum(session, mesh_id, k_max)
-            descriptors = descriptors_from_spectrum(spectrum, hks_c=hks_c, grid=grid)
+            work.spectrum = repo.load_spectrum(session, mesh_id, k_max)
         else:
-            with session_scope(settings) as session:
-                data, fmt, name = repo.mesh_bytes(session, mesh_id)
-            computation = compute_mesh(data, fmt, k_max=k_max, hks_c=hks_c, settings=settings, grid=grid, name=name)
-            descriptors = computation.descriptors
-    except (MeshError, SolverError) as exc:  # the mesh itself is the problem: no retry, keep its reason
-        _mark_failed(settings, mesh_id, exc.detail, exc.code)
-        return "failed"
-    except TRANSIENT_ERRORS:
-        raise
-    except SoftTimeLimitExceeded:
-        _mark_failed(settings, mesh_id, f"time limit of {settings.task_time_limit} s exceeded "
-                     "(SCALESCOPE_TASK_TIME_LIMIT)", "time_limit")
-        return "failed"
-    except Exception as exc:  # a bug or an unexpected library error: record it, do not stop the other meshes
-        _mark_failed(settings, mesh_id, f"{type(exc).__name__}: {exc}", "internal_error")
-        log.exception("mesh %s failed unexpectedly", mesh_id)
-        return "failed"
+            work.data, work.fmt, work.name = repo.mesh_bytes(session, mesh_id)
+        repo.set_mesh_status(session, mesh_id, "computing")
+    return work
 
+
+def compute_work(work: MeshWork) -> MeshOutcome:
+    """The numerical part, no database: a bad mesh becomes an outcome with its reason, never an exception."""
+    started = time.perf_counter()
+    outcome = MeshOutcome(work.mesh_id, work.k_max)
+    try:
+        if work.spectrum is not None:
+            outcome.descriptors = descriptors_from_spectrum(work.spectrum, hks_c=work.hks_c, grid=work.grid)
+        else:
+            outcome.computation = compute_mesh(work.data, work.fmt, k_max=work.k_max, hks_c=work.hks_c,
+                                               settings=work.settings, grid=work.grid, name=work.name)
+            outcome.descriptors = outcome.computation.descriptors
+    except (MeshError, SolverError) as exc:  # the mesh itself is the problem: no retry, keep its reason
+        outcome.error, outcome.error_code = exc.detail, exc.code
+    except SoftTimeLimitExceeded:
+        outcome.error = f"time limit of {work.settings.task_time_limit} s exceeded (SCALESCOPE_TASK_TIME_LIMIT)"
+        outcome.error_code = "time_limit"
+    except Exception as exc:  # a bug or an unexpected library error: record it, do not stop the other meshes
+        log.exception("mesh %s failed unexpectedly", work.mesh_id)
+        outcome.error, outcome.error_code = f"{type(exc).__name__}: {exc}", "internal_error"
+    outcome.seconds = time.perf_counter() - started
+    return outcome
+
+
+def store_outcome(outcome: MeshOutcome, settings: Settings | None = None) -> str:
+    """Write spectrum, geometry, descriptors and ``done`` in ONE transaction (or ``failed`` + reason)."""
+    settings = settings or get_settings()
+    if outcome.error is not None:
+        _mark_failed(settings, outcome.mesh_id, outcome.error, outcome.error_code or "mesh_invalid")
+        return "failed"
+    mesh_id, computation = outcome.mesh_id, outcome.computation
     try:
         with session_scope(settings) as session:
             if computation is not None:
-                repo.save_spectrum(session, mesh_id, computation.spectrum, k_max=k_max)
+                repo.save_spectrum(session, mesh_id, computation.spectrum, k_max=outcome.k_max)
                 repo.set_mesh_geometry(session, mesh_id, n_vertices=computation.mesh.n_vertices,
                                        n_faces=computation.mesh.n_faces, area=computation.mesh.area)
-            repo.save_descriptors(session, mesh_id, descriptors)
+            repo.save_descriptors(session, mesh_id, outcome.descriptors)
             repo.set_mesh_status(session, mesh_id, "done")
     except IntegrityError:
         # Another worker committed the same rows between our delete and insert: its run is the one run.
@@ -107,8 +145,22 @@ def compute_mesh_job(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None,
             if repo.require_mesh(session, mesh_id).status == "done":
                 return "done"
         raise
-    log.info("mesh %s done in %.2f s", mesh_id, time.perf_counter() - started)
+    log.info("mesh %s done in %.2f s", mesh_id, outcome.seconds)
     return "done"
+
+
+def compute_mesh_job(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None, T: int | None = None,
+                     settings: Settings | None = None) -> str:
+    """Compute (or complete) one stored mesh; returns its final status (``done`` or ``failed``).
+
+    claim (read + mark computing) -> compute (no database) -> store (one transaction). A crash anywhere
+    before the final commit leaves no rows; running it again leaves the rows of one run.
+    """
+    settings = settings or get_settings()
+    work = claim_mesh(mesh_id, hks_c=hks_c, K=K, T=T, settings=settings)
+    if work is None:
+        return "done"
+    return store_outcome(compute_work(work), settings)
 
 
 def _mark_failed(settings: Settings, mesh_id: int, reason: str, code: str) -> None:
