@@ -118,11 +118,35 @@ def test_reproduce_on_postgres_and_celery_equals_in_memory(shrec_subset, in_memo
     assert again.exit_code == 0 and f"0 mesh(es) added, {N_CLASSES * PER_CLASS} already stored" in again.output
 
 
-def test_analyze_refuses_while_meshes_are_queued(shrec_subset, tmp_path):
-    env = {"DATABASE_URL": f"sqlite:///{tmp_path / 'q.db'}", "CELERY_BROKER_URL": ""}
+def test_analyze_refuses_while_meshes_are_queued_unless_use_finished(shrec_subset, tmp_path):
+    from service.config import Settings
+    from service.errors import AnalysisError
+    from service.storage import repository as repo
+    from service.storage.db import session_scope
+    from workers.tasks import compute_mesh_job
+
+    url = f"sqlite:///{tmp_path / 'q.db'}"
+    env = {"DATABASE_URL": url, "CELERY_BROKER_URL": ""}
     runner = CliRunner()
     assert runner.invoke(cli, ["ingest", str(shrec_subset), "--dataset", "q"], env=env).exit_code == 0
-    from service.errors import AnalysisError
-
     with pytest.raises(AnalysisError, match="queued or computing"):
         runner.invoke(cli, ["analyze", "q"], env=env, catch_exceptions=False)
+
+    settings = Settings(database_url=url)
+    with session_scope(settings) as session:  # finish 3 meshes of each class, leave the rest queued
+        meshes, _ = repo.list_meshes(session, dataset_id=repo.require_dataset(session, "q").id, limit=None)
+        chosen = [ids for label in sorted({m.label for m in meshes})
+                  for ids in [m.id for m in meshes if m.label == label][:3]]
+    for mesh_id in chosen:
+        assert compute_mesh_job(mesh_id, settings=settings) == "done"
+    result = runner.invoke(cli, ["analyze", "q", "--use-finished", "--n-random", "3", "--out", str(tmp_path / "o")],
+                           env=env, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    results = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert results["config"]["n_shapes"] == 3 * N_CLASSES
+    with session_scope(settings) as session:
+        done = repo.list_analyses(session, status="done")[-1]
+        assert (done.stage, done.progress, done.results["config"]["n_shapes"]) == ("done", 1.0, 3 * N_CLASSES)
+        assert repo.figure_names(session, done.id) == sorted(p.name for p in (tmp_path / "o" / "figures").iterdir())
+        refused = repo.list_analyses(session, status="failed")
+        assert len(refused) == 1 and "queued or computing" in refused[0].error

@@ -145,3 +145,13 @@ def test_local_pool_on_sqlite_runs_meshes_in_processes(tmp_path):
     with session_scope(settings) as session:
         assert repo.require_mesh(session, ids["bad.off"]).error
         assert all(_count(session, Spectrum, ids[n]) == 1 for n in files if n != "bad.off")
+
+
+def test_celery_reliability_settings(celery_env):
+    from workers.celery_app import app, visibility_timeout
+
+    conf = app.conf
+    assert conf.task_acks_late and conf.task_reject_on_worker_lost and conf.worker_prefetch_multiplier == 1
+    assert conf.broker_transport_options["visibility_timeout"] > conf.task_time_limit > conf.task_soft_time_limit
+    assert conf.task_default_queue == celery_env.queue
+    assert visibility_timeout(Settings(task_time_limit=3600)) > 3600

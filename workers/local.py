@@ -31,10 +31,10 @@ def _init_worker() -> None:
 
 
 def _preload() -> None:
-    import service.descriptors  # noqa: F401
-    import service.mesh  # noqa: F401
-    import service.spectrum  # noqa: F401
-    import trimesh  # noqa: F401
+    import importlib
+
+    for module in ("trimesh", "service.mesh", "service.spectrum", "service.descriptors"):
+        importlib.import_module(module)
 
 
 def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, workers: int | None = None,
