@@ -11,6 +11,13 @@ ranking -- with the relevance flag riding along. One row sort then gives every r
 argsort, no gather of labels. Distances closer than 2**-(52 - b) relative (b = bit length of N, plus 1; about
 1e-12 at N = 600) count as ties: they are below the rounding noise of any distance computation anyway.
 
+How ranking is made cheap (:func:`rank_relevant`): AP, P@k, Top-1 and the PR curve only depend on the items
+ranked up to a query's LAST relevant item, i.e. the keys <= the largest relevant key of the row (found by
+gathering the few relevant keys, no sort). Only those "survivors" (typically a fifth of a row) are compacted
+into padded rows and sorted; rows are grouped by a power-of-two width so that short rows sort in NumPy's fast
+small-array sorting network instead of a full-width sort. Ranks, hence every figure, are identical to sorting
+the whole row: every item after the last relevant one is irrelevant and cannot move a relevant item's rank.
+
 Shapes: descriptors X (N, D) with D = 2T for a single kind (scale i owns dimensions i and T + i); labels (N,);
 distances (Q, N) for Q queries (rows) against N gallery columns.
 """
@@ -24,6 +31,9 @@ import numpy as np
 
 # Exponent bits all ones: any key OR-ed with this sorts after every finite distance (excluded items).
 _EXCLUDED = np.int64(0x7FF0_0000_0000_0000)
+# Padding of compacted rows: after every survivor, flagged irrelevant, column 0 (so column lookups stay valid).
+PAD_KEY = _EXCLUDED | np.int64(1)
+_MIN_WIDTH = 8  # narrowest padded row: P@5 and Top-1 read the first positions of every row
 DEFAULT_RECALL_LEVELS = np.linspace(0.0, 1.0, 11)  # the standard 11-point interpolated PR grid
 
 
@@ -188,6 +198,92 @@ class SortedRanking:
         return out
 
 
+def pack_keys(distances: np.ndarray, tags: np.ndarray, n_columns: int, *, out: np.ndarray | None = None
+              ) -> np.ndarray:
+    """Sort keys (..., C) int64 of ``distances`` (..., C) with their low-bit ``tags`` (broadcastable).
+
+    Negative rounding residue (e.g. D_full - D_i) and -0.0 rank as distance 0. ``out``: optional int64 buffer of
+    the same size (reused across calls to avoid page-faulting fresh memory).
+    """
+    D = np.ascontiguousarray(distances, dtype=np.float64)
+    clear = ~np.int64((1 << index_bits(n_columns)) - 1)
+    keys = np.empty(D.shape, dtype=np.int64) if out is None else out.reshape(D.shape)
+    np.bitwise_and(D.view(np.int64), clear, out=keys)
+    np.maximum(keys, 0, out=keys)  # the sign bit makes negative residue a negative int64
+    np.bitwise_or(keys, tags, out=keys)
+    return keys
+
+
+def relevant_index(codes: np.ndarray, rows: np.ndarray, gallery: np.ndarray, columns: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (Q, R) in ``columns`` of each query row's relevant items and their validity mask (Q, R).
+
+    R = the largest class in the gallery; rows with fewer relevant items are padded (mask False) with a valid
+    position. Used to read the relevant keys of a row without scanning or sorting it.
+    """
+    cols = np.arange(codes.shape[0]) if columns is None else np.asarray(columns)
+    inside = gallery[cols]
+    pos = np.flatnonzero(inside)  # positions of gallery columns
+    col_codes = codes[cols[pos]]
+    by_class = pos[np.argsort(col_codes, kind="stable")]
+    n_classes = int(codes.max()) + 1
+    counts = np.bincount(col_codes, minlength=n_classes)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    width = max(1, int(counts.max()) if counts.size else 1)
+    q_codes = codes[rows]
+    k = np.arange(width)[None, :]
+    valid = k < counts[q_codes][:, None]
+    idx = np.minimum(starts[q_codes][:, None] + k, max(0, by_class.size - 1))
+    found = by_class[idx] if by_class.size else np.zeros(idx.shape, dtype=np.int64)
+    valid &= cols[found] != rows[:, None]  # the query itself is never relevant
+    return found.astype(np.int64), valid
+
+
+def _group_widths(counts: np.ndarray) -> np.ndarray:
+    """Padded width of each row: the next power of two >= its survivor count (at least _MIN_WIDTH)."""
+    c = np.maximum(counts, _MIN_WIDTH)
+    return np.left_shift(1, np.ceil(np.log2(c)).astype(np.int64))
+
+
+def rank_relevant(keys: np.ndarray, rel_flat: np.ndarray, rel_valid: np.ndarray, n_rel: np.ndarray, *,
+                  single: bool = False):
+    """Sorted survivor rows of ``keys`` (Q, C) int64: what AP/P@k/Top-1/PR need, without sorting whole rows.
+
+    ``rel_flat`` (Q, R) flat indices into ``keys`` of each row's relevant items (``rel_valid`` (Q, R) marks the
+    real ones), ``n_rel`` (Q,) their number. Yields ``(rows, SortedRanking)`` groups covering every row that has
+    a relevant item; rows of one group share a padded width. ``single=True``: one group of the largest width
+    (a plain ranking of every row, e.g. for the confusion matrix).
+    """
+    n_rows, width = keys.shape
+    flat = keys.reshape(-1)
+    last = np.where(rel_valid, np.take(flat, rel_flat), -1).max(axis=1)  # largest relevant key per row (Q,)
+    survive = keys <= last[:, None]  # rows without relevant items: last = -1, nothing survives
+    counts = np.count_nonzero(survive, axis=1)
+    where = np.flatnonzero(survive)
+    has = counts > 0
+    if single:
+        w = max(_MIN_WIDTH, int(counts.max()) if n_rows else 0)
+        widths = np.where(has, w, 0)
+    else:
+        widths = np.where(has, _group_widths(counts), 0)
+    order = np.argsort(widths, kind="stable")  # rows grouped by width, dataset order inside a group
+    starts = np.zeros(n_rows, dtype=np.int64)
+    starts[order] = np.concatenate([[0], np.cumsum(widths[order])[:-1]])  # each row's offset in the buffer
+    buf = np.full(int(widths.sum()), PAD_KEY, dtype=np.int64)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    dest = np.repeat(starts - first, counts) + np.arange(where.size)  # row offset + position within the row
+    buf[dest] = flat[where]
+    bounds = np.flatnonzero(np.diff(widths[order])) + 1
+    for group in np.split(order, bounds):
+        w = int(widths[group[0]]) if group.size else 0
+        if w == 0:
+            continue
+        start = int(starts[group[0]])
+        rows_keys = buf[start:start + w * group.size].reshape(group.size, w)
+        rows_keys.sort(axis=1)
+        yield group, SortedRanking(rows_keys, n_rel[group])
+
+
 def rank_rows(distances: np.ndarray, tags: np.ndarray, n_rel: np.ndarray, n_columns: int, *,
               out: np.ndarray | None = None) -> SortedRanking:
     """Sort rows of ``distances`` (..., C) float64 with their ``tags`` (broadcastable to it) into keys.
@@ -198,14 +294,8 @@ def rank_rows(distances: np.ndarray, tags: np.ndarray, n_rel: np.ndarray, n_colu
     ``distances`` may carry tiny negative rounding residue (e.g. D_full - D_i): it ranks as 0. ``out`` is an
     optional int64 buffer of the same shape (reused across calls to avoid page-faulting fresh memory).
     """
-    D = np.ascontiguousarray(distances, dtype=np.float64)
-    shape = D.shape
-    width = shape[-1]
-    clear = ~np.int64((1 << index_bits(n_columns)) - 1)
-    keys = np.empty(shape, dtype=np.int64) if out is None else out.reshape(shape)
-    np.bitwise_and(D.view(np.int64), clear, out=keys)
-    np.maximum(keys, 0, out=keys)  # negative residue and -0.0 (sign bit set) rank as distance 0
-    np.bitwise_or(keys, tags, out=keys)
+    keys = pack_keys(distances, tags, n_columns, out=out)
+    width = keys.shape[-1]
     keys.sort(axis=-1)
     keys2 = keys.reshape(-1, width)
     reps = keys2.shape[0] // n_rel.shape[0]
@@ -318,18 +408,23 @@ def evaluate(
     gallery_idx = np.flatnonzero(gallery)
     G = A[gallery_idx]
     k5 = min(5, max(1, gallery_idx.shape[0]))
+    width = gallery_idx.shape[0]
+    buffer = np.empty(min(block_size, max(1, queries.shape[0])) * width, dtype=np.int64)
     for start in range(0, queries.shape[0], block_size):
         rows = queries[start:start + block_size]
         D = squared_distances(A[rows], G)
-        tags = sort_tags(codes, rows, gallery, gallery_idx)
-        ranking = rank_rows(D, tags, relevant_counts(codes, rows, gallery), n)
-        ap[rows] = ranking.average_precision()
-        p5[rows] = ranking.precision_at(k5)
-        hit1[rows] = ranking.precision_at(1)
-        pr = ranking.interpolated_pr(levels)
-        scored = ranking.n_rel > 0
-        pr_sum += pr[scored].sum(axis=0)
-        n_scored += int(scored.sum())
+        keys = pack_keys(D, sort_tags(codes, rows, gallery, gallery_idx), n, out=buffer[:D.size])
+        del D  # at most one block of distances and one of keys exist at a time
+        rel_pos, rel_valid = relevant_index(codes, rows, gallery, gallery_idx)
+        rel_flat = rel_pos + (np.arange(rows.shape[0]) * width)[:, None]
+        n_rel = relevant_counts(codes, rows, gallery)
+        for group, ranking in rank_relevant(keys, rel_flat, rel_valid, n_rel):
+            q = rows[group]
+            ap[q] = ranking.average_precision()
+            p5[q] = ranking.precision_at(k5)
+            hit1[q] = ranking.precision_at(1)
+            pr_sum += ranking.interpolated_pr(levels).sum(axis=0)
+            n_scored += int(group.shape[0])
     n_without = int(queries.shape[0] - n_scored)
     precision = pr_sum / n_scored if n_scored else np.full(levels.shape[0], np.nan)
     return RetrievalResult(

@@ -14,7 +14,7 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 
 from service.errors import AnalysisError
-from service.retrieval import SortedRanking, rank_rows, relevant_counts, sort_tags
+from service.retrieval import PAD_KEY, SortedRanking, pack_keys, rank_relevant, relevant_counts, relevant_index, sort_tags
 
 # Rows ranked per call when a stack of distance matrices is evaluated: bounds the int64 key buffer
 # (rows x N x 8 bytes, about 23 MB at N = 600) while keeping numpy's per-call overhead negligible.
@@ -25,7 +25,8 @@ class ScaleTerms:
     """Leave-one-out retrieval among the N shapes of X (N, 2T), as per-scale terms (T, N, N) float64.
 
     ``codes`` (N,) integer class codes. Every shape is both a query and a gallery item (restrict a protocol by
-    building ScaleTerms on the subset of rows). Memory: 8 T N^2 bytes (92 MB at N = 600, T = 32).
+    building ScaleTerms on the subset of rows). Memory: 8 T N^2 bytes (92 MB at N = 600, T = 32), C-contiguous
+    so that each term D_i is one contiguous (N, N) block (a strided layout makes every sum of terms 30x slower).
     """
 
     def __init__(self, X: np.ndarray, codes: np.ndarray):
@@ -36,9 +37,16 @@ class ScaleTerms:
             raise AnalysisError(f"{X.shape[0]} descriptors but {codes.shape[0]} labels")
         self.N, self.T = X.shape[0], X.shape[1] // 2
         self.codes = codes
-        mean_part, max_part = X[:, : self.T].T, X[:, self.T:].T  # (T, N) each
-        terms = np.square(mean_part[:, :, None] - mean_part[:, None, :])
-        terms += np.square(max_part[:, :, None] - max_part[:, None, :])
+        mean_part = np.ascontiguousarray(X[:, : self.T].T)  # (T, N)
+        max_part = np.ascontiguousarray(X[:, self.T:].T)
+        terms = np.empty((self.T, self.N, self.N))
+        scratch = np.empty((self.N, self.N))
+        for i in range(self.T):  # one scale at a time: no (T, N, N) temporary besides the result
+            np.subtract.outer(mean_part[i], mean_part[i], out=terms[i])
+            np.square(terms[i], out=terms[i])
+            np.subtract.outer(max_part[i], max_part[i], out=scratch)
+            np.square(scratch, out=scratch)
+            terms[i] += scratch
         self.terms = terms  # (T, N, N)
         self.full = terms.sum(axis=0)  # (N, N)
         rows = np.arange(self.N)
@@ -46,6 +54,7 @@ class ScaleTerms:
         self.tags = sort_tags(codes, rows, gallery)  # (N, N)
         self.n_rel = relevant_counts(codes, rows, gallery)  # (N,)
         self.scored = self.n_rel > 0
+        self.rel_pos, self.rel_valid = relevant_index(codes, rows, gallery)  # (N, R) each
         self._buffer = np.empty(0, dtype=np.int64)
 
     # -- distance matrices -------------------------------------------------------------------------------
@@ -65,12 +74,46 @@ class ScaleTerms:
 
     # -- ranking -----------------------------------------------------------------------------------------
 
+    def _keys(self, D: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+        """Sort keys (S * Q, N) of a stack of distance rows, in a reused buffer."""
+        tags = self.tags if rows is None else self.tags[rows]
+        if self._buffer.size < D.size:
+            self._buffer = np.empty(D.size, dtype=np.int64)
+        return pack_keys(D, tags, self.N, out=self._buffer[:D.size]).reshape(-1, self.N)
+
+    def _relevant(self, n_mats: int, rows: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Flat key indices (S * Q, R) of the relevant items of a stack of S matrices of Q rows, validity, n_rel."""
+        pos = self.rel_pos if rows is None else self.rel_pos[rows]
+        valid = self.rel_valid if rows is None else self.rel_valid[rows]
+        n_rel = self.n_rel if rows is None else self.n_rel[rows]
+        q = pos.shape[0]
+        offsets = (np.arange(n_mats * q) * self.N).reshape(n_mats, q, 1)
+        flat = (pos[None, :, :] + offsets).reshape(n_mats * q, -1)
+        return flat, np.tile(valid, (n_mats, 1)), np.tile(n_rel, n_mats)
+
+    def _ap_block(self, D: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+        """AP (S * Q,) of a stack (S, Q, N) (rows: the query of each of the Q rows, None = all N)."""
+        keys = self._keys(D, rows)
+        flat, valid, n_rel = self._relevant(keys.shape[0] // (self.N if rows is None else rows.size), rows)
+        out = np.full(keys.shape[0], np.nan)
+        for group, ranking in rank_relevant(keys, flat, valid, n_rel):
+            out[group] = ranking.average_precision()
+        return out
+
     def rank(self, D: np.ndarray) -> SortedRanking:
-        """Rank one distance matrix (N, N) (or a small stack (S, N, N)) with the leave-one-out tags."""
-        size = D.size
-        if self._buffer.size < size:
-            self._buffer = np.empty(size, dtype=np.int64)
-        return rank_rows(D, self.tags, self.n_rel, self.N, out=self._buffer[:size])
+        """Ranking of one distance matrix (N, N) with the leave-one-out tags: every row, truncated after its last
+        relevant item (later positions hold padding flagged irrelevant; unscored rows hold padding only)."""
+        keys = self._keys(D, None)
+        flat, valid, n_rel = self._relevant(1, None)
+        width = 8
+        out = None
+        for group, ranking in rank_relevant(keys, flat, valid, n_rel, single=True):
+            width = ranking.keys.shape[1]
+            out = np.full((self.N, width), PAD_KEY, dtype=np.int64)
+            out[group] = ranking.keys
+        if out is None:
+            out = np.full((self.N, width), PAD_KEY, dtype=np.int64)
+        return SortedRanking(out, self.n_rel)
 
     def ap(self, D: np.ndarray) -> np.ndarray:
         """Per-query AP of a distance matrix (N, N) -> (N,) or a stack (S, N, N) -> (S, N); NaN if unscored."""
@@ -78,20 +121,16 @@ class ScaleTerms:
         flat = D.reshape(-1, self.N, self.N)
         out = np.empty((flat.shape[0], self.N))
         for start, stop in self._chunks(flat.shape[0]):
-            out[start:stop] = self.rank(flat[start:stop]).average_precision().reshape(stop - start, self.N)
+            out[start:stop] = self._ap_block(flat[start:stop], None).reshape(stop - start, self.N)
         return out.reshape(*lead, self.N)
 
     def ap_rows(self, D: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """Per-query AP of a stack (S, Q, N) of distance rows for the queries ``rows`` (Q,) -> (S, Q)."""
         out = np.empty(D.shape[:2])
         step = max(1, _ROWS_PER_CALL // max(1, rows.size))
-        need = min(D.shape[0], step) * rows.size * self.N
-        if self._buffer.size < need:
-            self._buffer = np.empty(need, dtype=np.int64)
         for start in range(0, D.shape[0], step):
             chunk = D[start:start + step]
-            ranking = rank_rows(chunk, self.tags[rows], self.n_rel[rows], self.N, out=self._buffer[:chunk.size])
-            out[start:start + step] = ranking.average_precision().reshape(chunk.shape[0], rows.size)
+            out[start:start + step] = self._ap_block(chunk, rows).reshape(chunk.shape[0], rows.size)
         return out
 
     def mean_ap(self, ap: np.ndarray) -> np.ndarray:
