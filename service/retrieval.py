@@ -198,18 +198,20 @@ class SortedRanking:
         return out
 
 
-def pack_keys(distances: np.ndarray, tags: np.ndarray, n_columns: int, *, out: np.ndarray | None = None
-              ) -> np.ndarray:
+def pack_keys(distances: np.ndarray, tags: np.ndarray, n_columns: int, *, out: np.ndarray | None = None,
+              non_negative: bool = False) -> np.ndarray:
     """Sort keys (..., C) int64 of ``distances`` (..., C) with their low-bit ``tags`` (broadcastable).
 
-    Negative rounding residue (e.g. D_full - D_i) and -0.0 rank as distance 0. ``out``: optional int64 buffer of
-    the same size (reused across calls to avoid page-faulting fresh memory).
+    Negative rounding residue (e.g. D_full - D_i) and -0.0 rank as distance 0; ``non_negative=True`` promises
+    there is none (sums of squares), which saves a pass. ``out``: optional int64 buffer of the same size
+    (reused across calls to avoid page-faulting fresh memory).
     """
     D = np.ascontiguousarray(distances, dtype=np.float64)
     clear = ~np.int64((1 << index_bits(n_columns)) - 1)
     keys = np.empty(D.shape, dtype=np.int64) if out is None else out.reshape(D.shape)
     np.bitwise_and(D.view(np.int64), clear, out=keys)
-    np.maximum(keys, 0, out=keys)  # the sign bit makes negative residue a negative int64
+    if not non_negative:
+        np.maximum(keys, 0, out=keys)  # the sign bit makes negative residue a negative int64
     np.bitwise_or(keys, tags, out=keys)
     return keys
 
@@ -239,10 +241,11 @@ def relevant_index(codes: np.ndarray, rows: np.ndarray, gallery: np.ndarray, col
     return found.astype(np.int64), valid
 
 
-def _group_widths(counts: np.ndarray) -> np.ndarray:
-    """Padded width of each row: the next power of two >= its survivor count (at least _MIN_WIDTH)."""
+def _group_widths(counts: np.ndarray, n_columns: int) -> np.ndarray:
+    """Padded width of each row: the next power of two >= its survivor count (at least _MIN_WIDTH), capped
+    at the row length (a wider pad would only add sorting work)."""
     c = np.maximum(counts, _MIN_WIDTH)
-    return np.left_shift(1, np.ceil(np.log2(c)).astype(np.int64))
+    return np.minimum(np.left_shift(1, np.ceil(np.log2(c)).astype(np.int64)), max(n_columns, _MIN_WIDTH))
 
 
 def rank_relevant(keys: np.ndarray, rel_flat: np.ndarray, rel_valid: np.ndarray, n_rel: np.ndarray, *,
@@ -257,22 +260,23 @@ def rank_relevant(keys: np.ndarray, rel_flat: np.ndarray, rel_valid: np.ndarray,
     n_rows, width = keys.shape
     flat = keys.reshape(-1)
     last = np.where(rel_valid, np.take(flat, rel_flat), -1).max(axis=1)  # largest relevant key per row (Q,)
-    survive = keys <= last[:, None]  # rows without relevant items: last = -1, nothing survives
-    counts = np.count_nonzero(survive, axis=1)
-    where = np.flatnonzero(survive)
+    # Survivors: rows without relevant items have last = -1, nothing survives. Flat positions are row-major,
+    # so each row's count is a difference of two binary searches (cheaper than a second pass over the rows).
+    where = np.flatnonzero(keys <= last[:, None])
+    counts = np.diff(np.searchsorted(where, np.arange(n_rows + 1) * width))
     has = counts > 0
     if single:
         w = max(_MIN_WIDTH, int(counts.max()) if n_rows else 0)
         widths = np.where(has, w, 0)
     else:
-        widths = np.where(has, _group_widths(counts), 0)
+        widths = np.where(has, _group_widths(counts, width), 0)
     order = np.argsort(widths, kind="stable")  # rows grouped by width, dataset order inside a group
     starts = np.zeros(n_rows, dtype=np.int64)
     starts[order] = np.concatenate([[0], np.cumsum(widths[order])[:-1]])  # each row's offset in the buffer
     buf = np.full(int(widths.sum()), PAD_KEY, dtype=np.int64)
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     dest = np.repeat(starts - first, counts) + np.arange(where.size)  # row offset + position within the row
-    buf[dest] = flat[where]
+    buf[dest] = np.take(flat, where)
     bounds = np.flatnonzero(np.diff(widths[order])) + 1
     for group in np.split(order, bounds):
         w = int(widths[group[0]]) if group.size else 0

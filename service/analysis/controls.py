@@ -29,7 +29,7 @@ def random_weights(T: int, n: int, seed: int) -> np.ndarray:
 def random_control(terms: ScaleTerms, labels: np.ndarray, hard5: list[str], n: int, seed: int) -> dict[str, Any]:
     """mAP and hard-5 mAP under ``n`` random weightings (ranked as one stack of weighted distance matrices)."""
     W = random_weights(terms.T, n, seed)
-    ap = np.concatenate([terms.ap(terms.weighted(W[i:i + 8])) for i in range(0, n, 8)])  # (n, N)
+    ap = np.concatenate([terms.ap(terms.weighted(W[i:i + 8]), non_negative=True) for i in range(0, n, 8)])
     maps = terms.mean_ap(ap)
     hard = stack_subset_map(ap, labels, hard5)
     ddof = 1 if n > 1 else 0

@@ -22,9 +22,12 @@ def interactions(terms: ScaleTerms, map_full: float, map_masked: np.ndarray, *, 
     I, J = np.triu_indices(T, k=1)
     pair_map = np.empty(I.size)
     step = 8
+    buf = np.empty((step, terms.N, terms.N))  # reused: fresh 23 MB stacks cost more in page faults than the sums
     for start in range(0, I.size, step):
         i, j = I[start:start + step], J[start:start + step]
-        D = terms.full[None, :, :] - terms.terms[i] - terms.terms[j]
+        D = buf[: i.size]
+        np.subtract(terms.full[None, :, :], terms.terms[i], out=D)
+        np.subtract(D, terms.terms[j], out=D)
         pair_map[start:start + step] = terms.mean_ap(terms.ap(D))
         if progress is not None:
             progress(min(1.0, (start + step) / I.size))

@@ -29,7 +29,13 @@ class Saliency:
 def saliency(terms: ScaleTerms) -> Saliency:
     """Saliency of every scale of one descriptor (T rankings of D_full - D_i, evaluated as one stack)."""
     ap_full = terms.ap(terms.full)
-    ap_masked = terms.ap(terms.full[None, :, :] - terms.terms)  # (T, N)
+    ap_masked = np.empty((terms.T, terms.N))
+    step = 8
+    buf = np.empty((min(step, terms.T), terms.N, terms.N))  # reused stack of D_full - D_i
+    for start in range(0, terms.T, step):
+        D = buf[: min(step, terms.T - start)]
+        np.subtract(terms.full[None, :, :], terms.terms[start:start + step], out=D)
+        ap_masked[start:start + step] = terms.ap(D)
     map_full = float(terms.mean_ap(ap_full))
     map_masked = terms.mean_ap(ap_masked)
     return Saliency(

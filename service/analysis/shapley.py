@@ -53,7 +53,7 @@ def shapley(terms: ScaleTerms, *, n_permutations: int = 200, n_blocks: int = 20,
             if k == T - 1:
                 value = np.full(mine.size, full_b)  # the full coalition: exact, so the sum check is exact
             else:
-                value = terms.ap_rows(acc, rows).sum(axis=1) / n_scored
+                value = terms.ap_rows(acc, rows, non_negative=True).sum(axis=1) / n_scored
             marginals[mine, P[:, k]] = value - prev
             prev = value
         done += mine.size

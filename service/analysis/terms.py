@@ -16,9 +16,9 @@ import numpy as np
 from service.errors import AnalysisError
 from service.retrieval import PAD_KEY, SortedRanking, pack_keys, rank_relevant, relevant_counts, relevant_index, sort_tags
 
-# Rows ranked per call when a stack of distance matrices is evaluated: bounds the int64 key buffer
-# (rows x N x 8 bytes, about 23 MB at N = 600) while keeping numpy's per-call overhead negligible.
-_ROWS_PER_CALL = 4800
+# Rows ranked per call when a stack of distance matrices is evaluated: the int64 keys (rows x N x 8 bytes,
+# 4.6 MB at N = 600) stay in cache across the passes of one call, and numpy's per-call overhead stays small.
+_ROWS_PER_CALL = 1200
 
 
 class ScaleTerms:
@@ -74,12 +74,12 @@ class ScaleTerms:
 
     # -- ranking -----------------------------------------------------------------------------------------
 
-    def _keys(self, D: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+    def _keys(self, D: np.ndarray, rows: np.ndarray | None, non_negative: bool = False) -> np.ndarray:
         """Sort keys (S * Q, N) of a stack of distance rows, in a reused buffer."""
         tags = self.tags if rows is None else self.tags[rows]
         if self._buffer.size < D.size:
             self._buffer = np.empty(D.size, dtype=np.int64)
-        return pack_keys(D, tags, self.N, out=self._buffer[:D.size]).reshape(-1, self.N)
+        return pack_keys(D, tags, self.N, out=self._buffer[:D.size], non_negative=non_negative).reshape(-1, self.N)
 
     def _relevant(self, n_mats: int, rows: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Flat key indices (S * Q, R) of the relevant items of a stack of S matrices of Q rows, validity, n_rel."""
@@ -91,9 +91,9 @@ class ScaleTerms:
         flat = (pos[None, :, :] + offsets).reshape(n_mats * q, -1)
         return flat, np.tile(valid, (n_mats, 1)), np.tile(n_rel, n_mats)
 
-    def _ap_block(self, D: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+    def _ap_block(self, D: np.ndarray, rows: np.ndarray | None, non_negative: bool) -> np.ndarray:
         """AP (S * Q,) of a stack (S, Q, N) (rows: the query of each of the Q rows, None = all N)."""
-        keys = self._keys(D, rows)
+        keys = self._keys(D, rows, non_negative)
         flat, valid, n_rel = self._relevant(keys.shape[0] // (self.N if rows is None else rows.size), rows)
         out = np.full(keys.shape[0], np.nan)
         for group, ranking in rank_relevant(keys, flat, valid, n_rel):
@@ -115,22 +115,24 @@ class ScaleTerms:
             out = np.full((self.N, width), PAD_KEY, dtype=np.int64)
         return SortedRanking(out, self.n_rel)
 
-    def ap(self, D: np.ndarray) -> np.ndarray:
-        """Per-query AP of a distance matrix (N, N) -> (N,) or a stack (S, N, N) -> (S, N); NaN if unscored."""
+    def ap(self, D: np.ndarray, *, non_negative: bool = False) -> np.ndarray:
+        """Per-query AP of a distance matrix (N, N) -> (N,) or a stack (S, N, N) -> (S, N); NaN if unscored.
+
+        ``non_negative=True``: D is a sum of terms (no subtraction residue to clamp), one pass cheaper."""
         lead = D.shape[:-2]
         flat = D.reshape(-1, self.N, self.N)
         out = np.empty((flat.shape[0], self.N))
         for start, stop in self._chunks(flat.shape[0]):
-            out[start:stop] = self._ap_block(flat[start:stop], None).reshape(stop - start, self.N)
+            out[start:stop] = self._ap_block(flat[start:stop], None, non_negative).reshape(stop - start, self.N)
         return out.reshape(*lead, self.N)
 
-    def ap_rows(self, D: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    def ap_rows(self, D: np.ndarray, rows: np.ndarray, *, non_negative: bool = False) -> np.ndarray:
         """Per-query AP of a stack (S, Q, N) of distance rows for the queries ``rows`` (Q,) -> (S, Q)."""
         out = np.empty(D.shape[:2])
         step = max(1, _ROWS_PER_CALL // max(1, rows.size))
         for start in range(0, D.shape[0], step):
             chunk = D[start:start + step]
-            out[start:start + step] = self._ap_block(chunk, rows).reshape(chunk.shape[0], rows.size)
+            out[start:start + step] = self._ap_block(chunk, rows, non_negative).reshape(chunk.shape[0], rows.size)
         return out
 
     def mean_ap(self, ap: np.ndarray) -> np.ndarray:
