@@ -23,11 +23,13 @@ def interactions(terms: ScaleTerms, map_full: float, map_masked: np.ndarray, *, 
     pair_map = np.empty(I.size)
     step = 8
     buf = np.empty((step, terms.N, terms.N))  # reused: fresh 23 MB stacks cost more in page faults than the sums
+    single_masked = np.empty((terms.N, terms.N))
     for start in range(0, I.size, step):
-        i, j = I[start:start + step], J[start:start + step]
-        D = buf[: i.size]
-        np.subtract(terms.full[None, :, :], terms.terms[i], out=D)
-        np.subtract(D, terms.terms[j], out=D)
+        D = buf[: min(step, I.size - start)]
+        for k, (i, j) in enumerate(zip(I[start:start + step], J[start:start + step])):
+            if start + k == 0 or i != I[start + k - 1]:  # pairs come grouped by i: D_full - D_i once per i
+                np.subtract(terms.full, terms.terms[i], out=single_masked)
+            np.subtract(single_masked, terms.terms[j], out=D[k])  # (D_full - D_i) - D_j
         pair_map[start:start + step] = terms.mean_ap(terms.ap(D))
         if progress is not None:
             progress(min(1.0, (start + step) / I.size))
