@@ -126,10 +126,13 @@ def sort_tags(codes: np.ndarray, rows: np.ndarray, gallery: np.ndarray, columns:
     ``gallery`` (N,) bool) also get the exponent bits set so that they sort after every finite distance.
     """
     cols = np.arange(codes.shape[0]) if columns is None else np.asarray(columns)
-    irrelevant = codes[rows][:, None] != codes[cols][None, :]
-    excluded = (rows[:, None] == cols[None, :]) | ~gallery[cols][None, :]
-    tags = (cols.astype(np.int64) << 1)[None, :] | irrelevant | excluded
-    tags[excluded] |= _EXCLUDED
+    base = np.where(gallery[cols], cols.astype(np.int64) << 1, (cols.astype(np.int64) << 1) | 1 | _EXCLUDED)
+    tags = np.bitwise_or(base[None, :], codes[rows][:, None] != codes[cols][None, :])
+    # The query itself, wherever it is a column: found by binary search in the sorted column positions.
+    order = np.argsort(cols, kind="stable")
+    at = np.minimum(np.searchsorted(cols[order], rows), cols.shape[0] - 1)
+    own = np.flatnonzero(cols[order[at]] == rows)
+    tags[own, order[at[own]]] |= _EXCLUDED | 1
     return tags
 
 
