@@ -132,11 +132,7 @@ def validate_mesh(vertices: np.ndarray, faces: np.ndarray, *, min_vertices: int 
     n = vertices.shape[0]
     if not np.issubdtype(faces.dtype, np.integer):
         raise MeshParseError(f"face indices must be integers, got dtype {faces.dtype}")
-    if faces.min() < 0 or faces.max() >= n:
-        bad = int(np.flatnonzero((faces < 0).any(axis=1) | (faces >= n).any(axis=1))[0])
-        raise MeshParseError(
-            f"face {bad} references vertex {faces[bad].tolist()} but the mesh has {n} vertices (0..{n - 1})"
-        )
+    _check_face_indices(faces, n)
     if min_vertices is not None and n < min_vertices:
         raise TooFewVerticesError(f"the mesh has {n} vertices; at least {min_vertices} are needed (K + 1)")
 
@@ -171,6 +167,15 @@ def validate_mesh(vertices: np.ndarray, faces: np.ndarray, *, min_vertices: int 
         )
 
 
+def _check_face_indices(faces: np.ndarray, n: int) -> None:
+    """MeshParseError naming the first face whose indices are outside 0..n-1."""
+    if faces.size and (faces.min() < 0 or faces.max() >= n):
+        bad = int(np.flatnonzero((faces < 0).any(axis=1) | (faces >= n).any(axis=1))[0])
+        raise MeshParseError(
+            f"face {bad} references vertex {faces[bad].tolist()} but the mesh has {n} vertices (0..{n - 1})"
+        )
+
+
 def _zero_area(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m,) bool: triangles whose area is zero relative to their size (see ``DEGENERATE_RELATIVE_AREA``)."""
     v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
@@ -184,7 +189,9 @@ def repair_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np
 
     Returns new (vertices (n', 3), faces (m', 3)); surviving vertices keep their relative order.
     """
-    vertices, faces = _merge_identical_vertices(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
+    vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    _check_face_indices(faces, len(vertices))  # indexing with an out-of-range face would be an IndexError
+    vertices, faces = _merge_identical_vertices(vertices, faces)
     finite_faces = np.isfinite(vertices[faces]).all(axis=(1, 2))
     faces = faces[finite_faces]
     repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
