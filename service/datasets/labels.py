@@ -32,7 +32,8 @@ def read_labels(dataset_dir: str | Path) -> list[LabelledFile]:
     """Read ``dataset_dir/labels.csv`` in file order; DatasetError on anything that would break a run later.
 
     Checked: the file exists and has ``file`` and ``class`` columns, at least one row, no empty value, no
-    absolute or duplicate path, and every mesh file exists (the first few missing ones are listed).
+    absolute, escaping (``..``) or duplicate path, no control character, and every mesh file exists (the first
+    few missing ones are listed).
     """
     root = Path(dataset_dir).expanduser().resolve()
     if not root.is_dir():
@@ -61,7 +62,7 @@ def read_labels(dataset_dir: str | Path) -> list[LabelledFile]:
 
     entries: list[LabelledFile] = []
     seen: dict[str, int] = {}
-    empty, absolute, duplicates, missing = [], [], [], []
+    empty, absolute, duplicates, missing, escaping, unprintable = [], [], [], [], [], []
     for line, row in rows:
         rel = (row.get(FILE_COLUMN) or "").strip()
         label = (row.get(CLASS_COLUMN) or "").strip()
@@ -70,6 +71,13 @@ def read_labels(dataset_dir: str | Path) -> list[LabelledFile]:
             continue
         if PurePosixPath(rel).is_absolute() or Path(rel).is_absolute():
             absolute.append(rel)
+            continue
+        # '..' would read files outside the dataset folder (symlinks inside it stay allowed)
+        if ".." in PurePosixPath(rel.replace("\\", "/")).parts:
+            escaping.append(rel)
+            continue
+        if not label.isprintable() or not rel.isprintable():  # labels end up in reports, logs and the API
+            unprintable.append(f"line {line}")
             continue
         path = (root / rel).resolve()
         key = str(path)
@@ -85,6 +93,10 @@ def read_labels(dataset_dir: str | Path) -> list[LabelledFile]:
         raise DatasetError(f"{labels_path}: empty file or class at {_first(empty)}")
     if absolute:
         raise DatasetError(f"{labels_path}: paths must be relative to the dataset folder: {_first(absolute)}")
+    if escaping:
+        raise DatasetError(f"{labels_path}: paths must stay inside the dataset folder (no '..'): {_first(escaping)}")
+    if unprintable:
+        raise DatasetError(f"{labels_path}: control characters in a file or class at {_first(unprintable)}")
     if duplicates:
         raise DatasetError(f"{labels_path}: duplicate paths: {_first(duplicates)}")
     if missing:
