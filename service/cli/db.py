@@ -31,7 +31,8 @@ def ingest_dataset(dataset_dir: str | Path, *, dataset: str | None = None,
                    settings: Settings | None = None) -> IngestSummary:
     """Store every file of ``DATASET_DIR/labels.csv`` (label, bytes, upload order) as a queued mesh.
 
-    Files whose bytes are already in the dataset are skipped (re-running ingest adds nothing).
+    Files whose bytes are already in the dataset are skipped (re-running ingest adds nothing). A file over
+    ``max_upload_bytes`` raises ``FileTooLargeError`` and nothing is stored (one transaction).
     """
     from service.datasets.labels import read_labels
 
@@ -45,6 +46,12 @@ def ingest_dataset(dataset_dir: str | Path, *, dataset: str | None = None,
         ds = repo.get_or_create_dataset(session, summary.dataset)
         for entry in entries:
             name = _mesh_name(Path(entry.path), root)
+            size = Path(entry.path).stat().st_size
+            if size > settings.max_upload_bytes:  # refuse before reading it into memory and the database
+                from service.errors import FileTooLargeError
+
+                raise FileTooLargeError(f"{name}: {size} bytes exceeds the limit of {settings.max_upload_bytes} "
+                                        "(SCALESCOPE_MAX_UPLOAD_BYTES); nothing was ingested")
             data = Path(entry.path).read_bytes()
             try:
                 mesh = repo.add_mesh(session, ds, data, name=name, fmt=Path(entry.path).suffix, label=entry.label)

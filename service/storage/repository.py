@@ -131,7 +131,9 @@ def add_mesh(
     when the caller already parsed the file; otherwise the compute task fills them in.
     """
     if not data:
-        raise ScaleScopeError("refusing to store an empty mesh file")
+        from service.errors import EmptyFileError
+
+        raise EmptyFileError(f"{name}: the file is empty; refusing to store it")
     digest = sha256_hex(data)
     existing = find_mesh_by_sha(session, dataset.id, digest)
     if existing is not None:
