@@ -1,0 +1,359 @@
+"""Faults with real processes on loopback: each test runs on a PRIVATE PostgreSQL and Redis (tests/faultkit.py),
+so killing and restarting them does not disturb other tests or colleagues.
+
+- a Celery worker SIGKILLed while one child computes a FAUST spectrum and the other runs an analysis;
+- Redis restarted (killed) while tasks are queued and a worker is busy;
+- PostgreSQL restarted (crashed, ``-m immediate``) while two worker processes write;
+- the API (gunicorn) killed and started again in the middle of a stream of uploads;
+- and the short (~20 s) version of the soak of bench/soak.py.
+
+After recovery every accepted mesh is ``done`` (or ``failed`` with a reason), each has exactly one spectrum per
+(mesh, k_max) and exactly one descriptor per parameter set of the grid, and analyses finish (or fail) and can be
+re-run. All waits have deadlines; every process started is stopped in a ``finally``.
+
+These are the slowest tests of the suite (a redelivery waits for the visibility timeout, 12 s here).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select
+
+from service.config import Settings
+from service.pipeline import descriptor_grid, required_k_max
+from service.storage import repository as repo
+from service.storage.db import dispose_engines, session_scope
+from service.storage.models import Analysis, Dataset, Descriptor, Figure, Mesh, Spectrum
+from tests import faultkit
+from tests.conftest import ellipsoid_off, shared_dataset
+
+pytestmark = pytest.mark.services
+
+TIME_LIMIT = 6  # seconds; visibility timeout = 1.2 * 6 + 5 = 12 s: how long a killed worker's task waits
+
+
+@dataclass
+class Stack:
+    """Private servers and the settings/environment that bind workers, API and this process to them."""
+
+    pg: faultkit.PrivatePostgres
+    redis: faultkit.PrivateRedis
+    settings: Settings
+    env: dict[str, str]
+    queue: str
+    producer: object
+    logs: Path
+
+    @property
+    def grid(self):
+        return descriptor_grid(self.settings.k, self.settings.t)
+
+    @property
+    def k_max(self) -> int:
+        return required_k_max(self.grid, self.settings)
+
+    def worker(self, name: str, concurrency: int = 1) -> faultkit.Service:
+        worker = faultkit.celery_worker(self.env, self.logs / f"{name}.log", concurrency=concurrency)
+        worker.wait_for_log(" ready.", timeout=60)
+        return worker
+
+
+@pytest.fixture()
+def stack(tmp_path):
+    if faultkit.shutil.which("redis-server") is None:
+        pytest.skip("redis-server not installed")
+    try:
+        pg = faultkit.PrivatePostgres()
+    except (RuntimeError, KeyError) as exc:  # no server binaries, or no postgres user to run them as
+        pytest.skip(f"cannot start a private PostgreSQL: {exc}")
+    redis_server = None
+    try:
+        redis_server = faultkit.PrivateRedis(tmp_path / "redis")
+        url = pg.create_database("faults")
+        queue = f"faults-{uuid.uuid4().hex[:8]}"
+        settings = Settings(database_url=url, broker_url=redis_server.url(), workers=1, task_time_limit=TIME_LIMIT)
+        env = faultkit.service_env(url, redis_server.url(), queue, SCALESCOPE_TASK_TIME_LIMIT=str(TIME_LIMIT),
+                                   SCALESCOPE_LOG_LEVEL="INFO")
+        logs = tmp_path / "logs"
+        logs.mkdir()
+        yield Stack(pg, redis_server, settings, env, queue, faultkit.producer(redis_server.url(), queue, TIME_LIMIT),
+                    logs)
+    finally:
+        dispose_engines()  # pooled connections to the private server must not outlive it
+        if redis_server is not None:
+            redis_server.close()
+        pg.close()
+
+
+def faust_files(n: int) -> list[tuple[str, bytes]]:
+    root = shared_dataset("faust-5k")
+    paths = sorted((root / "meshes").glob("*.off"))[:n]
+    return [(p.name, p.read_bytes()) for p in paths]
+
+
+def small_files(n: int, seed: int = 0) -> list[tuple[str, bytes]]:
+    """Noisy ellipsoids of 162 vertices in 3 shape classes (dense solve, ~0.1 s each)."""
+    axes = [(1, 1, 1), (1, 1.6, 1), (1, 1, 2.2)]
+    return [(f"e{seed}-{i}.off", ellipsoid_off(axes[i % 3], seed=seed * 1000 + i)) for i in range(n)]
+
+
+def add_meshes(stack: Stack, files: list[tuple[str, bytes]], prefix: str) -> tuple[int, list[int]]:
+    with session_scope(stack.settings) as session:
+        dataset = repo.get_or_create_dataset(session, f"{prefix}-{uuid.uuid4().hex[:6]}")
+        ids = [repo.add_mesh(session, dataset, data, name=name, fmt="off", label=f"c{i % 3}").id
+               for i, (name, data) in enumerate(files)]
+        return dataset.id, ids
+
+
+def statuses(stack: Stack, ids: list[int]) -> dict[int, str]:
+    with session_scope(stack.settings) as session:
+        return dict(session.execute(select(Mesh.id, Mesh.status).where(Mesh.id.in_(ids))).all())
+
+
+def wait_final(stack: Stack, ids: list[int], timeout: float, logs: list[faultkit.Service] = ()) -> dict[int, str]:
+    def final():
+        current = statuses(stack, ids)
+        return current if all(s in ("done", "failed") for s in current.values()) else None
+
+    try:
+        return faultkit.wait_until(final, timeout, f"meshes {ids} done or failed", interval=0.25)
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}: {statuses(stack, ids)}\n" + "\n---\n".join(w.log() for w in logs)) from None
+
+
+def assert_rows_exact(stack: Stack, ids: list[int]) -> None:
+    """Every mesh done, with one spectrum at k_max and exactly one descriptor per key of the grid."""
+    n_keys = 2 * len(stack.grid)
+    with session_scope(stack.settings) as session:
+        meshes = {m.id: m for m in session.scalars(select(Mesh).where(Mesh.id.in_(ids)))}
+        spectra = dict(session.execute(select(Spectrum.mesh_id, func.count()).where(Spectrum.mesh_id.in_(ids))
+                                       .group_by(Spectrum.mesh_id)).all())
+        k_max = dict(session.execute(select(Spectrum.mesh_id, Spectrum.k_max).where(Spectrum.mesh_id.in_(ids))).all())
+        keys = session.execute(select(Descriptor.mesh_id, func.count(), func.count(Descriptor.key.distinct()))
+                               .where(Descriptor.mesh_id.in_(ids)).group_by(Descriptor.mesh_id)).all()
+        vectors = session.execute(select(Descriptor.mesh_id, Descriptor.T, func.length(Descriptor.vector))
+                                  .where(Descriptor.mesh_id.in_(ids))).all()
+    for mesh_id in ids:
+        mesh = meshes[mesh_id]
+        assert (mesh.status, mesh.error) == ("done", None), (mesh_id, mesh.status, mesh.error)
+        assert mesh.n_vertices and mesh.area
+        assert spectra.get(mesh_id) == 1 and k_max[mesh_id] == stack.k_max, mesh_id
+    assert {m: (n, d) for m, n, d in keys} == {m: (n_keys, n_keys) for m in ids}
+    assert all(length == 2 * T * 8 for _, T, length in vectors)  # no half-written vector
+
+
+# ------------------------------------------------------------------------------------------------ worker kill
+
+
+def test_worker_sigkilled_mid_spectrum_and_mid_analysis(stack):
+    from workers.tasks import analysis_parameters
+
+    worker = stack.worker("w1", concurrency=2)
+    workers = [worker]
+    try:
+        dataset_a, small = add_meshes(stack, small_files(12), "analysis")
+        faultkit.send_meshes(stack.producer, stack.queue, small)
+        wait_final(stack, small, 60, workers)
+        with session_scope(stack.settings) as session:
+            analysis_id = repo.create_analysis(session, session.get(Dataset, dataset_a),
+                                               analysis_parameters(n_random=5)).id
+        _, faust = add_meshes(stack, faust_files(3), "faust")
+        faultkit.send_analysis(stack.producer, stack.queue, analysis_id)
+        faultkit.send_meshes(stack.producer, stack.queue, faust)
+
+        def both_in_flight():
+            with session_scope(stack.settings) as session:
+                running = session.get(Analysis, analysis_id).status == "running"
+            return running and "computing" in statuses(stack, faust).values()
+
+        faultkit.wait_until(both_in_flight, 30, "an analysis running and a FAUST mesh computing", interval=0.02)
+        worker.kill()  # the main process and both pool children, no cleanup
+        with session_scope(stack.settings) as session:
+            assert session.get(Analysis, analysis_id).status == "running"  # left behind mid-run
+        killed = [m for m, s in statuses(stack, faust).items() if s == "computing"]
+        assert killed
+        with session_scope(stack.settings) as session:  # the killed computation wrote nothing
+            assert session.scalar(select(func.count()).select_from(Spectrum)
+                                  .where(Spectrum.mesh_id.in_(killed))) == 0
+
+        workers.append(stack.worker("w2", concurrency=2))  # redelivery after the visibility timeout
+        wait_final(stack, faust, 90, workers)
+        assert_rows_exact(stack, small + faust)
+
+        def analysis_final():
+            with session_scope(stack.settings) as session:
+                analysis = session.get(Analysis, analysis_id)
+                return analysis.status if analysis.status in ("done", "failed") else None
+
+        assert faultkit.wait_until(analysis_final, 60, "the analysis") == "done"
+        with session_scope(stack.settings) as session:
+            figures = session.scalar(select(func.count()).select_from(Figure).where(Figure.analysis_id == analysis_id))
+            analysis = session.get(Analysis, analysis_id)
+            assert analysis.results["config"]["n_shapes"] == 12 and analysis.report and figures > 0
+            analysis.status = "queued"  # re-run the same analysis: it replaces its results and figures
+        faultkit.send_analysis(stack.producer, stack.queue, analysis_id)
+        faultkit.wait_until(lambda: analysis_final() == "done" and _finished_after_requeue(stack, analysis_id),
+                            60, "the re-run")
+        with session_scope(stack.settings) as session:
+            assert session.scalar(select(func.count()).select_from(Figure)
+                                  .where(Figure.analysis_id == analysis_id)) == figures
+    finally:
+        for w in workers:
+            w.stop()
+
+
+def _finished_after_requeue(stack: Stack, analysis_id: int) -> bool:
+    with session_scope(stack.settings) as session:
+        analysis = session.get(Analysis, analysis_id)
+        return analysis.finished_at is not None and analysis.started_at is not None and \
+            analysis.finished_at > analysis.started_at and analysis.stage == "done"
+
+
+# ------------------------------------------------------------------------------------------------ Redis
+
+
+def test_redis_killed_while_tasks_are_queued(stack):
+    worker = stack.worker("w1", concurrency=1)
+    workers = [worker]
+    try:
+        _, faust = add_meshes(stack, faust_files(1), "redis-faust")
+        _, small = add_meshes(stack, small_files(5, seed=1), "redis-small")
+        faultkit.send_meshes(stack.producer, stack.queue, faust + small)  # one busy child, five queued
+        faultkit.wait_until(lambda: statuses(stack, faust)[faust[0]] == "computing", 30, "the FAUST mesh computing",
+                            interval=0.02)
+        import redis
+
+        queued = redis.Redis(port=stack.redis.port).llen(stack.queue)
+        assert queued >= 4  # still in the broker when it dies
+        stack.redis.restart(crash=True, down_seconds=1.0)  # SIGKILL: only the append-only file survives
+        ids = faust + small
+        wait_final(stack, ids, 90, workers)  # the same worker reconnects and drains the queue
+        assert_rows_exact(stack, ids)
+    finally:
+        for w in workers:
+            w.stop()
+
+
+# ------------------------------------------------------------------------------------------------ PostgreSQL
+
+
+def test_postgres_crashed_while_workers_write(stack):
+    worker = stack.worker("w1", concurrency=2)
+    try:
+        _, ids = add_meshes(stack, small_files(10, seed=2) + faust_files(2), "pg")
+        faultkit.send_meshes(stack.producer, stack.queue, ids)
+        faultkit.wait_until(lambda: list(statuses(stack, ids).values()).count("done") >= 2, 60, "two meshes done",
+                            interval=0.02)
+        stack.pg.restart("immediate", down_seconds=2.0)  # a crash: connections cut, WAL recovery on start
+        final = wait_final(stack, ids, 120, [worker])
+        assert set(final.values()) == {"done"}, final
+        assert_rows_exact(stack, ids)
+        assert "OperationalError" in worker.log(200_000)  # the fault really hit the workers
+    finally:
+        worker.stop()
+
+
+# ------------------------------------------------------------------------------------------------ API
+
+
+def test_api_killed_and_restarted_during_uploads(stack):
+    import requests
+
+    from tests.api_fixtures import create_key
+
+    port = faultkit.free_port()
+    base = f"http://127.0.0.1:{port}"
+    worker = stack.worker("w1", concurrency=2)
+    api = faultkit.gunicorn(stack.env, stack.logs / "api-1.log", port)
+    servers = [api]
+    try:
+        faultkit.wait_http_ready(api, base)
+        _, key = create_key(stack.settings)
+        auth = {"Authorization": f"Bearer {key}"}
+        dataset_id = requests.post(f"{base}/api/v1/datasets", json={"name": "uploads"}, headers=auth).json()["id"]
+        files = small_files(16, seed=3)
+        outcome: dict[str, int] = {}
+        connection_errors = [0]
+
+        def uploader():
+            # like `scalescope upload`: retry a file until the server answers; 409 means it was stored before
+            with requests.Session() as session:
+                for name, data in files:
+                    deadline = time.monotonic() + 60
+                    while time.monotonic() < deadline:
+                        try:
+                            response = session.post(f"{base}/api/v1/datasets/{dataset_id}/meshes", headers=auth,
+                                                    files={"file": (name, data)}, data={"label": "e"}, timeout=10)
+                        except requests.RequestException:
+                            connection_errors[0] += 1
+                            time.sleep(0.1)
+                            continue
+                        outcome[name] = response.status_code
+                        break
+                    time.sleep(0.05)
+
+        thread = threading.Thread(target=uploader, daemon=True)
+        thread.start()
+        faultkit.wait_until(lambda: len(outcome) >= 5, 60, "five uploads answered", interval=0.02)
+        api.kill()  # master and workers at once, mid-stream
+        time.sleep(0.5)
+        restarted = faultkit.gunicorn(stack.env, stack.logs / "api-2.log", port)
+        servers.append(restarted)
+        faultkit.wait_http_ready(restarted, base)
+        thread.join(120)
+        assert not thread.is_alive()
+
+        assert set(outcome) == {name for name, _ in files}
+        assert set(outcome.values()) <= {202, 409}, outcome  # stored exactly once, never a 5xx
+        assert connection_errors[0] > 0  # the restart really happened under the client
+        with session_scope(stack.settings) as session:
+            rows = session.execute(select(Mesh.id, Mesh.sha256).where(Mesh.dataset_id == dataset_id)).all()
+        assert sorted(sha for _, sha in rows) == sorted(hashlib.sha256(d).hexdigest() for _, d in files)
+        ids = [mesh_id for mesh_id, _ in rows]
+        wait_final(stack, ids, 90, [worker])
+        assert_rows_exact(stack, ids)
+    finally:
+        for server in servers:
+            server.stop()
+        worker.stop()
+
+
+# ------------------------------------------------------------------------------------------------ soak
+
+
+def test_short_soak_holds_with_no_errors(stack):
+    """bench/soak.py for ~20 s: concurrent uploads and neighbour queries from a second process."""
+    import json
+    import subprocess
+    import sys
+
+    from tests.api_fixtures import create_key
+
+    port = faultkit.free_port()
+    base = f"http://127.0.0.1:{port}"
+    worker = stack.worker("w1", concurrency=1)
+    api = faultkit.gunicorn(stack.env, stack.logs / "api.log", port)
+    try:
+        faultkit.wait_http_ready(api, base)
+        _, key = create_key(stack.settings)
+        out = subprocess.run(
+            [sys.executable, str(faultkit.REPO / "bench" / "soak.py"), "run", "--url", base, "--key", key,
+             "--seconds", "20", "--api-pid", str(api.pid), "--worker-pid", str(worker.pid), "--seed-meshes", "6"],
+            capture_output=True, text=True, timeout=180, cwd=faultkit.REPO, env=stack.env)
+        assert out.returncode == 0, out.stderr[-3000:]
+        report = json.loads(out.stdout)
+        assert report["errors"] == 0 and report["error_rate"] == 0.0, report
+        assert report["uploads"]["accepted"] > 0 and report["queries"]["ok"] > 0
+        assert report["memory"]["api"]["samples"] >= 3 and report["memory"]["api"]["start_kib"] > 0
+        assert report["memory"]["worker"]["end_kib"] > 0
+        assert report["meshes"]["stuck"] == 0, report["meshes"]
+    finally:
+        api.stop()
+        worker.stop()
