@@ -5,7 +5,7 @@
 #   docker compose up -d --scale worker=4
 #   docker compose --profile monitoring up -d flower   # optional Celery monitor on 127.0.0.1:5555
 #
-# Every value below is read from .env or the shell (`${NAME:-default}`); docs/deploy.md has the table.
+# Every value below is read from .env or the shell (`${NAME:-default}`); the README (Deploy for a team, Configuration) has the table.
 # Nothing secret is in the image: the database password and API keys only ever come from the environment.
 
 name: scalescope

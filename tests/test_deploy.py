@@ -1,4 +1,4 @@
-"""The team deployment (issue 6): docker-compose.yml, Dockerfile, .env.example and docs/deploy.md.
+"""The team deployment (issue 6): docker-compose.yml, Dockerfile, .env.example and the README's deploy section.
 
 No Docker engine runs here, so the compose file is read with PyYAML and interpolated the way Compose does
 (``${NAME:-default}``, ``${NAME:?error}``, ``$$``), and the commands of ``migrate``, ``api`` and ``worker`` are run
@@ -174,7 +174,7 @@ def test_every_setting_reaches_every_app_service(compose):
 
 def test_settings_documented_in_env_example_and_deploy_doc(raw):
     env_example = read_env_file(REPO / ".env.example")
-    doc = (REPO / "docs" / "deploy.md").read_text()
+    doc = (REPO / "README.md").read_text()
     table = {m.group(1) for m in re.finditer(r"^\| `([A-Z0-9_]+)`", doc, re.M)}
     # Hosts are fixed by the compose network; everything else a user may set is in .env.example.
     fixed = {"DATABASE_URL", "CELERY_BROKER_URL", "CELERY_RESULT_BACKEND"}
