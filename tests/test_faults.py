@@ -345,7 +345,7 @@ def test_short_soak_holds_with_no_errors(stack):
         _, key = create_key(stack.settings)
         out = subprocess.run(
             [sys.executable, str(faultkit.REPO / "bench" / "soak.py"), "run", "--url", base, "--key", key,
-             "--seconds", "20", "--api-pid", str(api.pid), "--worker-pid", str(worker.pid), "--seed-meshes", "6"],
+             "--seconds", "20", "--api-pid", str(api.pid), "--worker-pid", str(worker.pid), "--seed-meshes", "4"],
             capture_output=True, text=True, timeout=180, cwd=faultkit.REPO, env=stack.env)
         assert out.returncode == 0, out.stderr[-3000:]
         report = json.loads(out.stdout)

@@ -1,0 +1,299 @@
+"""Soak: concurrent uploads and neighbour queries against a running ScaleScope API, for a bounded time.
+
+This process is the client (a second process next to the API and the workers): one thread uploads a new
+distinct mesh (a noisy 162-vertex ellipsoid) every ``--upload-interval`` seconds, ``--query-threads`` threads
+ask for the neighbours of random finished meshes, and a sampler reads the resident memory (VmRSS in
+/proc/<pid>/status, summed over the process and its children) of the API and worker process trees every second.
+It prints one JSON report: throughput, error count and rate (anything but a 202 upload or a well-formed 200
+answer is an error), latency percentiles, memory at start/end/max and its growth, and meshes left unfinished.
+
+    # against a running stack (pids of the gunicorn master and the celery worker main process)
+    python bench/soak.py run --url http://127.0.0.1:8000 --key ss_... --seconds 180 --api-pid P --worker-pid W
+
+    # self-contained: private PostgreSQL + Redis + gunicorn (2 workers) + a Celery worker (2 processes)
+    python bench/soak.py stack --seconds 180 > bench/results/soak.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import random
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from tests import faultkit  # noqa: E402 - the RSS readers and the private-server helpers
+
+FINAL = ("done", "failed")
+
+
+def ellipsoid(seed: int) -> bytes:
+    """A distinct noisy icosphere (162 vertices) as OFF bytes, in one of three shape classes."""
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    rng = np.random.default_rng(seed)
+    axes = np.array([(1, 1, 1), (1, 1.6, 1), (1, 1, 2.2)][seed % 3], dtype=float)
+    vertices = sphere.vertices * axes * (1.0 + 0.01 * rng.standard_normal((len(sphere.vertices), 1)))
+    out = io.StringIO()
+    out.write(f"OFF\n{len(vertices)} {len(sphere.faces)} 0\n")
+    np.savetxt(out, vertices, fmt="%.9g")
+    np.savetxt(out, np.column_stack([np.full(len(sphere.faces), 3), sphere.faces]), fmt="%d")
+    return out.getvalue().encode()
+
+
+class MemorySampler(threading.Thread):
+    """RSS (KiB) of each named process tree, once per ``interval`` seconds until stopped."""
+
+    def __init__(self, pids: dict[str, int | None], interval: float = 1.0):
+        super().__init__(daemon=True)
+        self.pids = {name: pid for name, pid in pids.items() if pid}
+        self.interval = interval
+        self.samples: dict[str, list[int]] = {name: [] for name in self.pids}
+        self._halt = threading.Event()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            for name, pid in self.pids.items():
+                self.samples[name].append(faultkit.tree_rss_kib(pid))
+            self._halt.wait(self.interval)
+
+    def stop(self) -> dict:
+        self._halt.set()
+        self.join(5)
+        report = {}
+        for name, values in self.samples.items():
+            values = [v for v in values if v > 0]
+            if not values:
+                report[name] = {"samples": 0}
+                continue
+            report[name] = {"samples": len(values), "start_kib": values[0], "end_kib": values[-1],
+                            "max_kib": max(values), "growth_kib": values[-1] - values[0],
+                            "growth_percent": round(100.0 * (values[-1] - values[0]) / values[0], 1)}
+        return report
+
+
+def _upload(session, base: str, dataset_id: int, seed: int, headers: dict) -> tuple[int, int | None]:
+    response = session.post(f"{base}/api/v1/datasets/{dataset_id}/meshes", headers=headers, timeout=30,
+                            files={"file": (f"soak-{seed}.off", ellipsoid(seed))}, data={"label": f"c{seed % 3}"})
+    return response.status_code, (response.json().get("id") if response.status_code == 202 else None)
+
+
+def _statuses(session, base: str, dataset_id: int) -> dict[int, str]:
+    found, page = {}, 1
+    while True:
+        body = session.get(f"{base}/api/v1/datasets/{dataset_id}/meshes", params={"per_page": 500, "page": page},
+                           timeout=30).json()
+        found.update({m["id"]: m["status"] for m in body["items"]})
+        if page * body["per_page"] >= body["total"]:
+            return found
+        page += 1
+
+
+def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, worker_pid: int | None = None,
+        seed_meshes: int = 6, upload_interval: float = 0.5, query_threads: int = 2, k: int = 5,
+        settle_seconds: float = 90.0, seed: int = 0) -> dict:
+    """The soak itself (module docstring); returns the report."""
+    import requests
+
+    base = base.rstrip("/")
+    headers = {"Authorization": f"Bearer {key}"}
+    http = requests.Session()
+    created = http.post(f"{base}/api/v1/datasets", json={"name": f"soak-{time.time_ns()}"}, headers=headers,
+                        timeout=30)
+    created.raise_for_status()
+    dataset_id = created.json()["id"]
+
+    # a few finished meshes first, so that neighbour queries have something to rank
+    for i in range(seed_meshes):
+        status, _ = _upload(http, base, dataset_id, seed * 100_000 + i, headers)
+        if status != 202:
+            raise SystemExit(f"seeding upload answered {status}")
+    faultkit.wait_until(lambda: list(_statuses(http, base, dataset_id).values()).count("done") >= seed_meshes,
+                        180, "the seed meshes to finish", interval=0.5)
+
+    lock = threading.Lock()
+    done_ids = [m for m, s in _statuses(http, base, dataset_id).items() if s == "done"]
+    uploads = {"sent": 0, "accepted": 0, "refused": {}}
+    queries = {"sent": 0, "ok": 0, "latencies": []}
+    errors: list[str] = []
+    stop_at = time.monotonic() + seconds
+
+    def uploader() -> None:
+        counter = seed_meshes
+        with requests.Session() as session:
+            while time.monotonic() < stop_at:
+                t0 = time.monotonic()
+                try:
+                    status, _ = _upload(session, base, dataset_id, seed * 100_000 + counter, headers)
+                except requests.RequestException as exc:
+                    status = f"{type(exc).__name__}"
+                counter += 1
+                with lock:
+                    uploads["sent"] += 1
+                    if status == 202:
+                        uploads["accepted"] += 1
+                    else:
+                        uploads["refused"][str(status)] = uploads["refused"].get(str(status), 0) + 1
+                        errors.append(f"upload: {status}")
+                time.sleep(max(0.0, upload_interval - (time.monotonic() - t0)))
+
+    def refresher() -> None:  # the neighbour queries pick among the meshes finished so far
+        with requests.Session() as session:
+            while time.monotonic() < stop_at:
+                try:
+                    ids = [m for m, s in _statuses(session, base, dataset_id).items() if s == "done"]
+                    with lock:
+                        done_ids[:] = ids
+                except requests.RequestException:
+                    pass
+                time.sleep(1.0)
+
+    def querier(slot: int) -> None:
+        rng = random.Random(seed * 1000 + slot)
+        with requests.Session() as session:
+            while time.monotonic() < stop_at:
+                with lock:
+                    mesh_id = rng.choice(done_ids)
+                t0 = time.perf_counter()
+                problem = None
+                try:
+                    response = session.get(f"{base}/api/v1/meshes/{mesh_id}/neighbors", params={"k": k}, timeout=30)
+                    if response.status_code != 200:
+                        problem = f"neighbors: {response.status_code}"
+                    else:
+                        items = response.json()["neighbors"]
+                        distances = [n["distance"] for n in items]
+                        ids = [n["id"] for n in items]
+                        if not items or mesh_id in ids or len(set(ids)) != len(ids) or distances != sorted(distances):
+                            problem = "neighbors: malformed answer"
+                except requests.RequestException as exc:
+                    problem = f"neighbors: {type(exc).__name__}"
+                elapsed = time.perf_counter() - t0
+                with lock:
+                    queries["sent"] += 1
+                    queries["latencies"].append(elapsed)
+                    if problem:
+                        errors.append(problem)
+                    else:
+                        queries["ok"] += 1
+
+    sampler = MemorySampler({"api": api_pid, "worker": worker_pid})
+    sampler.start()
+    started = time.monotonic()
+    threads = [threading.Thread(target=uploader), threading.Thread(target=refresher)]
+    threads += [threading.Thread(target=querier, args=(i,)) for i in range(query_threads)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    elapsed = time.monotonic() - started
+
+    # every accepted mesh must finish: wait for the queue to drain (bounded)
+    settle_deadline = time.monotonic() + settle_seconds
+    while True:
+        final = _statuses(http, base, dataset_id)
+        stuck = [m for m, s in final.items() if s not in FINAL]
+        if not stuck or time.monotonic() > settle_deadline:
+            break
+        time.sleep(0.5)
+    memory = sampler.stop()
+    http.close()
+
+    latencies_ms = np.asarray(queries["latencies"]) * 1000.0
+    total = uploads["sent"] + queries["sent"]
+    p50, p99 = (np.percentile(latencies_ms, [50, 99]) if latencies_ms.size else (float("nan"),) * 2)
+    return {
+        "url": base, "dataset_id": dataset_id, "seconds": round(elapsed, 1),
+        "uploads": {"sent": uploads["sent"], "accepted": uploads["accepted"], "refused": uploads["refused"],
+                    "per_second": round(uploads["sent"] / elapsed, 2)},
+        "queries": {"sent": queries["sent"], "ok": queries["ok"], "per_second": round(queries["sent"] / elapsed, 1),
+                    "latency_ms": {"p50": round(float(p50), 2), "p99": round(float(p99), 2)}},
+        "errors": len(errors), "error_rate": round(len(errors) / total, 6) if total else 0.0,
+        "first_errors": errors[:10],
+        "memory": memory,
+        "meshes": {"total": len(final), "done": sum(s == "done" for s in final.values()),
+                   "failed": sum(s == "failed" for s in final.values()), "stuck": len(stuck)},
+    }
+
+
+def stack(seconds: float, *, api_workers: int = 2, worker_concurrency: int = 2, **options) -> dict:
+    """Start private PostgreSQL, Redis, gunicorn and a Celery worker (tests/faultkit.py), soak, stop them all."""
+    import tempfile
+    import uuid
+
+    from service.config import Settings
+    from service.storage import repository as repo
+    from service.storage.db import dispose_engines, session_scope
+
+    tmp = Path(tempfile.mkdtemp(prefix="scalescope-soak-"))
+    pg = faultkit.PrivatePostgres()
+    services: list[faultkit.Service] = []
+    redis_server = None
+    try:
+        redis_server = faultkit.PrivateRedis(tmp / "redis")
+        url = pg.create_database("soak")
+        env = faultkit.service_env(url, redis_server.url(), f"soak-{uuid.uuid4().hex[:8]}",
+                                   SCALESCOPE_LOG_LEVEL="WARNING")
+        with session_scope(Settings(database_url=url)) as session:
+            _, key = repo.create_api_key(session, "soak")
+        worker = faultkit.celery_worker(env, tmp / "worker.log", concurrency=worker_concurrency)
+        services.append(worker)
+        port = faultkit.free_port()
+        api = faultkit.gunicorn(env, tmp / "api.log", port, workers=api_workers)
+        services.append(api)
+        worker.wait_for_log(" ready.", timeout=60)
+        faultkit.wait_http_ready(api, f"http://127.0.0.1:{port}")
+        report = run(f"http://127.0.0.1:{port}", key, seconds, api_pid=api.pid, worker_pid=worker.pid, **options)
+        report["stack"] = {"api_workers": api_workers, "worker_concurrency": worker_concurrency,
+                           "postgres": "private", "redis": "private (appendonly)"}
+        return report
+    finally:
+        for service in reversed(services):
+            service.stop()
+        dispose_engines()
+        if redis_server is not None:
+            redis_server.close()
+        pg.close()
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in ("run", "stack"):
+        p = sub.add_parser(name)
+        p.add_argument("--seconds", type=float, default=180.0)
+        p.add_argument("--seed-meshes", type=int, default=6)
+        p.add_argument("--upload-interval", type=float, default=0.5, help="seconds between uploads")
+        p.add_argument("--query-threads", type=int, default=2)
+        p.add_argument("--k", type=int, default=5)
+        if name == "run":
+            p.add_argument("--url", required=True)
+            p.add_argument("--key", required=True, help="an API key (scalescope apikey create NAME)")
+            p.add_argument("--api-pid", type=int, help="gunicorn master pid (RSS of it and its workers)")
+            p.add_argument("--worker-pid", type=int, help="celery worker main pid (RSS of it and its pool)")
+    args = parser.parse_args()
+    options = {"seed_meshes": args.seed_meshes, "upload_interval": args.upload_interval,
+               "query_threads": args.query_threads, "k": args.k}
+    if args.command == "run":
+        report = run(args.url, args.key, args.seconds, api_pid=args.api_pid, worker_pid=args.worker_pid, **options)
+    else:
+        report = stack(args.seconds, **options)
+    print(json.dumps(report, indent=2))
+    sys.exit(0 if report["errors"] == 0 and report["meshes"]["stuck"] == 0 else 1)
+
+
+if __name__ == "__main__":
+    main()
