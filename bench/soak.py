@@ -78,7 +78,10 @@ class MemorySampler(threading.Thread):
                 continue
             report[name] = {"samples": len(values), "start_kib": values[0], "end_kib": values[-1],
                             "max_kib": max(values), "growth_kib": values[-1] - values[0],
-                            "growth_percent": round(100.0 * (values[-1] - values[0]) / values[0], 1)}
+                            "growth_percent": round(100.0 * (values[-1] - values[0]) / values[0], 1),
+                            # RSS at 0, 1/4, 1/2, 3/4 and all of the run: a leak keeps climbing, warm-up flattens
+                            "trajectory_kib": [values[min(len(values) - 1, int(q * (len(values) - 1)))]
+                                               for q in (0, 0.25, 0.5, 0.75, 1.0)]}
         return report
 
 

@@ -34,7 +34,7 @@ from service.storage.models import Analysis, Dataset, Descriptor, Figure, Mesh, 
 from tests import faultkit
 from tests.conftest import ellipsoid_off, shared_dataset
 
-pytestmark = pytest.mark.services
+pytestmark = [pytest.mark.services, pytest.mark.slow]
 
 TIME_LIMIT = 6  # seconds; visibility timeout = 1.2 * 6 + 5 = 12 s: how long a killed worker's task waits
 
@@ -239,6 +239,38 @@ def test_redis_killed_while_tasks_are_queued(stack):
     finally:
         for w in workers:
             w.stop()
+
+
+def test_redis_without_persistence_loses_queued_tasks_and_compute_recovers_them(stack, tmp_path):
+    """Without the append-only file a Redis restart drops the queued messages: the meshes stay ``queued`` in the
+    database (the source of truth), and ``scalescope compute`` sends them again. This is why docker-compose.yml
+    runs Redis with ``--appendonly yes``."""
+    volatile = faultkit.PrivateRedis(tmp_path / "volatile", appendonly=False)
+    worker = None
+    try:
+        env = {**stack.env, "CELERY_BROKER_URL": volatile.url()}
+        dataset_id, ids = add_meshes(stack, small_files(4, seed=4), "volatile")
+        faultkit.send_meshes(faultkit.producer(volatile.url(), stack.queue, TIME_LIMIT), stack.queue, ids)
+        volatile.restart(crash=True)
+        worker = faultkit.celery_worker(env, stack.logs / "volatile-worker.log")
+        worker.wait_for_log(" ready.", timeout=60)
+        time.sleep(1.0)
+        assert set(statuses(stack, ids).values()) == {"queued"}  # the messages are gone, the rows are not
+        with session_scope(stack.settings) as session:
+            name = session.get(Dataset, dataset_id).name
+        import subprocess
+        import sys
+
+        # the recovery step: `scalescope compute --dataset NAME` re-sends every queued mesh
+        done = subprocess.run([sys.executable, "-c", "from service.cli import main; main()", "compute", "--dataset",
+                               name], env=env, capture_output=True, text=True, timeout=120, cwd=faultkit.REPO)
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert "4 mesh(es) computed via celery" in done.stdout and "0 failed" in done.stdout, done.stdout
+        assert_rows_exact(stack, ids)
+    finally:
+        if worker is not None:
+            worker.stop()
+        volatile.close()
 
 
 # ------------------------------------------------------------------------------------------------ PostgreSQL
