@@ -1,0 +1,176 @@
+"""Whole-job benchmark (issue 7, item 5): ``scalescope reproduce DATASET`` against bench/baseline_script.py
+(the plain NumPy/SciPy researcher script doing the same work), both in this one run, same data, one BLAS thread.
+
+ScaleScope runs as a user would run it: a fresh SQLite database in a temporary folder, the embedded local pool
+with 2 worker processes (SCALESCOPE_WORKERS=2), default K_max = 150, every descriptor set, every statistic, the
+report. The baseline uses a 2-process pool too. Wall seconds and CPU seconds (getrusage of the child process
+tree) of both; their HKS / WKS / HKS+WKS mAP must agree. The stage profile of reproduce comes from its
+results.json timings and its database (per-mesh solver seconds; descriptor seconds measured on 10 stored spectra).
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/whole_job.py [DATASET_DIR] [--repeats 1] [--quick] [--out PATH]
+
+Default dataset: faust-5k (100 meshes of ~5k vertices). ``--quick``: 30 SHREC'11 meshes (5 classes x 6).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from descriptors import shared_root  # noqa: E402
+
+from service.cli.bench import write_result  # noqa: E402
+
+GOAL_RATIO = 0.5
+
+
+def children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def run(args: list[str], env: dict) -> tuple[float, float]:
+    """Wall and CPU seconds (the whole child process tree) of one command; raises on failure."""
+    cpu, wall = children_cpu(), time.perf_counter()
+    done = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True)
+    wall, cpu = time.perf_counter() - wall, children_cpu() - cpu
+    if done.returncode:
+        raise SystemExit(f"{' '.join(args)} failed ({done.returncode}):\n{done.stdout[-2000:]}\n{done.stderr[-3000:]}")
+    return wall, cpu
+
+
+def subset(source: Path, dest: Path, n_classes: int, per_class: int) -> Path:
+    """A labelled folder of symlinks to the first ``per_class`` meshes of the first ``n_classes`` classes."""
+    with open(source / "labels.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    classes = sorted({r["class"] for r in rows})[:n_classes]
+    (dest / "meshes").mkdir(parents=True)
+    with open(dest / "labels.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["file", "class"])
+        for c in classes:
+            for r in [r for r in rows if r["class"] == c][:per_class]:
+                name = Path(r["file"]).name
+                (dest / "meshes" / name).symlink_to(source / r["file"])
+                writer.writerow([f"meshes/{name}", c])
+    return dest
+
+
+def stage_profile(results: dict, db_url: str) -> dict:
+    """Where reproduce's time went: pipeline timings, analysis stages, and eigen vs descriptors inside compute."""
+    import numpy as np
+    from sqlalchemy import func, select
+
+    from service.config import Settings
+    from service.descriptors import descriptor_sets
+    from service.pipeline import descriptor_grid
+    from service.storage import repository as repo
+    from service.storage.db import session_scope
+    from service.storage.models import Spectrum
+
+    timings = results.get("timings", {})
+    settings = Settings(database_url=db_url)
+    with session_scope(settings) as session:
+        solver_sum, n_spectra = session.execute(select(func.sum(Spectrum.seconds), func.count(Spectrum.id))).one()
+        ids = list(session.scalars(select(Spectrum.mesh_id).limit(10)))
+        spectra = [repo.load_spectrum(session, i) for i in ids]
+    start = time.perf_counter()
+    for s in spectra:
+        descriptor_sets(s, grid=descriptor_grid(100, 32))
+    per_mesh_desc = (time.perf_counter() - start) / max(1, len(spectra))
+    stages = {k: v for k, v in timings.items() if not k.endswith("seconds") and isinstance(v, (int, float))}
+    return {
+        "ingest_s": timings.get("ingest_seconds"),
+        "compute_s (eigen + descriptors + storage, 2 processes)": timings.get("compute_seconds"),
+        "eigen_solver_s_sum_over_meshes": float(solver_sum or 0.0),
+        "eigen_solver_s_mean_per_mesh": float(solver_sum or 0.0) / max(1, n_spectra),
+        "descriptors_s_per_mesh (18 sets, measured here on stored spectra)": per_mesh_desc,
+        "analysis_wall_s (load + suite + report + store)": timings.get("analysis_wall_seconds"),
+        "load_descriptors_s": timings.get("load_descriptors_seconds"),
+        "run_analysis_s": timings.get("run_analysis_seconds"),
+        "analysis_stages_s": {k: round(float(v), 4) for k, v in stages.items()},
+        "report_s": timings.get("report_seconds"),
+        "total_s": timings.get("total_seconds"),
+        "unaccounted_s (start-up, imports, export)": None if timings.get("total_seconds") is None else float(
+            timings["total_seconds"] - np.nansum([timings.get("ingest_seconds", 0), timings.get("compute_seconds", 0),
+                                                  timings.get("analysis_wall_seconds", 0)])),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dataset_dir", nargs="?", type=Path)
+    parser.add_argument("--repeats", type=int, default=1, help="alternating repetitions of both (medians)")
+    parser.add_argument("--quick", action="store_true", help="30 SHREC'11 meshes")
+    parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "whole_job.json"))
+    args = parser.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="scalescope-bench-whole-"))
+    root = shared_root()
+    if args.dataset_dir is None:
+        if root is None:
+            sys.exit("shared/datasets not found: pass DATASET_DIR or set SCALESCOPE_SHARED")
+        args.dataset_dir = (subset(root / "shrec11-simplified", tmp / "shrec30", 5, 6) if args.quick
+                            else root / "faust-5k")
+    dataset = args.dataset_dir.resolve()
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "SCALESCOPE_WORKERS": "2",
+           "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    for var in ("CELERY_BROKER_URL", "CELERY_RESULT_BACKEND"):  # the embedded local pool, as a user would run it
+        env.pop(var, None)
+    scalescope = str(Path(sys.executable).with_name("scalescope"))
+
+    walls = {"scalescope": [], "baseline": []}
+    cpus = {"scalescope": [], "baseline": []}
+    results = baseline = db_url = None
+    for rep in range(args.repeats):
+        db_url = f"sqlite:///{tmp / f'rep{rep}.db'}"  # fresh: nothing cached from an earlier repetition
+        w, c = run([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"out{rep}"), "--quiet"],
+                   {**env, "DATABASE_URL": db_url})
+        walls["scalescope"].append(w)
+        cpus["scalescope"].append(c)
+        print(f"rep {rep}: scalescope reproduce {w:.1f} s wall, {c:.1f} s CPU", flush=True)
+        w, c = run([sys.executable, str(ROOT / "bench" / "baseline_script.py"), str(dataset),
+                    "--out", str(tmp / f"baseline{rep}.json"), "--processes", "2"], env)
+        walls["baseline"].append(w)
+        cpus["baseline"].append(c)
+        print(f"rep {rep}: baseline script {w:.1f} s wall, {c:.1f} s CPU", flush=True)
+        results = json.loads((tmp / f"out{rep}" / "results.json").read_text())
+        baseline = json.loads((tmp / f"baseline{rep}.json").read_text())
+
+    med = {k: statistics.median(v) for k, v in walls.items()}
+    med_cpu = {k: statistics.median(v) for k, v in cpus.items()}
+    figures = {}
+    for kind in ("HKS", "WKS", "HKS+WKS"):
+        ours, theirs = results["retrieval"][kind]["mAP"], baseline["mAP"][kind]
+        figures[kind] = {"scalescope_mAP": ours, "baseline_mAP": theirs, "abs_diff": abs(ours - theirs)}
+    ratio = med["scalescope"] / med["baseline"]
+    summary = {
+        "dataset": str(dataset), "n_shapes": results.get("n_shapes"), "repeats": args.repeats,
+        "median_wall_s": med, "median_cpu_s": med_cpu, "ratio_wall": ratio,
+        "ratio_cpu": med_cpu["scalescope"] / med_cpu["baseline"], "goal_ratio": GOAL_RATIO,
+        "goal_met": ratio <= GOAL_RATIO,
+        "same_retrieval_figures": all(f["abs_diff"] < 1e-6 for f in figures.values()),
+    }
+    doc = {"benchmark": "whole_job", "summary": summary, "retrieval": figures,
+           "all_wall_s": walls, "all_cpu_s": cpus,
+           "stage_profile_scalescope": stage_profile(results, db_url),
+           "stage_profile_baseline": baseline["timings"]}
+    print(json.dumps(summary, indent=2))
+    print(json.dumps(doc["stage_profile_scalescope"], indent=2))
+    print(f"wrote {write_result(args.out, doc)}")
+
+
+if __name__ == "__main__":
+    main()
