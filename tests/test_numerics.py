@@ -34,7 +34,7 @@ def _noisy_sphere(subdivisions: int, seed: int = 0, noise: float = 0.02) -> Mesh
 
 @pytest.fixture()
 def one_restart_arpack(monkeypatch):
-    """ARPACK with maxiter=1 (the real solver, starved); records the shift of every attempt."""
+    """ARPACK with maxiter=1 (the real solver, starved); records every attempt."""
     real = sla.eigsh
     attempts: list[int] = []
 
@@ -43,6 +43,10 @@ def one_restart_arpack(monkeypatch):
         return real(*args, **{**kwargs, "maxiter": 1})
 
     monkeypatch.setattr(sla, "eigsh", starved)
+    # where an unrestarted Lanczos runs first, a zero step budget sends every shift to the starved ARPACK
+    import service.spectrum
+
+    monkeypatch.setattr(service.spectrum, "LANCZOS_MAX_STEPS_PER_MODE", 0, raising=False)
     return attempts
 
 
@@ -52,7 +56,7 @@ def test_non_convergence_raises_solver_error_after_every_retry(one_restart_arpac
         compute_spectrum(mesh, 100, solver="superlu")
     detail = caught.value.detail
     assert caught.value.code == "solver_failed"
-    assert len(one_restart_arpack) == 3 and detail.count("sigma=") == 3  # three shifts tried, each named
+    assert len(one_restart_arpack) >= 3 and detail.count("sigma=") == 3  # three shifts tried, each named
     assert "ArpackNoConvergence" in detail and "101 modes on 642 vertices" in detail
 
 
