@@ -163,7 +163,8 @@ def _redis(settings: Settings):
 
     if not (settings.broker_url or "").startswith(("redis://", "rediss://")):
         raise AnalysisError(f"distributed blocks need a Redis broker, CELERY_BROKER_URL is {settings.broker_url!r}")
-    return redis.Redis.from_url(settings.broker_url)
+    # The read timeout must exceed the BLPOP wait below (redis-py's default would cut a blocking pop short).
+    return redis.Redis.from_url(settings.broker_url, socket_timeout=60, socket_connect_timeout=10)
 
 
 def _encode(a: np.ndarray) -> str:
@@ -254,7 +255,7 @@ def evaluate_distributed(X: np.ndarray, labels, variants: Sequence[Variant], *, 
         deadline = time.monotonic() + timeout
         while len(parts) < len(blocks):
             left = deadline - time.monotonic()
-            item = client.blpop(f"{KEY_PREFIX}{job}:out", timeout=max(1, int(min(left, 5))))
+            item = client.blpop(f"{KEY_PREFIX}{job}:out", timeout=max(1, min(int(left), 5)))
             if item is None:
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"{len(blocks) - len(parts)} of {len(blocks)} query blocks missing after "
@@ -273,10 +274,11 @@ def evaluate_distributed(X: np.ndarray, labels, variants: Sequence[Variant], *, 
     return BlockRetrieval(variants, ap, mAP, len(blocks), time.perf_counter() - started, by)
 
 
-def large_collection_results(collection, *, K: int = 100, T: int = 32, hks_c: str = "4pi2",
-                             settings: Settings | None = None, progress=None) -> dict:
+def large_collection_results(collection, *, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed: int = 0,
+                             n_random: int = 50, settings: Settings | None = None, progress=None) -> dict:
     """What the analysis job stores for a collection too large for the (T, N, N) suite: retrieval (mAP) and the
-    ablation saliency of HKS and WKS, from query blocks on the workers (the caller helps)."""
+    ablation saliency of HKS and WKS, from query blocks on the workers (the caller helps). ``seed`` and
+    ``n_random`` are accepted for the job's uniform call and unused (no random control at this size)."""
     report = progress or (lambda stage, fraction: None)
     doc: dict = {"retrieval": {}, "saliency": {}, "n_shapes": len(collection),
                  "n_classes": int(collection.classes.size), "timings": {}, "notes": []}

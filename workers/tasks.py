@@ -8,6 +8,7 @@ The embedded local pool (workers/local.py) calls the plain functions; Celery cal
 
 from __future__ import annotations
 
+import functools
 import logging
 import tempfile
 import time
@@ -253,8 +254,11 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
 
     collection = Collection(names=bulk.names, labels=bulk.labels, descriptors=bulk.matrices, order=bulk.positions)
     t1 = time.perf_counter()
-    results = run_analysis(collection, K=params["K"], T=params["T"], hks_c=params["hks_c"], seed=params["seed"],
-                           n_random=params["n_random"], progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
+    suite = run_analysis
+    if blocks.should_distribute(len(collection), settings):  # (T, N, N) terms would not fit: query blocks
+        suite = functools.partial(blocks.large_collection_results, settings=settings)
+    results = suite(collection, K=params["K"], T=params["T"], hks_c=params["hks_c"], seed=params["seed"],
+                    n_random=params["n_random"], progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
     timings["run_analysis_seconds"] = time.perf_counter() - t1
     results = dict(results)
     results["config"] = _config_document(settings, dataset_name, params, bulk, counts)
@@ -376,3 +380,5 @@ def _register_tasks():
 
 
 compute_mesh_task, run_analysis_task = _register_tasks()
+
+from workers import blocks  # noqa: E402  (registers scalescope.ap_block on every worker; used above)
