@@ -3,6 +3,9 @@
 Times ``compute_spectrum`` with ``solver="dense"`` and with the best sparse solver (CHOLMOD when installed, else
 SuperLU) on tori of increasing size (a smooth closed surface, like the meshes ScaleScope sees), for K = 150
 (the default K_max) and K = 100; repetitions are interleaved so that background load hits both solvers alike.
+Regular tori are symmetric (exactly repeated eigenvalues), the costly case for Lanczos (its inertia-checked
+recovery of missed copies runs), so the crossover is conservative for scanned meshes. The crossover is decided on
+CPU time (process time), which the load of other processes on this shared machine disturbs less than wall time.
 Run with one BLAS thread:
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/eigen_threshold.py
@@ -29,7 +32,7 @@ from service.mesh import Mesh  # noqa: E402
 from service.spectrum import compute_spectrum, _best_sparse  # noqa: E402
 from tests.meshgen import torus  # noqa: E402
 
-SIZES = [(16, 12), (20, 15), (24, 18), (28, 21), (32, 24), (36, 27), (40, 30), (48, 33)]
+SIZES = [(13, 12), (16, 12), (20, 15), (24, 18), (28, 21), (32, 24), (36, 27), (40, 30), (48, 33)]
 REPEATS = 3
 
 
@@ -42,19 +45,23 @@ def main() -> None:
             if mesh.n_vertices < k + 2:
                 continue
             times = {"dense": [], sparse: []}
+            cpu = {"dense": [], sparse: []}
             for _ in range(REPEATS):
                 for solver in times:
-                    start = time.perf_counter()
+                    start, start_cpu = time.perf_counter(), time.process_time()
                     compute_spectrum(mesh, k, solver=solver)
                     times[solver].append(time.perf_counter() - start)
+                    cpu[solver].append(time.process_time() - start_cpu)
             row = {"k": k, "n_vertices": mesh.n_vertices}
             row.update({f"{s}_median_s": statistics.median(t) for s, t in times.items()})
+            row.update({f"{s}_median_cpu_s": statistics.median(t) for s, t in cpu.items()})
             rows.append(row)
             print(f"K={k:4d} n={mesh.n_vertices:5d} dense {row['dense_median_s']:.3f}s "
-                  f"{sparse} {row[f'{sparse}_median_s']:.3f}s", flush=True)
+                  f"(cpu {row['dense_median_cpu_s']:.3f}s) {sparse} {row[f'{sparse}_median_s']:.3f}s "
+                  f"(cpu {row[f'{sparse}_median_cpu_s']:.3f}s)", flush=True)
     crossover = {}
     for k in (150, 100):
-        dense_wins = [r["n_vertices"] for r in rows if r["k"] == k and r["dense_median_s"] <= r[f"{sparse}_median_s"]]
+        dense_wins = [r["n_vertices"] for r in rows if r["k"] == k and r["dense_median_cpu_s"] <= r[f"{sparse}_median_cpu_s"]]
         crossover[k] = max(dense_wins) if dense_wins else None
         print(f"K={k}: dense is faster up to n={crossover[k]}")
     out = {

@@ -7,15 +7,23 @@ Solvers (``solver=``):
 
 - ``"dense"``: LAPACK ``eigh`` (MRRR, ``subset_by_index``) on the dense A. Used by ``"auto"`` up to
   :data:`DENSE_VERTICES_PER_MODE` vertices per requested mode (1,208 vertices at K_max = 150).
-- ``"cholmod"``: shift-invert Lanczos (ARPACK) on S (L - sigma M)^-1 S, S = M^1/2, with a CHOLMOD Cholesky
+- ``"cholmod"``: shift-invert Lanczos on S (L - sigma M)^-1 S, S = M^1/2, with a CHOLMOD simplicial LDL^T
   factor (scikit-sparse, the optional ``fast`` extra). ``"auto"`` above the threshold when it is installed.
 - ``"superlu"``: the same Lanczos with SciPy's SuperLU factor (pure-SciPy fallback).
 - ``"scipy-default"``: ``eigsh(L, k, M, sigma=-0.01)`` exactly as pyFM and LaPy call it (the baseline).
 
+The Lanczos (see :func:`_full_lanczos`): the zero modes (constant per component) are projected out instead of
+computed, and the others come from one unrestarted Lanczos run with full reorthogonalisation; ARPACK's restarted
+Lanczos is only the fallback past a step budget (``LANCZOS_MAX_STEPS_PER_MODE``). Profiled on a 20k-vertex mesh
+(K=100), ARPACK spent 1.55 s in ``dsaupd`` (Gram-Schmidt plus the BLAS-2 basis updates of its implicit restarts),
+0.39 s in ``dseupd`` (Ritz vectors) and 1.0 s in 252 supernodal CHOLMOD solves; now ~240 steps of one
+Gram-Schmidt pass each, Ritz vectors by one GEMM, and simplicial solves 3x faster than supernodal ones for a
+single right-hand side. Measured in bench/results/eigen.json against pyFM and LaPy. ``LANCZOS_TOL`` = 1e-8 is
+ARPACK's residual criterion |r_i| <= tol theta_i: eigenvalues agree with a tol=0 ARPACK reference to ~1e-14
+(requirement 1e-8); tol = 1e-4 would still give 2e-9 but saves only ~8% of the steps.
+
 Threshold and parameters were measured on this machine (2-core AMD EPYC, OPENBLAS_NUM_THREADS=1) with
-``bench/eigen_threshold.py``: see :data:`DENSE_MAX_VERTICES`. The ARPACK tolerance ``LANCZOS_TOL`` = 1e-8 and
-basis size ``ncv ~ 1.5 k`` cut the Lanczos time by ~25% against ``tol=0, ncv=2k+1`` on FAUST-5k while the
-eigenvalues still agree with the baseline to ~1e-12 relative (requirement: 1e-8).
+``bench/eigen_threshold.py``: see :data:`DENSE_MAX_VERTICES`.
 
 BLAS threads are left to the caller (the CLI and workers pin ``OPENBLAS_NUM_THREADS=1``): a worker pool already
 uses every core, and multithreaded OpenBLAS makes these small eigenproblems much slower.
@@ -32,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sla
 
 from service.errors import SolverError, TooFewVerticesError
@@ -39,14 +48,20 @@ from service.laplacian import cotangent_stiffness, lumped_mass
 from service.mesh import Mesh
 
 # solver="auto" solves densely while n_vertices <= DENSE_VERTICES_PER_MODE * n_modes. Measured with
-# bench/eigen_threshold.py (tori of 192..1,584 vertices, median of 3 interleaved runs, one BLAS thread): dense
-# eigh beats CHOLMOD Lanczos up to n = 1,200 for 151 modes (K_max = 150: 0.50 s vs 0.53 s; at 1,584 0.80 s vs
-# 0.51 s) and up to n = 768 for 101 modes (0.135 s vs 0.136 s; at 1,200 0.29 s vs 0.21 s): about 8 vertices
-# per mode in both cases. DENSE_MAX_VERTICES is that bound at the default K_max.
+# bench/eigen_threshold.py (regular tori of 156..1,584 vertices, median CPU time of 3 interleaved runs, one BLAS
+# thread; symmetric meshes, the costly case for Lanczos): with the unrestarted Lanczos dense eigh still wins up to
+# n = 972 for 151 modes (K_max = 150: 0.10 s vs 0.16 s; at 1,200 0.17 s vs 0.14 s, at 1,584 0.31 s vs 0.12 s)
+# and up to n = 768 for 101 modes (0.050 s vs 0.055 s; at 972 0.079 s vs 0.056 s): 6.5 to 8 vertices per mode,
+# kept at 8 (at the crossover the two differ by less than the run-to-run noise). DENSE_MAX_VERTICES is that bound
+# at the default K_max.
 DENSE_VERTICES_PER_MODE = 8
 DENSE_MAX_VERTICES = DENSE_VERTICES_PER_MODE * 151
 
 LANCZOS_TOL = 1e-8
+# Step budget of the unrestarted Lanczos per wanted mode (it needs ~2.4); past it ARPACK's restarted one runs.
+# Memory: one basis row of n doubles per step taken (K_max = 150 at 200k vertices: ~360 steps, 0.6 GB, against
+# ARPACK's 236-vector basis, 0.4 GB); the array is allocated for the whole budget but only touched as it grows.
+LANCZOS_MAX_STEPS_PER_MODE = 4
 SOLVERS = ("auto", "dense", "cholmod", "superlu", "scipy-default")
 
 # Shift for the unit sphere (area 4 pi, lambda_1 = 2); scaled by 4 pi / area so that it stays a small fraction
@@ -206,6 +221,11 @@ def _shift_invert_lanczos(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Largest eigenvalues theta = 1 / (lambda - sigma) of the SPD operator S (L - sigma M)^-1 S, S = M^1/2.
 
+    The zero modes (constant per connected component, exact null vectors of L) are not searched for: they are
+    projected out of the Krylov space, which removes the operator's dominant eigenvalue 1 / |sigma|. The other
+    modes come from an unrestarted Lanczos with full reorthogonalisation (:func:`_full_lanczos`); ARPACK's
+    restarted Lanczos is the fallback when that runs out of its step budget.
+
     Lanczos can miss copies of a multiple eigenvalue (a Krylov space holds one vector per distinct eigenvalue in
     exact arithmetic; icospheres and two identical components show it). Sylvester's law of inertia counts the
     eigenvalues below the largest one found (negative pivots of an LDL^T of L - mu M); missing ones are then
@@ -215,25 +235,114 @@ def _shift_invert_lanczos(
     shifted = (stiffness - sigma * sp.diags(mass)).tocsc()
     solve = _factorize(shifted, backend)
     sqrt_mass = np.sqrt(mass)
+
+    def apply(x: np.ndarray) -> np.ndarray:
+        return sqrt_mass * solve(sqrt_mass * x)
+
+    null = _null_basis(stiffness, sqrt_mass)[:, :n_modes]  # (n, c), orthonormal columns
+    zero = np.einsum("ij,ij->j", null, _symmetric_apply(stiffness, sqrt_mass, null))  # ~1e-16: L 1 = 0
     rng = np.random.default_rng(0)  # fixed start vectors: reproducible results
-    ncv = min(n - 1, max(n_modes + 20, int(1.5 * n_modes) + 10))
-    theta, psi = _lanczos(lambda x: sqrt_mass * solve(sqrt_mass * x), n, n_modes, ncv, rng, None)
-    evals = sigma + 1.0 / theta
+    wanted = n_modes - null.shape[1]
+    theta, psi = _largest(apply, wanted, null, rng) if wanted > 0 else (np.empty(0), np.empty((n, 0)))
+    evals = np.concatenate([zero, sigma + 1.0 / theta])
+    psi = np.concatenate([null, psi], axis=1)
 
     mu = float(evals.max()) * (1.0 + 1e-8)
-    expected = _count_below(stiffness, mass, mu, backend)
+    expected = _count_below(stiffness, mass, mu, backend, solve)
     for _ in range(n_modes):
         missing = expected - int(np.sum(evals <= mu))
         if missing <= 0:
             break
         extra = min(missing + 2, n - psi.shape[1] - 1)
-        t2, p2 = _lanczos(lambda x: sqrt_mass * solve(sqrt_mass * x), n, extra, min(n - 1, 2 * extra + 20), rng, psi)
+        t2, p2 = _largest(apply, extra, psi, rng)
         evals = np.concatenate([evals, sigma + 1.0 / t2])
         psi = np.concatenate([psi, p2], axis=1)
     else:
         raise SolverError(f"lanczos-{backend}: could not recover all {expected} eigenvalues below {mu:.6g}")
     order = np.argsort(evals)[:n_modes]
     return evals[order], psi[:, order] / sqrt_mass[:, None]
+
+
+def _largest(apply, k: int, deflate: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The k largest eigenpairs of the SPD x -> apply(x) on the complement of the orthonormal ``deflate`` (n, c):
+    unrestarted Lanczos first, ARPACK's restarted Lanczos (bounded memory) if that exhausts its step budget."""
+    n, c = deflate.shape
+    found = _full_lanczos(apply, k, deflate, rng.standard_normal(n), int(LANCZOS_MAX_STEPS_PER_MODE * (k + 5)))
+    if found is None:
+        ncv = min(n - c - 1, max(k + 20, int(1.5 * k) + 10))
+        found = _lanczos(apply, n, k, ncv, rng, deflate if c else None)
+    return found
+
+
+def _symmetric_apply(stiffness: sp.spmatrix, sqrt_mass: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """A x for A = M^-1/2 L M^-1/2, x (n, c)."""
+    return (stiffness @ (x / sqrt_mass[:, None])) / sqrt_mass[:, None]
+
+
+def _null_basis(stiffness: sp.spmatrix, sqrt_mass: np.ndarray) -> np.ndarray:
+    """Orthonormal null vectors (n, c) of A: S 1_C / |S 1_C| per connected component C of L's graph.
+
+    Checked, not assumed: a component whose indicator is not annihilated by L (a stiffness matrix that is not a
+    Laplacian) is not deflated, and the solver then finds its smallest mode like any other.
+    """
+    n_comp, labels = csgraph.connected_components(stiffness, directed=False)
+    basis = np.zeros((stiffness.shape[0], n_comp))
+    basis[np.arange(labels.size), labels] = sqrt_mass
+    basis /= np.linalg.norm(basis, axis=0)
+    scale = abs(stiffness).sum(axis=1).max() / sqrt_mass.min() ** 2  # ~ |A|, the row-sum bound
+    residual = np.linalg.norm(_symmetric_apply(stiffness, sqrt_mass, basis), axis=0)
+    return basis[:, residual <= 1e-10 * scale]
+
+
+def _full_lanczos(
+    apply, k: int, null: np.ndarray, v0: np.ndarray, max_steps: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The k largest eigenpairs of the SPD x -> apply(x) on the complement of ``null`` (n, c), by Lanczos
+    without restarts and with full reorthogonalisation.
+
+    Shift-invert loses orthogonality within two or three steps here (|op| / beta_j ~ 100), so partial
+    reorthogonalisation saves little; one classical Gram-Schmidt pass against all previous vectors per step (a
+    second only on heavy cancellation, never seen) keeps the basis orthonormal to ~1e-15, so the Ritz vectors
+    need no further orthogonalisation. Against ARPACK this drops the implicit restarts (BLAS-2 V Q updates of
+    n x ncv x k each) and the Ritz vector computation becomes one GEMM. Converged when every wanted Ritz pair has
+    residual |beta_m s_mi| <= LANCZOS_TOL theta_i (ARPACK's criterion). Returns (theta (k,), psi (n, k)), or None
+    when ``max_steps`` (memory: max_steps x n doubles, touched only as used) is reached or the space is invariant.
+    """
+    n = v0.size
+    max_steps = min(max_steps, n - null.shape[1])
+    if max_steps <= k:
+        return None
+    basis = np.empty((max_steps + 1, n))  # rows are the Lanczos vectors (contiguous for the GEMVs)
+    alpha, beta = np.empty(max_steps), np.empty(max_steps)
+    v = v0 - null @ (v0 @ null)
+    basis[0] = v / np.linalg.norm(v)
+    # ~2.4 k steps are needed (FAUST, K=100); a check (tridiagonal eigh) costs about three steps at 5k vertices
+    check, every = min(max_steps, 2 * k), max(5, k // 10)
+    for j in range(max_steps):
+        w = apply(basis[j])
+        w -= null @ (w @ null)
+        if j:
+            w -= beta[j - 1] * basis[j - 1]
+        alpha[j] = basis[j] @ w
+        w -= alpha[j] * basis[j]
+        before = np.linalg.norm(w)
+        for _ in range(2):
+            w -= (basis[: j + 1] @ w) @ basis[: j + 1]
+            beta[j] = np.linalg.norm(w)
+            if beta[j] > 0.5 * before:  # little cancellation: one pass reached rounding level
+                break
+            before = beta[j]
+        invariant = beta[j] <= 1e-13 * np.abs(alpha[: j + 1]).max()
+        if j + 1 >= check or invariant:
+            theta, s = la.eigh_tridiagonal(alpha[: j + 1], beta[:j])
+            top = np.argsort(theta)[::-1][:k]
+            if top.size == k and np.all(np.abs(beta[j] * s[-1, top]) <= LANCZOS_TOL * theta[top]):
+                return theta[top], (s[:, top].T @ basis[: j + 1]).T
+            if invariant:
+                return None
+            check = j + 1 + every
+        basis[j + 1] = w / beta[j]
+    return None
 
 
 def _lanczos(apply, n: int, k: int, ncv: int, rng: np.random.Generator, deflate: np.ndarray | None):
@@ -252,14 +361,17 @@ def _lanczos(apply, n: int, k: int, ncv: int, rng: np.random.Generator, deflate:
     return sla.eigsh(operator, k, which="LA", tol=LANCZOS_TOL, ncv=max(ncv, k + 2), v0=v0, maxiter=20 * n)
 
 
-def _count_below(stiffness: sp.spmatrix, mass: np.ndarray, mu: float, backend: str) -> int:
-    """Number of eigenvalues of L phi = lambda M phi below ``mu``: negative pivots of LDL^T(L - mu M)."""
+def _count_below(stiffness: sp.spmatrix, mass: np.ndarray, mu: float, backend: str, factor=None) -> int:
+    """Number of eigenvalues of L phi = lambda M phi below ``mu``: negative pivots of LDL^T(L - mu M).
+
+    ``factor``: the CHOLMOD factor of L - sigma M (same sparsity pattern), whose ordering is reused."""
     indefinite = (stiffness - mu * sp.diags(mass)).tocsc()
     if backend == "cholmod":
         from sksparse.cholmod import cholesky
 
         # simplicial LDL^T accepts indefinite matrices; a symmetric permutation keeps the inertia
-        return int(np.sum(cholesky(indefinite, mode="simplicial").D() < 0))
+        ldl = factor.cholesky(indefinite) if hasattr(factor, "cholesky") else cholesky(indefinite, mode="simplicial")
+        return int(np.sum(ldl.D() < 0))
     # SuperLU with diagonal pivots only is a symmetric LDU, so sign(U_ii) = sign(D_ii)
     lu = sla.splu(indefinite, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     if not np.array_equal(lu.perm_r, lu.perm_c):
@@ -272,7 +384,9 @@ def _factorize(matrix: sp.csc_matrix, backend: str):
     if backend == "cholmod":
         from sksparse.cholmod import cholesky
 
-        factor = cholesky(matrix)
+        # simplicial LDL^T: its single-vector solves are 3x faster than the supernodal factor's at 5k-20k
+        # vertices (0.63 ms vs 2.1 ms at 20k), and it factorises faster too (26 ms vs 47 ms)
+        factor = cholesky(matrix, mode="simplicial")
         # CHOLMOD may pick an LDL^T that silently accepts indefinite matrices: L - sigma M must be SPD here
         if not np.all(factor.D() > 0):
             raise ValueError("L - sigma M is not positive definite (CHOLMOD found non-positive pivots)")

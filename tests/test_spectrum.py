@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from service import spectrum as spectrum_module
 from service.errors import SolverError, TooFewVerticesError
@@ -164,3 +165,101 @@ def test_shrec11_mesh_matches_lapy_at_k100():
     assert _relative_error(spec.eigenvalues, _lapy_eigenvalues(mesh, 100)) < 1e-8
     phi = spec.eigenvectors
     assert np.abs(phi.T @ (spec.mass[:, None] * phi) - np.eye(100)).max() < 1e-9
+
+
+# ------------------------------------------------------------------ the unrestarted Lanczos and its fallbacks
+
+
+@pytest.fixture(scope="module")
+def noisy_sphere() -> Mesh:
+    """2,562 vertices, no symmetry left: the regime of real scans (n >> K), where the fast path must be taken."""
+    vertices, faces = icosphere(4)
+    rng = np.random.default_rng(7)
+    return Mesh(vertices * (1 + 0.02 * rng.standard_normal((len(vertices), 1))), faces)
+
+
+@pytest.fixture(scope="module")
+def noisy_sphere_lapy(noisy_sphere) -> np.ndarray:
+    return _lapy_eigenvalues(noisy_sphere, 100)
+
+
+@pytest.fixture()
+def arpack_calls(monkeypatch):
+    """Counts calls of the real ``scipy.sparse.linalg.eigsh`` (ARPACK) made through service.spectrum."""
+    import scipy.sparse.linalg as sla
+
+    real, calls = sla.eigsh, []
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs.get("k", args[1] if len(args) > 1 else None))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sla, "eigsh", counted)
+    return calls
+
+
+@pytest.mark.parametrize("solver", SPARSE)
+def test_unrestarted_lanczos_matches_lapy_at_k100_without_arpack(noisy_sphere, noisy_sphere_lapy, solver,
+                                                                 arpack_calls):
+    spec = compute_spectrum(noisy_sphere, 100, solver=solver)
+    assert arpack_calls == []  # converged within its step budget: ARPACK's restarted fallback never ran
+    assert spec.solver == f"lanczos-{solver}"
+    assert _relative_error(spec.eigenvalues, noisy_sphere_lapy) < 1e-8
+    phi = spec.eigenvectors
+    assert np.abs(phi.T @ (spec.mass[:, None] * phi) - np.eye(100)).max() < 1e-12  # full reorthogonalisation
+    # orthogonal to the constant mode that was projected out rather than computed
+    assert np.abs(spec.mass @ phi).max() < 1e-12 * np.sqrt(spec.mass.sum())
+
+
+@pytest.mark.parametrize("solver", SPARSE)
+def test_arpack_fallback_when_the_step_budget_is_exhausted(monkeypatch, bumpy_torus, solver, arpack_calls):
+    fast = compute_spectrum(bumpy_torus, 30, solver=solver)
+    assert arpack_calls == []
+    monkeypatch.setattr(spectrum_module, "LANCZOS_MAX_STEPS_PER_MODE", 0)
+    restarted = compute_spectrum(bumpy_torus, 30, solver=solver)
+    assert arpack_calls == [30]  # one ARPACK run for the 31 modes minus the deflated constant mode
+    assert _relative_error(restarted.eigenvalues, fast.eigenvalues) < 1e-10
+    assert np.abs(restarted.eigenvectors - fast.eigenvectors).max() < 1e-6  # simple eigenvalues, fixed signs
+
+
+def test_retry_ladder_when_every_lanczos_fails(monkeypatch):
+    """Both Lanczos starved (no unrestarted steps, ARPACK with one restart): SolverError naming three shifts."""
+    import scipy.sparse.linalg as sla
+
+    real = sla.eigsh
+    monkeypatch.setattr(sla, "eigsh", lambda *a, **kw: real(*a, **{**kw, "maxiter": 1}))
+    monkeypatch.setattr(spectrum_module, "LANCZOS_MAX_STEPS_PER_MODE", 0)
+    vertices, faces = icosphere(3)
+    mesh = Mesh(vertices * (1 + 0.02 * np.random.default_rng(0).standard_normal((len(vertices), 1))), faces)
+    with pytest.raises(SolverError) as caught:
+        compute_spectrum(mesh, 100, solver=SPARSE[0])
+    assert caught.value.detail.count("sigma=") == 3 and "ArpackNoConvergence" in caught.value.detail
+
+
+@pytest.mark.parametrize("solver", SPARSE)
+def test_stiffness_without_null_space_is_not_deflated(bumpy_torus, solver):
+    # L + 0.5 M is SPD: its constants are not null vectors, so its smallest eigenvalue must be computed, not assumed
+    L = cotangent_stiffness(bumpy_torus.vertices, bumpy_torus.faces)
+    mass = lumped_mass(bumpy_torus.vertices, bumpy_torus.faces)
+    shifted = (L + 0.5 * sp.diags(mass)).tocsc()
+    assert spectrum_module._null_basis(shifted, np.sqrt(mass)).shape == (len(mass), 0)
+    assert spectrum_module._null_basis(L, np.sqrt(mass)).shape == (len(mass), 1)
+    evals, evecs, _ = solve_eigenproblem(shifted, mass, 20, solver=solver, shift=-0.01)
+    dense, _, _ = solve_eigenproblem(shifted, mass, 20, solver="dense")
+    assert evals[0] == pytest.approx(0.5, rel=1e-9)  # the constant mode, lifted to 0.5
+    assert _relative_error(evals, dense) < 1e-10
+    assert np.abs(evecs.T @ (mass[:, None] * evecs) - np.eye(20)).max() < 1e-12
+
+
+@pytest.mark.shared
+def test_faust_mesh_every_sparse_solver_matches_lapy_at_k100():
+    root = shared_datasets()
+    if root is None or not (root / "faust-5k").is_dir():
+        pytest.skip("shared FAUST-5k dataset not found beside the repo (set SCALESCOPE_SHARED)")
+    mesh = load_mesh(sorted((root / "faust-5k" / "meshes").glob("*.off"))[0])
+    reference = _lapy_eigenvalues(mesh, 100)
+    for solver in SPARSE:
+        spec = compute_spectrum(mesh, 100, solver=solver)
+        assert _relative_error(spec.eigenvalues, reference) < 1e-8, solver
+        phi = spec.eigenvectors
+        assert np.abs(phi.T @ (spec.mass[:, None] * phi) - np.eye(100)).max() < 1e-12
