@@ -7,28 +7,32 @@ import dataclasses
 from api import neighbors, schemas
 from api.datasets import require_dataset
 from api.meshes import read_and_validate, upload_k_max
-from api.openapi import Blueprint, error_responses
+from api.openapi import BEARER, Blueprint, error_responses
 from api.problems import Problem
-from api.state import db, settings, state
+from api.state import db, key_required, rate_limit_uploads, settings, state
 from service.pipeline import compute_mesh
 
 blp = Blueprint("search", __name__, description="Query by an uploaded mesh (not stored)")
 
 
 @blp.route("/api/v1/search", methods=["POST"])
+@key_required
+@blp.doc(security=BEARER)
 @blp.arguments(schemas.SearchQuery, location="query")
 @blp.arguments(schemas.SearchUpload, location="multipart")
 @blp.response(200, schemas.Neighbors)
-@error_responses(blp, 404, 409, 413, 415, 422)
+@error_responses(blp, 401, 404, 409, 413, 415, 422, 429)
 def search(args, form):
     """The k nearest shapes of a dataset to an uploaded mesh, with the same parameters as `.../neighbors`.
 
     The query's spectrum and descriptor are computed during the request, so the mesh may have at most
     `search_max_vertices` vertices (server setting SCALESCOPE_SEARCH_MAX_VERTICES, 20,000 by default; 413
     beyond) and at least K_max + 1. Nothing is stored. `dataset`, `k`, `descriptor`, `weights`, `K`, `T` are
-    query parameters; the multipart body holds `file`.
+    query parameters; the multipart body holds `file`. It stores nothing but costs a spectrum solve, so it
+    needs an API key and counts against the key's upload rate limit, like an upload.
     """
     cfg = settings()
+    rate_limit_uploads(1)
     params = neighbors.descriptor_params(args, cfg.k, cfg.t)
     k_max = upload_k_max()
     limit = min(cfg.search_max_vertices, cfg.max_vertices)

@@ -2,12 +2,13 @@
 and revoked keys (and changes nothing); keys are stored as sha256 only; the comparison is constant-time; the
 upload rate limit is per key and shared by every API process through Redis.
 
-``POST /api/v1/search`` is a read (it stores nothing) and is open like the other reads; see the report note.
+``POST /api/v1/search`` stores nothing but computes a spectrum per request, so it is keyed (and rate-limited) too.
 """
 
 from __future__ import annotations
 
 import ast
+import io
 import hashlib
 import inspect
 import textwrap
@@ -32,12 +33,12 @@ from tests.conftest import ellipsoid_off, unique_name
 pytestmark = pytest.mark.services
 
 READ_METHODS = {"GET", "HEAD", "OPTIONS"}
-OPEN_POSTS = {"/api/v1/search"}  # queries, not writes
 EXPECTED_WRITES = {
     ("POST", "/api/v1/datasets"),
     ("POST", "/api/v1/datasets/<id:dataset_id>/meshes"),
     ("DELETE", "/api/v1/meshes/<id:mesh_id>"),
     ("POST", "/api/v1/datasets/<id:dataset_id>/analyses"),
+    ("POST", "/api/v1/search"),
 }
 
 
@@ -45,7 +46,7 @@ def write_endpoints(app) -> set[tuple[str, str]]:
     """(method, rule) of every state-changing route the app serves, read from its URL map."""
     found = set()
     for rule in app.url_map.iter_rules():
-        if not rule.rule.startswith("/api/") or rule.rule in OPEN_POSTS:
+        if not rule.rule.startswith("/api/"):
             continue
         found |= {(method, rule.rule) for method in rule.methods - READ_METHODS}
     return found
@@ -81,6 +82,9 @@ def test_every_write_endpoint_refuses_bad_keys_and_changes_nothing(app, client, 
         "/api/v1/meshes/<id:mesh_id>": lambda h: client.delete(f"/api/v1/meshes/{mesh_id}", headers=h),
         "/api/v1/datasets/<id:dataset_id>/analyses": lambda h: client.post(
             f"/api/v1/datasets/{dataset_id}/analyses", json={}, headers=h),
+        "/api/v1/search": lambda h: client.post(
+            f"/api/v1/search?dataset={dataset_id}", data={"file": (io.BytesIO(ellipsoid_off(seed=13)), "q.off")},
+            content_type="multipart/form-data", headers=h),
     }
     n_datasets = len(client.get("/api/v1/datasets").get_json()["items"])
     tried = 0
@@ -92,7 +96,7 @@ def test_every_write_endpoint_refuses_bad_keys_and_changes_nothing(app, client, 
             assert response.get_json()["code"] == code.strip(), (rule, code)
             assert response.headers["WWW-Authenticate"].startswith("Bearer")
             tried += 1
-    assert tried == 24
+    assert tried == 30
     # nothing changed: no dataset, mesh or analysis was created or deleted
     assert len(client.get("/api/v1/datasets").get_json()["items"]) == n_datasets
     shown = client.get(f"/api/v1/datasets/{dataset_id}").get_json()

@@ -138,7 +138,7 @@ def test_upload_compute_analyse_and_neighbours(client, auth, computed_dataset, a
     # ---- search with a stored file: that mesh comes first at distance ~0, and nothing is stored
     path = files[5][0]
     found = client.post(f"/api/v1/search?dataset={dataset_id}&k=3", data={"file": (path.open("rb"), path.name)},
-                        content_type="multipart/form-data")
+                        content_type="multipart/form-data", headers=auth)
     assert found.status_code == 200, found.get_data(as_text=True)
     top = found.get_json()["neighbors"][0]
     assert top["id"] == ids[5] and top["distance"] < 1e-8
