@@ -16,9 +16,11 @@ The Lanczos (see :func:`_full_lanczos`): the zero modes (constant per component)
 computed, and the others come from one unrestarted Lanczos run with full reorthogonalisation; ARPACK's restarted
 Lanczos is only the fallback past a step budget (``LANCZOS_MAX_STEPS_PER_MODE``). Profiled on a 20k-vertex mesh
 (K=100), ARPACK spent 1.55 s in ``dsaupd`` (Gram-Schmidt plus the BLAS-2 basis updates of its implicit restarts),
-0.39 s in ``dseupd`` (Ritz vectors) and 1.0 s in 252 supernodal CHOLMOD solves; now ~240 steps of one
+0.39 s in ``dseupd`` (Ritz vectors) and 1.0 s in 252 supernodal CHOLMOD solves; now ~195 steps of one
 Gram-Schmidt pass each, Ritz vectors by one GEMM, and simplicial solves 3x faster than supernodal ones for a
-single right-hand side. Measured in bench/results/eigen.json against pyFM and LaPy. ``LANCZOS_TOL`` = 1e-8 is
+single right-hand side. The first attempt shifts into the wanted band (:func:`_interior_attempt`: 195 steps
+instead of 240, accepted only when the inertia of its LDL^T confirms it found every eigenvalue below the shift);
+otherwise the shift is ``sigma`` < 0 below the whole spectrum, as before. Measured in bench/results/eigen.json against pyFM and LaPy. ``LANCZOS_TOL`` = 1e-8 is
 ARPACK's residual criterion |r_i| <= tol theta_i: eigenvalues agree with a tol=0 ARPACK reference to ~1e-14
 (requirement 1e-8); tol = 1e-4 would still give 2e-9 but saves only ~8% of the steps.
 
@@ -62,6 +64,13 @@ LANCZOS_TOL = 1e-8
 # Memory: one basis row of n doubles per step taken (K_max = 150 at 200k vertices: ~360 steps, 0.6 GB, against
 # ARPACK's 236-vector basis, 0.4 GB); the array is allocated for the whole budget but only touched as it grows.
 LANCZOS_MAX_STEPS_PER_MODE = 4
+# Interior shift of the first Lanczos attempt as a fraction of Weyl's lambda_K (measured in _interior_attempt: any
+# fraction of the true lambda_K below 0.5 is valid, Weyl overestimated it by 7-10% on FAUST), for K >= 20 modes
+# (below, Weyl's law is a poor guide and the saving small); residual bound |A psi - lambda psi| / lambda_K that
+# accepts the attempt (measured: ~3e-8 at tol 1e-8; a factorisation gone wrong gives O(1)).
+_INTERIOR_SHIFT_OF_WEYL = 0.35
+_INTERIOR_MIN_MODES = 20
+_INTERIOR_MAX_RESIDUAL = 1e-5
 SOLVERS = ("auto", "dense", "cholmod", "superlu", "scipy-default")
 
 # Shift for the unit sphere (area 4 pi, lambda_1 = 2); scaled by 4 pi / area so that it stays a small fraction
@@ -219,12 +228,12 @@ def _dense(stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int) -> tuple[np.n
 def _shift_invert_lanczos(
     stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int, sigma: float, backend: str
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Largest eigenvalues theta = 1 / (lambda - sigma) of the SPD operator S (L - sigma M)^-1 S, S = M^1/2.
+    """Eigenpairs from the extreme eigenvalues theta = 1 / (lambda - s) of S (L - s M)^-1 S, S = M^1/2.
 
     The zero modes (constant per connected component, exact null vectors of L) are not searched for: they are
-    projected out of the Krylov space, which removes the operator's dominant eigenvalue 1 / |sigma|. The other
-    modes come from an unrestarted Lanczos with full reorthogonalisation (:func:`_full_lanczos`); ARPACK's
-    restarted Lanczos is the fallback when that runs out of its step budget.
+    projected out of the Krylov space. The others come from an unrestarted Lanczos with full reorthogonalisation
+    (:func:`_full_lanczos`), first with the interior shift of :func:`_interior_attempt` (25% fewer steps), else
+    with the SPD shift ``sigma`` < 0, where ARPACK's restarted Lanczos is the fallback past the step budget.
 
     Lanczos can miss copies of a multiple eigenvalue (a Krylov space holds one vector per distinct eigenvalue in
     exact arithmetic; icospheres and two identical components show it). Sylvester's law of inertia counts the
@@ -232,19 +241,25 @@ def _shift_invert_lanczos(
     found by Lanczos on the operator deflated by the eigenvectors already known, until the count matches.
     """
     n = stiffness.shape[0]
-    shifted = (stiffness - sigma * sp.diags(mass)).tocsc()
-    solve = _factorize(shifted, backend)
     sqrt_mass = np.sqrt(mass)
-
-    def apply(x: np.ndarray) -> np.ndarray:
-        return sqrt_mass * solve(sqrt_mass * x)
-
     null = _null_basis(stiffness, sqrt_mass)[:, :n_modes]  # (n, c), orthonormal columns
     zero = np.einsum("ij,ij->j", null, _symmetric_apply(stiffness, sqrt_mass, null))  # ~1e-16: L 1 = 0
     rng = np.random.default_rng(0)  # fixed start vectors: reproducible results
     wanted = n_modes - null.shape[1]
-    theta, psi = _largest(apply, wanted, null, rng) if wanted > 0 else (np.empty(0), np.empty((n, 0)))
-    evals = np.concatenate([zero, sigma + 1.0 / theta])
+    attempt = _interior_attempt(stiffness, mass, null, wanted, backend, rng) if wanted >= _INTERIOR_MIN_MODES else None
+    if attempt is not None:
+        shift, solve, theta, psi = attempt
+    else:
+        shift, solve = sigma, _factorize((stiffness - sigma * sp.diags(mass)).tocsc(), backend)
+        theta, psi = np.empty(0), np.empty((n, 0))
+    interior = shift > 0
+
+    def apply(x: np.ndarray) -> np.ndarray:
+        return sqrt_mass * solve(sqrt_mass * x)
+
+    if attempt is None and wanted > 0:
+        theta, psi = _largest(apply, wanted, null, rng, interior)
+    evals = np.concatenate([zero, shift + 1.0 / theta])
     psi = np.concatenate([null, psi], axis=1)
 
     mu = float(evals.max()) * (1.0 + 1e-8)
@@ -254,8 +269,8 @@ def _shift_invert_lanczos(
         if missing <= 0:
             break
         extra = min(missing + 2, n - psi.shape[1] - 1)
-        t2, p2 = _largest(apply, extra, psi, rng)
-        evals = np.concatenate([evals, sigma + 1.0 / t2])
+        t2, p2 = _largest(apply, extra, psi, rng, interior)
+        evals = np.concatenate([evals, shift + 1.0 / t2])
         psi = np.concatenate([psi, p2], axis=1)
     else:
         raise SolverError(f"lanczos-{backend}: could not recover all {expected} eigenvalues below {mu:.6g}")
@@ -263,14 +278,49 @@ def _shift_invert_lanczos(
     return evals[order], psi[:, order] / sqrt_mass[:, None]
 
 
-def _largest(apply, k: int, deflate: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """The k largest eigenpairs of the SPD x -> apply(x) on the complement of the orthonormal ``deflate`` (n, c):
-    unrestarted Lanczos first, ARPACK's restarted Lanczos (bounded memory) if that exhausts its step budget."""
+def _interior_attempt(stiffness: sp.spmatrix, mass: np.ndarray, null: np.ndarray, wanted: int, backend: str,
+                      rng: np.random.Generator):
+    """Lanczos with the shift s inside the wanted band: (shift, solve, theta (wanted,), psi (n, wanted)) or None.
+
+    The wanted modes are the largest |theta| = 1 / |lambda - s| as long as s < (lambda_1 + lambda_{K+1}) / 2;
+    Lanczos converges at both ends of the spectrum at once, and the band's two halves are each better separated
+    from the unwanted modes than the whole band is from a shift below zero: 195 instead of 240 steps for K=100
+    on FAUST at 5k and 20k vertices (s = 0.3 .. 0.45 lambda_K all give 1e-12 eigenvalues). s is a fraction of
+    Weyl's estimate lambda_K ~ 4 pi K / area. L - s M is indefinite: its LDL^T without pivoting also gives the
+    number of eigenvalues below s, and the attempt is accepted only if exactly those were found below s (a
+    wrong s, e.g. for a mesh far from Weyl's law, cannot go unnoticed) and every residual is small (a no-pivot
+    factorisation that lost accuracy cannot either). None sends the caller to the SPD shift below zero.
+    """
+    shift = _INTERIOR_SHIFT_OF_WEYL * 4.0 * np.pi * wanted / float(mass.sum())
+    try:
+        solve, n_below = _factorize_indefinite((stiffness - shift * sp.diags(mass)).tocsc(), backend)
+    except ValueError:
+        return None
+    sqrt_mass = np.sqrt(mass)
+    found = _full_lanczos(lambda x: sqrt_mass * solve(sqrt_mass * x), wanted, null, rng.standard_normal(len(mass)),
+                          int(LANCZOS_MAX_STEPS_PER_MODE * (wanted + 5)), absolute=True)
+    if found is None:
+        return None
+    theta, psi = found
+    evals = shift + 1.0 / theta
+    if null.shape[1] + int(np.sum(evals < shift)) != n_below:
+        return None
+    residual = np.linalg.norm(_symmetric_apply(stiffness, sqrt_mass, psi) - psi * evals, axis=0)
+    if not np.all(residual <= _INTERIOR_MAX_RESIDUAL * evals.max()):
+        return None
+    return shift, solve, theta, psi
+
+
+def _largest(apply, k: int, deflate: np.ndarray, rng: np.random.Generator, absolute: bool = False):
+    """The k eigenpairs (theta (k,), psi (n, k)) of largest theta (largest |theta| if ``absolute``) of the
+    symmetric x -> apply(x) on the complement of the orthonormal ``deflate`` (n, c): unrestarted Lanczos first,
+    ARPACK's restarted Lanczos (bounded memory) if that exhausts its step budget."""
     n, c = deflate.shape
-    found = _full_lanczos(apply, k, deflate, rng.standard_normal(n), int(LANCZOS_MAX_STEPS_PER_MODE * (k + 5)))
+    found = _full_lanczos(apply, k, deflate, rng.standard_normal(n), int(LANCZOS_MAX_STEPS_PER_MODE * (k + 5)),
+                          absolute=absolute)
     if found is None:
         ncv = min(n - c - 1, max(k + 20, int(1.5 * k) + 10))
-        found = _lanczos(apply, n, k, ncv, rng, deflate if c else None)
+        found = _lanczos(apply, n, k, ncv, rng, deflate if c else None, "LM" if absolute else "LA")
     return found
 
 
@@ -295,17 +345,17 @@ def _null_basis(stiffness: sp.spmatrix, sqrt_mass: np.ndarray) -> np.ndarray:
 
 
 def _full_lanczos(
-    apply, k: int, null: np.ndarray, v0: np.ndarray, max_steps: int
+    apply, k: int, null: np.ndarray, v0: np.ndarray, max_steps: int, *, absolute: bool = False
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """The k largest eigenpairs of the SPD x -> apply(x) on the complement of ``null`` (n, c), by Lanczos
-    without restarts and with full reorthogonalisation.
+    """The k eigenpairs of largest theta (largest |theta| if ``absolute``) of the symmetric x -> apply(x) on the
+    complement of ``null`` (n, c), by Lanczos without restarts and with full reorthogonalisation.
 
     Shift-invert loses orthogonality within two or three steps here (|op| / beta_j ~ 100), so partial
     reorthogonalisation saves little; one classical Gram-Schmidt pass against all previous vectors per step (a
     second only on heavy cancellation, never seen) keeps the basis orthonormal to ~1e-15, so the Ritz vectors
     need no further orthogonalisation. Against ARPACK this drops the implicit restarts (BLAS-2 V Q updates of
     n x ncv x k each) and the Ritz vector computation becomes one GEMM. Converged when every wanted Ritz pair has
-    residual |beta_m s_mi| <= LANCZOS_TOL theta_i (ARPACK's criterion). Returns (theta (k,), psi (n, k)), or None
+    residual |beta_m s_mi| <= LANCZOS_TOL |theta_i| (ARPACK's criterion). Returns (theta (k,), psi (n, k)), or None
     when ``max_steps`` (memory: max_steps x n doubles, touched only as used) is reached or the space is invariant.
     """
     n = v0.size
@@ -335,8 +385,8 @@ def _full_lanczos(
         invariant = beta[j] <= 1e-13 * np.abs(alpha[: j + 1]).max()
         if j + 1 >= check or invariant:
             theta, s = la.eigh_tridiagonal(alpha[: j + 1], beta[:j])
-            top = np.argsort(theta)[::-1][:k]
-            if top.size == k and np.all(np.abs(beta[j] * s[-1, top]) <= LANCZOS_TOL * theta[top]):
+            top = np.argsort(np.abs(theta) if absolute else theta)[::-1][:k]
+            if top.size == k and np.all(np.abs(beta[j] * s[-1, top]) <= LANCZOS_TOL * np.abs(theta[top])):
                 return theta[top], (s[:, top].T @ basis[: j + 1]).T
             if invariant:
                 return None
@@ -345,8 +395,10 @@ def _full_lanczos(
     return None
 
 
-def _lanczos(apply, n: int, k: int, ncv: int, rng: np.random.Generator, deflate: np.ndarray | None):
-    """ARPACK on x -> apply(x) (SPD), optionally restricted to the complement of the orthonormal ``deflate``."""
+def _lanczos(apply, n: int, k: int, ncv: int, rng: np.random.Generator, deflate: np.ndarray | None,
+             which: str = "LA"):
+    """ARPACK on the symmetric x -> apply(x), optionally restricted to the complement of the orthonormal
+    ``deflate``: the k largest ("LA") or largest-magnitude ("LM") eigenvalues."""
     if deflate is None:
         matvec = lambda x: apply(x.ravel())  # noqa: E731
     else:
@@ -358,7 +410,7 @@ def _lanczos(apply, n: int, k: int, ncv: int, rng: np.random.Generator, deflate:
     v0 = rng.standard_normal(n)
     if deflate is not None:
         v0 -= deflate @ (deflate.T @ v0)
-    return sla.eigsh(operator, k, which="LA", tol=LANCZOS_TOL, ncv=max(ncv, k + 2), v0=v0, maxiter=20 * n)
+    return sla.eigsh(operator, k, which=which, tol=LANCZOS_TOL, ncv=max(ncv, k + 2), v0=v0, maxiter=20 * n)
 
 
 def _count_below(stiffness: sp.spmatrix, mass: np.ndarray, mu: float, backend: str, factor=None) -> int:
@@ -396,6 +448,26 @@ def _factorize(matrix: sp.csc_matrix, backend: str):
         lu = sla.splu(matrix, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
         return lu.solve
     raise ValueError(f"unknown sparse backend {backend!r}")
+
+
+def _factorize_indefinite(matrix: sp.csc_matrix, backend: str):
+    """(x -> matrix^-1 x, number of negative eigenvalues) from one LDL^T without pivoting of the symmetric
+    ``matrix``; ValueError when the inertia cannot be read (SuperLU pivoted) or a pivot is zero or not finite."""
+    if backend == "cholmod":
+        from sksparse.cholmod import cholesky
+
+        factor = cholesky(matrix, mode="simplicial")
+        pivots, solve = factor.D(), factor
+    elif backend == "superlu":
+        lu = sla.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        if not np.array_equal(lu.perm_r, lu.perm_c):
+            raise ValueError("superlu pivoted off the diagonal: no inertia")
+        pivots, solve = lu.U.diagonal(), lu.solve
+    else:
+        raise ValueError(f"unknown sparse backend {backend!r}")
+    if not np.all(np.isfinite(pivots)) or np.any(pivots == 0):
+        raise ValueError("singular or non-finite LDL^T pivots")
+    return solve, int(np.sum(pivots < 0))
 
 
 def _fix_signs(evecs: np.ndarray) -> np.ndarray:

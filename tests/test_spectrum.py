@@ -13,7 +13,7 @@ from service.errors import SolverError, TooFewVerticesError
 from service.laplacian import cotangent_stiffness, lumped_mass
 from service.mesh import Mesh, load_mesh
 from service.spectrum import Spectrum, compute_spectrum, solve_eigenproblem
-from tests.meshgen import icosphere, shared_datasets, torus, two_spheres
+from tests.meshgen import grid, icosphere, shared_datasets, torus, two_spheres
 
 SPARSE = ["superlu"] + (["cholmod"] if spectrum_module.cholmod_available() else [])
 ALL = ["dense", "scipy-default", *SPARSE]
@@ -263,3 +263,47 @@ def test_faust_mesh_every_sparse_solver_matches_lapy_at_k100():
         assert _relative_error(spec.eigenvalues, reference) < 1e-8, solver
         phi = spec.eigenvectors
         assert np.abs(phi.T @ (spec.mass[:, None] * phi) - np.eye(100)).max() < 1e-12
+
+
+@pytest.mark.parametrize("solver", SPARSE)
+def test_inertia_count_equals_the_dense_count(bumpy_torus, solver):
+    # the multiplicity check's count, with CHOLMOD reusing the ordering of the shift-invert factor
+    L = cotangent_stiffness(bumpy_torus.vertices, bumpy_torus.faces)
+    mass = lumped_mass(bumpy_torus.vertices, bumpy_torus.faces)
+    dense, _, _ = solve_eigenproblem(L, mass, 60, solver="dense")
+    factor = spectrum_module._factorize((L + 0.01 * sp.diags(mass)).tocsc(), solver)
+    for i in (1, 17, 45):
+        mu = 0.5 * (dense[i] + dense[i + 1])
+        assert spectrum_module._count_below(L, mass, mu, solver, factor) == i + 1
+        assert spectrum_module._count_below(L, mass, mu, solver) == i + 1
+
+
+def _null_and_wanted(mesh: Mesh, k: int):
+    L = cotangent_stiffness(mesh.vertices, mesh.faces)
+    mass = lumped_mass(mesh.vertices, mesh.faces)
+    return L, mass, spectrum_module._null_basis(L, np.sqrt(mass))
+
+
+@pytest.mark.parametrize("solver", SPARSE)
+def test_interior_shift_is_taken_on_a_scan_like_mesh(noisy_sphere, noisy_sphere_lapy, solver):
+    L, mass, null = _null_and_wanted(noisy_sphere, 100)
+    attempt = spectrum_module._interior_attempt(L, mass, null, 100, solver, np.random.default_rng(0))
+    assert attempt is not None
+    shift, _, theta, _ = attempt
+    evals = np.sort(shift + 1.0 / theta)
+    assert evals[0] < shift < evals[-1]  # the shift lies inside the band it solved
+    assert _relative_error(evals, noisy_sphere_lapy) < 1e-8
+
+
+@pytest.mark.parametrize("solver", SPARSE)
+def test_interior_shift_rejected_where_weyls_law_fails(solver):
+    """A 300 x 1 strip: its low spectrum is one-dimensional, lambda_100 is a quarter of Weyl's estimate, so the
+    interior shift lies above the band; the inertia check must reject it and the SPD shift still give the answer."""
+    vertices, faces = grid(300, 3)
+    strip = Mesh(vertices * [300.0, 1.0, 1.0], faces)
+    L, mass, null = _null_and_wanted(strip, 60)
+    assert spectrum_module._interior_attempt(L, mass, null, 60, solver, np.random.default_rng(0)) is None
+    dense = compute_spectrum(strip, 61, solver="dense").eigenvalues
+    shift = spectrum_module._INTERIOR_SHIFT_OF_WEYL * 4 * np.pi * 60 / strip.area
+    assert shift > 0.5 * (dense[0] + dense[60])  # the modes nearest the shift are not the 60 lowest
+    assert _relative_error(compute_spectrum(strip, 60, solver=solver).eigenvalues, dense[:60]) < 1e-9
