@@ -7,7 +7,8 @@ a queue of their own (only this run's keys are deleted, never the whole database
 must equal the in-process ones. Worker CPU seconds come from getrusage(RUSAGE_CHILDREN) around each worker's
 life (includes its ~2 s start-up); wall seconds are those of the group, from dispatch to the last block.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/distributed.py [--n 10000] [--T 32] [--quick] [--out PATH]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/distributed.py [--n 10000] [--T 32] [--repeats 1] [--quick]
+        [--out PATH]
 """
 
 from __future__ import annotations
@@ -76,6 +77,7 @@ def main() -> None:
     parser.add_argument("--T", type=int, default=32)
     parser.add_argument("--block-size", type=int, default=500)
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2])
+    parser.add_argument("--repeats", type=int, default=1, help="alternating runs per worker count (medians)")
     parser.add_argument("--quick", action="store_true", help="N = 2000, T = 8 (a smoke run)")
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "distributed.json"))
     args = parser.parse_args()
@@ -103,8 +105,9 @@ def main() -> None:
     runs = {"in_process": {"wall_s": local.seconds, "cpu_s": time.process_time() - cpu0,
                            "n_blocks": local.n_blocks}}
     print(f"in-process: {local.seconds:.1f} s wall", flush=True)
+    walls: dict[int, list[float]] = {}
     try:
-        for n_workers in args.workers:
+        for rep, n_workers in ((r, w) for r in range(args.repeats) for w in args.workers):
             before = children_cpu()
             worker = Worker(env, queue, n_workers, tmp / f"worker-{n_workers}.log")
             try:
@@ -115,9 +118,11 @@ def main() -> None:
             finally:
                 worker.stop()
             diff = float(np.nanmax(np.abs(result.ap - local.ap)))
-            runs[f"workers_{n_workers}"] = {
+            walls.setdefault(n_workers, []).append(result.seconds)
+            runs[f"workers_{n_workers}" + (f"_rep{rep}" if rep else "")] = {
                 "wall_s": result.seconds, "caller_cpu_s": caller_cpu,
                 "worker_cpu_s_incl_startup": children_cpu() - before, "n_blocks": result.n_blocks,
+                "cores_used (worker CPU / wall)": (children_cpu() - before) / result.seconds,
                 "blocks_by_process": result.computed_by, "max_abs_ap_diff_vs_in_process": diff,
                 "same_nan_pattern": bool(np.array_equal(np.isnan(result.ap), np.isnan(local.ap)))}
             print(f"{n_workers} worker process(es): {result.seconds:.1f} s wall, max AP diff {diff:.1e}, "
@@ -127,18 +132,20 @@ def main() -> None:
 
         redis.Redis.from_url(REDIS_URL).delete(queue)  # only our queue: others may use this database
 
-    speedup = None
-    if "workers_1" in runs and "workers_2" in runs:
-        speedup = runs["workers_1"]["wall_s"] / runs["workers_2"]["wall_s"]
+    import statistics
+
+    med = {w: statistics.median(v) for w, v in walls.items()}
+    speedup = med[1] / med[2] if 1 in med and 2 in med else None
     summary = {"N": args.n, "T": args.T, "rankings": len(variants), "block_size": args.block_size,
                "speedup_1_to_2_workers": speedup,
-               "overhead_1_worker_vs_in_process": (runs["workers_1"]["wall_s"] / local.seconds
-                                                   if "workers_1" in runs else None),
+               "median_wall_s_by_workers": med, "repeats": args.repeats,
+               "overhead_1_worker_vs_in_process": (med[1] / local.seconds
+                                                   if 1 in med else None),
                "WKS_like_mAP_full": float(local.mAP[0]),
                "saliency_max_abs": float(np.max(np.abs(local.saliency)))}
     print("summary", summary)
     path = write_result(args.out, {"benchmark": "distributed", "summary": summary, "runs": runs,
-                                   "broker": REDIS_URL, "repeats": 1})
+                                   "broker": REDIS_URL})
     print(f"wrote {path}")
 
 

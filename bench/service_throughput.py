@@ -5,7 +5,8 @@ storage models), p50/p99 latency and requests/s with bench/api_load.py's client.
 
 Everything runs on throwaway infrastructure: a PostgreSQL database created for this run and dropped after it,
 Redis database 15 with a queue of its own (only this run's keys are deleted). Uploads go one file per request
-from 2 client threads; the clock runs from the first upload to the last mesh ``done`` in the database.
+from ONE client thread (two concurrent uploads into one dataset race for the same ``position`` and one gets a
+500: see bench/README.md); the clock runs from the first upload to the last mesh ``done`` in the database.
 CPU seconds of the server processes come from getrusage(RUSAGE_CHILDREN) after they stop.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/service_throughput.py [--quick] [--out PATH]
@@ -107,7 +108,7 @@ def labelled(folder: Path, limit: int | None) -> list[tuple[Path, str]]:
     return rows[:limit] if limit else rows
 
 
-def upload_throughput(base: str, name: str, files: list[tuple[Path, str]], settings, threads: int = 2) -> dict:
+def upload_throughput(base: str, name: str, files: list[tuple[Path, str]], settings, threads: int = 1) -> dict:
     """Create a dataset, upload every file (one per request, ``threads`` clients), wait until all are done."""
     import requests
 
@@ -196,6 +197,21 @@ def bulk_synthetic(settings, name: str, n: int, T: int = 32, K: int = 100, seed:
     return {"dataset": name, "rows": n, "keys": [p.key for p in params], "insert_s": time.perf_counter() - started}
 
 
+def _done_ids(settings) -> dict[str, list[int]]:
+    from sqlalchemy import select
+
+    from service.storage.db import session_scope
+    from service.storage.models import Dataset, Mesh
+
+    with session_scope(settings) as session:
+        rows = session.execute(select(Dataset.name, Mesh.id).join(Mesh, Mesh.dataset_id == Dataset.id)
+                               .where(Mesh.status == "done")).all()
+    out: dict[str, list[int]] = {}
+    for name, mesh_id in rows:
+        out.setdefault(name, []).append(mesh_id)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
@@ -253,10 +269,12 @@ def main() -> None:
         print(f"bulk insert: {syn['rows']} shapes in {syn['insert_s']:.1f} s", flush=True)
         doc["synthetic_insert"] = syn
         neighbours = []
+        ids = _done_ids(settings)
+        # api_load lists a dataset's ids through the paginated API (200 pages at 100,000): read them once here.
+        api_load._dataset_mesh_ids = lambda _session, _base, dataset: ids[dataset]
         for dataset in ("shrec600", "synthetic"):
+            api_load.run(base, dataset, 2, 2.0, 10, "uniform", 99)  # warm-up: both gunicorn caches fill
             for threads in (1, 4):
-                api_load.run(base, dataset, 1, 1.0, 10, "uniform", 99)  # warm: both gunicorn caches fill
-                api_load.run(base, dataset, 2, 1.0, 10, "uniform", 98)
                 row = api_load.run(base, dataset, threads, args.seconds, 10, "uniform", 0)
                 neighbours.append(row)
                 print(f"neighbours {dataset} (N={row['collection']}) {threads} thread(s): p50 "
