@@ -91,7 +91,8 @@ def stage_profile(results: dict, db_url: str) -> dict:
     for s in spectra:
         descriptor_sets(s, grid=descriptor_grid(100, 32))
     per_mesh_desc = (time.perf_counter() - start) / max(1, len(spectra))
-    stages = {k: v for k, v in timings.items() if not k.endswith("seconds") and isinstance(v, (int, float))}
+    stages = {k: v for k, v in timings.items()
+              if not k.endswith("seconds") and k != "meshes_computed" and isinstance(v, (int, float))}
     return {
         "ingest_s": timings.get("ingest_seconds"),
         "compute_s (eigen + descriptors + storage, 2 processes)": timings.get("compute_seconds"),

@@ -29,7 +29,8 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str], str, bool]] = {
     "eigen": ("eigen.py", [], ["--meshes", "1", "--repeats", "1"], "eigen.json", False),
     "descriptors": ("descriptors.py", [], ["--quick"], "descriptors.json", True),
     "analysis": ("analysis.py", [], ["--sizes", "2000", "--repeats", "1"], "analysis.json", True),
-    "distributed": ("distributed.py", [], ["--quick"], "distributed.json", True),
+    # T = 16 (17 rankings) and 2 alternating runs keep it to ~4 minutes on 2 shared cores
+    "distributed": ("distributed.py", ["--T", "16", "--repeats", "2"], ["--quick"], "distributed.json", True),
     "whole-job": ("whole_job.py", [], ["--quick"], "whole_job.json", True),
     "service": ("service_throughput.py", [], ["--quick"], "service_throughput.json", True),
 }
