@@ -113,6 +113,9 @@ def find_mesh_by_sha(session: Session, dataset_id: int, sha256: str) -> Mesh | N
     return session.scalar(select(Mesh).where(Mesh.dataset_id == dataset_id, Mesh.sha256 == sha256))
 
 
+POSITION_ATTEMPTS = 5  # retries of a position lost to a concurrent upload
+
+
 def add_mesh(
     session: Session,
     dataset: Dataset,
@@ -142,32 +145,39 @@ def add_mesh(
             f"{existing.name!r} in dataset {dataset.name!r}",
             existing.id,
         )
-    try:
-        with session.begin_nested():
-            position = session.scalar(
-                select(func.coalesce(func.max(Mesh.position) + 1, 0)).where(Mesh.dataset_id == dataset.id)
-            )
-            mesh = Mesh(
-                dataset_id=dataset.id,
-                name=name,
-                label=label,
-                sha256=digest,
-                format=fmt.lower().lstrip("."),
-                n_vertices=n_vertices,
-                n_faces=n_faces,
-                area=area,
-                data=data,
-                status="queued",
-                position=position,
-            )
-            session.add(mesh)
-    except IntegrityError as exc:  # a concurrent upload of the same bytes (or the same position) won
-        existing = find_mesh_by_sha(session, dataset.id, digest)
-        if existing is not None:
-            raise DuplicateMeshError(
-                f"{name!r} has the same content as mesh {existing.id} {existing.name!r}", existing.id
-            ) from exc
-        raise
+    # Concurrent uploads into one dataset must not take the same position: on PostgreSQL the dataset row is
+    # locked until this transaction ends (SQLite serialises writers anyway); a lost race on the unique
+    # (dataset, position) index is retried with the next free position.
+    session.execute(select(Dataset.id).where(Dataset.id == dataset.id).with_for_update())
+    for attempt in range(POSITION_ATTEMPTS):
+        try:
+            with session.begin_nested():
+                position = session.scalar(
+                    select(func.coalesce(func.max(Mesh.position) + 1, 0)).where(Mesh.dataset_id == dataset.id)
+                )
+                mesh = Mesh(
+                    dataset_id=dataset.id,
+                    name=name,
+                    label=label,
+                    sha256=digest,
+                    format=fmt.lower().lstrip("."),
+                    n_vertices=n_vertices,
+                    n_faces=n_faces,
+                    area=area,
+                    data=data,
+                    status="queued",
+                    position=position,
+                )
+                session.add(mesh)
+            break
+        except IntegrityError as exc:  # a concurrent upload of the same bytes (or the same position) won
+            existing = find_mesh_by_sha(session, dataset.id, digest)
+            if existing is not None:
+                raise DuplicateMeshError(
+                    f"{name!r} has the same content as mesh {existing.id} {existing.name!r}", existing.id
+                ) from exc
+            if attempt == POSITION_ATTEMPTS - 1:
+                raise
     return mesh
 
 
