@@ -6,7 +6,7 @@ A = M^-1/2 L M^-1/2 and phi = M^-1/2 psi, so eigenvectors come out exactly M-ort
 Solvers (``solver=``):
 
 - ``"dense"``: LAPACK ``eigh`` (MRRR, ``subset_by_index``) on the dense A. Used by ``"auto"`` up to
-  :data:`DENSE_VERTICES_PER_MODE` vertices per requested mode (1,208 vertices at K_max = 150).
+  :data:`DENSE_VERTICES_PER_MODE` vertices per requested mode (906 vertices at K_max = 150).
 - ``"cholmod"``: shift-invert Lanczos on S (L - sigma M)^-1 S, S = M^1/2, with a CHOLMOD simplicial LDL^T
   factor (scikit-sparse, the optional ``fast`` extra). ``"auto"`` above the threshold when it is installed.
 - ``"superlu"``: the same Lanczos with SciPy's SuperLU factor (pure-SciPy fallback).
@@ -51,12 +51,12 @@ from service.mesh import Mesh
 
 # solver="auto" solves densely while n_vertices <= DENSE_VERTICES_PER_MODE * n_modes. Measured with
 # bench/eigen_threshold.py (regular tori of 156..1,584 vertices, median CPU time of 3 interleaved runs, one BLAS
-# thread; symmetric meshes, the costly case for Lanczos): with the unrestarted Lanczos dense eigh still wins up to
-# n = 972 for 151 modes (K_max = 150: 0.10 s vs 0.16 s; at 1,200 0.17 s vs 0.14 s, at 1,584 0.31 s vs 0.12 s)
-# and up to n = 768 for 101 modes (0.050 s vs 0.055 s; at 972 0.079 s vs 0.056 s): 6.5 to 8 vertices per mode,
-# kept at 8 (at the crossover the two differ by less than the run-to-run noise). DENSE_MAX_VERTICES is that bound
-# at the default K_max.
-DENSE_VERTICES_PER_MODE = 8
+# thread; symmetric meshes, the costly case for Lanczos): with the interior-shift unrestarted Lanczos, CHOLMOD beats
+# dense eigh from n = 768 for 151 modes (K_max = 150: 0.035 s vs 0.059 s; at 588 0.039 s vs 0.036 s) and for 101
+# modes (0.037 s vs 0.049 s; at 588 0.033 s vs 0.030 s); SuperLU from n = 1,200 for 151 modes (0.115 s vs
+# 0.146 s; at 972 0.096 s vs 0.091 s) and from 768 for 101 modes (0.042 s vs 0.047 s). That is 4 to 8 vertices
+# per mode; 6 is within a few milliseconds of the best choice for both backends (was 8 with ARPACK).
+DENSE_VERTICES_PER_MODE = 6
 DENSE_MAX_VERTICES = DENSE_VERTICES_PER_MODE * 151
 
 LANCZOS_TOL = 1e-8

@@ -83,8 +83,8 @@ def test_dense_and_sparse_give_the_same_eigenpairs(bumpy_torus, solver):
 
 
 def test_auto_picks_dense_for_small_meshes_and_lanczos_for_large(sphere):
-    assert compute_spectrum(Mesh(*torus(20, 10)), 50).solver == "dense-eigh"  # 200 <= 8 * 51
-    assert compute_spectrum(sphere, 20).solver.startswith("lanczos-")  # 642 > 8 * 21
+    assert compute_spectrum(Mesh(*torus(20, 10)), 50).solver == "dense-eigh"  # 200 <= 6 * 51
+    assert compute_spectrum(sphere, 20).solver.startswith("lanczos-")  # 642 > 6 * 21
 
 
 def test_superlu_fallback_when_cholmod_is_absent(monkeypatch, bumpy_torus):
@@ -307,3 +307,10 @@ def test_interior_shift_rejected_where_weyls_law_fails(solver):
     shift = spectrum_module._INTERIOR_SHIFT_OF_WEYL * 4 * np.pi * 60 / strip.area
     assert shift > 0.5 * (dense[0] + dense[60])  # the modes nearest the shift are not the 60 lowest
     assert _relative_error(compute_spectrum(strip, 60, solver=solver).eigenvalues, dense[:60]) < 1e-9
+
+
+def test_auto_threshold_is_six_vertices_per_mode():
+    k = 150  # K_max: 151 modes, dense up to 906 vertices
+    assert spectrum_module.DENSE_MAX_VERTICES == 906
+    assert compute_spectrum(Mesh(*torus(30, 30)), k).solver == "dense-eigh"  # 900 vertices
+    assert compute_spectrum(Mesh(*torus(31, 30)), k).solver.startswith("lanczos-")  # 930 vertices
