@@ -45,6 +45,7 @@ class Settings:
     upload_rate_per_minute: int = 600
     log_level: str = "INFO"
     task_time_limit: int = 3600
+    distributed_min_shapes: int = 5000  # analyses of at least this many shapes run in query blocks on the workers
 
 
 def get_settings() -> Settings:
@@ -67,4 +68,5 @@ def get_settings() -> Settings:
         upload_rate_per_minute=_int("SCALESCOPE_UPLOAD_RATE_PER_MINUTE", 600),
         log_level=env("SCALESCOPE_LOG_LEVEL") or "INFO",
         task_time_limit=_int("SCALESCOPE_TASK_TIME_LIMIT", 3600),
+        distributed_min_shapes=_int("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 5000),
     )

@@ -33,10 +33,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.config import Settings, _int, get_settings
+from service.config import Settings, get_settings
 from service.errors import AnalysisError
 
-DEFAULT_MIN_SHAPES = 5000
 DEFAULT_BLOCK_SIZE = 500  # queries per task: ~3 s of work at N = 10,000 for 33 variants, fine-grained enough
 KEY_PREFIX = "scalescope:blocks:"
 KEY_TTL_SECONDS = 3600
@@ -44,16 +43,16 @@ KEY_TTL_SECONDS = 3600
 Variant = tuple[int, ...]  # scale indices zeroed (dims i and T + i); () is the full descriptor
 
 
-def distributed_min_shapes() -> int:
+def distributed_min_shapes(settings: Settings | None = None) -> int:
     """``SCALESCOPE_DISTRIBUTED_MIN_SHAPES`` (default 5000): collections at least this large go to blocks."""
-    return _int("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", DEFAULT_MIN_SHAPES)
+    return (settings or get_settings()).distributed_min_shapes
 
 
 def should_distribute(n_shapes: int, settings: Settings | None = None) -> bool:
     """True when the collection is large enough and a Redis broker can carry the blocks."""
     settings = settings or get_settings()
     broker = settings.broker_url or ""
-    return n_shapes >= distributed_min_shapes() and broker.startswith(("redis://", "rediss://"))
+    return n_shapes >= distributed_min_shapes(settings) and broker.startswith(("redis://", "rediss://"))
 
 
 def saliency_variants(T: int) -> list[Variant]:
@@ -290,6 +289,6 @@ def large_collection_results(collection, *, K: int = 100, T: int = 32, hks_c: st
         doc["timings"][f"blocks_{kind}"] = result.seconds
         report("saliency", 0.5 * (step + 1))
     doc["notes"].append(f"{len(collection)} shapes: retrieval and saliency only, computed in query blocks on the "
-                        f"workers (SCALESCOPE_DISTRIBUTED_MIN_SHAPES = {distributed_min_shapes()}); the other "
+                        f"workers (SCALESCOPE_DISTRIBUTED_MIN_SHAPES = {distributed_min_shapes(settings)}); the other "
                         "statistics need the (T, N, N) terms and were skipped")
     return doc
