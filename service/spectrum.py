@@ -292,13 +292,14 @@ def _interior_attempt(stiffness: sp.spmatrix, mass: np.ndarray, null: np.ndarray
     factorisation that lost accuracy cannot either). None sends the caller to the SPD shift below zero.
     """
     shift = _INTERIOR_SHIFT_OF_WEYL * 4.0 * np.pi * wanted / float(mass.sum())
-    try:
-        solve, n_below = _factorize_indefinite((stiffness - shift * sp.diags(mass)).tocsc(), backend)
-    except ValueError:
-        return None
     sqrt_mass = np.sqrt(mass)
-    found = _full_lanczos(lambda x: sqrt_mass * solve(sqrt_mass * x), wanted, null, rng.standard_normal(len(mass)),
-                          int(LANCZOS_MAX_STEPS_PER_MODE * (wanted + 5)), absolute=True)
+    try:  # any failure here (zero pivot, singular solve, NaN) is a reason to use the SPD shift, not an error
+        solve, n_below = _factorize_indefinite((stiffness - shift * sp.diags(mass)).tocsc(), backend)
+        found = _full_lanczos(lambda x: sqrt_mass * solve(sqrt_mass * x), wanted, null,
+                              rng.standard_normal(len(mass)), int(LANCZOS_MAX_STEPS_PER_MODE * (wanted + 5)),
+                              absolute=True)
+    except _retryable_errors():
+        return None
     if found is None:
         return None
     theta, psi = found
