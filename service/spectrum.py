@@ -163,7 +163,9 @@ def solve_eigenproblem(
     """The ``n_modes`` smallest eigenpairs of ``stiffness`` phi = lambda diag(``mass``) phi.
 
     Returns (eigenvalues (n_modes,) ascending, eigenvectors (n, n_modes) M-orthonormal, solver name).
-    ``shift`` (< 0) is the first Lanczos shift; failures retry with shifts 10x and 100x further from zero.
+    Lanczos first tries a shift inside the wanted band (see :func:`_interior_attempt`); ``shift`` (< 0) is the
+    SPD shift below the spectrum used when that attempt is not accepted, and failures retry with shifts 10x and
+    100x further from zero.
     """
     n = stiffness.shape[0]
     if solver == "auto":
