@@ -36,7 +36,7 @@ from tests.conftest import ellipsoid_off, shared_dataset
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
-TIME_LIMIT = 6  # seconds; visibility timeout = 1.2 * 6 + 5 = 12 s: how long a killed worker's task waits
+TIME_LIMIT = 12  # seconds (an analysis with its report takes 2.5-5 s under load); visibility timeout = 1.2 * 12 + 5 = 19.4 s: how long a killed worker's task waits
 
 
 @dataclass
