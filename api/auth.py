@@ -70,11 +70,22 @@ class MemoryRateLimiter:
         self.window = window
         self._events: dict[str, deque[float]] = {}
         self._lock = threading.Lock()
+        self._last_sweep = time.monotonic()
+
+    def _sweep(self, now: float) -> None:
+        # An identity is only pruned when it hits again, so one that stopped uploading would keep its deque
+        # forever: once per window, forget every identity whose events have all expired (O(identities)).
+        if now - self._last_sweep < self.window:
+            return
+        self._last_sweep = now
+        for identity in [i for i, events in self._events.items() if not events or events[-1] <= now - self.window]:
+            del self._events[identity]
 
     def hit(self, identity: str, n: int = 1) -> float | None:
         """Record ``n`` events now; ``None`` if allowed, else the seconds to wait (nothing recorded)."""
         now = time.monotonic()
         with self._lock:
+            self._sweep(now)
             events = self._events.setdefault(identity, deque())
             while events and events[0] <= now - self.window:
                 events.popleft()
