@@ -6,6 +6,9 @@ ask for the neighbours of random finished meshes, and a sampler reads the reside
 /proc/<pid>/status, summed over the process and its children) of the API and worker process trees every second.
 It prints one JSON report: throughput, error count and rate (anything but a 202 upload or a well-formed 200
 answer is an error), latency percentiles, memory at start/end/max and its growth, and meshes left unfinished.
+With ``--hold-seconds H`` the queries go on for H more seconds without uploads (the dataset stops growing):
+``memory_hold`` is the trajectory of that phase, which tells warm-up or dataset-driven growth (flat once the
+dataset is fixed) from a leak (climbs with requests whatever the dataset does).
 
     # against a running stack (pids of the gunicorn master and the celery worker main process)
     python bench/soak.py run --url http://127.0.0.1:8000 --key ss_... --seconds 180 --api-pid P --worker-pid W
@@ -60,6 +63,7 @@ class MemorySampler(threading.Thread):
         self.interval = interval
         self.samples: dict[str, list[int]] = {name: [] for name in self.pids}
         self._halt = threading.Event()
+        self._split: dict[str, int] | None = None
 
     def run(self) -> None:
         while not self._halt.is_set():
@@ -67,22 +71,31 @@ class MemorySampler(threading.Thread):
                 self.samples[name].append(faultkit.tree_rss_kib(pid))
             self._halt.wait(self.interval)
 
-    def stop(self) -> dict:
+    def split(self) -> None:
+        """Start a second phase: :meth:`stop` then reports the samples before and after this call separately."""
+        self._split = {name: len(values) for name, values in self.samples.items()}
+
+    @staticmethod
+    def _summary(values: list[int]) -> dict:
+        values = [v for v in values if v > 0]
+        if not values:
+            return {"samples": 0}
+        return {"samples": len(values), "start_kib": values[0], "end_kib": values[-1],
+                "max_kib": max(values), "growth_kib": values[-1] - values[0],
+                "growth_percent": round(100.0 * (values[-1] - values[0]) / values[0], 1),
+                # RSS at 0, 1/4, 1/2, 3/4 and all of the run: a leak keeps climbing, warm-up flattens
+                "trajectory_kib": [values[min(len(values) - 1, int(q * (len(values) - 1)))]
+                                   for q in (0, 0.25, 0.5, 0.75, 1.0)]}
+
+    def stop(self) -> tuple[dict, dict | None]:
+        """``(report of the first phase, report of the second or None without split())``."""
         self._halt.set()
         self.join(5)
-        report = {}
-        for name, values in self.samples.items():
-            values = [v for v in values if v > 0]
-            if not values:
-                report[name] = {"samples": 0}
-                continue
-            report[name] = {"samples": len(values), "start_kib": values[0], "end_kib": values[-1],
-                            "max_kib": max(values), "growth_kib": values[-1] - values[0],
-                            "growth_percent": round(100.0 * (values[-1] - values[0]) / values[0], 1),
-                            # RSS at 0, 1/4, 1/2, 3/4 and all of the run: a leak keeps climbing, warm-up flattens
-                            "trajectory_kib": [values[min(len(values) - 1, int(q * (len(values) - 1)))]
-                                               for q in (0, 0.25, 0.5, 0.75, 1.0)]}
-        return report
+        if self._split is None:
+            return {name: self._summary(v) for name, v in self.samples.items()}, None
+        first = {name: self._summary(v[: self._split[name]]) for name, v in self.samples.items()}
+        second = {name: self._summary(v[self._split[name]:]) for name, v in self.samples.items()}
+        return first, second
 
 
 def _upload(session, base: str, dataset_id: int, seed: int, headers: dict) -> tuple[int, int | None]:
@@ -104,7 +117,7 @@ def _statuses(session, base: str, dataset_id: int) -> dict[int, str]:
 
 def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, worker_pid: int | None = None,
         seed_meshes: int = 6, upload_interval: float = 0.5, query_threads: int = 2, k: int = 5,
-        settle_seconds: float = 90.0, seed: int = 0) -> dict:
+        settle_seconds: float = 90.0, seed: int = 0, hold_seconds: float = 0.0) -> dict:
     """The soak itself (module docstring); returns the report."""
     import requests
 
@@ -130,6 +143,7 @@ def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, work
     queries = {"sent": 0, "ok": 0, "latencies": []}
     errors: list[str] = []
     stop_at = time.monotonic() + seconds
+    queries_stop_at = stop_at + hold_seconds  # queries (and the list refresher) go on without uploads
 
     def uploader() -> None:
         counter = seed_meshes
@@ -152,7 +166,7 @@ def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, work
 
     def refresher() -> None:  # the neighbour queries pick among the meshes finished so far
         with requests.Session() as session:
-            while time.monotonic() < stop_at:
+            while time.monotonic() < queries_stop_at:
                 try:
                     ids = [m for m, s in _statuses(session, base, dataset_id).items() if s == "done"]
                     with lock:
@@ -164,7 +178,7 @@ def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, work
     def querier(slot: int) -> None:
         rng = random.Random(seed * 1000 + slot)
         with requests.Session() as session:
-            while time.monotonic() < stop_at:
+            while time.monotonic() < queries_stop_at:
                 with lock:
                     mesh_id = rng.choice(done_ids)
                 t0 = time.perf_counter()
@@ -193,13 +207,21 @@ def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, work
     sampler = MemorySampler({"api": api_pid, "worker": worker_pid})
     sampler.start()
     started = time.monotonic()
-    threads = [threading.Thread(target=uploader), threading.Thread(target=refresher)]
+    upload_thread = threading.Thread(target=uploader)
+    threads = [upload_thread, threading.Thread(target=refresher)]
     threads += [threading.Thread(target=querier, args=(i,)) for i in range(query_threads)]
     for thread in threads:
         thread.start()
+    upload_thread.join()
+    elapsed = time.monotonic() - started
+    with lock:
+        load_counts = {"queries": queries["sent"], "ok": queries["ok"], "errors": len(errors)}
+    hold_meshes_start = len(done_ids)
+    if hold_seconds > 0:
+        sampler.split()
     for thread in threads:
         thread.join()
-    elapsed = time.monotonic() - started
+    hold_elapsed = time.monotonic() - started - elapsed
 
     # every accepted mesh must finish: wait for the queue to drain (bounded)
     settle_deadline = time.monotonic() + settle_seconds
@@ -209,17 +231,19 @@ def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, work
         if not stuck or time.monotonic() > settle_deadline:
             break
         time.sleep(0.5)
-    memory = sampler.stop()
+    memory, memory_hold = sampler.stop()
     http.close()
 
-    latencies_ms = np.asarray(queries["latencies"]) * 1000.0
+    # the load phase's figures as before (uploads + queries over ``seconds``); the hold phase reported apart
+    latencies_ms = np.asarray(queries["latencies"][: load_counts["queries"]]) * 1000.0
     total = uploads["sent"] + queries["sent"]
     p50, p99 = (np.percentile(latencies_ms, [50, 99]) if latencies_ms.size else (float("nan"),) * 2)
-    return {
+    report = {
         "url": base, "dataset_id": dataset_id, "seconds": round(elapsed, 1),
         "uploads": {"sent": uploads["sent"], "accepted": uploads["accepted"], "refused": uploads["refused"],
                     "per_second": round(uploads["sent"] / elapsed, 2)},
-        "queries": {"sent": queries["sent"], "ok": queries["ok"], "per_second": round(queries["sent"] / elapsed, 1),
+        "queries": {"sent": load_counts["queries"], "ok": load_counts["ok"],
+                    "per_second": round(load_counts["queries"] / elapsed, 1),
                     "latency_ms": {"p50": round(float(p50), 2), "p99": round(float(p99), 2)}},
         "errors": len(errors), "error_rate": round(len(errors) / total, 6) if total else 0.0,
         "first_errors": errors[:10],
@@ -227,6 +251,15 @@ def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, work
         "meshes": {"total": len(final), "done": sum(s == "done" for s in final.values()),
                    "failed": sum(s == "failed" for s in final.values()), "stuck": len(stuck)},
     }
+    if memory_hold is not None:
+        hold_queries = queries["sent"] - load_counts["queries"]
+        report["hold"] = {"seconds": round(hold_elapsed, 1), "queries": hold_queries,
+                          "ok": queries["ok"] - load_counts["ok"],
+                          "errors": len(errors) - load_counts["errors"],
+                          "per_second": round(hold_queries / hold_elapsed, 1) if hold_elapsed else 0.0,
+                          "done_meshes_at_start": hold_meshes_start}
+        report["memory_hold"] = memory_hold
+    return report
 
 
 def stack(seconds: float, *, api_workers: int = 2, worker_concurrency: int = 2, **options) -> dict:
@@ -282,6 +315,8 @@ def main() -> None:
         p.add_argument("--upload-interval", type=float, default=0.5, help="seconds between uploads")
         p.add_argument("--query-threads", type=int, default=2)
         p.add_argument("--k", type=int, default=5)
+        p.add_argument("--hold-seconds", type=float, default=0.0,
+                       help="then this many seconds of queries without uploads (memory_hold: plateau or leak?)")
         if name == "run":
             p.add_argument("--url", required=True)
             p.add_argument("--key", required=True, help="an API key (scalescope apikey create NAME)")
@@ -289,7 +324,7 @@ def main() -> None:
             p.add_argument("--worker-pid", type=int, help="celery worker main pid (RSS of it and its pool)")
     args = parser.parse_args()
     options = {"seed_meshes": args.seed_meshes, "upload_interval": args.upload_interval,
-               "query_threads": args.query_threads, "k": args.k}
+               "query_threads": args.query_threads, "k": args.k, "hold_seconds": args.hold_seconds}
     if args.command == "run":
         report = run(args.url, args.key, args.seconds, api_pid=args.api_pid, worker_pid=args.worker_pid, **options)
     else:
