@@ -36,7 +36,9 @@ def configure(app: Celery, settings: Settings) -> Celery:
     app.conf.update(
         broker_url=settings.broker_url or "memory://",
         result_backend=settings.result_backend,
-        task_ignore_result=settings.result_backend is None,  # progress lives in the database, not in results
+        # Status and results live in the database; nothing reads task results. Storing them anyway (with a
+        # backend configured) made every sender keep one result-channel subscription per task, forever.
+        task_ignore_result=True,
         task_serializer="json",
         accept_content=["json"],
         result_serializer="json",
