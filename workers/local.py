@@ -47,7 +47,7 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
     from threadpoolctl import threadpool_limits
 
     from service.storage.db import dispose_engines
-    from workers.tasks import claim_mesh, compute_work, store_outcome
+    from workers.tasks import claim_mesh, claim_meshes, compute_work, store_outcome, store_outcomes
 
     settings = settings or get_settings()
     ids = list(mesh_ids)
@@ -76,26 +76,32 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
         dispose_engines()  # before fork: children must open their own connections (they open none here)
         pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork"),
                                    initializer=_init_worker)
-        with pool:
-            pending = iter(ids)
-            in_flight = {}
-            while True:
-                # keep 2 meshes per process queued: claimed (marked computing) just before they are needed
-                while len(in_flight) < 2 * n:
-                    mesh_id = next(pending, None)
-                    if mesh_id is None:
-                        break
-                    work = claim_mesh(mesh_id, settings=settings, **options)
+        pending = iter(ids)
+        in_flight: dict = {}
+
+        def refill() -> None:
+            # keep 2 meshes per process queued, claimed (marked computing) in one transaction per refill
+            while len(in_flight) < 2 * n:
+                batch = [mesh_id for _, mesh_id in zip(range(2 * n - len(in_flight)), pending)]
+                if not batch:
+                    return
+                for mesh_id, work in zip(batch, claim_meshes(batch, settings=settings, **options)):
                     if work is None:
                         finish(mesh_id, "done")
-                        continue
-                    in_flight[pool.submit(compute_work, work)] = mesh_id
-                if not in_flight:
-                    return statuses
+                    else:
+                        in_flight[pool.submit(compute_work, work)] = mesh_id
+
+        with pool:
+            refill()
+            while in_flight:
                 done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+                outcomes = [future.result() for future in done]
                 for future in done:
-                    mesh_id = in_flight.pop(future)
-                    finish(mesh_id, store_outcome(future.result(), settings))
+                    del in_flight[future]
+                refill()  # before writing: no process waits for this process's database write
+                for outcome, status in zip(outcomes, store_outcomes(outcomes, settings)):
+                    finish(outcome.mesh_id, status)
+            return statuses
     finally:
         bar.close()
 

@@ -12,7 +12,7 @@ import functools
 import logging
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -84,22 +84,32 @@ def claim_mesh(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None, T: in
 
     Nothing stored is recomputed: with a stored spectrum only the missing descriptors are derived from it.
     """
+    return claim_meshes([mesh_id], hks_c=hks_c, K=K, T=T, settings=settings)[0]
+
+
+def claim_meshes(mesh_ids: Sequence[int], *, hks_c: str = "4pi2", K: int | None = None, T: int | None = None,
+                 settings: Settings | None = None) -> list[MeshWork | None]:
+    """:func:`claim_mesh` for several meshes in ONE transaction (one commit, not one per mesh); same order."""
     settings = settings or get_settings()
     grid = descriptor_grid(K or settings.k, T or settings.t)
     keys = set(descriptor_keys(grid, hks_c))
     k_max = required_k_max(grid, settings)
+    works: list[MeshWork | None] = []
     with session_scope(settings) as session:
-        mesh = repo.require_mesh(session, mesh_id)
-        stored_spectrum = repo.has_spectrum(session, mesh_id, k_max)
-        if mesh.status == "done" and stored_spectrum and keys <= repo.descriptor_keys(session, mesh_id):
-            return None
-        work = MeshWork(mesh_id, hks_c, grid, k_max, settings)
-        if stored_spectrum:
-            work.spectrum = repo.load_spectrum(session, mesh_id, k_max)
-        else:
-            work.data, work.fmt, work.name = repo.mesh_bytes(session, mesh_id)
-        repo.set_mesh_status(session, mesh_id, "computing")
-    return work
+        for mesh_id in mesh_ids:
+            mesh = repo.require_mesh(session, mesh_id)
+            stored_spectrum = repo.has_spectrum(session, mesh_id, k_max)
+            if mesh.status == "done" and stored_spectrum and keys <= repo.descriptor_keys(session, mesh_id):
+                works.append(None)
+                continue
+            work = MeshWork(mesh_id, hks_c, grid, k_max, settings)
+            if stored_spectrum:
+                work.spectrum = repo.load_spectrum(session, mesh_id, k_max)
+            else:
+                work.data, work.fmt, work.name = repo.mesh_bytes(session, mesh_id)
+            repo.set_mesh_status(session, mesh_id, "computing")
+            works.append(work)
+    return works
 
 
 def compute_work(work: MeshWork) -> MeshOutcome:
@@ -127,26 +137,49 @@ def compute_work(work: MeshWork) -> MeshOutcome:
 
 def store_outcome(outcome: MeshOutcome, settings: Settings | None = None) -> str:
     """Write spectrum, geometry, descriptors and ``done`` in ONE transaction (or ``failed`` + reason)."""
+    return store_outcomes([outcome], settings)[0]
+
+
+def store_outcomes(outcomes: Sequence[MeshOutcome], settings: Settings | None = None) -> list[str]:
+    """:func:`store_outcome` for several meshes in ONE transaction; their statuses, same order.
+
+    Each mesh's rows stay all-or-nothing (a crash leaves none of the batch's rows, and those meshes are
+    claimed again). On a unique-constraint race the batch falls back to one transaction per mesh, where
+    each race is resolved on its own.
+    """
     settings = settings or get_settings()
-    if outcome.error is not None:
-        _mark_failed(settings, outcome.mesh_id, outcome.error, outcome.error_code or "mesh_invalid")
-        return "failed"
-    mesh_id, computation = outcome.mesh_id, outcome.computation
+    if not outcomes:
+        return []
     try:
         with session_scope(settings) as session:
-            if computation is not None:
-                repo.save_spectrum(session, mesh_id, computation.spectrum, k_max=outcome.k_max)
-                repo.set_mesh_geometry(session, mesh_id, n_vertices=computation.mesh.n_vertices,
-                                       n_faces=computation.mesh.n_faces, area=computation.mesh.area)
-            repo.save_descriptors(session, mesh_id, outcome.descriptors)
-            repo.set_mesh_status(session, mesh_id, "done")
+            statuses = [_write_outcome(session, outcome) for outcome in outcomes]
     except IntegrityError:
+        if len(outcomes) > 1:
+            return [store_outcome(outcome, settings) for outcome in outcomes]
         # Another worker committed the same rows between our delete and insert: its run is the one run.
         with session_scope(settings) as session:
-            if repo.require_mesh(session, mesh_id).status == "done":
-                return "done"
+            if repo.require_mesh(session, outcomes[0].mesh_id).status == "done":
+                return ["done"]
         raise
-    log.info("mesh %s done in %.2f s", mesh_id, outcome.seconds)
+    for outcome, status in zip(outcomes, statuses):
+        if status == "done":
+            log.info("mesh %s done in %.2f s", outcome.mesh_id, outcome.seconds)
+    return statuses
+
+
+def _write_outcome(session, outcome: MeshOutcome) -> str:
+    """The rows of one outcome in the caller's transaction: ``failed`` + reason, or every row + ``done``."""
+    mesh_id, computation = outcome.mesh_id, outcome.computation
+    if outcome.error is not None:
+        repo.set_mesh_status(session, mesh_id, "failed", error=outcome.error,
+                             error_code=outcome.error_code or "mesh_invalid")
+        return "failed"
+    if computation is not None:
+        repo.save_spectrum(session, mesh_id, computation.spectrum, k_max=outcome.k_max)
+        repo.set_mesh_geometry(session, mesh_id, n_vertices=computation.mesh.n_vertices,
+                               n_faces=computation.mesh.n_faces, area=computation.mesh.area)
+    repo.save_descriptors(session, mesh_id, outcome.descriptors)
+    repo.set_mesh_status(session, mesh_id, "done")
     return "done"
 
 
