@@ -4,8 +4,10 @@
 ScaleScope runs as a user would run it: a fresh SQLite database in a temporary folder, the embedded local pool
 with 2 worker processes (SCALESCOPE_WORKERS=2), default K_max = 150, every descriptor set, every statistic, the
 report. The baseline uses a 2-process pool too. Wall seconds and CPU seconds (getrusage of the child process
-tree) of both; their HKS / WKS / HKS+WKS mAP must agree. The stage profile of reproduce comes from its
-results.json timings and its database (per-mesh solver seconds; descriptor seconds measured on 10 stored spectra).
+tree) of both, the cores each used (CPU / wall) and the load average before each run; repetitions alternate
+which one runs first (the machine is shared and its load drifts). Their HKS / WKS / HKS+WKS mAP must agree.
+The stage profile of reproduce comes from its results.json timings and its database (per-mesh solver seconds;
+descriptor seconds measured on 10 stored spectra).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/whole_job.py [DATASET_DIR] [--repeats 1] [--quick] [--out PATH]
 
@@ -98,6 +100,8 @@ def stage_profile(results: dict, db_url: str) -> dict:
         "compute_s (eigen + descriptors + storage, 2 processes)": timings.get("compute_seconds"),
         "eigen_solver_s_sum_over_meshes": float(solver_sum or 0.0),
         "eigen_solver_s_mean_per_mesh": float(solver_sum or 0.0) / max(1, n_spectra),
+        # solver wall summed over meshes / compute wall: how many pool processes were solving on average
+        "pool_processes_solving": float(solver_sum or 0.0) / max(1e-9, timings.get("compute_seconds") or 0.0),
         "descriptors_s_per_mesh (18 sets, measured here on stored spectra)": per_mesh_desc,
         "analysis_wall_s (load + suite + report + store)": timings.get("analysis_wall_seconds"),
         "load_descriptors_s": timings.get("load_descriptors_seconds"),
@@ -134,19 +138,26 @@ def main() -> None:
 
     walls = {"scalescope": [], "baseline": []}
     cpus = {"scalescope": [], "baseline": []}
+    runs = []  # every run with the 1-minute load average before it: the machine is shared
     results = baseline = db_url = None
     for rep in range(args.repeats):
         db_url = f"sqlite:///{tmp / f'rep{rep}.db'}"  # fresh: nothing cached from an earlier repetition
-        w, c = run([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"out{rep}"), "--quiet"],
-                   {**env, "DATABASE_URL": db_url})
-        walls["scalescope"].append(w)
-        cpus["scalescope"].append(c)
-        print(f"rep {rep}: scalescope reproduce {w:.1f} s wall, {c:.1f} s CPU", flush=True)
-        w, c = run([sys.executable, str(ROOT / "bench" / "baseline_script.py"), str(dataset),
-                    "--out", str(tmp / f"baseline{rep}.json"), "--processes", "2"], env)
-        walls["baseline"].append(w)
-        cpus["baseline"].append(c)
-        print(f"rep {rep}: baseline script {w:.1f} s wall, {c:.1f} s CPU", flush=True)
+        commands = {
+            "scalescope": ([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"out{rep}"), "--quiet"],
+                           {**env, "DATABASE_URL": db_url}),
+            "baseline": ([sys.executable, str(ROOT / "bench" / "baseline_script.py"), str(dataset),
+                          "--out", str(tmp / f"baseline{rep}.json"), "--processes", "2"], env),
+        }
+        order = ["scalescope", "baseline"] if rep % 2 == 0 else ["baseline", "scalescope"]  # alternate: load drifts
+        for name in order:
+            load = os.getloadavg()[0]
+            w, c = run(*commands[name])
+            walls[name].append(w)
+            cpus[name].append(c)
+            runs.append({"rep": rep, "program": name, "wall_s": w, "cpu_s": c, "cores_used": c / w,
+                         "load_average_1m_before": round(load, 2)})
+            print(f"rep {rep}: {name} {w:.1f} s wall, {c:.1f} s CPU ({c / w:.2f} cores, load {load:.2f} before)",
+                  flush=True)
         results = json.loads((tmp / f"out{rep}" / "results.json").read_text())
         baseline = json.loads((tmp / f"baseline{rep}.json").read_text())
 
@@ -161,11 +172,13 @@ def main() -> None:
         "dataset": str(dataset), "n_shapes": results.get("n_shapes"), "repeats": args.repeats,
         "median_wall_s": med, "median_cpu_s": med_cpu, "ratio_wall": ratio,
         "ratio_cpu": med_cpu["scalescope"] / med_cpu["baseline"], "goal_ratio": GOAL_RATIO,
+        "median_cores_used": {k: statistics.median(r["cores_used"] for r in runs if r["program"] == k)
+                              for k in walls},
         "goal_met": ratio <= GOAL_RATIO,
         "same_retrieval_figures": all(f["abs_diff"] < 1e-6 for f in figures.values()),
     }
     doc = {"benchmark": "whole_job", "summary": summary, "retrieval": figures,
-           "all_wall_s": walls, "all_cpu_s": cpus,
+           "all_wall_s": walls, "all_cpu_s": cpus, "runs": runs,
            "stage_profile_scalescope": stage_profile(results, db_url),
            "stage_profile_baseline": baseline["timings"]}
     print(json.dumps(summary, indent=2))
