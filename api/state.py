@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import wraps
 
@@ -14,6 +13,7 @@ from api.auth import Caller, MemoryRateLimiter, RedisRateLimiter, authenticate
 from api.neighbors import MatrixCache
 from api.problems import Problem
 from service.config import Settings
+from service.storage.db import unit_of_work
 
 EXTENSION = "scalescope"
 
@@ -34,18 +34,9 @@ def settings() -> Settings:
     return state().settings
 
 
-@contextmanager
-def db() -> Iterator[Session]:
+def db():
     """One unit of work for a view: commit on success, roll back on any exception (including a Problem)."""
-    session = state().sessions()
-    try:
-        yield session
-        session.commit()
-    except BaseException:
-        session.rollback()
-        raise
-    finally:
-        session.close()
+    return unit_of_work(state().sessions)
 
 
 def current_caller() -> Caller:

@@ -95,9 +95,9 @@ def session_factory(settings: Settings | None = None) -> sessionmaker[Session]:
 
 
 @contextmanager
-def session_scope(settings: Settings | None = None) -> Iterator[Session]:
-    """One unit of work: commit on success, roll back on any exception."""
-    session = session_factory(settings)()
+def unit_of_work(sessions: sessionmaker[Session]) -> Iterator[Session]:
+    """A session from ``sessions`` that commits on success and rolls back on any exception."""
+    session = sessions()
     try:
         yield session
         session.commit()
@@ -106,6 +106,11 @@ def session_scope(settings: Settings | None = None) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+def session_scope(settings: Settings | None = None):
+    """One unit of work on the database of ``settings``: commit on success, roll back on any exception."""
+    return unit_of_work(session_factory(settings))
 
 
 def alembic_config(url: str):
