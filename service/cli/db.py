@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
+from datetime import timedelta
 from pathlib import Path
 
 import click
@@ -88,6 +89,8 @@ def compute_dataset(dataset: str | None = None, *, K: int | None = None, T: int 
                     progress: bool = True, timeout: float | None = None) -> ComputeSummary:
     """Compute every mesh that still needs work (all datasets when ``dataset`` is None); nothing twice."""
     from service.pipeline import descriptor_grid, descriptor_keys
+    from service.storage.models import utcnow
+    from workers.celery_app import visibility_timeout
     from workers.dispatch import broker_kind, submit_meshes
 
     settings = settings or get_settings()
@@ -96,12 +99,17 @@ def compute_dataset(dataset: str | None = None, *, K: int | None = None, T: int 
     keys = descriptor_keys(descriptor_grid(K or settings.k, T or settings.t), hks_c)
     # Locally nothing else can be computing: a 'computing' mesh is a leftover of an interrupted run.
     # On Celery a 'computing' mesh belongs to a worker (or is redelivered after the visibility timeout).
-    statuses = ["queued"] + (["computing"] if broker_kind(settings) == "local" else [])
+    # A 'computing' mesh untouched for longer than the visibility timeout lost its message with the broker
+    # (a Redis restart without persistence): its task cannot still be running, so it is sent again.
+    local = broker_kind(settings) == "local"
+    statuses = ["queued"] + (["computing"] if local else [])
+    stale = None if local else utcnow() - timedelta(seconds=visibility_timeout(settings))
     if retry_failed:
         statuses.append("failed")
     with session_scope(settings) as session:
         datasets = [repo.require_dataset(session, dataset)] if dataset else repo.list_datasets(session)
-        ids = [i for ds in datasets for i in repo.meshes_to_compute(session, ds.id, keys, statuses=statuses)]
+        ids = [i for ds in datasets
+               for i in repo.meshes_to_compute(session, ds.id, keys, statuses=statuses, stale_computing_before=stale)]
     result = submit_meshes(ids, settings=settings, progress=progress, timeout=timeout, hks_c=hks_c, K=K, T=T)
     return ComputeSummary(len(ids), result, time.perf_counter() - started, broker_kind(settings))
 

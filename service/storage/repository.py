@@ -8,13 +8,14 @@ Arrays go in and out as NumPy; the byte layout is fixed here (float64 / float32,
 from __future__ import annotations
 
 import hashlib
+from datetime import datetime
 import secrets
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import delete, false, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -534,8 +535,13 @@ def solvers_used(session: Session, mesh_ids: Sequence[int]) -> dict[str, int]:
 
 
 def meshes_to_compute(session: Session, dataset_id: int, keys: Sequence[str], *,
-                      statuses: Iterable[str] = ("queued", "computing")) -> list[int]:
-    """Ids (position order) of meshes in ``statuses`` plus ``done`` meshes lacking any of ``keys`` (one query)."""
+                      statuses: Iterable[str] = ("queued", "computing"),
+                      stale_computing_before: datetime | None = None) -> list[int]:
+    """Ids (position order) of meshes in ``statuses`` plus ``done`` meshes lacking any of ``keys`` (one query).
+
+    ``stale_computing_before`` also selects ``computing`` meshes last touched before that time: their task can
+    no longer be running (it would have hit its time limit), so its message was lost with the broker.
+    """
     keys = list(dict.fromkeys(keys))
     have = (
         select(Descriptor.mesh_id, func.count().label("n"))
@@ -548,7 +554,9 @@ def meshes_to_compute(session: Session, dataset_id: int, keys: Sequence[str], *,
         select(Mesh.id)
         .outerjoin(have, have.c.mesh_id == Mesh.id)
         .where(Mesh.dataset_id == dataset_id)
-        .where(Mesh.status.in_(list(statuses)) | ((Mesh.status == "done") & (n_have < len(keys))))
+        .where(Mesh.status.in_(list(statuses)) | ((Mesh.status == "done") & (n_have < len(keys)))
+               | ((Mesh.status == "computing") & (Mesh.updated_at < stale_computing_before)
+                  if stale_computing_before is not None else false()))
         .order_by(Mesh.position)
     )
     return list(session.scalars(query))
