@@ -119,6 +119,8 @@ class Spectrum(Base):
     mass: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)  # (n_vertices,) float64
     solver: Mapped[str] = mapped_column(String(64))
     seconds: Mapped[float] = mapped_column(Float)
+    # connected components = zero modes dropped before the k positive eigenpairs (migration 0002)
+    n_components: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
     mesh: Mapped[Mesh] = relationship(back_populates="spectra")

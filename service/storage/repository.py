@@ -289,6 +289,7 @@ def save_spectrum(session: Session, mesh_id: int, spectrum: Any, *, k_max: int) 
         mass=mass.tobytes(),
         solver=str(spectrum.solver),
         seconds=float(spectrum.seconds),
+        n_components=int(getattr(spectrum, "n_components", 1)),
     )
     session.add(row)
     session.flush()
@@ -316,7 +317,7 @@ def load_spectrum(session: Session, mesh_id: int, k_max: int | None = None):
     evals = np.frombuffer(row.eigenvalues, dtype=_F64).copy()
     evecs = np.frombuffer(row.eigenvectors, dtype=_F32).reshape(row.n_vertices, row.k).astype(np.float64)
     mass = np.frombuffer(row.mass, dtype=_F64).copy()
-    return SpectrumValue(evals, evecs, mass, row.solver, row.seconds)
+    return SpectrumValue(evals, evecs, mass, row.solver, row.seconds, n_components=row.n_components)
 
 
 # ---------------------------------------------------------------- descriptors
