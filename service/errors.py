@@ -90,3 +90,28 @@ class AnalysisError(ScaleScopeError):
 
     code = "analysis_invalid"
     http_status = 409
+
+
+class DuplicateMeshError(ScaleScopeError):
+    """The same bytes (sha256) are already in this dataset."""
+
+    code = "duplicate_mesh"
+    http_status = 409
+
+    def __init__(self, detail: str, existing_id: int):
+        super().__init__(detail)
+        self.existing_id = existing_id
+
+
+class NotFoundError(ScaleScopeError):
+    """A stored dataset, mesh, spectrum or analysis that does not exist."""
+
+    code = "not_found"
+    http_status = 404
+
+
+class DuplicateNameError(ScaleScopeError):
+    """A name that must be unique (a dataset, an API key) is taken."""
+
+    code = "duplicate_name"
+    http_status = 409

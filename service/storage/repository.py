@@ -19,7 +19,7 @@ from sqlalchemy import delete, false, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.errors import ScaleScopeError
+from service.errors import DuplicateMeshError, DuplicateNameError, NotFoundError  # noqa: F401 - re-exported
 from service.storage.models import (
     MESH_STATUSES,
     Analysis,
@@ -31,27 +31,6 @@ from service.storage.models import (
     Spectrum,
     utcnow,
 )
-
-
-class DuplicateMeshError(ScaleScopeError):
-    """The same bytes (sha256) are already in this dataset."""
-
-    code = "duplicate_mesh"
-    http_status = 409
-
-    def __init__(self, detail: str, existing_id: int):
-        super().__init__(detail)
-        self.existing_id = existing_id
-
-
-class NotFoundError(ScaleScopeError):
-    code = "not_found"
-    http_status = 404
-
-
-class DuplicateNameError(ScaleScopeError):
-    code = "duplicate_name"
-    http_status = 409
 
 
 _F64 = np.dtype("<f8")
