@@ -15,7 +15,7 @@ from service.storage.db import alembic_config, make_engine, upgrade
 from service.storage.models import Base
 from tests.conftest import _pg_available, create_database, drop_database
 
-TABLES = {"datasets", "meshes", "spectra", "descriptors", "analyses", "figures", "api_keys"}
+TABLES = {"datasets", "meshes", "spectra", "descriptors", "descriptor_sets", "analyses", "figures", "api_keys"}
 
 
 def _diff(engine) -> list:

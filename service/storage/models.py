@@ -4,6 +4,10 @@ The same models run on PostgreSQL (teams, tests) and SQLite (the embedded defaul
 little-endian bytes with their dtype fixed by the column (eigenvalues/mass/vectors float64, eigenvectors float32)
 so that a spectrum round-trips bit-exactly. ``migrations/versions/0001_initial.py`` must build exactly this
 schema (a test compares them with Alembic's autogenerate).
+
+Descriptor values of every family (built-in HKS/WKS/SIHKS/ShapeDNA and imported matrices) live in ``descriptors``,
+one row per shape and ``key``; ``descriptor_sets`` names an imported matrix and maps its dimensions to scales.
+Descriptor-only shapes (imported, no file) are ``meshes`` rows with ``data``, ``format`` and ``sha256`` null.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     CheckConstraint,
     DateTime,
     Float,
@@ -60,6 +65,8 @@ class Dataset(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # bumped by every change to the dataset's shapes or descriptors: caches compare it instead of counting rows
+    version: Mapped[int] = mapped_column(BigInteger, default=0, server_default="0")
 
     meshes: Mapped[list[Mesh]] = relationship(
         back_populates="dataset", cascade="all, delete-orphan", passive_deletes=True, order_by="Mesh.position"
@@ -81,16 +88,17 @@ class Mesh(Base):
     dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
     name: Mapped[str] = mapped_column(String(500))
     label: Mapped[str | None] = mapped_column(String(200))
-    sha256: Mapped[str] = mapped_column(String(64))
-    format: Mapped[str] = mapped_column(String(8))
+    sha256: Mapped[str | None] = mapped_column(String(64))  # null for descriptor-only shapes
+    format: Mapped[str | None] = mapped_column(String(8))
     n_vertices: Mapped[int | None] = mapped_column(Integer)  # filled when the mesh is parsed
     n_faces: Mapped[int | None] = mapped_column(Integer)
     area: Mapped[float | None] = mapped_column(Float)
-    data: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)  # the original file, never re-encoded
+    data: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)  # the original file, never re-encoded
     status: Mapped[str] = mapped_column(String(16), default="queued")
     error: Mapped[str | None] = mapped_column(Text)
     error_code: Mapped[str | None] = mapped_column(String(64))
     position: Mapped[int] = mapped_column(Integer)  # upload order within the dataset: the collection order
+    attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")  # deliveries of the mesh job
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
 
@@ -121,13 +129,20 @@ class Spectrum(Base):
     seconds: Mapped[float] = mapped_column(Float)
     # connected components = zero modes dropped before the k positive eigenpairs (migration 0002)
     n_components: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
+    # eigenpair certificate: max_i ||L phi_i - lambda_i M phi_i|| / lambda_K and max |Phi^T M Phi - I|
+    residual: Mapped[float | None] = mapped_column(Float)
+    orthonormality: Mapped[float | None] = mapped_column(Float)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
     mesh: Mapped[Mesh] = relationship(back_populates="spectra")
 
 
 class Descriptor(Base):
-    """One global descriptor (2T,) of one mesh for one parameter set (identified by ``key``)."""
+    """One global descriptor of one shape for one parameter set or imported set (identified by ``key``).
+
+    Built-in families store (2T,) float64 with their parameters; imported sets store (D,) float64 with
+    ``key`` = the set's NAME, ``kind`` = "import" and null parameters.
+    """
 
     __tablename__ = "descriptors"
     __table_args__ = (
@@ -137,15 +152,33 @@ class Descriptor(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     mesh_id: Mapped[int] = mapped_column(ForeignKey("meshes.id", ondelete="CASCADE"), index=True)
-    kind: Mapped[str] = mapped_column(String(16))  # HKS | WKS
-    K: Mapped[int] = mapped_column(Integer)
-    T: Mapped[int] = mapped_column(Integer)
-    hks_c: Mapped[str] = mapped_column(String(16))
-    wks_sigma: Mapped[str] = mapped_column(String(32))
-    key: Mapped[str] = mapped_column(String(128))  # DescriptorParams.key
-    vector: Mapped[bytes] = mapped_column(LargeBinary)  # (2T,) float64
+    kind: Mapped[str] = mapped_column(String(16))  # HKS | WKS | SIHKS | ShapeDNA | import
+    K: Mapped[int | None] = mapped_column(Integer)
+    T: Mapped[int | None] = mapped_column(Integer)
+    hks_c: Mapped[str | None] = mapped_column(String(16))
+    wks_sigma: Mapped[str | None] = mapped_column(String(32))
+    key: Mapped[str] = mapped_column(String(128))  # DescriptorParams.key, or the imported set's NAME
+    vector: Mapped[bytes] = mapped_column(LargeBinary)  # (2T,) or (D,) float64
 
     mesh: Mapped[Mesh] = relationship(back_populates="descriptors")
+
+
+class DescriptorSet(Base):
+    """An imported descriptor matrix of a dataset: its NAME, shape and which scale each dimension belongs to."""
+
+    __tablename__ = "descriptor_sets"
+    __table_args__ = (UniqueConstraint("dataset_id", "name", name="uq_descriptor_sets_dataset_name"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
+    name: Mapped[str] = mapped_column(String(128))
+    source: Mapped[str] = mapped_column(String(16))  # "import"
+    n_shapes: Mapped[int] = mapped_column(Integer)
+    n_dims: Mapped[int] = mapped_column(Integer)
+    n_scales: Mapped[int] = mapped_column(Integer)
+    scales: Mapped[list[int]] = mapped_column(JSONDocument)  # (D,) scale index of each dimension
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
 
 
 class Analysis(Base):
