@@ -89,6 +89,25 @@ def dataset_status_counts(session: Session, dataset_id: int) -> dict[str, int]:
 # ---------------------------------------------------------------- meshes
 
 
+def bump_dataset_version(session: Session, dataset_id: int) -> None:
+    """Mark the dataset's shapes or descriptors as changed (caches compare ``datasets.version``).
+
+    Every repository function that adds, deletes or changes the status of a shape, or writes descriptors,
+    calls this inside the same transaction, so a reader that sees the new version sees the change too.
+    """
+    session.execute(update(Dataset).where(Dataset.id == dataset_id).values(version=Dataset.version + 1))
+
+
+def _bump_version_of_mesh(session: Session, mesh_id: int) -> None:
+    dataset_id = select(Mesh.dataset_id).where(Mesh.id == mesh_id).scalar_subquery()
+    session.execute(update(Dataset).where(Dataset.id == dataset_id).values(version=Dataset.version + 1))
+
+
+def dataset_version(session: Session, dataset_id: int) -> int | None:
+    """The dataset's change counter (None when there is no such dataset)."""
+    return session.scalar(select(Dataset.version).where(Dataset.id == dataset_id))
+
+
 def find_mesh_by_sha(session: Session, dataset_id: int, sha256: str) -> Mesh | None:
     return session.scalar(select(Mesh).where(Mesh.dataset_id == dataset_id, Mesh.sha256 == sha256))
 
@@ -158,6 +177,7 @@ def add_mesh(
                 ) from exc
             if attempt == POSITION_ATTEMPTS - 1:
                 raise
+    bump_dataset_version(session, dataset.id)
     return mesh
 
 
@@ -210,6 +230,7 @@ def mesh_ids(session: Session, dataset_id: int, *, statuses: Iterable[str] | Non
 def delete_mesh(session: Session, mesh_id: int) -> None:
     """Delete a mesh and everything derived from it (spectra, descriptors: ON DELETE CASCADE)."""
     mesh = require_mesh(session, mesh_id)
+    bump_dataset_version(session, mesh.dataset_id)
     session.execute(delete(Descriptor).where(Descriptor.mesh_id == mesh_id))
     session.execute(delete(Spectrum).where(Spectrum.mesh_id == mesh_id))
     session.delete(mesh)
@@ -225,6 +246,7 @@ def set_mesh_status(session: Session, mesh_id: int, status: str, *, error: str |
         .where(Mesh.id == mesh_id)
         .values(status=status, error=error, error_code=error_code, updated_at=utcnow())
     )
+    _bump_version_of_mesh(session, mesh_id)
 
 
 def set_mesh_geometry(session: Session, mesh_id: int, *, n_vertices: int, n_faces: int, area: float) -> None:
@@ -331,6 +353,8 @@ def save_descriptors(session: Session, mesh_id: int, descriptors: Mapping[Any, n
         session.execute(delete(Descriptor).where(Descriptor.mesh_id == mesh_id, Descriptor.key.in_(keys)))
     session.add_all(rows)
     session.flush()
+    if rows:
+        _bump_version_of_mesh(session, mesh_id)
     return len(rows)
 
 
