@@ -375,6 +375,70 @@ def per_class_map(ap: np.ndarray, labels: Any) -> dict[str, float | None]:
     return {str(c): (float(s / n) if n else None) for c, s, n in zip(classes, sums, counts)}
 
 
+@dataclass
+class BlockMetrics:
+    """Per-query figures of a block of queries (shape ``lead + (Q,)``); NaN where a query has no relevant item.
+
+    ``pr`` (``lead + (Q, L)``) is the interpolated precision at the recall levels, or None when not asked for.
+    """
+
+    ap: np.ndarray
+    p5: np.ndarray
+    top1: np.ndarray
+    pr: np.ndarray | None = None
+
+
+def block_metrics(
+    distances: Any,
+    codes: np.ndarray,
+    rows: Any,
+    *,
+    gallery: Any = None,
+    columns: Any = None,
+    recall_levels: Any = None,
+    non_negative: bool = False,
+) -> BlockMetrics:
+    """AP, P@5, Top-1 (and optionally interpolated PR) of the query ``rows`` from their distance rows.
+
+    ``distances`` (..., Q, C) float64: for each of the Q queries ``rows`` (Q,) int, its distance to the C gallery
+    ``columns`` (C,) int (default all N shapes, C = N); a leading stack (..., ) ranks several variants of the same
+    queries at once. ``codes`` (N,) int class codes of all shapes; ``gallery`` (N,) bool (default all) marks the
+    retrievable shapes; the query itself is never retrieved. Ties are broken by column index (the project's
+    ranking rule); negative rounding residue ranks as 0 unless ``non_negative`` promises there is none.
+    P@5 uses k = min(5, gallery size).
+    """
+    D = np.asarray(distances, dtype=np.float64)
+    codes = np.asarray(codes)
+    n = codes.shape[0]
+    rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+    q = rows.shape[0]
+    gallery = np.ones(n, dtype=bool) if gallery is None else _mask(gallery, n, "gallery")
+    cols = None if columns is None else np.asarray(columns, dtype=np.int64).reshape(-1)
+    width = n if cols is None else cols.shape[0]
+    if D.ndim < 2 or D.shape[-2:] != (q, width):
+        raise ValueError(f"distances must be (..., {q}, {width}) for {q} queries, got shape {D.shape}")
+    lead = D.shape[:-2]
+    stack = int(np.prod(lead)) if lead else 1
+    levels = None if recall_levels is None else np.asarray(recall_levels, dtype=np.float64)
+    keys = pack_keys(D.reshape(stack, q, width), sort_tags(codes, rows, gallery, cols)[None], n,
+                     non_negative=non_negative).reshape(stack * q, width)
+    rel_pos, rel_valid = relevant_index(codes, rows, gallery, cols)
+    rel_flat = (rel_pos[None] + (np.arange(stack * q) * width).reshape(stack, q, 1)).reshape(stack * q, -1)
+    n_rel = np.tile(relevant_counts(codes, rows, gallery), stack)
+    ap, p5, hit1 = (np.full(stack * q, np.nan) for _ in range(3))
+    pr = None if levels is None else np.full((stack * q, levels.shape[0]), np.nan)
+    k5 = min(5, max(1, int(gallery.sum())))
+    for group, ranking in rank_relevant(keys, rel_flat, np.tile(rel_valid, (stack, 1)), n_rel):
+        ap[group] = ranking.average_precision()
+        p5[group] = ranking.precision_at(k5)
+        hit1[group] = ranking.precision_at(1)
+        if pr is not None:
+            pr[group] = ranking.interpolated_pr(levels)
+    shape = lead + (q,)
+    return BlockMetrics(ap.reshape(shape), p5.reshape(shape), hit1.reshape(shape),
+                        None if pr is None else pr.reshape(shape + (levels.shape[0],)))
+
+
 def evaluate(
     X: Any,
     labels: Any,
@@ -388,9 +452,9 @@ def evaluate(
     """Leave-one-out retrieval of descriptors X (N, D) with ``labels`` (N,).
 
     Each query (``query_mask``, default all) ranks the gallery (``gallery_mask``, default all) minus itself by
-    squared (optionally per-scale ``weights`` (T,)) distance. Queries are processed ``block_size`` rows at a time,
-    so at most (block_size, N) distances exist at once. The PR curve is the mean over scored queries of the
-    interpolated precision at ``recall_levels`` (default the 11-point grid 0, 0.1, ..., 1).
+    squared (optionally per-scale ``weights`` (T,)) distance. Queries are processed ``block_size`` rows at a time
+    (:func:`block_metrics`), so at most (block_size, N) distances exist at once. The PR curve is the mean over
+    scored queries of the interpolated precision at ``recall_levels`` (default the 11-point grid 0, 0.1, ..., 1).
     """
     A = _descriptors(X)
     n = A.shape[0]
@@ -411,27 +475,15 @@ def evaluate(
     p5 = np.full(n, np.nan)
     hit1 = np.full(n, np.nan)
     pr_sum = np.zeros(levels.shape[0])
-    n_scored = 0
     gallery_idx = np.flatnonzero(gallery)
     G = A[gallery_idx]
-    k5 = min(5, max(1, gallery_idx.shape[0]))
-    width = gallery_idx.shape[0]
-    buffer = np.empty(min(block_size, max(1, queries.shape[0])) * width, dtype=np.int64)
     for start in range(0, queries.shape[0], block_size):
         rows = queries[start:start + block_size]
-        D = squared_distances(A[rows], G)
-        keys = pack_keys(D, sort_tags(codes, rows, gallery, gallery_idx), n, out=buffer[:D.size])
-        del D  # at most one block of distances and one of keys exist at a time
-        rel_pos, rel_valid = relevant_index(codes, rows, gallery, gallery_idx)
-        rel_flat = rel_pos + (np.arange(rows.shape[0]) * width)[:, None]
-        n_rel = relevant_counts(codes, rows, gallery)
-        for group, ranking in rank_relevant(keys, rel_flat, rel_valid, n_rel):
-            q = rows[group]
-            ap[q] = ranking.average_precision()
-            p5[q] = ranking.precision_at(k5)
-            hit1[q] = ranking.precision_at(1)
-            pr_sum += ranking.interpolated_pr(levels).sum(axis=0)
-            n_scored += int(group.shape[0])
+        block = block_metrics(squared_distances(A[rows], G), codes, rows, gallery=gallery, columns=gallery_idx,
+                              recall_levels=levels, non_negative=True)
+        ap[rows], p5[rows], hit1[rows] = block.ap, block.p5, block.top1
+        pr_sum += np.nansum(block.pr, axis=0)
+    n_scored = int(np.isfinite(ap[queries]).sum())
     n_without = int(queries.shape[0] - n_scored)
     precision = pr_sum / n_scored if n_scored else np.full(levels.shape[0], np.nan)
     return RetrievalResult(
