@@ -8,8 +8,10 @@ from sqlalchemy.exc import IntegrityError
 from api import queries, schemas
 from api.openapi import BEARER, Blueprint, error_responses
 from api.problems import Problem
+from api.paging import keyset_links
 from api.serialize import dataset_doc
 from api.state import db, key_required
+from service.storage import repository as repo
 from service.storage.models import Dataset
 
 blp = Blueprint("datasets", __name__, description="Named collections of meshes")
@@ -45,13 +47,23 @@ def create_dataset(body):
 
 
 @blp.route("/api/v1/datasets", methods=["GET"])
+@blp.arguments(schemas.DatasetListQuery, location="query")
 @blp.response(200, schemas.DatasetList)
-def list_datasets():
-    """Every dataset with its mesh counts by status."""
+def list_datasets(args):
+    """Datasets by id with their mesh counts by status: every one, or keyset pages with `limit` (and `after`);
+    `name` selects one by name. Keyset pages answer with an RFC 8288 `Link` header to the next page."""
+    limit = args.get("limit")
     with db() as session:
-        datasets = list(session.scalars(select(Dataset).order_by(Dataset.id)))
+        datasets = repo.list_datasets(session, name=args.get("name"), after=args.get("after"),
+                                      limit=None if limit is None else limit + 1, by_id=True)
+        more = limit is not None and len(datasets) > limit
+        datasets = datasets[:limit] if limit is not None else datasets
         counts = queries.status_counts(session, [d.id for d in datasets])
-        return {"items": [dataset_doc(d, counts[d.id]) for d in datasets]}
+        items = [dataset_doc(d, counts[d.id]) for d in datasets]
+    if limit is None:
+        return {"items": items}
+    next_after = items[-1]["id"] if more else None
+    return {"items": items, "next_after": next_after}, 200, keyset_links(next_after, limit)
 
 
 @blp.route("/api/v1/datasets/<id:dataset_id>", methods=["GET"])

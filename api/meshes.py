@@ -14,6 +14,7 @@ from sqlalchemy import select
 from api import jobs, neighbors, queries, schemas
 from api.datasets import require_dataset
 from api.openapi import BEARER, Blueprint, error_responses
+from api.paging import keyset_links, page_links
 from api.problems import Problem
 from api.serialize import mesh_doc
 from api.state import db, key_required, rate_limit_uploads, settings, state
@@ -132,17 +133,35 @@ def upload_meshes(form, dataset_id: int):
 @blp.response(200, schemas.MeshPage)
 @error_responses(blp, 404)
 def list_meshes(args, dataset_id: int):
-    """The meshes of a dataset in upload order, filtered by `class` and `status`, a page at a time."""
+    """The meshes of a dataset in upload order, filtered by `class`, `status`, `name` and `sha256`.
+
+    Keyset pages (`after`, `limit`) are the scalable way through a large dataset; page-number pages (`page`,
+    `per_page`) count the matches. Both answer with RFC 8288 `Link` headers to the next pages.
+    """
+    filters = {k: args.get(k) for k in ("status", "label", "name", "sha256")}
     with db() as session:
         require_dataset(session, dataset_id)
-        page, per_page = args["page"], args["per_page"]
-        rows, total = repo.list_meshes(session, dataset_id=dataset_id, status=args.get("status"),
-                                       label=args.get("label"), offset=(page - 1) * per_page, limit=per_page)
+        keyset = "after" in args or "limit" in args
+        if keyset:
+            limit = args.get("limit", 100)
+            after = args.get("after")
+            rows = repo.list_meshes_after(session, dataset_id, after=None if after in (None, -1) else after,
+                                          limit=limit + 1, **filters)
+            more, rows = len(rows) > limit, rows[:limit]
+        else:
+            page, per_page = args["page"], args["per_page"]
+            rows, total = repo.list_meshes(session, dataset_id=dataset_id, offset=(page - 1) * per_page,
+                                           limit=per_page, **filters)
         ids = [m.id for m in rows]
         eigen = queries.eigen_summaries(session, ids)
         keys = queries.descriptor_keys(session, ids)
         items = [mesh_doc(m, eigenvalues=eigen.get(m.id), descriptors=keys[m.id]) for m in rows]
-    return {"items": items, "total": total, "page": page, "per_page": per_page}
+        positions = [m.position for m in rows]
+    if keyset:
+        next_after = positions[-1] if more and positions else None
+        return {"items": items, "limit": limit, "next_after": next_after}, 200, keyset_links(next_after, limit)
+    return ({"items": items, "total": total, "page": page, "per_page": per_page}, 200,
+            page_links(page, per_page, total))
 
 
 @blp.route("/api/v1/meshes/<id:mesh_id>", methods=["GET"])

@@ -65,6 +65,16 @@ class Dataset(ma.Schema):
 
 class DatasetList(ma.Schema):
     items = fields.List(fields.Nested(Dataset), required=True)
+    next_after = fields.Integer(allow_none=True, metadata={
+        "description": "with `limit`: the `after` of the next page (null on the last page); also in the Link header"})
+
+
+class DatasetListQuery(ma.Schema):
+    name = fields.String(validate=validate.Length(1, 200), metadata={"description": "only the dataset of this name"})
+    after = fields.Integer(validate=validate.Range(min=0, max=2**31 - 1),
+                           metadata={"description": "keyset: datasets with id > after"})
+    limit = fields.Integer(validate=validate.Range(min=1, max=500),
+                           metadata={"description": "keyset page size (datasets by id); without it every dataset"})
 
 
 # ---------------------------------------------------------------- meshes
@@ -100,14 +110,24 @@ class Mesh(ma.Schema):
 
 class MeshPage(ma.Schema):
     items = fields.List(fields.Nested(Mesh), required=True)
-    total = fields.Integer(required=True)
-    page = fields.Integer(required=True)
-    per_page = fields.Integer(required=True)
+    total = fields.Integer(metadata={"description": "page-number mode only (keyset pages count nothing)"})
+    page = fields.Integer(metadata={"description": "page-number mode only"})
+    per_page = fields.Integer(metadata={"description": "page-number mode only"})
+    limit = fields.Integer(metadata={"description": "keyset mode only"})
+    next_after = fields.Integer(allow_none=True, metadata={
+        "description": "keyset mode: the `after` of the next page (null on the last page); also in the Link header"})
 
 
 class MeshListQuery(ma.Schema):
     page = fields.Integer(load_default=1, validate=validate.Range(min=1, max=1_000_000))
     per_page = fields.Integer(load_default=50, validate=validate.Range(min=1, max=500))
+    after = fields.Integer(validate=validate.Range(min=-1, max=2**31 - 1), metadata={
+        "description": "keyset pagination: meshes with upload position > after (-1 or absent: from the start); "
+                       "with `after` or `limit` the page costs no COUNT and no OFFSET"})
+    limit = fields.Integer(validate=validate.Range(min=1, max=500), metadata={"description": "keyset page size"})
+    name = fields.String(validate=validate.Length(1, 500), metadata={"description": "only meshes of this name"})
+    sha256 = fields.String(validate=validate.Regexp(r"^[0-9a-f]{64}$"),
+                           metadata={"description": "only the mesh with this content hash (lowercase hex)"})
     label = fields.String(data_key="class", validate=validate.Length(1, 200), metadata={"description": "class"})
     status = fields.String(validate=validate.OneOf(("queued", "computing", "done", "failed")))
 

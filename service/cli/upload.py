@@ -25,7 +25,6 @@ from urllib3.util.retry import Retry
 
 # The formats the server loads (service.mesh.SUPPORTED_FORMATS); anything else would only earn a 415.
 MESH_SUFFIXES = (".off", ".obj", ".ply", ".stl", ".glb")
-MESH_FINAL = ("done", "failed")
 ANALYSIS_FINAL = ("done", "failed")
 PAGE_SIZE = 500  # the largest page the API serves: 600 meshes in two requests
 
@@ -105,24 +104,23 @@ class ApiClient:
         return response
 
     def iter_items(self, path: str, params: dict[str, Any] | None = None) -> Iterator[dict[str, Any]]:
-        """Every item of a listing: ``{"items", "total", "page", "per_page"}`` pages, or one unpaginated page."""
-        page = 1
+        """Every item of a listing, following its keyset pages (``limit``, then ``after`` = ``next_after``)."""
+        query = {**(params or {}), "limit": PAGE_SIZE}
         while True:
-            body = self.request("GET", path, params={**(params or {}), "page": page, "per_page": PAGE_SIZE}).json()
-            items = body if isinstance(body, list) else body.get("items", [])
-            yield from items
-            total = None if isinstance(body, list) else body.get("total")
-            if total is None or not items or page * int(body.get("per_page") or PAGE_SIZE) >= total:
+            body = self.request("GET", path, params=query).json()
+            yield from body.get("items", [])
+            next_after = body.get("next_after")
+            if next_after is None:
                 return
-            page += 1
+            query["after"] = next_after
 
 
 # ---- datasets and the local folder -------------------------------------------------------------------------
 
 
 def find_dataset(client: ApiClient, name: str) -> dict[str, Any] | None:
-    """The server's dataset called ``name``, or None."""
-    return next((d for d in client.iter_items("/api/v1/datasets") if d.get("name") == name), None)
+    """The server's dataset called ``name``, or None (one filtered request, whatever the number of datasets)."""
+    return next(client.iter_items("/api/v1/datasets", {"name": name}), None)
 
 
 def ensure_dataset(client: ApiClient, name: str) -> dict[str, Any]:
@@ -235,15 +233,22 @@ def upload_all(client: ApiClient, dataset_id: Any, files: list[LocalMesh], *, pr
 def wait_for_meshes(
     client: ApiClient, dataset_id: Any, hashes: set[str], *, timeout: float, progress: bool = True
 ) -> Counter:
-    """Poll the dataset's listing until every mesh in ``hashes`` is done or failed; return the status counts."""
+    """Poll until every mesh in ``hashes`` is done or failed; return the status counts.
+
+    Each poll lists only the dataset's unfinished meshes (``status=queued`` and ``status=computing``), so it gets
+    cheaper as the work proceeds instead of re-reading the whole dataset every second.
+    """
     deadline = time.monotonic() + timeout
     bar = tqdm(total=len(hashes), desc="compute", unit="mesh", disable=not progress)
+    path = f"/api/v1/datasets/{dataset_id}/meshes"
     try:
         while True:
-            statuses = Counter(
-                m.get("status") for h, m in server_hashes(client, dataset_id).items() if h in hashes
-            )
-            finished = sum(statuses[s] for s in MESH_FINAL)
+            pending = Counter(m["status"] for status in ("queued", "computing")
+                              for m in client.iter_items(path, {"status": status}) if m.get("sha256") in hashes)
+            failed = sum(1 for m in client.iter_items(path, {"status": "failed"}) if m.get("sha256") in hashes)
+            finished = len(hashes) - sum(pending.values())
+            statuses = Counter({**pending, "failed": failed, "done": finished - failed})
+            statuses = +statuses  # drop zero counts
             bar.n = finished
             bar.set_postfix(done=statuses["done"], failed=statuses["failed"])
             bar.refresh()
@@ -304,14 +309,15 @@ def upload_command(
         click.echo(f"  failed: {name}: {reason}", err=True)
     statuses: Counter = Counter()
     if wait:
+        not_stored = {name for name, _ in summary.failed}
         statuses = wait_for_meshes(
-            client, dataset["id"], {f.sha256 for f in files}, timeout=timeout, progress=not quiet
+            client, dataset["id"], {f.sha256 for f in files if str(f.path) not in not_stored}, timeout=timeout,
+            progress=not quiet,
         )
         click.echo(f"computed: {statuses['done']} done, {statuses['failed']} failed")
         if statuses["failed"]:
-            for mesh in server_hashes(client, dataset["id"]).values():
-                if mesh.get("status") == "failed":
-                    click.echo(f"  failed: {mesh.get('name')}: {mesh.get('error')}", err=True)
+            for mesh in client.iter_items(f"/api/v1/datasets/{dataset['id']}/meshes", {"status": "failed"}):
+                click.echo(f"  failed: {mesh.get('name')}: {mesh.get('error')}", err=True)
     if summary.failed or statuses["failed"]:
         raise SystemExit(1)
 

@@ -72,8 +72,18 @@ def get_or_create_dataset(session: Session, name: str) -> Dataset:
     return dataset
 
 
-def list_datasets(session: Session) -> list[Dataset]:
-    return list(session.scalars(select(Dataset).order_by(Dataset.name)))
+def list_datasets(session: Session, *, name: str | None = None, after: int | None = None,
+                  limit: int | None = None, by_id: bool = False) -> list[Dataset]:
+    """Datasets by name (or by id with ``by_id``; ``after`` is an id, keyset order), optionally one ``name``."""
+    query = select(Dataset)
+    if name is not None:
+        query = query.where(Dataset.name == name)
+    if after is not None:
+        query = query.where(Dataset.id > after)
+    query = query.order_by(Dataset.id if by_id or after is not None else Dataset.name)
+    if limit is not None:
+        query = query.limit(limit)
+    return list(session.scalars(query))
 
 
 def dataset_status_counts(session: Session, dataset_id: int) -> dict[str, int]:
@@ -192,32 +202,62 @@ def require_mesh(session: Session, mesh_id: int) -> Mesh:
     return mesh
 
 
+def _mesh_filters(dataset_id: int | None, status: str | None, label: str | None, name: str | None,
+                  sha256: str | None) -> list[Any]:
+    if status is not None and status not in MESH_STATUSES:
+        raise ValueError(f"unknown mesh status {status!r}; expected one of {MESH_STATUSES}")
+    conditions = []
+    for column, value in ((Mesh.dataset_id, dataset_id), (Mesh.status, status), (Mesh.label, label),
+                          (Mesh.name, name), (Mesh.sha256, sha256)):
+        if value is not None:
+            conditions.append(column == value)
+    return conditions
+
+
 def list_meshes(
     session: Session,
     *,
     dataset_id: int | None = None,
     status: str | None = None,
     label: str | None = None,
+    name: str | None = None,
+    sha256: str | None = None,
     offset: int = 0,
     limit: int | None = 100,
 ) -> tuple[list[Mesh], int]:
     """Meshes ordered by (dataset, position) with optional filters; returns ``(page, total matching)``."""
-    if status is not None and status not in MESH_STATUSES:
-        raise ValueError(f"unknown mesh status {status!r}; expected one of {MESH_STATUSES}")
     if offset < 0 or (limit is not None and limit < 0):
         raise ValueError("offset and limit must be non-negative")
-    conditions = []
-    if dataset_id is not None:
-        conditions.append(Mesh.dataset_id == dataset_id)
-    if status is not None:
-        conditions.append(Mesh.status == status)
-    if label is not None:
-        conditions.append(Mesh.label == label)
+    conditions = _mesh_filters(dataset_id, status, label, name, sha256)
     total = session.scalar(select(func.count()).select_from(Mesh).where(*conditions)) or 0
     query = select(Mesh).where(*conditions).order_by(Mesh.dataset_id, Mesh.position).offset(offset)
     if limit is not None:
         query = query.limit(limit)
     return list(session.scalars(query)), total
+
+
+def list_meshes_after(
+    session: Session,
+    dataset_id: int,
+    *,
+    after: int | None = None,
+    limit: int = 100,
+    status: str | None = None,
+    label: str | None = None,
+    name: str | None = None,
+    sha256: str | None = None,
+) -> list[Mesh]:
+    """Keyset page: up to ``limit`` meshes of the dataset with position > ``after``, in position order.
+
+    No COUNT and no OFFSET: the cost of a page does not grow with how deep it is (the (dataset, position)
+    unique index serves the range scan). The next page starts after the last returned position.
+    """
+    if limit < 1:
+        raise ValueError("limit must be positive")
+    conditions = _mesh_filters(dataset_id, status, label, name, sha256)
+    if after is not None:
+        conditions.append(Mesh.position > after)
+    return list(session.scalars(select(Mesh).where(*conditions).order_by(Mesh.position).limit(limit)))
 
 
 def mesh_ids(session: Session, dataset_id: int, *, statuses: Iterable[str] | None = None) -> list[int]:

@@ -1,0 +1,41 @@
+"""RFC 8288 ``Link`` headers for the API's lists (keyset and page-number pagination)."""
+
+from __future__ import annotations
+
+from typing import Any
+from urllib.parse import urlencode
+
+from flask import request
+
+
+def link_header(links: dict[str, dict[str, Any]]) -> dict[str, str]:
+    """``{"Link": '<url>; rel="next", ...'}`` for ``{rel: query parameters}`` on the current path (empty: no header).
+
+    The parameters replace the request's own query arguments of the same name; the others are kept, so every
+    filter of the request carries over to the next page.
+    """
+    parts = []
+    for rel, params in links.items():
+        query = {k: v for k, v in request.args.items() if k not in params} | params
+        query = {k: v for k, v in query.items() if v is not None}
+        parts.append(f'<{request.base_url}?{urlencode(query)}>; rel="{rel}"')
+    return {"Link": ", ".join(parts)} if parts else {}
+
+
+def keyset_links(next_after: int | None, limit: int) -> dict[str, str]:
+    """The ``next`` link of a keyset page (none on the last page). Keyset pages never restart from a page number:
+    ``after`` is the last key of this page."""
+    return link_header({"next": {"after": next_after, "limit": limit, "page": None, "per_page": None}}
+                       if next_after is not None else {})
+
+
+def page_links(page: int, per_page: int, total: int) -> dict[str, str]:
+    """``first``/``prev``/``next``/``last`` links of a page-number page."""
+    last = max(1, -(-total // per_page))
+    links: dict[str, dict[str, Any]] = {"first": {"page": 1, "per_page": per_page}}
+    if page > 1:
+        links["prev"] = {"page": min(page - 1, last), "per_page": per_page}
+    if page < last:
+        links["next"] = {"page": page + 1, "per_page": per_page}
+    links["last"] = {"page": last, "per_page": per_page}
+    return link_header(links)
