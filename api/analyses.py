@@ -23,11 +23,7 @@ log = logging.getLogger("api.analyses")
 _FIGURE_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,200}$")
 
 
-def require_analysis(session, analysis_id: int) -> Analysis:
-    analysis = session.get(Analysis, analysis_id)
-    if analysis is None:
-        raise Problem(404, f"analysis {analysis_id} does not exist", code="analysis_not_found")
-    return analysis
+require_analysis = repo.require_analysis  # 404 analysis_not_found through the core error handler
 
 
 def require_done(analysis: Analysis, what: str) -> None:

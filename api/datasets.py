@@ -2,26 +2,16 @@
 
 from __future__ import annotations
 
-from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
-
 from api import queries, schemas
 from api.openapi import BEARER, Blueprint, error_responses
-from api.problems import Problem
 from api.paging import keyset_links
 from api.serialize import dataset_doc
 from api.state import db, key_required
 from service.storage import repository as repo
-from service.storage.models import Dataset
 
 blp = Blueprint("datasets", __name__, description="Named collections of meshes")
 
-
-def require_dataset(session, dataset_id: int) -> Dataset:
-    dataset = session.get(Dataset, dataset_id)
-    if dataset is None:
-        raise Problem(404, f"dataset {dataset_id} does not exist", code="dataset_not_found")
-    return dataset
+require_dataset = repo.require_dataset_by_id  # 404 dataset_not_found through the core error handler
 
 
 @blp.route("/api/v1/datasets", methods=["POST"])
@@ -33,15 +23,8 @@ def require_dataset(session, dataset_id: int) -> Dataset:
 def create_dataset(body):
     """Create an empty dataset; 409 if the name is taken."""
     with db() as session:
-        if session.scalar(select(Dataset.id).where(Dataset.name == body["name"])) is not None:
-            raise Problem(409, f"a dataset named {body['name']!r} already exists", code="duplicate_dataset")
-        dataset = Dataset(name=body["name"])
-        session.add(dataset)
-        try:
-            session.flush()
-        except IntegrityError as exc:  # a concurrent create won the unique name
-            raise Problem(409, f"a dataset named {body['name']!r} already exists",
-                          code="duplicate_dataset") from exc
+        dataset = repo.create_dataset(session, body["name"])  # 409 duplicate_dataset, also for a concurrent one
+        session.flush()
         doc = dataset_doc(dataset, queries.status_counts(session, [dataset.id])[dataset.id])
     return doc, 201, {"Location": f"/api/v1/datasets/{doc['id']}"}
 

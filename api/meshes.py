@@ -32,11 +32,7 @@ MEDIA_TYPES = {"obj": "model/obj", "stl": "model/stl", "glb": "model/gltf-binary
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 
 
-def require_mesh(session, mesh_id: int) -> Mesh:
-    mesh = session.get(Mesh, mesh_id)
-    if mesh is None:
-        raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
-    return mesh
+require_mesh = repo.require_mesh  # 404 mesh_not_found through the core error handler
 
 
 def safe_name(filename: str | None) -> str:

@@ -104,14 +104,30 @@ class DuplicateMeshError(ScaleScopeError):
 
 
 class NotFoundError(ScaleScopeError):
-    """A stored dataset, mesh, spectrum or analysis that does not exist."""
+    """A stored thing that does not exist; ``kind`` names it (dataset, mesh, analysis, figure, ...).
+
+    ``code`` is ``<kind>_not_found`` (``mesh_not_found``: the API's public codes) or ``not_found`` without a kind.
+    """
 
     code = "not_found"
     http_status = 404
 
+    def __init__(self, detail: str, kind: str | None = None):
+        super().__init__(detail)
+        self.kind = kind
+        if kind:
+            self.code = f"{kind}_not_found"
+
 
 class DuplicateNameError(ScaleScopeError):
-    """A name that must be unique (a dataset, an API key) is taken."""
+    """A name that must be unique (a dataset, an API key) is taken; ``code`` is ``duplicate_<kind>``
+    (``duplicate_dataset``) or ``duplicate_name`` without a kind."""
 
     code = "duplicate_name"
     http_status = 409
+
+    def __init__(self, detail: str, kind: str | None = None):
+        super().__init__(detail)
+        self.kind = kind
+        if kind:
+            self.code = f"duplicate_{kind}"

@@ -51,7 +51,29 @@ def get_dataset(session: Session, name: str) -> Dataset | None:
 def require_dataset(session: Session, name: str) -> Dataset:
     dataset = get_dataset(session, name)
     if dataset is None:
-        raise NotFoundError(f"no dataset named {name!r}")
+        raise NotFoundError(f"no dataset named {name!r}", kind="dataset")
+    return dataset
+
+
+def require_dataset_by_id(session: Session, dataset_id: int) -> Dataset:
+    dataset = session.get(Dataset, dataset_id)
+    if dataset is None:
+        raise NotFoundError(f"dataset {dataset_id} does not exist", kind="dataset")
+    return dataset
+
+
+def create_dataset(session: Session, name: str) -> Dataset:
+    """A new empty dataset; :class:`DuplicateNameError` (``duplicate_dataset``) if the name is taken, also when a
+    concurrent creator wins the unique index between our check and our INSERT."""
+    message = f"a dataset named {name!r} already exists"
+    if get_dataset(session, name) is not None:
+        raise DuplicateNameError(message, kind="dataset")
+    try:
+        with session.begin_nested():
+            dataset = Dataset(name=name)
+            session.add(dataset)
+    except IntegrityError as exc:
+        raise DuplicateNameError(message, kind="dataset") from exc
     return dataset
 
 
@@ -198,7 +220,7 @@ def get_mesh(session: Session, mesh_id: int) -> Mesh | None:
 def require_mesh(session: Session, mesh_id: int) -> Mesh:
     mesh = session.get(Mesh, mesh_id)
     if mesh is None:
-        raise NotFoundError(f"no mesh with id {mesh_id}")
+        raise NotFoundError(f"mesh {mesh_id} does not exist", kind="mesh")
     return mesh
 
 
@@ -475,7 +497,7 @@ def get_analysis(session: Session, analysis_id: int) -> Analysis | None:
 def require_analysis(session: Session, analysis_id: int) -> Analysis:
     analysis = session.get(Analysis, analysis_id)
     if analysis is None:
-        raise NotFoundError(f"no analysis with id {analysis_id}")
+        raise NotFoundError(f"analysis {analysis_id} does not exist", kind="analysis")
     return analysis
 
 
@@ -535,7 +557,7 @@ def hash_api_key(plaintext: str) -> str:
 def create_api_key(session: Session, name: str) -> tuple[ApiKey, str]:
     """Create a key called ``name``; returns ``(row, plaintext)`` — the plaintext is never stored."""
     if get_api_key_by_name(session, name) is not None:
-        raise DuplicateNameError(f"an API key named {name!r} already exists")
+        raise DuplicateNameError(f"an API key named {name!r} already exists", kind="api_key")
     plaintext = "ss_" + secrets.token_urlsafe(32)
     row = ApiKey(name=name, key_hash=hash_api_key(plaintext), prefix=plaintext[:8])
     session.add(row)
