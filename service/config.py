@@ -1,72 +1,110 @@
 """Settings read once from environment variables, shared by the CLI, the workers and the API.
 
-Every variable, its default and its meaning is listed in the README's configuration table.
+Each :class:`Settings` field declares its variable, its default and its parser in one place (:func:`setting`);
+:func:`get_settings` reads them all. Parsing is strict: a value that does not parse (``SCALESCOPE_K=abc``,
+``SCALESCOPE_READ_REQUIRES_KEY=ture``) raises :class:`service.errors.ConfigError` naming the variable, never a
+silent default. An unset or empty variable means the default. The README's configuration table lists them all.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from service.errors import ConfigError
+
+_TRUE = {"1", "true", "yes", "on"}
+_FALSE = {"0", "false", "no", "off"}
 
 
-def _int(name: str, default: int) -> int:
-    raw = os.environ.get(name)
-    if raw is None or raw == "":
-        return default
+def parse_int(name: str, raw: str) -> int:
     try:
         return int(raw)
-    except ValueError as exc:  # a typo in the environment must not pass silently
-        raise ValueError(f"environment variable {name}={raw!r} is not an integer") from exc
+    except ValueError as exc:
+        raise ConfigError(f"environment variable {name}={raw!r} is not an integer") from exc
 
 
-def _bool(name: str, default: bool) -> bool:
-    raw = os.environ.get(name)
-    if raw is None or raw == "":
-        return default
-    return raw.strip().lower() in {"1", "true", "yes", "on"}
+def parse_positive_int(name: str, raw: str) -> int:
+    value = parse_int(name, raw)
+    if value < 1:
+        raise ConfigError(f"environment variable {name}={raw!r} must be a positive integer")
+    return value
+
+
+def parse_bool(name: str, raw: str) -> bool:
+    value = raw.strip().lower()
+    if value in _TRUE:
+        return True
+    if value in _FALSE:
+        return False
+    raise ConfigError(f"environment variable {name}={raw!r} is not a boolean (use one of "
+                      f"{', '.join(sorted(_TRUE))} or {', '.join(sorted(_FALSE))})")
+
+
+def parse_str(name: str, raw: str) -> str:
+    return raw
+
+
+def parse_keys(name: str, raw: str) -> tuple[str, ...]:
+    return tuple(k.strip() for k in raw.split(",") if k.strip())
+
+
+def parse_log_level(name: str, raw: str) -> str:
+    level = raw.strip().upper()
+    if level not in {"DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"}:
+        raise ConfigError(f"environment variable {name}={raw!r} is not a log level (DEBUG, INFO, WARNING, ERROR)")
+    return level
+
+
+def setting(env: str, default: Any = None, parse: Callable[[str, str], Any] = parse_str, *,
+            default_factory: Callable[[], Any] | None = None) -> Any:
+    """A Settings field read from ``env`` with ``parse(name, raw)``; unset or empty means the default."""
+    metadata = {"env": env, "parse": parse}
+    if default_factory is not None:
+        return field(default_factory=default_factory, metadata=metadata)
+    return field(default=default, metadata=metadata)
 
 
 @dataclass(frozen=True)
 class Settings:
     """All configuration. Build with :func:`get_settings` (environment) or directly in tests."""
 
-    database_url: str = "sqlite:///scalescope.db"
-    broker_url: str | None = None  # None: the embedded local process pool, no servers
-    result_backend: str | None = None
-    k_max: int = 150
-    k: int = 100
-    t: int = 32
-    max_upload_bytes: int = 50 * 1024 * 1024
-    max_vertices: int = 200_000
-    search_max_vertices: int = 20_000  # on-the-spot descriptor for POST /search
-    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
-    read_requires_key: bool = False
-    api_keys: tuple[str, ...] = ()  # extra keys from the environment (hashed on use, never stored)
-    upload_rate_per_minute: int = 600
-    log_level: str = "INFO"
-    task_time_limit: int = 3600
-    distributed_min_shapes: int = 5000  # analyses of at least this many shapes run in query blocks on the workers
+    database_url: str = setting("DATABASE_URL", "sqlite:///scalescope.db")
+    broker_url: str | None = setting("CELERY_BROKER_URL")  # None: the embedded local process pool, no servers
+    result_backend: str | None = setting("CELERY_RESULT_BACKEND")
+    celery_queue: str = setting("SCALESCOPE_CELERY_QUEUE", "scalescope")  # lets deployments share one Redis
+    k_max: int = setting("SCALESCOPE_K_MAX", 150, parse_positive_int)
+    k: int = setting("SCALESCOPE_K", 100, parse_positive_int)
+    t: int = setting("SCALESCOPE_T", 32, parse_positive_int)
+    max_upload_bytes: int = setting("SCALESCOPE_MAX_UPLOAD_BYTES", 50 * 1024 * 1024, parse_positive_int)
+    max_vertices: int = setting("SCALESCOPE_MAX_VERTICES", 200_000, parse_positive_int)
+    # on-the-spot descriptor for POST /search
+    search_max_vertices: int = setting("SCALESCOPE_SEARCH_MAX_VERTICES", 20_000, parse_positive_int)
+    workers: int = setting("SCALESCOPE_WORKERS", parse=parse_positive_int, default_factory=lambda: os.cpu_count() or 1)
+    read_requires_key: bool = setting("SCALESCOPE_READ_REQUIRES_KEY", False, parse_bool)
+    # extra keys from the environment (hashed on use, never stored)
+    api_keys: tuple[str, ...] = setting("SCALESCOPE_API_KEYS", (), parse_keys)
+    upload_rate_per_minute: int = setting("SCALESCOPE_UPLOAD_RATE_PER_MINUTE", 600, parse_positive_int)
+    log_level: str = setting("SCALESCOPE_LOG_LEVEL", "INFO", parse_log_level)
+    task_time_limit: int = setting("SCALESCOPE_TASK_TIME_LIMIT", 3600, parse_positive_int)
+    # analyses of at least this many shapes run in query blocks on the workers
+    distributed_min_shapes: int = setting("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 5000, parse_positive_int)
 
 
-def get_settings() -> Settings:
-    """Read :class:`Settings` from the environment (documented defaults when unset)."""
-    env = os.environ.get
-    keys = tuple(k.strip() for k in env("SCALESCOPE_API_KEYS", "").split(",") if k.strip())
-    return Settings(
-        database_url=env("DATABASE_URL") or "sqlite:///scalescope.db",
-        broker_url=env("CELERY_BROKER_URL") or None,
-        result_backend=env("CELERY_RESULT_BACKEND") or None,
-        k_max=_int("SCALESCOPE_K_MAX", 150),
-        k=_int("SCALESCOPE_K", 100),
-        t=_int("SCALESCOPE_T", 32),
-        max_upload_bytes=_int("SCALESCOPE_MAX_UPLOAD_BYTES", 50 * 1024 * 1024),
-        max_vertices=_int("SCALESCOPE_MAX_VERTICES", 200_000),
-        search_max_vertices=_int("SCALESCOPE_SEARCH_MAX_VERTICES", 20_000),
-        workers=_int("SCALESCOPE_WORKERS", os.cpu_count() or 1),
-        read_requires_key=_bool("SCALESCOPE_READ_REQUIRES_KEY", False),
-        api_keys=keys,
-        upload_rate_per_minute=_int("SCALESCOPE_UPLOAD_RATE_PER_MINUTE", 600),
-        log_level=env("SCALESCOPE_LOG_LEVEL") or "INFO",
-        task_time_limit=_int("SCALESCOPE_TASK_TIME_LIMIT", 3600),
-        distributed_min_shapes=_int("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 5000),
-    )
+def environment_variables() -> dict[str, str]:
+    """``{field name: environment variable}`` of every setting (the README table is checked against it)."""
+    return {f.name: f.metadata["env"] for f in fields(Settings)}
+
+
+def get_settings(environ: dict[str, str] | None = None) -> Settings:
+    """Read :class:`Settings` from the environment (``environ``, default ``os.environ``); documented defaults when
+    unset. Raises :class:`ConfigError` naming the first variable whose value does not parse."""
+    env = os.environ if environ is None else environ
+    values = {}
+    for f in fields(Settings):
+        raw = env.get(f.metadata["env"])
+        if raw is not None and raw != "":
+            values[f.name] = f.metadata["parse"](f.metadata["env"], raw)
+    return Settings(**values)

@@ -71,6 +71,13 @@ class DisconnectedMeshError(MeshError):
     code = "disconnected_mesh"
 
 
+class ConfigError(ScaleScopeError):
+    """An environment variable whose value does not parse (the message names the variable)."""
+
+    code = "config_invalid"
+    http_status = 500
+
+
 class SolverError(ScaleScopeError):
     """The eigensolver failed after every retry."""
 

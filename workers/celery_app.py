@@ -19,16 +19,13 @@ from celery.signals import worker_process_init
 
 from service.config import Settings, get_settings
 
-DEFAULT_QUEUE = "scalescope"
-
-
 def visibility_timeout(settings: Settings) -> int:
     """Seconds before an unacknowledged message is redelivered: comfortably above the hard time limit."""
     return int(settings.task_time_limit * 1.2) + 5
 
 
 def queue_name() -> str:
-    return os.environ.get("SCALESCOPE_CELERY_QUEUE") or DEFAULT_QUEUE
+    return get_settings().celery_queue
 
 
 def configure(app: Celery, settings: Settings) -> Celery:
