@@ -1,52 +1,40 @@
-"""Shared fixtures: the shared datasets folder, a real PostgreSQL test database, Redis, and real Celery workers.
+"""Fixtures, registered once for every test (no test imports a fixture): the shared datasets folder, a real
+PostgreSQL test database, Redis, real Celery workers and the API app.
 
-- ``shared_datasets`` / :func:`shared_dataset`: ``../shared/datasets`` beside the repo (or ``$SCALESCOPE_SHARED``),
-  skipping with a clear reason when absent.
+- ``shared_datasets``: ``../shared/datasets`` beside the repo (or ``$SCALESCOPE_SHARED``), skipping when absent.
 - ``pg_url``: a dedicated database (``scalescope_test`` unless ``SCALESCOPE_TEST_DATABASE`` names another), created
   through the ``postgres`` database if absent and migrated with ``alembic upgrade head`` once per session.
 - ``db_session``: a session joined to an outer transaction that is rolled back after the test (SQLAlchemy's
   "joining a session into an external transaction" recipe): tests may commit, nothing persists.
 - ``celery_env`` / ``start_worker``: real ``celery -A workers.celery_app worker --pool prefork`` subprocesses on a
   Redis database and queue unique to this session, with OPENBLAS_NUM_THREADS=1; every worker started is stopped.
+- ``api_settings`` / ``make_app`` / ``app`` / ``client`` / ``api_key`` / ``auth``: the real app against the test
+  database with the Redis broker configured (uploads enqueue real Celery tasks).
 """
 
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
-import sys
-import time
 import uuid
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-PG_ADMIN_URL = os.environ.get("SCALESCOPE_TEST_PG_ADMIN", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
-TEST_DATABASE = os.environ.get("SCALESCOPE_TEST_DATABASE", "scalescope_test")
-REDIS_HOST, REDIS_PORT = "127.0.0.1", 6379
-
-
-# ------------------------------------------------------------------------------------------------ shared data
-
-
-def shared_root() -> Path:
-    """``$SCALESCOPE_SHARED/datasets`` (or ``$SCALESCOPE_SHARED`` itself) else ``../shared/datasets``."""
-    env = os.environ.get("SCALESCOPE_SHARED")
-    if env:
-        root = Path(env)
-        return root / "datasets" if (root / "datasets").is_dir() else root
-    return Path(__file__).resolve().parents[2] / "shared" / "datasets"
-
-
-def shared_dataset(name: str) -> Path:
-    """The shared dataset folder ``name``; skips the test when it is not on this machine."""
-    path = shared_root() / name
-    if not path.is_dir():
-        pytest.skip(f"shared dataset {name!r} not found at {path} (set SCALESCOPE_SHARED to its parent folder)")
-    return path
+from tests.helpers import (
+    REDIS_HOST,
+    REDIS_PORT,
+    REPO,
+    TEST_DATABASE,
+    TEST_TASK_TIME_LIMIT,
+    CeleryEnv,
+    WorkerProcess,
+    create_database,
+    create_key,
+    pg_unavailable,
+    redis_unavailable,
+    shared_root,
+)
 
 
 @pytest.fixture(scope="session")
@@ -57,50 +45,9 @@ def shared_datasets() -> Path:
     return root
 
 
-# ------------------------------------------------------------------------------------------------ PostgreSQL
-
-
-def _pg_available() -> str | None:
-    """None when PostgreSQL answers, else the reason."""
-    from sqlalchemy import create_engine, text
-
-    try:
-        engine = create_engine(PG_ADMIN_URL, connect_args={"connect_timeout": 3})
-        with engine.connect() as conn:
-            conn.execute(text("SELECT 1"))
-        engine.dispose()
-    except Exception as exc:  # noqa: BLE001 - any failure means "not available" here
-        return f"PostgreSQL not reachable at {PG_ADMIN_URL}: {type(exc).__name__}"
-    return None
-
-
-def create_database(name: str, *, drop_first: bool = False) -> str:
-    """Create database ``name`` (via the ``postgres`` database) if absent; returns its URL."""
-    from sqlalchemy import create_engine, text
-
-    engine = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with engine.connect() as conn:
-        if drop_first:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        exists = conn.execute(text("SELECT 1 FROM pg_database WHERE datname = :n"), {"n": name}).scalar()
-        if not exists:
-            conn.execute(text(f'CREATE DATABASE "{name}"'))
-    engine.dispose()
-    return PG_ADMIN_URL.rsplit("/", 1)[0] + "/" + name
-
-
-def drop_database(name: str) -> None:
-    from sqlalchemy import create_engine, text
-
-    engine = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with engine.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    engine.dispose()
-
-
 @pytest.fixture(scope="session")
 def pg_url() -> str:
-    reason = _pg_available()
+    reason = pg_unavailable()
     if reason:
         pytest.skip(reason)
     from service.config import Settings
@@ -144,42 +91,9 @@ def db_session(pg_engine):
         connection.close()
 
 
-def unique_name(prefix: str = "t") -> str:
-    """A dataset name no other test (or concurrent test session) uses."""
-    return f"{prefix}-{uuid.uuid4().hex[:10]}"
-
-
-# ------------------------------------------------------------------------------------------------ Redis + Celery
-
-
-def _redis_available() -> str | None:
-    import redis
-
-    try:
-        redis.Redis(host=REDIS_HOST, port=REDIS_PORT, socket_connect_timeout=2).ping()
-    except Exception as exc:  # noqa: BLE001
-        return f"Redis not reachable at {REDIS_HOST}:{REDIS_PORT}: {type(exc).__name__}"
-    return None
-
-
-@dataclass
-class CeleryEnv:
-    """Where this session's workers listen: a Redis database number and a queue name no one else uses."""
-
-    settings: object  # service.config.Settings with broker_url set
-    env: dict[str, str]
-    queue: str
-    redis_db: int
-
-
-# Small hard time limit for tests: the visibility timeout (1.2 x limit + 5 s) decides how soon a SIGKILLed
-# worker's task is redelivered, so the crash test stays short. Every test mesh computes in well under this.
-TEST_TASK_TIME_LIMIT = 12
-
-
 @pytest.fixture(scope="session")
 def celery_env(pg_url, tmp_path_factory) -> CeleryEnv:
-    reason = _redis_available()
+    reason = redis_unavailable()
     if reason:
         pytest.skip(reason)
     import redis
@@ -212,48 +126,6 @@ def celery_env(pg_url, tmp_path_factory) -> CeleryEnv:
     client.delete(queue)
 
 
-class WorkerProcess:
-    """One ``celery worker`` subprocess in its own process group (so SIGKILL reaches its pool children too)."""
-
-    def __init__(self, env: CeleryEnv, log_path: Path, concurrency: int = 1):
-        self.log_path = log_path
-        self._log = open(log_path, "wb")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "--pool", "prefork",
-             "-c", str(concurrency), "-Q", env.queue, "--loglevel", "INFO", "--without-gossip",
-             "--without-mingle", "--without-heartbeat", "-n", f"w{uuid.uuid4().hex[:6]}@%h"],
-            cwd=REPO, env=env.env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
-        )
-
-    def wait_ready(self, timeout: float = 60) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"celery worker exited with {self.proc.returncode}:\n{self.log()}")
-            if b" ready." in self.log_path.read_bytes():
-                return
-            time.sleep(0.2)
-        raise TimeoutError(f"celery worker not ready after {timeout} s:\n{self.log()}")
-
-    def log(self) -> str:
-        return self.log_path.read_bytes().decode(errors="replace")[-4000:]
-
-    def kill(self) -> None:
-        """SIGKILL the whole worker (main process and pool children): a crash, no cleanup."""
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(10)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        self._log.close()
-
-
 @pytest.fixture()
 def start_worker(celery_env, tmp_path):
     """Factory: ``start_worker(concurrency=1) -> WorkerProcess`` (ready); all are stopped after the test."""
@@ -275,29 +147,38 @@ def celery_settings(celery_env):
     return replace(celery_env.settings)
 
 
-# ------------------------------------------------------------------------------------------------ small meshes
+@pytest.fixture()
+def api_settings(celery_settings):
+    """Settings of the app under test: PostgreSQL + Redis broker, a generous rate limit, quiet logs."""
+    return replace(celery_settings, log_level="WARNING", upload_rate_per_minute=10_000)
 
 
-def off_bytes(vertices, faces) -> bytes:
-    """An OFF file of (n, 3) vertices and (m, 3) faces."""
-    import io
+@pytest.fixture()
+def make_app(api_settings):
+    """Factory: ``make_app(**overrides) -> Flask app`` (overrides replace Settings fields)."""
+    from api import create_app
 
-    import numpy as np
+    def make(**overrides):
+        return create_app(replace(api_settings, **overrides))
 
-    vertices, faces = np.asarray(vertices, dtype=float), np.asarray(faces, dtype=np.int64)
-    out = io.StringIO()
-    out.write(f"OFF\n{len(vertices)} {len(faces)} 0\n")
-    np.savetxt(out, vertices, fmt="%.9g")
-    np.savetxt(out, np.column_stack([np.full(len(faces), 3), faces]), fmt="%d")
-    return out.getvalue().encode()
+    return make
 
 
-def ellipsoid_off(axes=(1.0, 1.0, 1.0), *, subdivisions: int = 2, seed: int = 0, noise: float = 0.01) -> bytes:
-    """A noisy icosphere scaled to ``axes`` (162 vertices at 2 subdivisions, 2,562 at 4): distinct bytes per seed."""
-    import numpy as np
-    import trimesh
+@pytest.fixture()
+def app(make_app):
+    return make_app()
 
-    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
-    rng = np.random.default_rng(seed)
-    vertices = sphere.vertices * np.asarray(axes) * (1.0 + noise * rng.standard_normal((len(sphere.vertices), 1)))
-    return off_bytes(vertices, sphere.faces)
+
+@pytest.fixture()
+def client(app):
+    return app.test_client()
+
+
+@pytest.fixture()
+def api_key(api_settings) -> str:
+    return create_key(api_settings)[1]
+
+
+@pytest.fixture()
+def auth(api_key) -> dict[str, str]:
+    return {"Authorization": f"Bearer {api_key}"}

@@ -8,27 +8,16 @@ upload rate limit is per key and shared by every API process through Redis.
 from __future__ import annotations
 
 import ast
-import io
 import hashlib
 import inspect
+import io
 import textwrap
 
 import pytest
 from click.testing import CliRunner
 from sqlalchemy import text
 
-from tests.api_fixtures import (  # noqa: F401 - fixtures
-    api_key,
-    api_settings,
-    app,
-    auth,
-    client,
-    create_key,
-    make_app,
-    new_dataset,
-    upload,
-)
-from tests.conftest import ellipsoid_off, unique_name
+from tests.helpers import create_key, ellipsoid_off, new_dataset, unique_name, upload
 
 pytestmark = pytest.mark.services
 

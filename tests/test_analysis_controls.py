@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.analysis.controls import cross_fold, fold_weights, held_out, random_control, random_weights
+from service.analysis.controls import (
+    cross_fold,
+    fold_weights,
+    held_out,
+    random_control,
+    random_weights,
+)
 from service.analysis.saliency import saliency, saliency_weights
 from service.analysis.terms import ScaleTerms
 from service.analysis.weighting import hardest_classes, subset_map

@@ -9,18 +9,7 @@ import io
 
 import pytest
 
-from tests.api_fixtures import (  # noqa: F401 - fixtures
-    api_key,
-    api_settings,
-    app,
-    auth,
-    client,
-    create_key,
-    make_app,
-    new_dataset,
-    sphere_obj,
-    upload,
-)
+from tests.helpers import create_key, new_dataset, sphere_obj, upload
 
 pytestmark = pytest.mark.services
 

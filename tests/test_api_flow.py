@@ -9,18 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.api_fixtures import (  # noqa: F401 - fixtures
-    api_key,
-    api_settings,
-    app,
-    auth,
-    client,
-    make_app,
-    new_dataset,
-    shrec_subset,
-    upload,
-    wait_until,
-)
+from tests.helpers import new_dataset, shrec_subset, upload, wait_until
 
 pytestmark = [pytest.mark.services, pytest.mark.shared]
 
@@ -44,7 +33,7 @@ def api_worker(celery_env, tmp_path):
     loaded machine (conftest's 8 s is tuned for its crash test; other suites may share the 2 cores)."""
     from dataclasses import replace
 
-    from tests.conftest import WorkerProcess
+    from tests.helpers import WorkerProcess
     from workers.celery_app import app, configure
 
     # Both sides: the producer (this process) sends its time limits with each task message. A soft limit that

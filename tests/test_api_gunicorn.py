@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import requests
 
-from tests.api_fixtures import api_settings, create_key, sphere_obj  # noqa: F401 - fixtures
+from tests.helpers import create_key, sphere_obj
 
 pytestmark = pytest.mark.services
 REPO = Path(__file__).resolve().parents[1]

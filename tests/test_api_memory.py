@@ -17,16 +17,7 @@ import pytest
 from api.auth import MemoryRateLimiter
 from api.neighbors import MAX_CACHED_MATRICES, MatrixCache
 from service.descriptors import DescriptorParams
-from tests.api_fixtures import (  # noqa: F401 - fixtures
-    api_key,
-    api_settings,
-    app,
-    auth,
-    client,
-    make_app,
-    new_dataset,
-)
-from tests.conftest import unique_name
+from tests.helpers import new_dataset, unique_name
 
 
 def test_rate_limiter_forgets_identities_whose_window_has_passed(monkeypatch):

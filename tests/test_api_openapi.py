@@ -10,17 +10,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from tests.api_fixtures import (  # noqa: F401 - fixtures
-    api_key,
-    api_settings,
-    app,
-    auth,
-    client,
-    make_app,
-    new_dataset,
-    sphere_obj,
-    upload,
-)
+from tests.helpers import sphere_obj, upload
 
 pytestmark = pytest.mark.services
 
@@ -150,8 +140,7 @@ def fuzz_app(api_settings, pg_url):
 
     from api import create_app
     from service.storage.db import upgrade
-    from tests.api_fixtures import create_key
-    from tests.conftest import create_database, drop_database
+    from tests.helpers import create_database, create_key, drop_database
 
     name = f"scalescope_api_fuzz_{uuid.uuid4().hex[:8]}"
     settings = replace(api_settings, database_url=create_database(name))

@@ -7,17 +7,7 @@ from urllib.parse import parse_qs, urlparse
 
 import pytest
 
-from tests.api_fixtures import (  # noqa: F401 - fixtures
-    api_key,
-    api_settings,
-    app,
-    auth,
-    client,
-    make_app,
-    new_dataset,
-    sphere_obj,
-    upload,
-)
+from tests.helpers import new_dataset, sphere_obj, upload
 
 pytestmark = pytest.mark.services
 

@@ -25,22 +25,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from sqlalchemy import func, select
 
 from service.errors import MeshError
 from service.mesh import SUPPORTED_FORMATS, load_mesh
-from tests.api_fixtures import (  # noqa: F401 - fixtures
-    api_key,
-    api_settings,
-    app,
-    auth,
-    client,
-    make_app,
-    new_dataset,
-    upload,
-)
-from tests.conftest import off_bytes, unique_name
+from tests.helpers import new_dataset, off_bytes, upload
 from tests.meshgen import grid, icosphere, quad_cube, two_spheres
 
 K_MAX = 150  # the default solve: a stored mesh needs K_MAX + 1 vertices
@@ -335,7 +326,7 @@ def _rows(settings_url: str):
 
 def test_cli_ingest_then_compute_fails_each_bad_mesh_with_its_code(tmp_path):
     """One dataset with every corpus file (that ingest can store) and two good meshes: the good ones finish."""
-    from tests.conftest import ellipsoid_off
+    from tests.helpers import ellipsoid_off
 
     folder = write_corpus(tmp_path / "bad")
     (folder / "good1.off").write_bytes(ellipsoid_off(seed=1))
@@ -370,7 +361,7 @@ def test_cli_ingest_then_compute_fails_each_bad_mesh_with_its_code(tmp_path):
     ([("good.off", "escape\x1bclass")], "control characters"),
 ])
 def test_cli_ingest_refuses_a_bad_labels_file_whole(tmp_path, rows, message):
-    from tests.conftest import ellipsoid_off
+    from tests.helpers import ellipsoid_off
 
     folder = tmp_path / "ds"
     (folder / "sub").mkdir(parents=True)
@@ -391,7 +382,7 @@ def test_cli_ingest_refuses_an_oversized_file_before_reading_it(tmp_path):
     import subprocess
     import sys
 
-    from tests.conftest import ellipsoid_off
+    from tests.helpers import ellipsoid_off
 
     folder = tmp_path / "ds"
     folder.mkdir()
@@ -410,7 +401,7 @@ def test_cli_ingest_refuses_an_oversized_file_before_reading_it(tmp_path):
 
 def test_cli_ingest_refuses_an_empty_file_with_its_code(tmp_path):
     from service.errors import EmptyFileError
-    from tests.conftest import ellipsoid_off
+    from tests.helpers import ellipsoid_off
 
     folder = tmp_path / "ds"
     folder.mkdir()
@@ -488,7 +479,7 @@ def test_api_gzip_encoded_body_is_not_inflated(client, auth):
     ("tab\there.off", "tabhere.off"),
 ])
 def test_api_path_traversal_names_keep_only_a_clean_base_name(client, auth, filename, stored):
-    from tests.conftest import ellipsoid_off
+    from tests.helpers import ellipsoid_off
 
     dataset_id = new_dataset(client, auth, "names")
     response = upload(client, auth, dataset_id, [(filename, ellipsoid_off(seed=len(filename)))])
@@ -504,7 +495,7 @@ def test_api_path_traversal_names_keep_only_a_clean_base_name(client, auth, file
 @pytest.mark.services
 @pytest.mark.parametrize("label", ["bell\x07", "new\nline", "nul\x00byte", " padded", "del\x7f"])
 def test_api_label_with_control_characters_is_a_400(client, auth, label):
-    from tests.conftest import ellipsoid_off
+    from tests.helpers import ellipsoid_off
 
     dataset_id = new_dataset(client, auth, "labels")
     response = upload(client, auth, dataset_id, [("a.off", ellipsoid_off(seed=9))], label=label)
@@ -524,7 +515,7 @@ def test_api_accepts_the_valid_unusual_meshes(client, auth):
 @pytest.mark.services
 def test_api_random_uploads_never_500_and_refusals_store_nothing(make_app, api_settings):
     """Hypothesis: random bytes and perturbed meshes as uploads; each answer is 202 or a 4xx problem."""
-    from tests.api_fixtures import create_key
+    from tests.helpers import create_key
 
     client = make_app().test_client()
     auth = {"Authorization": f"Bearer {create_key(api_settings)[1]}"}

@@ -64,7 +64,12 @@ def test_query_blocks_on_a_real_worker_equal_evaluate(celery_env, start_worker):
     import numpy as np
 
     from service.retrieval import evaluate
-    from workers.blocks import evaluate_distributed, evaluate_in_process, masked, saliency_variants
+    from workers.blocks import (
+        evaluate_distributed,
+        evaluate_in_process,
+        masked,
+        saliency_variants,
+    )
 
     rng = np.random.default_rng(5)
     labels = np.repeat([f"c{i}" for i in range(15)], 20)

@@ -10,7 +10,7 @@ import threading
 
 import pytest
 
-from tests.conftest import ellipsoid_off, unique_name
+from tests.helpers import ellipsoid_off, unique_name
 
 pytestmark = pytest.mark.services
 

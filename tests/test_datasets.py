@@ -14,8 +14,7 @@ import trimesh
 from click.testing import CliRunner
 
 from service.cli import cli
-from service.datasets import LabelledFile, read_labels, write_labels
-from service.datasets import shrec11, synthetic
+from service.datasets import LabelledFile, read_labels, shrec11, synthetic, write_labels
 from service.errors import DatasetError
 
 

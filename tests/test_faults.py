@@ -32,7 +32,7 @@ from service.storage import repository as repo
 from service.storage.db import dispose_engines, session_scope
 from service.storage.models import Analysis, Dataset, Descriptor, Figure, Mesh, Spectrum
 from tests import faultkit
-from tests.conftest import ellipsoid_off, shared_dataset
+from tests.helpers import ellipsoid_off, shared_dataset
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
@@ -298,7 +298,7 @@ def test_postgres_crashed_while_workers_write(stack):
 def test_api_killed_and_restarted_during_uploads(stack):
     import requests
 
-    from tests.api_fixtures import create_key
+    from tests.helpers import create_key
 
     port = faultkit.free_port()
     base = f"http://127.0.0.1:{port}"
@@ -366,7 +366,7 @@ def test_short_soak_holds_with_no_errors(stack):
     import subprocess
     import sys
 
-    from tests.api_fixtures import create_key
+    from tests.helpers import create_key
 
     port = faultkit.free_port()
     base = f"http://127.0.0.1:{port}"

@@ -13,7 +13,7 @@ from sqlalchemy import inspect, text
 from service.config import Settings
 from service.storage.db import alembic_config, make_engine, upgrade
 from service.storage.models import Base
-from tests.conftest import _pg_available, create_database, drop_database
+from tests.helpers import create_database, drop_database, pg_unavailable
 
 TABLES = {"datasets", "meshes", "spectra", "descriptors", "descriptor_sets", "analyses", "figures", "api_keys"}
 
@@ -26,7 +26,7 @@ def _diff(engine) -> list:
 
 @pytest.fixture()
 def fresh_pg_url():
-    reason = _pg_available()
+    reason = pg_unavailable()
     if reason:
         pytest.skip(reason)
     name = f"scalescope_migr_{uuid.uuid4().hex[:8]}"

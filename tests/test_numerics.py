@@ -22,7 +22,7 @@ from service.descriptors import DescriptorParams, global_descriptor
 from service.errors import SolverError
 from service.mesh import Mesh
 from service.spectrum import compute_spectrum
-from tests.conftest import off_bytes
+from tests.helpers import off_bytes
 from tests.meshgen import icosphere, two_spheres
 
 
@@ -174,7 +174,7 @@ def test_scaled_file_through_the_pipeline(scale):
 
 @pytest.mark.services
 def test_disconnected_meshes_through_the_api_and_a_worker(client, auth, start_worker):
-    from tests.api_fixtures import new_dataset, upload, wait_until
+    from tests.helpers import new_dataset, upload, wait_until
 
     tetra_v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
     tetra_f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
@@ -198,4 +198,3 @@ def test_disconnected_meshes_through_the_api_and_a_worker(client, auth, start_wo
     assert many_doc.get("eigenvalues") is None
 
 
-from tests.api_fixtures import api_key, api_settings, app, auth, client, make_app  # noqa: E402,F401 - fixtures

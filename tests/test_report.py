@@ -332,7 +332,7 @@ def test_fig6_on_real_shrec11_meshes(tmp_path):
     from service.descriptors import DescriptorParams, per_vertex
     from service.mesh import load_mesh
     from service.spectrum import compute_spectrum
-    from tests.conftest import shared_dataset
+    from tests.helpers import shared_dataset
 
     root = shared_dataset("shrec11-simplified")
     with open(root / "labels.csv", newline="") as fh:

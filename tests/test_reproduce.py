@@ -13,7 +13,7 @@ import pytest
 from click.testing import CliRunner
 
 from service.cli import cli
-from tests.conftest import shared_dataset, unique_name
+from tests.helpers import shared_dataset, unique_name
 
 N_CLASSES, PER_CLASS = 4, 5  # 20 meshes of ~250 vertices: seconds, not minutes
 N_RANDOM = 5

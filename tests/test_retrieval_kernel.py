@@ -5,8 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.retrieval import (PAD_KEY, pack_keys, rank_relevant, rank_rows, relevant_counts, relevant_index,
-                               sort_tags)
+from service.retrieval import (
+    PAD_KEY,
+    pack_keys,
+    rank_relevant,
+    rank_rows,
+    relevant_counts,
+    relevant_index,
+    sort_tags,
+)
 
 
 def _case(seed: int, n: int = 90, n_rows: int = 40):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.conftest import off_bytes, unique_name
+from tests.helpers import off_bytes, unique_name
 from tests.meshgen import two_spheres
 
 pytestmark = pytest.mark.services

@@ -8,7 +8,7 @@ from datetime import timedelta
 import pytest
 from sqlalchemy import update
 
-from tests.conftest import ellipsoid_off, unique_name
+from tests.helpers import ellipsoid_off, unique_name
 
 pytestmark = pytest.mark.services
 

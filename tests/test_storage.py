@@ -12,9 +12,15 @@ from sqlalchemy.exc import IntegrityError
 from service.config import Settings
 from service.spectrum import Spectrum as SpectrumValue
 from service.storage import repository as repo
-from service.storage.db import backend_name, make_engine, normalize_url, session_scope, upgrade
+from service.storage.db import (
+    backend_name,
+    make_engine,
+    normalize_url,
+    session_scope,
+    upgrade,
+)
 from service.storage.models import Descriptor, Mesh, Spectrum
-from tests.conftest import unique_name
+from tests.helpers import unique_name
 
 pytestmark = pytest.mark.services
 

@@ -13,11 +13,11 @@ import pytest
 from sqlalchemy import func, select
 
 from service.config import Settings
-from service.pipeline import compute_mesh, required_k_max, descriptor_grid
+from service.pipeline import compute_mesh, descriptor_grid, required_k_max
 from service.storage import repository as repo
 from service.storage.db import session_scope
 from service.storage.models import Descriptor, Spectrum
-from tests.conftest import ellipsoid_off, off_bytes, unique_name
+from tests.helpers import ellipsoid_off, off_bytes, unique_name
 from workers.dispatch import submit_meshes, wait_for_meshes
 from workers.tasks import compute_mesh_job
 
