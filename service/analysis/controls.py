@@ -26,10 +26,15 @@ def random_weights(T: int, n: int, seed: int) -> np.ndarray:
     return W / W.sum(axis=1, keepdims=True)
 
 
-def random_control(terms: ScaleTerms, labels: np.ndarray, hard5: list[str], n: int, seed: int) -> dict[str, Any]:
-    """mAP and hard-5 mAP under ``n`` random weightings (ranked as one stack of weighted distance matrices)."""
+def random_control(terms: ScaleTerms, labels: np.ndarray, hard5: list[str], n: int, seed: int,
+                   per_query: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """mAP and hard-5 mAP under ``n`` random weightings (ranked as one stack of weighted distance matrices).
+
+    ``per_query``: if given, receives "ap": the per-query AP (n, N) of every trial (for the bootstrap)."""
     W = random_weights(terms.T, n, seed)
     ap = np.concatenate([terms.ap(terms.weighted(W[i:i + 8]), non_negative=True) for i in range(0, n, 8)])
+    if per_query is not None:
+        per_query["ap"] = ap
     maps = terms.mean_ap(ap)
     hard = stack_subset_map(ap, labels, hard5)
     ddof = 1 if n > 1 else 0
@@ -48,9 +53,14 @@ def fold_weights(X: np.ndarray, codes: np.ndarray, folds: np.ndarray, n_folds: i
     return weights, unscored
 
 
-def cross_fold(terms: ScaleTerms, labels: np.ndarray, hard5: list[str], weights: list[np.ndarray]) -> dict[str, Any]:
-    """Each fold's weights applied to the full set: mean mAP and hard-5 mAP over folds, and each fold's."""
+def cross_fold(terms: ScaleTerms, labels: np.ndarray, hard5: list[str], weights: list[np.ndarray],
+               per_query: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """Each fold's weights applied to the full set: mean mAP and hard-5 mAP over folds, and each fold's.
+
+    ``per_query``: if given, receives "ap": the per-query AP (N,) averaged over the folds (for the bootstrap)."""
     ap = terms.ap(terms.weighted(np.stack(weights)))  # (F, N)
+    if per_query is not None:
+        per_query["ap"] = ap.mean(axis=0)  # every fold scores the same queries: its mean is the mean over folds
     maps = terms.mean_ap(ap)
     hard = stack_subset_map(ap, labels, hard5)
     return {"mAP": float(maps.mean()), "hard5_mAP": float(np.nanmean(hard)),
@@ -58,17 +68,26 @@ def cross_fold(terms: ScaleTerms, labels: np.ndarray, hard5: list[str], weights:
 
 
 def held_out(X: np.ndarray, codes: np.ndarray, labels: np.ndarray, folds: np.ndarray, hard5: list[str],
-             weights: list[np.ndarray]) -> dict[str, Any]:
-    """Weights of fold f scored on the shapes outside f only (queries and gallery); means over folds."""
+             weights: list[np.ndarray], per_query: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """Weights of fold f scored on the shapes outside f only (queries and gallery); means over folds.
+
+    ``per_query``: if given, receives "ap": each query's weighted AP averaged over the folds that score it (N,),
+    NaN where none does (for the bootstrap; its mean equals ``mAP`` when the folds have equal sizes)."""
     rows = []
+    sums, counts = np.zeros(X.shape[0]), np.zeros(X.shape[0])
     for f, w in enumerate(weights):
         outside = folds != f
         sub = ScaleTerms(X[outside], codes[outside])
         ap = sub.ap(np.stack([sub.full, sub.weighted(w)]))  # (2, n_outside): unweighted, weighted
+        ok = np.isfinite(ap[1])
+        sums[np.flatnonzero(outside)[ok]] += ap[1][ok]
+        counts[np.flatnonzero(outside)[ok]] += 1
         maps = sub.mean_ap(ap)
         hard = stack_subset_map(ap, labels[outside], hard5)
         rows.append({"fold": f, "n_shapes": int(outside.sum()), "unweighted_mAP": float(maps[0]),
                      "mAP": float(maps[1]), "unweighted_hard5_mAP": _f(hard[0]), "hard5_mAP": _f(hard[1])})
+    if per_query is not None:
+        per_query["ap"] = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
     mean = lambda k: _f(np.nanmean([r[k] if r[k] is not None else np.nan for r in rows]))  # noqa: E731
     return {"mAP": mean("mAP"), "hard5_mAP": mean("hard5_mAP"), "unweighted_mAP": mean("unweighted_mAP"),
             "unweighted_hard5_mAP": mean("unweighted_hard5_mAP"),

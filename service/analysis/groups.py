@@ -16,8 +16,15 @@ def scale_groups(T: int) -> dict[str, np.ndarray]:
     return dict(zip(GROUP_NAMES, np.array_split(np.arange(T), 3)))
 
 
-def group_metrics(terms: ScaleTerms) -> dict[str, dict[str, float | None]]:
-    """{short, mid, long, full} -> {mAP, P@5, Top-1} using only the scales of each group."""
-    out = {name: terms.metrics(terms.only(idx))[0] for name, idx in scale_groups(terms.T).items()}
+def group_metrics(terms: ScaleTerms, per_query: dict[str, np.ndarray] | None = None
+                  ) -> dict[str, dict[str, float | None]]:
+    """{short, mid, long, full} -> {mAP, P@5, Top-1} using only the scales of each group.
+
+    ``per_query``: if given, receives each group's per-query AP (N,) under its group name (for the bootstrap)."""
+    out = {}
+    for name, idx in scale_groups(terms.T).items():
+        out[name], ap = terms.metrics(terms.only(idx))
+        if per_query is not None:
+            per_query[name] = np.where(terms.scored, ap, np.nan)
     out["full"] = terms.metrics(terms.full)[0]
     return out

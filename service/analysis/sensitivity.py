@@ -10,8 +10,11 @@ from service.retrieval import evaluate
 
 
 def sensitivity(collection: Collection, *, K: int = 100, T: int = 32, hks_c: str = "4pi2",
-                grid: list[tuple[int, int]] = SENSITIVITY_GRID) -> tuple[list[dict[str, Any]], list[str]]:
-    """[{K, T, HKS_delta, WKS_delta}] for every grid point with descriptors present, and the notes on skips."""
+                grid: list[tuple[int, int]] = SENSITIVITY_GRID, per_query: dict[str, Any] | None = None
+                ) -> tuple[list[dict[str, Any]], list[str]]:
+    """[{K, T, HKS_delta, WKS_delta}] for every grid point with descriptors present, and the notes on skips.
+
+    ``per_query``: if given, receives the per-query AP (N,) of every evaluated set as "<kind>/K<K>/T<T>"."""
     notes: list[str] = []
     cache: dict[str, float] = {}
 
@@ -20,7 +23,10 @@ def sensitivity(collection: Collection, *, K: int = 100, T: int = 32, hks_c: str
         if key not in collection.descriptors:
             return None
         if key not in cache:
-            cache[key] = evaluate(collection.descriptors[key], collection.labels).mAP
+            res = evaluate(collection.descriptors[key], collection.labels)
+            cache[key] = res.mAP
+            if per_query is not None:
+                per_query[f"{kind}/K{k}/T{t}"] = res.ap
         return cache[key]
 
     base = {kind: mAP(kind, K, T) for kind in KINDS}

@@ -15,6 +15,7 @@ import numpy as np
 from scipy import stats
 
 from service.analysis.collection import Collection
+from service.analysis.confidence import DEFAULT_N_BOOT, confidence_section
 from service.analysis.controls import cross_fold, fold_weights, held_out, random_control
 from service.analysis.fingerprints import fingerprints
 from service.analysis.groups import group_metrics
@@ -65,12 +66,14 @@ def run_analysis(
     n_random: int = 50,
     n_folds: int = 3,
     n_shapley: int = 200,
+    n_boot: int = DEFAULT_N_BOOT,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
     """The results document (every results.json key except ``config``) for one collection.
 
     ``n_shapley`` permutations are sampled for the Shapley values (0 skips them); ``n_random`` random weightings;
-    ``n_folds`` class-balanced folds. ``progress(stage, fraction)`` is called as stages finish.
+    ``n_folds`` class-balanced folds; ``n_boot`` bootstrap replicates for the ``confidence`` section and the
+    three-way ``claims`` (0 skips both). ``progress(stage, fraction)`` is called as stages finish.
     """
     report = progress or (lambda stage, fraction: None)
     if not isinstance(n_random, (int, np.integer)) or n_random < 1:
@@ -93,6 +96,7 @@ def run_analysis(
         report(stage, fraction)
 
     terms = {"HKS": ScaleTerms(H, codes), "WKS": ScaleTerms(W, codes)}
+    sinks: dict[str, dict[str, Any]] = {}  # per-query vectors for the bootstrap (notes/per_query.md)
     wks = terms["WKS"]
     lap("terms", 0.05)
 
@@ -102,7 +106,7 @@ def run_analysis(
     sal, ap_full = {}, {}
     for kind, tm in terms.items():
         ranking = tm.rank(tm.full)
-        retrieval[kind], ap_full[kind] = tm.metrics(tm.full)
+        retrieval[kind], ap_full[kind] = tm.metrics(tm.full, per_query=sinks.setdefault(f"retrieval/{kind}", {}))
         pr_curves[kind] = _pr(ranking, tm.scored)
         sal[kind] = saliency(tm)
     wks_ranking = wks.rank(wks.full)  # kept for the first-tier confusion below
@@ -110,7 +114,7 @@ def run_analysis(
     both = evaluate(combine(H, W), labels)
     retrieval["HKS+WKS"] = both.metrics()
     pr_curves["HKS+WKS"] = {"recall": both.recall.tolist(), "precision": both.precision.tolist()}
-    groups = {kind: group_metrics(tm) for kind, tm in terms.items()}
+    groups = {kind: group_metrics(tm, per_query=sinks.setdefault(f"group/{kind}", {})) for kind, tm in terms.items()}
     lap("saliency", 0.2)
 
     n_unscored = int((~wks.scored).sum())
@@ -123,7 +127,7 @@ def run_analysis(
     if not np.any(sal["WKS"].global_ > 0):
         notes.append("no WKS scale has positive saliency: the weighted distance uses uniform weights")
     D_w = wks.weighted(w)
-    retrieval[WEIGHTED], ap_w = wks.metrics(D_w)
+    retrieval[WEIGHTED], ap_w = wks.metrics(D_w, per_query=sinks.setdefault(f"retrieval/{WEIGHTED}", {}))
     pr_curves[WEIGHTED] = _pr(wks.rank(D_w), wks.scored)
     hard5 = hardest_classes(ap_full["WKS"], labels, 5)
     per_hks, per_wks = per_class_map(ap_full["HKS"], labels), per_class_map(ap_full["WKS"], labels)
@@ -134,7 +138,7 @@ def run_analysis(
     lap("weighting", 0.25)
 
     # Controls.
-    rnd = random_control(wks, labels, hard5, n_random, seed)
+    rnd = random_control(wks, labels, hard5, n_random, seed, per_query=sinks.setdefault("random", {}))
     lap("random", 0.35)
     folds = collection.folds(n_folds)
     weights, unscored = fold_weights(W, codes, folds, n_folds)
@@ -142,8 +146,8 @@ def run_analysis(
         if u:
             notes.append(f"fold {f}: {u} queries had no relevant shape inside the fold (a class with one member "
                          "there) and were left out of the fold saliency")
-    cf = cross_fold(wks, labels, hard5, weights)
-    ho = held_out(W, codes, labels, folds, hard5, weights)
+    cf = cross_fold(wks, labels, hard5, weights, per_query=sinks.setdefault("cross_fold", {}))
+    ho = held_out(W, codes, labels, folds, hard5, weights, per_query=sinks.setdefault("held_out", {}))
     gains = [(per_w[c] - per_wks[c], per_wks[c]) for c in per_wks if per_wks[c] is not None and per_w[c] is not None]
     if len(gains) >= 3 and np.ptp([g[0] for g in gains]) > 0 and np.ptp([g[1] for g in gains]) > 0:
         res = stats.spearmanr([g[0] for g in gains], [g[1] for g in gains])
@@ -162,7 +166,7 @@ def run_analysis(
     }
     lap("controls", 0.45)
 
-    sens, sens_notes = sensitivity(collection, K=K, T=T, hks_c=hks_c)
+    sens, sens_notes = sensitivity(collection, K=K, T=T, hks_c=hks_c, per_query=sinks.setdefault("sensitivity", {}))
     notes += sens_notes
     lap("sensitivity", 0.5)
 
@@ -195,4 +199,35 @@ def run_analysis(
         "notes": notes,
         "timings": timings,
     }
+    if n_boot:  # the confidence section and the three-way claims, from the per-query vectors only
+        from service.report.claims import evaluate_claims
+
+        per_query = _per_query(sinks, sal, both)
+        doc["confidence"] = confidence_section(per_query, codes, _json_safe(doc), n_boot=n_boot, seed=seed)
+        doc["claims"] = [v.as_dict() for v in evaluate_claims(_json_safe(doc))]
+        timings["confidence"] = doc["confidence"]["seconds"]
     return _json_safe(doc)
+
+
+def _per_query(sinks: dict[str, dict[str, Any]], sal: dict[str, Any], both: Any) -> dict[str, np.ndarray]:
+    """The per-query vectors of notes/per_query.md from what the stages above left in their sinks."""
+    out: dict[str, np.ndarray] = {}
+    for key, sink in sinks.items():
+        if key.startswith("retrieval/"):
+            for metric, v in sink.items():
+                out[f"{key}/{metric}"] = v
+        elif key.startswith("group/") or key == "sensitivity":
+            for name, v in sink.items():
+                out[f"{key}/{name}"] = v
+    scored = np.isfinite(both.ap)
+    out["retrieval/HKS+WKS/AP"] = both.ap
+    out["retrieval/HKS+WKS/P@5"] = np.where(scored, both.p5, np.nan)
+    out["retrieval/HKS+WKS/Top-1"] = np.where(scored, both.top1_hits, np.nan)
+    for kind, s in sal.items():
+        for i, v in enumerate(s.ap_masked):
+            out[f"masked/{kind}/{i}"] = v
+    for j, v in enumerate(sinks["random"]["ap"]):
+        out[f"random/{j}"] = v
+    out["cross_fold"] = sinks["cross_fold"]["ap"]
+    out["held_out"] = sinks["held_out"]["ap"]
+    return out

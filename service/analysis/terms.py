@@ -141,16 +141,23 @@ class ScaleTerms:
             return np.full(ap.shape[:-1], np.nan)
         return ap[..., self.scored].mean(axis=-1)
 
-    def metrics(self, D: np.ndarray) -> tuple[dict[str, float | None], np.ndarray]:
-        """({"mAP", "P@5", "Top-1"}, per-query AP (N,)) of one distance matrix (N, N)."""
+    def metrics(self, D: np.ndarray, per_query: dict[str, np.ndarray] | None = None
+                ) -> tuple[dict[str, float | None], np.ndarray]:
+        """({"mAP", "P@5", "Top-1"}, per-query AP (N,)) of one distance matrix (N, N).
+
+        ``per_query``: if given, receives the per-query vectors {"AP", "P@5", "Top-1"} (N,), NaN if unscored."""
         ranking = self.rank(D)
         ap = ranking.average_precision()
         k5 = min(5, self.N - 1)
+        p5, top1 = ranking.precision_at(k5), ranking.precision_at(1)
         out = {
             "mAP": _mean(ap[self.scored]),
-            "P@5": _mean(ranking.precision_at(k5)[self.scored]),
-            "Top-1": _mean(ranking.precision_at(1)[self.scored]),
+            "P@5": _mean(p5[self.scored]),
+            "Top-1": _mean(top1[self.scored]),
         }
+        if per_query is not None:  # for the bootstrap (service.analysis.confidence)
+            per_query.update({"AP": np.where(self.scored, ap, np.nan), "P@5": np.where(self.scored, p5, np.nan),
+                              "Top-1": np.where(self.scored, top1, np.nan)})
         return out, ap
 
     def _chunks(self, n_mats: int) -> Iterator[tuple[int, int]]:

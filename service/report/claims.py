@@ -1,4 +1,11 @@
-"""The paper's claims, each judged reproduced / not reproduced on a results document, with the deciding numbers.
+"""Every claim of the paper, each decided REPRODUCED / CONTRADICTED / INCONCLUSIVE from the 95% bootstrap interval
+of the quantity that decides it (the ``confidence`` section, :mod:`service.analysis.confidence`).
+
+Rules (one per claim, stated in the report): a directional claim "q > t" is REPRODUCED when the whole interval lies
+above t, CONTRADICTED when it lies below t, INCONCLUSIVE otherwise ("q < t" mirrored); an equivalence claim
+"|q| < m" is REPRODUCED when the interval lies inside (-m, m), CONTRADICTED when it lies entirely outside, else
+INCONCLUSIVE. A claim whose quantity the results lack is NOT EVALUATED. Claim ids are stable (other tools read
+``results["claims"]``).
 
 Also the small readers of the results document that the tables and figures share (:func:`lookup`,
 :func:`retrieval_metrics`, :func:`group_slices`, :func:`fmt`): a missing key raises :class:`MissingResult`,
@@ -13,21 +20,10 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from service.analysis.confidence import SHORT_CLOSE_TO_FULL
 from service.report import paper
 
-# ---- thresholds (stated verbatim in the report) ---------------------------------------------------------------
-SHORT_CLOSE_TO_FULL = 0.05  # short-only mAP may fall at most this far below the full descriptor's mAP
-WKS_OVER_HKS_MARGIN = 0.0  # WKS mAP must exceed HKS mAP by more than this
-CONCAT_TOLERANCE = 0.0  # HKS+WKS mAP may exceed WKS mAP by at most this and still "not help"
-HARD5_GAIN_MIN = 0.0  # hard-5 gain (weighted - unweighted) must exceed this
-RANDOM_TOLERANCE = 0.0  # random-weight mean mAP may exceed the unweighted mAP by at most this
-CROSS_FOLD_TOLERANCE = 0.02  # |cross-fold mAP - saliency-weighted mAP| must be below this
 SALIENCY_ZERO_TOL = 1e-9  # |mean saliency| below this is float round-off (masking changed no ranking), i.e. 0
-SIGNIFICANCE = 0.01  # p-value bound of the two correlation claims (the paper states p < 0.01 or smaller)
-
-DESCRIPTORS = ("HKS", "WKS")
-VERDICT_LABELS = {True: "reproduced", False: "not reproduced", None: "not evaluated"}
-
 
 class MissingResult(LookupError):
     """A key the report needs is absent from (or malformed in) the results document."""
@@ -145,193 +141,257 @@ def fmt_p(value: Any) -> str:
 
 
 # ---- verdicts ---------------------------------------------------------------------------------------------------
+REPRODUCED, CONTRADICTED, INCONCLUSIVE, NOT_EVALUATED = "REPRODUCED", "CONTRADICTED", "INCONCLUSIVE", "NOT EVALUATED"
+VERDICTS = (REPRODUCED, CONTRADICTED, INCONCLUSIVE, NOT_EVALUATED)
+
+CROSS_FOLD_MARGIN = 0.02  # |cross-fold mAP - saliency-weighted mAP| must lie within this ("closely matches")
+TWO_ORDERS = 100.0  # "two orders of magnitude"
+DISTINCT_RHO = 0.5  # HKS and WKS curves are "distinct" unless their rank correlation over scales reaches this
+CONCENTRATED_SHARE = 0.5  # "concentrates": more than half of the positive WKS saliency in the first third
+HKS_STABLE_MARGIN = 0.05  # "HKS remains stable": every |delta mAP| of Table 1 below this (the paper's max: 0.048)
+BOTH_STATEMENTS = ("The paper states both: Discussion, \"for HKS, short diffusion times provide strong retrieval "
+                   "signal\" and two sentences later \"HKS relies more on mid-range diffusion times\" (Section 5.3: "
+                   "\"HKS shows a broader mid-range dependence with notable negative contributions at short "
+                   "scales\"). Both are checked on the same quantity, so at most one can be reproduced.")
+
+
 @dataclass(frozen=True)
 class Verdict:
-    """One claim of the paper judged on measured numbers."""
+    """One claim of the paper decided on the interval of its quantity."""
 
-    key: str
+    key: str  # the stable claim id
     claim: str  # the paper's statement
     rule: str  # the test applied, with its threshold
-    paper: str  # the paper's numbers behind the claim
-    reproduced: bool | None  # None: the results lack the numbers to decide
-    evidence: str  # the measured numbers that decide
+    paper: str  # the paper's number(s) behind the claim
+    verdict: str  # one of VERDICTS
+    estimate: float | None
+    lo: float | None
+    hi: float | None
+    quantity: str  # what estimate/lo/hi measure
+    evidence: str = ""  # further measured numbers
+    note: str = ""
 
     @property
     def label(self) -> str:
-        return VERDICT_LABELS[self.reproduced]
+        return self.verdict
 
+    @property
+    def reproduced(self) -> bool | None:
+        """True / False for REPRODUCED / CONTRADICTED, None otherwise."""
+        return {REPRODUCED: True, CONTRADICTED: False}.get(self.verdict)
 
-def _group_maps(results: Mapping[str, Any], desc: str) -> dict[str, float]:
-    return {g: number(results, f"scale_groups.{desc}.{g}.mAP") for g in paper.GROUPS}
-
-
-def _short_dominates(results: Mapping[str, Any]) -> tuple[bool, str]:
-    ok, parts = True, []
-    for desc in DESCRIPTORS:
-        m = _group_maps(results, desc)
-        highest = m["short"] > max(m["mid"], m["long"])
-        close = m["short"] >= m["full"] - SHORT_CLOSE_TO_FULL
-        ok &= highest and close
-        parts.append(
-            f"{desc}: short {fmt(m['short'])} vs mid {fmt(m['mid'])}, long {fmt(m['long'])}, "
-            f"full {fmt(m['full'])} (highest group: {'yes' if highest else 'no'}; "
-            f"short - full = {fmt(m['short'] - m['full'], signed=True)})"
-        )
-    return ok, "; ".join(parts)
-
-
-def _long_harmful(results: Mapping[str, Any]) -> tuple[bool, str]:
-    ok, parts = True, []
-    for desc in DESCRIPTORS:
-        m = _group_maps(results, desc)
-        s = vector(results, f"saliency.{desc}")
-        long_mean = float(s[group_slices(s.size)["long"]].mean())
-        lowest = m["long"] < min(m["short"], m["mid"])
-        ok &= lowest and long_mean < -SALIENCY_ZERO_TOL
-        parts.append(
-            f"{desc}: long-only mAP {fmt(m['long'])} (lowest group: {'yes' if lowest else 'no'}), "
-            f"mean long-scale saliency {fmt_small(long_mean)}"
-        )
-    return ok, "; ".join(parts)
-
-
-def _wks_beats_hks(results: Mapping[str, Any]) -> tuple[bool, str]:
-    h, w = retrieval_number(results, "HKS", "mAP"), retrieval_number(results, "WKS", "mAP")
-    return w - h > WKS_OVER_HKS_MARGIN, f"WKS mAP {fmt(w)} vs HKS {fmt(h)} (difference {fmt(w - h, signed=True)})"
-
-
-def _concat_no_help(results: Mapping[str, Any]) -> tuple[bool, str]:
-    c, w = retrieval_number(results, "HKS+WKS", "mAP"), retrieval_number(results, "WKS", "mAP")
-    return c - w <= CONCAT_TOLERANCE, f"HKS+WKS mAP {fmt(c)} vs WKS {fmt(w)} (difference {fmt(c - w, signed=True)})"
-
-
-def _weighting_helps_hard(results: Mapping[str, Any]) -> tuple[bool, str]:
-    u = number(results, "robustness.unweighted.hard5_mAP")
-    s = number(results, "robustness.saliency_weighted.hard5_mAP")
-    return s - u > HARD5_GAIN_MIN, f"hard-5 mAP {fmt(u)} -> {fmt(s)} (gain {fmt(s - u, signed=True)})"
-
-
-def _random_no_help(results: Mapping[str, Any]) -> tuple[bool, str]:
-    r = number(results, "robustness.random.mAP_mean")
-    u = number(results, "robustness.unweighted.mAP")
-    std = results.get("robustness", {}).get("random", {}).get("mAP_std")
-    spread = f" ± {fmt(std)}" if std is not None else ""
-    return r - u <= RANDOM_TOLERANCE, (
-        f"random-weight mAP {fmt(r)}{spread} vs unweighted {fmt(u)} (difference {fmt(r - u, signed=True)})"
-    )
-
-
-def _cross_fold_matches(results: Mapping[str, Any]) -> tuple[bool, str]:
-    c = number(results, "robustness.cross_fold.mAP")
-    s = number(results, "robustness.saliency_weighted.mAP")
-    return abs(c - s) < CROSS_FOLD_TOLERANCE, (
-        f"cross-fold mAP {fmt(c)} vs saliency-weighted {fmt(s)} (|difference| {fmt(abs(c - s))})"
-    )
-
-
-def _similarity_predicts_confusion(results: Mapping[str, Any]) -> tuple[bool, str]:
-    rho = number(results, "overlap.spearman.rho")
-    p = number(results, "overlap.spearman.p")
-    top = results.get("overlap", {}).get("top_quartile_confusion")
-    bottom = results.get("overlap", {}).get("bottom_quartile_confusion")
-    extra = f"; closest 25% mean confusion {fmt(top, 4)} vs farthest 25% {fmt(bottom, 4)}" if top is not None else ""
-    return rho > 0 and p < SIGNIFICANCE, f"Spearman rho {fmt(rho)} (p = {fmt_p(p)}){extra}"
-
-
-def _gain_on_hard(results: Mapping[str, Any]) -> tuple[bool, str]:
-    rho = number(results, "robustness.gain_vs_baseline_spearman.rho")
-    p = number(results, "robustness.gain_vs_baseline_spearman.p")
-    return rho < 0 and p < SIGNIFICANCE, f"Spearman rho {fmt(rho)} (p = {fmt_p(p)})"
+    def as_dict(self) -> dict[str, Any]:
+        """The results.json ``claims`` entry."""
+        return {"id": self.key, "verdict": self.verdict, "estimate": self.estimate, "lo": self.lo, "hi": self.hi,
+                "rule": self.rule, "claim": self.claim, "paper": self.paper, "quantity": self.quantity,
+                "evidence": self.evidence, "note": self.note}
 
 
 @dataclass(frozen=True)
 class _Claim:
     key: str
     claim: str
-    rule: str
     paper: str
-    judge: Callable[[Mapping[str, Any]], tuple[bool, str]]
+    quantity: str  # what is measured, in words
+    op: str  # ">", "<" or "equiv"
+    threshold: float  # t for ">"/"<", the margin m for "equiv"
+    source: str = ""  # path in the results document of the {estimate, lo, hi} (default confidence.quantities.<key>)
+    note: str = ""
+    evidence: Callable[[Mapping[str, Any]], str] | None = None
+
+    @property
+    def rule(self) -> str:
+        t = f"{self.threshold:g}"
+        if self.op == "equiv":
+            return (f"95% interval of [{self.quantity}] inside (-{t}, {t}): REPRODUCED; entirely outside: "
+                    "CONTRADICTED; else INCONCLUSIVE")
+        other = "<" if self.op == ">" else ">"
+        return (f"95% interval of [{self.quantity}] entirely {self.op} {t}: REPRODUCED; entirely {other} {t}: "
+                "CONTRADICTED; else INCONCLUSIVE")
 
 
+def _as_float(x: Any) -> float | None:
+    if x is None:
+        return None
+    if isinstance(x, str) and x in ("inf", "-inf"):
+        return float(x)
+    try:
+        out = float(x)
+    except (TypeError, ValueError):
+        return None
+    return None if math.isnan(out) else out
+
+
+def decide(op: str, threshold: float, lo: float | None, hi: float | None) -> str:
+    """The three-way verdict of an interval [lo, hi] under the rule (op, threshold)."""
+    if lo is None or hi is None:
+        return INCONCLUSIVE
+    if op == ">":
+        return REPRODUCED if lo > threshold else CONTRADICTED if hi < threshold else INCONCLUSIVE
+    if op == "<":
+        return REPRODUCED if hi < threshold else CONTRADICTED if lo > threshold else INCONCLUSIVE
+    if op == "equiv":
+        if -threshold < lo and hi < threshold:
+            return REPRODUCED
+        return CONTRADICTED if (lo >= threshold or hi <= -threshold) else INCONCLUSIVE
+    raise ValueError(f"unknown rule {op!r}")
+
+
+def _diff(results: Mapping[str, Any], name: str, label: str | None = None) -> str:
+    """One paired difference of the confidence section as text: "label +0.012 [+0.003, +0.020], p = 0.004"."""
+    d = ((results.get("confidence") or {}).get("differences") or {}).get(name)
+    if not d:
+        return ""
+    return (f"{label or name} {fmt(d.get('estimate'), signed=True)} [{fmt(d.get('lo'), signed=True)}, "
+            f"{fmt(d.get('hi'), signed=True)}], p = {fmt_p(d.get('p'))}")
+
+
+def _diffs(*names: str) -> Callable[[Mapping[str, Any]], str]:
+    return lambda r: "; ".join(t for t in (_diff(r, n) for n in names) if t)
+
+
+def _overlap_evidence(results: Mapping[str, Any]) -> str:
+    ov = results.get("overlap") or {}
+    parts = []
+    if (ov.get("spearman") or {}).get("p") is not None:
+        parts.append(f"Spearman p (pairs treated as independent, as the paper) = {fmt_p(ov['spearman']['p'])}")
+    if ov.get("top_quartile_confusion") is not None:
+        parts.append(f"closest 25% mean confusion {fmt(ov['top_quartile_confusion'], 4)} vs farthest 25% "
+                     f"{fmt(ov.get('bottom_quartile_confusion'), 4)}")
+    return "; ".join(parts) + ("; interval from resampling classes (class pairs share classes)" if parts else "")
+
+
+def _oscillation_evidence(results: Mapping[str, Any]) -> str:
+    q = (((results.get("confidence") or {}).get("quantities") or {}).get("hard_classes_oscillate") or {})
+    tv = q.get("total_variation") or {}
+    if not q:
+        return ""
+    return (f"sign changes per fingerprint, hardest {q.get('hard_sign_changes')} vs easiest "
+            f"{q.get('easy_sign_changes')}; total variation hardest - easiest {fmt(tv.get('estimate'), 4)} "
+            f"[{fmt(tv.get('lo'), 4)}, {fmt(tv.get('hi'), 4)}]")
+
+
+def _patterns_evidence(results: Mapping[str, Any]) -> str:
+    q = (((results.get("confidence") or {}).get("quantities") or {}).get("distinct_hks_wks_patterns") or {})
+    groups = q.get("argmax_group") or {}
+    if not groups:
+        return ""
+    return (f"largest saliency in the {groups.get('HKS')} group for HKS and the {groups.get('WKS')} group for WKS "
+            f"(groups differ in {100 * float(q.get('argmax_groups_differ_fraction', 0)):.0f}% of resamples)")
+
+
+def _holm_evidence(results: Mapping[str, Any]) -> str:
+    sig = (results.get("confidence") or {}).get("saliency_significance") or {}
+    return "; ".join(f"{d}: {v['above']} of {v['n_scales']} scales significantly > 0, {v['below']} < 0 (Holm)"
+                     for d, v in sig.items())
+
+
+_P = paper
 CLAIMS: Sequence[_Claim] = (
-    _Claim(
-        "short_scales_dominate",
-        "Short scales dominate retrieval (for HKS and WKS).",
-        f"for both descriptors the short group has the highest mAP of short/mid/long and "
-        f"short mAP >= full mAP - {SHORT_CLOSE_TO_FULL}",
-        "HKS short 0.699 / mid 0.625 / long 0.348 / full 0.714; WKS short 0.836 / mid 0.683 / long 0.362 / full 0.810",
-        _short_dominates,
-    ),
-    _Claim(
-        "long_scales_harmful",
-        "Long scales are harmful (for HKS and WKS).",
-        f"for both descriptors the long group has the lowest mAP and the mean saliency over the long scales is "
-        f"< -{SALIENCY_ZERO_TOL:.0e} (below that it is round-off, i.e. 0)",
-        "HKS long 0.348, WKS long 0.362 (lowest groups); long-scale saliency negative in Fig. 3",
-        _long_harmful,
-    ),
-    _Claim(
-        "wks_beats_hks",
-        "WKS outperforms HKS.",
-        f"WKS mAP - HKS mAP > {WKS_OVER_HKS_MARGIN}",
-        "WKS 0.810 vs HKS 0.714",
-        _wks_beats_hks,
-    ),
-    _Claim(
-        "concatenation_does_not_help",
-        "Concatenating HKS and WKS does not improve over WKS alone.",
-        f"HKS+WKS mAP - WKS mAP <= {CONCAT_TOLERANCE}",
-        "HKS+WKS 0.747 vs WKS 0.810",
-        _concat_no_help,
-    ),
-    _Claim(
-        "weighting_helps_hard_classes",
-        "Saliency weighting improves the hard classes.",
-        f"hard-5 mAP gain (saliency-weighted - unweighted) > {HARD5_GAIN_MIN}",
-        f"hard-5 {paper.HARD5_UNWEIGHTED} -> {paper.HARD5_WEIGHTED} (gain {paper.HARD5_GAIN})",
-        _weighting_helps_hard,
-    ),
-    _Claim(
-        "random_weights_do_not_help",
-        "Random non-negative scale weights do not reproduce the gain.",
-        f"mean random-weight mAP - unweighted mAP <= {RANDOM_TOLERANCE}",
-        "random 0.804 ± 0.017 vs unweighted 0.810",
-        _random_no_help,
-    ),
-    _Claim(
-        "cross_fold_matches",
-        "Cross-fold weights match the full saliency weights.",
-        f"|cross-fold mAP - saliency-weighted mAP| < {CROSS_FOLD_TOLERANCE}",
-        "cross-fold 0.865 vs saliency-weighted 0.867",
-        _cross_fold_matches,
-    ),
-    _Claim(
-        "similarity_predicts_confusion",
-        "Descriptor similarity of class pairs correlates with their confusion.",
-        f"Spearman rho of (-distance, confusion) > 0 with p < {SIGNIFICANCE}",
-        f"Spearman {paper.SPEARMAN_RHO} (p < 1e-25), Pearson {paper.PEARSON_R}; quartiles "
-        f"{paper.TOP_QUARTILE_CONFUSION} vs {paper.BOTTOM_QUARTILE_CONFUSION}",
-        _similarity_predicts_confusion,
-    ),
-    _Claim(
-        "gain_concentrates_on_hard_classes",
-        "The per-class gain is negatively correlated with the baseline per-class mAP.",
-        f"Spearman rho of (gain, baseline WKS mAP) < 0 with p < {SIGNIFICANCE}",
-        f"Spearman {paper.GAIN_VS_BASELINE_SPEARMAN} (p < 0.01)",
-        _gain_on_hard,
-    ),
+    # --- the nine of the first round (ids kept) ---
+    _Claim("short_scales_dominate", "Short scales dominate retrieval (for HKS and WKS).",
+           "HKS short 0.699 / mid 0.625 / long 0.348 / full 0.714; WKS short 0.836 / mid 0.683 / long 0.362 / "
+           "full 0.810 (smallest margin +0.035)",
+           f"smallest of short - mid, short - long, short - full + {SHORT_CLOSE_TO_FULL:g} over HKS and WKS (mAP)", ">", 0.0,
+           evidence=_diffs("HKS short-mid", "HKS short-long", "HKS short-full", "WKS short-mid", "WKS short-long",
+                           "WKS short-full")),
+    _Claim("long_scales_harmful", "Long scales are harmful (for HKS and WKS).",
+           "HKS long 0.348, WKS long 0.362 (lowest groups); long-scale saliency negative in Fig. 3",
+           "smallest of min(short, mid) - long mAP and -(mean saliency over the long scales), over HKS and WKS",
+           ">", 0.0, evidence=_diffs("HKS mean saliency long", "WKS mean saliency long")),
+    _Claim("wks_beats_hks", "WKS outperforms HKS.", "WKS 0.810 vs HKS 0.714 (+0.096)",
+           "WKS mAP - HKS mAP", ">", 0.0),
+    _Claim("concatenation_does_not_help", "Concatenating HKS and WKS does not improve over WKS alone.",
+           "HKS+WKS 0.747 vs WKS 0.810 (-0.063)", "HKS+WKS mAP - WKS mAP", "<", 0.0),
+    _Claim("weighting_helps_hard_classes", "Saliency weighting improves the hard classes.",
+           f"hard-5 {_P.HARD5_UNWEIGHTED} -> {_P.HARD5_WEIGHTED} (gain +{_P.HARD5_GAIN})",
+           "hard-5 mAP, saliency-weighted - unweighted WKS (hard-5 fixed as measured)", ">", 0.0),
+    _Claim("random_weights_do_not_help", "Random non-negative scale weights fail to reproduce the saliency-weighted "
+           "gain.", "random 0.804 ± 0.017 vs saliency-weighted 0.867 (-0.063)",
+           "mean random-weight mAP - saliency-weighted mAP", "<", 0.0),
+    _Claim("cross_fold_matches", "Cross-fold weighted retrieval closely matches the full saliency result.",
+           "cross-fold 0.865 vs saliency-weighted 0.867 (-0.002)", "cross-fold mAP - saliency-weighted mAP",
+           "equiv", CROSS_FOLD_MARGIN, evidence=_diffs("crossfold-weighted hard5")),
+    _Claim("similarity_predicts_confusion", "Descriptor similarity of class pairs correlates with their confusion "
+           "(Spearman).", f"Spearman {_P.SPEARMAN_RHO} (p < 1e-25)",
+           "Spearman rho of (-distance, confusion) over class pairs, classes resampled", ">", 0.0,
+           evidence=_overlap_evidence),
+    _Claim("gain_concentrates_on_hard_classes", "The per-class gain is negatively correlated with the baseline "
+           "per-class mAP.", f"Spearman {_P.GAIN_VS_BASELINE_SPEARMAN} (p < 0.01)",
+           "Spearman rho of (per-class gain, per-class unweighted WKS mAP)", "<", 0.0),
+    # --- issue 18 ---
+    _Claim("weighting_improves_overall", "Saliency-weighted WKS improves overall mAP (the headline).",
+           "0.810 -> 0.867 (+0.057)", "saliency-weighted WKS mAP - WKS mAP", ">", 0.0),
+    _Claim("weighted_beats_short_only", "Saliency-weighted WKS outperforms the short-only WKS baseline (Table 3).",
+           "0.867 vs 0.836 (+0.031)", "saliency-weighted WKS mAP - WKS short-only mAP", ">", 0.0),
+    _Claim("random_below_unweighted", "Random weighting performs below the unweighted baseline.",
+           "0.804 vs 0.810 (-0.006)", "mean random-weight mAP - unweighted WKS mAP", "<", 0.0),
+    _Claim("confusion_two_orders", "Similar class pairs confuse at rates two orders of magnitude higher than "
+           "dissimilar pairs.", "0.055 vs 0.0004 (about 137x)",
+           "mean confusion of the 25% closest pairs / of the 25% farthest, classes resampled", ">", TWO_ORDERS,
+           evidence=_overlap_evidence),
+    _Claim("hard_classes_oscillate", "Hard categories exhibit unstable, oscillating scale dependence (easy ones "
+           "flat).", "qualitative (Fig. 4: bird2, dino ske oscillate; flamingo, two balls flat)",
+           "mean sign changes along the WKS fingerprint, 5 hardest - 5 easiest classes", ">", 0.0,
+           evidence=_oscillation_evidence),
+    _Claim("distinct_hks_wks_patterns", "HKS and WKS exhibit distinct scale dependence.",
+           "qualitative (Fig. 3)", "Spearman rho between the HKS and WKS saliency curves over scale position", "<",
+           DISTINCT_RHO, evidence=_patterns_evidence),
+    _Claim("wks_low_energy", "WKS concentrates its discriminative power at low energy scales.",
+           "qualitative (Fig. 3, Discussion)", "share of the positive WKS saliency in the first third of the scales",
+           ">", CONCENTRATED_SHARE, evidence=_diffs("WKS mean saliency short", "WKS mean saliency long")),
+    _Claim("wks_more_sensitive_to_T", "WKS is more sensitive to T than HKS (Table 1).",
+           "max |delta| over T at K = 100: WKS 0.272 vs HKS 0.001 (+0.271)",
+           "max over T of |delta mAP| at the analysis K, WKS - HKS", ">", 0.0),
+    # --- further claims found in the paper ---
+    _Claim("hks_short_scales_strong", "For HKS, short diffusion times provide strong retrieval signal "
+           "(Discussion).", "qualitative", "HKS mean saliency over short scales - over mid scales", ">", 0.0,
+           note=BOTH_STATEMENTS, evidence=_diffs("HKS mean saliency short", "HKS mean saliency mid")),
+    _Claim("hks_relies_on_mid_range", "HKS relies more on mid-range diffusion times (Discussion; Section 5.3).",
+           "qualitative", "HKS mean saliency over short scales - over mid scales", "<", 0.0, note=BOTH_STATEMENTS,
+           evidence=_diffs("HKS mean saliency short", "HKS mean saliency mid")),
+    _Claim("weighted_highest_map", "Saliency-weighted WKS achieves the highest overall mAP (Table 2).",
+           "0.867 vs WKS 0.810, HKS+WKS 0.747, HKS 0.714 (smallest margin +0.057)",
+           "smallest of weighted mAP - HKS, - WKS, - HKS+WKS mAP", ">", 0.0),
+    _Claim("gain_larger_on_hard", "The improvement is most pronounced on hard categories.",
+           "hard-5 gain 0.156 vs overall 0.057 (+0.099)", "hard-5 gain - overall gain (saliency-weighted WKS)", ">",
+           0.0),
+    _Claim("wks_short_beats_full", "For WKS, short scales alone beat the full descriptor (the remaining scales "
+           "introduce noise).", "0.836 vs 0.810 (+0.026)", "WKS short-only mAP - WKS mAP", ">", 0.0),
+    _Claim("long_below_full", "Long scales alone perform substantially worse than the full descriptors.",
+           "HKS 0.348 vs 0.714, WKS 0.362 vs 0.810 (smallest gap 0.366)",
+           "smallest of full - long-only mAP over HKS and WKS", ">", 0.0),
+    _Claim("similarity_pearson", "Descriptor similarity of class pairs correlates with their confusion (Pearson).",
+           f"Pearson {_P.PEARSON_R} (p < 1e-12)",
+           "Pearson r of (-distance, confusion) over class pairs, classes resampled", ">", 0.0),
+    _Claim("wks_degrades_low_T", "WKS degrades substantially at T = 16 (Table 1).", "-0.272 at K = 100",
+           "WKS mAP at the smallest T of the grid (analysis K) - WKS mAP", "<", 0.0),
+    _Claim("wks_improves_high_T", "Denser WKS sampling (T = 64) can further improve retrieval (Table 1).",
+           "+0.089 at K = 100", "WKS mAP at the largest T of the grid (analysis K) - WKS mAP", ">", 0.0),
+    _Claim("hks_stable_under_K_T", "HKS performance remains stable across the evaluated K and T (Table 1).",
+           "largest |delta| 0.048", "max over the Table 1 grid of |delta HKS mAP|", "<", HKS_STABLE_MARGIN),
 )
+CLAIM_IDS = tuple(c.key for c in CLAIMS)
 
 
 def evaluate_claims(results: Mapping[str, Any]) -> list[Verdict]:
-    """Every claim of :data:`CLAIMS` judged on ``results``; a claim whose numbers are missing is "not evaluated"."""
-    verdicts = []
+    """Every claim of :data:`CLAIMS` decided on ``results["confidence"]``; NOT EVALUATED when it lacks the
+    claim's quantity (e.g. results written before the bootstrap, or a descriptor set the analysis did not have)."""
+    quantities = ((results.get("confidence") or {}).get("quantities") or {}) if isinstance(results, Mapping) else {}
+    out = []
     for c in CLAIMS:
+        q = quantities.get(c.key)
+        if not isinstance(q, Mapping):
+            reason = ("the results have no `confidence` section (run the analysis with n_boot > 0)"
+                      if not quantities else f"the results have no usable `confidence.quantities.{c.key}`")
+            out.append(Verdict(c.key, c.claim, c.rule, c.paper, NOT_EVALUATED, None, None, None, c.quantity,
+                               reason, c.note))
+            continue
+        est, lo, hi = (_as_float(q.get(k)) for k in ("estimate", "lo", "hi"))
+        verdict = decide(c.op, c.threshold, lo, hi)
         try:
-            reproduced, evidence = c.judge(results)
-        except (MissingResult, ValueError) as exc:
-            key = exc.key if isinstance(exc, MissingResult) else str(exc)
-            reproduced, evidence = None, f"results have no usable `{key}`"
-        verdicts.append(Verdict(c.key, c.claim, c.rule, c.paper, None if reproduced is None else bool(reproduced),
-                                evidence))
-    return verdicts
+            evidence = c.evidence(results) if c.evidence else ""
+        except (KeyError, TypeError, ValueError):
+            evidence = ""
+        out.append(Verdict(c.key, c.claim, c.rule, c.paper, verdict, est, lo, hi, c.quantity, evidence, c.note))
+    return out

@@ -150,7 +150,15 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
         ax_a.axvspan(sl.start - 0.5, sl.stop - 0.5, color=GROUP_SHADES[name], zorder=0)
         ax_a.text((sl.start + sl.stop - 1) / 2, 1.0, name, transform=ax_a.get_xaxis_transform(), ha="center",
                   va="bottom", fontsize=9, color="0.35")
+    bands = ((results.get("confidence") or {}).get("saliency") or {})
     for desc, s in saliency.items():
+        band = bands.get(desc) or {}
+        lo, hi = band.get("lo"), band.get("hi")
+        if lo is not None and hi is not None and len(lo) == len(hi) == s.size:
+            lo = np.array([np.nan if x is None else x for x in lo], dtype=float)
+            hi = np.array([np.nan if x is None else x for x in hi], dtype=float)
+            ax_a.fill_between(np.arange(s.size), lo, hi, color=DESC_COLOURS[desc], alpha=0.22, lw=0,
+                              label=f"{desc} 95% interval")
         ax_a.plot(np.arange(s.size), s, marker="o", ms=3.5, lw=1.6, color=DESC_COLOURS[desc], label=desc)
     ax_a.axhline(0, color="0.2", lw=0.8)
     ax_a.set(xlim=(-0.5, T - 0.5), xlabel="Scale index i", ylabel="Saliency s_i = mAP_full - mAP_mask_i")
@@ -428,7 +436,8 @@ _CAPTIONS = {
         "Precision-recall curves (leave-one-out retrieval, interpolated) for HKS, WKS, HKS+WKS and "
         "saliency-weighted WKS."),
     3: ("fig3_saliency.png", "Scale saliency and coarse ablation",
-        "(a) Saliency s_i of every scale for HKS and WKS (shaded: short, mid, long groups). (b) mAP when only one "
+        "(a) Saliency s_i of every scale for HKS and WKS (shaded: short, mid, long groups; bands, when the results "
+        "have them: 95% bootstrap intervals, queries resampled within their class). (b) mAP when only one "
         "scale group is kept; white diamonds are the paper's Table 3."),
     4: ("fig4_fingerprints.png", "WKS class fingerprints",
         "(a) WKS class fingerprints F_c(i) of every class, hardest (lowest WKS mAP) at the top, diverging colours "

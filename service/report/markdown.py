@@ -49,14 +49,16 @@ def _paper(value: float | None, digits: int = 3, *, signed: bool = False) -> str
 
 
 # ---- header, notes, claims --------------------------------------------------------------------------------------
-def header(results: Mapping[str, Any]) -> list[str]:
+def header(results: Mapping[str, Any], verdicts: Sequence[Verdict] = ()) -> list[str]:
     config = results.get("config") or {}
     lines = [
         "# ScaleScope report",
         "",
+        *summary_paragraph(verdicts),
         "Reproduction of J. Shen, *Frequency-Scale Saliency for Spectral Descriptor Analysis in 3D Shape "
         "Retrieval*. Every table puts the measured value (**measured**) beside the paper's (*paper*); "
-        f"\"{NO_PAPER}\" marks a cell the paper has no number for, \"n/a\" a value missing from the results.",
+        f"\"{NO_PAPER}\" marks a cell the paper has no number for, \"n/a\" a value missing from the results. "
+        "Bracketed ranges are 95% bootstrap intervals.",
         "",
     ]
     if config:
@@ -93,24 +95,100 @@ def header(results: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def summary_paragraph(verdicts: Sequence[Verdict]) -> list[str]:
+    """The report's opening paragraph: how many of the paper's claims hold, which fail, which cannot be decided."""
+    if not verdicts:
+        return []
+    by = {label: [v.key for v in verdicts if v.verdict == label] for label in claims_mod.VERDICTS}
+    n = len(verdicts)
+    text = (f"**Summary.** Of the paper's {n} claims checked on this data, {len(by[claims_mod.REPRODUCED])} hold "
+            f"(REPRODUCED: the 95% interval of the deciding quantity lies on the paper's side)")
+    text += (f", {len(by[claims_mod.CONTRADICTED])} fail (CONTRADICTED: "
+             f"{', '.join(f'`{k}`' for k in by[claims_mod.CONTRADICTED]) or 'none'})")
+    text += (f" and {len(by[claims_mod.INCONCLUSIVE])} cannot be decided at this sample size (INCONCLUSIVE: "
+             f"{', '.join(f'`{k}`' for k in by[claims_mod.INCONCLUSIVE]) or 'none'})")
+    if by[claims_mod.NOT_EVALUATED]:
+        text += (f"; {len(by[claims_mod.NOT_EVALUATED])} are not evaluated (their numbers are missing: "
+                 f"{', '.join(f'`{k}`' for k in by[claims_mod.NOT_EVALUATED])})")
+    return [text + ". Every claim, with its rule, is listed under \"The paper's claims on this data\".", ""]
+
+
+def _ci(lo: Any, hi: Any, digits: int = 3, *, signed: bool = False) -> str:
+    if lo is None or hi is None:
+        return "n/a"
+    return f"[{fmt(lo, digits, signed=signed)}, {fmt(hi, digits, signed=signed)}]"
+
+
 def claims_section(verdicts: Sequence[Verdict]) -> list[str]:
-    counts = {label: sum(v.label == label for v in verdicts) for label in claims_mod.VERDICT_LABELS.values()}
+    counts = {label: sum(v.verdict == label for v in verdicts) for label in claims_mod.VERDICTS}
     lines = [
         "## The paper's claims on this data",
         "",
-        f"{counts['reproduced']} reproduced, {counts['not reproduced']} not reproduced, "
-        f"{counts['not evaluated']} not evaluated (numbers missing). The rule and its threshold are given with "
-        "each claim (thresholds are defined in `service/report/claims.py`).",
+        f"{counts[claims_mod.REPRODUCED]} reproduced, {counts[claims_mod.CONTRADICTED]} contradicted, "
+        f"{counts[claims_mod.INCONCLUSIVE]} inconclusive, {counts[claims_mod.NOT_EVALUATED]} not evaluated. Each "
+        "verdict comes from the 95% bootstrap interval of the claim's deciding quantity (queries resampled within "
+        "their class; class-pair statistics by resampling classes); the rule is given with each claim "
+        "(thresholds are defined in `service/report/claims.py`).",
         "",
     ]
     for v in verdicts:
-        lines += [
-            f"- **{v.label.upper()}** — {v.claim}",
-            f"  - measured: {v.evidence}",
-            f"  - paper: {v.paper}",
-            f"  - rule: {v.rule}",
-        ]
+        lines.append(f"- **{v.verdict}** `{v.key}` — {v.claim}")
+        lines.append(f"  - paper: {v.paper}")
+        if v.verdict == claims_mod.NOT_EVALUATED:
+            lines.append(f"  - measured: not evaluated ({v.evidence})")
+        else:
+            lines.append(f"  - measured: {v.quantity} = {fmt(v.estimate, 4, signed=True)}, 95% interval "
+                         f"{_ci(v.lo, v.hi, 4, signed=True)}")
+            if v.evidence:
+                lines.append(f"  - also: {v.evidence}")
+        lines.append(f"  - rule: {v.rule}")
+        if v.note:
+            lines.append(f"  - note: {v.note}")
     return lines + [""]
+
+
+def confidence_section_lines(results: Mapping[str, Any]) -> list[str]:
+    """How the intervals were made, per-scale significance after Holm, the paired differences, the overlap."""
+    conf = lookup(results, "confidence")
+    method = conf.get("method") or {}
+    lines = [
+        "## Confidence",
+        "",
+        f"{method.get('n_boot', '?')} bootstrap resamples (seed {method.get('seed', '?')}, "
+        f"{method.get('stream', '')}): {method.get('unit', 'queries resampled within their class')}; the per-query "
+        "values are reused, nothing is re-ranked. Percentile 95% intervals; p is the two-sided bootstrap p-value "
+        "(twice the fraction of resamples on the other side of zero, floored at 1/n_boot). "
+        + (f"Bootstrap time {float(conf['seconds']):.2f} s." if isinstance(conf.get("seconds"), (int, float))
+           else ""),
+        "",
+    ]
+    sig = conf.get("saliency_significance") or {}
+    if sig:
+        lines += ["**Per-scale saliency significance** (Holm's correction over the S scales of each descriptor, "
+                  f"family-wise alpha {next(iter(sig.values())).get('alpha', 0.05)}):", ""]
+        lines += [f"- {d}: {v['above']} of {v['n_scales']} scales significantly above zero, {v['below']} "
+                  "significantly below zero" for d, v in sig.items()]
+        lines.append("")
+    diffs = conf.get("differences") or {}
+    if diffs:
+        rows = [(name, fmt(d.get("estimate"), 4, signed=True), _ci(d.get("lo"), d.get("hi"), 4, signed=True),
+                 fmt_p(d.get("p"))) for name, d in diffs.items()]
+        lines += ["**Paired differences** (same queries, mAP units):", "",
+                  *table(("difference", "estimate", "95% interval", "p"), rows), ""]
+    ov = conf.get("overlap") or {}
+    if ov:
+        rows = []
+        for key, label in (("spearman", "Spearman rho"), ("pearson", "Pearson r"),
+                           ("quartile_ratio", "closest / farthest quartile confusion")):
+            d = ov.get(key) or {}
+            if d:
+                rows.append((label, fmt(d.get("estimate"), 3), _ci(d.get("lo"), d.get("hi"))))
+        lines += [f"**Overlap** ({ov.get('n_classes', '?')} classes): these intervals come from resampling "
+                  "*classes* with replacement (all pairs of the drawn classes), not class pairs, because pairs "
+                  "sharing a class are not independent; the p-values of Table 4's statistics treat pairs as "
+                  "independent and overstate the evidence.", "",
+                  *table(("statistic", "estimate", "95% interval"), rows), ""]
+    return lines
 
 
 # ---- Table 1: sensitivity ---------------------------------------------------------------------------------------
@@ -142,6 +220,15 @@ def table1_sensitivity(results: Mapping[str, Any]) -> list[str]:
 
 
 # ---- Table 2: retrieval -----------------------------------------------------------------------------------------
+def _retrieval_ci(results: Mapping[str, Any], method: str) -> Mapping[str, Any]:
+    table_ci = (results.get("confidence") or {}).get("retrieval") or {}
+    wanted = "".join(str(method).split()).lower()
+    for key, value in table_ci.items():
+        if "".join(str(key).split()).lower() == wanted and isinstance(value, Mapping):
+            return value
+    return {}
+
+
 def table2_retrieval(results: Mapping[str, Any]) -> list[str]:
     table_in = lookup(results, "retrieval")
     if not isinstance(table_in, Mapping) or not table_in:
@@ -156,9 +243,13 @@ def table2_retrieval(results: Mapping[str, Any]) -> list[str]:
         except MissingResult:
             m = {}
         p = paper.RETRIEVAL.get(method, {})
+        ci = _retrieval_ci(results, method)
         row: list[Any] = [method]
         for metric in paper.METRICS:
-            row += [_opt(m, metric), _paper(p.get(metric))]
+            cell = _opt(m, metric)
+            if metric in ci and cell != "n/a":
+                cell += " " + _ci(ci[metric].get("lo"), ci[metric].get("hi"))
+            row += [cell, _paper(p.get(metric))]
         rows.append(row)
     return [
         "## Table 2: retrieval (leave-one-out)",
@@ -511,7 +602,11 @@ SECTIONS: Sequence[tuple[str, Callable[[Mapping[str, Any]], list[str]]]] = (
 def render_markdown(results: Mapping[str, Any], verdicts: Sequence[Verdict],
                     figures: Sequence[FigureOutcome]) -> str:
     """The whole report.md text."""
-    lines = header(results) + claims_section(verdicts)
+    lines = header(results, verdicts) + claims_section(verdicts)
+    try:
+        lines += confidence_section_lines(results)
+    except MissingResult:
+        pass  # results without a bootstrap: the claims above say so
     skipped: list[str] = []
     for name, build in SECTIONS:
         try:
