@@ -56,6 +56,7 @@ def start_analysis(body, dataset_id: int):
         raise Problem(409, f"(K={K}, T={T}) is not a computed parameter set; the workers compute (K, T) in {grid}",
                       code="parameters_not_computed")
     parameters = analysis_parameters(K=K, T=T, hks_c=body["hks_c"], seed=body["seed"], n_random=body["n_random"],
+                                     n_boot=body["n_boot"],
                                      use_finished=body["use_finished"])
     with db() as session:
         dataset = require_dataset(session, dataset_id)

@@ -173,6 +173,11 @@ class Neighbors(ma.Schema):
 
 
 # ---------------------------------------------------------------- analyses
+def _n_boot_valid(value: int) -> None:
+    if 0 < value < 10:
+        raise ma.ValidationError("n_boot must be 0 (no intervals) or at least 10")
+
+
 class AnalysisCreate(ma.Schema):
     descriptor = fields.String(load_default="WKS", validate=validate.OneOf(DESCRIPTOR_KINDS),
                                metadata={"description": "informative: every analysis covers both HKS and WKS"})
@@ -181,6 +186,11 @@ class AnalysisCreate(ma.Schema):
     hks_c = fields.String(load_default="4pi2", validate=validate.OneOf(HKS_CONSTANTS))
     seed = fields.Integer(load_default=0, validate=validate.Range(min=0, max=2**31 - 1))
     n_random = fields.Integer(load_default=50, validate=validate.Range(min=0, max=10_000))
+    n_boot = fields.Integer(
+        load_default=1000,
+        validate=[validate.Range(min=0, max=100_000), _n_boot_valid],
+        metadata={"description": "bootstrap resamples for intervals and three-way claim verdicts (0: none); "
+                                 "seeded from `seed`"})
     use_finished = fields.Boolean(load_default=False,
                                   metadata={"description": "run on the finished meshes while others compute"})
 

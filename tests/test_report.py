@@ -13,7 +13,7 @@ from matplotlib import image as mpimg
 
 from service.errors import AnalysisError
 from service.report import paper, write_report
-from service.report.claims import evaluate_claims, fmt, group_slices, lookup
+from service.report.claims import CLAIM_IDS, CLAIMS, evaluate_claims, fmt, group_slices, lookup
 from service.report.figures import percentile_normalise, scale_indices
 from service.report.markdown import render_markdown
 
@@ -88,7 +88,25 @@ def make_results(seed: int = 0, classes: list[str] = CLASSES, T: int = T) -> dic
         "interactions": {"WKS": _interactions(rng, T)},
         "timings": {"terms": 0.4, "saliency": 1.1},
         "notes": ["fake results for the report tests"],
+        "confidence": _confidence(saliency),
     }
+
+
+def _confidence(saliency: dict) -> dict:
+    """A confidence section whose every claim quantity lies clearly on the paper's side of its rule."""
+    quantities = {}
+    for c in CLAIMS:
+        sign = -1.0 if c.op == "<" else 1.0
+        centre = 0.0 if c.op == "equiv" else c.threshold + sign * max(0.1, abs(c.threshold) * 0.5)
+        half = (c.threshold / 2) if c.op == "equiv" else max(0.05, abs(c.threshold) * 0.25)
+        quantities[c.key] = {"estimate": centre, "lo": centre - half * 0.9, "hi": centre + half * 0.9}
+    bands = {d: {"lo": (np.asarray(s) - 0.002).tolist(), "hi": (np.asarray(s) + 0.002).tolist()}
+             for d, s in saliency.items()}
+    return {"method": {"n_boot": 1000, "seed": 0}, "quantities": quantities, "saliency": bands,
+            "retrieval": {"WKS": {"mAP": {"lo": 0.78, "hi": 0.82}}},
+            "saliency_significance": {"WKS": {"alpha": 0.05, "n_scales": T, "above": 9, "below": 4}},
+            "differences": {"WKS-HKS": {"estimate": 0.1, "lo": 0.05, "hi": 0.15, "p": 0.001}},
+            "overlap": {"n_classes": 6, "spearman": {"estimate": 0.5, "lo": 0.2, "hi": 0.7}}}
 
 
 def _shapley(rng, T: int) -> dict:
@@ -128,8 +146,8 @@ def rendered(tmp_path_factory) -> tuple[Path, str]:
     return out, path.read_text(encoding="utf-8")
 
 
-def _verdict(results: dict, key: str) -> bool | None:
-    return {v.key: v.reproduced for v in evaluate_claims(results)}[key]
+def _verdict(results: dict, key: str) -> str:
+    return {v.key: v.verdict for v in evaluate_claims(results)}[key]
 
 
 # ---- the report text --------------------------------------------------------------------------------------------
@@ -149,7 +167,8 @@ def test_report_has_every_table_and_the_paper_numbers(rendered):
 def test_measured_values_sit_beside_paper_values(rendered):
     _, text = rendered
     wks_row = next(line for line in text.splitlines() if line.startswith("| WKS | 0.800"))
-    assert wks_row.split("|")[1:-1] == [" WKS ", " 0.800 ", " 0.810 ", " 0.900 ", " 0.930 ", " 0.930 ", " 0.962 "]
+    assert wks_row.split("|")[1:-1] == [" WKS ", " 0.800 [0.780, 0.820] ", " 0.810 ", " 0.900 ", " 0.930 ",
+                                        " 0.930 ", " 0.962 "]  # the interval sits in the measured cell
     sens = next(line for line in text.splitlines() if line.startswith("| 100 | 16 |"))
     assert sens.rstrip().endswith("| -0.272 |") and "| -0.001 |" in sens
 
@@ -170,10 +189,13 @@ def test_report_lists_each_claim_with_a_verdict(rendered):
     _, text = rendered
     for claim in ("Short scales dominate", "Long scales are harmful", "WKS outperforms HKS",
                   "Concatenating HKS and WKS", "Saliency weighting improves", "Random non-negative",
-                  "Cross-fold weights match"):
-        line = next(line for line in text.splitlines() if claim in line)
+                  "Cross-fold weighted retrieval"):
+        line = next(line for line in text.splitlines() if claim in line and line.startswith("- **"))
         assert line.startswith("- **REPRODUCED**"), line
-    assert "< 0.02" in text  # the thresholds are stated
+    assert "inside (-0.02, 0.02)" in text  # the thresholds are stated
+    for key in CLAIM_IDS:
+        assert f"`{key}`" in text
+    assert text.index("**Summary.** Of the paper's") < text.index("## Setup")  # the summary opens the report
 
 
 def test_figures_are_linked_relatively(rendered):
@@ -225,7 +247,11 @@ def test_missing_optional_keys_skip_their_part_with_a_note(tmp_path):
     assert not (tmp_path / "figures" / "fig2_pr.png").exists()
     assert (tmp_path / "figures" / "fig3_saliency.png").is_file()
     assert "## Table 2: retrieval" in text and "## Table 6: per-class" in text
-    assert "NOT EVALUATED" in text  # the overlap claim has no numbers
+    assert "NOT EVALUATED" not in text  # the claims rest on the confidence section, which is complete
+    del results["confidence"]["quantities"]["similarity_predicts_confusion"]
+    text = write_report(results, tmp_path).read_text()
+    line = next(line for line in text.splitlines() if "`similarity_predicts_confusion` —" in line)
+    assert line.startswith("- **NOT EVALUATED**")
 
 
 def test_an_empty_results_document_still_gives_a_report(tmp_path):
@@ -270,39 +296,45 @@ def _set(results: dict, path: str, value) -> dict:
     return out
 
 
-@pytest.mark.parametrize(
-    "claim, path, flipped",
-    [
-        ("wks_beats_hks", "retrieval.HKS.mAP", 0.85),
-        ("concatenation_does_not_help", "retrieval.HKS+WKS.mAP", 0.81),
-        ("weighting_helps_hard_classes", "robustness.saliency_weighted.hard5_mAP", 0.50),
-        ("random_weights_do_not_help", "robustness.random.mAP_mean", 0.805),
-        ("cross_fold_matches", "robustness.cross_fold.mAP", 0.835),
-        ("short_scales_dominate", "scale_groups.WKS.short.mAP", 0.70),
-        ("long_scales_harmful", "scale_groups.HKS.long.mAP", 0.69),
-        ("similarity_predicts_confusion", "overlap.spearman.p", 0.2),
-        ("gain_concentrates_on_hard_classes", "robustness.gain_vs_baseline_spearman.rho", 0.3),
-    ],
-)
-def test_a_verdict_flips_when_its_numbers_flip(claim, path, flipped):
+@pytest.mark.parametrize("claim", CLAIM_IDS)
+def test_a_verdict_follows_its_interval(claim):
     base = make_results(seed=1)
-    assert _verdict(base, claim) is True
-    assert _verdict(_set(base, path, flipped), claim) is False
-    assert _verdict(_set(base, path, None), claim) is None  # missing -> not evaluated, not a crash
+    assert _verdict(base, claim) == "REPRODUCED"
+    spec = next(c for c in CLAIMS if c.key == claim)
+    q = base["confidence"]["quantities"]
+    if spec.op == "equiv":
+        outside = {"estimate": 3 * spec.threshold, "lo": 2 * spec.threshold, "hi": 4 * spec.threshold}
+    else:
+        sign = 1.0 if spec.op == "<" else -1.0  # the other side of the threshold
+        outside = {"estimate": spec.threshold + sign * 0.2, "lo": spec.threshold + sign * 0.2 - 0.05,
+                   "hi": spec.threshold + sign * 0.2 + 0.05}
+    straddle = {"estimate": spec.threshold, "lo": spec.threshold - 0.01, "hi": spec.threshold + 0.01}
+    assert _verdict(_set(base, f"confidence.quantities.{claim}", outside), claim) == "CONTRADICTED"
+    assert _verdict(_set(base, f"confidence.quantities.{claim}", straddle), claim) == "INCONCLUSIVE"
+    assert _verdict(_set(base, f"confidence.quantities.{claim}", None), claim) == "NOT EVALUATED"
 
 
-def test_long_scales_claim_needs_negative_long_saliency():
-    base = make_results(seed=2)
-    s = np.asarray(base["saliency"]["WKS"])
-    s[group_slices(T)["long"]] = np.abs(s[group_slices(T)["long"]]) + 0.001
-    assert _verdict(_set(base, "saliency.WKS", s.tolist()), "long_scales_harmful") is False
+def test_results_without_confidence_are_not_evaluated_not_guessed():
+    results = make_results()
+    del results["confidence"]
+    verdicts = evaluate_claims(results)
+    assert {v.verdict for v in verdicts} == {"NOT EVALUATED"} and "confidence" in verdicts[0].evidence
 
 
 def test_flipped_verdict_shows_in_the_report():
-    results = _set(make_results(), "retrieval.HKS.mAP", 0.9)
+    results = _set(make_results(), "confidence.quantities.wks_beats_hks", {"estimate": -0.1, "lo": -0.15,
+                                                                              "hi": -0.05})
     text = render_markdown(results, evaluate_claims(results), [])  # text only: no figures needed
     line = next(line for line in text.splitlines() if "WKS outperforms HKS" in line)
-    assert line.startswith("- **NOT REPRODUCED**")
+    assert line.startswith("- **CONTRADICTED** `wks_beats_hks`")
+    assert "fail (CONTRADICTED: `wks_beats_hks`)" in text.split("## Setup")[0]
+
+
+def test_the_paper_contradicting_itself_is_checked_both_ways_and_said():
+    text = render_markdown(make_results(), evaluate_claims(make_results()), [])
+    for key in ("hks_short_scales_strong", "hks_relies_on_mid_range"):
+        section = text.split(f"`{key}`")[1].split("\n- **")[0]
+        assert "The paper states both" in section
 
 
 # ---- helpers ----------------------------------------------------------------------------------------------------
@@ -369,21 +401,3 @@ def test_shapley_sum_mismatch_is_reported():
     results["shapley"]["WKS"]["mAP_none"] = 0.2
     text = render_markdown(results, evaluate_claims(results), [])
     assert "(NOT equal)" in text
-
-
-def test_tiny_long_scale_saliency_keeps_its_sign_in_the_evidence():
-    results = make_results()
-    s = np.asarray(results["saliency"]["HKS"])
-    s[group_slices(T)["long"]] = -2e-5
-    verdict = next(v for v in evaluate_claims(_set(results, "saliency.HKS", s.tolist()))
-                   if v.key == "long_scales_harmful")
-    assert verdict.reproduced is True and "-2.0e-05" in verdict.evidence
-
-
-def test_round_off_long_scale_saliency_is_zero_not_harmful():
-    results = make_results()
-    s = np.asarray(results["saliency"]["HKS"])
-    s[group_slices(T)["long"]] = -1.1e-16  # what masking a scale that changes no ranking yields
-    verdict = next(v for v in evaluate_claims(_set(results, "saliency.HKS", s.tolist()))
-                   if v.key == "long_scales_harmful")
-    assert verdict.reproduced is False and "round-off" in verdict.evidence

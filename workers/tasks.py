@@ -206,9 +206,12 @@ def _mark_failed(settings: Settings, mesh_id: int, reason: str, code: str) -> No
 
 
 def analysis_parameters(*, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed: int = 0, n_random: int = 50,
-                        use_finished: bool = False) -> dict[str, Any]:
-    """The parameters document stored on an analysis row (and compared to find an equal earlier run)."""
+                        use_finished: bool = False, n_boot: int = 1000) -> dict[str, Any]:
+    """The parameters document stored on an analysis row (and compared to find an equal earlier run).
+
+    ``n_boot``: bootstrap resamples of the confidence section (0: no intervals, claims not evaluated)."""
     return {"K": int(K), "T": int(T), "hks_c": str(hks_c), "seed": int(seed), "n_random": int(n_random),
+            "n_boot": int(n_boot),
             "use_finished": bool(use_finished)}
 
 
@@ -287,9 +290,10 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
 
     collection = Collection(names=bulk.names, labels=bulk.labels, descriptors=bulk.matrices, order=bulk.positions)
     t1 = time.perf_counter()
-    suite = run_analysis
+    # analyses stored before the bootstrap have no n_boot: the default
+    suite = functools.partial(run_analysis, n_boot=int(params.get("n_boot", 1000)))
     if blocks.should_distribute(len(collection), settings):  # (T, N, N) terms would not fit: query blocks
-        suite = functools.partial(blocks.large_collection_results, settings=settings)
+        suite = functools.partial(blocks.large_collection_results, settings=settings)  # no per-query bootstrap yet
     results = suite(collection, K=params["K"], T=params["T"], hks_c=params["hks_c"], seed=params["seed"],
                     n_random=params["n_random"], progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
     timings["run_analysis_seconds"] = time.perf_counter() - t1
@@ -332,6 +336,7 @@ def _config_document(settings: Settings, dataset_name: str, params: dict[str, An
         "wks_sigma": "paper",
         "seed": params["seed"],
         "n_random": params["n_random"],
+        "n_boot": int(params.get("n_boot", 1000)),
         "solver": solvers,
         "versions": versions,
         "dataset": dataset_name,

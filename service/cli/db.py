@@ -114,8 +114,19 @@ def compute_dataset(dataset: str | None = None, *, K: int | None = None, T: int 
     return ComputeSummary(len(ids), result, time.perf_counter() - started, broker_kind(settings))
 
 
+
+def _check_n_boot(ctx, param, value: int) -> int:
+    if value != 0 and value < 10:
+        raise click.BadParameter("must be 0 (no intervals) or at least 10")
+    return value
+
+
+n_boot_option = click.option(
+    "--n-boot", "n_boot", type=int, default=1000, show_default=True, callback=_check_n_boot,
+    help="Bootstrap resamples for the intervals and three-way claim verdicts (seeded from --seed; 0: none).")
+
 def analyze_dataset(dataset: str, *, K: int | None = None, T: int | None = None, hks_c: str = "4pi2",
-                    seed: int = 0, n_random: int = 50, use_finished: bool = False,
+                    seed: int = 0, n_random: int = 50, use_finished: bool = False, n_boot: int = 1000,
                     settings: Settings | None = None, progress: bool = True, timeout: float | None = None) -> int:
     """Create and run one analysis of ``dataset``; returns its id (AnalysisError if it cannot run)."""
     from workers.dispatch import submit_analysis
@@ -124,7 +135,7 @@ def analyze_dataset(dataset: str, *, K: int | None = None, T: int | None = None,
     settings = settings or get_settings()
     ensure_schema(settings)
     params = analysis_parameters(K=K or settings.k, T=T or settings.t, hks_c=hks_c, seed=seed,
-                                 n_random=n_random, use_finished=use_finished)
+                                 n_random=n_random, use_finished=use_finished, n_boot=n_boot)
     with session_scope(settings) as session:
         analysis_id = repo.create_analysis(session, repo.require_dataset(session, dataset), params).id
     submit_analysis(analysis_id, settings=settings, progress=progress, timeout=timeout)
@@ -193,11 +204,12 @@ def register(group: click.Group) -> None:
     @_hks_option
     @click.option("--seed", type=int, default=0, show_default=True)
     @click.option("--n-random", type=int, default=50, show_default=True, help="Random weight vectors (Table 5).")
+    @n_boot_option
     def analyze(name: str, use_finished: bool, out_dir: str | None, K, T, hks_c: str, seed: int,
-                n_random: int) -> None:
+                n_random: int, n_boot: int) -> None:
         """Run the analysis of dataset NAME from the stored descriptors."""
         analysis_id = analyze_dataset(name, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random,
-                                      use_finished=use_finished)
+                                      use_finished=use_finished, n_boot=n_boot)
         click.echo(f"analysis {analysis_id} done")
         if out_dir:
             click.echo(f"wrote {export_analysis(analysis_id, out_dir)}")

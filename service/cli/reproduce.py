@@ -12,7 +12,14 @@ import time
 
 import click
 
-from service.cli.db import HKS_CONSTANTS, analyze_dataset, compute_dataset, export_analysis, ingest_dataset
+from service.cli.db import (
+    HKS_CONSTANTS,
+    analyze_dataset,
+    compute_dataset,
+    export_analysis,
+    ingest_dataset,
+    n_boot_option,
+)
 from service.config import get_settings
 
 
@@ -28,9 +35,10 @@ def register(group: click.Group) -> None:
     @click.option("--dataset", help="Dataset name in the database (default: the folder's name).")
     @click.option("--seed", type=int, default=0, show_default=True)
     @click.option("--n-random", type=int, default=50, show_default=True, help="Random weight vectors (Table 5).")
+    @n_boot_option
     @click.option("--quiet", is_flag=True, help="No progress bars.")
     def reproduce(dataset_dir: str, out_dir: str, K: int, T: int, hks_c: str, dataset: str | None, seed: int,
-                  n_random: int, quiet: bool) -> None:
+                  n_random: int, n_boot: int, quiet: bool) -> None:
         """Reproduce the paper's tables and figures on the labelled meshes of DATASET_DIR."""
         settings = get_settings()
         started = time.perf_counter()
@@ -43,6 +51,7 @@ def register(group: click.Group) -> None:
                    f"{computed.failed} failed", err=True)
         t_analysis = time.perf_counter()
         analysis_id = analyze_dataset(ingested.dataset, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random,
+                                      n_boot=n_boot,
                                       settings=settings, progress=not quiet)
         timings = {
             "ingest_seconds": round(ingested.seconds, 3),
