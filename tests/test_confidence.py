@@ -263,3 +263,24 @@ def test_the_report_opens_with_the_summary_and_lists_every_claim(suites, tmp_pat
 def test_n_boot_zero_skips_the_bootstrap():
     doc = run_analysis(_collection("help", per_class=6), T=10, n_random=2, n_shapley=0, n_boot=0)
     assert "confidence" not in doc and "claims" not in doc
+
+
+def test_every_estimate_is_the_suites_own_number(suites):
+    """The per-query vectors assembled at the end of run_analysis average to the numbers the suite reports."""
+    for doc in suites.values():
+        d, rob = doc["confidence"]["differences"], doc["robustness"]
+        assert d["random-unweighted"]["estimate"] == pytest.approx(
+            rob["random"]["mAP_mean"] - rob["unweighted"]["mAP"], abs=1e-12)
+        assert d["crossfold-weighted"]["estimate"] == pytest.approx(
+            rob["cross_fold"]["mAP"] - rob["saliency_weighted"]["mAP"], abs=1e-12)
+        assert d["hard5_gain"]["estimate"] == pytest.approx(
+            rob["saliency_weighted"]["hard5_mAP"] - rob["unweighted"]["hard5_mAP"], abs=1e-12)
+        assert d["held_out-unweighted"]["estimate"] == pytest.approx(
+            rob["held_out"]["mAP"] - rob["unweighted"]["mAP"], abs=1e-9)  # equal folds: the same mean
+        for desc in ("HKS", "WKS"):
+            g = doc["scale_groups"][desc]
+            assert d[f"{desc} short-full"]["estimate"] == pytest.approx(g["short"]["mAP"] - g["full"]["mAP"],
+                                                                         abs=1e-12)
+            s = np.asarray(doc["saliency"][desc])
+            assert d[f"{desc} mean saliency long"]["estimate"] == pytest.approx(s[7:].mean(), abs=1e-12)
+        assert doc["confidence"]["method"]["hard_classes"] == [int(c[1:]) for c in rob["hard5"]]

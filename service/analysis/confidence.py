@@ -281,8 +281,7 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
     # The hard-5 (and easy-5) classes: the lowest (highest) per-class mean AP of the primary, ties by code --
     # the suite's rule (ties by class name; codes are the sorted class names).
     primary_ap = per_query.get(f"retrieval/{PRIMARY}/AP")
-    hard: np.ndarray = np.empty(0, dtype=int)
-    easy: np.ndarray = np.empty(0, dtype=int)
+    hard = osc_hard = easy = np.empty(0, dtype=int)
     class_map = None
     if primary_ap is not None:
         with _quiet():
@@ -290,8 +289,9 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
                                   for m in rs.members])
         ok = np.flatnonzero(np.isfinite(class_map))
         order = ok[np.lexsort((ok, class_map[ok]))]
-        k = min(5, order.size // 2) if order.size >= 2 else 0
-        hard, easy = rs.classes[order[:k]], rs.classes[order[::-1][:k]]
+        hard = rs.classes[order[:5]]  # the suite's hard-5 (fewer if there are fewer classes)
+        k = min(5, order.size // 2)  # hardest vs easiest for the fingerprint contrast: disjoint sets
+        osc_hard, easy = rs.classes[order[:k]], rs.classes[order[::-1][:k]]
         in_hard = np.isin(codes, hard)
         for key in (f"retrieval/{WEIGHTED}/AP", f"retrieval/{PRIMARY}/AP", "cross_fold"):
             if key in per_query:
@@ -311,7 +311,7 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
         "unit": "queries resampled with replacement within their class (class sizes kept); gallery fixed",
         "overlap_unit": "classes resampled with replacement; all pairs of distinct drawn classes",
         "stream": f"numpy.random.default_rng([seed, {STREAM}])", "hard_classes": [int(c) for c in hard],
-        "easy_classes": [int(c) for c in easy]}}
+        "oscillation_hard_classes": [int(c) for c in osc_hard], "easy_classes": [int(c) for c in easy]}}
 
     # Retrieval intervals.
     retrieval: dict[str, Any] = {}
@@ -503,14 +503,14 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
         if ok_classes.size >= 3:
             q["gain_concentrates_on_hard_classes"] = _interval_doc(float(row_spearman(gain_e, base_e)),
                                                                    row_spearman(gain_b, base_b))
-    if hard.size and PRIMARY in sal_est:
+    if easy.size and PRIMARY in sal_est:
         S = S_of[PRIMARY]
         Vs = np.stack([per_query[A(PRIMARY)] - per_query[f"masked/{PRIMARY}/{i}"] for i in range(S)])  # (S, N)
-        chosen = np.concatenate([hard, easy])
+        chosen = np.concatenate([osc_hard, easy])
         fb = rs.class_means(Vs, chosen)  # (B, 2k, S)
         with _quiet():
             fe = np.stack([np.nanmean(Vs[:, codes == c], axis=1) for c in chosen])  # (2k, S)
-        k = hard.size
+        k = osc_hard.size
 
         def contrast(F: np.ndarray, stat: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
             v = stat(F)
