@@ -41,7 +41,7 @@ def _per_query(seed: int = 0, sizes=(5, 9, 7, 4, 6), S: int = 4) -> tuple[dict, 
     for a in range(len(sizes)):
         for b in range(a + 1, len(sizes)):
             d = float(rng.uniform(0.05, 0.5))
-            pairs.append({"a": classes[a], "b": classes[b], "distance": d, "confusion": float(0.5 - d + 0.1 * rng.normal())})
+            pairs.append({"a": classes[a], "b": classes[b], "distance": d, "confusion": float(max(0.0, 0.5 - d + 0.1 * rng.normal()) + 0.01)})
     results = {"retrieval": {"WKS": {}, WEIGHTED: {}, "HKS": {}}, "saliency": {"WKS": [0.0] * S},
                "overlap": {"pairs": pairs}}
     return pq, codes, results
@@ -91,7 +91,7 @@ def test_intervals_equal_an_independent_resampling():
     names = sorted({p["a"] for p in results["overlap"]["pairs"]} | {p["b"] for p in results["overlap"]["pairs"]})
     C = len(names)
     value = {frozenset((p["a"], p["b"])): (p["distance"], p["confusion"]) for p in results["overlap"]["pairs"]}
-    rhos = []
+    rhos, ratios = [], []
     for draw in rng.integers(0, C, size=(n_boot, C)):
         xs, ys = [], []
         for i in range(C):
@@ -102,10 +102,17 @@ def test_intervals_equal_an_independent_resampling():
                     ys.append(conf_ij)
         rho = stats.spearmanr(xs, ys)[0] if len(xs) >= 3 and np.ptp(xs) > 0 and np.ptp(ys) > 0 else np.nan
         rhos.append(rho)
+        order = np.argsort(-np.array(xs), kind="stable")  # closest pairs first
+        q = max(1, len(xs) // 4)
+        ys_sorted = np.array(ys)[order]
+        ratios.append(ys_sorted[:q].mean() / ys_sorted[::-1][:q].mean() if len(xs) >= 3 else np.nan)
     rhos = np.array(rhos)
     lo_r, hi_r = np.nanpercentile(rhos, [2.5, 97.5])
     assert conf["overlap"]["spearman"]["lo"] == pytest.approx(lo_r, abs=1e-9)
     assert conf["overlap"]["spearman"]["hi"] == pytest.approx(hi_r, abs=1e-9)
+    lo_q, hi_q = np.nanpercentile(ratios, [2.5, 97.5], method="inverted_cdf")
+    assert conf["overlap"]["quartile_ratio"]["lo"] == pytest.approx(lo_q, rel=1e-9)
+    assert conf["overlap"]["quartile_ratio"]["hi"] == pytest.approx(hi_q, rel=1e-9)
 
 
 def test_same_seed_same_intervals_other_seed_other_intervals():
@@ -154,6 +161,7 @@ def test_decide_is_three_way():
     assert decide(">", 0, 0.01, 0.2) == "REPRODUCED"
     assert decide(">", 0, -0.2, -0.01) == "CONTRADICTED"
     assert decide(">", 0, -0.01, 0.2) == "INCONCLUSIVE"
+    assert decide(">", 0, 0.0, 0.0) == "CONTRADICTED"  # exactly no effect in every resample: not "> 0"
     assert decide("<", 100, 20, 90) == "REPRODUCED"
     assert decide(">", 100, 120, float("inf")) == "REPRODUCED"
     assert decide("equiv", 0.02, -0.01, 0.015) == "REPRODUCED"

@@ -533,45 +533,73 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
     return out
 
 
+def _weighted_ranks(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Average ranks (1-based, ties averaged) each value would get in the multiset where value k appears
+    weights[k] times -- the ranks scipy.stats.rankdata gives the expanded list, without expanding it."""
+    uniq, inverse = np.unique(values, return_inverse=True)
+    counts = np.bincount(inverse, weights=weights, minlength=uniq.size)
+    below = np.cumsum(counts) - counts
+    return (below + (counts + 1) / 2)[inverse]
+
+
+def _weighted_pearson(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> float:
+    total = w.sum()
+    mx, my = (w * x).sum() / total, (w * y).sum() / total
+    xc, yc = x - mx, y - my
+    den = math.sqrt(float((w * xc * xc).sum() * (w * yc * yc).sum()))
+    return float((w * xc * yc).sum() / den) if den > 0 else float("nan")
+
+
 def _overlap_intervals(results: Mapping[str, Any], rng: np.random.Generator, n_boot: int) -> dict[str, Any]:
     """Spearman / Pearson of (-distance, confusion) and the closest/farthest-quartile confusion ratio, with
-    intervals from resampling classes (all pairs of distinct drawn classes)."""
+    intervals from resampling classes (all pairs of distinct drawn classes).
+
+    A draw of C classes in which class a appears c_a times holds the pair (a, b) exactly c_a c_b times, so every
+    replicate is a weighting of the original P pairs (weights c_a c_b): O(P) per replicate instead of building
+    the drawn pairs, with the same statistics as the expanded list (ties averaged in the ranks)."""
     pairs = (results.get("overlap") or {}).get("pairs") or []
     names = sorted({p["a"] for p in pairs} | {p["b"] for p in pairs})
     C = len(names)
     if C < 3:
         return {}
     index = {n: k for k, n in enumerate(names)}
-    dist = np.full((C, C), np.nan)
-    conf = np.full((C, C), np.nan)
-    for p in pairs:
-        a, b = index[p["a"]], index[p["b"]]
-        dist[a, b] = dist[b, a] = float(p["distance"])
-        conf[a, b] = conf[b, a] = float(p["confusion"])
-    I, J = np.triu_indices(C, 1)
+    a = np.array([index[p["a"]] for p in pairs])
+    b = np.array([index[p["b"]] for p in pairs])
+    dist = np.array([float(p["distance"]) for p in pairs])
+    conf = np.array([float(p["confusion"]) for p in pairs])
+    ok = np.isfinite(dist) & np.isfinite(conf) & (a != b)
+    a, b, dist, conf = a[ok], b[ok], dist[ok], conf[ok]
+    by_distance = np.argsort(dist, kind="stable")
+    x = -dist
 
-    def stats_of(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
-        keep = a != b
-        d, c = dist[a[keep], b[keep]], conf[a[keep], b[keep]]
-        ok = np.isfinite(d) & np.isfinite(c)
-        d, c = d[ok], c[ok]
-        if d.size < 3:
+    def stats_of(w: np.ndarray) -> tuple[float, float, float]:
+        total = int(round(w.sum()))
+        if total < 3:  # (one distinct pair: correlations undefined below, the ratio is 1)
             return np.nan, np.nan, np.nan
-        quarter = max(1, d.size // 4)
-        order = np.argsort(d, kind="stable")
-        top, bottom = c[order[:quarter]].mean(), c[order[-quarter:]].mean()
-        ratio = top / bottom if bottom > 0 else (np.inf if top > 0 else np.nan)
-        return (float(row_spearman(-d, c)), float(row_pearson(-d, c)), float(ratio))
+        spearman = _weighted_pearson(_weighted_ranks(x, w), _weighted_ranks(conf, w), w)
+        pearson = _weighted_pearson(x, conf, w)
+        quarter = max(1, total // 4)
 
-    est = stats_of(I, J)
+        def mean_of_first(order: np.ndarray) -> float:  # mean confusion of the first `quarter` drawn pairs
+            ws = w[order]
+            take = np.clip(quarter - (np.cumsum(ws) - ws), 0, ws)
+            return float((take * conf[order]).sum() / quarter)
+
+        top, bottom = mean_of_first(by_distance), mean_of_first(by_distance[::-1])
+        ratio = top / bottom if bottom > 0 else (np.inf if top > 0 else np.nan)
+        return spearman, pearson, ratio
+
+    est = stats_of(np.ones(a.size))
     draws = rng.integers(0, C, size=(n_boot, C))
-    boot = np.array([stats_of(draw[I], draw[J]) for draw in draws])  # (B, 3)
+    boot = np.empty((n_boot, 3))
+    for k, draw in enumerate(draws):
+        c = np.bincount(draw, minlength=C).astype(np.float64)
+        boot[k] = stats_of(c[a] * c[b])
     out = {"n_classes": C, "unit": "classes"}
     for k, key in enumerate(("spearman", "pearson")):
         out[key] = _interval_doc(est[k], boot[:, k])
     # replicates can be infinite (no confusion among the farthest pairs): order statistics, no interpolation
-    r = boot[:, 2]
-    lo, hi = percentile_interval(np.where(np.isnan(r), np.nan, r), method="inverted_cdf")
+    lo, hi = percentile_interval(boot[:, 2], method="inverted_cdf")
     out["quartile_ratio"] = {"estimate": _ratio(est[2]), "lo": _ratio(lo), "hi": _ratio(hi)}
     return out
 

@@ -2,7 +2,7 @@
 of the quantity that decides it (the ``confidence`` section, :mod:`service.analysis.confidence`).
 
 Rules (one per claim, stated in the report): a directional claim "q > t" is REPRODUCED when the whole interval lies
-above t, CONTRADICTED when it lies below t, INCONCLUSIVE otherwise ("q < t" mirrored); an equivalence claim
+above t, CONTRADICTED when it lies at or below t, INCONCLUSIVE otherwise ("q < t" mirrored); an equivalence claim
 "|q| < m" is REPRODUCED when the interval lies inside (-m, m), CONTRADICTED when it lies entirely outside, else
 INCONCLUSIVE. A claim whose quantity the results lack is NOT EVALUATED. Claim ids are stable (other tools read
 ``results["claims"]``).
@@ -205,7 +205,7 @@ class _Claim:
         if self.op == "equiv":
             return (f"95% interval of [{self.quantity}] inside (-{t}, {t}): REPRODUCED; entirely outside: "
                     "CONTRADICTED; else INCONCLUSIVE")
-        other = "<" if self.op == ">" else ">"
+        other = "<=" if self.op == ">" else ">="
         return (f"95% interval of [{self.quantity}] entirely {self.op} {t}: REPRODUCED; entirely {other} {t}: "
                 "CONTRADICTED; else INCONCLUSIVE")
 
@@ -226,10 +226,12 @@ def decide(op: str, threshold: float, lo: float | None, hi: float | None) -> str
     """The three-way verdict of an interval [lo, hi] under the rule (op, threshold)."""
     if lo is None or hi is None:
         return INCONCLUSIVE
+    # A degenerate interval at the threshold (e.g. a saliency that is exactly 0 in every resample: masking changed
+    # no ranking) shows the claimed strict inequality is false: CONTRADICTED, not INCONCLUSIVE.
     if op == ">":
-        return REPRODUCED if lo > threshold else CONTRADICTED if hi < threshold else INCONCLUSIVE
+        return REPRODUCED if lo > threshold else CONTRADICTED if hi <= threshold else INCONCLUSIVE
     if op == "<":
-        return REPRODUCED if hi < threshold else CONTRADICTED if lo > threshold else INCONCLUSIVE
+        return REPRODUCED if hi < threshold else CONTRADICTED if lo >= threshold else INCONCLUSIVE
     if op == "equiv":
         if -threshold < lo and hi < threshold:
             return REPRODUCED
