@@ -533,21 +533,33 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
     return out
 
 
-def _weighted_ranks(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+class _WeightedRanks:
     """Average ranks (1-based, ties averaged) each value would get in the multiset where value k appears
-    weights[k] times -- the ranks scipy.stats.rankdata gives the expanded list, without expanding it."""
-    uniq, inverse = np.unique(values, return_inverse=True)
-    counts = np.bincount(inverse, weights=weights, minlength=uniq.size)
-    below = np.cumsum(counts) - counts
-    return (below + (counts + 1) / 2)[inverse]
+    weights[k] times -- the ranks scipy.stats.rankdata gives the expanded list, without expanding it. The sort
+    is done once; each weighting costs one bincount and one cumsum."""
+
+    def __init__(self, values: np.ndarray):
+        uniq, self.inverse = np.unique(values, return_inverse=True)
+        self.n = uniq.size
+
+    def __call__(self, weights: np.ndarray) -> np.ndarray:
+        counts = np.bincount(self.inverse, weights=weights, minlength=self.n)
+        below = np.cumsum(counts) - counts
+        return (below + (counts + 1) / 2)[self.inverse]
 
 
 def _weighted_pearson(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> float:
+    """Pearson r of the multiset where (x_k, y_k) appears w_k times (raw moments: six dot products)."""
     total = w.sum()
-    mx, my = (w * x).sum() / total, (w * y).sum() / total
-    xc, yc = x - mx, y - my
-    den = math.sqrt(float((w * xc * xc).sum() * (w * yc * yc).sum()))
-    return float((w * xc * yc).sum() / den) if den > 0 else float("nan")
+    wx, wy = w * x, w * y
+    sx, sy = wx.sum(), wy.sum()
+    cov = float(wx @ y) - sx * sy / total
+    vx, vy = float(wx @ x) - sx * sx / total, float(wy @ y) - sy * sy / total
+    den = math.sqrt(vx * vy) if vx > 0 and vy > 0 else 0.0
+    return cov / den if den > 0 else float("nan")
+
+
+OVERLAP_PAIR_REPLICATES = 1e8  # work bound of the class resampling: n_boot is lowered to keep P * n_boot below it
 
 
 def _overlap_intervals(results: Mapping[str, Any], rng: np.random.Generator, n_boot: int) -> dict[str, Any]:
@@ -556,7 +568,9 @@ def _overlap_intervals(results: Mapping[str, Any], rng: np.random.Generator, n_b
 
     A draw of C classes in which class a appears c_a times holds the pair (a, b) exactly c_a c_b times, so every
     replicate is a weighting of the original P pairs (weights c_a c_b): O(P) per replicate instead of building
-    the drawn pairs, with the same statistics as the expanded list (ties averaged in the ranks)."""
+    the drawn pairs, with the same statistics as the expanded list (ties averaged in the ranks). With very many
+    classes (P n_boot > 1e8, e.g. 1,000 classes) the class resampling uses max(200, 1e8 / P) replicates (stated
+    as ``n_boot`` of the section); the draws are taken from the stream all the same."""
     pairs = (results.get("overlap") or {}).get("pairs") or []
     names = sorted({p["a"] for p in pairs} | {p["b"] for p in pairs})
     C = len(names)
@@ -570,32 +584,37 @@ def _overlap_intervals(results: Mapping[str, Any], rng: np.random.Generator, n_b
     ok = np.isfinite(dist) & np.isfinite(conf) & (a != b)
     a, b, dist, conf = a[ok], b[ok], dist[ok], conf[ok]
     by_distance = np.argsort(dist, kind="stable")
+    a, b, dist, conf = a[by_distance], b[by_distance], dist[by_distance], conf[by_distance]  # closest first
     x = -dist
+    rank_y = _WeightedRanks(conf)
+    if np.all(np.diff(dist) > 0):  # no tied distances: x = -dist is strictly decreasing, its ranks need no sort
+        def rank_x(w: np.ndarray) -> np.ndarray:
+            return w.sum() - np.cumsum(w) + (w + 1) / 2
+    else:
+        rank_x = _WeightedRanks(x)
 
     def stats_of(w: np.ndarray) -> tuple[float, float, float]:
         total = int(round(w.sum()))
         if total < 3:  # (one distinct pair: correlations undefined below, the ratio is 1)
             return np.nan, np.nan, np.nan
-        spearman = _weighted_pearson(_weighted_ranks(x, w), _weighted_ranks(conf, w), w)
+        spearman = _weighted_pearson(rank_x(w), rank_y(w), w)
         pearson = _weighted_pearson(x, conf, w)
         quarter = max(1, total // 4)
-
-        def mean_of_first(order: np.ndarray) -> float:  # mean confusion of the first `quarter` drawn pairs
-            ws = w[order]
-            take = np.clip(quarter - (np.cumsum(ws) - ws), 0, ws)
-            return float((take * conf[order]).sum() / quarter)
-
-        top, bottom = mean_of_first(by_distance), mean_of_first(by_distance[::-1])
+        cum = np.cumsum(w)
+        near = np.clip(quarter - (cum - w), 0, w)  # how many copies of each pair fall in the closest quarter
+        far = np.clip(quarter - (total - cum), 0, w)  # ... in the farthest quarter
+        top, bottom = float(near @ conf) / quarter, float(far @ conf) / quarter
         ratio = top / bottom if bottom > 0 else (np.inf if top > 0 else np.nan)
         return spearman, pearson, ratio
 
     est = stats_of(np.ones(a.size))
     draws = rng.integers(0, C, size=(n_boot, C))
-    boot = np.empty((n_boot, 3))
-    for k, draw in enumerate(draws):
+    used = int(min(n_boot, max(200, OVERLAP_PAIR_REPLICATES // max(1, a.size))))
+    boot = np.empty((used, 3))
+    for k, draw in enumerate(draws[:used]):
         c = np.bincount(draw, minlength=C).astype(np.float64)
         boot[k] = stats_of(c[a] * c[b])
-    out = {"n_classes": C, "unit": "classes"}
+    out = {"n_classes": C, "n_pairs": int(a.size), "n_boot": used, "unit": "classes"}
     for k, key in enumerate(("spearman", "pearson")):
         out[key] = _interval_doc(est[k], boot[:, k])
     # replicates can be infinite (no confusion among the farthest pairs): order statistics, no interpolation
