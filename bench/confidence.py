@@ -85,21 +85,23 @@ def timed(fn):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[600, 20000])
+    parser.add_argument("--per-class", type=int, default=20, help="shapes per class (20: SHREC-like)")
     parser.add_argument("--n-boot", type=int, default=1000)
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "confidence.json"))
     args = parser.parse_args()
     rows = []
     for n in args.sizes:
-        pq, codes, results = inputs(n)
+        pq, codes, results = inputs(n, per_class=args.per_class)
         load = os.getloadavg()[0]
         wall, cpu = timed(lambda: confidence_section(pq, codes, results, n_boot=args.n_boot, seed=0))
         doc = confidence_section(pq, codes, results, n_boot=args.n_boot, seed=0)
         w_only, c_only = timed(lambda: Resampler(codes, args.n_boot, bootstrap_rng(0)))
         scale = 10 if n > 5000 else 1
         bw, bc = timed(lambda: plain(pq, codes, args.n_boot // scale, 0))
-        row = {"n_shapes": n, "n_classes": int(codes.max() + 1), "n_vectors": len(pq), "n_boot": args.n_boot,
+        row = {"n_shapes": n, "per_class": args.per_class, "n_classes": int(codes.max() + 1), "n_vectors": len(pq), "n_boot": args.n_boot,
                "load_1min_before": load, "confidence_section_wall_s": wall, "confidence_section_cpu_s": cpu,
-               "draw_W_wall_s": w_only, "W_MB": 8 * args.n_boot * n / 1e6,
+               "draw_W_wall_s": w_only, "overlap_part_wall_s": doc["seconds_overlap"],
+               "overlap_n_boot": doc["overlap"].get("n_boot"), "overlap_pairs": doc["overlap"].get("n_pairs"), "W_MB": 8 * args.n_boot * n / 1e6,
                "baseline_plain_wall_s": bw * scale, "baseline_plain_cpu_s": bc * scale,
                "baseline_scaled_from_n_boot": args.n_boot // scale,
                "ratio_wall": wall / (bw * scale), "ratio_cpu": cpu / (bc * scale),

@@ -73,10 +73,9 @@ class Resampler:
         for members in self.members:
             n_c = members.size
             draw = rng.integers(0, n_c, size=(self.n_boot, n_c))
-            # counts of each member in each replicate, scattered into the class's columns of W
-            counts = np.zeros((self.n_boot, n_c))
-            np.add.at(counts, (np.broadcast_to(rows, draw.shape), draw), 1.0)
-            W[:, members] = counts
+            # counts of each member in each replicate (one bincount), into the class's columns of W
+            flat = (rows * n_c + draw).ravel()
+            W[:, members] = np.bincount(flat, minlength=self.n_boot * n_c).reshape(self.n_boot, n_c)
         self.W = W
 
     def means(self, V: np.ndarray) -> np.ndarray:
@@ -394,7 +393,9 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
     out["sensitivity"] = sens_rows
 
     # Overlap correlations and quartile ratio from class resampling.
+    t_overlap = time.perf_counter()
     out["overlap"] = _overlap_intervals(results, rng, rs.n_boot)
+    out["seconds_overlap"] = time.perf_counter() - t_overlap
 
     # The deciding quantity of every claim.
     q: dict[str, Any] = {}
