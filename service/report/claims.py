@@ -114,6 +114,8 @@ def fmt(value: Any, digits: int = 3, *, signed: bool = False) -> str:
         x = float(value)
     except (TypeError, ValueError):
         return str(value)
+    if math.isinf(x):
+        return ("+inf" if signed else "inf") if x > 0 else "-inf"
     if not math.isfinite(x):
         return "n/a"
     text = f"{x:+.{digits}f}" if signed else f"{x:.{digits}f}"
@@ -182,7 +184,11 @@ class Verdict:
 
     def as_dict(self) -> dict[str, Any]:
         """The results.json ``claims`` entry."""
-        return {"id": self.key, "verdict": self.verdict, "estimate": self.estimate, "lo": self.lo, "hi": self.hi,
+        def j(x: float | None) -> float | str | None:  # JSON has no infinity: an unbounded ratio is "inf"
+            return ("inf" if x > 0 else "-inf") if x is not None and math.isinf(x) else x
+
+        return {"id": self.key, "verdict": self.verdict, "estimate": j(self.estimate), "lo": j(self.lo),
+                "hi": j(self.hi),
                 "rule": self.rule, "claim": self.claim, "paper": self.paper, "quantity": self.quantity,
                 "evidence": self.evidence, "note": self.note}
 
