@@ -23,9 +23,11 @@ def _mtime(path: Path) -> float | None:
 def test_bench_help_lists_every_benchmark():
     result = CliRunner().invoke(cli, ["bench", "--help"])
     assert result.exit_code == 0, result.output
-    for name in ("eigen", "descriptors", "analysis", "distributed", "whole-job", "service", "all", "--quick"):
+    for name in ("eigen", "descriptors", "analysis", "distributed", "whole-job", "service", "confidence", "all",
+                 "--quick"):
         assert name in result.output
-    assert set(BENCHMARKS) == {"eigen", "descriptors", "analysis", "distributed", "whole-job", "service"}
+    assert set(BENCHMARKS) == {"eigen", "descriptors", "analysis", "distributed", "whole-job", "service",
+                               "confidence"}
 
 
 def test_bench_rejects_an_unknown_benchmark():

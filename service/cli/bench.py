@@ -33,6 +33,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str], str, bool]] = {
     "distributed": ("distributed.py", ["--T", "16", "--repeats", "2"], ["--quick"], "distributed.json", True),
     "whole-job": ("whole_job.py", [], ["--quick"], "whole_job.json", True),
     "service": ("service_throughput.py", [], ["--quick"], "service_throughput.json", True),
+    "confidence": ("confidence.py", [], ["--sizes", "600", "2000"], "confidence.json", True),
 }
 
 
