@@ -292,3 +292,14 @@ def test_every_estimate_is_the_suites_own_number(suites):
             s = np.asarray(doc["saliency"][desc])
             assert d[f"{desc} mean saliency long"]["estimate"] == pytest.approx(s[7:].mean(), abs=1e-12)
         assert doc["confidence"]["method"]["hard_classes"] == [int(c[1:]) for c in rob["hard5"]]
+
+
+def test_n_boot_option_is_checked_before_anything_runs(tmp_path):
+    from click.testing import CliRunner
+
+    from service.cli import cli
+
+    for command in (["reproduce", str(tmp_path), "--out", str(tmp_path / "out")], ["analyze", "nothing"]):
+        result = CliRunner().invoke(cli, [*command, "--n-boot", "5"])
+        assert result.exit_code == 2 and "at least 10" in result.output
+    assert "--n-boot" in CliRunner().invoke(cli, ["reproduce", "--help"]).output
