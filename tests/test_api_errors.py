@@ -70,6 +70,11 @@ def test_400_malformed_requests(client, auth):
                                headers=auth, content_type="multipart/form-data"), 400)
     assert_problem(upload(client, auth, dataset_id, [("s.obj", sphere_obj())], label="bad\x07label"), 400)
     assert mesh_total(client, dataset_id) == 0
+    body = assert_problem(client.post(f"/api/v1/datasets/{dataset_id}/analyses", json={"n_boot": 5}, headers=auth),
+                          400, "invalid_request")
+    assert "n_boot" in body["detail"]
+    accepted = client.post(f"/api/v1/datasets/{dataset_id}/analyses", json={"n_boot": 200}, headers=auth)
+    assert accepted.status_code == 202 and accepted.get_json()["parameters"]["n_boot"] == 200
 
 
 def test_400_bad_neighbour_queries(client, auth):
