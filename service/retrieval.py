@@ -35,6 +35,7 @@ _EXCLUDED = np.int64(0x7FF0_0000_0000_0000)
 PAD_KEY = _EXCLUDED | np.int64(1)
 _MIN_WIDTH = 8  # narrowest padded row: P@5 and Top-1 read the first positions of every row
 DEFAULT_RECALL_LEVELS = np.linspace(0.0, 1.0, 11)  # the standard 11-point interpolated PR grid
+_PRODUCT_ROWS = 64  # query rows per distance product inside evaluate (see there)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -404,9 +405,11 @@ def block_metrics(
     ``columns`` (C,) int (default all N shapes, C = N); a leading stack (..., ) ranks several variants of the same
     queries at once. ``codes`` (N,) int class codes of all shapes; ``gallery`` (N,) bool (default all) marks the
     retrievable shapes; the query itself is never retrieved. Ties are broken by column index (the project's
-    ranking rule); negative rounding residue ranks as 0 unless ``non_negative`` promises there is none.
-    P@5 uses k = min(5, gallery size).
+    ranking rule, exact in float64); negative rounding residue ranks as 0 (``non_negative`` is accepted for
+    compatibility: the compiled kernel clamps at no cost), NaN as +inf. P@5 uses k = min(5, gallery size).
+    Relevant items are the gallery columns of the query's class: ``columns`` should hold the whole gallery.
     """
+    del non_negative  # clamping only happens on the rare items nearer than a row's last relevant one
     D = np.asarray(distances, dtype=np.float64)
     codes = np.asarray(codes)
     n = codes.shape[0]
@@ -420,23 +423,58 @@ def block_metrics(
     lead = D.shape[:-2]
     stack = int(np.prod(lead)) if lead else 1
     levels = None if recall_levels is None else np.asarray(recall_levels, dtype=np.float64)
-    keys = pack_keys(D.reshape(stack, q, width), sort_tags(codes, rows, gallery, cols)[None], n,
-                     non_negative=non_negative).reshape(stack * q, width)
-    rel_pos, rel_valid = relevant_index(codes, rows, gallery, cols)
-    rel_flat = (rel_pos[None] + (np.arange(stack * q) * width).reshape(stack, q, 1)).reshape(stack * q, -1)
-    n_rel = np.tile(relevant_counts(codes, rows, gallery), stack)
-    ap, p5, hit1 = (np.full(stack * q, np.nan) for _ in range(3))
-    pr = None if levels is None else np.full((stack * q, levels.shape[0]), np.nan)
+    index = _BlockIndex(codes, gallery, cols)
     k5 = min(5, max(1, int(gallery.sum())))
-    for group, ranking in rank_relevant(keys, rel_flat, np.tile(rel_valid, (stack, 1)), n_rel):
-        ap[group] = ranking.average_precision()
-        p5[group] = ranking.precision_at(k5)
-        hit1[group] = ranking.precision_at(1)
-        if pr is not None:
-            pr[group] = ranking.interpolated_pr(levels)
+    ap, p5, hit1, pr = index.metrics(np.ascontiguousarray(D.reshape(stack * q, width)), rows, k5, levels)
     shape = lead + (q,)
     return BlockMetrics(ap.reshape(shape), p5.reshape(shape), hit1.reshape(shape),
                         None if pr is None else pr.reshape(shape + (levels.shape[0],)))
+
+
+class _BlockIndex:
+    """Where the relevant items of any query are among the C columns: the retrievable positions grouped by class
+    (built once per gallery, O(C log C)), plus the column indices that break ties."""
+
+    def __init__(self, codes: np.ndarray, gallery: np.ndarray, cols: np.ndarray | None) -> None:
+        n = codes.shape[0]
+        self.codes = codes.astype(np.int64, copy=False)
+        self.cols = np.arange(n, dtype=np.int64) if cols is None else cols
+        self.identity = cols is None
+        self.retrievable = np.ascontiguousarray(gallery[self.cols])
+        pos = np.flatnonzero(self.retrievable)
+        pos_codes = self.codes[self.cols[pos]]
+        self.rel_list = pos[np.argsort(pos_codes, kind="stable")].astype(np.int64)
+        counts = np.bincount(pos_codes, minlength=int(self.codes.max()) + 1)
+        self.class_len = counts.astype(np.int64)
+        self.class_start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self._order = None if self.identity else np.argsort(self.cols, kind="stable")
+
+    def own(self, rows: np.ndarray) -> np.ndarray:
+        """Position (Q,) of each query's own column, -1 where it is not a column."""
+        if self.identity:
+            return rows.astype(np.int64)
+        sorted_cols = self.cols[self._order]
+        at = np.minimum(np.searchsorted(sorted_cols, rows), self.cols.shape[0] - 1)
+        return np.where(sorted_cols[at] == rows, self._order[at], -1).astype(np.int64)
+
+    def metrics(self, values: np.ndarray, rows: np.ndarray, k5: int, levels: np.ndarray | None, *,
+                sqa: np.ndarray | None = None, sqb: np.ndarray | None = None):
+        """(ap, p5, top1, pr) of the rows of ``values`` (V * Q, C): distances, or products x.y with ``sqa`` (Q,)
+        and ``sqb`` (C,) squared norms (the distance is then formed inside the kernel, bit for bit as
+        :func:`squared_distances` forms it)."""
+        from service._ranking_kernel import rank_block  # numba compiles (or loads its cache) on first use
+
+        m = values.shape[0]
+        q_codes = self.codes[rows]
+        lv = np.zeros(0) if levels is None else np.ascontiguousarray(levels, dtype=np.float64)
+        ap, p5, hit1 = np.empty(m), np.empty(m), np.empty(m)
+        pr = np.empty((m, lv.shape[0]))
+        fused = sqa is not None
+        empty = np.zeros(1)
+        rank_block(values, sqa if fused else empty, sqb if fused else empty, fused, rows.shape[0], self.cols,
+                   self.retrievable, self.own(rows), self.rel_list, self.class_start[q_codes],
+                   self.class_len[q_codes], k5, lv, ap, p5, hit1, pr)
+        return ap, p5, hit1, (None if levels is None else pr)
 
 
 def evaluate(
@@ -477,12 +515,22 @@ def evaluate(
     pr_sum = np.zeros(levels.shape[0])
     gallery_idx = np.flatnonzero(gallery)
     G = A[gallery_idx]
+    # The distances of squared_distances(A[rows], G), formed inside the ranking kernel from the product: the same
+    # BLAS call and the same float operations, so the same bits, without four full passes over each block.
+    sq_g = np.einsum("ij,ij->i", G, G)
+    index = _BlockIndex(codes, gallery, gallery_idx)
+    k5 = min(5, max(1, int(gallery.sum())))
     for start in range(0, queries.shape[0], block_size):
         rows = queries[start:start + block_size]
-        block = block_metrics(squared_distances(A[rows], G), codes, rows, gallery=gallery, columns=gallery_idx,
-                              recall_levels=levels, non_negative=True)
-        ap[rows], p5[rows], hit1[rows] = block.ap, block.p5, block.top1
-        pr_sum += np.nansum(block.pr, axis=0)
+        block_pr = np.empty((rows.shape[0], levels.shape[0]))
+        # The product of at most _PRODUCT_ROWS rows at a time (2.5 MB at N = 5,000, 10 MB at 20,000): the kernel
+        # then reads it from cache rather than memory (measured 25% faster at N = 20,000 than 256 rows).
+        for sub in range(0, rows.shape[0], _PRODUCT_ROWS):
+            part = rows[sub:sub + _PRODUCT_ROWS]
+            Q = A[part]
+            r = index.metrics(Q @ G.T, part, k5, levels, sqa=np.einsum("ij,ij->i", Q, Q), sqb=sq_g)
+            ap[part], p5[part], hit1[part], block_pr[sub:sub + part.shape[0]] = r
+        pr_sum += np.nansum(block_pr, axis=0)  # summed per block_size rows, as block_metrics' callers do
     n_scored = int(np.isfinite(ap[queries]).sum())
     n_without = int(queries.shape[0] - n_scored)
     precision = pr_sum / n_scored if n_scored else np.full(levels.shape[0], np.nan)
