@@ -458,23 +458,59 @@ class _BlockIndex:
         return np.where(sorted_cols[at] == rows, self._order[at], -1).astype(np.int64)
 
     def metrics(self, values: np.ndarray, rows: np.ndarray, k5: int, levels: np.ndarray | None, *,
-                sqa: np.ndarray | None = None, sqb: np.ndarray | None = None):
-        """(ap, p5, top1, pr) of the rows of ``values`` (V * Q, C): distances, or products x.y with ``sqa`` (Q,)
-        and ``sqb`` (C,) squared norms (the distance is then formed inside the kernel, bit for bit as
-        :func:`squared_distances` forms it)."""
+                exact: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None):
+        """(ap, p5, top1, pr) of the rows of ``values``: distances (V * Q, C) ranked as given, or with ``exact`` =
+        (X (Q, K), Y (C, K), |x|^2 (Q,), |y|^2 (C,), bound (Q,)) products x.y (Q, C) that only pre-filter the
+        ranking by the direct distances of X and Y rows (mode 1 of :mod:`service._ranking_kernel`)."""
         from service._ranking_kernel import rank_block  # numba compiles (or loads its cache) on first use
 
-        m = values.shape[0]
+        q = rows.shape[0]
+        m = values.shape[0] if exact is None else q
         q_codes = self.codes[rows]
         lv = np.zeros(0) if levels is None else np.ascontiguousarray(levels, dtype=np.float64)
         ap, p5, hit1 = np.empty(m), np.empty(m), np.empty(m)
         pr = np.empty((m, lv.shape[0]))
-        fused = sqa is not None
-        empty = np.zeros(1)
-        rank_block(values, sqa if fused else empty, sqb if fused else empty, fused, rows.shape[0], self.cols,
+        if exact is None:
+            dummy = np.zeros(1)
+            rows_x = cols_y = np.zeros((1, 1))
+            sqa = sqb = bound = dummy
+        else:
+            rows_x, cols_y, sqa, sqb, bound = exact
+        rank_block(values, 0 if exact is None else 1, rows_x, cols_y, sqa, sqb, bound, q, self.cols,
                    self.retrievable, self.own(rows), self.rel_list, self.class_start[q_codes],
                    self.class_len[q_codes], k5, lv, ap, p5, hit1, pr)
         return ap, p5, hit1, (None if levels is None else pr)
+
+
+def _gamma(n: int, u: float) -> float:
+    """Higham's gamma_n = n u / (1 - n u): bound on the relative error of n floating-point operations."""
+    return n * u / (1.0 - n * u)
+
+
+def _prefilter_bound(sq_rows: np.ndarray, sq_cols_max: float, dims: int, dtype: type, max_abs: float
+                     ) -> np.ndarray:
+    """Proven bound (Q,) on |a - e| for every column of each query row, where e = sum_k (x_k - y_k)^2 (float64,
+    in order) and a = (-2 p + |x|^2) + |y|^2 (float64) with p the BLAS product x.y in ``dtype``.
+
+    Standard bounds (Higham, ch. 3), for any summation order of the BLAS, with S = |x|^2 + |y|^2 >= 2 |x.y|:
+    p in precision u from inputs rounded to it: |p - x.y| <= alpha |x||y|, alpha = gamma_K (1+u)^2 + 2u + u^2
+    (no input rounding in float64); the float64 norms: beta = gamma_K(u64); the two float64 additions forming a:
+    5 u64 (1 + alpha + beta) S; so |a - d| <= (alpha + beta + 5 u64 (1 + alpha + beta)) S for d the exact
+    distance. The direct sum of K non-negative terms each with 3 roundings: |e - d| <= gamma_{K+3}(u64) d, d <= 2S.
+    Plus an absolute term for underflow (gradual or flushed) in either. Doubled: that also covers the rounding of
+    the comparisons a +- bound in the kernel.
+    """
+    u64 = 2.0 ** -53
+    if dtype is np.float32:
+        u, tiny = 2.0 ** -24, 2.0 ** -126
+        alpha = _gamma(dims, u) * (1 + u) ** 2 + 2 * u + u * u
+    else:
+        u, tiny = u64, 2.0 ** -1022
+        alpha = _gamma(dims, u)
+    beta = _gamma(dims, u64)
+    rel = alpha + beta + 5 * u64 * (1 + alpha + beta) + 2 * _gamma(dims + 3, u64)
+    S = (sq_rows + sq_cols_max) * (1 + 4 * beta)  # the computed norms are within beta of the true ones
+    return 2.0 * (rel * S + 8 * dims * tiny * (max_abs + 1.0) ** 2)
 
 
 def evaluate(
@@ -515,20 +551,29 @@ def evaluate(
     pr_sum = np.zeros(levels.shape[0])
     gallery_idx = np.flatnonzero(gallery)
     G = A[gallery_idx]
-    # The distances of squared_distances(A[rows], G), formed inside the ranking kernel from the product: the same
-    # BLAS call and the same float operations, so the same bits, without four full passes over each block.
+    # Ranked: the direct distances sum_k (x_k - y_k)^2 (identical rows give identical distances, so ties go by
+    # index as the rule says). Computed: one BLAS product per block, in float32 when the values allow it (half
+    # the time of float64), which with a proven error bound settles every comparison but those within the bound
+    # of a relevant item's distance; the kernel computes the exact distance for those few (module docstring of
+    # service/_ranking_kernel.py).
+    max_abs = float(np.abs(A).max())
+    dtype = np.float32 if max_abs <= 2.0 ** 60 else np.float64  # float32 products cannot overflow
+    G_low = G.astype(dtype)
     sq_g = np.einsum("ij,ij->i", G, G)
+    sq_g_max = float(sq_g.max()) if sq_g.size else 0.0
     index = _BlockIndex(codes, gallery, gallery_idx)
     k5 = min(5, max(1, int(gallery.sum())))
     for start in range(0, queries.shape[0], block_size):
         rows = queries[start:start + block_size]
         block_pr = np.empty((rows.shape[0], levels.shape[0]))
-        # The product of at most _PRODUCT_ROWS rows at a time (2.5 MB at N = 5,000, 10 MB at 20,000): the kernel
-        # then reads it from cache rather than memory (measured 25% faster at N = 20,000 than 256 rows).
+        # The product of at most _PRODUCT_ROWS rows at a time (5 MB at N = 20,000 in float32): the kernel then
+        # reads it from cache rather than memory (see bench/README.md, "Ranking kernel").
         for sub in range(0, rows.shape[0], _PRODUCT_ROWS):
             part = rows[sub:sub + _PRODUCT_ROWS]
             Q = A[part]
-            r = index.metrics(Q @ G.T, part, k5, levels, sqa=np.einsum("ij,ij->i", Q, Q), sqb=sq_g)
+            sq_q = np.einsum("ij,ij->i", Q, Q)
+            bound = _prefilter_bound(sq_q, sq_g_max, A.shape[1], dtype, max_abs)
+            r = index.metrics(Q.astype(dtype) @ G_low.T, part, k5, levels, exact=(Q, G, sq_q, sq_g, bound))
             ap[part], p5[part], hit1[part], block_pr[sub:sub + part.shape[0]] = r
         pr_sum += np.nansum(block_pr, axis=0)  # summed per block_size rows, as block_metrics' callers do
     n_scored = int(np.isfinite(ap[queries]).sum())
