@@ -4,19 +4,28 @@ Ranking rule (binding for the whole project): gallery items are ordered by ascen
 broken by ascending index (a stable ranking). The query itself and items outside the gallery are never
 retrieved. A query with no relevant item (same label) in its gallery has AP = NaN and is left out of every mean.
 
-How ranking is made fast: each distance of a row is packed with its column index into ONE int64 sort key. A
-non-negative float64 viewed as an int64 orders exactly like the float, so clearing its lowest ``b`` bits and
-writing ``(index << 1) | irrelevant`` there gives unique keys whose order is (distance, index) -- the stable
-ranking -- with the relevance flag riding along. One row sort then gives every relevant item's rank at once; no
-argsort, no gather of labels. Distances closer than 2**-(52 - b) relative (b = bit length of N, plus 1; about
-1e-12 at N = 600) count as ties: they are below the rounding noise of any distance computation anyway.
+How ranking is done (:func:`block_metrics`, :func:`evaluate`): a relevant item's rank is 1 + the number of
+retrievable items ordered before it, so no row is sorted. A compiled kernel (``service/_ranking_kernel.py``,
+numba) makes one branch-free pass per distance row: it flags the items not farther than the row's last relevant
+item (typically a fifth of a row; everything after it cannot change AP, P@k, Top-1 or the PR curve), then places
+each flagged item among the ~20 sorted relevant distances (a vectorised count) and reads every rank from the
+resulting histogram. The order is exact: (float64 distance, column index), no tie tolerance.
 
-How ranking is made cheap (:func:`rank_relevant`): AP, P@k, Top-1 and the PR curve only depend on the items
-ranked up to a query's LAST relevant item, i.e. the keys <= the largest relevant key of the row (found by
-gathering the few relevant keys, no sort). Only those "survivors" (typically a fifth of a row) are compacted
-into padded rows and sorted; rows are grouped by a power-of-two width so that short rows sort in NumPy's fast
-small-array sorting network instead of a full-width sort. Ranks, hence every figure, are identical to sorting
-the whole row: every item after the last relevant one is irrelevant and cannot move a relevant item's rank.
+What :func:`evaluate` ranks: the direct squared distances ``sum_k (x_k - y_k)^2``, summed in order in float64.
+They are a function of the two rows alone, so identical rows are exact ties (broken by index, as the rule says);
+the BLAS form ``|x|^2 + |y|^2 - 2 x.y`` (:func:`squared_distances`) is not: OpenBLAS computes the product of a
+pair differently depending on where it falls in the tiling, so twin rows can differ in the last bit. They are
+never formed for a whole row: a float32 BLAS product with a proven error bound (:func:`_prefilter_bound`) decides
+every comparison except those within the bound of a relevant item's distance, and only those few (about 20-40
+per row) get their exact distance. Hence the floor of a leave-one-out ranking: one float32 product of N^2 x D
+multiply-adds plus one read of it.
+
+The older key-packing primitives (:func:`pack_keys`, :func:`sort_tags`, :func:`rank_relevant`, :func:`rank_rows`,
+:class:`SortedRanking`) are kept for their callers: each distance is packed with its column index into ONE int64
+sort key (a non-negative float64 viewed as an int64 orders like the float; its lowest ``b`` bits are replaced by
+``(index << 1) | irrelevant``, b = bit length of N, plus 1), so distances closer than 2**-(52 - b) relative
+(about 1e-12 at N = 600) count as ties there; :func:`rank_relevant` sorts only each row's survivors (the keys <=
+its last relevant key), grouped by power-of-two width.
 
 Shapes: descriptors X (N, D) with D = 2T for a single kind (scale i owns dimensions i and T + i); labels (N,);
 distances (Q, N) for Q queries (rows) against N gallery columns.
@@ -36,6 +45,7 @@ PAD_KEY = _EXCLUDED | np.int64(1)
 _MIN_WIDTH = 8  # narrowest padded row: P@5 and Top-1 read the first positions of every row
 DEFAULT_RECALL_LEVELS = np.linspace(0.0, 1.0, 11)  # the standard 11-point interpolated PR grid
 _PRODUCT_ROWS = 64  # query rows per distance product inside evaluate (see there)
+_PREFILTER_DTYPE = np.float32  # precision of evaluate's pre-filtering product (float64 works too, measured slower)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -90,8 +100,8 @@ def squared_distances(X: Any, Y: Any = None, weights: Any = None) -> np.ndarray:
     """Squared Euclidean distances (N, M) between rows of X (N, D) and Y (M, D) (Y defaults to X).
 
     With ``weights`` (T,) for D = 2T: d_w(x, y) = sum_i w_i [(x_i - y_i)^2 + (x_{T+i} - y_{T+i})^2].
-    Computed as |x|^2 + |y|^2 - 2 x.y (one BLAS product, clipped at 0): identical gallery rows give bit-identical
-    distances, so exact ties stay ties.
+    Computed as |x|^2 + |y|^2 - 2 x.y (one BLAS product, clipped at 0). Identical rows give equal distances only
+    up to the last bit (BLAS products depend on the tiling): :func:`evaluate` ranks the direct form instead.
     """
     A = _descriptors(X, "X")
     B = A if Y is None else _descriptors(Y, "Y")
@@ -526,8 +536,9 @@ def evaluate(
     """Leave-one-out retrieval of descriptors X (N, D) with ``labels`` (N,).
 
     Each query (``query_mask``, default all) ranks the gallery (``gallery_mask``, default all) minus itself by
-    squared (optionally per-scale ``weights`` (T,)) distance. Queries are processed ``block_size`` rows at a time
-    (:func:`block_metrics`), so at most (block_size, N) distances exist at once. The PR curve is the mean over
+    squared (optionally per-scale ``weights`` (T,)) distance, the direct form sum_k (x_k - y_k)^2 of the
+    sqrt(w)-scaled rows (module docstring), ties by index. Queries are processed ``block_size`` rows at a time
+    (the PR curve is summed per block), with products of at most 64 x N float32 values at once. The PR curve is the mean over
     scored queries of the interpolated precision at ``recall_levels`` (default the 11-point grid 0, 0.1, ..., 1).
     """
     A = _descriptors(X)
@@ -557,7 +568,7 @@ def evaluate(
     # of a relevant item's distance; the kernel computes the exact distance for those few (module docstring of
     # service/_ranking_kernel.py).
     max_abs = float(np.abs(A).max())
-    dtype = np.float32 if max_abs <= 2.0 ** 60 else np.float64  # float32 products cannot overflow
+    dtype = _PREFILTER_DTYPE if max_abs <= 2.0 ** 60 else np.float64  # float32 products cannot overflow
     G_low = G.astype(dtype)
     sq_g = np.einsum("ij,ij->i", G, G)
     sq_g_max = float(sq_g.max()) if sq_g.size else 0.0
