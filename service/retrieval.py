@@ -463,6 +463,8 @@ class _BlockIndex:
         """Position (Q,) of each query's own column, -1 where it is not a column."""
         if self.identity:
             return rows.astype(np.int64)
+        if self.cols.shape[0] == 0:
+            return np.full(rows.shape[0], -1, dtype=np.int64)
         sorted_cols = self.cols[self._order]
         at = np.minimum(np.searchsorted(sorted_cols, rows), self.cols.shape[0] - 1)
         return np.where(sorted_cols[at] == rows, self._order[at], -1).astype(np.int64)
@@ -568,7 +570,9 @@ def evaluate(
     # of a relevant item's distance; the kernel computes the exact distance for those few (module docstring of
     # service/_ranking_kernel.py).
     max_abs = float(np.abs(A).max())
-    dtype = _PREFILTER_DTYPE if max_abs <= 2.0 ** 60 else np.float64  # float32 products cannot overflow
+    # float32 products cannot overflow below 2**60, and above 2**-40 their underflow term (2**-126) stays far below
+    # the distances (tinier values would make every item undecided: correct, but slow).
+    dtype = _PREFILTER_DTYPE if 2.0 ** -40 <= max_abs <= 2.0 ** 60 else np.float64
     G_low = G.astype(dtype)
     sq_g = np.einsum("ij,ij->i", G, G)
     sq_g_max = float(sq_g.max()) if sq_g.size else 0.0

@@ -10,6 +10,7 @@ import pytest
 
 from service.retrieval import (PAD_KEY, block_metrics, evaluate, pack_keys, rank_relevant, rank_rows, relevant_counts,
                                relevant_index, sort_tags, squared_distances)
+from service.retrieval import _prefilter_bound  # the proof of the pre-filter is tested directly
 
 
 def _case(seed: int, n: int = 90, n_rows: int = 40):
@@ -214,3 +215,28 @@ def test_ties_follow_the_global_column_index_not_the_position():
     codes = np.array([0, 1, 1, 0])
     block = block_metrics(np.zeros((1, 4)), codes, [0])
     assert block.ap[0] == 1 / 3 and block.top1[0] == 0.0
+
+
+@pytest.mark.parametrize("scale", [1e-30, 1e-3, 1.0, 1e8, 1e17])
+def test_prefilter_bound_holds(scale):
+    # The proof the float32 pre-filter rests on: |a - e| <= bound for every pair, a formed as evaluate forms it.
+    rng = np.random.default_rng(int(np.log10(scale) + 40))
+    X = rng.normal(size=(150, 12)) * scale
+    X[:50] += 3 * scale  # far from the origin: |x|^2 >> distance, the cancellation case
+    X[50:60] *= 1e-3  # rows of very different norms in one collection
+    X[60:70] = X[70:80] + np.spacing(X[70:80]) * rng.integers(-3, 4, size=(10, 12))  # near-duplicates
+    sq = np.einsum("ij,ij->i", X, X)
+    e = _direct(X, X)
+    for dtype in (np.float32, np.float64):
+        bound = _prefilter_bound(sq, float(sq.max()), X.shape[1], dtype, float(np.abs(X).max()))
+        low = X.astype(dtype)
+        a = (-2.0 * (low @ low.T).astype(np.float64) + sq[:, None]) + sq[None, :]
+        assert np.all(np.abs(a - e) <= bound[:, None])
+        assert scale < 1e-20 or np.max(np.abs(a - e) / bound[:, None]) > 1e-3  # the bound is not vacuous
+    # ...and evaluate ranks exactly by e there (near-duplicates sit inside the band: the exact path decides).
+    codes = np.arange(150) % 7
+    res = evaluate(X, codes, block_size=64)
+    ap, p5, top1, _ = _reference(e, codes, np.arange(150), np.ones(150, bool), np.arange(150), np.zeros(0))
+    np.testing.assert_array_equal(res.ap, ap)
+    np.testing.assert_array_equal(res.p5, p5)
+    np.testing.assert_array_equal(res.top1_hits, top1)
