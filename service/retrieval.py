@@ -16,8 +16,8 @@ They are a function of the two rows alone, so identical rows are exact ties (bro
 the BLAS form ``|x|^2 + |y|^2 - 2 x.y`` (:func:`squared_distances`) is not: OpenBLAS computes the product of a
 pair differently depending on where it falls in the tiling, so twin rows can differ in the last bit. They are
 never formed for a whole row: a float32 BLAS product with a proven error bound (:func:`_prefilter_bound`) decides
-every comparison except those within the bound of a relevant item's distance, and only those few (about 20-40
-per row) get their exact distance. Hence the floor of a leave-one-out ranking: one float32 product of N^2 x D
+every comparison except those within the bound of a relevant item's distance, and only those few (29 per row
+on average at N = 20,000, 19 of them the relevant items themselves) get their exact distance. Hence the floor of a leave-one-out ranking: one float32 product of N^2 x D
 multiply-adds plus one read of it.
 
 The older key-packing primitives (:func:`pack_keys`, :func:`sort_tags`, :func:`rank_relevant`, :func:`rank_rows`,
@@ -598,6 +598,17 @@ def evaluate(
         mAP=_nanmean(ap), p_at_5=_nanmean(p5), top1=_nanmean(hit1), ap=ap, p5=p5, top1_hits=hit1,
         n_queries=int(queries.shape[0]), n_without_relevant=n_without, recall=levels.copy(), precision=precision,
     )
+
+
+def warm_up() -> None:
+    """Load (or compile, once per machine) the compiled ranking kernel now: ~1 s on the first ranking of a fresh
+    process otherwise (numba's start-up plus its cache). Worker processes call it before forking their children,
+    which then inherit the loaded kernel."""
+    rng = np.random.default_rng(0)
+    X = rng.random((16, 4))
+    codes = np.arange(16) % 4
+    evaluate(X, codes)  # the float32 pre-filter specialisation
+    block_metrics(squared_distances(X), codes, np.arange(16))  # the float64 one
 
 
 def pr_curve(X: Any, labels: Any, weights: Any = None, *, recall_levels: Any = None, **masks: Any

@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 
 from celery import Celery
-from celery.signals import worker_process_init
+from celery.signals import worker_init, worker_process_init
 
 from service.config import Settings, get_settings
 
@@ -68,6 +68,15 @@ def configure(app: Celery, settings: Settings) -> Celery:
 
 
 app = configure(Celery("scalescope", include=["workers.tasks"]), get_settings())
+
+
+@worker_init.connect
+def _load_ranking_kernel(**_kwargs) -> None:
+    """In the worker's main process, before the pool forks: every child inherits the compiled ranking kernel
+    instead of paying numba's start-up (~1-3 s) inside its first analysis task's time limit."""
+    from service.retrieval import warm_up
+
+    warm_up()
 
 
 @worker_process_init.connect
