@@ -4,19 +4,28 @@ Ranking rule (binding for the whole project): gallery items are ordered by ascen
 broken by ascending index (a stable ranking). The query itself and items outside the gallery are never
 retrieved. A query with no relevant item (same label) in its gallery has AP = NaN and is left out of every mean.
 
-How ranking is made fast: each distance of a row is packed with its column index into ONE int64 sort key. A
-non-negative float64 viewed as an int64 orders exactly like the float, so clearing its lowest ``b`` bits and
-writing ``(index << 1) | irrelevant`` there gives unique keys whose order is (distance, index) -- the stable
-ranking -- with the relevance flag riding along. One row sort then gives every relevant item's rank at once; no
-argsort, no gather of labels. Distances closer than 2**-(52 - b) relative (b = bit length of N, plus 1; about
-1e-12 at N = 600) count as ties: they are below the rounding noise of any distance computation anyway.
+How ranking is done (:func:`block_metrics`, :func:`evaluate`): a relevant item's rank is 1 + the number of
+retrievable items ordered before it, so no row is sorted. A compiled kernel (``service/_ranking_kernel.py``,
+numba) makes one branch-free pass per distance row: it flags the items not farther than the row's last relevant
+item (typically a fifth of a row; everything after it cannot change AP, P@k, Top-1 or the PR curve), then places
+each flagged item among the ~20 sorted relevant distances (a vectorised count) and reads every rank from the
+resulting histogram. The order is exact: (float64 distance, column index), no tie tolerance.
 
-How ranking is made cheap (:func:`rank_relevant`): AP, P@k, Top-1 and the PR curve only depend on the items
-ranked up to a query's LAST relevant item, i.e. the keys <= the largest relevant key of the row (found by
-gathering the few relevant keys, no sort). Only those "survivors" (typically a fifth of a row) are compacted
-into padded rows and sorted; rows are grouped by a power-of-two width so that short rows sort in NumPy's fast
-small-array sorting network instead of a full-width sort. Ranks, hence every figure, are identical to sorting
-the whole row: every item after the last relevant one is irrelevant and cannot move a relevant item's rank.
+What :func:`evaluate` ranks: the direct squared distances ``sum_k (x_k - y_k)^2``, summed in order in float64.
+They are a function of the two rows alone, so identical rows are exact ties (broken by index, as the rule says);
+the BLAS form ``|x|^2 + |y|^2 - 2 x.y`` (:func:`squared_distances`) is not: OpenBLAS computes the product of a
+pair differently depending on where it falls in the tiling, so twin rows can differ in the last bit. They are
+never formed for a whole row: a float32 BLAS product with a proven error bound (:func:`_prefilter_bound`) decides
+every comparison except those within the bound of a relevant item's distance, and only those few (29 per row
+on average at N = 20,000, 19 of them the relevant items themselves) get their exact distance. Hence the floor of a leave-one-out ranking: one float32 product of N^2 x D
+multiply-adds plus one read of it.
+
+The older key-packing primitives (:func:`pack_keys`, :func:`sort_tags`, :func:`rank_relevant`, :func:`rank_rows`,
+:class:`SortedRanking`) are kept for their callers: each distance is packed with its column index into ONE int64
+sort key (a non-negative float64 viewed as an int64 orders like the float; its lowest ``b`` bits are replaced by
+``(index << 1) | irrelevant``, b = bit length of N, plus 1), so distances closer than 2**-(52 - b) relative
+(about 1e-12 at N = 600) count as ties there; :func:`rank_relevant` sorts only each row's survivors (the keys <=
+its last relevant key), grouped by power-of-two width.
 
 Shapes: descriptors X (N, D) with D = 2T for a single kind (scale i owns dimensions i and T + i); labels (N,);
 distances (Q, N) for Q queries (rows) against N gallery columns.
@@ -35,6 +44,8 @@ _EXCLUDED = np.int64(0x7FF0_0000_0000_0000)
 PAD_KEY = _EXCLUDED | np.int64(1)
 _MIN_WIDTH = 8  # narrowest padded row: P@5 and Top-1 read the first positions of every row
 DEFAULT_RECALL_LEVELS = np.linspace(0.0, 1.0, 11)  # the standard 11-point interpolated PR grid
+_PRODUCT_ROWS = 64  # query rows per distance product inside evaluate (see there)
+_PREFILTER_DTYPE = np.float32  # precision of evaluate's pre-filtering product (float64 works too, measured slower)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -89,8 +100,8 @@ def squared_distances(X: Any, Y: Any = None, weights: Any = None) -> np.ndarray:
     """Squared Euclidean distances (N, M) between rows of X (N, D) and Y (M, D) (Y defaults to X).
 
     With ``weights`` (T,) for D = 2T: d_w(x, y) = sum_i w_i [(x_i - y_i)^2 + (x_{T+i} - y_{T+i})^2].
-    Computed as |x|^2 + |y|^2 - 2 x.y (one BLAS product, clipped at 0): identical gallery rows give bit-identical
-    distances, so exact ties stay ties.
+    Computed as |x|^2 + |y|^2 - 2 x.y (one BLAS product, clipped at 0). Identical rows give equal distances only
+    up to the last bit (BLAS products depend on the tiling): :func:`evaluate` ranks the direct form instead.
     """
     A = _descriptors(X, "X")
     B = A if Y is None else _descriptors(Y, "Y")
@@ -404,9 +415,11 @@ def block_metrics(
     ``columns`` (C,) int (default all N shapes, C = N); a leading stack (..., ) ranks several variants of the same
     queries at once. ``codes`` (N,) int class codes of all shapes; ``gallery`` (N,) bool (default all) marks the
     retrievable shapes; the query itself is never retrieved. Ties are broken by column index (the project's
-    ranking rule); negative rounding residue ranks as 0 unless ``non_negative`` promises there is none.
-    P@5 uses k = min(5, gallery size).
+    ranking rule, exact in float64); negative rounding residue ranks as 0 (``non_negative`` is accepted for
+    compatibility: the compiled kernel clamps at no cost), NaN as +inf. P@5 uses k = min(5, gallery size).
+    Relevant items are the gallery columns of the query's class: ``columns`` should hold the whole gallery.
     """
+    del non_negative  # clamping only happens on the rare items nearer than a row's last relevant one
     D = np.asarray(distances, dtype=np.float64)
     codes = np.asarray(codes)
     n = codes.shape[0]
@@ -420,23 +433,96 @@ def block_metrics(
     lead = D.shape[:-2]
     stack = int(np.prod(lead)) if lead else 1
     levels = None if recall_levels is None else np.asarray(recall_levels, dtype=np.float64)
-    keys = pack_keys(D.reshape(stack, q, width), sort_tags(codes, rows, gallery, cols)[None], n,
-                     non_negative=non_negative).reshape(stack * q, width)
-    rel_pos, rel_valid = relevant_index(codes, rows, gallery, cols)
-    rel_flat = (rel_pos[None] + (np.arange(stack * q) * width).reshape(stack, q, 1)).reshape(stack * q, -1)
-    n_rel = np.tile(relevant_counts(codes, rows, gallery), stack)
-    ap, p5, hit1 = (np.full(stack * q, np.nan) for _ in range(3))
-    pr = None if levels is None else np.full((stack * q, levels.shape[0]), np.nan)
+    index = _BlockIndex(codes, gallery, cols)
     k5 = min(5, max(1, int(gallery.sum())))
-    for group, ranking in rank_relevant(keys, rel_flat, np.tile(rel_valid, (stack, 1)), n_rel):
-        ap[group] = ranking.average_precision()
-        p5[group] = ranking.precision_at(k5)
-        hit1[group] = ranking.precision_at(1)
-        if pr is not None:
-            pr[group] = ranking.interpolated_pr(levels)
+    ap, p5, hit1, pr = index.metrics(np.ascontiguousarray(D.reshape(stack * q, width)), rows, k5, levels)
     shape = lead + (q,)
     return BlockMetrics(ap.reshape(shape), p5.reshape(shape), hit1.reshape(shape),
                         None if pr is None else pr.reshape(shape + (levels.shape[0],)))
+
+
+class _BlockIndex:
+    """Where the relevant items of any query are among the C columns: the retrievable positions grouped by class
+    (built once per gallery, O(C log C)), plus the column indices that break ties."""
+
+    def __init__(self, codes: np.ndarray, gallery: np.ndarray, cols: np.ndarray | None) -> None:
+        n = codes.shape[0]
+        self.codes = codes.astype(np.int64, copy=False)
+        self.cols = np.arange(n, dtype=np.int64) if cols is None else cols
+        self.identity = cols is None
+        self.retrievable = np.ascontiguousarray(gallery[self.cols])
+        pos = np.flatnonzero(self.retrievable)
+        pos_codes = self.codes[self.cols[pos]]
+        self.rel_list = pos[np.argsort(pos_codes, kind="stable")].astype(np.int64)
+        counts = np.bincount(pos_codes, minlength=int(self.codes.max()) + 1)
+        self.class_len = counts.astype(np.int64)
+        self.class_start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self._order = None if self.identity else np.argsort(self.cols, kind="stable")
+
+    def own(self, rows: np.ndarray) -> np.ndarray:
+        """Position (Q,) of each query's own column, -1 where it is not a column."""
+        if self.identity:
+            return rows.astype(np.int64)
+        if self.cols.shape[0] == 0:
+            return np.full(rows.shape[0], -1, dtype=np.int64)
+        sorted_cols = self.cols[self._order]
+        at = np.minimum(np.searchsorted(sorted_cols, rows), self.cols.shape[0] - 1)
+        return np.where(sorted_cols[at] == rows, self._order[at], -1).astype(np.int64)
+
+    def metrics(self, values: np.ndarray, rows: np.ndarray, k5: int, levels: np.ndarray | None, *,
+                exact: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None):
+        """(ap, p5, top1, pr) of the rows of ``values``: distances (V * Q, C) ranked as given, or with ``exact`` =
+        (X (Q, K), Y (C, K), |x|^2 (Q,), |y|^2 (C,), bound (Q,)) products x.y (Q, C) that only pre-filter the
+        ranking by the direct distances of X and Y rows (mode 1 of :mod:`service._ranking_kernel`)."""
+        from service._ranking_kernel import rank_block  # numba compiles (or loads its cache) on first use
+
+        q = rows.shape[0]
+        m = values.shape[0] if exact is None else q
+        q_codes = self.codes[rows]
+        lv = np.zeros(0) if levels is None else np.ascontiguousarray(levels, dtype=np.float64)
+        ap, p5, hit1 = np.empty(m), np.empty(m), np.empty(m)
+        pr = np.empty((m, lv.shape[0]))
+        if exact is None:
+            dummy = np.zeros(1)
+            rows_x = cols_y = np.zeros((1, 1))
+            sqa = sqb = bound = dummy
+        else:
+            rows_x, cols_y, sqa, sqb, bound = exact
+        rank_block(values, 0 if exact is None else 1, rows_x, cols_y, sqa, sqb, bound, q, self.cols,
+                   self.retrievable, self.own(rows), self.rel_list, self.class_start[q_codes],
+                   self.class_len[q_codes], k5, lv, ap, p5, hit1, pr)
+        return ap, p5, hit1, (None if levels is None else pr)
+
+
+def _gamma(n: int, u: float) -> float:
+    """Higham's gamma_n = n u / (1 - n u): bound on the relative error of n floating-point operations."""
+    return n * u / (1.0 - n * u)
+
+
+def _prefilter_bound(sq_rows: np.ndarray, sq_cols_max: float, dims: int, dtype: type, max_abs: float
+                     ) -> np.ndarray:
+    """Proven bound (Q,) on |a - e| for every column of each query row, where e = sum_k (x_k - y_k)^2 (float64,
+    in order) and a = (-2 p + |x|^2) + |y|^2 (float64) with p the BLAS product x.y in ``dtype``.
+
+    Standard bounds (Higham, ch. 3), for any summation order of the BLAS, with S = |x|^2 + |y|^2 >= 2 |x.y|:
+    p in precision u from inputs rounded to it: |p - x.y| <= alpha |x||y|, alpha = gamma_K (1+u)^2 + 2u + u^2
+    (no input rounding in float64); the float64 norms: beta = gamma_K(u64); the two float64 additions forming a:
+    5 u64 (1 + alpha + beta) S; so |a - d| <= (alpha + beta + 5 u64 (1 + alpha + beta)) S for d the exact
+    distance. The direct sum of K non-negative terms each with 3 roundings: |e - d| <= gamma_{K+3}(u64) d, d <= 2S.
+    Plus an absolute term for underflow (gradual or flushed) in either. Doubled: that also covers the rounding of
+    the comparisons a +- bound in the kernel.
+    """
+    u64 = 2.0 ** -53
+    if dtype is np.float32:
+        u, tiny = 2.0 ** -24, 2.0 ** -126
+        alpha = _gamma(dims, u) * (1 + u) ** 2 + 2 * u + u * u
+    else:
+        u, tiny = u64, 2.0 ** -1022
+        alpha = _gamma(dims, u)
+    beta = _gamma(dims, u64)
+    rel = alpha + beta + 5 * u64 * (1 + alpha + beta) + 2 * _gamma(dims + 3, u64)
+    S = (sq_rows + sq_cols_max) * (1 + 4 * beta)  # the computed norms are within beta of the true ones
+    return 2.0 * (rel * S + 8 * dims * tiny * (max_abs + 1.0) ** 2)
 
 
 def evaluate(
@@ -452,8 +538,9 @@ def evaluate(
     """Leave-one-out retrieval of descriptors X (N, D) with ``labels`` (N,).
 
     Each query (``query_mask``, default all) ranks the gallery (``gallery_mask``, default all) minus itself by
-    squared (optionally per-scale ``weights`` (T,)) distance. Queries are processed ``block_size`` rows at a time
-    (:func:`block_metrics`), so at most (block_size, N) distances exist at once. The PR curve is the mean over
+    squared (optionally per-scale ``weights`` (T,)) distance, the direct form sum_k (x_k - y_k)^2 of the
+    sqrt(w)-scaled rows (module docstring), ties by index. Queries are processed ``block_size`` rows at a time
+    (the PR curve is summed per block), with products of at most 64 x N float32 values at once. The PR curve is the mean over
     scored queries of the interpolated precision at ``recall_levels`` (default the 11-point grid 0, 0.1, ..., 1).
     """
     A = _descriptors(X)
@@ -477,12 +564,33 @@ def evaluate(
     pr_sum = np.zeros(levels.shape[0])
     gallery_idx = np.flatnonzero(gallery)
     G = A[gallery_idx]
+    # Ranked: the direct distances sum_k (x_k - y_k)^2 (identical rows give identical distances, so ties go by
+    # index as the rule says). Computed: one BLAS product per block, in float32 when the values allow it (half
+    # the time of float64), which with a proven error bound settles every comparison but those within the bound
+    # of a relevant item's distance; the kernel computes the exact distance for those few (module docstring of
+    # service/_ranking_kernel.py).
+    max_abs = float(np.abs(A).max())
+    # float32 products cannot overflow below 2**60, and above 2**-40 their underflow term (2**-126) stays far below
+    # the distances (tinier values would make every item undecided: correct, but slow).
+    dtype = _PREFILTER_DTYPE if 2.0 ** -40 <= max_abs <= 2.0 ** 60 else np.float64
+    G_low = G.astype(dtype)
+    sq_g = np.einsum("ij,ij->i", G, G)
+    sq_g_max = float(sq_g.max()) if sq_g.size else 0.0
+    index = _BlockIndex(codes, gallery, gallery_idx)
+    k5 = min(5, max(1, int(gallery.sum())))
     for start in range(0, queries.shape[0], block_size):
         rows = queries[start:start + block_size]
-        block = block_metrics(squared_distances(A[rows], G), codes, rows, gallery=gallery, columns=gallery_idx,
-                              recall_levels=levels, non_negative=True)
-        ap[rows], p5[rows], hit1[rows] = block.ap, block.p5, block.top1
-        pr_sum += np.nansum(block.pr, axis=0)
+        block_pr = np.empty((rows.shape[0], levels.shape[0]))
+        # The product of at most _PRODUCT_ROWS rows at a time (5 MB at N = 20,000 in float32): the kernel then
+        # reads it from cache rather than memory (see bench/README.md, "Ranking kernel").
+        for sub in range(0, rows.shape[0], _PRODUCT_ROWS):
+            part = rows[sub:sub + _PRODUCT_ROWS]
+            Q = A[part]
+            sq_q = np.einsum("ij,ij->i", Q, Q)
+            bound = _prefilter_bound(sq_q, sq_g_max, A.shape[1], dtype, max_abs)
+            r = index.metrics(Q.astype(dtype) @ G_low.T, part, k5, levels, exact=(Q, G, sq_q, sq_g, bound))
+            ap[part], p5[part], hit1[part], block_pr[sub:sub + part.shape[0]] = r
+        pr_sum += np.nansum(block_pr, axis=0)  # summed per block_size rows, as block_metrics' callers do
     n_scored = int(np.isfinite(ap[queries]).sum())
     n_without = int(queries.shape[0] - n_scored)
     precision = pr_sum / n_scored if n_scored else np.full(levels.shape[0], np.nan)
@@ -490,6 +598,17 @@ def evaluate(
         mAP=_nanmean(ap), p_at_5=_nanmean(p5), top1=_nanmean(hit1), ap=ap, p5=p5, top1_hits=hit1,
         n_queries=int(queries.shape[0]), n_without_relevant=n_without, recall=levels.copy(), precision=precision,
     )
+
+
+def warm_up() -> None:
+    """Load (or compile, once per machine) the compiled ranking kernel now: ~1 s on the first ranking of a fresh
+    process otherwise (numba's start-up plus its cache). Worker processes call it before forking their children,
+    which then inherit the loaded kernel."""
+    rng = np.random.default_rng(0)
+    X = rng.random((16, 4))
+    codes = np.arange(16) % 4
+    evaluate(X, codes)  # the float32 pre-filter specialisation
+    block_metrics(squared_distances(X), codes, np.arange(16))  # the float64 one
 
 
 def pr_curve(X: Any, labels: Any, weights: Any = None, *, recall_levels: Any = None, **masks: Any
