@@ -307,3 +307,16 @@ def descriptor_sets(
                 out[p] = pool(responses[:, start:start + p.T])
                 start += p.T
     return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Scale maps: which scale each dimension of a global descriptor belongs to
+
+
+def scale_map(params: DescriptorParams) -> np.ndarray:
+    """(D,) int: the scale of every dimension of ``params``' global descriptor.
+
+    HKS and WKS use the pooled layout [means over T scales, maxes over T scales]: dimension d -> d mod T.
+    """
+    D = 2 * params.T
+    return np.arange(D, dtype=np.int64) % params.T

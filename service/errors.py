@@ -115,3 +115,74 @@ class DuplicateNameError(ScaleScopeError):
 
     code = "duplicate_name"
     http_status = 409
+
+
+class DescriptorImportError(ScaleScopeError):
+    """An imported descriptor matrix (.npz) that cannot be used: the message names the problem.
+
+    Nothing is stored when one is raised (an earlier import of the same NAME is untouched).
+    """
+
+    code = "descriptor_invalid"
+    http_status = 422
+
+
+class DescriptorFileNotNpzError(DescriptorImportError):
+    code = "descriptor_not_npz"
+
+
+class DescriptorMissingArrayError(DescriptorImportError):
+    code = "descriptor_missing_array"
+
+
+class DescriptorArrayError(DescriptorImportError):
+    """An array of the wrong rank or dtype (e.g. X not 2-D float32/float64, names not strings)."""
+
+    code = "descriptor_bad_array"
+
+
+class DescriptorLengthMismatchError(DescriptorImportError):
+    code = "descriptor_length_mismatch"
+
+
+class DescriptorDuplicateNamesError(DescriptorImportError):
+    code = "descriptor_duplicate_names"
+
+
+class DescriptorNonFiniteError(DescriptorImportError):
+    code = "descriptor_non_finite"
+
+
+class DescriptorOddDimensionError(DescriptorImportError):
+    code = "descriptor_odd_dimension"
+
+
+class DescriptorScalesError(DescriptorImportError):
+    """``scales`` of the wrong length, out of [0, S), not integers, or a scale without any dimension."""
+
+    code = "descriptor_bad_scales"
+
+
+class DescriptorEmptyScaleError(DescriptorScalesError):
+    code = "descriptor_empty_scale"
+
+
+class DescriptorTooFewShapesError(DescriptorImportError):
+    code = "descriptor_too_few_shapes"
+
+
+class DescriptorNameError(DescriptorImportError):
+    """The NAME of an imported set is empty, too long or unprintable, or matches an existing shape ambiguously."""
+
+    code = "descriptor_name_invalid"
+
+
+class DescriptorReservedNameError(DescriptorNameError):
+    """The NAME is a built-in descriptor family (HKS, WKS, SIHKS, ShapeDNA)."""
+
+    code = "descriptor_reserved_name"
+
+
+class DescriptorFileTooLargeError(DescriptorImportError):
+    code = "file_too_large"
+    http_status = 413
