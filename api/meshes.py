@@ -174,11 +174,14 @@ def delete_mesh(mesh_id: int):
               content_type="application/octet-stream")
 @error_responses(blp, 404)
 def download_mesh(mesh_id: int):
-    """The uploaded file exactly as stored."""
+    """The uploaded file exactly as stored (404 `no_mesh_file` for a descriptor-only shape)."""
     with db() as session:
         row = session.execute(select(Mesh.data, Mesh.format, Mesh.name).where(Mesh.id == mesh_id)).one_or_none()
         if row is None:
             raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
+        if row.data is None:
+            raise Problem(404, f"shape {mesh_id} ({row.name!r}) is descriptor-only: it was imported with a "
+                               "descriptor matrix and has no mesh file", code="no_mesh_file")
     return send_file(io.BytesIO(row.data), mimetype=MEDIA_TYPES.get(row.format, "application/octet-stream"),
                      as_attachment=True, download_name=row.name or f"mesh-{mesh_id}.{row.format}")
 

@@ -83,8 +83,10 @@ class Mesh(ma.Schema):
     dataset_id = fields.Integer(required=True)
     name = fields.String(required=True)
     label = fields.String(allow_none=True, required=True, metadata={"description": "class label"})
-    sha256 = fields.String(required=True)
-    format = fields.String(required=True)
+    sha256 = fields.String(allow_none=True, required=True,
+                           metadata={"description": "null for a descriptor-only shape (imported, no file)"})
+    format = fields.String(allow_none=True, required=True,
+                           metadata={"description": "null for a descriptor-only shape (imported, no file)"})
     status = fields.String(required=True, validate=validate.OneOf(("queued", "computing", "done", "failed")))
     error = fields.String(allow_none=True, required=True)
     error_code = fields.String(allow_none=True, required=True)
@@ -122,6 +124,39 @@ class MeshUpload(ma.Schema):
 class UploadAccepted(ma.Schema):
     id = fields.Integer(required=True, metadata={"description": "the first uploaded mesh (see Location)"})
     meshes = fields.List(fields.Nested(Mesh), required=True)
+
+
+# ---------------------------------------------------------------- imported descriptor sets
+class DescriptorUpload(ma.Schema):
+    file = FileField(required=True, metadata={"description": "the .npz: names (N,), labels (N,), X (N, D), "
+                                                             "optional scales (D,)"})
+    name = fields.String(required=True, validate=validate.Length(1, 128),
+                         metadata={"description": "the descriptor's NAME (an earlier NAME is replaced)"})
+
+
+class DescriptorSet(ma.Schema):
+    id = fields.Integer(required=True)
+    dataset_id = fields.Integer(required=True)
+    name = fields.String(required=True)
+    source = fields.String(required=True, metadata={"description": "import"})
+    n_shapes = fields.Integer(required=True, metadata={"description": "N, rows of the matrix"})
+    n_dims = fields.Integer(required=True, metadata={"description": "D, dimensions"})
+    n_scales = fields.Integer(required=True, metadata={"description": "S, number of scales"})
+    scales = fields.List(fields.Integer(), required=True, metadata={"description": "(D,) scale of each dimension"})
+    created_at = fields.DateTime(required=True)
+    updated_at = fields.DateTime(required=True)
+
+
+class DescriptorImported(DescriptorSet):
+    matched = fields.Integer(required=True, metadata={"description": "rows attached to shapes already stored"})
+    created = fields.Integer(required=True, metadata={"description": "new descriptor-only shapes (no file)"})
+    removed = fields.Integer(required=True,
+                             metadata={"description": "descriptor-only shapes of the replaced set not in the file"})
+    replaced = fields.Boolean(required=True, metadata={"description": "an earlier set of this NAME was replaced"})
+
+
+class DescriptorSetList(ma.Schema):
+    items = fields.List(fields.Nested(DescriptorSet), required=True)
 
 
 # ---------------------------------------------------------------- neighbours and search

@@ -96,6 +96,8 @@ def check_set_name(name: Any) -> str:
 
 
 def _strings(value: Any, what: str) -> np.ndarray:
+    if isinstance(value, (list, tuple)) and not all(isinstance(x, str) for x in value):
+        raise DescriptorArrayError(f"{what} must hold strings only")  # NumPy would turn 1 into '1' silently
     arr = np.asarray(value)
     if arr.dtype.kind == "S":  # bytes written by Python 2-era code or np.bytes_: UTF-8 text
         try:

@@ -98,6 +98,9 @@ def claim_meshes(mesh_ids: Sequence[int], *, hks_c: str = "4pi2", K: int | None 
     with session_scope(settings) as session:
         for mesh_id in mesh_ids:
             mesh = repo.require_mesh(session, mesh_id)
+            if mesh.sha256 is None:  # a descriptor-only shape (imported): no file, nothing to compute
+                works.append(None)
+                continue
             stored_spectrum = repo.has_spectrum(session, mesh_id, k_max)
             if mesh.status == "done" and stored_spectrum and keys <= repo.descriptor_keys(session, mesh_id):
                 works.append(None)
@@ -366,7 +369,8 @@ def make_mesh_provider(settings: Settings, dataset_id: int) -> Callable[[str], A
         from service.mesh import load_mesh
 
         with session_scope(settings) as session:
-            meshes, _ = repo.list_meshes(session, dataset_id=dataset_id, status="done", label=class_name, limit=1)
+            meshes, _ = repo.list_meshes(session, dataset_id=dataset_id, status="done", label=class_name, limit=None)
+            meshes = [m for m in meshes if m.sha256 is not None]  # descriptor-only shapes have no mesh to draw
             if not meshes:
                 return None
             mesh_id = meshes[0].id

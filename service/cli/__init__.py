@@ -17,6 +17,7 @@ _COMMAND_MODULES = [
     "service.cli.server",
     "service.cli.upload",
     "service.cli.bench",
+    "service.cli.descriptors",
 ]
 
 

@@ -732,7 +732,7 @@ def _insert_descriptors_generic(session: Session, mesh_ids: np.ndarray, key: str
 
 def import_descriptor_set(session: Session, dataset: Dataset, name: str, names: Any, labels: Any, X: Any,
                           scales: Any = None, *, progress: Callable[[int, int], None] | None = None,
-                          n_scales: int | None = None) -> DescriptorSet:
+                          n_scales: int | None = None, stats: dict | None = None) -> DescriptorSet:
     """Store an imported descriptor matrix as set ``name`` of ``dataset`` (replacing an earlier ``name``).
 
     ``names`` (N,) str, ``labels`` (N,) str ('' = unlabelled), ``X`` (N, D) float32/float64, ``scales`` (D,) int
@@ -742,7 +742,9 @@ def import_descriptor_set(session: Session, dataset: Dataset, name: str, names: 
     at the next positions, in file order. A previous set ``name`` is deleted first, in the same transaction,
     and descriptor-only shapes left without any descriptor are removed with it: the caller's commit makes the
     replacement visible at once, a rollback leaves the previous set intact. ``progress(done, total)`` is called
-    after every batch (total = shapes created + descriptor rows).
+    after every batch (total = shapes created + descriptor rows). ``stats``, when given, receives ``matched``
+    (rows attached to stored meshes), ``created`` (new descriptor-only shapes), ``removed`` (descriptor-only
+    shapes of the replaced set that the new file no longer names) and ``replaced`` (bool).
     """
     from service.descriptor_files import check_set_name, validate_descriptor_arrays
 
@@ -764,6 +766,7 @@ def import_descriptor_set(session: Session, dataset: Dataset, name: str, names: 
             progress(done, total)
 
     replaced = get_descriptor_set(session, dataset.id, name)
+    gone = np.zeros(0, dtype=np.int64)
     if replaced is not None:
         in_dataset = select(Mesh.id).where(Mesh.dataset_id == dataset.id).scalar_subquery()
         session.execute(delete(Descriptor).where(Descriptor.key == name, Descriptor.mesh_id.in_(in_dataset)),
@@ -807,6 +810,9 @@ def import_descriptor_set(session: Session, dataset: Dataset, name: str, names: 
     session.flush()
     bump_dataset_version(session, dataset.id)
     session.expire_all()  # rows written behind the ORM's back (COPY, bulk deletes)
+    if stats is not None:
+        stats.update(matched=N - int(new_rows.size), created=int(new_rows.size), removed=int(gone.size),
+                     replaced=replaced is not None)
     return row
 
 
