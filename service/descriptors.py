@@ -1,4 +1,4 @@
-"""Heat and Wave Kernel Signatures (HKS, WKS) and their pooled global descriptors.
+"""Spectral descriptor families: HKS, WKS (the paper's), SI-HKS and ShapeDNA, and their global descriptors.
 
 Defaults follow the paper to the letter (see ``/work/shared/paper``):
 
@@ -10,6 +10,21 @@ Defaults follow the paper to the letter (see ``/work/shared/paper``):
   by 2 sigma at each end.
 - Global descriptor: [vertex mean over scales 0..T-1, vertex max over scales 0..T-1] / L2 norm, shape (2T,):
   scale i owns dimensions i and T + i.
+- SI-HKS (Bronstein and Kokkinos, CVPR 2010): the HKS sampled at t = alpha^tau, alpha = 2, tau on the fixed
+  grid ``SIHKS_TAU_MIN + j / 16`` up to ``SIHKS_TAU_MAX`` (-24 to 16: 641 samples, t from 6e-8 to 65536 in the
+  mesh's units), log, forward difference in tau, magnitude of the DFT along tau, the T lowest frequencies kept
+  (default ``SIHKS_T`` = 16) as the scales; pooled and unit-normalised like HKS, shape (2T,). Scaling a shape by
+  beta divides its eigenvalues by beta^2 (a shift of tau by 2 log_alpha beta) and its phi^2 by beta^2 (a constant
+  in log): the difference removes the constant, the DFT magnitude the shift. Named deviation
+  (``decay="lambda1"``, the default): the HKS is multiplied by exp(lambda_1 t) before the log, so that the
+  signal tends to the constant log phi_1^2 at large t instead of falling like -lambda_1 t; the derivative then
+  vanishes at both ends of the grid and the shift is (numerically) circular. ``decay="none"`` is the plain
+  log-HKS, whose derivative grows without bound at large t and is cut by the grid's end.
+- ShapeDNA (Reuter et al. 2006): the K positive eigenvalues times the surface area (sum of the lumped mass),
+  each divided by its 1-based index (LaPy's ``normalize_ev`` + ``reweight_ev``), shape (K,), not normalised;
+  global only. Its T scales (default ``SHAPEDNA_T`` = 20) are bands of consecutive eigenvalues.
+
+Every family's dimension-to-scale map is :func:`scale_map`.
 
 Every descriptor of a shape is a linear map of ``phi**2`` (n, K): per-vertex descriptors are ``phi**2 @ F``
 with a filter matrix F (K, T) that depends only on the eigenvalues, which is what makes one spectrum at K_max
@@ -21,6 +36,7 @@ Spectrum objects are duck-typed: anything with ``eigenvalues`` (K,) ascending po
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections.abc import Iterable, Sequence
@@ -29,7 +45,16 @@ from typing import Any
 
 import numpy as np
 
-KINDS = ("HKS", "WKS")
+KINDS = ("HKS", "WKS")  # the paper's families: the sensitivity grid and HKS+WKS are computed for these
+FAMILIES = ("HKS", "WKS", "SIHKS", "ShapeDNA")  # every built-in family (stored by the workers)
+_FAMILY_BY_UPPER = {f.upper(): f for f in FAMILIES}
+# SI-HKS grid: t = alpha^tau, tau = SIHKS_TAU_MIN + j * SIHKS_TAU_STEP, j = 0 .. (max - min) / step
+SIHKS_ALPHA = 2.0
+SIHKS_TAU_STEP = 1.0 / 16.0
+SIHKS_TAU_MIN, SIHKS_TAU_MAX = -24.0, 16.0
+SIHKS_DECAY_RULES = ("lambda1", "none")
+SIHKS_T = 16  # frequencies kept (scales) of the stored SI-HKS
+SHAPEDNA_T = 20  # eigenvalue bands (scales) of the stored ShapeDNA
 # Names of the HKS time-range constant c in t in [c / lambda_K, c / lambda_1].
 HKS_CONSTANTS: dict[str, float] = {"4pi2": 4.0 * math.pi**2, "4ln10": 4.0 * math.log(10.0)}
 WKS_SIGMA_RULES = ("paper", "pyfm")
@@ -37,6 +62,7 @@ WKS_SIGMA_RULES = ("paper", "pyfm")
 SENSITIVITY_GRID: list[tuple[int, int]] = [(K, T) for K in (50, 100, 150) for T in (16, 32, 64)]
 
 _KEY_RE = re.compile(r"^(HKS|WKS)/K(\d+)/T(\d+)/(c|sigma)=([A-Za-z0-9_]+)$")
+_PLAIN_KEY_RE = re.compile(r"^(SIHKS|ShapeDNA)/K(\d+)/T(\d+)$")
 
 
 def _check_int(name: str, value: Any, minimum: int) -> int:
@@ -52,8 +78,10 @@ def _check_int(name: str, value: Any, minimum: int) -> int:
 class DescriptorParams:
     """One descriptor configuration: kind, number of eigenpairs K, number of scales T and the range options.
 
-    The option that does not apply to ``kind`` is reset to its default (a WKS does not depend on ``hks_c``),
-    so equal descriptors compare and hash equal and :attr:`key` round-trips through :meth:`from_key`.
+    ``kind`` is one of :data:`FAMILIES` (case-insensitive). For SIHKS, T is the number of DFT frequencies kept;
+    for ShapeDNA the number of eigenvalue bands (T <= K). The option that does not apply to ``kind`` is reset
+    to its default (a WKS does not depend on ``hks_c``; SIHKS and ShapeDNA on neither), so equal descriptors
+    compare and hash equal and :attr:`key` round-trips through :meth:`from_key`.
     """
 
     kind: str
@@ -63,9 +91,9 @@ class DescriptorParams:
     wks_sigma: str = "paper"
 
     def __post_init__(self) -> None:
-        kind = self.kind.upper() if isinstance(self.kind, str) else self.kind
-        if kind not in KINDS:
-            raise ValueError(f"descriptor kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        kind = _FAMILY_BY_UPPER.get(self.kind.upper()) if isinstance(self.kind, str) else None
+        if kind is None:
+            raise ValueError(f"descriptor kind must be one of {', '.join(FAMILIES)}, got {self.kind!r}")
         # K >= 2: WKS needs a non-empty energy range [log lambda_1, log lambda_K]; T >= 2: a grid, not a point.
         K = _check_int("K (number of eigenpairs)", self.K, 2)
         T = _check_int("T (number of scales)", self.T, 2)
@@ -73,27 +101,44 @@ class DescriptorParams:
             raise ValueError(f"hks_c must be one of {', '.join(HKS_CONSTANTS)}, got {self.hks_c!r}")
         if self.wks_sigma not in WKS_SIGMA_RULES:
             raise ValueError(f"wks_sigma must be one of {', '.join(WKS_SIGMA_RULES)}, got {self.wks_sigma!r}")
+        if kind == "ShapeDNA" and T > K:
+            raise ValueError(f"ShapeDNA has K = {K} eigenvalues: at most {K} bands (T), got T = {T}")
+        if kind == "SIHKS" and T > _sihks_n_freq():
+            raise ValueError(f"SI-HKS has {_sihks_n_freq()} frequencies on its grid: T <= {_sihks_n_freq()}")
         object.__setattr__(self, "kind", kind)
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "T", T)
-        if kind == "HKS":
+        if kind != "WKS":
             object.__setattr__(self, "wks_sigma", "paper")
-        else:
+        if kind != "HKS":
             object.__setattr__(self, "hks_c", "4pi2")
 
     @property
     def key(self) -> str:
-        """Stable string, e.g. ``HKS/K100/T32/c=4pi2`` or ``WKS/K100/T32/sigma=paper``."""
+        """Stable string: ``HKS/K100/T32/c=4pi2``, ``WKS/K100/T32/sigma=paper``, ``SIHKS/K100/T16``,
+        ``ShapeDNA/K100/T20``."""
+        if self.kind in ("SIHKS", "ShapeDNA"):
+            return f"{self.kind}/K{self.K}/T{self.T}"
         option = f"c={self.hks_c}" if self.kind == "HKS" else f"sigma={self.wks_sigma}"
         return f"{self.kind}/K{self.K}/T{self.T}/{option}"
+
+    @property
+    def n_dims(self) -> int:
+        """D, the length of the global descriptor: 2T (pooled families) or K (ShapeDNA)."""
+        return self.K if self.kind == "ShapeDNA" else 2 * self.T
 
     @classmethod
     def from_key(cls, key: str) -> DescriptorParams:
         """Inverse of :attr:`key`; ValueError for anything else."""
+        plain = _PLAIN_KEY_RE.match(key) if isinstance(key, str) else None
+        if plain is not None:
+            kind, K, T = plain.groups()
+            return cls(kind, int(K), int(T))
         match = _KEY_RE.match(key) if isinstance(key, str) else None
         if match is None:
             raise ValueError(
-                f"not a descriptor key: {key!r} (expected e.g. 'HKS/K100/T32/c=4pi2' or 'WKS/K100/T32/sigma=paper')"
+                f"not a descriptor key: {key!r} (expected e.g. 'HKS/K100/T32/c=4pi2', 'WKS/K100/T32/sigma=paper', "
+                "'SIHKS/K100/T16' or 'ShapeDNA/K100/T20')"
             )
         kind, K, T, option, value = match.groups()
         if (kind == "HKS") != (option == "c"):
@@ -205,6 +250,93 @@ def wks(evals: Any, evecs: Any, T: int, sigma_rule: str = "paper") -> np.ndarray
     return np.square(phi) @ wks_filters(lam, T, sigma_rule)
 
 
+def sihks_taus(tau_min: float = SIHKS_TAU_MIN, tau_max: float = SIHKS_TAU_MAX,
+               step: float = SIHKS_TAU_STEP) -> np.ndarray:
+    """The SI-HKS grid of log-times tau (L,): ``tau_min + j * step`` up to ``tau_max`` (641 samples by default)."""
+    n = int(round((tau_max - tau_min) / step)) + 1
+    if n < 3:
+        raise ValueError("the SI-HKS tau grid needs at least 3 samples")
+    return tau_min + step * np.arange(n)
+
+
+def _sihks_n_freq() -> int:
+    # frequencies of the real DFT of the (L - 1) differences of the default grid
+    return (sihks_taus().size - 1) // 2 + 1
+
+
+def sihks(evals: Any, evecs: Any, T: int = SIHKS_T, *, alpha: float = SIHKS_ALPHA,
+          tau_min: float = SIHKS_TAU_MIN, tau_max: float = SIHKS_TAU_MAX, step: float = SIHKS_TAU_STEP,
+          decay: str = "lambda1") -> np.ndarray:
+    """Scale-invariant HKS (n, T): |DFT_tau(d/dtau log HKS(x, alpha^tau))| at the T lowest frequencies.
+
+    ``evals`` (K,) positive ascending, ``evecs`` (n, K) M-orthonormal. The grid and the ``decay`` option are in
+    the module docstring. h (n, L) = phi^2 @ exp(-(lambda - lambda_1) t) for ``decay="lambda1"``; the forward
+    difference of log h (n, L - 1) goes through the DFT along tau (numpy.fft's convention, only the T kept
+    frequencies formed) and the magnitudes of frequencies 0..T-1 are kept (frequency 0 = log h(end) -
+    log h(start)). Dimensionless.
+    """
+    lam, phi = _check_pairs(evals, evecs)
+    T = _check_T(T)
+    if decay not in SIHKS_DECAY_RULES:
+        raise ValueError(f"decay must be one of {', '.join(SIHKS_DECAY_RULES)}, got {decay!r}")
+    if not (alpha > 1.0 and math.isfinite(alpha)):
+        raise ValueError(f"alpha must be a finite number > 1, got {alpha!r}")
+    t = alpha ** sihks_taus(tau_min, tau_max, step)
+    n_freq = (t.size - 1) // 2 + 1
+    if T > n_freq:
+        raise ValueError(f"the tau grid has {t.size} samples: at most {n_freq} frequencies, got T = {T}")
+    return _sihks_from_heat(np.square(phi) @ _sihks_kernel(lam, t, decay), T)
+
+
+def _sihks_kernel(lam: np.ndarray, t: np.ndarray, decay: str) -> np.ndarray:
+    """(K, L) exp(-(lambda_k - lambda_1) t_j) (``decay="lambda1"``) or exp(-lambda_k t_j) (``"none"``)."""
+    shifted = lam - lam[0] if decay == "lambda1" else lam
+    return np.exp(-np.outer(shifted, t))
+
+
+@functools.lru_cache(maxsize=16)
+def _difference_dft(L: int, T: int) -> np.ndarray:
+    """(L, 2T) real matrix M with x @ M = [Re, Im] of DFT_N(diff(x))[:T], N = L - 1 (numpy.fft's convention).
+
+    The DFT of the forward difference is linear in x: only the T kept frequencies are formed (one product)
+    instead of a full FFT of every vertex's N samples.
+    """
+    N = L - 1
+    W = np.exp(-2j * np.pi * np.outer(np.arange(N), np.arange(T)) / N)  # (N, T)
+    M = np.zeros((L, T), dtype=np.complex128)
+    M[1:] += W  # sum_n x_{n+1} W_n
+    M[:-1] -= W  # - sum_n x_n W_n
+    out = np.concatenate([M.real, M.imag], axis=1)
+    out.setflags(write=False)
+    return out
+
+
+def _sihks_from_heat(h: np.ndarray, T: int) -> np.ndarray:
+    """(n, T) |DFT(diff(log h))| at frequencies 0..T-1 from the (n, L) heat signal h."""
+    # floor: a vertex on a nodal line of phi_1 would otherwise take log(0) once the other modes have decayed
+    log_h = np.log(np.maximum(h, np.finfo(np.float64).tiny))
+    parts = log_h @ _difference_dft(h.shape[1], T)
+    return np.hypot(parts[:, :T], parts[:, T:])
+
+
+def surface_area(spectrum: Any) -> float:
+    """Total surface area of a spectrum's mesh: the sum of its lumped mass (n,) (area units)."""
+    mass = np.asarray(spectrum.mass, dtype=np.float64)
+    area = float(mass.sum())
+    if not (math.isfinite(area) and area > 0):
+        raise ValueError("the spectrum's mass does not sum to a positive area")
+    return area
+
+
+def shapedna(evals: Any, area: float) -> np.ndarray:
+    """ShapeDNA (K,): lambda_k * area / k for the K positive eigenvalues, k = 1..K (LaPy's ``normalize_ev``
+    with method "geometry" on a surface, then ``reweight_ev``). Dimensionless (eigenvalues are 1 / area)."""
+    lam = _check_evals(evals)
+    if not (math.isfinite(area) and area > 0):
+        raise ValueError(f"the surface area must be positive, got {area!r}")
+    return lam * float(area) / np.arange(1, lam.size + 1)
+
+
 def _leading_pairs(spectrum: Any, K: int) -> tuple[np.ndarray, np.ndarray]:
     """The first K eigenpairs of a spectrum (truncation: lower K is a prefix of the same solve)."""
     lam = np.asarray(spectrum.eigenvalues, dtype=np.float64)
@@ -221,8 +353,15 @@ def _filters(lam: np.ndarray, params: DescriptorParams) -> np.ndarray:
 
 
 def per_vertex(spectrum: Any, params: DescriptorParams) -> np.ndarray:
-    """Per-vertex descriptor (n, T) of ``params.kind`` from the first ``params.K`` eigenpairs of ``spectrum``."""
+    """Per-vertex descriptor (n, T) of ``params.kind`` from the first ``params.K`` eigenpairs of ``spectrum``.
+
+    ShapeDNA is a global descriptor only (ValueError).
+    """
+    if params.kind == "ShapeDNA":
+        raise ValueError("ShapeDNA is global only: it has no per-vertex descriptor")
     lam, phi = _leading_pairs(spectrum, params.K)
+    if params.kind == "SIHKS":
+        return sihks(lam, phi, params.T)
     return np.square(phi) @ _filters(lam, params)
 
 
@@ -246,7 +385,12 @@ def pool(per_vertex_descriptor: Any) -> np.ndarray:
 
 
 def global_descriptor(spectrum: Any, params: DescriptorParams) -> np.ndarray:
-    """Unit global descriptor (2T,) of one shape."""
+    """Global descriptor of one shape: unit (2T,) for HKS/WKS/SIHKS, (K,) ShapeDNA (from eigenvalues + mass)."""
+    if params.kind == "ShapeDNA":
+        lam = np.asarray(spectrum.eigenvalues, dtype=np.float64)
+        if lam.ndim != 1 or params.K > lam.size:
+            raise ValueError(f"the spectrum has {lam.size} eigenpairs, fewer than the K = {params.K} requested")
+        return shapedna(lam[:params.K], surface_area(spectrum))
     return pool(per_vertex(spectrum, params))
 
 
@@ -316,7 +460,36 @@ def descriptor_sets(
 def scale_map(params: DescriptorParams) -> np.ndarray:
     """(D,) int: the scale of every dimension of ``params``' global descriptor.
 
-    HKS and WKS use the pooled layout [means over T scales, maxes over T scales]: dimension d -> d mod T.
+    HKS, WKS and SIHKS use the pooled layout [means over T scales, maxes over T scales]: dimension d -> d mod T.
+    ShapeDNA: T bands of consecutive eigenvalues, eigenvalue k (0-based) -> floor(k T / K) (bands of K / T,
+    differing by at most one when T does not divide K).
     """
-    D = 2 * params.T
-    return np.arange(D, dtype=np.int64) % params.T
+    if params.kind == "ShapeDNA":
+        return (np.arange(params.K, dtype=np.int64) * params.T) // params.K
+    return np.arange(2 * params.T, dtype=np.int64) % params.T
+
+
+def family_sets(spectrum: Any, Ks: Iterable[int], *, sihks_T: int = SIHKS_T,
+                shapedna_T: int = SHAPEDNA_T) -> dict[DescriptorParams, np.ndarray]:
+    """The SIHKS (2 sihks_T,) and ShapeDNA (K,) global descriptors for every K of ``Ks`` from one spectrum.
+
+    The SI-HKS kernel exp(-(lambda_k - lambda_1) t) does not depend on K (lambda_1 is shared by every
+    truncation), so the heat signals of increasing K are running sums of one product: the cost is that of the
+    largest K alone. Same values as :func:`global_descriptor` per K.
+    """
+    Ks = sorted({_check_int("K (number of eigenpairs)", K, 2) for K in Ks})
+    if not Ks:
+        return {}
+    lam_max, phi_max = _leading_pairs(spectrum, Ks[-1])
+    area = surface_area(spectrum)
+    kernel = _sihks_kernel(lam_max, SIHKS_ALPHA ** sihks_taus(), "lambda1")  # (K_max, L)
+    phi2 = np.square(phi_max)
+    heat = np.zeros((phi2.shape[0], kernel.shape[1]))
+    out: dict[DescriptorParams, np.ndarray] = {}
+    done = 0
+    for K in Ks:
+        heat += phi2[:, done:K] @ kernel[done:K]
+        done = K
+        out[DescriptorParams("SIHKS", K, sihks_T)] = pool(_sihks_from_heat(heat, _check_T(sihks_T)))
+        out[DescriptorParams("ShapeDNA", K, min(shapedna_T, K))] = shapedna(lam_max[:K], area)
+    return out

@@ -1,6 +1,7 @@
 """The ONE code path from mesh bytes to a spectrum and its descriptor sets (CLI, workers and API all call it).
 
 bytes --load_mesh--> Mesh --compute_spectrum(k_max)--> Spectrum --descriptor_sets(grid)--> {params: (2T,)}
+                                                                  --family_sets(K of grid)--> SIHKS (2T,), ShapeDNA (K,)
 """
 
 from __future__ import annotations
@@ -34,11 +35,15 @@ def descriptor_grid(K: int | None = None, T: int | None = None,
 
 
 def descriptor_keys(grid: Sequence[tuple[int, int]], hks_c: str, wks_sigma: str = "paper") -> list[str]:
-    """The storage keys (``DescriptorParams.key``) that :func:`descriptors_from_spectrum` produces for ``grid``."""
-    from service.descriptors import KINDS, DescriptorParams
+    """The storage keys (``DescriptorParams.key``) that :func:`descriptors_from_spectrum` produces for ``grid``:
+    HKS and WKS for every (K, T), SIHKS (T = ``SIHKS_T``) and ShapeDNA (T = ``SHAPEDNA_T``) for every K."""
+    from service.descriptors import KINDS, SHAPEDNA_T, SIHKS_T, DescriptorParams
 
-    return [DescriptorParams(kind, K, T, hks_c=hks_c, wks_sigma=wks_sigma).key
+    keys = [DescriptorParams(kind, K, T, hks_c=hks_c, wks_sigma=wks_sigma).key
             for K, T in grid for kind in KINDS]
+    for K in sorted({int(K) for K, _ in grid}):
+        keys += [DescriptorParams("SIHKS", K, SIHKS_T).key, DescriptorParams("ShapeDNA", K, min(SHAPEDNA_T, K)).key]
+    return keys
 
 
 def required_k_max(grid: Sequence[tuple[int, int]], settings: Settings | None = None) -> int:
@@ -48,10 +53,14 @@ def required_k_max(grid: Sequence[tuple[int, int]], settings: Settings | None = 
 
 
 def descriptors_from_spectrum(spectrum, *, hks_c: str, grid: Sequence[tuple[int, int]] | None = None) -> dict:
-    """Every descriptor of ``grid`` from an existing spectrum (used when the spectrum is already stored)."""
-    from service.descriptors import descriptor_sets
+    """Every descriptor of ``grid`` from an existing spectrum (used when the spectrum is already stored):
+    HKS and WKS per (K, T) and SIHKS and ShapeDNA per K (:func:`descriptor_keys` lists their keys)."""
+    from service.descriptors import descriptor_sets, family_sets
 
-    return descriptor_sets(spectrum, hks_c=hks_c, grid=descriptor_grid() if grid is None else list(grid))
+    grid = descriptor_grid() if grid is None else list(grid)
+    out = descriptor_sets(spectrum, hks_c=hks_c, grid=grid)
+    out.update(family_sets(spectrum, [K for K, _ in grid]))
+    return out
 
 
 def compute_mesh(

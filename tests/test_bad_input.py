@@ -358,9 +358,13 @@ def test_cli_ingest_then_compute_fails_each_bad_mesh_with_its_code(tmp_path):
         assert (row.status, row.error_code) == ("failed", item.code), (item.name, row.error)
         assert row.error
         assert item.name not in spectra and row.id not in spectra and row.id not in descriptors
+    from service.pipeline import descriptor_grid, descriptor_keys
+
+    n_keys = len(descriptor_keys(descriptor_grid(100, 32), "4pi2"))  # 18 HKS/WKS + SIHKS and ShapeDNA per K
+    assert n_keys == 24
     for name in ("good1.off", "good2.off"):
         row = meshes[name]
-        assert row.status == "done" and spectra[row.id] == 1 and descriptors[row.id] == 18
+        assert row.status == "done" and spectra[row.id] == 1 and descriptors[row.id] == n_keys
 
 
 @pytest.mark.parametrize("rows, message", [

@@ -65,7 +65,7 @@ def test_params_keys_round_trip_and_hash():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        ({"kind": "SIHKS"}, "kind"),
+        ({"kind": "GPS"}, "kind"),  # SIHKS became a family (issue 11)
         ({"kind": "HKS", "K": 1}, "K"),
         ({"kind": "HKS", "K": 10.5}, "K"),
         ({"kind": "HKS", "K": True}, "K"),

@@ -326,13 +326,15 @@ def load_spectrum(session: Session, mesh_id: int, k_max: int | None = None):
 
 
 def _params_fields(params: Any) -> dict[str, Any]:
-    """Columns of a descriptor row from a ``service.descriptors.DescriptorParams``."""
+    """Columns of a descriptor row from a ``service.descriptors.DescriptorParams`` (an option the family does not
+    have is NULL: hks_c is HKS's, wks_sigma WKS's; rows written before SIHKS/ShapeDNA existed keep both)."""
+    kind = str(params.kind)
     return {
-        "kind": str(params.kind),
+        "kind": kind,
         "K": int(params.K),
         "T": int(params.T),
-        "hks_c": str(params.hks_c),
-        "wks_sigma": str(params.wks_sigma),
+        "hks_c": str(params.hks_c) if kind in ("HKS", "WKS") else None,
+        "wks_sigma": str(params.wks_sigma) if kind in ("HKS", "WKS") else None,
         "key": str(params.key),
     }
 
@@ -340,14 +342,16 @@ def _params_fields(params: Any) -> dict[str, Any]:
 def save_descriptors(session: Session, mesh_id: int, descriptors: Mapping[Any, np.ndarray]) -> int:
     """Replace the descriptors of ``mesh_id`` for the given parameter sets (delete-then-insert by key).
 
-    ``descriptors`` maps ``DescriptorParams`` -> (2T,) vector. Returns the number of rows written.
+    ``descriptors`` maps ``DescriptorParams`` -> (D,) vector (D = ``params.n_dims``: 2T, or K for ShapeDNA).
+    Returns the number of rows written.
     """
     rows = []
     for params, vector in descriptors.items():
         fields = _params_fields(params)
         vec = np.ascontiguousarray(vector, dtype=_F64)
-        if vec.shape != (2 * fields["T"],):
-            raise ValueError(f"descriptor {fields['key']} has shape {vec.shape}, expected ({2 * fields['T']},)")
+        dims = int(getattr(params, "n_dims", 2 * fields["T"]))
+        if vec.shape != (dims,):
+            raise ValueError(f"descriptor {fields['key']} has shape {vec.shape}, expected ({dims},)")
         rows.append(Descriptor(mesh_id=mesh_id, vector=vec.tobytes(), **fields))
     keys = [row.key for row in rows]
     if keys:
@@ -822,6 +826,11 @@ def _builtin_params(name: str, *, K: int | None, T: int | None, hks_c: str | Non
 
     if "/" in name:
         return DescriptorParams.from_key(name)
+    from service.descriptors import SHAPEDNA_T, SIHKS_T
+
+    family = name.upper()
+    if T is None and family in ("SIHKS", "SHAPEDNA"):  # the stored families' own number of scales
+        T = SIHKS_T if family == "SIHKS" else min(SHAPEDNA_T, K or DescriptorParams("ShapeDNA").K)
     options = {k: v for k, v in (("K", K), ("T", T), ("hks_c", hks_c), ("wks_sigma", wks_sigma)) if v is not None}
     return DescriptorParams(name, **options)
 
