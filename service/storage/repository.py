@@ -840,23 +840,34 @@ _SEP = "\x1f"  # unit separator: never in a stored name or label (control charac
 
 
 def _read_matrix_postgresql(session: Session, dataset_id: int, key: str, statuses, D: int):
-    """(ids, positions, X, names, labels) in ONE statement (one snapshot): the rows are aggregated server-side
-    into a few groups of consecutive positions, each returning its ids, positions and vectors as one bytea and
-    its names and labels as one separated string, so the client does no per-row work beyond splitting names."""
-    status_sql = "AND m.status = ANY(:statuses)" if statuses is not None else ""
-    rows = session.execute(text(
-        "SELECT m.position / :group AS g, count(*), "
-        "string_agg(int4send(m.id), ''::bytea ORDER BY m.position), "
-        "string_agg(int4send(m.position), ''::bytea ORDER BY m.position), "
-        "string_agg(d.vector, ''::bytea ORDER BY m.position), "
-        "string_agg(m.name, :sep ORDER BY m.position), "
-        "string_agg(coalesce(m.label, ''), :sep ORDER BY m.position) "
-        "FROM descriptors d JOIN meshes m ON m.id = d.mesh_id "
-        f"WHERE m.dataset_id = :dataset AND d.key = :key {status_sql} GROUP BY g ORDER BY g"),
-        {"group": LOAD_GROUP_ROWS, "sep": _SEP, "dataset": dataset_id, "key": key,
-         **({"statuses": list(statuses)} if statuses is not None else {})}).all()
+    """(ids, positions, X, names, labels) in ONE statement (one snapshot) and without any server-side sort.
+
+    A LATERAL subquery per range of ``LOAD_GROUP_ROWS`` positions walks the (dataset, position) index and the
+    (mesh, key) index and aggregates its rows into one bytea of ids, one of positions, one of vectors and one
+    separated string of names and of labels; the client parses them with ``np.frombuffer`` and orders the rows
+    by position itself (aggregates without ORDER BY: no sort, no spill to disk).
+    """
+    status_sql = "AND m.status = ANY(%(statuses)s)" if statuses is not None else ""
+    query = (
+        "SELECT c.lo, a.n, a.ids, a.positions, a.vectors, a.names, a.labels "
+        "FROM generate_series(0, (SELECT coalesce(max(position), -1) FROM meshes WHERE dataset_id = %(dataset)s), "
+        "                     %(group)s) AS c(lo) "
+        "CROSS JOIN LATERAL (SELECT count(*) AS n, string_agg(int4send(m.id), ''::bytea) AS ids, "
+        "    string_agg(int4send(m.position), ''::bytea) AS positions, string_agg(d.vector, ''::bytea) AS vectors, "
+        "    string_agg(m.name, %(sep)s) AS names, string_agg(coalesce(m.label, ''), %(sep)s) AS labels "
+        "  FROM meshes m JOIN descriptors d ON d.mesh_id = m.id AND d.key = %(key)s "
+        f"  WHERE m.dataset_id = %(dataset)s AND m.position >= c.lo AND m.position < c.lo + %(group)s {status_sql}) a "
+        "WHERE a.n > 0 ORDER BY c.lo")
+    params = {"group": LOAD_GROUP_ROWS, "sep": _SEP, "dataset": dataset_id, "key": key,
+              **({"statuses": list(statuses)} if statuses is not None else {})}
+    # binary results: the vectors arrive as raw bytes (the text protocol would hex-encode twice their size)
+    with _driver_connection(session).cursor(binary=True) as cursor:
+        cursor.execute(query, params)
+        rows = cursor.fetchall()
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, D)), [], []
     ids, positions, blocks, names, labels = [], [], [], [], []
-    for _g, n, id_bytes, pos_bytes, vec_bytes, name_text, label_text in rows:
+    for _lo, n, id_bytes, pos_bytes, vec_bytes, name_text, label_text in rows:
         if len(vec_bytes) != n * D * 8:
             raise ValueError(f"descriptor {key!r}: stored vectors are not all ({D},) float64")
         ids.append(np.frombuffer(id_bytes, dtype=">i4"))
@@ -866,11 +877,16 @@ def _read_matrix_postgresql(session: Session, dataset_id: int, key: str, statuse
         if len(group_names) != n or len(group_labels) != n:  # a separator inside a name: read them row by row
             return None
         names += group_names
-        labels += [label or None for label in group_labels]
-    if not rows:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, D)), [], []
-    return (np.concatenate(ids).astype(np.int64), np.concatenate(positions).astype(np.int64),
-            np.concatenate(blocks), names, labels)
+        labels += group_labels
+    ids_arr = np.concatenate(ids).astype(np.int64)
+    pos_arr = np.concatenate(positions).astype(np.int64)
+    X = np.concatenate(blocks)
+    if pos_arr.size > 1 and not np.all(pos_arr[1:] > pos_arr[:-1]):  # aggregation order is not guaranteed
+        order = np.argsort(pos_arr, kind="stable")
+        ids_arr, pos_arr, X = ids_arr[order], pos_arr[order], X[order]
+        names = [names[i] for i in order.tolist()]
+        labels = [labels[i] for i in order.tolist()]
+    return ids_arr, pos_arr, X, names, [label or None for label in labels]
 
 
 def _read_matrix_generic(session: Session, dataset_id: int, key: str, statuses, D: int):
