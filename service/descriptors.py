@@ -19,7 +19,9 @@ Defaults follow the paper to the letter (see ``/work/shared/paper``):
   (``decay="lambda1"``, the default): the HKS is multiplied by exp(lambda_1 t) before the log, so that the
   signal tends to the constant log phi_1^2 at large t instead of falling like -lambda_1 t; the derivative then
   vanishes at both ends of the grid and the shift is (numerically) circular. ``decay="none"`` is the plain
-  log-HKS, whose derivative grows without bound at large t and is cut by the grid's end.
+  log-HKS: its derivative follows the ramp -lambda_1 t (alpha^(1/16) - 1), the same at every vertex, until exp
+  underflows, and that ramp swamps the geometry (the vertices' SI-HKS differ by ~0.1 % instead of ~30 % on a
+  FAUST mesh; tests/test_families.py).
 - ShapeDNA (Reuter et al. 2006): the K positive eigenvalues times the surface area (sum of the lumped mass),
   each divided by its 1-based index (LaPy's ``normalize_ev`` + ``reweight_ev``), shape (K,), not normalised;
   global only. Its T scales (default ``SHAPEDNA_T`` = 20) are bands of consecutive eigenvalues.
