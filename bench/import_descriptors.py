@@ -7,7 +7,9 @@ for the run and dropped after it:
 
 - ScaleScope: ``scalescope descriptors import`` in a child process (the CLI code path: file checks, COPY of the
   descriptor-only shapes and the binary COPY of the vectors), timed with its wall time, CPU time and peak RSS
-  (``getrusage`` of the child); then ``load_descriptor_set_matrix`` of the whole set (the analysis loader).
+  (``getrusage`` of the child) and the CPU time of its PostgreSQL backend (/proc, the server's share, which the
+  load of a shared machine cannot inflate the way it inflates wall time); then ``load_descriptor_set_matrix``
+  of the whole set (the analysis loader).
 - Baseline, same run and database: the same rows through SQLAlchemy ``executemany`` INSERTs in batches (the
   generic path the SQLite backend uses) on the first ``--baseline-rows`` rows.
 
@@ -27,6 +29,7 @@ import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -54,19 +57,62 @@ def load() -> float:
     return os.getloadavg()[0]
 
 
-def run_cli(url: str, path: Path, dataset: str) -> dict:
+class BackendCpu(threading.Thread):
+    """CPU seconds of the PostgreSQL backends serving ``database`` (the import's own server-side work), sampled
+    from /proc every 0.2 s while they live (the last < 0.2 s of each is missed; checkpointer and WAL writer,
+    shared with other users of the server, are not counted)."""
+
+    def __init__(self, url: str, database: str):
+        super().__init__(daemon=True)
+        from sqlalchemy import create_engine
+
+        self.engine = create_engine(url)
+        self.database = database
+        self.cpu: dict[int, float] = {}
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        from sqlalchemy import text
+
+        tick = os.sysconf("SC_CLK_TCK")
+        with self.engine.connect() as conn:
+            while not self.stop.is_set():
+                pids = conn.execute(text("SELECT pid FROM pg_stat_activity WHERE datname = :d AND pid <> "
+                                         "pg_backend_pid()"), {"d": self.database}).scalars().all()
+                conn.commit()
+                for pid in pids:
+                    try:
+                        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    except OSError:
+                        continue
+                    self.cpu[pid] = (int(fields[11]) + int(fields[12])) / tick
+                time.sleep(0.2)
+        self.engine.dispose()
+
+    def total(self) -> float:
+        self.stop.set()
+        self.join()
+        return sum(self.cpu.values())
+
+
+def run_cli(url: str, path: Path, dataset: str, database: str) -> dict:
     env = {**os.environ, "DATABASE_URL": url, "OPENBLAS_NUM_THREADS": "1"}
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    server = BackendCpu(url, database)
+    server.start()
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", "from service.cli import main; main()", "descriptors", "import",
                            dataset, str(path), "--name", "BENCH", "--no-progress"], cwd=ROOT, env=env,
                           capture_output=True, text=True)
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    server_cpu = server.total()
     if proc.returncode:
         raise SystemExit(f"import failed:\n{proc.stderr}")
-    return {"wall_s": wall, "cpu_s": (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime),
-            "peak_rss_bytes": after.ru_maxrss * 1024, "summary": proc.stdout.strip()}
+    client_cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    return {"wall_s": wall, "cpu_s": client_cpu, "server_cpu_s": server_cpu,
+            "rows_per_cpu_s_client_plus_server": None, "peak_rss_bytes": after.ru_maxrss * 1024,
+            "load_1min_at_end": load(), "summary": proc.stdout.strip()}
 
 
 def run_baseline(url: str, path: Path, rows: int) -> dict:
@@ -136,14 +182,21 @@ def main() -> None:
             file_bytes = path.stat().st_size
             print(f"file: {args.rows} x {args.dims} float32, {file_bytes / 1e6:.0f} MB ({generate_s:.1f} s)",
                   flush=True)
-            cli = run_cli(url, path, "bench")
+            cli = run_cli(url, path, "bench", database)
             cli["rows_per_s"] = args.rows / cli["wall_s"]
-            print(f"scalescope descriptors import: {cli['wall_s']:.1f} s wall, {cli['cpu_s']:.1f} s CPU, "
+            cli["rows_per_cpu_s_client_plus_server"] = args.rows / (cli["cpu_s"] + cli["server_cpu_s"])
+            print(f"scalescope descriptors import: {cli['wall_s']:.1f} s wall, {cli['cpu_s']:.1f} s CPU client + "
+                  f"{cli['server_cpu_s']:.1f} s CPU PostgreSQL backend "
+                  f"({cli['rows_per_cpu_s_client_plus_server']:,.0f} rows per CPU second), "
                   f"{cli['rows_per_s']:,.0f} rows/s, peak RSS {cli['peak_rss_bytes'] / 1e6:.0f} MB "
                   f"({cli['peak_rss_bytes'] / file_bytes:.2f} x file)\n  {cli['summary']}", flush=True)
+            server = BackendCpu(url, database)
+            server.start()
+            time.sleep(0.5)  # the poller's first sample
             loader = run_loader(url, "bench")
-            print(f"load_descriptor_set_matrix: {loader['wall_s']:.1f} s wall, {loader['cpu_s']:.1f} s CPU, "
-                  f"{loader['shape']}", flush=True)
+            loader["server_cpu_s"] = server.total()
+            print(f"load_descriptor_set_matrix: {loader['wall_s']:.1f} s wall, {loader['cpu_s']:.1f} s CPU client + "
+                  f"{loader['server_cpu_s']:.1f} s CPU PostgreSQL backend, {loader['shape']}", flush=True)
             baseline = run_baseline(url, path, min(args.baseline_rows, args.rows))
             baseline["rows_per_s"] = baseline["rows"] / baseline["wall_s"]
             print(f"baseline executemany: {baseline['rows']} rows in {baseline['wall_s']:.1f} s "

@@ -15,13 +15,15 @@ Defaults follow the paper to the letter (see ``/work/shared/paper``):
   mesh's units), log, forward difference in tau, magnitude of the DFT along tau, the T lowest frequencies kept
   (default ``SIHKS_T`` = 16) as the scales; pooled and unit-normalised like HKS, shape (2T,). Scaling a shape by
   beta divides its eigenvalues by beta^2 (a shift of tau by 2 log_alpha beta) and its phi^2 by beta^2 (a constant
-  in log): the difference removes the constant, the DFT magnitude the shift. Named deviation
-  (``decay="lambda1"``, the default): the HKS is multiplied by exp(lambda_1 t) before the log, so that the
-  signal tends to the constant log phi_1^2 at large t instead of falling like -lambda_1 t; the derivative then
-  vanishes at both ends of the grid and the shift is (numerically) circular. ``decay="none"`` is the plain
-  log-HKS: its derivative follows the ramp -lambda_1 t (alpha^(1/16) - 1), the same at every vertex, until exp
-  underflows, and that ramp swamps the geometry (the vertices' SI-HKS differ by ~0.1 % instead of ~30 % on a
-  FAUST mesh; tests/test_families.py).
+  in log): the difference removes the constant, the DFT magnitude the shift. At large t the log-HKS falls like
+  log phi_1^2 - lambda_1 t: its difference follows the shape-wide ramp -lambda_1 t (alpha^(1/16) - 1) until exp
+  underflows in float64 (lambda_1 t ~ 745), where the signal ends; that end is inside the grid (so the shift
+  stays within the window) when lambda_1 > 745 / 2^16 ~ 0.011, i.e. for meshes whose area is below ~10^3 square
+  units (FAUST in metres, SHREC'11 in its own units; give millimetre meshes in metres). Named option
+  ``decay="lambda1"``: the HKS times exp(lambda_1 t) before the log, which tends to the constant log phi_1^2 at
+  large t, so the derivative vanishes at both ends without relying on underflow; it is as scale invariant but
+  retrieves far worse once pooled (the vertex maximum is then dominated by vertices near the nodal set of
+  phi_1, where log phi_1^2 is very negative; bench/README.md item 8).
 - ShapeDNA (Reuter et al. 2006): the K positive eigenvalues times the surface area (sum of the lumped mass),
   each divided by its 1-based index (LaPy's ``normalize_ev`` + ``reweight_ev``), shape (K,), not normalised;
   global only. Its T scales (default ``SHAPEDNA_T`` = 20) are bands of consecutive eigenvalues.
@@ -54,7 +56,8 @@ _FAMILY_BY_UPPER = {f.upper(): f for f in FAMILIES}
 SIHKS_ALPHA = 2.0
 SIHKS_TAU_STEP = 1.0 / 16.0
 SIHKS_TAU_MIN, SIHKS_TAU_MAX = -24.0, 16.0
-SIHKS_DECAY_RULES = ("lambda1", "none")
+SIHKS_DECAY_RULES = ("none", "lambda1")  # "none": the paper's log-HKS; "lambda1": times exp(lambda_1 t)
+SIHKS_DECAY = "none"
 SIHKS_T = 16  # frequencies kept (scales) of the stored SI-HKS
 SHAPEDNA_T = 20  # eigenvalue bands (scales) of the stored ShapeDNA
 # Names of the HKS time-range constant c in t in [c / lambda_K, c / lambda_1].
@@ -268,12 +271,12 @@ def _sihks_n_freq() -> int:
 
 def sihks(evals: Any, evecs: Any, T: int = SIHKS_T, *, alpha: float = SIHKS_ALPHA,
           tau_min: float = SIHKS_TAU_MIN, tau_max: float = SIHKS_TAU_MAX, step: float = SIHKS_TAU_STEP,
-          decay: str = "lambda1") -> np.ndarray:
+          decay: str = SIHKS_DECAY) -> np.ndarray:
     """Scale-invariant HKS (n, T): |DFT_tau(d/dtau log HKS(x, alpha^tau))| at the T lowest frequencies.
 
     ``evals`` (K,) positive ascending, ``evecs`` (n, K) M-orthonormal. The grid and the ``decay`` option are in
-    the module docstring. h (n, L) = phi^2 @ exp(-(lambda - lambda_1) t) for ``decay="lambda1"``; the forward
-    difference of log h (n, L - 1) goes through the DFT along tau (numpy.fft's convention, only the T kept
+    the module docstring. h (n, L) = phi^2 @ exp(-lambda t) (``decay="lambda1"``: exp(-(lambda - lambda_1) t),
+    floored at the smallest normal float64 where it underflows); the forward difference of log h (n, L - 1) goes through the DFT along tau (numpy.fft's convention, only the T kept
     frequencies formed) and the magnitudes of frequencies 0..T-1 are kept (frequency 0 = log h(end) -
     log h(start)). Dimensionless.
     """
@@ -475,16 +478,16 @@ def family_sets(spectrum: Any, Ks: Iterable[int], *, sihks_T: int = SIHKS_T,
                 shapedna_T: int = SHAPEDNA_T) -> dict[DescriptorParams, np.ndarray]:
     """The SIHKS (2 sihks_T,) and ShapeDNA (K,) global descriptors for every K of ``Ks`` from one spectrum.
 
-    The SI-HKS kernel exp(-(lambda_k - lambda_1) t) does not depend on K (lambda_1 is shared by every
-    truncation), so the heat signals of increasing K are running sums of one product: the cost is that of the
-    largest K alone. Same values as :func:`global_descriptor` per K.
+    The SI-HKS kernel exp(-lambda_k t) does not depend on K (a truncation is a prefix of the same eigenvalues),
+    so the heat signals of increasing K are running sums of one product: the cost is that of the largest K
+    alone. Same values as :func:`global_descriptor` per K.
     """
     Ks = sorted({_check_int("K (number of eigenpairs)", K, 2) for K in Ks})
     if not Ks:
         return {}
     lam_max, phi_max = _leading_pairs(spectrum, Ks[-1])
     area = surface_area(spectrum)
-    kernel = _sihks_kernel(lam_max, SIHKS_ALPHA ** sihks_taus(), "lambda1")  # (K_max, L)
+    kernel = _sihks_kernel(lam_max, SIHKS_ALPHA ** sihks_taus(), SIHKS_DECAY)  # (K_max, L)
     phi2 = np.square(phi_max)
     heat = np.zeros((phi2.shape[0], kernel.shape[1]))
     out: dict[DescriptorParams, np.ndarray] = {}

@@ -406,3 +406,18 @@ def test_validate_arrays_accepts_lists_of_str_and_refuses_mixed_objects():
         validate_descriptor_arrays([1, "b"] + list(g["names"][2:]), g["labels"], g["X"])
     with pytest.raises(errors.DescriptorArrayError):
         validate_descriptor_arrays(["a\tb"] + list(g["names"][1:]), g["labels"], g["X"])
+
+
+def test_a_name_carried_by_two_stored_meshes_is_refused_and_nothing_is_stored(db_session):
+    from service.storage import repository as repo
+
+    ds = _dataset(db_session)
+    repo.add_mesh(db_session, ds, ellipsoid_off(seed=1), name="dup.off", fmt="off")
+    repo.add_mesh(db_session, ds, ellipsoid_off(seed=2), name="dup.off", fmt="off")
+    version = repo.dataset_version(db_session, ds.id)
+    with pytest.raises(errors.DescriptorNameError) as caught:
+        repo.import_descriptor_set(db_session, ds, "MINE", ["dup.off", "other"], ["", ""], np.ones((2, 4)))
+    assert caught.value.code == "descriptor_name_invalid" and "dup.off" in caught.value.detail
+    assert repo.get_descriptor_set(db_session, ds.id, "MINE") is None
+    assert repo.dataset_status_counts(db_session, ds.id)["queued"] == 2
+    assert repo.dataset_version(db_session, ds.id) == version
