@@ -58,8 +58,10 @@ _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 class DescriptorFile:
     """A checked descriptor matrix.
 
-    ``names`` and ``labels`` (N,) unicode arrays, ``X`` (N, D) float64 C-contiguous, ``scales`` (D,) int64 in
-    [0, n_scales), ``pooled_default`` True when the file had no ``scales`` (layout d mod (D / 2)).
+    ``names`` and ``labels`` (N,) unicode arrays, ``X`` (N, D) float32 or float64 (as given; C-contiguous,
+    native byte order; storage converts it to float64 batch by batch, so a float32 file is never held twice as
+    float64), ``scales`` (D,) int64 in [0, n_scales), ``pooled_default`` True when the file had no ``scales``
+    (layout d mod (D / 2)).
     """
 
     names: np.ndarray
@@ -189,7 +191,7 @@ def validate_descriptor_arrays(names: Any, labels: Any, X: Any, scales: Any = No
         shown = ", ".join(repr(str(d)) for d in dups[:5])
         raise DescriptorDuplicateNamesError(
             f"'names' must be unique: {dups.size} name(s) repeat ({shown}{' ...' if dups.size > 5 else ''})")
-    X64 = np.ascontiguousarray(X_arr, dtype="<f8")
+    X64 = np.ascontiguousarray(X_arr, dtype=X_arr.dtype.newbyteorder("="))  # no copy when already so
     finite_rows = np.isfinite(X64).all(axis=1)
     if not finite_rows.all():
         bad = np.flatnonzero(~finite_rows)

@@ -122,7 +122,7 @@ def test_default_layout_is_the_pooled_one_and_float32_is_accepted():
     checked = read_descriptor_file(npz_bytes(names=g["names"], labels=g["labels"], X=g["X"].astype(np.float32)))
     assert checked.pooled_default and checked.n_scales == 5
     assert checked.scales.tolist() == [0, 1, 2, 3, 4, 0, 1, 2, 3, 4]
-    assert checked.X.dtype == np.float64 and np.array_equal(checked.X, g["X"].astype(np.float32))
+    assert checked.X.dtype == np.float32 and np.array_equal(checked.X, g["X"].astype(np.float32))  # no copy
     explicit = read_descriptor_file(npz_bytes(**g, scales=np.array([2, 2, 1, 1, 0, 0, 0, 1, 2, 2])))
     assert explicit.n_scales == 3 and not explicit.pooled_default
 
@@ -421,3 +421,14 @@ def test_a_name_carried_by_two_stored_meshes_is_refused_and_nothing_is_stored(db
     assert repo.get_descriptor_set(db_session, ds.id, "MINE") is None
     assert repo.dataset_status_counts(db_session, ds.id)["queued"] == 2
     assert repo.dataset_version(db_session, ds.id) == version
+
+
+def test_float32_rows_are_stored_as_float64_values(db_session):
+    from service.storage import repository as repo
+
+    ds = _dataset(db_session)
+    g = good_arrays(n=5, d=6)
+    X32 = g["X"].astype(np.float32)
+    repo.import_descriptor_set(db_session, ds, "F32", g["names"], g["labels"], X32)
+    m = repo.load_descriptor_set_matrix(db_session, ds.id, "F32")
+    assert m.X.dtype == np.float64 and np.array_equal(m.X, X32.astype(np.float64))

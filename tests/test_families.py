@@ -151,6 +151,9 @@ def test_pipeline_stores_sihks_and_shapedna_and_the_loader_reads_them(db_session
         repo.set_mesh_status(db_session, mesh.id, "done")
         computed[mesh.id] = result.descriptors
     assert repo.meshes_to_compute(db_session, ds.id, descriptor_keys(grid, "4pi2")) == []
+    paper = descriptor_keys(grid, "4pi2", families=False)
+    assert len(paper) == 18 and set(descriptor_keys(grid, "4pi2")) - set(paper) == {
+        f"{kind}/K{K}/T{T}" for K in (50, 100, 150) for kind, T in (("SIHKS", 16), ("ShapeDNA", 20))}
     for name, params in [("SIHKS", DescriptorParams("SIHKS", 100, 16)),
                          ("ShapeDNA", DescriptorParams("ShapeDNA", 100, 20)),
                          ("ShapeDNA/K50/T20", DescriptorParams("ShapeDNA", 50, 20))]:

@@ -13,7 +13,7 @@ import pytest
 from sqlalchemy import func, select
 
 from service.config import Settings
-from service.pipeline import compute_mesh, required_k_max, descriptor_grid
+from service.pipeline import compute_mesh, descriptor_grid, descriptor_keys, required_k_max
 from service.storage import repository as repo
 from service.storage.db import session_scope
 from service.storage.models import Descriptor, Spectrum
@@ -106,7 +106,9 @@ def test_sigkilled_worker_mid_mesh_is_recomputed_once(celery_settings, start_wor
     assert statuses[mesh_id] == "done", second.log()
     with session_scope(celery_settings) as session:
         assert _count(session, Spectrum, mesh_id) == 1
-        assert _count(session, Descriptor, mesh_id) == 2 * len(descriptor_grid(celery_settings.k, celery_settings.t))
+        # HKS and WKS per (K, T) of the grid, SIHKS and ShapeDNA per K (issue 11)
+        assert _count(session, Descriptor, mesh_id) == len(
+            descriptor_keys(descriptor_grid(celery_settings.k, celery_settings.t), "4pi2"))
 
 
 def test_job_is_idempotent_and_reuses_stored_spectrum(tmp_path):
@@ -129,7 +131,8 @@ def test_job_is_idempotent_and_reuses_stored_spectrum(tmp_path):
     with session_scope(settings) as session:
         rows = list(session.scalars(select(Spectrum).where(Spectrum.mesh_id == mesh_id)))
         assert len(rows) == 1 and rows[0].created_at == first_created  # never recomputed
-        assert _count(session, Descriptor, mesh_id) == n_desc + n_desc // 2
+        # only the HKS keys are new (one per (K, T) of the grid); WKS, SIHKS and ShapeDNA do not depend on c
+        assert _count(session, Descriptor, mesh_id) == n_desc + len(descriptor_grid(settings.k, settings.t))
 
 
 def test_local_pool_on_sqlite_runs_meshes_in_processes(tmp_path):

@@ -280,7 +280,8 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
         analysis.started_at, analysis.error = utcnow(), None
 
         grid = descriptor_grid(params["K"], params["T"])
-        keys = descriptor_keys(grid, params["hks_c"])
+        # the paper's suite reads HKS and WKS only: meshes stored before SIHKS/ShapeDNA existed still count
+        keys = descriptor_keys(grid, params["hks_c"], families=False)
         bulk = repo.load_descriptor_matrices(session, dataset_id, keys)  # ONE query
     if len(bulk.mesh_ids) == 0:
         raise AnalysisError(f"dataset {dataset_name!r} has no finished mesh with descriptors {keys[0]!r}...")

@@ -729,7 +729,7 @@ def _insert_descriptors_generic(session: Session, mesh_ids: np.ndarray, key: str
     for start in range(0, len(mesh_ids), IMPORT_BATCH_ROWS):
         stop = min(start + IMPORT_BATCH_ROWS, len(mesh_ids))
         session.execute(insert(table), [
-            {"mesh_id": int(mesh_ids[i]), "kind": IMPORT_KIND, "key": key, "vector": X[i].tobytes()}
+            {"mesh_id": int(mesh_ids[i]), "kind": IMPORT_KIND, "key": key, "vector": X[i].astype(_F64).tobytes()}
             for i in range(start, stop)])
         tick(stop - start)
 
