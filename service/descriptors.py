@@ -10,20 +10,27 @@ Defaults follow the paper to the letter (see ``/work/shared/paper``):
   by 2 sigma at each end.
 - Global descriptor: [vertex mean over scales 0..T-1, vertex max over scales 0..T-1] / L2 norm, shape (2T,):
   scale i owns dimensions i and T + i.
-- SI-HKS (Bronstein and Kokkinos, CVPR 2010): the HKS sampled at t = alpha^tau, alpha = 2, tau on the fixed
-  grid ``SIHKS_TAU_MIN + j / 16`` up to ``SIHKS_TAU_MAX`` (-24 to 16: 641 samples, t from 6e-8 to 65536 in the
-  mesh's units), log, forward difference in tau, magnitude of the DFT along tau, the T lowest frequencies kept
-  (default ``SIHKS_T`` = 16) as the scales; pooled and unit-normalised like HKS, shape (2T,). Scaling a shape by
-  beta divides its eigenvalues by beta^2 (a shift of tau by 2 log_alpha beta) and its phi^2 by beta^2 (a constant
-  in log): the difference removes the constant, the DFT magnitude the shift. At large t the log-HKS falls like
-  log phi_1^2 - lambda_1 t: its difference follows the shape-wide ramp -lambda_1 t (alpha^(1/16) - 1) until exp
-  underflows in float64 (lambda_1 t ~ 745), where the signal ends; that end is inside the grid (so the shift
-  stays within the window) when lambda_1 > 745 / 2^16 ~ 0.011, i.e. for meshes whose area is below ~10^3 square
-  units (FAUST in metres, SHREC'11 in its own units; give millimetre meshes in metres). Named option
+- SI-HKS (Bronstein and Kokkinos, CVPR 2010): the HKS sampled at t = alpha^tau / lambda_1, alpha = 2, tau on
+  the grid ``SIHKS_TAU_MIN + j / 16`` up to ``SIHKS_TAU_MAX`` (-24 to 16: 641 samples, lambda_1 t from 6e-8 to
+  65536), log, forward difference in tau, magnitude of the DFT along tau, the T lowest frequencies kept (default
+  ``SIHKS_T`` = 16) as the scales; pooled and unit-normalised like HKS, shape (2T,). Scaling a shape by beta
+  divides its eigenvalues by beta^2 (a shift of tau by 2 log_alpha beta) and its phi^2 by beta^2 (a constant in
+  log): the difference removes the constant, the DFT magnitude the shift. Named deviation (``anchor="lambda1"``,
+  the default): the grid starts at a fixed multiple of 1 / lambda_1, like this module's HKS times start from the
+  spectrum, so the whole signal stays inside the window for meshes in any unit (a shape scaled by 10^-6 or 10^6
+  gives the same descriptor, as every stored descriptor must); the DFT magnitude still absorbs local changes of
+  scale that move only part of the signal. ``anchor="absolute"`` is the paper's fixed grid t = alpha^tau, valid
+  while the signal fits in it: lambda_1 > 745 / 2^16 ~ 0.011 (mesh area below ~10^3 square units); scaling by 0.5
+  or 2 then changes the descriptor by < 1e-3 (tests/test_families.py). At large t the log-HKS falls like
+  log phi_1^2 - lambda_1 t: its difference follows the shape-wide ramp -lambda_1 t (alpha^(1/16) - 1) until the
+  log, taken relative to its value at the first sample (a per-vertex constant, which the difference removes),
+  reaches ``SIHKS_LOG_FLOOR`` = -700 (just above float64 exp underflow at ~ -745), where the signal ends inside
+  the grid (lambda_1 t ~ 700); the floor is explicit so that it sits at the same place for a shape in any unit.
+  Named option
   ``decay="lambda1"``: the HKS times exp(lambda_1 t) before the log, which tends to the constant log phi_1^2 at
-  large t, so the derivative vanishes at both ends without relying on underflow; it is as scale invariant but
-  retrieves far worse once pooled (the vertex maximum is then dominated by vertices near the nodal set of
-  phi_1, where log phi_1^2 is very negative; bench/README.md item 8).
+  large t without relying on underflow; as scale invariant, but it retrieves far worse once pooled (the vertex
+  maximum is then dominated by vertices near the nodal set of phi_1, where log phi_1^2 is very negative;
+  bench/README.md item 8).
 - ShapeDNA (Reuter et al. 2006): the K positive eigenvalues times the surface area (sum of the lumped mass),
   each divided by its 1-based index (LaPy's ``normalize_ev`` + ``reweight_ev``), shape (K,), not normalised;
   global only. Its T scales (default ``SHAPEDNA_T`` = 20) are bands of consecutive eigenvalues.
@@ -58,6 +65,9 @@ SIHKS_TAU_STEP = 1.0 / 16.0
 SIHKS_TAU_MIN, SIHKS_TAU_MAX = -24.0, 16.0
 SIHKS_DECAY_RULES = ("none", "lambda1")  # "none": the paper's log-HKS; "lambda1": times exp(lambda_1 t)
 SIHKS_DECAY = "none"
+SIHKS_ANCHORS = ("lambda1", "absolute")  # "lambda1": t = alpha^tau / lambda_1; "absolute": the paper's t = alpha^tau
+SIHKS_ANCHOR = "lambda1"
+SIHKS_LOG_FLOOR = -700.0  # log h - log h(first sample) is floored here (float64 exp underflows near -745)
 SIHKS_T = 16  # frequencies kept (scales) of the stored SI-HKS
 SHAPEDNA_T = 20  # eigenvalue bands (scales) of the stored ShapeDNA
 # Names of the HKS time-range constant c in t in [c / lambda_K, c / lambda_1].
@@ -271,7 +281,7 @@ def _sihks_n_freq() -> int:
 
 def sihks(evals: Any, evecs: Any, T: int = SIHKS_T, *, alpha: float = SIHKS_ALPHA,
           tau_min: float = SIHKS_TAU_MIN, tau_max: float = SIHKS_TAU_MAX, step: float = SIHKS_TAU_STEP,
-          decay: str = SIHKS_DECAY) -> np.ndarray:
+          decay: str = SIHKS_DECAY, anchor: str = SIHKS_ANCHOR) -> np.ndarray:
     """Scale-invariant HKS (n, T): |DFT_tau(d/dtau log HKS(x, alpha^tau))| at the T lowest frequencies.
 
     ``evals`` (K,) positive ascending, ``evecs`` (n, K) M-orthonormal. The grid and the ``decay`` option are in
@@ -284,13 +294,17 @@ def sihks(evals: Any, evecs: Any, T: int = SIHKS_T, *, alpha: float = SIHKS_ALPH
     T = _check_T(T)
     if decay not in SIHKS_DECAY_RULES:
         raise ValueError(f"decay must be one of {', '.join(SIHKS_DECAY_RULES)}, got {decay!r}")
+    if anchor not in SIHKS_ANCHORS:
+        raise ValueError(f"anchor must be one of {', '.join(SIHKS_ANCHORS)}, got {anchor!r}")
     if not (alpha > 1.0 and math.isfinite(alpha)):
         raise ValueError(f"alpha must be a finite number > 1, got {alpha!r}")
-    t = alpha ** sihks_taus(tau_min, tau_max, step)
+    t = alpha ** sihks_taus(tau_min, tau_max, step) / (lam[0] if anchor == "lambda1" else 1.0)
     n_freq = (t.size - 1) // 2 + 1
     if T > n_freq:
         raise ValueError(f"the tau grid has {t.size} samples: at most {n_freq} frequencies, got T = {T}")
-    return _sihks_from_heat(np.square(phi) @ _sihks_kernel(lam, t, decay), T)
+    phi2 = np.square(phi)
+    start = phi2.sum(axis=1)  # (n,) h at t -> 0: the per-vertex level the log is taken relative to
+    return _sihks_from_heat((phi2 / start[:, None]) @ _sihks_kernel(lam, t, decay), T, np.ones_like(start))
 
 
 def _sihks_kernel(lam: np.ndarray, t: np.ndarray, decay: str) -> np.ndarray:
@@ -316,10 +330,11 @@ def _difference_dft(L: int, T: int) -> np.ndarray:
     return out
 
 
-def _sihks_from_heat(h: np.ndarray, T: int) -> np.ndarray:
-    """(n, T) |DFT(diff(log h))| at frequencies 0..T-1 from the (n, L) heat signal h."""
-    # floor: a vertex on a nodal line of phi_1 would otherwise take log(0) once the other modes have decayed
-    log_h = np.log(np.maximum(h, np.finfo(np.float64).tiny))
+def _sihks_from_heat(h: np.ndarray, T: int, start: np.ndarray) -> np.ndarray:
+    """(n, T) |DFT(diff(log h))| at frequencies 0..T-1 from the (n, L) heat signal h, whose value at t -> 0 is
+    ``start`` (n,): log(h / start) is floored at ``SIHKS_LOG_FLOOR`` (the end of the signal; see the module)."""
+    with np.errstate(divide="ignore"):  # h underflowing to 0 takes the floor
+        log_h = np.maximum(np.log(h) - np.log(start)[:, None], SIHKS_LOG_FLOOR)
     parts = log_h @ _difference_dft(h.shape[1], T)
     return np.hypot(parts[:, :T], parts[:, T:])
 
@@ -478,7 +493,8 @@ def family_sets(spectrum: Any, Ks: Iterable[int], *, sihks_T: int = SIHKS_T,
                 shapedna_T: int = SHAPEDNA_T) -> dict[DescriptorParams, np.ndarray]:
     """The SIHKS (2 sihks_T,) and ShapeDNA (K,) global descriptors for every K of ``Ks`` from one spectrum.
 
-    The SI-HKS kernel exp(-lambda_k t) does not depend on K (a truncation is a prefix of the same eigenvalues),
+    The SI-HKS kernel exp(-lambda_k t) does not depend on K (a truncation is a prefix of the same eigenvalues,
+    lambda_1 included),
     so the heat signals of increasing K are running sums of one product: the cost is that of the largest K
     alone. Same values as :func:`global_descriptor` per K.
     """
@@ -487,14 +503,18 @@ def family_sets(spectrum: Any, Ks: Iterable[int], *, sihks_T: int = SIHKS_T,
         return {}
     lam_max, phi_max = _leading_pairs(spectrum, Ks[-1])
     area = surface_area(spectrum)
-    kernel = _sihks_kernel(lam_max, SIHKS_ALPHA ** sihks_taus(), SIHKS_DECAY)  # (K_max, L)
+    t = SIHKS_ALPHA ** sihks_taus() / (lam_max[0] if SIHKS_ANCHOR == "lambda1" else 1.0)
+    kernel = _sihks_kernel(lam_max, t, SIHKS_DECAY)  # (K_max, L)
     phi2 = np.square(phi_max)
+    phi2 /= phi2.sum(axis=1, keepdims=True)  # rows sum to 1 at K_max: h stays far above float64 underflow
     heat = np.zeros((phi2.shape[0], kernel.shape[1]))
+    start = np.zeros(phi2.shape[0])
     out: dict[DescriptorParams, np.ndarray] = {}
     done = 0
     for K in Ks:
         heat += phi2[:, done:K] @ kernel[done:K]
+        start += phi2[:, done:K].sum(axis=1)
         done = K
-        out[DescriptorParams("SIHKS", K, sihks_T)] = pool(_sihks_from_heat(heat, _check_T(sihks_T)))
+        out[DescriptorParams("SIHKS", K, sihks_T)] = pool(_sihks_from_heat(heat, _check_T(sihks_T), start))
         out[DescriptorParams("ShapeDNA", K, min(shapedna_T, K))] = shapedna(lam_max[:K], area)
     return out

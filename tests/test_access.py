@@ -39,7 +39,16 @@ EXPECTED_WRITES = {
     ("DELETE", "/api/v1/meshes/<id:mesh_id>"),
     ("POST", "/api/v1/datasets/<id:dataset_id>/analyses"),
     ("POST", "/api/v1/search"),
+    ("POST", "/api/v1/datasets/<id:dataset_id>/descriptors"),  # issue 11: import a descriptor matrix
 }
+
+
+def _descriptor_npz() -> bytes:
+    import numpy as np
+
+    buffer = io.BytesIO()
+    np.savez(buffer, names=np.array(["a", "b"]), labels=np.array(["x", "y"]), X=np.ones((2, 4)))
+    return buffer.getvalue()
 
 
 def write_endpoints(app) -> set[tuple[str, str]]:
@@ -82,6 +91,9 @@ def test_every_write_endpoint_refuses_bad_keys_and_changes_nothing(app, client, 
         "/api/v1/meshes/<id:mesh_id>": lambda h: client.delete(f"/api/v1/meshes/{mesh_id}", headers=h),
         "/api/v1/datasets/<id:dataset_id>/analyses": lambda h: client.post(
             f"/api/v1/datasets/{dataset_id}/analyses", json={}, headers=h),
+        "/api/v1/datasets/<id:dataset_id>/descriptors": lambda h: client.post(
+            f"/api/v1/datasets/{dataset_id}/descriptors", headers=h, content_type="multipart/form-data",
+            data={"name": "MINE", "file": (io.BytesIO(_descriptor_npz()), "d.npz")}),
         "/api/v1/search": lambda h: client.post(
             f"/api/v1/search?dataset={dataset_id}", data={"file": (io.BytesIO(ellipsoid_off(seed=13)), "q.off")},
             content_type="multipart/form-data", headers=h),
@@ -96,7 +108,7 @@ def test_every_write_endpoint_refuses_bad_keys_and_changes_nothing(app, client, 
             assert response.get_json()["code"] == code.strip(), (rule, code)
             assert response.headers["WWW-Authenticate"].startswith("Bearer")
             tried += 1
-    assert tried == 30
+    assert tried == 36
     # nothing changed: no dataset, mesh or analysis was created or deleted
     assert len(client.get("/api/v1/datasets").get_json()["items"]) == n_datasets
     shown = client.get(f"/api/v1/datasets/{dataset_id}").get_json()
@@ -107,6 +119,7 @@ def test_every_write_endpoint_refuses_bad_keys_and_changes_nothing(app, client, 
 
     with session_scope(api_settings) as session:
         assert repo.list_analyses(session, dataset_id) == []
+        assert repo.list_descriptor_sets(session, dataset_id) == []
     # and the good key does work on the same endpoint
     assert client.delete(f"/api/v1/meshes/{mesh_id}", headers=auth).status_code == 204
 

@@ -41,33 +41,46 @@ def test_sihks_of_a_mesh_scaled_by_half_and_two_is_the_same(scaled_spectra):
         assert _relative(D.global_descriptor(scaled_spectra[s], params), reference) < 1e-3
 
 
+def test_the_papers_absolute_grid_is_scale_invariant_through_the_dft(scaled_spectra):
+    """anchor="absolute" (t = 2^tau, no reference to the spectrum): the shift in tau is absorbed by |DFT| alone."""
+    def g(s):
+        spectrum = scaled_spectra[s]
+        return D.pool(D.sihks(spectrum.eigenvalues, spectrum.eigenvectors, 16, anchor="absolute"))
+
+    reference = g(1.0)
+    assert _relative(g(0.5), reference) < 1e-3 and _relative(g(2.0), reference) < 1e-3
+
+
 def test_both_decay_rules_are_scale_invariant_and_differ_as_documented(scaled_spectra):
     """The paper's log-HKS ("none") ends where exp underflows (its difference follows the shape-wide ramp
     -lambda_1 t (2^(1/16) - 1) up to there); "lambda1" tends to a constant instead. Both are scale invariant."""
     def signal(spectrum, decay):
         lam, phi = spectrum.eigenvalues, spectrum.eigenvectors
-        heat = phi**2 @ D._sihks_kernel(lam, 2.0 ** D.sihks_taus(), decay)
-        return np.diff(np.log(np.maximum(heat, np.finfo(float).tiny)), axis=1)
+        w = phi**2 / (phi**2).sum(axis=1, keepdims=True)
+        heat = w @ D._sihks_kernel(lam, 2.0 ** D.sihks_taus() / lam[0], decay)
+        with np.errstate(divide="ignore"):
+            return np.diff(np.maximum(np.log(heat), D.SIHKS_LOG_FLOOR), axis=1)
 
     for decay in ("none", "lambda1"):
         def g(s):
-            return D.pool(D.sihks(scaled_spectra[s].eigenvalues, scaled_spectra[s].eigenvectors, 16, decay=decay))
+            return D.pool(D.sihks(scaled_spectra[s].eigenvalues, scaled_spectra[s].eigenvectors, 16, decay=decay,
+                                  anchor="absolute"))
         for s in (0.5, 2.0):
             assert _relative(g(s), g(1.0)) < 1e-3, decay
     plain, decayed = signal(scaled_spectra[1.0], "none"), signal(scaled_spectra[1.0], "lambda1")
-    lam1, step = scaled_spectra[1.0].eigenvalues[0], 2.0 ** (1 / 16) - 1
-    assert np.abs(plain).max() > 0.8 * 745 * step  # the ramp reaches lambda_1 t ~ 745 + log phi_1^2 ...
-    assert np.all(plain[:, -16:] == 0)  # ... then the signal has ended (underflow) inside the grid
-    assert lam1 * 2.0**16 > 745
+    step = 2.0 ** (1 / 16) - 1
+    assert np.abs(plain).max() > 0.9 * 700 * step  # the ramp reaches lambda_1 t ~ 700 ...
+    assert np.all(plain[:, -16:] == 0)  # ... then the signal has ended (the floor) inside the grid
     assert np.abs(decayed).max() < 1.0
 
 
 def test_sihks_matches_an_independent_fft_computation(scaled_spectra):
     spectrum = scaled_spectra[1.0]
     lam, phi = spectrum.eigenvalues, spectrum.eigenvectors
-    tau = np.arange(-24 * 16, 16 * 16 + 1) / 16.0  # the documented grid: -24..16, step 1/16
-    heat = np.stack([(phi**2 * np.exp(-lam * 2.0**x)).sum(axis=1) for x in tau], axis=1)
-    log_heat = np.log(np.maximum(heat, np.finfo(float).tiny))
+    tau = np.arange(-24 * 16, 16 * 16 + 1) / 16.0  # the documented grid: lambda_1 t = 2^tau, tau -24..16 by 1/16
+    heat = np.stack([(phi**2 * np.exp(-lam * 2.0**x / lam[0])).sum(axis=1) for x in tau], axis=1)
+    with np.errstate(divide="ignore"):  # log relative to t -> 0, floored at -700 (documented)
+        log_heat = np.maximum(np.log(heat) - np.log((phi**2).sum(axis=1))[:, None], -700.0)
     expected = np.abs(np.fft.fft(np.diff(log_heat, axis=1), axis=1))[:, :16]
     got = D.per_vertex(spectrum, DescriptorParams("SIHKS", 100, 16))
     assert got.shape == (phi.shape[0], 16)

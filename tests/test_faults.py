@@ -130,7 +130,9 @@ def wait_final(stack: Stack, ids: list[int], timeout: float, logs: list[faultkit
 
 def assert_rows_exact(stack: Stack, ids: list[int]) -> None:
     """Every mesh done, with one spectrum at k_max and exactly one descriptor per key of the grid."""
-    n_keys = 2 * len(stack.grid)
+    from service.pipeline import descriptor_keys
+
+    n_keys = len(descriptor_keys(stack.grid, "4pi2"))  # HKS, WKS per (K, T); SIHKS, ShapeDNA per K (issue 11)
     with session_scope(stack.settings) as session:
         meshes = {m.id: m for m in session.scalars(select(Mesh).where(Mesh.id.in_(ids)))}
         spectra = dict(session.execute(select(Spectrum.mesh_id, func.count()).where(Spectrum.mesh_id.in_(ids))
@@ -138,15 +140,16 @@ def assert_rows_exact(stack: Stack, ids: list[int]) -> None:
         k_max = dict(session.execute(select(Spectrum.mesh_id, Spectrum.k_max).where(Spectrum.mesh_id.in_(ids))).all())
         keys = session.execute(select(Descriptor.mesh_id, func.count(), func.count(Descriptor.key.distinct()))
                                .where(Descriptor.mesh_id.in_(ids)).group_by(Descriptor.mesh_id)).all()
-        vectors = session.execute(select(Descriptor.mesh_id, Descriptor.T, func.length(Descriptor.vector))
-                                  .where(Descriptor.mesh_id.in_(ids))).all()
+        vectors = session.execute(select(Descriptor.mesh_id, Descriptor.kind, Descriptor.K, Descriptor.T,
+                                         func.length(Descriptor.vector)).where(Descriptor.mesh_id.in_(ids))).all()
     for mesh_id in ids:
         mesh = meshes[mesh_id]
         assert (mesh.status, mesh.error) == ("done", None), (mesh_id, mesh.status, mesh.error)
         assert mesh.n_vertices and mesh.area
         assert spectra.get(mesh_id) == 1 and k_max[mesh_id] == stack.k_max, mesh_id
     assert {m: (n, d) for m, n, d in keys} == {m: (n_keys, n_keys) for m in ids}
-    assert all(length == 2 * T * 8 for _, T, length in vectors)  # no half-written vector
+    # no half-written vector: (2T,) float64, or (K,) for ShapeDNA
+    assert all(length == (K if kind == "ShapeDNA" else 2 * T) * 8 for _, kind, K, T, length in vectors)
 
 
 # ------------------------------------------------------------------------------------------------ worker kill
