@@ -564,3 +564,87 @@ def meshes_to_compute(session: Session, dataset_id: int, keys: Sequence[str], *,
         .order_by(Mesh.position)
     )
     return list(session.scalars(query))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Neighbour index (issue 13): the row streams and look-ups of service/neighbors.py. Added here, nothing above changed.
+
+
+def neighbor_rows_after(session: Session, dataset_id: int, key: str, after_descriptor_id: int, *,
+                        chunk: int = 20_000):
+    """Stream the ``done`` shapes' descriptor rows of ``key`` with ``descriptors.id > after_descriptor_id``.
+
+    Yields ``(descriptor_ids (n,) int64, mesh_ids (n,) int64, positions (n,) int64, vectors (n,) list of bytes)``
+    chunks in descriptor id order (a range scan of the descriptors' primary key: the cost is proportional to the
+    rows returned, so an append after one upload reads one row).
+    """
+    query = (
+        select(Descriptor.id, Descriptor.mesh_id, Mesh.position, Descriptor.vector)
+        .join(Mesh, Mesh.id == Descriptor.mesh_id)
+        .where(Descriptor.id > after_descriptor_id, Descriptor.key == key, Mesh.dataset_id == dataset_id,
+               Mesh.status == "done")
+        .order_by(Descriptor.id)
+        .execution_options(yield_per=chunk)
+    )
+    for part in session.execute(query).partitions(chunk):
+        n = len(part)
+        yield (np.fromiter((r[0] for r in part), dtype=np.int64, count=n),
+               np.fromiter((r[1] for r in part), dtype=np.int64, count=n),
+               np.fromiter((r[2] for r in part), dtype=np.int64, count=n),
+               [r[3] for r in part])
+
+
+def neighbor_row_count(session: Session, dataset_id: int, key: str) -> int:
+    """How many ``done`` shapes of the dataset have descriptor ``key`` (sizes a new index file once)."""
+    return int(session.scalar(
+        select(func.count()).select_from(Descriptor).join(Mesh, Mesh.id == Descriptor.mesh_id)
+        .where(Descriptor.key == key, Mesh.dataset_id == dataset_id, Mesh.status == "done")
+    ))
+
+
+def neighbor_fingerprint(session: Session, dataset_id: int, key: str) -> tuple[int, int]:
+    """``(count, sum of descriptor ids)`` of the ``done`` rows of ``key``: an index holding exactly those rows
+    has the same pair (the reconciliation check of the neighbour index, one aggregate in the database)."""
+    row = session.execute(
+        select(func.count(), func.coalesce(func.sum(Descriptor.id), 0)).select_from(Descriptor)
+        .join(Mesh, Mesh.id == Descriptor.mesh_id)
+        .where(Descriptor.key == key, Mesh.dataset_id == dataset_id, Mesh.status == "done")
+    ).one()
+    return int(row[0]), int(row[1])
+
+
+def neighbor_live_rows(session: Session, descriptor_ids: Sequence[int]) -> dict[int, tuple[int, str, str | None]]:
+    """``{descriptor id: (mesh id, name, label)}`` for those of ``descriptor_ids`` whose row still exists and
+    whose shape is ``done`` (the others were deleted or replaced since the index saw them)."""
+    ids = sorted({int(i) for i in descriptor_ids})
+    if not ids:
+        return {}
+    rows = session.execute(
+        select(Descriptor.id, Mesh.id, Mesh.name, Mesh.label).join(Mesh, Mesh.id == Descriptor.mesh_id)
+        .where(Descriptor.id.in_(ids), Mesh.status == "done")
+    )
+    return {int(d): (int(m), name, label) for d, m, name, label in rows}
+
+
+def neighbor_query_vectors(session: Session, dataset_id: int, key: str, mesh_ids: Sequence[int]
+                           ) -> dict[int, tuple[bytes | None, str, str | None, str]]:
+    """``{mesh id: (vector bytes or None, name, label, status)}`` for the meshes of ``mesh_ids`` that belong to
+    the dataset (missing ids are absent; ``None`` when the mesh has no ``key`` descriptor)."""
+    ids = sorted({int(i) for i in mesh_ids})
+    if not ids:
+        return {}
+    rows = session.execute(
+        select(Mesh.id, Mesh.name, Mesh.label, Mesh.status, Descriptor.vector)
+        .outerjoin(Descriptor, (Descriptor.mesh_id == Mesh.id) & (Descriptor.key == key))
+        .where(Mesh.id.in_(ids), Mesh.dataset_id == dataset_id)
+    )
+    return {int(m): (vec, name, label, status) for m, name, label, status, vec in rows}
+
+
+def neighbor_descriptor_ids(session: Session, dataset_id: int, key: str) -> np.ndarray:
+    """Sorted descriptor ids (int64) of the ``done`` rows of ``key`` (the reconciliation diff; O(N))."""
+    ids = session.scalars(
+        select(Descriptor.id).join(Mesh, Mesh.id == Descriptor.mesh_id)
+        .where(Descriptor.key == key, Mesh.dataset_id == dataset_id, Mesh.status == "done").order_by(Descriptor.id)
+    ).all()
+    return np.asarray(ids, dtype=np.int64)
