@@ -21,19 +21,22 @@ def _description(settings: Settings) -> str:
         f"(+{MULTIPART_OVERHEAD} bytes of multipart envelope per request, 413 beyond); at most "
         f"{settings.max_vertices} vertices per stored mesh; `POST /api/v1/search` computes the query's spectrum on "
         f"the spot and accepts at most {settings.search_max_vertices} vertices (413 beyond); "
-        f"{settings.upload_rate_per_minute} uploaded files per minute per key (429 beyond)."
+        f"{settings.upload_rate_per_minute} uploaded files per minute per key (429 beyond); "
+        f"{settings.read_rate_per_minute} reads per minute per "
+        + ("key" if settings.read_requires_key else "client address")
+        + " (each query of a neighbours batch counts; `RateLimit-*` headers, 429 with `Retry-After` beyond)."
     )
 
 
 def create_app(settings: Settings | None = None) -> Flask:
     """The app for ``settings`` (default: from the environment). Does not touch the database until a request."""
-    from api import analyses, datasets, health, meshes, search
+    from api import analyses, datasets, health, meshes, neighbors, search
     from api.auth import make_rate_limiter
-    from api.neighbors import MatrixCache
     from api.openapi import IdConverter, ScaleScopeApi, id_param_schema
     from api.problems import register_error_handlers
     from api.request_log import configure_logging, install_request_logging
-    from api.state import EXTENSION, ApiState, current_caller
+    from api.state import EXTENSION, ApiState, current_caller, rate_headers, rate_limit_reads
+    from service.neighbors import NeighborIndex
     from service.storage.db import session_factory
 
     settings = settings or get_settings()
@@ -55,8 +58,11 @@ def create_app(settings: Settings | None = None) -> Flask:
     app.extensions[EXTENSION] = ApiState(
         settings=settings,
         sessions=session_factory(settings),
-        cache=MatrixCache(),
+        index=NeighborIndex(settings.neighbors_cache_dir, settings.neighbors_cache_bytes,
+                            namespace=settings.database_url,
+                            reconcile_seconds=settings.neighbors_reconcile_seconds),
         limiter=make_rate_limiter(settings),
+        read_limiter=make_rate_limiter(settings, "read"),
     )
     install_request_logging(app)
 
@@ -66,10 +72,24 @@ def create_app(settings: Settings | None = None) -> Flask:
             if request.path.startswith("/api/"):
                 current_caller()
 
+    @app.before_request
+    def _read_rate() -> None:
+        if neighbors.rate_limited_request():
+            rate_limit_reads(1)
+
+    @app.after_request
+    def _read_rate_headers(response):
+        from flask import g
+
+        rate = g.get("read_rate")
+        if rate is not None:
+            response.headers.update(rate_headers(rate))
+        return response
+
     app.url_map.converters["id"] = IdConverter
     api = ScaleScopeApi(app)
     api.register_converter(IdConverter, id_param_schema)
-    for module in (health, datasets, meshes, analyses, search):
+    for module in (health, datasets, meshes, neighbors, analyses, search):
         api.register_blueprint(module.blp)
     register_error_handlers(app)  # after flask-smorest's: problem+json wins
     return app

@@ -62,10 +62,24 @@ def authenticate(session: Session, settings: Settings, header: str | None) -> Ca
     return Caller(row.name)
 
 
+@dataclass(frozen=True)
+class RateState:
+    """One rate-limit decision: allowed or not, the limit, what remains, seconds until a slot frees up."""
+
+    allowed: bool
+    limit: int
+    remaining: int
+    reset: float
+
+    @property
+    def retry_after(self) -> int:
+        return max(1, int(self.reset + 0.999))
+
+
 class MemoryRateLimiter:
     """Sliding window of ``limit`` events per ``window`` seconds per identity, inside one process."""
 
-    def __init__(self, limit: int, window: float = 60.0):
+    def __init__(self, limit: int, window: float = 60.0, name: str = "upload"):
         self.limit = limit
         self.window = window
         self._events: dict[str, deque[float]] = {}
@@ -83,43 +97,55 @@ class MemoryRateLimiter:
 
     def hit(self, identity: str, n: int = 1) -> float | None:
         """Record ``n`` events now; ``None`` if allowed, else the seconds to wait (nothing recorded)."""
+        rate = self.check(identity, n)
+        return None if rate.allowed else rate.reset
+
+    def check(self, identity: str, n: int = 1) -> RateState:
+        """Record ``n`` events now if they fit; the decision with what remains (nothing recorded if refused)."""
         now = time.monotonic()
         with self._lock:
             self._sweep(now)
             events = self._events.setdefault(identity, deque())
             while events and events[0] <= now - self.window:
                 events.popleft()
-            if len(events) + n > self.limit:
-                oldest = events[0] if events else now
-                return max(oldest + self.window - now, 0.001)
-            events.extend([now] * n)
-            return None
+            allowed = len(events) + n <= self.limit
+            if allowed:
+                events.extend([now] * n)
+            oldest = events[0] if events else now
+            return RateState(allowed, self.limit, max(0, self.limit - len(events)),
+                             max(oldest + self.window - now, 0.001))
 
 
 class RedisRateLimiter:
     """The same sliding window in a Redis sorted set, shared by every gunicorn worker and API replica."""
 
-    def __init__(self, url: str, limit: int, window: float = 60.0):
+    def __init__(self, url: str, limit: int, window: float = 60.0, name: str = "upload"):
         import redis
 
         self.limit = limit
         self.window = window
+        self.name = name
         self._redis = redis.Redis.from_url(url, socket_timeout=2, socket_connect_timeout=2)
         self._script = self._redis.register_script(_SLIDING_WINDOW_LUA)
-        self._fallback = MemoryRateLimiter(limit, window)
+        self._fallback = MemoryRateLimiter(limit, window, name)
 
     def hit(self, identity: str, n: int = 1) -> float | None:
+        rate = self.check(identity, n)
+        return None if rate.allowed else rate.reset
+
+    def check(self, identity: str, n: int = 1) -> RateState:
         import redis
 
         try:
-            wait = self._script(
-                keys=[f"scalescope:ratelimit:upload:{identity}"],
+            allowed, count, reset = self._script(
+                keys=[f"scalescope:ratelimit:{self.name}:{identity}"],
                 args=[time.time(), self.window, self.limit, n, secrets.token_hex(8)],
             )
-        except redis.RedisError as exc:  # the limit must not take uploads down with the broker
+        except redis.RedisError as exc:  # the limit must not take the API down with the broker
             log.warning("rate limit falls back to this process: %s", exc)
-            return self._fallback.hit(identity, n)
-        return None if wait is None else max(float(wait), 0.001)
+            return self._fallback.check(identity, n)
+        return RateState(bool(int(allowed)), self.limit, max(0, self.limit - int(count)),
+                         max(float(reset), 0.001))
 
 
 # Check and record atomically in Redis, so that concurrent workers cannot both pass the last slot.
@@ -127,21 +153,28 @@ _SLIDING_WINDOW_LUA = """
 local key = KEYS[1]
 local now, window, limit, n = tonumber(ARGV[1]), tonumber(ARGV[2]), tonumber(ARGV[3]), tonumber(ARGV[4])
 redis.call('ZREMRANGEBYSCORE', key, '-inf', now - window)
-if redis.call('ZCARD', key) + n > limit then
-  local oldest = redis.call('ZRANGE', key, 0, 0, 'WITHSCORES')
-  local first = now
-  if oldest[2] then first = tonumber(oldest[2]) end
-  return tostring(first + window - now)
+local count = redis.call('ZCARD', key)
+local allowed = 0
+if count + n <= limit then
+  for i = 1, n do redis.call('ZADD', key, now, ARGV[5] .. ':' .. i) end
+  redis.call('EXPIRE', key, math.ceil(window) + 1)
+  count = count + n
+  allowed = 1
 end
-for i = 1, n do redis.call('ZADD', key, now, ARGV[5] .. ':' .. i) end
-redis.call('EXPIRE', key, math.ceil(window) + 1)
-return false
+local oldest = redis.call('ZRANGE', key, 0, 0, 'WITHSCORES')
+local first = now
+if oldest[2] then first = tonumber(oldest[2]) end
+return {allowed, count, tostring(first + window - now)}
 """
 
 
-def make_rate_limiter(settings: Settings) -> MemoryRateLimiter | RedisRateLimiter:
-    """Redis-backed when the broker is Redis (shared across processes), else per process."""
+def make_rate_limiter(settings: Settings, name: str = "upload") -> MemoryRateLimiter | RedisRateLimiter:
+    """Redis-backed when the broker is Redis (shared across processes), else per process.
+
+    ``name``: ``upload`` (per key, ``upload_rate_per_minute``) or ``read`` (``read_rate_per_minute``).
+    """
+    limit = settings.upload_rate_per_minute if name == "upload" else settings.read_rate_per_minute
     url = settings.broker_url or ""
     if url.startswith(("redis://", "rediss://", "unix://")):
-        return RedisRateLimiter(url, settings.upload_rate_per_minute)
-    return MemoryRateLimiter(settings.upload_rate_per_minute)
+        return RedisRateLimiter(url, limit, name=name)
+    return MemoryRateLimiter(limit, name=name)

@@ -11,7 +11,7 @@ import numpy as np
 from flask import send_file
 from sqlalchemy import select
 
-from api import jobs, neighbors, queries, schemas
+from api import jobs, queries, schemas
 from api.datasets import require_dataset
 from api.openapi import BEARER, Blueprint, error_responses
 from api.problems import Problem
@@ -181,32 +181,3 @@ def download_mesh(mesh_id: int):
             raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
     return send_file(io.BytesIO(row.data), mimetype=MEDIA_TYPES.get(row.format, "application/octet-stream"),
                      as_attachment=True, download_name=row.name or f"mesh-{mesh_id}.{row.format}")
-
-
-@blp.route("/api/v1/meshes/<id:mesh_id>/neighbors", methods=["GET"])
-@blp.arguments(schemas.NeighborsQuery, location="query")
-@blp.response(200, schemas.Neighbors)
-@error_responses(blp, 404, 409)
-def mesh_neighbors(args, mesh_id: int):
-    """The k nearest shapes of the mesh's dataset, other than the mesh itself, nearest first.
-
-    `weights`: `uniform` (squared Euclidean distance), `saliency:<analysis id>` (w_i = max(s_i, 0) / sum_j
-    max(s_j, 0) from that analysis's saliency of this descriptor) or T comma-separated non-negative numbers; the
-    weighted distance is sum_i w_i [(x_i - y_i)^2 + (x_{T+i} - y_{T+i})^2]. Ties go to the earlier upload.
-    409 when the mesh has no descriptor for this parameter set yet (still computing, failed, or another K/T).
-    """
-    cfg = settings()
-    params = neighbors.descriptor_params(args, cfg.k, cfg.t)
-    with db() as session:
-        mesh = require_mesh(session, mesh_id)
-        weights = neighbors.parse_weights(args["weights"], T=params.T, kind=params.kind, session=session)
-        matrix = state().cache.get(session, mesh.dataset_id, params)
-        rows = np.flatnonzero(matrix.ids == mesh_id)
-        if rows.size == 0:
-            raise Problem(409, f"mesh {mesh_id} has no {params.key} descriptor (status {mesh.status}); descriptors "
-                               f"exist for (K, T) in {descriptor_grid(cfg.k, cfg.t)}", code="descriptor_missing")
-        row = int(rows[0])
-        items = neighbors.neighbor_rows(matrix, matrix.X[row], weights, args["k"], exclude_row=row)
-        return neighbors.response_doc(query={"id": mesh.id, "name": mesh.name, "class": mesh.label},
-                                      dataset_id=mesh.dataset_id, params=params, weights=weights, matrix=matrix,
-                                      neighbors=items)

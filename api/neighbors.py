@@ -1,43 +1,61 @@
-"""Nearest shapes: weights parsing, the per-(dataset, parameter set) descriptor matrix cache, the k-NN ranking.
+"""Nearest shapes over HTTP: which descriptor, which weights, the shared index (``service.neighbors``), the answers.
 
-The distance is the core's (``service.retrieval.squared_distances``): with weights w (T,),
-d_w(x, y) = sum_i w_i [(x_i - y_i)^2 + (x_{T+i} - y_{T+i})^2]; uniform weights are w = 1, the plain squared
-Euclidean distance. Ties are broken by collection order (upload order), as in the core's leave-one-out ranking.
+``GET /api/v1/meshes/{id}/neighbors`` (one stored shape) and ``POST /api/v1/datasets/{id}/neighbors`` (up to
+1,000 stored ids or raw vectors, one GEMM per block of rows). Distance: d_w(x, y) = sum_i w_i sum_{d in scale i}
+(x_d - y_d)^2; for the built-in pooled descriptors scale i owns dims i and T + i (the paper's d_w), for an
+imported set its ``scales`` map says which scale each dimension belongs to. Uniform weights are w = 1. Ties go to
+the earlier upload (position). Answers equal a float64 brute-force ranking (see ``service/neighbors.py``).
 """
 
 from __future__ import annotations
 
-import math
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
+from flask import request
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from api import queries
+from api import schemas
+from api.datasets import require_dataset
+from api.openapi import Blueprint, error_responses
 from api.problems import Problem
-from service import retrieval
+from api.state import db, rate_limit_reads, settings, state
+from service import descriptors as _descriptors
+from service import neighbors as nn
 from service.descriptors import DescriptorParams
-from service.storage.models import Analysis
+from service.pipeline import descriptor_grid
+from service.storage import repository as repo
+from service.storage.models import Analysis, DescriptorSet, Mesh
 
-MAX_CACHED_MATRICES = 32
+blp = Blueprint("neighbors", __name__, description="Nearest shapes (exact, weighted)")
 
 
 @dataclass(frozen=True)
 class Weights:
-    """One weight per scale: ``values`` (T,) float64, non-negative, or None for the plain distance."""
+    """One weight per scale: ``values`` (S,) float64, non-negative, or None for the plain distance."""
 
     kind: str  # uniform | saliency | explicit
     values: np.ndarray | None
     analysis_id: int | None = None
 
-    def as_list(self, T: int) -> list[float]:
-        return [1.0] * T if self.values is None else [float(x) for x in self.values]
+    def as_list(self, S: int) -> list[float]:
+        return [1.0] * S if self.values is None else [float(x) for x in self.values]
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The descriptor a request ranks by: its stored key, length D, scale of every dimension, saliency name."""
+
+    name: str  # the key of its saliency in an analysis' results (HKS, WKS, or the imported NAME)
+    key: str  # descriptors.key
+    D: int
+    scales: np.ndarray  # (D,) int64 in [0, S)
+    n_scales: int
 
 
 def saliency_weights(saliency: list[float] | np.ndarray) -> np.ndarray:
-    """w_i = max(s_i, 0) / sum_j max(s_j, 0): the paper's saliency weighting, (T,) -> (T,)."""
+    """w_i = max(s_i, 0) / sum_j max(s_j, 0): the paper's saliency weighting, (S,) -> (S,)."""
     s = np.asarray(saliency, dtype=np.float64)
     positive = np.where(np.isfinite(s), np.maximum(s, 0.0), 0.0)
     total = positive.sum()
@@ -47,7 +65,10 @@ def saliency_weights(saliency: list[float] | np.ndarray) -> np.ndarray:
 
 
 def parse_weights(spec: str, *, T: int, kind: str, session: Session) -> Weights:
-    """``uniform`` | ``saliency:<analysis id>`` | ``w0,w1,...`` (exactly T finite non-negative numbers)."""
+    """``uniform`` | ``saliency:<analysis id>`` | ``w0,w1,...`` (exactly T = number of scales, finite, >= 0).
+
+    ``kind`` names the descriptor's saliency in the analysis' results (``HKS``, ``WKS`` or an imported NAME).
+    """
     spec = spec.strip()
     if spec == "uniform":
         return Weights("uniform", None)
@@ -90,84 +111,8 @@ def parse_weights(spec: str, *, T: int, kind: str, session: Session) -> Weights:
     return Weights("explicit", values)
 
 
-def rank(distances: np.ndarray, k: int) -> np.ndarray:
-    """Indices of the k smallest distances, nearest first, ties by index; (N,) -> (min(k, N),).
-
-    argpartition keeps it O(N) for large collections; every candidate tied with the k-th value is kept before
-    the exact lexicographic sort, so the result equals a stable full argsort's first k.
-    """
-    n = distances.shape[0]
-    k = min(k, n)
-    if k == 0:
-        return np.empty(0, dtype=np.int64)
-    if k < n:
-        kth = np.partition(distances, k - 1)[k - 1]
-        candidates = np.flatnonzero(distances <= kth)
-    else:
-        candidates = np.arange(n)
-    order = np.lexsort((candidates, distances[candidates]))
-    return candidates[order[:k]]
-
-
-def query_distances(X: np.ndarray, q: np.ndarray, weights: Weights) -> np.ndarray:
-    """Distances of the query q (2T,) to every row of X (N, 2T): (N,) through the core's distance."""
-    D = retrieval.squared_distances(q[None, :], X, weights=weights.values)
-    return np.asarray(D, dtype=np.float64).reshape(-1)
-
-
-def neighbor_rows(matrix: queries.DescriptorMatrix, q: np.ndarray, weights: Weights, k: int,
-                  exclude_row: int | None) -> list[dict]:
-    """The k nearest shapes of ``matrix`` to q other than ``exclude_row``, as response items."""
-    d = query_distances(matrix.X, q, weights)
-    if exclude_row is not None:
-        d = d.copy()
-        d[exclude_row] = math.inf  # the query itself; +inf sorts last and k is capped at N - 1 below
-        k = min(k, d.shape[0] - 1)
-    rows = rank(d, k)
-    return [
-        {"rank": i + 1, "id": int(matrix.ids[r]), "name": matrix.names[r], "label": matrix.labels[r],
-         "distance": float(d[r])}
-        for i, r in enumerate(rows)
-    ]
-
-
-class MatrixCache:
-    """Descriptor matrices per (dataset, parameter key), reloaded when the dataset's version changes.
-
-    Every request pays one cheap aggregate query (:func:`api.queries.collection_version`); the matrix is
-    reloaded only after meshes were added, deleted or updated. LRU-bounded; thread-safe for gunicorn threads.
-    """
-
-    def __init__(self, max_entries: int = MAX_CACHED_MATRICES):
-        self.max_entries = max_entries
-        self._entries: OrderedDict[tuple[int, str], tuple[tuple, queries.DescriptorMatrix]] = OrderedDict()
-        self._lock = threading.Lock()
-        self.loads = 0  # how many times a matrix was read from the database (observable in tests)
-
-    def get(self, session: Session, dataset_id: int, params: DescriptorParams) -> queries.DescriptorMatrix:
-        version = queries.collection_version(session, dataset_id)
-        cache_key = (dataset_id, params.key)
-        with self._lock:
-            hit = self._entries.get(cache_key)
-            if hit is not None and hit[0] == version:
-                self._entries.move_to_end(cache_key)
-                return hit[1]
-        matrix = queries.descriptor_matrix(session, dataset_id, params.key, 2 * params.T)
-        with self._lock:
-            self.loads += 1
-            self._entries[cache_key] = (version, matrix)
-            self._entries.move_to_end(cache_key)
-            while len(self._entries) > self.max_entries:
-                self._entries.popitem(last=False)
-        return matrix
-
-    def clear(self) -> None:
-        with self._lock:
-            self._entries.clear()
-
-
 def descriptor_params(args: dict, K_default: int, T_default: int) -> DescriptorParams:
-    """The parameter set of a neighbours/search request (400 for an impossible one)."""
+    """The built-in parameter set of a neighbours/search request (400 for an impossible one)."""
     try:
         return DescriptorParams(args["descriptor"], args.get("K") or K_default, args.get("T") or T_default,
                                 hks_c=args.get("hks_c", "4pi2"), wks_sigma=args.get("wks_sigma", "paper"))
@@ -175,14 +120,143 @@ def descriptor_params(args: dict, K_default: int, T_default: int) -> DescriptorP
         raise Problem(400, str(exc), code="invalid_descriptor_parameters") from exc
 
 
-def response_doc(*, query: dict, dataset_id: int, params: DescriptorParams, weights: Weights,
-                 matrix: queries.DescriptorMatrix, neighbors: list[dict]) -> dict:
+def resolve_descriptor(session: Session, dataset_id: int, args: dict) -> Choice:
+    """A built-in family with its parameters, or a descriptor set imported into the dataset (400 otherwise)."""
+    name = args["descriptor"]
+    cfg = settings()
+    if name in _descriptors.KINDS:
+        params = descriptor_params(args, cfg.k, cfg.t)
+        return Choice(params.kind, params.key, 2 * params.T, nn.pooled_scales(2 * params.T), params.T)
+    row = session.scalar(select(DescriptorSet).where(DescriptorSet.dataset_id == dataset_id,
+                                                     DescriptorSet.name == name))
+    if row is None:
+        raise Problem(400, f"dataset {dataset_id} has no descriptor {name!r}: use a built-in family "
+                           f"({', '.join(_descriptors.KINDS)}) or the NAME of an imported set",
+                      code="unknown_descriptor")
+    scales = np.asarray(row.scales, dtype=np.int64)
+    return Choice(name, name, int(row.n_dims), scales, int(row.n_scales))
+
+
+def index() -> nn.NeighborIndex:
+    return state().index
+
+
+def search(session: Session, dataset_id: int, choice: Choice, Q: np.ndarray, weights: Weights, k: int,
+           exclude: list[int | None]) -> tuple[list[list[dict]], int]:
+    """Answers (response items) for the queries Q (B, D) and the number of shapes compared."""
+    wd = nn.dimension_weights(weights.values, choice.scales)
+    answers, n_live = index().search(session, dataset_id, choice.key, choice.D, Q, wd, k, exclude)
+    return [
+        [{"rank": i + 1, "id": m, "name": name, "label": label, "distance": d}
+         for i, (m, d, name, label) in enumerate(zip(a.mesh_ids, a.distances, a.names, a.labels))]
+        for a in answers
+    ], n_live
+
+
+def header_doc(*, dataset_id: int, choice: Choice, weights: Weights, n_live: int) -> dict:
     return {
-        "query": query,
         "dataset_id": dataset_id,
-        "descriptor": params.kind,
-        "parameters": params.key,
-        "weights": {"kind": weights.kind, "analysis_id": weights.analysis_id, "values": weights.as_list(params.T)},
-        "collection_size": int(matrix.ids.shape[0]),
-        "neighbors": neighbors,
+        "descriptor": choice.name,
+        "parameters": choice.key,
+        "weights": {"kind": weights.kind, "analysis_id": weights.analysis_id,
+                    "values": weights.as_list(choice.n_scales)},
+        "collection_size": n_live,
     }
+
+
+def descriptor_missing(mesh_id: int, status: str, choice: Choice) -> Problem:
+    cfg = settings()
+    return Problem(409, f"mesh {mesh_id} has no {choice.key} descriptor (status {status}); descriptors exist for "
+                        f"(K, T) in {descriptor_grid(cfg.k, cfg.t)} and for the imported sets",
+                   code="descriptor_missing")
+
+
+@blp.route("/api/v1/meshes/<id:mesh_id>/neighbors", methods=["GET"])
+@blp.arguments(schemas.NeighborsQuery, location="query")
+@blp.response(200, schemas.Neighbors)
+@error_responses(blp, 404, 409, 429)
+def mesh_neighbors(args, mesh_id: int):
+    """The k nearest shapes of the mesh's dataset, other than the mesh itself, nearest first.
+
+    `descriptor`: a built-in family (with `K`, `T`, `hks_c`, `wks_sigma`) or the NAME of a set imported into
+    the dataset. `weights`: `uniform` (squared Euclidean distance), `saliency:<analysis id>` (w_i = max(s_i, 0) /
+    sum_j max(s_j, 0) from that analysis's saliency of this descriptor) or one non-negative number per scale;
+    the weighted distance is sum_i w_i sum_{d in scale i} (x_d - y_d)^2 (for HKS/WKS scale i owns dims i and
+    T + i). Exact: equal to a float64 brute-force ranking; ties go to the earlier upload. 409 when the mesh
+    has no such descriptor yet (still computing, failed, or another K/T).
+    """
+    with db() as session:
+        row = session.execute(select(Mesh.dataset_id, Mesh.name, Mesh.label, Mesh.status)
+                              .where(Mesh.id == mesh_id)).one_or_none()
+        if row is None:
+            raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
+        choice = resolve_descriptor(session, row.dataset_id, args)
+        weights = parse_weights(args["weights"], T=choice.n_scales, kind=choice.name, session=session)
+        vec = repo.neighbor_query_vectors(session, row.dataset_id, choice.key, [mesh_id]).get(mesh_id)
+        if vec is None or vec[0] is None or row.status != "done":
+            raise descriptor_missing(mesh_id, row.status, choice)
+        q = np.frombuffer(vec[0], dtype="<f8")[None, :]
+        (items,), n_live = search(session, row.dataset_id, choice, q, weights, args["k"], [mesh_id])
+        return {"query": {"id": mesh_id, "name": row.name, "class": row.label},
+                **header_doc(dataset_id=row.dataset_id, choice=choice, weights=weights, n_live=n_live),
+                "neighbors": items}
+
+
+@blp.route("/api/v1/datasets/<id:dataset_id>/neighbors", methods=["POST"])
+@blp.arguments(schemas.NeighborsBatch, location="json")
+@blp.response(200, schemas.NeighborsBatchResult)
+@error_responses(blp, 404, 409, 422, 429)
+def batch_neighbors(body, dataset_id: int):
+    """Up to 1,000 neighbour queries in one request, answered in order (one matrix product per block of rows).
+
+    Each query is `{"id": <mesh id of this dataset>}` (its own shape is never returned) or
+    `{"vector": [D numbers]}` (a raw descriptor of the chosen descriptor's length D). `k`, `descriptor`,
+    `weights`, `K`, `T`, `hks_c`, `wks_sigma` as in `GET /api/v1/meshes/{id}/neighbors`, for every query. 422
+    for more than 1,000 queries, a vector of the wrong length or with non-finite values (and for `k` out of
+    range); 404 for ids not in the dataset; 409 for a shape without that descriptor. Each query counts as one
+    read against the read rate limit.
+    """
+    queries = body["queries"]
+    if len(queries) > schemas.MAX_BATCH_QUERIES:
+        raise Problem(422, f"{len(queries)} queries: at most {schemas.MAX_BATCH_QUERIES} per request",
+                      code="too_many_queries")
+    rate_limit_reads(len(queries) - 1)  # the request itself already counted one
+    with db() as session:
+        require_dataset(session, dataset_id)
+        choice = resolve_descriptor(session, dataset_id, body)
+        weights = parse_weights(body["weights"], T=choice.n_scales, kind=choice.name, session=session)
+        Q = np.empty((len(queries), choice.D), dtype=np.float64)
+        exclude: list[int | None] = [None] * len(queries)
+        ids = [q["id"] for q in queries if "id" in q]
+        stored = repo.neighbor_query_vectors(session, dataset_id, choice.key, ids) if ids else {}
+        unknown = sorted({i for i in ids if i not in stored})
+        if unknown:
+            raise Problem(404, f"meshes {unknown[:20]} are not in dataset {dataset_id}", code="mesh_not_found")
+        missing = sorted({i for i in ids if stored[i][0] is None or stored[i][3] != "done"})
+        if missing:
+            raise Problem(409, f"meshes {missing[:20]} have no {choice.key} descriptor yet", code="descriptor_missing")
+        docs = []
+        for j, q in enumerate(queries):
+            if "id" in q:
+                vec, name, label, _ = stored[q["id"]]
+                Q[j] = np.frombuffer(vec, dtype="<f8")
+                exclude[j] = q["id"]
+                docs.append({"index": j, "id": q["id"], "name": name, "class": label})
+                continue
+            v = np.asarray(q["vector"], dtype=np.float64)
+            if v.shape[0] != choice.D:
+                raise Problem(422, f"queries[{j}].vector has {v.shape[0]} values, descriptor {choice.key} has "
+                                   f"D={choice.D}", code="vector_length")
+            if not np.all(np.isfinite(v)):
+                raise Problem(422, f"queries[{j}].vector has non-finite values", code="non_finite_vector")
+            Q[j] = v
+            docs.append({"index": j})
+        answers, n_live = search(session, dataset_id, choice, Q, weights, body["k"], exclude)
+        return {**header_doc(dataset_id=dataset_id, choice=choice, weights=weights, n_live=n_live),
+                "results": [{"query": d, "neighbors": a} for d, a in zip(docs, answers)]}
+
+
+def rate_limited_request() -> bool:
+    """Reads that count against the read rate: every GET under /api/ and the neighbours batch."""
+    return request.path.startswith("/api/") and (
+        request.method == "GET" or (request.method == "POST" and request.path.endswith("/neighbors")))

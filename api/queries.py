@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -25,48 +23,6 @@ def status_counts(session: Session, dataset_ids: list[int]) -> dict[int, dict[st
         counts[dataset_id][status] = n
         counts[dataset_id]["total"] += n
     return counts
-
-
-def collection_version(session: Session, dataset_id: int) -> tuple:
-    """A cheap fingerprint of a dataset's meshes: it changes when one is added, deleted or updated.
-
-    (count, max id, max updated_at): an insert raises the max id, a delete lowers the count, a status change
-    (the workers mark a mesh done after storing its descriptors) bumps updated_at.
-    """
-    row = session.execute(
-        select(func.count(Mesh.id), func.max(Mesh.id), func.max(Mesh.updated_at)).where(
-            Mesh.dataset_id == dataset_id
-        )
-    ).one()
-    return tuple(row)
-
-
-@dataclass(frozen=True)
-class DescriptorMatrix:
-    """The done meshes of one dataset that have descriptor ``key``, in upload order.
-
-    ids (N,) int64, names/labels lists of N, X (N, 2T) float64 (read-only: shared between requests).
-    """
-
-    ids: np.ndarray
-    names: list[str]
-    labels: list[str | None]
-    X: np.ndarray
-
-
-def descriptor_matrix(session: Session, dataset_id: int, key: str, dim: int) -> DescriptorMatrix:
-    """Load the collection in one query; vectors are (dim,) little-endian float64 blobs."""
-    rows = session.execute(
-        select(Mesh.id, Mesh.name, Mesh.label, Descriptor.vector)
-        .join(Descriptor, Descriptor.mesh_id == Mesh.id)
-        .where(Mesh.dataset_id == dataset_id, Mesh.status == "done", Descriptor.key == key)
-        .order_by(Mesh.position, Mesh.id)
-    ).all()
-    ids = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
-    blob = b"".join(r[3] for r in rows)
-    X = np.frombuffer(blob, dtype="<f8").astype(np.float64).reshape(len(rows), dim)
-    X.setflags(write=False)
-    return DescriptorMatrix(ids=ids, names=[r[1] for r in rows], labels=[r[2] for r in rows], X=X)
 
 
 def descriptor_keys(session: Session, mesh_ids: list[int]) -> dict[int, list[str]]:

@@ -13,6 +13,7 @@ DESCRIPTOR_KINDS = tuple(_descriptors.KINDS)
 HKS_CONSTANTS = tuple(_descriptors.HKS_CONSTANTS)
 WKS_SIGMA_RULES = tuple(_descriptors.WKS_SIGMA_RULES)
 MAX_K_NEIGHBORS = 1000
+MAX_BATCH_QUERIES = 1000
 
 
 class FileField(Upload):
@@ -125,18 +126,43 @@ class UploadAccepted(ma.Schema):
 
 
 # ---------------------------------------------------------------- neighbours and search
-class NeighborsQuery(ma.Schema):
+class NeighborParameters(ma.Schema):
     k = fields.Integer(load_default=10, validate=validate.Range(min=1, max=MAX_K_NEIGHBORS))
-    descriptor = fields.String(load_default="WKS", validate=validate.OneOf(DESCRIPTOR_KINDS))
+    descriptor = fields.String(
+        load_default="WKS", validate=validate.Length(1, 128),
+        metadata={"description": f"a built-in family ({', '.join(DESCRIPTOR_KINDS)}; with K, T, hks_c, wks_sigma) "
+                                 "or the NAME of a descriptor set imported into the dataset"})
     weights = fields.String(
         load_default="uniform",
         validate=validate.Length(1, 4000),
-        metadata={"description": "`uniform`, `saliency:<analysis id>` or T comma-separated non-negative numbers"},
+        metadata={"description": "`uniform`, `saliency:<analysis id>` or one comma-separated non-negative number "
+                                 "per scale"},
     )
     K = fields.Integer(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
     T = fields.Integer(validate=validate.Range(min=2, max=1024), metadata={"description": "default: settings.t"})
     hks_c = fields.String(load_default="4pi2", validate=validate.OneOf(HKS_CONSTANTS))
     wks_sigma = fields.String(load_default="paper", validate=validate.OneOf(WKS_SIGMA_RULES))
+
+
+class NeighborsQuery(NeighborParameters):
+    pass
+
+
+class BatchQuery(ma.Schema):
+    id = fields.Integer(validate=validate.Range(min=1, max=2**31 - 1),
+                        metadata={"description": "a stored shape of the dataset (never its own neighbour)"})
+    vector = fields.List(fields.Float(allow_nan=True), validate=validate.Length(min=1, max=100_000),
+                         metadata={"description": "a raw descriptor of the descriptor's length D"})
+
+    @ma.validates_schema
+    def _one_of(self, data, **kwargs):
+        if ("id" in data) == ("vector" in data):
+            raise ma.ValidationError("each query is either {\"id\": mesh id} or {\"vector\": [D numbers]}")
+
+
+class NeighborsBatch(NeighborParameters):
+    queries = fields.List(fields.Nested(BatchQuery), required=True, validate=validate.Length(min=1),
+                          metadata={"description": f"at most {MAX_BATCH_QUERIES} queries, answered in order"})
 
 
 class SearchQuery(NeighborsQuery):
@@ -162,6 +188,11 @@ class WeightsInfo(ma.Schema):
     values = fields.List(fields.Float(), required=True, metadata={"description": "one weight per scale (T)"})
 
 
+class NeighborAnswer(ma.Schema):
+    query = fields.Dict(required=True, metadata={"description": "the query's mesh id/name, or its index in the batch"})
+    neighbors = fields.List(fields.Nested(Neighbor), required=True, metadata={"description": "nearest first"})
+
+
 class Neighbors(ma.Schema):
     query = fields.Dict(required=True, metadata={"description": "the stored mesh id, or the uploaded file name"})
     dataset_id = fields.Integer(required=True)
@@ -170,6 +201,15 @@ class Neighbors(ma.Schema):
     weights = fields.Nested(WeightsInfo, required=True)
     collection_size = fields.Integer(required=True, metadata={"description": "shapes compared"})
     neighbors = fields.List(fields.Nested(Neighbor), required=True, metadata={"description": "nearest first"})
+
+
+class NeighborsBatchResult(ma.Schema):
+    dataset_id = fields.Integer(required=True)
+    descriptor = fields.String(required=True)
+    parameters = fields.String(required=True, metadata={"description": "descriptor key"})
+    weights = fields.Nested(WeightsInfo, required=True)
+    collection_size = fields.Integer(required=True, metadata={"description": "shapes compared"})
+    results = fields.List(fields.Nested(NeighborAnswer), required=True, metadata={"description": "in query order"})
 
 
 # ---------------------------------------------------------------- analyses

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from api import neighbors, schemas
 from api.datasets import require_dataset
 from api.meshes import read_and_validate, upload_k_max
 from api.openapi import BEARER, Blueprint, error_responses
 from api.problems import Problem
-from api.state import db, key_required, rate_limit_uploads, settings, state
+from api.state import db, key_required, rate_limit_uploads, settings
 from service.pipeline import compute_mesh
 
 blp = Blueprint("search", __name__, description="Query by an uploaded mesh (not stored)")
@@ -39,8 +41,8 @@ def search(args, form):
     name, fmt, data, _ = read_and_validate(form["file"], max_vertices=limit, min_vertices=k_max + 1)
     with db() as session:
         require_dataset(session, args["dataset"])
+        choice = neighbors.resolve_descriptor(session, args["dataset"], args)
         weights = neighbors.parse_weights(args["weights"], T=params.T, kind=params.kind, session=session)
-        matrix = state().cache.get(session, args["dataset"], params)
     if params.K > k_max:
         raise Problem(409, f"K={params.K} exceeds the {k_max} eigenpairs the service computes",
                       code="parameters_not_computed")
@@ -50,7 +52,9 @@ def search(args, form):
     q = next((v for p, v in computation.descriptors.items() if p.key == params.key), None)
     if q is None:
         raise Problem(409, f"{params.key} is not a descriptor the service computes", code="parameters_not_computed")
-    items = neighbors.neighbor_rows(matrix, q, weights, args["k"], exclude_row=None)
-    return neighbors.response_doc(query={"name": name, "n_vertices": computation.mesh.n_vertices},
-                                  dataset_id=args["dataset"], params=params, weights=weights, matrix=matrix,
-                                  neighbors=items)
+    with db() as session:
+        (items,), n_live = neighbors.search(session, args["dataset"], choice, np.asarray(q)[None, :], weights,
+                                            args["k"], [None])
+    return {"query": {"name": name, "n_vertices": computation.mesh.n_vertices},
+            **neighbors.header_doc(dataset_id=args["dataset"], choice=choice, weights=weights, n_live=n_live),
+            "neighbors": items}

@@ -9,10 +9,10 @@ from functools import wraps
 from flask import current_app, g, request
 from sqlalchemy.orm import Session, sessionmaker
 
-from api.auth import Caller, MemoryRateLimiter, RedisRateLimiter, authenticate
-from api.neighbors import MatrixCache
+from api.auth import Caller, MemoryRateLimiter, RateState, RedisRateLimiter, authenticate
 from api.problems import Problem
 from service.config import Settings
+from service.neighbors import NeighborIndex
 from service.storage.db import unit_of_work
 
 EXTENSION = "scalescope"
@@ -22,8 +22,9 @@ EXTENSION = "scalescope"
 class ApiState:
     settings: Settings
     sessions: sessionmaker[Session]
-    cache: MatrixCache
+    index: NeighborIndex
     limiter: MemoryRateLimiter | RedisRateLimiter
+    read_limiter: MemoryRateLimiter | RedisRateLimiter
 
 
 def state() -> ApiState:
@@ -69,3 +70,28 @@ def rate_limit_uploads(n_files: int) -> None:
         raise Problem(429, f"upload rate limit of {limit} files per minute for key {caller.name!r} reached; "
                            f"retry in {wait:.1f} s", code="rate_limited",
                       headers={"Retry-After": str(max(1, int(wait + 0.999)))})
+
+
+def read_identity() -> str:
+    """Whom a read counts against: the key when reads need one, else the client address."""
+    if settings().read_requires_key:
+        return "key:" + current_caller().name
+    return "addr:" + (request.remote_addr or "unknown")
+
+
+def rate_limit_reads(n: int = 1) -> None:
+    """Count ``n`` reads now; 429 with Retry-After when over. The latest state goes into ``RateLimit-*``."""
+    if n <= 0:
+        return
+    rate: RateState = state().read_limiter.check(read_identity(), n)
+    g.read_rate = rate
+    if not rate.allowed:
+        raise Problem(429, f"read rate limit of {rate.limit} per minute reached; retry in {rate.reset:.1f} s",
+                      code="rate_limited", headers=rate_headers(rate) | {"Retry-After": str(rate.retry_after)})
+
+
+def rate_headers(rate: RateState) -> dict[str, str]:
+    """IETF draft RateLimit header fields (limit, remaining, seconds to reset, and the policy)."""
+    window = int(state().read_limiter.window)
+    return {"RateLimit-Limit": str(rate.limit), "RateLimit-Remaining": str(rate.remaining),
+            "RateLimit-Reset": str(max(0, int(rate.reset + 0.999))), "RateLimit-Policy": f"{rate.limit};w={window}"}

@@ -6,17 +6,21 @@ Every variable, its default and its meaning is listed in the README's configurat
 from __future__ import annotations
 
 import os
+import tempfile
 from dataclasses import dataclass, field
 
 
-def _int(name: str, default: int) -> int:
+def _int(name: str, default: int, *, minimum: int | None = None) -> int:
     raw = os.environ.get(name)
     if raw is None or raw == "":
         return default
     try:
-        return int(raw)
+        value = int(raw)
     except ValueError as exc:  # a typo in the environment must not pass silently
         raise ValueError(f"environment variable {name}={raw!r} is not an integer") from exc
+    if minimum is not None and value < minimum:
+        raise ValueError(f"environment variable {name}={value} must be at least {minimum}")
+    return value
 
 
 def _bool(name: str, default: bool) -> bool:
@@ -46,6 +50,16 @@ class Settings:
     log_level: str = "INFO"
     task_time_limit: int = 3600
     distributed_min_shapes: int = 5000  # analyses of at least this many shapes run in query blocks on the workers
+    # neighbour index (service/neighbors.py): shared memory-mapped files, a per-process byte bound (LRU)
+    neighbors_cache_bytes: int = 2 * 1024**3
+    neighbors_cache_dir: str = field(default_factory=lambda: default_neighbors_dir())
+    neighbors_reconcile_seconds: int = 60
+    read_rate_per_minute: int = 6000  # reads per minute per key (or per client address when reads are open)
+
+
+def default_neighbors_dir() -> str:
+    """``$TMPDIR/scalescope-neighbors`` (put it on a disk, not a tmpfs: the float64 copy is read from there)."""
+    return os.path.join(tempfile.gettempdir(), "scalescope-neighbors")
 
 
 def get_settings() -> Settings:
@@ -69,4 +83,8 @@ def get_settings() -> Settings:
         log_level=env("SCALESCOPE_LOG_LEVEL") or "INFO",
         task_time_limit=_int("SCALESCOPE_TASK_TIME_LIMIT", 3600),
         distributed_min_shapes=_int("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 5000),
+        neighbors_cache_bytes=_int("SCALESCOPE_NEIGHBORS_CACHE_BYTES", 2 * 1024**3, minimum=1),
+        neighbors_cache_dir=env("SCALESCOPE_NEIGHBORS_CACHE_DIR") or default_neighbors_dir(),
+        neighbors_reconcile_seconds=_int("SCALESCOPE_NEIGHBORS_RECONCILE_SECONDS", 60, minimum=0),
+        read_rate_per_minute=_int("SCALESCOPE_READ_RATE_PER_MINUTE", 6000, minimum=1),
     )

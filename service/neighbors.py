@@ -69,7 +69,8 @@ MAGIC = 0x5353_4E4E_0001  # "SSNN" + format 1
 HEADER_INTS = 64
 HEADER_BYTES = HEADER_INTS * 8
 # header slots
-H_MAGIC, H_D, H_CAP, H_N, H_VERSION, H_MAX_DESC, H_MAX_MESH, H_DEAD, H_SUPERSEDED, H_F32SAFE, H_DIRTY = range(11)
+(H_MAGIC, H_D, H_CAP, H_N, H_VERSION, H_MAX_DESC, H_MAX_MESH, H_DEAD, H_SUPERSEDED, H_F32SAFE, H_DIRTY,
+ H_CREATED) = range(12)
 U32 = 2.0**-24
 FLOAT32_SAFE_ABS = 1e18  # beyond this the float32 squares (and the bound) could overflow
 SAMPLE_STRIDE = 64  # tau0 from every 64th row: ~ the (64 k)-th distance, so step 2 keeps ~64 k rows
@@ -247,11 +248,11 @@ class SharedMatrix:
         os.close(self.fd)
 
 
-def create_file(path: Path, D: int, cap: int, version: int) -> None:
+def create_file(path: Path, D: int, cap: int, version: int, created: int) -> None:
     """An empty index file of capacity ``cap`` (sparse until rows are written)."""
     sections = _layout(D, cap)
     head = np.zeros(HEADER_INTS, dtype="<i8")
-    head[[H_MAGIC, H_D, H_CAP, H_VERSION, H_F32SAFE]] = [MAGIC, D, cap, version, 1]
+    head[[H_MAGIC, H_D, H_CAP, H_VERSION, H_F32SAFE, H_CREATED]] = [MAGIC, D, cap, version, 1, created]
     with open(path, "wb") as f:
         f.truncate(sections["end"][0])
         f.write(head.tobytes())
@@ -321,11 +322,11 @@ class NeighborIndex:
 
     def _build(self, session: Session, dataset_id: int, key: str, D: int, path: Path) -> None:
         """Write a complete index file next to ``path`` and rename it into place (the caller holds the lock)."""
-        version = repo.dataset_version(session, dataset_id) or 0
+        version, created = repo.neighbor_dataset_state(session, dataset_id) or (0, 0)
         n_expected = repo.neighbor_row_count(session, dataset_id, key)
         cap = max(1024, int(n_expected * 1.25) + 1024)
         tmp = path.with_suffix(f".tmp{os.getpid()}")
-        create_file(tmp, D, cap, version)
+        create_file(tmp, D, cap, version, created)
         m = SharedMatrix(tmp)
         try:
             n, safe, max_desc, max_mesh = 0, True, 0, 0
@@ -346,7 +347,13 @@ class NeighborIndex:
         self.builds += 1
         log.info("neighbour index built: dataset %s %s, %d rows (capacity %d) -> %s", dataset_id, key, n, cap, path)
 
-    def _open(self, session: Session, dataset_id: int, key: str, D: int) -> Attached:
+    @staticmethod
+    def _stale(m: SharedMatrix, D: int, version: int, created: int) -> bool:
+        """Not this dataset's current file: superseded, another length, another dataset row with the same id
+        (a recreated or restored database), or ahead of the database."""
+        return (m.superseded or m.D != D or int(m.header[H_CREATED]) != created or m.version > version)
+
+    def _open(self, session: Session, dataset_id: int, key: str, D: int, version: int, created: int) -> Attached:
         path = self.path_of(dataset_id, key)
         for _ in range(3):
             if not path.exists():
@@ -360,12 +367,12 @@ class NeighborIndex:
                 m = SharedMatrix(path)
             except FileNotFoundError:  # replaced between exists() and open(): look again
                 continue
-            if m.superseded or m.D != D:
+            if self._stale(m, D, version, created):
                 m.close()
                 fd = self._exclusive(path)
                 try:  # another process may already have put a fresh file in place
                     probe = SharedMatrix(path)
-                    stale = probe.superseded or probe.D != D
+                    stale = self._stale(probe, D, version, created)
                     probe.close()
                     if stale:
                         self._build(session, dataset_id, key, D, path)
@@ -377,18 +384,19 @@ class NeighborIndex:
 
     def attached(self, session: Session, dataset_id: int, key: str, D: int) -> Attached:
         """The up-to-date index of (dataset, key): attach or build, then append what the database added."""
-        version = repo.dataset_version(session, dataset_id)
-        if version is None:
+        state = repo.neighbor_dataset_state(session, dataset_id)
+        if state is None:
             raise NeighborError(f"dataset {dataset_id} does not exist")
+        version, created = state
         with self._lock:
             entry = self._entries.get((dataset_id, key))
             if entry is not None:
                 self._entries.move_to_end((dataset_id, key))
-        if entry is not None and (entry.matrix.superseded or entry.matrix.D != D):
+        if entry is not None and self._stale(entry.matrix, D, version, created):
             self._drop((dataset_id, key))
             entry = None
         if entry is None:
-            entry = self._open(session, dataset_id, key, D)
+            entry = self._open(session, dataset_id, key, D, version, created)
             with self._lock:
                 old = self._entries.pop((dataset_id, key), None)
                 self._entries[(dataset_id, key)] = entry

@@ -19,9 +19,11 @@ from tests.conftest import shared_dataset, unique_name
 
 
 @pytest.fixture()
-def api_settings(celery_settings):
-    """Settings of the app under test: PostgreSQL + Redis broker, a generous rate limit, quiet logs."""
-    return replace(celery_settings, log_level="WARNING", upload_rate_per_minute=10_000)
+def api_settings(celery_settings, tmp_path_factory):
+    """Settings of the app under test: PostgreSQL + Redis broker, generous rate limits, quiet logs, the
+    neighbour index files of this test session in its own folder."""
+    return replace(celery_settings, log_level="WARNING", upload_rate_per_minute=10_000, read_rate_per_minute=100_000,
+                   neighbors_cache_dir=str(tmp_path_factory.getbasetemp() / "neighbors"))
 
 
 @pytest.fixture()

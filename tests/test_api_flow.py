@@ -144,13 +144,13 @@ def test_upload_compute_analyse_and_neighbours(client, auth, computed_dataset, a
     assert top["id"] == ids[5] and top["distance"] < 1e-8
     assert client.get(f"/api/v1/datasets/{dataset_id}").get_json()["counts"]["total"] == len(files)
 
-    # ---- the matrix cache: a repeat is a hit; deleting a mesh invalidates it
-    cache = app.extensions[EXTENSION].cache
-    loads = cache.loads
+    # ---- the shared index: a repeat reads nothing new; a deleted mesh disappears without a rebuild
+    index = app.extensions[EXTENSION].index
+    builds, appended = index.builds, index.appended
     client.get(f"/api/v1/meshes/{ids[0]}/neighbors")
-    assert cache.loads == loads
+    assert (index.builds, index.appended) == (builds, appended)
     assert client.delete(f"/api/v1/meshes/{ids[1]}", headers=auth).status_code == 204
     after = client.get(f"/api/v1/meshes/{ids[0]}/neighbors?k=100").get_json()
-    assert cache.loads == loads + 1
+    assert (index.builds, index.appended, index.rebuilds) == (builds, appended, 0)
     assert after["collection_size"] == len(ids) - 1 and ids[1] not in [n["id"] for n in after["neighbors"]]
     assert client.get(f"/api/v1/meshes/{ids[1]}").status_code == 404

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 from api.auth import MemoryRateLimiter
-from api.neighbors import MAX_CACHED_MATRICES, MatrixCache
 from service.descriptors import DescriptorParams
 from tests.api_fixtures import (  # noqa: F401 - fixtures
     api_key,
@@ -79,28 +78,36 @@ def _store_done_meshes(settings, dataset_id: int, n: int, params: DescriptorPara
     return ids
 
 
-def test_matrix_cache_stays_bounded_over_many_datasets_and_versions(api_settings):
+def test_neighbor_index_stays_bounded_over_many_datasets_and_versions(api_settings, tmp_path):
+    from service.neighbors import NeighborIndex
     from service.storage import repository as repo
     from service.storage.db import session_scope
 
     params = DescriptorParams("WKS", 100, 32)
-    cache = MatrixCache()
+    D = 2 * params.T
+    probe = NeighborIndex(tmp_path, 1 << 40)
     with session_scope(api_settings) as session:
-        dataset_ids = [repo.get_or_create_dataset(session, unique_name("memcache")).id
-                       for _ in range(MAX_CACHED_MATRICES + 8)]
-    _store_done_meshes(api_settings, dataset_ids[0], 3, params)
+        dataset_ids = [repo.get_or_create_dataset(session, unique_name("memcache")).id for _ in range(12)]
+    for d in dataset_ids:
+        _store_done_meshes(api_settings, d, 3, params)
+    q = np.ones((1, D))
+    with session_scope(api_settings) as session:
+        probe.search(session, dataset_ids[0], params.key, D, q, np.ones(D), 2)
+    one = probe.nbytes
+    index = NeighborIndex(tmp_path, 4 * one)
     with session_scope(api_settings) as session:
         for dataset_id in dataset_ids:
-            cache.get(session, dataset_id, params)
-    assert len(cache._entries) == MAX_CACHED_MATRICES
-    assert cache.loads == len(dataset_ids)
-    # a new version of the same dataset replaces its entry instead of adding one
+            index.search(session, dataset_id, params.key, D, q, np.ones(D), 2)
+            assert index.nbytes <= 4 * one
+    assert len(index.cached_keys()) == 4
+    # a new version of the same dataset appends to its entry instead of adding one
     last = dataset_ids[-1]
     for round_ in range(3):
         _store_done_meshes(api_settings, last, 1, params, seed=100 + round_)
         with session_scope(api_settings) as session:
-            assert cache.get(session, last, params).ids.shape == (round_ + 1,)
-    assert len(cache._entries) == MAX_CACHED_MATRICES
+            _, n_live = index.search(session, last, params.key, D, q, np.ones(D), 2)
+        assert n_live == 4 + round_
+    assert len(index.cached_keys()) == 4 and index.appended == 3 and index.nbytes <= 4 * one
 
 
 def test_repeated_neighbour_and_list_requests_hold_no_python_memory(app, client, auth, api_settings):
@@ -131,4 +138,5 @@ def test_repeated_neighbour_and_list_requests_hold_no_python_memory(app, client,
         tracemalloc.stop()
     # measured: a few KiB of noise over thousands of requests; a leak of >= 300 bytes per request fails this
     assert grown < 100 * 1024, f"live Python memory grew by {grown / 1024:.1f} KiB over 330 requests"
-    assert app.extensions["scalescope"].cache.loads == 1  # one matrix, loaded once, reused by every query
+    index = app.extensions["scalescope"].index  # one shared file, built once, reused by every query
+    assert index.builds == 1 and index.appended == 0 and index.rebuilds == 0

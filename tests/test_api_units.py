@@ -6,19 +6,30 @@ import numpy as np
 import pytest
 
 from api.auth import MemoryRateLimiter
-from api.neighbors import rank, saliency_weights
+from api.neighbors import saliency_weights
+from service.neighbors import brute_force
 
 
 @pytest.mark.parametrize("k", [1, 3, 10, 50])
-def test_rank_equals_a_stable_full_sort_even_with_ties(k):
+def test_brute_force_reference_equals_a_stable_full_sort_even_with_ties(k):
     rng = np.random.default_rng(k)
-    d = rng.integers(0, 6, size=50).astype(float)  # many exact ties
-    np.testing.assert_array_equal(rank(d, k), np.argsort(d, kind="stable")[:k])
+    X = rng.integers(0, 3, size=(50, 2)).astype(float)  # many exact ties
+    positions = rng.permutation(50)
+    rows, d = brute_force(np.zeros((1, 2)), X, positions, np.ones(2), k)
+    full = (X**2).sum(axis=1)
+    expected = np.lexsort((positions, full))[:k]
+    np.testing.assert_array_equal(rows[0], expected)
+    np.testing.assert_array_equal(d[0], full[expected])
+    assert brute_force(np.zeros((1, 2)), X[:2], positions[:2], np.ones(2), 10)[0].shape == (1, 2)
 
 
-def test_rank_caps_k_at_the_collection():
-    assert rank(np.array([2.0, 1.0]), 10).tolist() == [1, 0]
-    assert rank(np.array([]), 3).size == 0
+def test_rate_state_reports_remaining_and_reset():
+    limiter = MemoryRateLimiter(3, window=60)
+    first = limiter.check("a", 2)
+    assert first.allowed and first.remaining == 1 and first.limit == 3 and 59 < first.reset <= 60
+    refused = limiter.check("a", 2)
+    assert not refused.allowed and refused.remaining == 1 and refused.retry_after >= 59
+    assert limiter.check("a", 1).remaining == 0 and limiter.check("b", 1).remaining == 2
 
 
 def test_saliency_weights_clip_negatives_and_normalise():

@@ -594,6 +594,15 @@ def neighbor_rows_after(session: Session, dataset_id: int, key: str, after_descr
                [r[3] for r in part])
 
 
+def neighbor_dataset_state(session: Session, dataset_id: int) -> tuple[int, int] | None:
+    """``(version, created_at in microseconds since the epoch)`` of a dataset, None when it does not exist: an
+    index file of another dataset row with the same id (a recreated or restored database) has another pair."""
+    row = session.execute(select(Dataset.version, Dataset.created_at).where(Dataset.id == dataset_id)).one_or_none()
+    if row is None:
+        return None
+    return int(row[0] or 0), int(round(row[1].timestamp() * 1e6)) if row[1] is not None else 0
+
+
 def neighbor_row_count(session: Session, dataset_id: int, key: str) -> int:
     """How many ``done`` shapes of the dataset have descriptor ``key`` (sizes a new index file once)."""
     return int(session.scalar(
