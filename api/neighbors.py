@@ -205,16 +205,17 @@ def mesh_neighbors(args, mesh_id: int):
 @blp.route("/api/v1/datasets/<id:dataset_id>/neighbors", methods=["POST"])
 @blp.arguments(schemas.NeighborsBatch, location="json")
 @blp.response(200, schemas.NeighborsBatchResult)
-@error_responses(blp, 404, 409, 422, 429)
+@error_responses(blp, 400, 404, 409, 422, 429)
 def batch_neighbors(body, dataset_id: int):
     """Up to 1,000 neighbour queries in one request, answered in order (one matrix product per block of rows).
 
     Each query is `{"id": <mesh id of this dataset>}` (its own shape is never returned) or
     `{"vector": [D numbers]}` (a raw descriptor of the chosen descriptor's length D). `k`, `descriptor`,
     `weights`, `K`, `T`, `hks_c`, `wks_sigma` as in `GET /api/v1/meshes/{id}/neighbors`, for every query. 422
-    for more than 1,000 queries, a vector of the wrong length or with non-finite values (and for `k` out of
-    range); 404 for ids not in the dataset; 409 for a shape without that descriptor. Each query counts as one
-    read against the read rate limit.
+    for more than 1,000 queries (`too_many_queries`), a vector of the wrong length (`vector_length`) or with
+    non-finite values (`non_finite_vector`); 400 for `k` out of [1, 1000], no queries or a query that is not
+    exactly one of id/vector; 404 for ids not in the dataset; 409 for a shape without that descriptor. Each
+    query counts as one read against the read rate limit.
     """
     queries = body["queries"]
     if len(queries) > schemas.MAX_BATCH_QUERIES:

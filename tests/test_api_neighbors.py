@@ -1,0 +1,254 @@
+"""Neighbours over HTTP (issue 13): any stored descriptor, every weights kind, the batch endpoint and its errors,
+the read rate limit and its headers, and two gunicorn processes sharing one index file while the dataset grows
+and shrinks. Every answer is compared with a float64 brute-force ranking written out here."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+import uuid
+
+import numpy as np
+import pytest
+import requests
+
+from tests.api_fixtures import api_key, api_settings, app, auth, client, make_app  # noqa: F401 - fixtures
+from tests.conftest import unique_name
+from tests.neighbor_data import add_shapes, delete_shapes
+from tests.test_api_gunicorn import REPO, free_port
+
+pytestmark = pytest.mark.services
+
+
+def brute(X, positions, q, wd, k, exclude=None):
+    """Rows of the k nearest by (d_w, position) and their distances, in float64."""
+    d = (np.square(X - q) * wd).sum(axis=1)
+    rows = np.arange(X.shape[0])
+    if exclude is not None:
+        rows = rows[rows != exclude]
+    order = rows[np.lexsort((positions[rows], d[rows]))][:k]
+    return order, d[order]
+
+
+def imported_set(settings, rng, n=400, D=12, S=4):
+    """An imported set with a non-pooled scale map and exact duplicates; returns (dataset id, mesh ids, X, scales)."""
+    from service.storage import repository as repo
+    from service.storage.db import session_scope
+
+    X = rng.standard_normal((n, D))
+    if n > 300:
+        X[50:60] = X[49]  # ties decided by upload position only
+        X[7] = X[300]
+    scales = rng.permutation(np.arange(D) % S)
+    names = [f"shape{i}" for i in range(n)]
+    with session_scope(settings) as session:
+        dataset = repo.get_or_create_dataset(session, unique_name("nnapi"))
+        repo.import_descriptor_set(session, dataset, "MYDESC", names, [f"c{i % 5}" for i in range(n)], X, scales)
+        dataset_id = dataset.id
+    from sqlalchemy import select
+
+    from service.storage.models import Mesh
+
+    with session_scope(settings) as session:
+        by_name = dict(session.execute(select(Mesh.name, Mesh.id).where(Mesh.dataset_id == dataset_id)).all())
+    return dataset_id, [by_name[nm] for nm in names], X, scales
+
+
+def saliency_analysis(settings, dataset_id, name, saliency):
+    from service.storage import repository as repo
+    from service.storage.db import session_scope
+    from service.storage.models import Dataset
+
+    with session_scope(settings) as session:
+        analysis = repo.create_analysis(session, session.get(Dataset, dataset_id), {"descriptors": [name]})
+        analysis.status, analysis.results = "done", {"saliency": {name: list(map(float, saliency))}}
+        return analysis.id
+
+
+def test_imported_descriptor_every_weights_kind_single_and_batch(client, api_settings):
+    rng = np.random.default_rng(5)
+    dataset_id, ids, X, scales = imported_set(api_settings, rng)
+    positions = np.arange(len(ids))
+    sal = np.array([0.3, -0.1, 0.05, 0.2])
+    analysis_id = saliency_analysis(api_settings, dataset_id, "MYDESC", sal)
+    w_sal = np.maximum(sal, 0) / np.maximum(sal, 0).sum()
+    explicit = [0.0, 1.5, 0.25, 2.0]
+    kinds = {"uniform": np.ones(4), f"saliency:{analysis_id}": w_sal, ",".join(map(str, explicit)): np.array(explicit)}
+    for spec, w in kinds.items():
+        wd = w[scales]
+        for row in (49, 55, 7, 300, 0, 399):
+            got = client.get(f"/api/v1/meshes/{ids[row]}/neighbors",
+                             query_string={"descriptor": "MYDESC", "weights": spec, "k": 15})
+            assert got.status_code == 200, got.get_data(as_text=True)
+            body = got.get_json()
+            rows, d = brute(X, positions, X[row], wd, 15, exclude=row)
+            assert [n["id"] for n in body["neighbors"]] == [ids[r] for r in rows], spec
+            np.testing.assert_allclose([n["distance"] for n in body["neighbors"]], d, rtol=1e-12, atol=1e-15)
+            assert body["descriptor"] == "MYDESC" and body["collection_size"] == len(ids)
+            assert body["weights"]["values"] == pytest.approx(list(w))
+        # the batch: stored ids and raw vectors, answered in order, equal to the single queries
+        vectors = rng.standard_normal((3, X.shape[1]))
+        queries = [{"id": ids[49]}, {"vector": vectors[0].tolist()}, {"id": ids[7]}, {"vector": vectors[1].tolist()},
+                   {"vector": X[55].tolist()}]
+        got = client.post(f"/api/v1/datasets/{dataset_id}/neighbors",
+                          json={"queries": queries, "descriptor": "MYDESC", "weights": spec, "k": 12})
+        assert got.status_code == 200, got.get_data(as_text=True)
+        results = got.get_json()["results"]
+        expected = [brute(X, positions, X[49], wd, 12, 49), brute(X, positions, vectors[0], wd, 12),
+                    brute(X, positions, X[7], wd, 12, 7), brute(X, positions, vectors[1], wd, 12),
+                    brute(X, positions, X[55], wd, 12)]
+        for result, (rows, d), q in zip(results, expected, queries):
+            assert [n["id"] for n in result["neighbors"]] == [ids[r] for r in rows], (spec, q.keys())
+            np.testing.assert_allclose([n["distance"] for n in result["neighbors"]], d, rtol=1e-12, atol=1e-15)
+        assert [r["query"]["index"] for r in results] == list(range(5)) and results[0]["query"]["id"] == ids[49]
+
+
+def problem(response, status, code=None):
+    assert response.status_code == status, response.get_data(as_text=True)
+    assert response.headers["Content-Type"] == "application/problem+json"
+    body = response.get_json()
+    if code is not None:
+        assert body["code"] == code, body
+    return body
+
+
+def test_batch_errors_are_problem_documents(client, api_settings):
+    rng = np.random.default_rng(6)
+    dataset_id, ids, X, _ = imported_set(api_settings, rng, n=50, D=8, S=4)
+    url = f"/api/v1/datasets/{dataset_id}/neighbors"
+    base = {"descriptor": "MYDESC"}
+    assert "7 values" in problem(client.post(url, json={**base, "queries": [{"vector": [0.0] * 7}]}), 422,
+                               "vector_length")["detail"]
+    raw = '{"descriptor": "MYDESC", "queries": [{"vector": [NaN, 0, 0, 0, 0, 0, 0, 0]}]}'
+    problem(client.post(url, data=raw, content_type="application/json"), 422, "non_finite_vector")
+    raw = '{"descriptor": "MYDESC", "queries": [{"vector": [1e400, 0, 0, 0, 0, 0, 0, 0]}]}'  # overflows to inf
+    problem(client.post(url, data=raw, content_type="application/json"), 422, "non_finite_vector")
+    assert str(10**9) in problem(client.post(url, json={**base, "queries": [{"id": ids[0]}, {"id": 10**9}]}), 404,
+                                 "mesh_not_found")["detail"]
+    other, other_ids, _, _ = imported_set(api_settings, rng, n=5, D=8, S=4)
+    problem(client.post(url, json={**base, "queries": [{"id": other_ids[0]}]}), 404, "mesh_not_found")
+    for k in (0, 1001):
+        problem(client.post(url, json={**base, "k": k, "queries": [{"id": ids[0]}]}), 400, "invalid_request")
+    problem(client.post(url, json={**base, "queries": [{"id": ids[0]}] * 1001}), 422, "too_many_queries")
+    problem(client.post(url, json={**base, "queries": []}), 400, "invalid_request")
+    problem(client.post(url, json={**base, "queries": [{"id": ids[0], "vector": [0.0] * 8}]}), 400,
+            "invalid_request")
+    problem(client.post(url, json={"descriptor": "NOPE", "queries": [{"id": ids[0]}]}), 400, "unknown_descriptor")
+    problem(client.post(url, json={**base, "weights": "1,2", "queries": [{"id": ids[0]}]}), 400, "invalid_weights")
+    problem(client.post(f"/api/v1/datasets/{10**9}/neighbors", json={**base, "queries": [{"id": ids[0]}]}), 404)
+    # a thousand queries are fine, answered in order
+    ok = client.post(url, json={**base, "k": 3, "queries": [{"id": ids[i % 50]} for i in range(1000)]})
+    assert ok.status_code == 200 and len(ok.get_json()["results"]) == 1000
+    assert ok.get_json()["results"][999]["query"]["id"] == ids[999 % 50]
+
+
+def test_reads_are_rate_limited_with_headers(make_app, api_settings):
+    app = make_app(read_rate_per_minute=4)
+    client = app.test_client()
+    client.environ_base["REMOTE_ADDR"] = f"10.{uuid.uuid4().int % 250}.{uuid.uuid4().int % 250}.7"  # own window
+    rng = np.random.default_rng(7)
+    dataset_id, ids, _, _ = imported_set(api_settings, rng, n=20, D=8, S=4)
+    first = client.get(f"/api/v1/datasets/{dataset_id}")
+    assert first.status_code == 200
+    assert first.headers["RateLimit-Limit"] == "4" and first.headers["RateLimit-Remaining"] == "3"
+    assert 0 < int(first.headers["RateLimit-Reset"]) <= 60 and first.headers["RateLimit-Policy"] == "4;w=60"
+    # a batch of 3 queries counts 3: 1 left, so it is refused and nothing is recorded
+    refused = client.post(f"/api/v1/datasets/{dataset_id}/neighbors",
+                          json={"descriptor": "MYDESC", "queries": [{"id": i} for i in ids[:4]]})
+    body = problem(refused, 429, "rate_limited")
+    assert int(refused.headers["Retry-After"]) >= 1 and "read rate limit" in body["detail"]
+    assert client.get(f"/api/v1/meshes/{ids[0]}/neighbors?descriptor=MYDESC").headers["RateLimit-Remaining"] == "1"
+    assert client.get(f"/api/v1/meshes/{ids[1]}").headers["RateLimit-Remaining"] == "0"
+    over = client.get(f"/api/v1/meshes/{ids[1]}")
+    problem(over, 429, "rate_limited")
+    assert int(over.headers["Retry-After"]) >= 1 and over.headers["RateLimit-Remaining"] == "0"
+    assert client.get("/healthz").status_code == 200 and "RateLimit-Limit" not in client.get("/healthz").headers
+    # another client address has its own window
+    client.environ_base["REMOTE_ADDR"] = "10.255.255.1" if client.environ_base["REMOTE_ADDR"] != "10.255.255.1" \
+        else "10.255.255.2"
+    assert client.get(f"/api/v1/meshes/{ids[1]}").status_code == 200
+
+
+def test_two_gunicorn_processes_share_one_file_while_the_dataset_grows_and_shrinks(celery_env, api_settings,
+                                                                                    tmp_path):
+    from service.storage import repository as repo
+    from service.storage.db import session_scope
+
+    cache_dir = tmp_path / "index"
+    port = free_port()
+    env = {**celery_env.env, "SCALESCOPE_NEIGHBORS_CACHE_DIR": str(cache_dir), "SCALESCOPE_LOG_LEVEL": "WARNING",
+           "SCALESCOPE_READ_RATE_PER_MINUTE": "1000000"}
+    log_path = tmp_path / "gunicorn.log"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "gunicorn", "-w", "2", "--threads", "2", "-b",
+                                 f"127.0.0.1:{port}", "api.wsgi:app"], cwd=REPO, env=env, stdout=log,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if requests.get(f"{base}/healthz", timeout=5).status_code == 200:
+                    break
+            except requests.RequestException:
+                pass
+            assert proc.poll() is None and time.monotonic() < deadline, log_path.read_text()[-3000:]
+            time.sleep(0.2)
+        rng = np.random.default_rng(8)
+        D = 16
+        with session_scope(api_settings) as session:
+            dataset_id = repo.get_or_create_dataset(session, unique_name("nngun")).id
+        X = rng.standard_normal((300, D))
+        X[20:30] = X[19]
+        ids = add_shapes(api_settings, dataset_id, X)
+        with session_scope(api_settings) as session:  # a descriptor set row so that ?descriptor=NNTEST resolves
+            from service.storage.models import DescriptorSet
+
+            session.add(DescriptorSet(dataset_id=dataset_id, name="NNTEST", source="import", n_shapes=300,
+                                      n_dims=D, n_scales=D // 2, scales=[int(s) for s in np.arange(D) % (D // 2)]))
+        live = np.ones(len(ids), bool)
+        w = rng.uniform(0, 1, D // 2)
+        spec = ",".join(f"{x:.6f}" for x in w)
+        wd = np.array([float(f"{x:.6f}") for x in w])[np.arange(D) % (D // 2)]
+
+        def check_all(rounds=6):
+            rows_live = np.flatnonzero(live)
+            for i in range(rounds):
+                row = int(rows_live[(7 * i) % rows_live.size])
+                got = requests.get(f"{base}/api/v1/meshes/{ids[row]}/neighbors",
+                                   params={"descriptor": "NNTEST", "weights": spec, "k": 8}, timeout=30)
+                assert got.status_code == 200, got.text
+                sub = np.flatnonzero(live)
+                rows, d = brute(X[sub], sub, X[row], wd, 8, exclude=int(np.searchsorted(sub, row)))
+                assert [n["id"] for n in got.json()["neighbors"]] == [ids[sub[r]] for r in rows]
+                np.testing.assert_allclose([n["distance"] for n in got.json()["neighbors"]], d, rtol=1e-12,
+                                           atol=1e-15)
+                assert got.json()["collection_size"] == int(live.sum())
+            batch = requests.post(f"{base}/api/v1/datasets/{dataset_id}/neighbors", timeout=30, json={
+                "descriptor": "NNTEST", "weights": spec, "k": 5, "queries": [{"vector": X[r].tolist()} for r in sub[:9]]})
+            assert batch.status_code == 200, batch.text
+            for r, result in zip(sub[:9], batch.json()["results"]):
+                rows, _ = brute(X[sub], sub, X[r], wd, 5)
+                assert [n["id"] for n in result["neighbors"]] == [ids[sub[x]] for x in rows]
+
+        check_all()
+        for step in range(3):
+            X2 = np.vstack([X[19] + 1e-7 * rng.standard_normal(D), rng.standard_normal((20, D))])
+            ids += add_shapes(api_settings, dataset_id, X2, prefix=f"g{step}-")
+            X = np.vstack([X, X2])
+            live = np.append(live, np.ones(X2.shape[0], bool))
+            check_all()
+            gone = list(rng.choice(np.flatnonzero(live), 6, replace=False)) + [19 + step]
+            delete_shapes(api_settings, [ids[g] for g in dict.fromkeys(gone) if live[g]])
+            live[gone] = False
+            check_all()
+        files = [p for p in cache_dir.glob("*.idx")]
+        assert len(files) == 1, files  # one file for both processes, appended to, never rebuilt
+        assert "Traceback" not in log_path.read_text()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
