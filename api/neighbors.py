@@ -26,7 +26,7 @@ from service import neighbors as nn
 from service.descriptors import DescriptorParams
 from service.pipeline import descriptor_grid
 from service.storage import repository as repo
-from service.storage.models import Analysis, DescriptorSet, Mesh
+from service.storage.models import Analysis, DescriptorSet
 
 blp = Blueprint("neighbors", __name__, description="Nearest shapes (exact, weighted)")
 
@@ -120,21 +120,33 @@ def descriptor_params(args: dict, K_default: int, T_default: int) -> DescriptorP
         raise Problem(400, str(exc), code="invalid_descriptor_parameters") from exc
 
 
-def resolve_descriptor(session: Session, dataset_id: int, args: dict) -> Choice:
-    """A built-in family with its parameters, or a descriptor set imported into the dataset (400 otherwise)."""
-    name = args["descriptor"]
+def builtin_choice(args: dict) -> Choice | None:
+    """The built-in family of the request (None: ``descriptor`` names an imported set)."""
+    if args["descriptor"] not in _descriptors.KINDS:
+        return None
     cfg = settings()
-    if name in _descriptors.KINDS:
-        params = descriptor_params(args, cfg.k, cfg.t)
-        return Choice(params.kind, params.key, 2 * params.T, nn.pooled_scales(2 * params.T), params.T)
-    row = session.scalar(select(DescriptorSet).where(DescriptorSet.dataset_id == dataset_id,
-                                                     DescriptorSet.name == name))
-    if row is None:
+    params = descriptor_params(args, cfg.k, cfg.t)
+    return Choice(params.kind, params.key, 2 * params.T, nn.pooled_scales(2 * params.T), params.T)
+
+
+def imported_choice(dataset_id: int, name: str, meta: tuple[int, int, list[int]] | None) -> Choice:
+    """Set ``name`` of the dataset from its ``(n_dims, n_scales, scales)`` (400 when there is no such set)."""
+    if meta is None:
         raise Problem(400, f"dataset {dataset_id} has no descriptor {name!r}: use a built-in family "
                            f"({', '.join(_descriptors.KINDS)}) or the NAME of an imported set",
                       code="unknown_descriptor")
-    scales = np.asarray(row.scales, dtype=np.int64)
-    return Choice(name, name, int(row.n_dims), scales, int(row.n_scales))
+    return Choice(name, name, meta[0], np.asarray(meta[2], dtype=np.int64), meta[1])
+
+
+def resolve_descriptor(session: Session, dataset_id: int, args: dict) -> Choice:
+    """A built-in family with its parameters, or a descriptor set imported into the dataset (400 otherwise)."""
+    choice = builtin_choice(args)
+    if choice is not None:
+        return choice
+    row = session.scalar(select(DescriptorSet).where(DescriptorSet.dataset_id == dataset_id,
+                                                     DescriptorSet.name == args["descriptor"]))
+    return imported_choice(dataset_id, args["descriptor"],
+                           None if row is None else (int(row.n_dims), int(row.n_scales), list(row.scales)))
 
 
 def index() -> nn.NeighborIndex:
@@ -142,10 +154,10 @@ def index() -> nn.NeighborIndex:
 
 
 def search(session: Session, dataset_id: int, choice: Choice, Q: np.ndarray, weights: Weights, k: int,
-           exclude: list[int | None]) -> tuple[list[list[dict]], int]:
+           exclude: list[int | None], state: tuple[int, int] | None = None) -> tuple[list[list[dict]], int]:
     """Answers (response items) for the queries Q (B, D) and the number of shapes compared."""
     wd = nn.dimension_weights(weights.values, choice.scales)
-    answers, n_live = index().search(session, dataset_id, choice.key, choice.D, Q, wd, k, exclude)
+    answers, n_live = index().search(session, dataset_id, choice.key, choice.D, Q, wd, k, exclude, state)
     return [
         [{"rank": i + 1, "id": m, "name": name, "label": label, "distance": d}
          for i, (m, d, name, label) in enumerate(zip(a.mesh_ids, a.distances, a.names, a.labels))]
@@ -185,20 +197,22 @@ def mesh_neighbors(args, mesh_id: int):
     T + i). Exact: equal to a float64 brute-force ranking; ties go to the earlier upload. 409 when the mesh
     has no such descriptor yet (still computing, failed, or another K/T).
     """
+    builtin = builtin_choice(args)
+    key = builtin.key if builtin is not None else args["descriptor"]
     with db() as session:
-        row = session.execute(select(Mesh.dataset_id, Mesh.name, Mesh.label, Mesh.status)
-                              .where(Mesh.id == mesh_id)).one_or_none()
+        # one query for the mesh, its vector, the dataset's version and the imported set's scale map
+        row = repo.neighbor_request(session, mesh_id, key, None if builtin is not None else key)
         if row is None:
             raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
-        choice = resolve_descriptor(session, row.dataset_id, args)
+        dataset_id = row["dataset_id"]
+        choice = builtin or imported_choice(dataset_id, key, row["set"])
         weights = parse_weights(args["weights"], T=choice.n_scales, kind=choice.name, session=session)
-        vec = repo.neighbor_query_vectors(session, row.dataset_id, choice.key, [mesh_id]).get(mesh_id)
-        if vec is None or vec[0] is None or row.status != "done":
-            raise descriptor_missing(mesh_id, row.status, choice)
-        q = np.frombuffer(vec[0], dtype="<f8")[None, :]
-        (items,), n_live = search(session, row.dataset_id, choice, q, weights, args["k"], [mesh_id])
-        return {"query": {"id": mesh_id, "name": row.name, "class": row.label},
-                **header_doc(dataset_id=row.dataset_id, choice=choice, weights=weights, n_live=n_live),
+        if row["vector"] is None or row["status"] != "done":
+            raise descriptor_missing(mesh_id, row["status"], choice)
+        q = np.frombuffer(row["vector"], dtype="<f8")[None, :]
+        (items,), n_live = search(session, dataset_id, choice, q, weights, args["k"], [mesh_id], row["state"])
+        return {"query": {"id": mesh_id, "name": row["name"], "class": row["label"]},
+                **header_doc(dataset_id=dataset_id, choice=choice, weights=weights, n_live=n_live),
                 "neighbors": items}
 
 

@@ -382,9 +382,13 @@ class NeighborIndex:
             return Attached(m, (dataset_id, key))
         raise NeighborError(f"could not open the neighbour index {path}")
 
-    def attached(self, session: Session, dataset_id: int, key: str, D: int) -> Attached:
-        """The up-to-date index of (dataset, key): attach or build, then append what the database added."""
-        state = repo.neighbor_dataset_state(session, dataset_id)
+    def attached(self, session: Session, dataset_id: int, key: str, D: int,
+                 state: tuple[int, int] | None = None) -> Attached:
+        """The up-to-date index of (dataset, key): attach or build, then append what the database added.
+
+        ``state``: the dataset's ``(version, created_us)`` when the caller read it already (saves a query).
+        """
+        state = state or repo.neighbor_dataset_state(session, dataset_id)
         if state is None:
             raise NeighborError(f"dataset {dataset_id} does not exist")
         version, created = state
@@ -537,7 +541,8 @@ class NeighborIndex:
 
     # ---- search
     def search(self, session: Session, dataset_id: int, key: str, D: int, Q: np.ndarray, wd: np.ndarray, k: int,
-               exclude_mesh_ids: list[int | None] | None = None) -> tuple[list[Answer], int]:
+               exclude_mesh_ids: list[int | None] | None = None, state: tuple[int, int] | None = None
+               ) -> tuple[list[Answer], int]:
         """The k nearest live rows to every query of ``Q`` (B, D), nearest first, ties by position.
 
         ``exclude_mesh_ids[j]`` (a stored query's own mesh) is never returned. Returns the answers and the
@@ -547,7 +552,7 @@ class NeighborIndex:
         wd = np.ascontiguousarray(wd, dtype=np.float64)
         B = Q.shape[0]
         exclude = list(exclude_mesh_ids) if exclude_mesh_ids is not None else [None] * B
-        entry = self.attached(session, dataset_id, key, D)
+        entry = self.attached(session, dataset_id, key, D, state)
         m = entry.matrix
         answers: list[Answer | None] = [None] * B
         pending = list(range(B))

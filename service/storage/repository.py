@@ -1003,3 +1003,27 @@ def neighbor_descriptor_ids(session: Session, dataset_id: int, key: str) -> np.n
         .where(Descriptor.key == key, Mesh.dataset_id == dataset_id, Mesh.status == "done").order_by(Descriptor.id)
     ).all()
     return np.asarray(ids, dtype=np.int64)
+
+
+def neighbor_request(session: Session, mesh_id: int, key: str, set_name: str | None) -> dict | None:
+    """Everything a neighbours request about one stored mesh needs, in ONE query: the mesh (dataset, name,
+    label, status), its ``key`` descriptor vector (or None), its dataset's ``(version, created_us)`` and, when
+    ``set_name`` is given, that imported set's ``(n_dims, n_scales, scales)`` (None when there is no such set)."""
+    from service.storage.models import DescriptorSet
+
+    query = (
+        select(Mesh.dataset_id, Mesh.name, Mesh.label, Mesh.status, Descriptor.vector, Dataset.version,
+               Dataset.created_at, DescriptorSet.n_dims, DescriptorSet.n_scales, DescriptorSet.scales)
+        .join(Dataset, Dataset.id == Mesh.dataset_id)
+        .outerjoin(Descriptor, (Descriptor.mesh_id == Mesh.id) & (Descriptor.key == key))
+        .outerjoin(DescriptorSet, (DescriptorSet.dataset_id == Mesh.dataset_id)
+                   & (DescriptorSet.name == (set_name if set_name is not None else None)))
+        .where(Mesh.id == mesh_id)
+    )
+    row = session.execute(query).first()
+    if row is None:
+        return None
+    created = int(round(row.created_at.timestamp() * 1e6)) if row.created_at is not None else 0
+    return {"dataset_id": row.dataset_id, "name": row.name, "label": row.label, "status": row.status,
+            "vector": row.vector, "state": (int(row.version or 0), created),
+            "set": None if row.n_dims is None else (int(row.n_dims), int(row.n_scales), list(row.scales))}

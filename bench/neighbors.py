@@ -1,0 +1,333 @@
+"""Nearest shapes at 600 / 100,000 / 1,000,000 stored shapes through HTTP (issue 13).
+
+For every size: a synthetic clustered descriptor matrix (D = 64, unit rows, float32 in the file) is imported with
+``scalescope descriptors import`` into a PostgreSQL database made for the run; gunicorn with 2 worker processes
+serves the API with a fresh neighbour-index folder; ONE client thread then measures
+
+- cold start: from starting gunicorn to the first neighbours answer (the first process builds the shared file);
+- k = 10 latency (p50/p90/p99) for uniform, ``saliency:<analysis id>`` and explicit weights (a new random weight
+  vector per request: its norms are computed for every request, the worst case);
+- a batch of 100 stored ids (``POST /datasets/{id}/neighbors``);
+- one new upload: a shape stored the way a worker stores it (mesh + descriptor row + version bump, in one
+  transaction), then the next query, against the query latency measured in between (median extra ms);
+- memory: the sum of the API processes' PSS (``/proc/PID/smaps_rollup``) against the matrix bytes;
+- baselines in the same run, in this process: the previous implementation's per-request work (float64
+  ``retrieval.squared_distances`` over the whole matrix + argpartition) and the new core without HTTP.
+
+The machine is shared: ``uptime`` (1-minute load) is recorded beside every stage, and the server's CPU seconds
+(utime + stime of the gunicorn processes) beside wall times.
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/neighbors.py --sizes 600,100000,1000000 --out bench/results/neighbors.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from service_throughput import PG_ADMIN, REDIS_URL, Server, admin, free_port  # noqa: E402
+
+from service.cli.bench import write_result  # noqa: E402
+
+D = 64
+K = 10
+NAME = "BENCH"
+
+
+def load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def pct(values, q) -> float:
+    return round(float(np.percentile(np.asarray(values) * 1e3, q)), 2)
+
+
+def summary(values) -> dict:
+    return {"n": len(values), "p50_ms": pct(values, 50), "p90_ms": pct(values, 90), "p99_ms": pct(values, 99),
+            "mean_ms": round(float(np.mean(values) * 1e3), 2), "max_ms": pct(values, 100)}
+
+
+def gunicorn_pids(master: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(master)], capture_output=True, text=True).stdout.split()
+    return [master, *map(int, out)]
+
+
+def pss_bytes(pids) -> dict:
+    per = {}
+    for pid in pids:
+        try:
+            for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    per[pid] = int(line.split()[1]) * 1024
+        except OSError:
+            pass
+    return {"total": sum(per.values()), "per_process": per}
+
+
+def cpu_seconds(pids) -> float:
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / tick
+        except OSError:
+            pass
+    return total
+
+
+def make_matrix(n: int, seed: int) -> np.ndarray:
+    """Unit rows around 2,000 cluster centres (neighbour structure like a real collection), float32."""
+    rng = np.random.default_rng(seed)
+    centres = rng.standard_normal((min(2000, max(n // 10, 2)), D)).astype(np.float32)
+    X = np.empty((n, D), dtype=np.float32)
+    step = 100_000
+    for s in range(0, n, step):
+        m = min(step, n - s)
+        X[s:s + m] = centres[rng.integers(0, centres.shape[0], m)] + 0.35 * rng.standard_normal((m, D))
+    X /= np.linalg.norm(X, axis=1, keepdims=True)
+    return X
+
+
+def add_one_shape(settings, dataset_id: int, x: np.ndarray, tag: str) -> None:
+    """What a worker does for a new mesh: the mesh row, its descriptor, the version bump, one transaction."""
+    from sqlalchemy import func, insert, select
+
+    from service.storage import repository as repo
+    from service.storage.db import session_scope
+    from service.storage.models import Descriptor, Mesh
+
+    with session_scope(settings) as session:
+        pos = session.scalar(select(func.max(Mesh.position)).where(Mesh.dataset_id == dataset_id)) + 1
+        mesh_id = session.scalar(insert(Mesh).returning(Mesh.id), [{
+            "dataset_id": dataset_id, "name": f"new-{tag}", "label": None, "status": "done", "position": pos}])
+        session.execute(insert(Descriptor), [{"mesh_id": mesh_id, "kind": "import", "key": NAME,
+                                              "vector": np.asarray(x, dtype=np.float64).tobytes()}])
+        repo.bump_dataset_version(session, dataset_id)
+
+
+def baselines(X32: np.ndarray, queries: int = 15) -> dict:
+    """In this process: the previous per-request work (float64 matrix, core distance + argpartition) and the new
+    exact path over the same rows without HTTP (a float64 matrix is built here only for the old path)."""
+    from service import retrieval
+
+    X = X32.astype(np.float64)
+    rng = np.random.default_rng(1)
+    old = []
+    for _ in range(queries):
+        q = X[rng.integers(X.shape[0])]
+        t = time.perf_counter()
+        d = retrieval.squared_distances(q[None], X)[0]
+        kth = np.partition(d, K)[K]
+        cand = np.flatnonzero(d <= kth)
+        cand[np.lexsort((cand, d[cand]))][:K + 1]
+        old.append(time.perf_counter() - t)
+    w = rng.uniform(0, 1, D // 2)
+    old_w = []
+    for _ in range(max(3, queries // 3)):
+        q = X[rng.integers(X.shape[0])]
+        t = time.perf_counter()
+        d = retrieval.squared_distances(q[None], X, weights=w)[0]  # copies the whole matrix per request
+        np.partition(d, K)
+        old_w.append(time.perf_counter() - t)
+    gemv = []
+    for _ in range(queries):
+        q = X32[rng.integers(X.shape[0])]
+        t = time.perf_counter()
+        X32 @ q
+        gemv.append(time.perf_counter() - t)
+    del X
+    return {"previous_uniform": summary(old), "previous_weighted": summary(old_w),
+            "float32_gemv_floor": summary(gemv), "load_1m": load()}
+
+
+def run_size(n: int, args, work: Path) -> dict:
+    import requests
+    from sqlalchemy import select
+
+    from service.config import Settings
+    from service.storage import repository as repo
+    from service.storage.db import session_scope, upgrade
+    from service.storage.models import Dataset, Mesh
+
+    out: dict = {"n_shapes": n, "D": D, "k": K, "matrix_bytes_float64": n * D * 8, "matrix_bytes_float32": n * D * 4}
+    db = f"scalescope_bench_nn_{uuid.uuid4().hex[:8]}"
+    admin(f"CREATE DATABASE {db}")
+    url = PG_ADMIN.rsplit("/", 1)[0] + "/" + db
+    settings = Settings(database_url=url)
+    server = None
+    try:
+        upgrade(settings)
+        # ---- import through the CLI
+        X32 = make_matrix(n, seed=n)
+        npz = work / f"bench-{n}.npz"
+        np.savez(npz, names=np.array([f"s{i}" for i in range(n)]), labels=np.array([""] * n), X=X32)
+        env = {**os.environ, "DATABASE_URL": url, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+        t, c = time.perf_counter(), os.times()
+        subprocess.run([str(ROOT / ".venv/bin/scalescope"), "descriptors", "import", "bench", str(npz), "--name",
+                        NAME, "--no-progress"], env=env, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        seconds = time.perf_counter() - t
+        cpu = (os.times().children_user + os.times().children_system) - (c.children_user + c.children_system)
+        out["import"] = {"seconds": round(seconds, 2), "rows_per_s": round(n / seconds), "cpu_s": round(cpu, 2),
+                         "load_1m": load()}
+        npz.unlink()
+        print(f"[{n}] import {seconds:.1f} s ({n / seconds:,.0f} rows/s), load {load()}", flush=True)
+        with session_scope(settings) as session:
+            dataset = session.scalar(select(Dataset).where(Dataset.name == "bench"))
+            dataset_id = dataset.id
+            sal = np.random.default_rng(2).uniform(-0.01, 0.05, D // 2)
+            analysis = repo.create_analysis(session, dataset, {"descriptors": [NAME]})
+            analysis.status, analysis.results = "done", {"saliency": {NAME: [float(x) for x in sal]}}
+            analysis_id = analysis.id
+            mesh_ids = np.array(session.scalars(select(Mesh.id).where(Mesh.dataset_id == dataset_id)).all())
+        # ---- gunicorn, 2 workers, a fresh index folder
+        cache = work / f"index-{n}"
+        shutil.rmtree(cache, ignore_errors=True)
+        port = free_port()
+        base = f"http://127.0.0.1:{port}"
+        genv = {**env, "CELERY_BROKER_URL": REDIS_URL, "SCALESCOPE_NEIGHBORS_CACHE_DIR": str(cache),
+                "SCALESCOPE_READ_RATE_PER_MINUTE": str(10**9), "SCALESCOPE_LOG_LEVEL": "WARNING"}
+        rng = np.random.default_rng(3)
+
+        def ask(params, mesh_id=None):
+            mesh_id = int(mesh_id if mesh_id is not None else rng.choice(mesh_ids))
+            t = time.perf_counter()
+            r = requests.get(f"{base}/api/v1/meshes/{mesh_id}/neighbors",
+                             params={"descriptor": NAME, "k": K, **params}, timeout=300)
+            dt = time.perf_counter() - t
+            assert r.status_code == 200, r.text
+            return dt, r.json()
+
+        started = time.perf_counter()
+        server = Server([str(ROOT / ".venv/bin/gunicorn"), "-w", "2", "-b", f"127.0.0.1:{port}", "api.wsgi:app"],
+                        genv, work / f"gunicorn-{n}.log", ready=_healthz(base))
+        up = time.perf_counter() - started
+        first, body = ask({})
+        cold = time.perf_counter() - started
+        assert body["collection_size"] == n
+        pids = gunicorn_pids(server.proc.pid)
+        firsts = [ask({})[0] for _ in range(6)]  # the other worker attaches to the file on its first request
+        out["cold_start"] = {"seconds_to_first_answer": round(cold, 2), "gunicorn_ready_s": round(up, 2),
+                             "first_answer_s": round(first, 2), "next_6_ms": [round(x * 1e3, 1) for x in firsts],
+                             "load_1m": load()}
+        out["pss_after_cold_start"] = pss_bytes(pids)
+        print(f"[{n}] cold start {cold:.1f} s (first answer {first:.1f} s), load {load()}", flush=True)
+        # ---- latency per weights kind
+        kinds = {"uniform": lambda: {"weights": "uniform"},
+                 "saliency": lambda: {"weights": f"saliency:{analysis_id}"},
+                 "explicit": lambda: {"weights": ",".join(f"{x:.4f}" for x in rng.uniform(0.01, 1, D // 2))}}
+        out["latency"] = {}
+        for name, params in kinds.items():
+            for _ in range(6):  # both workers: saliency norms cached after their first request
+                ask(params())
+            cpu0, t_all = cpu_seconds(pids), []
+            for _ in range(args.requests):
+                t_all.append(ask(params())[0])
+            cpu = cpu_seconds(pids) - cpu0
+            out["latency"][name] = {**summary(t_all), "server_cpu_ms_per_request": round(cpu / len(t_all) * 1e3, 2),
+                                    "load_1m": load()}
+            print(f"[{n}] {name}: {out['latency'][name]}", flush=True)
+        # ---- batch of 100 stored ids
+        batch = []
+        cpu0 = cpu_seconds(pids)
+        for _ in range(args.batches):
+            ids = [int(i) for i in rng.choice(mesh_ids, 100, replace=False)]
+            t = time.perf_counter()
+            r = requests.post(f"{base}/api/v1/datasets/{dataset_id}/neighbors", timeout=600,
+                              json={"descriptor": NAME, "k": K, "queries": [{"id": i} for i in ids]})
+            batch.append(time.perf_counter() - t)
+            assert r.status_code == 200 and len(r.json()["results"]) == 100, r.text
+        out["batch_100"] = {**summary(batch), "server_cpu_ms_per_request":
+                            round((cpu_seconds(pids) - cpu0) / len(batch) * 1e3, 2), "load_1m": load()}
+        print(f"[{n}] batch of 100: {out['batch_100']}", flush=True)
+        # ---- one new upload, then the next query; plain queries in between are the reference
+        after, plain = [], []
+        x_new = make_matrix(args.uploads, seed=99)
+        for i in range(args.uploads):
+            plain.append(ask({"weights": "uniform"})[0])
+            plain.append(ask({"weights": "uniform"})[0])  # both workers are up to date before the insert
+            add_one_shape(settings, dataset_id, x_new[i], f"{i}")
+            dt, body = ask({"weights": "uniform"})
+            after.append(dt)
+            assert body["collection_size"] == n + i + 1
+        out["one_new_upload"] = {"next_query": summary(after), "plain_query": summary(plain),
+                                 "extra_ms_median": round((np.median(after) - np.median(plain)) * 1e3, 2),
+                                 "load_1m": load()}
+        print(f"[{n}] one new upload: {out['one_new_upload']['extra_ms_median']} ms extra", flush=True)
+        pss = pss_bytes(pids)
+        out["pss_end"] = pss
+        out["pss_ratio_vs_float64_matrix"] = round(pss["total"] / out["matrix_bytes_float64"], 3)
+        out["pss_ratio_vs_float32_matrix"] = round(pss["total"] / out["matrix_bytes_float32"], 3)
+        out["index_file_bytes"] = sum(p.stat().st_size for p in cache.glob("*.idx"))
+        print(f"[{n}] PSS {pss['total'] / 2**20:.0f} MiB = {out['pss_ratio_vs_float64_matrix']} x float64 matrix",
+              flush=True)
+        server.stop()
+        server = None
+        shutil.rmtree(cache, ignore_errors=True)
+        out["baseline_in_process"] = baselines(X32)
+        b = out["baseline_in_process"]
+        out["ratio_p50_uniform_vs_previous"] = round(out["latency"]["uniform"]["p50_ms"]
+                                                     / b["previous_uniform"]["p50_ms"], 3)
+        print(f"[{n}] baselines {b}", flush=True)
+        return out
+    finally:
+        if server is not None:
+            server.stop()
+        try:
+            admin(f"DROP DATABASE IF EXISTS {db} WITH (FORCE)")
+        except Exception as exc:  # noqa: BLE001
+            print(f"could not drop {db}: {exc}", file=sys.stderr)
+
+
+def _healthz(base: str):
+    import requests
+
+    def ready(_server) -> bool:
+        try:
+            return requests.get(f"{base}/healthz", timeout=2).status_code == 200
+        except requests.RequestException:
+            return False
+
+    return ready
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", default="600,100000,1000000")
+    parser.add_argument("--requests", type=int, default=200, help="timed requests per weights kind")
+    parser.add_argument("--batches", type=int, default=10)
+    parser.add_argument("--uploads", type=int, default=15)
+    parser.add_argument("--out", default=str(ROOT / "bench/results/neighbors.json"))
+    parser.add_argument("--quick", action="store_true", help="600 shapes, 30 requests")
+    args = parser.parse_args()
+    if args.quick:
+        args.sizes, args.requests, args.batches, args.uploads = "600", 30, 3, 3
+    sizes = [int(s) for s in args.sizes.split(",")]
+    work = Path(tempfile.mkdtemp(prefix="scalescope-bench-nn-"))
+    results = {"command": " ".join(sys.argv), "uptime": subprocess.run(["uptime"], capture_output=True,
+                                                                         text=True).stdout.strip(), "sizes": {}}
+    try:
+        for n in sizes:
+            results["sizes"][str(n)] = run_size(n, args, work)
+            write_result(args.out, results)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    results["uptime_end"] = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    print(write_result(args.out, results))
+
+
+if __name__ == "__main__":
+    main()
