@@ -924,11 +924,34 @@ def neighbor_rows_after(session: Session, dataset_id: int, key: str, after_descr
     chunks in descriptor id order (a range scan of the descriptors' primary key: the cost is proportional to the
     rows returned, so an append after one upload reads one row).
     """
+    if after_descriptor_id > 0:
+        # An append, in two statements the planner cannot turn into a scan of the dataset (with the statistics
+        # of a fresh import it started from the dataset's meshes, or ANDed in the key index, reading every row):
+        # the descriptors' primary-key range alone (a materialised CTE), then those rows' meshes by id. Cost:
+        # the descriptor rows written since the watermark, of any key.
+        recent = (select(Descriptor.id, Descriptor.mesh_id, Descriptor.key, Descriptor.vector)
+                  .where(Descriptor.id > after_descriptor_id).cte("recent").prefix_with("MATERIALIZED"))
+        new = session.execute(select(recent.c.id, recent.c.mesh_id, recent.c.vector)
+                              .where(recent.c.key == key).order_by(recent.c.id)).all()
+        if not new:
+            return
+        positions = dict(session.execute(
+            select(Mesh.id, Mesh.position)
+            .where(Mesh.id.in_(sorted({r[1] for r in new})), Mesh.dataset_id == dataset_id, Mesh.status == "done")
+        ).all())
+        new = [r for r in new if r[1] in positions]
+        for s in range(0, len(new), chunk):
+            part = new[s:s + chunk]
+            n = len(part)
+            yield (np.fromiter((r[0] for r in part), dtype=np.int64, count=n),
+                   np.fromiter((r[1] for r in part), dtype=np.int64, count=n),
+                   np.fromiter((positions[r[1]] for r in part), dtype=np.int64, count=n),
+                   [r[2] for r in part])
+        return
     query = (
         select(Descriptor.id, Descriptor.mesh_id, Mesh.position, Descriptor.vector)
         .join(Mesh, Mesh.id == Descriptor.mesh_id)
-        .where(Descriptor.id > after_descriptor_id, Descriptor.key == key, Mesh.dataset_id == dataset_id,
-               Mesh.status == "done")
+        .where(Descriptor.key == key, Mesh.dataset_id == dataset_id, Mesh.status == "done")
         .order_by(Descriptor.id)
         .execution_options(yield_per=chunk)
     )
