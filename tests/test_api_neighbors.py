@@ -252,3 +252,14 @@ def test_two_gunicorn_processes_share_one_file_while_the_dataset_grows_and_shrin
             proc.wait(15)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def test_batch_endpoint_is_in_the_openapi_document(client):
+    spec = client.get("/openapi.json").get_json()
+    op = spec["paths"]["/api/v1/datasets/{dataset_id}/neighbors"]["post"]
+    assert {"200", "400", "404", "409", "422", "429"} <= set(op["responses"])
+    body = op["requestBody"]["content"]["application/json"]["schema"]
+    ref = body["$ref"].rsplit("/", 1)[1]
+    props = spec["components"]["schemas"][ref]["properties"]
+    assert {"queries", "k", "descriptor", "weights"} <= set(props)
+    assert "RateLimit" in spec["info"]["description"]
