@@ -168,3 +168,36 @@ def test_cache_is_bounded_in_bytes_and_evicts_least_recently_used(pg_settings, t
         assert index.nbytes <= 2.5 * one
     # datasets[1] was the least recently used when datasets[2] came in
     assert index.cached_keys() == [(datasets[0], "NNTEST"), (datasets[2], "NNTEST")]
+
+
+def test_neighbour_settings_are_parsed_strictly(monkeypatch, tmp_path):
+    from service.config import get_settings
+
+    monkeypatch.setenv("SCALESCOPE_NEIGHBORS_CACHE_BYTES", "1073741824")
+    monkeypatch.setenv("SCALESCOPE_NEIGHBORS_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("SCALESCOPE_READ_RATE_PER_MINUTE", "50")
+    s = get_settings()
+    assert (s.neighbors_cache_bytes, s.neighbors_cache_dir, s.read_rate_per_minute) == (2**30, str(tmp_path), 50)
+    for name, bad in (("SCALESCOPE_NEIGHBORS_CACHE_BYTES", "1GB"), ("SCALESCOPE_NEIGHBORS_CACHE_BYTES", "0"),
+                      ("SCALESCOPE_READ_RATE_PER_MINUTE", "-1"), ("SCALESCOPE_NEIGHBORS_RECONCILE_SECONDS", "1.5")):
+        monkeypatch.setenv(name, bad)
+        with pytest.raises(ValueError, match=name):
+            get_settings()
+        monkeypatch.delenv(name)
+
+
+def test_float32_bound_holds_on_adversarial_rows():
+    """The bound of the module docstring, checked directly: |a(x) - d(x)| <= kappa (A + B(x)) for rows of very
+    different norms, near-duplicates and zero weights (float32 pass as the index computes it)."""
+    rng = np.random.default_rng(9)
+    D = 64
+    X = rng.standard_normal((20000, D)) * rng.choice([1e-6, 1e-3, 1.0, 1e3, 1e6], (20000, 1))
+    X[::7] = X[3] + 1e-9 * rng.standard_normal((len(X[::7]), D))
+    q = X[3] + 1e-7
+    for wd in (np.ones(D), rng.uniform(0, 3, D) * (rng.random(D) > 0.3)):
+        exact = nn.exact_distances(q[None], X, wd)[0]
+        X32 = X.astype(np.float32)
+        A = (np.square(q) * wd).sum()
+        B = np.square(X32) @ (wd * (1 - nn.kappa(D))).astype(np.float32) / (1 - nn.kappa(D))
+        a = A + B.astype(np.float64) - 2.0 * (X32 @ (q * wd).astype(np.float32)).astype(np.float64)
+        assert np.all(np.abs(a - exact) <= nn.kappa(D) * (A + B))
