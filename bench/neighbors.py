@@ -208,11 +208,15 @@ def run_size(n: int, args, work: Path) -> dict:
             r = requests.get(f"{base}/api/v1/meshes/{mesh_id}/neighbors",
                              params={"descriptor": NAME, "k": K, **params}, timeout=300)
             dt = time.perf_counter() - t
-            assert r.status_code == 200, r.text
+            if r.status_code != 200:
+                log_tail = (work / f"gunicorn-{n}.log").read_text()[-4000:]
+                raise RuntimeError(f"{r.status_code}: {r.text[:500]}\n--- gunicorn log ---\n{log_tail}")
             return dt, r.json()
 
         started = time.perf_counter()
-        server = Server([str(ROOT / ".venv/bin/gunicorn"), "-w", "2", "-b", f"127.0.0.1:{port}", "api.wsgi:app"],
+        # as deployed (docker-compose.yml): 2 workers, --timeout=120
+        server = Server([str(ROOT / ".venv/bin/gunicorn"), "-w", "2", "--timeout", "120", "-b", f"127.0.0.1:{port}",
+                         "api.wsgi:app"],
                         genv, work / f"gunicorn-{n}.log", ready=_healthz(base))
         up = time.perf_counter() - started
         first, body = ask({})

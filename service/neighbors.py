@@ -77,6 +77,10 @@ SAMPLE_STRIDE = 64  # tau0 from every 64th row: ~ the (64 k)-th distance, so ste
 BLOCK_ELEMENTS = 1 << 22  # rows x queries per GEMM block (16 MB of float32)
 
 
+class _Overflow(Exception):
+    """A build found more rows than its capacity (rows committed between the count and the scan)."""
+
+
 class NeighborError(ScaleScopeError):
     code = "neighbors_failed"
     http_status = 500
@@ -322,8 +326,16 @@ class NeighborIndex:
 
     def _build(self, session: Session, dataset_id: int, key: str, D: int, path: Path) -> None:
         """Write a complete index file next to ``path`` and rename it into place (the caller holds the lock)."""
+        for _ in range(3):
+            try:
+                return self._build_once(session, dataset_id, key, D, path)
+            except _Overflow:
+                continue
+        raise NeighborError(f"dataset {dataset_id} kept growing while its neighbour index was built")
+
+    def _build_once(self, session: Session, dataset_id: int, key: str, D: int, path: Path) -> None:
         version, created = repo.neighbor_dataset_state(session, dataset_id) or (0, 0)
-        n_expected = repo.neighbor_row_count(session, dataset_id, key)
+        n_expected = repo.neighbor_row_count(session, dataset_id)
         cap = max(1024, int(n_expected * 1.25) + 1024)
         tmp = path.with_suffix(f".tmp{os.getpid()}")
         create_file(tmp, D, cap, version, created)
@@ -331,18 +343,20 @@ class NeighborIndex:
         try:
             n, safe, max_desc, max_mesh = 0, True, 0, 0
             for desc_ids, mesh_ids, positions, blobs in repo.neighbor_rows_after(session, dataset_id, key, 0):
-                take = min(len(blobs), cap - n)  # rows committed after the count wait for the next append
-                if take <= 0:
-                    break
-                X = _vectors(blobs[:take], D)
+                if n + len(blobs) > cap:  # more rows than the count said (a concurrent import): the next
+                    raise _Overflow()  # query rebuilds with the new count
+                X = _vectors(blobs, D)
                 safe = safe and bool(np.all(np.abs(X) < FLOAT32_SAFE_ABS))
-                m.write_rows(n, desc_ids[:take], mesh_ids[:take], positions[:take], X)
-                n += take
-                max_desc, max_mesh = int(desc_ids[take - 1]), max(max_mesh, int(mesh_ids[:take].max()))
+                m.write_rows(n, desc_ids, mesh_ids, positions, X)
+                n += len(blobs)
+                max_desc, max_mesh = max(max_desc, int(desc_ids.max())), max(max_mesh, int(mesh_ids.max()))
             m.header[[H_N, H_MAX_DESC, H_MAX_MESH, H_F32SAFE]] = [n, max_desc, max_mesh, int(safe)]
             m._mm.flush()
-        finally:
+        except BaseException:
             m.close()
+            tmp.unlink(missing_ok=True)
+            raise
+        m.close()
         os.replace(tmp, path)
         self.builds += 1
         log.info("neighbour index built: dataset %s %s, %d rows (capacity %d) -> %s", dataset_id, key, n, cap, path)
@@ -664,8 +678,12 @@ class NeighborIndex:
         return out
 
 
-def _vectors(blobs: list[bytes], D: int) -> np.ndarray:
-    X = np.frombuffer(b"".join(blobs), dtype="<f8").reshape(len(blobs), -1)
+def _vectors(blobs: list[bytes] | np.ndarray, D: int) -> np.ndarray:
+    """(n, D) float64 from a repository chunk (blobs, or already a matrix)."""
+    if isinstance(blobs, np.ndarray):
+        X = blobs.reshape(blobs.shape[0], -1)
+    else:
+        X = np.frombuffer(b"".join(blobs), dtype="<f8").reshape(len(blobs), -1)
     if X.shape[1] != D:
         raise NeighborError(f"stored descriptor vectors have {X.shape[1]} values, expected {D}")
     return X

@@ -920,9 +920,10 @@ def neighbor_rows_after(session: Session, dataset_id: int, key: str, after_descr
                         chunk: int = 20_000):
     """Stream the ``done`` shapes' descriptor rows of ``key`` with ``descriptors.id > after_descriptor_id``.
 
-    Yields ``(descriptor_ids (n,) int64, mesh_ids (n,) int64, positions (n,) int64, vectors (n,) list of bytes)``
-    chunks in descriptor id order (a range scan of the descriptors' primary key: the cost is proportional to the
-    rows returned, so an append after one upload reads one row).
+    Yields ``(descriptor_ids (n,) int64, mesh_ids (n,) int64, positions (n,) int64, vectors)`` with vectors a
+    list of n little-endian float64 blobs or an (n, D) float64 array
+    chunks: for an append (``after_descriptor_id > 0``) in descriptor id order, at a cost proportional to the
+    rows written since (an append after one upload reads one row); for a build (0) in no particular order.
     """
     if after_descriptor_id > 0:
         # An append, in two statements the planner cannot turn into a scan of the dataset (with the statistics
@@ -948,11 +949,22 @@ def neighbor_rows_after(session: Session, dataset_id: int, key: str, after_descr
                    np.fromiter((positions[r[1]] for r in part), dtype=np.int64, count=n),
                    [r[2] for r in part])
         return
+    # The whole set (a build): a hash join, not the nested loop that stale statistics right after an import
+    # choose (1M index probes plus an external sort at 1M rows); no ORDER BY, the caller takes the maximum id.
+    # On PostgreSQL the rows come as a binary COPY parsed by NumPy (every record has the same length), not as
+    # 1M driver rows. The planner settings are restored before anything else runs in the transaction.
+    pg = session.get_bind().dialect.name == "postgresql"
+    if pg:
+        session.execute(text("SET LOCAL enable_nestloop = off"))
+        try:
+            yield from _neighbor_rows_copy(session, dataset_id, key, chunk)
+        finally:
+            session.execute(text("RESET enable_nestloop"))
+        return
     query = (
         select(Descriptor.id, Descriptor.mesh_id, Mesh.position, Descriptor.vector)
         .join(Mesh, Mesh.id == Descriptor.mesh_id)
         .where(Descriptor.key == key, Mesh.dataset_id == dataset_id, Mesh.status == "done")
-        .order_by(Descriptor.id)
         .execution_options(yield_per=chunk)
     )
     for part in session.execute(query).partitions(chunk):
@@ -963,6 +975,60 @@ def neighbor_rows_after(session: Session, dataset_id: int, key: str, after_descr
                [r[3] for r in part])
 
 
+def _neighbor_rows_copy(session: Session, dataset_id: int, key: str, chunk: int):
+    """The build's rows through ``COPY (SELECT ...) TO STDOUT (FORMAT BINARY)``: fixed-length records
+    (int16 field count, then int32 length + value for id int8, mesh id int8, position int8, vector bytea)."""
+    connection = session.connection().connection.driver_connection
+    first = session.execute(
+        select(func.length(Descriptor.vector)).join(Mesh, Mesh.id == Descriptor.mesh_id)
+        .where(Descriptor.key == key, Mesh.dataset_id == dataset_id, Mesh.status == "done").limit(1)
+    ).scalar()
+    if first is None:
+        return
+    width = int(first)
+    record = np.dtype([("nf", ">i2"), ("l0", ">i4"), ("id", ">i8"), ("l1", ">i4"), ("mesh", ">i8"),
+                       ("l2", ">i4"), ("pos", ">i8"), ("l3", ">i4"), ("vec", "V%d" % width)])
+    sql = ("COPY (SELECT d.id::int8, d.mesh_id::int8, m.position::int8, d.vector FROM descriptors d "
+           "JOIN meshes m ON m.id = d.mesh_id WHERE d.key = %s AND m.dataset_id = %s AND m.status = 'done') "
+           "TO STDOUT (FORMAT BINARY)")
+    header = len(_PGCOPY_HEADER)
+    buf = bytearray()
+    started = False
+    with connection.cursor().copy(sql, (key, dataset_id)) as copy:
+        for block in copy:
+            buf += block
+            if not started:
+                if len(buf) < header:
+                    continue
+                del buf[:header]
+                started = True
+            n = len(buf) // record.itemsize
+            if n >= chunk:
+                yield _records(bytes(buf[:n * record.itemsize]), record, width)
+                del buf[:n * record.itemsize]
+    if started and len(buf) >= record.itemsize:
+        n = len(buf) // record.itemsize
+        yield _records(bytes(buf[:n * record.itemsize]), record, width)
+        del buf[:n * record.itemsize]
+    if bytes(buf) not in (b"", _PGCOPY_TRAILER):
+        raise ValueError(f"unexpected COPY tail of {len(buf)} bytes (descriptor vectors of different lengths?)")
+
+
+def _records(raw: bytes, record: np.dtype, width: int):
+    rows = np.frombuffer(raw, dtype=record)
+    if not (np.all(rows["nf"] == 4) and np.all(rows["l3"] == width)):
+        raise ValueError("descriptor vectors of different lengths in one set")
+    X = np.frombuffer(rows["vec"].tobytes(), dtype=_F64).reshape(rows.shape[0], width // 8)
+    return rows["id"].astype(np.int64), rows["mesh"].astype(np.int64), rows["pos"].astype(np.int64), X
+
+
+def neighbor_row_count(session: Session, dataset_id: int) -> int:
+    """An upper bound of any key's row count in a dataset: its ``done`` shapes (one index range; sizes a new
+    index file once)."""
+    return int(session.scalar(
+        select(func.count()).select_from(Mesh).where(Mesh.dataset_id == dataset_id, Mesh.status == "done")))
+
+
 def neighbor_dataset_state(session: Session, dataset_id: int) -> tuple[int, int] | None:
     """``(version, created_at in microseconds since the epoch)`` of a dataset, None when it does not exist: an
     index file of another dataset row with the same id (a recreated or restored database) has another pair."""
@@ -970,14 +1036,6 @@ def neighbor_dataset_state(session: Session, dataset_id: int) -> tuple[int, int]
     if row is None:
         return None
     return int(row[0] or 0), int(round(row[1].timestamp() * 1e6)) if row[1] is not None else 0
-
-
-def neighbor_row_count(session: Session, dataset_id: int, key: str) -> int:
-    """How many ``done`` shapes of the dataset have descriptor ``key`` (sizes a new index file once)."""
-    return int(session.scalar(
-        select(func.count()).select_from(Descriptor).join(Mesh, Mesh.id == Descriptor.mesh_id)
-        .where(Descriptor.key == key, Mesh.dataset_id == dataset_id, Mesh.status == "done")
-    ))
 
 
 def neighbor_fingerprint(session: Session, dataset_id: int, key: str) -> tuple[int, int]:
