@@ -930,10 +930,21 @@ def neighbor_rows_after(session: Session, dataset_id: int, key: str, after_descr
         # of a fresh import it started from the dataset's meshes, or ANDed in the key index, reading every row):
         # the descriptors' primary-key range alone (a materialised CTE), then those rows' meshes by id. Cost:
         # the descriptor rows written since the watermark, of any key.
-        recent = (select(Descriptor.id, Descriptor.mesh_id, Descriptor.key, Descriptor.vector)
-                  .where(Descriptor.id > after_descriptor_id).cte("recent").prefix_with("MATERIALIZED"))
-        new = session.execute(select(recent.c.id, recent.c.mesh_id, recent.c.vector)
-                              .where(recent.c.key == key).order_by(recent.c.id)).all()
+        # Pages in primary-key order with a LIMIT: without it, a table whose statistics are missing (right after
+        # a big import) gets the default estimate of a third of the rows for "id > x" and a sequential scan
+        # (0.8 s at 1.6M rows); with it the planner walks the primary key (0.3 ms).
+        new = []
+        last = int(after_descriptor_id)
+        while True:
+            recent = (select(Descriptor.id, Descriptor.mesh_id, Descriptor.key, Descriptor.vector)
+                      .where(Descriptor.id > last).order_by(Descriptor.id).limit(chunk)
+                      .cte("recent").prefix_with("MATERIALIZED"))
+            page = session.execute(select(recent.c.id, recent.c.mesh_id, recent.c.key, recent.c.vector)
+                                   .order_by(recent.c.id)).all()
+            new += [(r[0], r[1], r[3]) for r in page if r[2] == key]
+            if len(page) < chunk:
+                break
+            last = page[-1][0]
         if not new:
             return
         positions = dict(session.execute(
