@@ -947,10 +947,11 @@ def neighbor_rows_after(session: Session, dataset_id: int, key: str, after_descr
             last = page[-1][0]
         if not new:
             return
-        positions = dict(session.execute(
-            select(Mesh.id, Mesh.position)
-            .where(Mesh.id.in_(sorted({r[1] for r in new})), Mesh.dataset_id == dataset_id, Mesh.status == "done")
-        ).all())
+        # by primary key only, dataset and status checked here: with the statistics of a fresh import the
+        # planner would rather walk the (dataset, status) index over every shape of the dataset
+        positions = {m: pos for m, ds, status, pos in session.execute(
+            select(Mesh.id, Mesh.dataset_id, Mesh.status, Mesh.position)
+            .where(Mesh.id.in_(sorted({r[1] for r in new})))) if ds == dataset_id and status == "done"}
         new = [r for r in new if r[1] in positions]
         for s in range(0, len(new), chunk):
             part = new[s:s + chunk]
