@@ -55,12 +55,13 @@ def create_app(settings: Settings | None = None) -> Flask:
         },
     )
     configure_logging(settings.log_level)
+    sessions = session_factory(settings)
     app.extensions[EXTENSION] = ApiState(
         settings=settings,
-        sessions=session_factory(settings),
+        sessions=sessions,
         index=NeighborIndex(settings.neighbors_cache_dir, settings.neighbors_cache_bytes,
                             namespace=settings.database_url,
-                            reconcile_seconds=settings.neighbors_reconcile_seconds),
+                            reconcile_seconds=settings.neighbors_reconcile_seconds, sessions=sessions),
         limiter=make_rate_limiter(settings),
         read_limiter=make_rate_limiter(settings, "read"),
     )

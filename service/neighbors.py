@@ -296,13 +296,16 @@ class NeighborIndex:
     MAX_NORMS_PER_MATRIX = 8
 
     def __init__(self, cache_dir: str | os.PathLike, cache_bytes: int, *, namespace: str = "",
-                 reconcile_seconds: float = 60.0, reconcile_rows: int = 20_000):
+                 reconcile_seconds: float = 60.0, reconcile_rows: int = 20_000, sessions=None):
         self.dir = Path(cache_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.cache_bytes = int(cache_bytes)
         self.namespace = hashlib.sha256(namespace.encode()).hexdigest()[:12]
         self.reconcile_seconds = reconcile_seconds
         self.reconcile_rows = reconcile_rows  # up to this many rows, reconcile after every change (cheap there)
+        # with a session factory, reconciliations of large collections run in a background thread (an O(N)
+        # aggregate: seconds at 1M rows on a loaded machine, not to be paid by a query)
+        self.sessions = sessions
         self._entries: OrderedDict[tuple[int, str], Attached] = OrderedDict()
         self._lock = threading.Lock()
         self.builds = 0  # files this process built (observable in tests and benchmarks)
@@ -393,7 +396,8 @@ class NeighborIndex:
                 finally:
                     self._release(fd)
                 continue
-            return Attached(m, (dataset_id, key))
+            # the file was built or synced against the database: its first check can wait a period
+            return Attached(m, (dataset_id, key), last_reconcile=time.monotonic())
         raise NeighborError(f"could not open the neighbour index {path}")
 
     def attached(self, session: Session, dataset_id: int, key: str, D: int,
@@ -479,18 +483,38 @@ class NeighborIndex:
         now = time.monotonic()
         if entry.reconciled_version == version:
             return
-        if entry.matrix.n > self.reconcile_rows and now - entry.last_reconcile < self.reconcile_seconds:
+        large = entry.matrix.n > self.reconcile_rows
+        if large and now - entry.last_reconcile < self.reconcile_seconds:
             return
         entry.last_reconcile = now
+        if large and self.sessions is not None:  # at most one per period: last_reconcile is already set
+            threading.Thread(target=self._reconcile_in_background, args=(entry, dataset_id, key, version),
+                             name="neighbors-reconcile", daemon=True).start()
+            return
+        self._reconcile(session, entry, dataset_id, key, version)
+
+    def _reconcile_in_background(self, entry: Attached, dataset_id: int, key: str, version: int) -> None:
+        try:
+            with self.sessions() as session:
+                self._reconcile(session, entry, dataset_id, key, version)
+        except Exception:  # noqa: BLE001 - a failed check is retried after the next period; answers stay exact
+            log.exception("neighbour index reconciliation of dataset %s %s failed", dataset_id, key)
+
+    def _reconcile(self, session: Session, entry: Attached, dataset_id: int, key: str, version: int) -> None:
         m = entry.matrix
+        if m.header is None:  # evicted meanwhile
+            return
         n = m.n
+        watermark = int(m.header[H_MAX_DESC])
         live = np.flatnonzero(m.alive[:n] == 1)
         local_ids = m.desc_ids[live]
         if repo.neighbor_fingerprint(session, dataset_id, key) != (int(live.size), int(local_ids.sum())):
             db_ids = repo.neighbor_descriptor_ids(session, dataset_id, key)
             gone = ~np.isin(local_ids, db_ids)
-            m.tombstone(live[gone])
-            if np.isin(db_ids, local_ids, invert=True).any():
+            m.tombstone(live[gone])  # deleted or replaced: gone for good, safe even while appends race
+            missing = db_ids[np.isin(db_ids, local_ids, invert=True)]
+            # rows above the watermark are simply not appended yet; only older ones were missed
+            if (missing <= watermark).any():
                 m.header[H_DIRTY] = 1
                 return
         entry.reconciled_version = version

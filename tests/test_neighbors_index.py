@@ -201,3 +201,30 @@ def test_float32_bound_holds_on_adversarial_rows():
         B = np.square(X32) @ (wd * (1 - nn.kappa(D))).astype(np.float32) / (1 - nn.kappa(D))
         a = A + B.astype(np.float64) - 2.0 * (X32 @ (q * wd).astype(np.float32)).astype(np.float64)
         assert np.all(np.abs(a - exact) <= nn.kappa(D) * (A + B))
+
+
+def test_reconciliation_in_the_background_drops_deleted_rows_from_the_count(pg_settings, dataset, tmp_path):
+    """With a session factory, the (count, id sum) check of a large collection runs off the query's thread."""
+    import time
+
+    from service.storage.db import session_factory
+
+    rng = np.random.default_rng(11)
+    X = collection(rng, 300, 8)
+    ids = add_shapes(pg_settings, dataset, X)
+    index = nn.NeighborIndex(tmp_path, 1 << 30, reconcile_seconds=0, reconcile_rows=0,
+                             sessions=session_factory(pg_settings))
+    q = X[:1]
+    with session_scope(pg_settings) as session:
+        assert index.search(session, dataset, "NNTEST", 8, q, np.ones(8), 3)[1] == 300
+    delete_shapes(pg_settings, ids[100:110])  # far from the query's answer: only the reconciliation sees them
+    deadline = time.monotonic() + 30
+    while True:
+        with session_scope(pg_settings) as session:
+            answer, n_live = index.search(session, dataset, "NNTEST", 8, q, np.ones(8), 3)
+        assert not set(answer[0].mesh_ids) & set(ids[100:110])
+        if n_live == 290:
+            break
+        assert time.monotonic() < deadline, n_live
+        time.sleep(0.2)
+    assert index.builds == 1 and index.rebuilds == 0
