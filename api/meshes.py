@@ -7,7 +7,6 @@ import io
 import logging
 import re
 
-import numpy as np
 from flask import send_file
 from sqlalchemy import select
 
@@ -16,7 +15,7 @@ from api.datasets import require_dataset
 from api.openapi import BEARER, Blueprint, error_responses
 from api.problems import Problem
 from api.serialize import mesh_doc
-from api.state import db, key_required, rate_limit_uploads, settings, state
+from api.state import db, key_required, rate_limit_uploads, settings
 from service.errors import MeshError
 from service.mesh import SUPPORTED_FORMATS, load_mesh
 from service.pipeline import descriptor_grid, required_k_max

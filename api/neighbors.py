@@ -121,19 +121,22 @@ def descriptor_params(args: dict, K_default: int, T_default: int) -> DescriptorP
 
 
 def builtin_choice(args: dict) -> Choice | None:
-    """The built-in family of the request (None: ``descriptor`` names an imported set)."""
-    if args["descriptor"] not in _descriptors.KINDS:
+    """The built-in family of the request (None: ``descriptor`` names an imported set); its length and scale
+    map are the family's (``service.descriptors.scale_map``; T defaults to what the workers store)."""
+    kind = args["descriptor"]
+    if kind not in _descriptors.FAMILIES:
         return None
     cfg = settings()
-    params = descriptor_params(args, cfg.k, cfg.t)
-    return Choice(params.kind, params.key, 2 * params.T, nn.pooled_scales(2 * params.T), params.T)
+    stored_T = {"SIHKS": _descriptors.SIHKS_T, "ShapeDNA": _descriptors.SHAPEDNA_T}.get(kind, cfg.t)
+    params = descriptor_params({**args, "T": args.get("T") or stored_T}, cfg.k, cfg.t)
+    return Choice(params.kind, params.key, params.n_dims, _descriptors.scale_map(params), params.T)
 
 
 def imported_choice(dataset_id: int, name: str, meta: tuple[int, int, list[int]] | None) -> Choice:
     """Set ``name`` of the dataset from its ``(n_dims, n_scales, scales)`` (400 when there is no such set)."""
     if meta is None:
         raise Problem(400, f"dataset {dataset_id} has no descriptor {name!r}: use a built-in family "
-                           f"({', '.join(_descriptors.KINDS)}) or the NAME of an imported set",
+                           f"({', '.join(_descriptors.FAMILIES)}) or the NAME of an imported set",
                       code="unknown_descriptor")
     return Choice(name, name, meta[0], np.asarray(meta[2], dtype=np.int64), meta[1])
 

@@ -165,8 +165,8 @@ class NeighborParameters(ma.Schema):
     k = fields.Integer(load_default=10, validate=validate.Range(min=1, max=MAX_K_NEIGHBORS))
     descriptor = fields.String(
         load_default="WKS", validate=validate.Length(1, 128),
-        metadata={"description": f"a built-in family ({', '.join(DESCRIPTOR_KINDS)}; with K, T, hks_c, wks_sigma) "
-                                 "or the NAME of a descriptor set imported into the dataset"})
+        metadata={"description": f"a built-in family ({', '.join(_descriptors.FAMILIES)}; with K, T, hks_c, "
+                                 "wks_sigma) or the NAME of a descriptor set imported into the dataset"})
     weights = fields.String(
         load_default="uniform",
         validate=validate.Length(1, 4000),

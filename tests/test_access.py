@@ -33,13 +33,24 @@ from tests.conftest import ellipsoid_off, unique_name
 pytestmark = pytest.mark.services
 
 READ_METHODS = {"GET", "HEAD", "OPTIONS"}
+# POSTs that only read (a request body too large for a query string): open like every read, rate-limited as reads
+READ_POSTS = {("POST", "/api/v1/datasets/<id:dataset_id>/neighbors")}
 EXPECTED_WRITES = {
     ("POST", "/api/v1/datasets"),
     ("POST", "/api/v1/datasets/<id:dataset_id>/meshes"),
     ("DELETE", "/api/v1/meshes/<id:mesh_id>"),
     ("POST", "/api/v1/datasets/<id:dataset_id>/analyses"),
     ("POST", "/api/v1/search"),
+    ("POST", "/api/v1/datasets/<id:dataset_id>/descriptors"),  # issue 11: import a descriptor matrix
 }
+
+
+def _descriptor_npz() -> bytes:
+    import numpy as np
+
+    buffer = io.BytesIO()
+    np.savez(buffer, names=np.array(["a", "b"]), labels=np.array(["x", "y"]), X=np.ones((2, 4)))
+    return buffer.getvalue()
 
 
 def write_endpoints(app) -> set[tuple[str, str]]:
@@ -49,7 +60,7 @@ def write_endpoints(app) -> set[tuple[str, str]]:
         if not rule.rule.startswith("/api/"):
             continue
         found |= {(method, rule.rule) for method in rule.methods - READ_METHODS}
-    return found
+    return found - READ_POSTS
 
 
 def revoked_key(settings) -> str:
@@ -82,6 +93,9 @@ def test_every_write_endpoint_refuses_bad_keys_and_changes_nothing(app, client, 
         "/api/v1/meshes/<id:mesh_id>": lambda h: client.delete(f"/api/v1/meshes/{mesh_id}", headers=h),
         "/api/v1/datasets/<id:dataset_id>/analyses": lambda h: client.post(
             f"/api/v1/datasets/{dataset_id}/analyses", json={}, headers=h),
+        "/api/v1/datasets/<id:dataset_id>/descriptors": lambda h: client.post(
+            f"/api/v1/datasets/{dataset_id}/descriptors", headers=h, content_type="multipart/form-data",
+            data={"name": "MINE", "file": (io.BytesIO(_descriptor_npz()), "d.npz")}),
         "/api/v1/search": lambda h: client.post(
             f"/api/v1/search?dataset={dataset_id}", data={"file": (io.BytesIO(ellipsoid_off(seed=13)), "q.off")},
             content_type="multipart/form-data", headers=h),
@@ -96,7 +110,7 @@ def test_every_write_endpoint_refuses_bad_keys_and_changes_nothing(app, client, 
             assert response.get_json()["code"] == code.strip(), (rule, code)
             assert response.headers["WWW-Authenticate"].startswith("Bearer")
             tried += 1
-    assert tried == 30
+    assert tried == 36
     # nothing changed: no dataset, mesh or analysis was created or deleted
     assert len(client.get("/api/v1/datasets").get_json()["items"]) == n_datasets
     shown = client.get(f"/api/v1/datasets/{dataset_id}").get_json()
@@ -107,6 +121,7 @@ def test_every_write_endpoint_refuses_bad_keys_and_changes_nothing(app, client, 
 
     with session_scope(api_settings) as session:
         assert repo.list_analyses(session, dataset_id) == []
+        assert repo.list_descriptor_sets(session, dataset_id) == []
     # and the good key does work on the same endpoint
     assert client.delete(f"/api/v1/meshes/{mesh_id}", headers=auth).status_code == 204
 
