@@ -263,3 +263,29 @@ def test_batch_endpoint_is_in_the_openapi_document(client):
     props = spec["components"]["schemas"][ref]["properties"]
     assert {"queries", "k", "descriptor", "weights"} <= set(props)
     assert "RateLimit" in spec["info"]["description"]
+
+
+def test_builtin_families_with_their_own_scale_maps(client, api_settings):
+    """ShapeDNA (D = K, bands of eigenvalues as scales): explicit weights per band, exact against brute force."""
+    from service import descriptors as desc
+    from service.storage import repository as repo
+    from service.storage.db import session_scope
+    params = desc.DescriptorParams("ShapeDNA", api_settings.k, desc.SHAPEDNA_T)
+    rng = np.random.default_rng(12)
+    X = rng.random((40, params.n_dims))
+    X[5] = X[6]
+    with session_scope(api_settings) as session:
+        dataset = repo.get_or_create_dataset(session, unique_name("nnfam"))
+        dataset_id = dataset.id
+    ids = add_shapes(api_settings, dataset_id, X, key=params.key)
+    w = rng.uniform(0, 1, desc.SHAPEDNA_T)
+    spec = ",".join(f"{x:.6f}" for x in w)
+    wd = np.array([float(f"{x:.6f}") for x in w])[desc.scale_map(params)]
+    for row in (5, 6, 0):
+        got = client.get(f"/api/v1/meshes/{ids[row]}/neighbors", query_string={"descriptor": "ShapeDNA",
+                                                                                "weights": spec, "k": 6})
+        assert got.status_code == 200, got.get_data(as_text=True)
+        rows, d = brute(X, np.arange(40), X[row], wd, 6, exclude=row)
+        assert [n["id"] for n in got.get_json()["neighbors"]] == [ids[r] for r in rows]
+        np.testing.assert_allclose([n["distance"] for n in got.get_json()["neighbors"]], d, rtol=1e-12, atol=1e-15)
+        assert got.get_json()["parameters"] == params.key
