@@ -9,6 +9,7 @@ silent default. An unset or empty variable means the default. The README's confi
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -30,6 +31,13 @@ def parse_positive_int(name: str, raw: str) -> int:
     value = parse_int(name, raw)
     if value < 1:
         raise ConfigError(f"environment variable {name}={raw!r} must be a positive integer")
+    return value
+
+
+def parse_non_negative_int(name: str, raw: str) -> int:
+    value = parse_int(name, raw)
+    if value < 0:
+        raise ConfigError(f"environment variable {name}={raw!r} must be a non-negative integer")
     return value
 
 
@@ -91,6 +99,18 @@ class Settings:
     task_time_limit: int = setting("SCALESCOPE_TASK_TIME_LIMIT", 3600, parse_positive_int)
     # analyses of at least this many shapes run in query blocks on the workers
     distributed_min_shapes: int = setting("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 5000, parse_positive_int)
+    # neighbour index (service/neighbors.py): shared memory-mapped files, a per-process byte bound (LRU)
+    neighbors_cache_bytes: int = setting("SCALESCOPE_NEIGHBORS_CACHE_BYTES", 2 * 1024**3, parse_positive_int)
+    neighbors_cache_dir: str = setting("SCALESCOPE_NEIGHBORS_CACHE_DIR",
+                                       default_factory=lambda: default_neighbors_dir())
+    neighbors_reconcile_seconds: int = setting("SCALESCOPE_NEIGHBORS_RECONCILE_SECONDS", 60, parse_non_negative_int)
+    # reads per minute per key (or per client address when reads are open)
+    read_rate_per_minute: int = setting("SCALESCOPE_READ_RATE_PER_MINUTE", 6000, parse_positive_int)
+
+
+def default_neighbors_dir() -> str:
+    """``$TMPDIR/scalescope-neighbors`` (put it on a disk, not a tmpfs: the float64 copy is read from there)."""
+    return os.path.join(tempfile.gettempdir(), "scalescope-neighbors")
 
 
 def environment_variables() -> dict[str, str]:

@@ -71,7 +71,7 @@ class DisconnectedMeshError(MeshError):
     code = "disconnected_mesh"
 
 
-class ConfigError(ScaleScopeError):
+class ConfigError(ScaleScopeError, ValueError):
     """An environment variable whose value does not parse (the message names the variable)."""
 
     code = "config_invalid"

@@ -22,6 +22,8 @@ from tests.helpers import create_key, ellipsoid_off, new_dataset, unique_name, u
 pytestmark = pytest.mark.services
 
 READ_METHODS = {"GET", "HEAD", "OPTIONS"}
+# POSTs that only read (a request body too large for a query string): open like every read, rate-limited as reads
+READ_POSTS = {("POST", "/api/v1/datasets/<id:dataset_id>/neighbors")}
 EXPECTED_WRITES = {
     ("POST", "/api/v1/datasets"),
     ("POST", "/api/v1/datasets/<id:dataset_id>/meshes"),
@@ -47,7 +49,7 @@ def write_endpoints(app) -> set[tuple[str, str]]:
         if not rule.rule.startswith("/api/"):
             continue
         found |= {(method, rule.rule) for method in rule.methods - READ_METHODS}
-    return found
+    return found - READ_POSTS
 
 
 def revoked_key(settings) -> str:
