@@ -81,16 +81,18 @@ def descriptor_keys(session: Session, mesh_ids: list[int]) -> dict[int, list[str
 
 
 def eigen_summaries(session: Session, mesh_ids: list[int]) -> dict[int, dict]:
-    """For each mesh with a spectrum: K_max, count, min, max, the 10 smallest eigenvalues, solver, seconds."""
+    """For each mesh with a spectrum: K_max, count, min, max, the 10 smallest eigenvalues, solver, seconds and the
+    solve's certificate (residual, orthonormality; None for spectra stored before it existed)."""
     out: dict[int, dict] = {}
     if not mesh_ids:
         return out
     rows = session.execute(
-        select(Spectrum.mesh_id, Spectrum.k_max, Spectrum.eigenvalues, Spectrum.solver, Spectrum.seconds)
+        select(Spectrum.mesh_id, Spectrum.k_max, Spectrum.eigenvalues, Spectrum.solver, Spectrum.seconds,
+               Spectrum.residual, Spectrum.orthonormality)
         .where(Spectrum.mesh_id.in_(mesh_ids))
         .order_by(Spectrum.mesh_id, Spectrum.k_max.desc())
     )
-    for mesh_id, k_max, blob, solver, seconds in rows:
+    for mesh_id, k_max, blob, solver, seconds, residual, orthonormality in rows:
         if mesh_id in out:  # several K_max: show the largest
             continue
         evals = np.frombuffer(blob, dtype="<f8")
@@ -104,5 +106,7 @@ def eigen_summaries(session: Session, mesh_ids: list[int]) -> dict[int, dict]:
             "first": [float(x) for x in evals[:10]],
             "solver": solver,
             "seconds": float(seconds),
+            "residual": residual,
+            "orthonormality": orthonormality,
         }
     return out

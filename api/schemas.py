@@ -76,6 +76,11 @@ class EigenSummary(ma.Schema):
     first = fields.List(fields.Float(), required=True, metadata={"description": "the 10 smallest eigenvalues"})
     solver = fields.String(required=True)
     seconds = fields.Float(required=True)
+    residual = fields.Float(allow_none=True, required=True, metadata={
+        "description": "eigenpair certificate: max_i ||L phi_i - lambda_i M phi_i||_{M^-1} / lambda_K of the solve "
+                       "(bound 1e-6; null for spectra stored before the certificate existed)"})
+    orthonormality = fields.Float(allow_none=True, required=True, metadata={
+        "description": "eigenpair certificate: ||Phi^T M Phi - I||_max of the solve (bound 1e-8; null before)"})
 
 
 class Mesh(ma.Schema):

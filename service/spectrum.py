@@ -32,6 +32,14 @@ uses every core, and multithreaded OpenBLAS makes these small eigenproblems much
 
 Disconnected meshes: each connected component adds one zero eigenvalue; the first ``n_components`` modes are
 dropped, so the spectrum always holds K positive eigenvalues (``Spectrum.n_components`` records the count).
+
+Eigenpair certificate (every solver, every solve; :func:`certificate`): the relative residual
+max_i ||L phi_i - lambda_i M phi_i||_{M^-1} / lambda_K and the M-orthonormality error ||Phi^T M Phi - I||_max over
+all computed modes (zero modes included). The M^-1 norm makes the residual independent of the mesh's units (it is
+||A psi_i - lambda_i psi_i|| / lambda_K of the standard form). Bounds :data:`RESIDUAL_BOUND` and
+:data:`ORTHONORMALITY_BOUND`; a Lanczos solve past either is retried with the next shift, and :class:`SolverError`
+is raised when no attempt passes (a dense or ``scipy-default`` solve has no retry). ``Spectrum.residual`` and
+``Spectrum.orthonormality`` carry the two numbers of the accepted solve.
 """
 
 from __future__ import annotations
@@ -70,7 +78,7 @@ LANCZOS_MAX_STEPS_PER_MODE = 4
 # accepts the attempt (measured: ~3e-8 at tol 1e-8; a factorisation gone wrong gives O(1)).
 _INTERIOR_SHIFT_OF_WEYL = 0.35
 _INTERIOR_MIN_MODES = 20
-_INTERIOR_MAX_RESIDUAL = 1e-5
+_INTERIOR_MAX_RESIDUAL = 1e-6  # = RESIDUAL_BOUND: an attempt the certificate would refuse falls back at once
 SOLVERS = ("auto", "dense", "cholmod", "superlu", "scipy-default")
 
 # Shift for the unit sphere (area 4 pi, lambda_1 = 2); scaled by 4 pi / area so that it stays a small fraction
@@ -79,12 +87,21 @@ _UNIT_SPHERE_SHIFT = -0.01
 # Retries after a failure: shifts further from zero make (L - sigma M) better conditioned.
 _RETRY_SHIFT_FACTORS = (1.0, 10.0, 100.0)
 
+# Certificate bounds (see the module docstring). Measured with LANCZOS_TOL = 1e-8, K_max = 150: FAUST-5k relative
+# residuals 2e-12 .. 5e-10 (CHOLMOD and SuperLU), SHREC'11 (dense eigh) ~2e-15; orthonormality errors 2e-15 ..
+# 1e-14 everywhere (full reorthogonalisation). The bounds leave a factor >= 2000 above the worst measured value,
+# while a factorisation gone wrong gives O(1e-3 .. 1). Cost: 8 ms per FAUST-5k solve of ~250 ms CPU (3%).
+RESIDUAL_BOUND = 1e-6
+ORTHONORMALITY_BOUND = 1e-8
+
 
 @dataclass(frozen=True, eq=False)
 class Spectrum:
     """K positive eigenpairs: ``eigenvalues`` (K,) ascending (1/units^2), ``eigenvectors`` (n, K) M-orthonormal,
     ``mass`` (n,) lumped vertex areas (units^2), the ``solver`` used, its wall ``seconds`` (assembly + solve)
-    and the number of connected components whose zero modes were dropped."""
+    and the number of connected components whose zero modes were dropped. ``residual`` and ``orthonormality`` are
+    the solve's certificate (dimensionless, see the module docstring; None for a spectrum stored before it existed);
+    a truncated spectrum keeps the certificate of the solve it was cut from."""
 
     eigenvalues: np.ndarray
     eigenvectors: np.ndarray
@@ -92,6 +109,8 @@ class Spectrum:
     solver: str
     seconds: float
     n_components: int = 1
+    residual: float | None = None
+    orthonormality: float | None = None
 
     def __post_init__(self) -> None:
         evals = np.asarray(self.eigenvalues, dtype=np.float64)
@@ -120,7 +139,8 @@ class Spectrum:
         if not 1 <= k <= self.k:
             raise ValueError(f"cannot truncate a spectrum of {self.k} eigenpairs to k={k}")
         return Spectrum(
-            self.eigenvalues[:k], self.eigenvectors[:, :k], self.mass, self.solver, self.seconds, self.n_components
+            self.eigenvalues[:k], self.eigenvectors[:, :k], self.mass, self.solver, self.seconds, self.n_components,
+            self.residual, self.orthonormality,
         )
 
 
@@ -145,7 +165,8 @@ def compute_spectrum(mesh: Mesh, k: int, *, solver: str = "auto") -> Spectrum:
     stiffness = cotangent_stiffness(mesh.vertices, mesh.faces)
     mass = lumped_mass(mesh.vertices, mesh.faces)
     shift = _UNIT_SPHERE_SHIFT * 4.0 * np.pi / float(mass.sum())
-    evals, evecs, used = solve_eigenproblem(stiffness, mass, n_modes, solver=solver, shift=shift)
+    evals, evecs, used, (residual, orthonormality) = _solve_certified(stiffness, mass, n_modes, solver=solver,
+                                                                      shift=shift)
 
     zero, kept = evals[:n_components], evals[n_components:]
     if np.any(np.abs(zero) > 1e-6 * kept[0]) or kept[0] <= 0:
@@ -154,41 +175,94 @@ def compute_spectrum(mesh: Mesh, k: int, *, solver: str = "auto") -> Spectrum:
             f"{evals[: n_components + 1].tolist()}"
         )
     evecs = _fix_signs(evecs[:, n_components:])
-    return Spectrum(kept, evecs, mass, used, time.perf_counter() - start, n_components)
+    return Spectrum(kept, evecs, mass, used, time.perf_counter() - start, n_components, residual, orthonormality)
 
 
 def solve_eigenproblem(
     stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int, *, solver: str = "auto", shift: float = -0.01
 ) -> tuple[np.ndarray, np.ndarray, str]:
-    """The ``n_modes`` smallest eigenpairs of ``stiffness`` phi = lambda diag(``mass``) phi.
+    """The ``n_modes`` smallest eigenpairs of ``stiffness`` phi = lambda diag(``mass``) phi, certified.
 
     Returns (eigenvalues (n_modes,) ascending, eigenvectors (n, n_modes) M-orthonormal, solver name).
     Lanczos first tries a shift inside the wanted band (see :func:`_interior_attempt`); ``shift`` (< 0) is the
-    SPD shift below the spectrum used when that attempt is not accepted, and failures retry with shifts 10x and
-    100x further from zero.
+    SPD shift below the spectrum used when that attempt is not accepted, and failures (including a certificate
+    past its bounds) retry with shifts 10x and 100x further from zero.
     """
+    evals, evecs, used, _ = _solve_certified(stiffness, mass, n_modes, solver=solver, shift=shift)
+    return evals, evecs, used
+
+
+def certificate(stiffness: sp.spmatrix, mass: np.ndarray, evals: np.ndarray, evecs: np.ndarray) -> tuple[float, float]:
+    """(relative residual, M-orthonormality error) of eigenpairs of L phi = lambda M phi, both dimensionless.
+
+    ``stiffness`` L (n, n), ``mass`` (n,) lumped, ``evals`` (k,), ``evecs`` Phi (n, k). Residual: max_i
+    ||L phi_i - lambda_i M phi_i||_{M^-1} / max_i |lambda_i|; orthonormality: max_ij |(Phi^T M Phi - I)_ij|.
+    Cost: one sparse product and one (k, n) x (n, k) GEMM (~10 ms at 5k vertices and k = 151).
+    """
+    evals = np.asarray(evals, dtype=np.float64)
+    sqrt_mass = np.sqrt(mass)
+    psi = evecs * sqrt_mass[:, None]  # the standard form's eigenvectors: Psi^T Psi = Phi^T M Phi
+    # ||L phi - lambda M phi||_{M^-1} = ||M^-1/2 L phi - lambda psi||_2
+    resid = (stiffness @ evecs) / sqrt_mass[:, None] - psi * evals[None, :]
+    scale = float(np.abs(evals).max()) if evals.size else 0.0
+    residual = float(np.sqrt(np.einsum("ij,ij->j", resid, resid)).max() / scale) if scale > 0 else float("inf")
+    gram = psi.T @ psi
+    gram[np.diag_indices_from(gram)] -= 1.0
+    orthonormality = float(np.abs(gram).max()) if gram.size else 0.0
+    if not (np.isfinite(residual) and np.isfinite(orthonormality)):
+        return float("inf"), float("inf")
+    return residual, orthonormality
+
+
+def _check_certificate(cert: tuple[float, float], used: str) -> None:
+    """ValueError (retryable) when either number of the certificate is past its bound."""
+    residual, orthonormality = cert
+    if not (residual <= RESIDUAL_BOUND and orthonormality <= ORTHONORMALITY_BOUND):
+        raise ValueError(f"{used}: eigenpair certificate failed: relative residual {residual:.3g} (bound "
+                         f"{RESIDUAL_BOUND:g}), M-orthonormality error {orthonormality:.3g} (bound "
+                         f"{ORTHONORMALITY_BOUND:g})")
+
+
+def _solve_certified(
+    stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int, *, solver: str = "auto", shift: float = -0.01
+) -> tuple[np.ndarray, np.ndarray, str, tuple[float, float]]:
+    """:func:`solve_eigenproblem` plus the accepted solve's certificate (residual, orthonormality)."""
     n = stiffness.shape[0]
     if solver == "auto":
         solver = "dense" if n <= DENSE_VERTICES_PER_MODE * n_modes or n_modes >= n - 1 else _best_sparse()
-    if solver == "dense":
-        return (*_dense(stiffness, mass, n_modes), "dense-eigh")
+    if solver in ("dense", "scipy-default"):
+        if solver == "dense":
+            evals, evecs, used = (*_dense(stiffness, mass, n_modes), "dense-eigh")
+        else:
+            if n_modes >= n:
+                raise TooFewVerticesError(
+                    f"Lanczos needs more vertices ({n}) than modes ({n_modes}); use the dense solver")
+            evals, evecs = sla.eigsh(stiffness, n_modes, sp.diags(mass, format="csc"), sigma=-0.01)
+            order = np.argsort(evals)
+            evals, evecs, used = evals[order], evecs[:, order], "scipy-eigsh-default"
+        cert = certificate(stiffness, mass, evals, evecs)
+        try:
+            _check_certificate(cert, used)
+        except ValueError as exc:  # no other shift to try for these solvers
+            raise SolverError(f"{exc} for {n_modes} modes on {n} vertices") from None
+        return evals, evecs, used, cert
     if n_modes >= n:
         raise TooFewVerticesError(f"Lanczos needs more vertices ({n}) than modes ({n_modes}); use the dense solver")
-    if solver == "scipy-default":
-        evals, evecs = sla.eigsh(stiffness, n_modes, sp.diags(mass, format="csc"), sigma=-0.01)
-        order = np.argsort(evals)
-        return evals[order], evecs[:, order], "scipy-eigsh-default"
 
     errors = []
     retryable = _retryable_errors()
+    used = f"lanczos-{solver}"
     for factor in _RETRY_SHIFT_FACTORS:
         sigma = shift * factor
         try:
-            evals, evecs = _shift_invert_lanczos(stiffness, mass, n_modes, sigma, solver)
-            return evals, evecs, f"lanczos-{solver}"
+            # the interior attempt is deterministic: a retry goes straight to the (new) SPD shift
+            evals, evecs = _shift_invert_lanczos(stiffness, mass, n_modes, sigma, solver, interior=factor == 1.0)
+            cert = certificate(stiffness, mass, evals, evecs)
+            _check_certificate(cert, used)
+            return evals, evecs, used, cert
         except retryable as exc:
             errors.append(f"sigma={sigma:.3g}: {type(exc).__name__}: {exc}")
-    raise SolverError(f"lanczos-{solver} failed for {n_modes} modes on {n} vertices: " + "; ".join(errors))
+    raise SolverError(f"{used} failed for {n_modes} modes on {n} vertices: " + "; ".join(errors))
 
 
 def _retryable_errors() -> tuple[type[BaseException], ...]:
@@ -228,7 +302,7 @@ def _dense(stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int) -> tuple[np.n
 
 
 def _shift_invert_lanczos(
-    stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int, sigma: float, backend: str
+    stiffness: sp.spmatrix, mass: np.ndarray, n_modes: int, sigma: float, backend: str, *, interior: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
     """Eigenpairs from the extreme eigenvalues theta = 1 / (lambda - s) of S (L - s M)^-1 S, S = M^1/2.
 
@@ -248,7 +322,8 @@ def _shift_invert_lanczos(
     zero = np.einsum("ij,ij->j", null, _symmetric_apply(stiffness, sqrt_mass, null))  # ~1e-16: L 1 = 0
     rng = np.random.default_rng(0)  # fixed start vectors: reproducible results
     wanted = n_modes - null.shape[1]
-    attempt = _interior_attempt(stiffness, mass, null, wanted, backend, rng) if wanted >= _INTERIOR_MIN_MODES else None
+    attempt = (_interior_attempt(stiffness, mass, null, wanted, backend, rng)
+               if interior and wanted >= _INTERIOR_MIN_MODES else None)
     if attempt is not None:
         shift, solve, theta, psi = attempt
     else:

@@ -92,6 +92,10 @@ def test_upload_compute_analyse_and_neighbours(client, auth, computed_dataset, a
     first = client.get(f"/api/v1/meshes/{meshes[0]['id']}").get_json()
     assert first["status"] == "done" and first["eigenvalues"]["count"] == first["eigenvalues"]["k_max"]
     assert first["eigenvalues"]["min"] > 0 and "WKS/K100/T32/sigma=paper" in first["descriptors"]
+    from service.spectrum import ORTHONORMALITY_BOUND, RESIDUAL_BOUND
+
+    assert 0 <= first["eigenvalues"]["residual"] <= RESIDUAL_BOUND  # the solve's certificate, as stored
+    assert 0 <= first["eigenvalues"]["orthonormality"] <= ORTHONORMALITY_BOUND
     only_class = client.get(f"/api/v1/datasets/{dataset_id}/meshes?class={files[0][1]}").get_json()
     assert only_class["total"] == PER_CLASS
 

@@ -314,3 +314,61 @@ def test_auto_threshold_is_six_vertices_per_mode():
     assert spectrum_module.DENSE_MAX_VERTICES == 906
     assert compute_spectrum(Mesh(*torus(30, 30)), k).solver == "dense-eigh"  # 900 vertices
     assert compute_spectrum(Mesh(*torus(31, 30)), k).solver.startswith("lanczos-")  # 930 vertices
+
+
+# ------------------------------------------------------------------------------------------------ certificate
+
+
+def _independent_certificate(mesh: Mesh, spec: Spectrum) -> tuple[float, float]:
+    """The certificate written out directly from its definition (M^-1-norm residual over lambda_K, Gram error)."""
+    L = cotangent_stiffness(mesh.vertices, mesh.faces)
+    M = lumped_mass(mesh.vertices, mesh.faces)
+    phi, lam = spec.eigenvectors, spec.eigenvalues
+    r = L @ phi - (M[:, None] * phi) * lam[None, :]
+    residual = max(np.sqrt(r[:, i] @ (r[:, i] / M)) for i in range(lam.size)) / lam.max()
+    gram = phi.T @ (M[:, None] * phi)
+    return residual, float(np.abs(gram - np.eye(lam.size)).max())
+
+
+@pytest.mark.parametrize("solver", ALL)
+def test_every_solve_carries_a_certificate_within_its_bounds(bumpy_torus, solver):
+    spec = compute_spectrum(bumpy_torus, 30, solver=solver)
+    assert spec.residual is not None and spec.orthonormality is not None
+    assert 0 <= spec.residual <= spectrum_module.RESIDUAL_BOUND
+    assert 0 <= spec.orthonormality <= spectrum_module.ORTHONORMALITY_BOUND
+    residual, orthonormality = _independent_certificate(bumpy_torus, spec)
+    # the stored numbers cover the zero mode too, so they bound the kept modes' own numbers from above
+    assert residual <= spec.residual * (1 + 1e-6) + 1e-15
+    assert orthonormality <= spec.orthonormality + 1e-15
+    truncated = spec.truncate(10)
+    assert (truncated.residual, truncated.orthonormality) == (spec.residual, spec.orthonormality)
+
+
+def test_certificate_is_independent_of_the_mesh_units(bumpy_torus):
+    scaled = Mesh(bumpy_torus.vertices * 1e6, bumpy_torus.faces)
+    a, b = compute_spectrum(bumpy_torus, 30, solver="superlu"), compute_spectrum(scaled, 30, solver="superlu")
+    assert a.residual <= spectrum_module.RESIDUAL_BOUND and b.residual <= spectrum_module.RESIDUAL_BOUND
+    assert abs(np.log10(max(a.residual, 1e-16)) - np.log10(max(b.residual, 1e-16))) < 3
+
+
+def test_certificate_detects_wrong_eigenpairs(bumpy_torus):
+    L = cotangent_stiffness(bumpy_torus.vertices, bumpy_torus.faces)
+    M = lumped_mass(bumpy_torus.vertices, bumpy_torus.faces)
+    evals, evecs, _ = solve_eigenproblem(L, M, 20, solver="dense")
+    good = spectrum_module.certificate(L, M, evals, evecs)
+    assert good[0] < 1e-10 and good[1] < 1e-12
+    wrong_value = spectrum_module.certificate(L, M, evals * (1 + 1e-3), evecs)
+    assert wrong_value[0] > spectrum_module.RESIDUAL_BOUND
+    mixed = evecs.copy()
+    mixed[:, 5] += 1e-4 * evecs[:, 6]  # no longer M-orthonormal
+    assert spectrum_module.certificate(L, M, evals, mixed)[1] > spectrum_module.ORTHONORMALITY_BOUND
+
+
+@pytest.mark.parametrize("solver", ["dense", *SPARSE])
+def test_solve_past_the_bounds_retries_then_raises_solver_error(bumpy_torus, solver, monkeypatch):
+    # real solves whose (excellent) certificates still exceed an impossible bound: every attempt is refused
+    monkeypatch.setattr(spectrum_module, "RESIDUAL_BOUND", 1e-300)
+    with pytest.raises(SolverError, match="eigenpair certificate failed") as info:
+        compute_spectrum(bumpy_torus, 30, solver=solver)
+    if solver != "dense":  # one message per shift tried
+        assert info.value.detail.count("certificate failed") == len(spectrum_module._RETRY_SHIFT_FACTORS)

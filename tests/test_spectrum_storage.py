@@ -27,5 +27,8 @@ def test_disconnected_spectrum_round_trips_with_its_components(pg_settings):
     with session_scope(pg_settings) as session:
         loaded = repo.load_spectrum(session, mesh_id, 20)
     assert loaded.n_components == 2 and loaded.solver == spectrum.solver
+    # the eigenpair certificate of the solve is stored beside it (spectra.residual / spectra.orthonormality)
+    assert spectrum.residual is not None and spectrum.orthonormality is not None
+    assert (loaded.residual, loaded.orthonormality) == (spectrum.residual, spectrum.orthonormality)
     np.testing.assert_array_equal(loaded.eigenvalues, spectrum.eigenvalues)
     np.testing.assert_allclose(loaded.eigenvectors, spectrum.eigenvectors, rtol=0, atol=1e-6)  # stored as float32

@@ -291,10 +291,16 @@ def save_spectrum(session: Session, mesh_id: int, spectrum: Any, *, k_max: int) 
         solver=str(spectrum.solver),
         seconds=float(spectrum.seconds),
         n_components=int(getattr(spectrum, "n_components", 1)),
+        residual=_optional_float(getattr(spectrum, "residual", None)),
+        orthonormality=_optional_float(getattr(spectrum, "orthonormality", None)),
     )
     session.add(row)
     session.flush()
     return row
+
+
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)
 
 
 def has_spectrum(session: Session, mesh_id: int, k_max: int) -> bool:
@@ -318,7 +324,8 @@ def load_spectrum(session: Session, mesh_id: int, k_max: int | None = None):
     evals = np.frombuffer(row.eigenvalues, dtype=_F64).copy()
     evecs = np.frombuffer(row.eigenvectors, dtype=_F32).reshape(row.n_vertices, row.k).astype(np.float64)
     mass = np.frombuffer(row.mass, dtype=_F64).copy()
-    return SpectrumValue(evals, evecs, mass, row.solver, row.seconds, n_components=row.n_components)
+    return SpectrumValue(evals, evecs, mass, row.solver, row.seconds, n_components=row.n_components,
+                         residual=row.residual, orthonormality=row.orthonormality)
 
 
 # ---------------------------------------------------------------- descriptors
