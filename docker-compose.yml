@@ -29,6 +29,7 @@ x-app-env: &app-env
   SCALESCOPE_LOG_LEVEL: ${SCALESCOPE_LOG_LEVEL:-INFO}
   SCALESCOPE_TASK_TIME_LIMIT: ${SCALESCOPE_TASK_TIME_LIMIT:-3600}
   SCALESCOPE_DISTRIBUTED_MIN_SHAPES: ${SCALESCOPE_DISTRIBUTED_MIN_SHAPES:-5000}
+  SCALESCOPE_MAX_ATTEMPTS: ${SCALESCOPE_MAX_ATTEMPTS:-3}
   # One BLAS thread per process: parallelism comes from worker processes, and threaded BLAS makes the
   # small eigenproblems of this workload much slower.
   OPENBLAS_NUM_THREADS: "1"

@@ -19,6 +19,13 @@ def _int(name: str, default: int) -> int:
         raise ValueError(f"environment variable {name}={raw!r} is not an integer") from exc
 
 
+def _positive_int(name: str, default: int) -> int:
+    value = _int(name, default)
+    if value < 1:
+        raise ValueError(f"environment variable {name}={value} must be at least 1")
+    return value
+
+
 def _bool(name: str, default: bool) -> bool:
     raw = os.environ.get(name)
     if raw is None or raw == "":
@@ -46,6 +53,7 @@ class Settings:
     log_level: str = "INFO"
     task_time_limit: int = 3600
     distributed_min_shapes: int = 5000  # analyses of at least this many shapes run in query blocks on the workers
+    max_attempts: int = 3  # deliveries of a mesh job that died without finishing before the mesh is failed
 
 
 def get_settings() -> Settings:
@@ -69,4 +77,5 @@ def get_settings() -> Settings:
         log_level=env("SCALESCOPE_LOG_LEVEL") or "INFO",
         task_time_limit=_int("SCALESCOPE_TASK_TIME_LIMIT", 3600),
         distributed_min_shapes=_int("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 5000),
+        max_attempts=_positive_int("SCALESCOPE_MAX_ATTEMPTS", 3),
     )

@@ -29,6 +29,13 @@ TEST_DATABASE = os.environ.get("SCALESCOPE_TEST_DATABASE", "scalescope_test")
 REDIS_HOST, REDIS_PORT = "127.0.0.1", 6379
 
 
+def _all_queues(base: str) -> list[str]:
+    """The mesh, analysis and block queues of a base queue name (workers.celery_app.queue_names)."""
+    from workers.celery_app import queue_names
+
+    return list(queue_names(base).values())
+
+
 # ------------------------------------------------------------------------------------------------ shared data
 
 
@@ -220,7 +227,7 @@ class WorkerProcess:
         self._log = open(log_path, "wb")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "--pool", "prefork",
-             "-c", str(concurrency), "-Q", env.queue, "--loglevel", "INFO", "--without-gossip",
+             "-c", str(concurrency), "-Q", ",".join(_all_queues(env.queue)), "--loglevel", "INFO", "--without-gossip",
              "--without-mingle", "--without-heartbeat", "-n", f"w{uuid.uuid4().hex[:6]}@%h"],
             cwd=REPO, env=env.env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
         )

@@ -212,11 +212,16 @@ def service_env(database_url: str, broker_url: str, queue: str, **extra: str) ->
     return env
 
 
-def celery_worker(env: dict[str, str], log_path: Path, *, concurrency: int = 1) -> Service:
-    """``celery worker --pool prefork`` on the queue of ``env`` (started; call ``wait_for_log(' ready.')``)."""
+def celery_worker(env: dict[str, str], log_path: Path, *, concurrency: int = 1,
+                  app: str = "workers.celery_app") -> Service:
+    """``celery worker --pool prefork`` on the mesh, analysis and block queues of ``env`` (started; call
+    ``wait_for_log(' ready.')``). ``app="tests.crashing_worker"`` adds the poison-mesh trigger."""
+    from workers.celery_app import queue_names
+
+    queues = ",".join(queue_names(env["SCALESCOPE_CELERY_QUEUE"]).values())
     return Service(
-        [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "--pool", "prefork",
-         "-c", str(concurrency), "-Q", env["SCALESCOPE_CELERY_QUEUE"], "--loglevel", "INFO",
+        [sys.executable, "-m", "celery", "-A", app, "worker", "--pool", "prefork",
+         "-c", str(concurrency), "-Q", queues, "--loglevel", "INFO",
          "--without-gossip", "--without-mingle", "--without-heartbeat", "-n", f"w{os.getpid()}-{time.time_ns()}@%h"],
         log_path, env,
     )
@@ -435,4 +440,6 @@ def send_meshes(app, queue: str, mesh_ids: list[int]) -> None:
 
 
 def send_analysis(app, queue: str, analysis_id: int) -> None:
-    app.send_task("scalescope.run_analysis", args=(analysis_id,), queue=queue)
+    from workers.celery_app import queue_names
+
+    app.send_task("scalescope.run_analysis", args=(analysis_id,), queue=queue_names(queue)["analysis"])

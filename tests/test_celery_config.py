@@ -21,3 +21,48 @@ def test_results_are_ignored_with_or_without_a_backend():
         assert app.conf.worker_prefetch_multiplier == 1
         timeout = app.conf.broker_transport_options["visibility_timeout"]
         assert timeout > app.conf.task_time_limit  # a task is never redelivered while it may still run
+
+
+def test_mesh_analysis_and_block_tasks_have_their_own_queues(monkeypatch):
+    import pytest
+
+    from workers.celery_app import parse_queue_kinds, queue_names
+
+    monkeypatch.setenv("SCALESCOPE_CELERY_QUEUE", "team-a")
+    app = configure(Celery("scalescope-routes-test"), Settings(broker_url="redis://127.0.0.1:6379/0"))
+    routes = app.conf.task_routes
+    assert routes["scalescope.compute_mesh"] == {"queue": "team-a"}  # meshes keep the base name
+    assert routes["scalescope.run_analysis"] == {"queue": "team-a.analysis"}
+    assert routes["scalescope.ap_block"] == {"queue": "team-a.blocks"}
+    assert sorted(q.name for q in app.conf.task_queues) == ["team-a", "team-a.analysis", "team-a.blocks"]
+    assert parse_queue_kinds("all") == list(queue_names().values())
+    assert parse_queue_kinds("analysis, blocks") == ["team-a.analysis", "team-a.blocks"]
+    for bad in ("analyses", "", "mesh,,blocks"):
+        with pytest.raises(ValueError, match="unknown queue kind"):
+            parse_queue_kinds(bad)
+
+
+def test_mesh_task_retries_only_transient_errors_with_backoff_and_jitter():
+    from service.errors import MeshError, SolverError
+    from workers.tasks import TRANSIENT_ERRORS, compute_mesh_task
+
+    assert tuple(compute_mesh_task.autoretry_for) == TRANSIENT_ERRORS
+    assert compute_mesh_task.retry_backoff and compute_mesh_task.retry_jitter is True
+    assert compute_mesh_task.max_retries >= 5 and compute_mesh_task.retry_backoff_max <= 60
+    # a bad mesh is never retried: neither error can be caught as a transient one
+    assert not any(issubclass(err, TRANSIENT_ERRORS) for err in (MeshError, SolverError))
+
+
+def test_max_attempts_is_parsed_strictly(monkeypatch):
+    import pytest
+
+    from service.config import get_settings
+
+    monkeypatch.delenv("SCALESCOPE_MAX_ATTEMPTS", raising=False)
+    assert get_settings().max_attempts == 3
+    monkeypatch.setenv("SCALESCOPE_MAX_ATTEMPTS", "5")
+    assert get_settings().max_attempts == 5
+    for bad in ("0", "-1", "three"):
+        monkeypatch.setenv("SCALESCOPE_MAX_ATTEMPTS", bad)
+        with pytest.raises(ValueError, match="SCALESCOPE_MAX_ATTEMPTS"):
+            get_settings()

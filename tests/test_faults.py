@@ -389,3 +389,58 @@ def test_short_soak_holds_with_no_errors(stack):
     finally:
         api.stop()
         worker.stop()
+
+
+# ------------------------------------------------------------------------------------------------ poison mesh
+
+
+def test_poison_mesh_fails_after_max_attempts_and_retry_failed_sends_it_again(stack):
+    """A mesh whose job kills its worker process every time (tests/crashing_worker.py's trigger
+    SCALESCOPE_TEST_CRASH_MESH, like an out-of-memory kill) ends ``failed`` "worker lost 3 times" while the other meshes finish; ``scalescope
+    compute --retry-failed`` starts a fresh count (and, with the cause gone, computes it)."""
+    import subprocess
+    import sys
+
+    files = small_files(6, seed=5)
+    files[2] = ("poison-2.off", files[2][1])  # a valid mesh: only the trigger makes it deadly
+    dataset_id, ids = add_meshes(stack, files, "poison")
+    poison = ids[2]
+    crashing = {**stack.env, "SCALESCOPE_TEST_CRASH_MESH": "poison-*", "SCALESCOPE_MAX_ATTEMPTS": "3"}
+    worker = faultkit.celery_worker(crashing, stack.logs / "poison-1.log", concurrency=2,
+                                    app="tests.crashing_worker")
+    workers = [worker]
+    try:
+        worker.wait_for_log(" ready.", timeout=60)
+        faultkit.send_meshes(stack.producer, stack.queue, ids)
+        final = wait_final(stack, ids, 120, workers)
+        assert final[poison] == "failed" and all(final[m] == "done" for m in ids if m != poison), final
+        assert_rows_exact(stack, [m for m in ids if m != poison])
+        with session_scope(stack.settings) as session:
+            mesh = session.get(Mesh, poison)
+            assert mesh.error_code == "worker_lost" and mesh.error.startswith("worker lost 3 times"), mesh.error
+            assert mesh.attempts == 4  # three deliveries died, the fourth found the count past the limit
+            assert session.scalar(select(func.count()).select_from(Spectrum).where(Spectrum.mesh_id == poison)) == 0
+            name = session.get(Dataset, dataset_id).name
+        assert worker.alive() and "WorkerLostError" in worker.log(200_000)  # the pool really lost its children
+
+        def retry_failed(env) -> str:
+            done = subprocess.run([sys.executable, "-c", "from service.cli import main; main()", "compute",
+                                   "--dataset", name, "--retry-failed"], env=env, capture_output=True, text=True,
+                                  timeout=180, cwd=faultkit.REPO)
+            assert done.returncode == 0, done.stderr[-3000:]
+            return done.stdout
+
+        # still deadly (the crashing worker still runs): sent again with a fresh count, so it fails after three more lost workers (not at once)
+        assert "1 mesh(es) computed via celery" in retry_failed(crashing)
+        with session_scope(stack.settings) as session:
+            mesh = session.get(Mesh, poison)
+            assert (mesh.status, mesh.attempts) == ("failed", 4) and mesh.error.startswith("worker lost 3 times")
+        worker.stop()
+        workers.append(stack.worker("healthy", concurrency=1))  # the cause is gone (no trigger)
+        assert "0 failed" in retry_failed(stack.env)
+        assert_rows_exact(stack, ids)
+        with session_scope(stack.settings) as session:
+            assert session.get(Mesh, poison).attempts == 0  # a finished job leaves no count behind
+    finally:
+        for w in workers:
+            w.stop()

@@ -6,8 +6,12 @@ if its worker process dies (``task_reject_on_worker_lost``); each worker process
 task that is merely slow is never handed to a second worker while the first still runs, while a task whose
 worker was SIGKILLed is redelivered once the timeout passes.
 
-Environment beyond service.config: ``SCALESCOPE_CELERY_QUEUE`` (default ``scalescope``) names the queue, so
-that several deployments (or test sessions) can share one Redis.
+Queues (issue 17): mesh, analysis and block tasks are routed to three queues, so that an analysis never waits
+behind thousands of queued meshes and workers can be dedicated to one kind of work (``scalescope worker --queues
+analysis``). Their names derive from ``SCALESCOPE_CELERY_QUEUE`` (default ``scalescope``; lets several deployments
+or test sessions share one Redis): meshes on ``<base>`` itself (messages queued before the split are still
+consumed), analyses on ``<base>.analysis``, query blocks on ``<base>.blocks``. A worker started without ``-Q``
+consumes all three. Every worker registers every task, so a message on any of them runs wherever it lands.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import os
 
 from celery import Celery
 from celery.signals import worker_process_init
+from kombu import Queue
 
 from service.config import Settings, get_settings
 
@@ -28,7 +33,33 @@ def visibility_timeout(settings: Settings) -> int:
 
 
 def queue_name() -> str:
+    """The base queue name (``SCALESCOPE_CELERY_QUEUE``); the mesh queue is this name itself."""
     return os.environ.get("SCALESCOPE_CELERY_QUEUE") or DEFAULT_QUEUE
+
+
+QUEUE_KINDS = ("mesh", "analysis", "blocks")
+TASK_KIND = {"scalescope.compute_mesh": "mesh", "scalescope.run_analysis": "analysis", "scalescope.ap_block": "blocks"}
+
+
+def queue_names(base: str | None = None) -> dict[str, str]:
+    """``{kind: queue}`` for the kinds mesh, analysis and blocks of the base queue name (default :func:`queue_name`)."""
+    base = base or queue_name()
+    return {"mesh": base, "analysis": f"{base}.analysis", "blocks": f"{base}.blocks"}
+
+
+def parse_queue_kinds(spec: str, base: str | None = None) -> list[str]:
+    """Queue names of a ``--queues`` value: comma-separated kinds (``mesh,analysis,blocks``) or ``all``.
+
+    Raises ValueError for an unknown or empty kind (a typo must not start a worker that consumes nothing)."""
+    names = queue_names(base)
+    kinds = [k.strip() for k in spec.split(",")]
+    if kinds == ["all"]:
+        return list(names.values())
+    unknown = [k for k in kinds if k not in names]
+    if unknown or not kinds:
+        raise ValueError(f"unknown queue kind(s) {unknown}: expected a comma-separated subset of "
+                         f"{', '.join(QUEUE_KINDS)}, or all")
+    return [names[k] for k in dict.fromkeys(kinds)]
 
 
 def configure(app: Celery, settings: Settings) -> Celery:
@@ -60,6 +91,9 @@ def configure(app: Celery, settings: Settings) -> Celery:
         result_backend_transport_options={"visibility_timeout": timeout},
         broker_connection_retry_on_startup=True,
         task_default_queue=queue_name(),
+        # one queue per kind of task; `celery worker` without -Q consumes all of them
+        task_queues=[Queue(name) for name in queue_names().values()],
+        task_routes={task: {"queue": queue_names()[kind]} for task, kind in TASK_KIND.items()},
         worker_hijack_root_logger=False,
         worker_send_task_events=False,
         timezone="UTC",

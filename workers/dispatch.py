@@ -42,9 +42,13 @@ def submit_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, 
     from workers.tasks import compute_mesh_task
 
     with session_scope(settings) as session:  # visible as queued before any worker picks them up
+        sent_again = []
         for mesh_id in ids:
             if repo.require_mesh(session, mesh_id).status != "computing":
                 repo.set_mesh_status(session, mesh_id, "queued")
+                sent_again.append(mesh_id)
+        # a fresh send (e.g. --retry-failed after a poison mesh was failed) starts a fresh count of deliveries
+        repo.reset_attempts(session, sent_again)
     for mesh_id in ids:
         compute_mesh_task.apply_async(args=(mesh_id,), kwargs=options)
     if not wait:

@@ -44,7 +44,12 @@ try:  # the broker's own connection errors (kombu is a Celery dependency)
 except ImportError:  # pragma: no cover
     pass
 
-MAX_RETRIES = 5
+MAX_RETRIES = 5  # the analysis task's hand-written retries
+# Celery's own retry of the mesh task on TRANSIENT_ERRORS: exponential backoff from 2 s, at most 60 s, full jitter
+# (a uniformly random delay up to the backoff: many workers hit by one database restart do not all come back at
+# once); 8 retries span up to ~4 minutes of outage (2+4+8+16+32+60+60+60 s before jitter).
+MESH_RETRY_OPTIONS = {"autoretry_for": TRANSIENT_ERRORS, "retry_backoff": 2, "retry_backoff_max": 60,
+                      "retry_jitter": True, "max_retries": 8}
 
 
 # ------------------------------------------------------------------------------------------------ mesh job
@@ -79,16 +84,19 @@ class MeshOutcome:
 
 
 def claim_mesh(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None, T: int | None = None,
-               settings: Settings | None = None) -> MeshWork | None:
-    """Mark a mesh ``computing`` and read what its computation needs; None when it is already complete.
+               settings: Settings | None = None, max_attempts: int | None = None) -> MeshWork | None:
+    """Mark a mesh ``computing`` and read what its computation needs; None when there is nothing to compute.
 
     Nothing stored is recomputed: with a stored spectrum only the missing descriptors are derived from it.
+    With ``max_attempts`` (the Celery path) the delivery is counted in ``meshes.attempts``; a mesh whose job
+    already died ``max_attempts`` times without finishing (a poison mesh: out of memory, a native crash) is
+    marked ``failed`` ("worker lost N times", code ``worker_lost``) instead, and None is returned.
     """
-    return claim_meshes([mesh_id], hks_c=hks_c, K=K, T=T, settings=settings)[0]
+    return claim_meshes([mesh_id], hks_c=hks_c, K=K, T=T, settings=settings, max_attempts=max_attempts)[0]
 
 
 def claim_meshes(mesh_ids: Sequence[int], *, hks_c: str = "4pi2", K: int | None = None, T: int | None = None,
-                 settings: Settings | None = None) -> list[MeshWork | None]:
+                 settings: Settings | None = None, max_attempts: int | None = None) -> list[MeshWork | None]:
     """:func:`claim_mesh` for several meshes in ONE transaction (one commit, not one per mesh); same order."""
     settings = settings or get_settings()
     grid = descriptor_grid(K or settings.k, T or settings.t)
@@ -102,6 +110,20 @@ def claim_meshes(mesh_ids: Sequence[int], *, hks_c: str = "4pi2", K: int | None 
             if mesh.status == "done" and stored_spectrum and keys <= repo.descriptor_keys(session, mesh_id):
                 works.append(None)
                 continue
+            if max_attempts is not None:
+                # counted in the claim's transaction: a delivery that dies later has been counted; one whose
+                # claim never committed (database down) has not
+                attempts = repo.count_attempt(session, mesh_id)
+                if attempts > max_attempts:
+                    lost = attempts - 1
+                    repo.set_mesh_status(
+                        session, mesh_id, "failed", error_code="worker_lost",
+                        error=f"worker lost {lost} times: the mesh job died without finishing on every delivery "
+                              f"(SCALESCOPE_MAX_ATTEMPTS={max_attempts}; `scalescope compute --retry-failed` sends "
+                              f"it again)")
+                    log.error("mesh %s failed: worker lost %s times", mesh_id, lost)
+                    works.append(None)
+                    continue
             work = MeshWork(mesh_id, hks_c, grid, k_max, settings)
             if stored_spectrum:
                 work.spectrum = repo.load_spectrum(session, mesh_id, k_max)
@@ -170,6 +192,7 @@ def store_outcomes(outcomes: Sequence[MeshOutcome], settings: Settings | None = 
 def _write_outcome(session, outcome: MeshOutcome) -> str:
     """The rows of one outcome in the caller's transaction: ``failed`` + reason, or every row + ``done``."""
     mesh_id, computation = outcome.mesh_id, outcome.computation
+    repo.reset_attempts(session, [mesh_id])  # the job finished: only deliveries that died count
     if outcome.error is not None:
         repo.set_mesh_status(session, mesh_id, "failed", error=outcome.error,
                              error_code=outcome.error_code or "mesh_invalid")
@@ -191,9 +214,10 @@ def compute_mesh_job(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None,
     before the final commit leaves no rows; running it again leaves the rows of one run.
     """
     settings = settings or get_settings()
-    work = claim_mesh(mesh_id, hks_c=hks_c, K=K, T=T, settings=settings)
-    if work is None:
-        return "done"
+    work = claim_mesh(mesh_id, hks_c=hks_c, K=K, T=T, settings=settings, max_attempts=settings.max_attempts)
+    if work is None:  # complete already, or failed as a poison mesh just now
+        with session_scope(settings) as session:
+            return repo.require_mesh(session, mesh_id).status
     return store_outcome(compute_work(work), settings)
 
 
@@ -387,18 +411,27 @@ def _retry_delay(retries: int) -> int:
 
 
 def _register_tasks():
+    from celery import Task
+
     from workers.celery_app import app
 
-    @app.task(bind=True, name="scalescope.compute_mesh", max_retries=MAX_RETRIES, acks_late=True)
+    class MeshTask(Task):
+        """Marks the mesh ``failed`` once Celery's retries of a transient error are exhausted (best effort: the
+        database may still be down; then the mesh stays ``computing`` and `scalescope compute` re-sends it)."""
+
+        def on_failure(self, exc, task_id, args, kwargs, einfo):
+            if isinstance(exc, TRANSIENT_ERRORS) and args:
+                try:
+                    _mark_failed(get_settings(), int(args[0]), f"gave up after {self.max_retries} retries: {exc}",
+                                 "transient_error")
+                except TRANSIENT_ERRORS:
+                    log.warning("mesh %s: retries exhausted and the database is still unavailable", args[0])
+
+    # Transient errors (database or broker unavailable) are retried by Celery; a bad mesh never raises here
+    # (compute_work turns MeshError/SolverError into a `failed` outcome), so it is never retried.
+    @app.task(bind=True, base=MeshTask, name="scalescope.compute_mesh", acks_late=True, **MESH_RETRY_OPTIONS)
     def compute_mesh_task(self, mesh_id: int, hks_c: str = "4pi2", K: int | None = None, T: int | None = None):
-        try:
-            return compute_mesh_job(mesh_id, hks_c=hks_c, K=K, T=T)
-        except TRANSIENT_ERRORS as exc:
-            if self.request.retries >= self.max_retries:
-                _mark_failed(get_settings(), mesh_id, f"gave up after {self.max_retries} retries: {exc}",
-                             "transient_error")
-                raise
-            raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries))
+        return compute_mesh_job(mesh_id, hks_c=hks_c, K=K, T=T)
 
     @app.task(bind=True, name="scalescope.run_analysis", max_retries=MAX_RETRIES, acks_late=True)
     def run_analysis_task(self, analysis_id: int):

@@ -205,16 +205,22 @@ def register(group: click.Group) -> None:
     @group.command("worker")
     @click.option("--concurrency", "-c", type=int, default=None, help="Worker processes (default SCALESCOPE_WORKERS).")
     @click.option("--loglevel", default=None, help="Celery log level (default SCALESCOPE_LOG_LEVEL).")
-    def worker(concurrency: int | None, loglevel: str | None) -> None:
+    @click.option("--queues", "-Q", "queues", default="all", show_default=True,
+                  help="Kinds of task to consume, comma-separated: mesh, analysis, blocks (or all).")
+    def worker(concurrency: int | None, loglevel: str | None, queues: str) -> None:
         """Start a Celery worker (prefork) on CELERY_BROKER_URL."""
         settings = get_settings()
         if not settings.broker_url:
             raise click.UsageError("CELERY_BROKER_URL is not set: without a broker the local pool needs no worker")
-        from workers.celery_app import app, queue_name
+        from workers.celery_app import app, parse_queue_kinds
 
+        try:
+            names = parse_queue_kinds(queues)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--queues") from None
         ensure_schema(settings)
         app.worker_main(["worker", "--pool", "prefork", "-c", str(concurrency or settings.workers),
-                         "-Q", queue_name(), "--loglevel", loglevel or settings.log_level])
+                         "-Q", ",".join(names), "--loglevel", loglevel or settings.log_level])
 
     @group.group("db")
     def db_group() -> None:

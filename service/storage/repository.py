@@ -249,6 +249,19 @@ def set_mesh_status(session: Session, mesh_id: int, status: str, *, error: str |
     _bump_version_of_mesh(session, mesh_id)
 
 
+def count_attempt(session: Session, mesh_id: int) -> int:
+    """Count one more delivery of the mesh job (``meshes.attempts`` + 1, atomically in SQL); the new count."""
+    session.execute(update(Mesh).where(Mesh.id == mesh_id).values(attempts=Mesh.attempts + 1))
+    return int(session.scalar(select(Mesh.attempts).where(Mesh.id == mesh_id)))
+
+
+def reset_attempts(session: Session, mesh_ids: Iterable[int]) -> None:
+    """Forget the delivery counts of these meshes (a job that finished, or a mesh sent again on purpose)."""
+    ids = list(mesh_ids)
+    if ids:
+        session.execute(update(Mesh).where(Mesh.id.in_(ids), Mesh.attempts != 0).values(attempts=0))
+
+
 def set_mesh_geometry(session: Session, mesh_id: int, *, n_vertices: int, n_faces: int, area: float) -> None:
     session.execute(
         update(Mesh).where(Mesh.id == mesh_id).values(n_vertices=n_vertices, n_faces=n_faces, area=float(area))
