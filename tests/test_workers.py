@@ -155,3 +155,39 @@ def test_celery_reliability_settings(celery_env):
     assert conf.broker_transport_options["visibility_timeout"] > conf.task_time_limit > conf.task_soft_time_limit
     assert conf.task_default_queue == celery_env.queue
     assert visibility_timeout(Settings(task_time_limit=3600)) > 3600
+
+
+def test_local_pool_processes_are_not_forked_from_the_calling_process(tmp_path):
+    """The caller may run threads (the API's job thread); a fork from it could copy a lock another thread holds.
+    The pool's processes come from the forkserver (their parent is not the caller), and a run started from a
+    thread while another thread holds a lock finishes."""
+    import os
+    import threading
+    from concurrent.futures import ProcessPoolExecutor
+
+    from workers import local
+
+    context = local._pool_context()
+    assert context.get_start_method() == "forkserver"
+    with ProcessPoolExecutor(max_workers=1, mp_context=context) as pool:
+        assert pool.submit(os.getppid).result(timeout=120) != os.getpid()
+
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 't.db'}", workers=2)
+    from service.storage.db import upgrade
+
+    upgrade(settings)
+    _, ids = _ingest(settings, {f"t{i}.off": ellipsoid_off((1, 1 + 0.2 * i, 1), seed=i) for i in range(3)})
+    held, release = threading.Lock(), threading.Event()
+
+    def holder():
+        with held:
+            release.wait(120)
+
+    threading.Thread(target=holder, daemon=True).start()
+    result: dict = {}
+    runner = threading.Thread(target=lambda: result.update(submit_meshes(list(ids.values()), settings=settings,
+                                                                        progress=False)))
+    runner.start()
+    runner.join(180)
+    release.set()
+    assert not runner.is_alive() and set(result.values()) == {"done"}, result

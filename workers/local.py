@@ -5,6 +5,13 @@ while this process claims and stores. One writer means no lock waits on SQLite (
 into one SQLite file serialise on its write lock and sleep in its busy handler), and the rows written are
 exactly those of the Celery path. One BLAS thread per process, no database connection inherited across fork,
 a tqdm progress bar.
+
+Fork safety (issue 17): the pool processes are not forked from this process, which may run threads (the API's
+background job thread under the threaded development server, a database driver's, a BLAS library's): a fork from
+a threaded process copies locks held by other threads and can deadlock the child. They start from a
+``forkserver``: a fresh single-threaded process that imports the heavy modules once (:data:`PRELOAD`) and forks
+each pool process from itself, so a child starts in milliseconds with numpy, scipy, trimesh and the job code
+already imported. The server is started once per process and reused by every later pool.
 """
 
 from __future__ import annotations
@@ -30,11 +37,19 @@ def _init_worker() -> None:
     dispose_engines()  # the parent's pooled connections must not be shared with a forked child
 
 
-def _preload() -> None:
-    import importlib
+# Imported once by the fork server, inherited by every pool process it forks (the pool runs
+# workers.tasks.compute_work, so that module and what it imports are needed in every child anyway).
+PRELOAD = ["numpy", "scipy.sparse.linalg", "scipy.linalg", "trimesh", "service.mesh", "service.laplacian",
+           "service.spectrum", "service.descriptors", "service.pipeline", "workers.tasks", "threadpoolctl"]
 
-    for module in ("trimesh", "service.mesh", "service.spectrum", "service.descriptors"):
-        importlib.import_module(module)
+
+def _pool_context() -> multiprocessing.context.BaseContext:
+    """The ``forkserver`` context with :data:`PRELOAD` (and CHOLMOD when installed) preloaded by its server."""
+    from service.spectrum import cholmod_available
+
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(PRELOAD + (["sksparse.cholmod"] if cholmod_available() else []))
+    return context
 
 
 def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, workers: int | None = None,
@@ -72,10 +87,8 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
                     finish(mesh_id, "done" if work is None else store_outcome(compute_work(work), settings))
             return statuses
 
-        _preload()  # import the heavy modules once here, not once per forked child
-        dispose_engines()  # before fork: children must open their own connections (they open none here)
-        pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork"),
-                                   initializer=_init_worker)
+        dispose_engines()  # children open no connection; this process reconnects on its next query
+        pool = ProcessPoolExecutor(max_workers=n, mp_context=_pool_context(), initializer=_init_worker)
         pending = iter(ids)
         in_flight: dict = {}
 
