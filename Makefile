@@ -1,20 +1,39 @@
 # The two quickstart commands of the README live here.
+# Every install goes through the lock files in requirements/ (exact versions and hashes); `make lock` refreshes
+# them after a change of pyproject.toml's dependencies (one command, run by whoever changes them).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 DEMO := demo
+UV_VERSION := 0.13.15
+# The platform the locks are resolved for: CPython 3.11 on x86-64 Linux (this machine, CI and the image).
+LOCK_FLAGS := --python-version 3.11 --python-platform x86_64-unknown-linux-gnu --generate-hashes --quiet
+# FAST=1 (CI does): the dev environment with the fast extra too (CHOLMOD; needs libsuitesparse-dev).
+DEV_LOCK := requirements/dev$(if $(FAST),-fast).lock
 
-.PHONY: demo test install dev clean
+.PHONY: demo test install dev lock clean
 
 $(BIN)/activate:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
 install: $(BIN)/activate
-	$(BIN)/pip install -q -e .
+	$(BIN)/pip install -q -r requirements/base.lock
+	$(BIN)/pip install -q --no-deps -e .
 
 dev: $(BIN)/activate
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -r $(DEV_LOCK)
+	$(BIN)/pip install -q --no-deps -e .
+
+# Refresh requirements/*.lock from pyproject.toml (newest versions its ranges allow): base = the runtime
+# dependencies (make install), dev = runtime + the dev extra (make dev / make test), dev-fast = dev + the fast
+# extra (make test FAST=1, CI), image = runtime + the fast extra (the Dockerfile). Commit the four files.
+lock: $(BIN)/activate
+	$(BIN)/pip install -q "uv==$(UV_VERSION)"
+	$(BIN)/uv pip compile pyproject.toml $(LOCK_FLAGS) -o requirements/base.lock
+	$(BIN)/uv pip compile pyproject.toml --extra dev $(LOCK_FLAGS) -o requirements/dev.lock
+	$(BIN)/uv pip compile pyproject.toml --extra dev --extra fast $(LOCK_FLAGS) -o requirements/dev-fast.lock
+	$(BIN)/uv pip compile pyproject.toml --extra fast $(LOCK_FLAGS) -o requirements/image.lock
 
 # Main job: generate the synthetic benchmark and reproduce the paper's pipeline on it.
 demo: install

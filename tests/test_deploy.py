@@ -244,18 +244,27 @@ def test_dockerfile_has_no_secret():
     assert ".env" in ignore and ".git" in ignore and ".venv" in ignore
 
 
-def test_dockerfile_installs_from_pyproject_like_ci():
-    """The image and CI install the same distribution from pyproject.toml: `.` (CI adds -e and the dev extra)."""
+def test_dockerfile_installs_from_the_lock_like_make():
+    """The image and make install the locked versions (requirements/*.lock, hash-checked), then the project itself
+    without resolving again: the image `.` with the fast extra's lock, CI (make test -> make dev) `-e .` with the
+    dev lock."""
     installs = [line for stage in dockerfile_stages() for line in stage if "pip install" in line]
-    project_installs = [cmd for line in installs for cmd in re.findall(r"pip install ([^&]*)", line)
+    project_installs = [cmd.strip() for line in installs for cmd in re.findall(r"pip install ([^&]*)", line)
                         if "--upgrade pip" not in cmd]
-    assert [cmd.split() for cmd in project_installs] == [["."]], project_installs
-    assert not list(REPO.glob("requirements*.txt")), "dependencies live in pyproject.toml only"
+    assert project_installs == ["--require-hashes -r requirements/image.lock", "--no-deps ."], project_installs
+    assert "libsuitesparse-dev" in " ".join(dockerfile_stages()[0])  # CHOLMOD is compiled in the build stage
+    assert "libcholmod3" in " ".join(dockerfile_stages()[-1]) and "build-essential" not in " ".join(
+        dockerfile_stages()[-1])  # only its runtime library in the final image
     # CI: .ci/run -> make test -> the dev target.
     assert "make test" in (REPO / ".ci" / "run").read_text()
     makefile = (REPO / "Makefile").read_text()
     assert re.search(r"^test: dev\b", makefile, re.M)
-    assert re.search(r"^\t\$\(BIN\)/pip install (-q )?-e '\.\[dev\]'$", makefile, re.M)
+    dev = re.search(r"^dev:.*\n((?:\t.*\n)+)", makefile, re.M).group(1)
+    assert "pip install -q -r $(DEV_LOCK)" in dev and "DEV_LOCK := requirements/dev$(if $(FAST),-fast).lock" in makefile
+    assert "pip install -q --no-deps -e ." in dev
+    install = re.search(r"^install:.*\n((?:\t.*\n)+)", makefile, re.M).group(1)
+    assert "pip install -q -r requirements/base.lock" in install
+    assert re.search(r"^lock:", makefile, re.M)  # the one-command refresh
     # Everything the package build reads is copied into the build stage.
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
     copied = {part.rstrip("/").removeprefix("./") for line in dockerfile_stages()[0] if line.startswith("COPY ")
