@@ -12,6 +12,11 @@ descriptor seconds measured on 10 stored spectra).
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/whole_job.py [DATASET_DIR] [--repeats 1] [--quick] [--out PATH]
 
 Default dataset: faust-5k (100 meshes of ~5k vertices). ``--quick``: 30 SHREC'11 meshes (5 classes x 6).
+
+Install variants (issue 17), each repetition runs all of them: ``scalescope`` is the default install (``pip
+install .``: scikit-sparse hidden by bench/no_cholmod, so the eigen stage uses SciPy's SuperLU) and
+``scalescope_fast`` the image's install (the fast extra: CHOLMOD), when scikit-sparse is installed here. The
+ratios against the baseline of the same run are reported for both; ``goal_met`` is the default install's.
 """
 
 from __future__ import annotations
@@ -36,7 +41,8 @@ from descriptors import shared_root  # noqa: E402
 
 from service.cli.bench import write_result  # noqa: E402
 
-GOAL_RATIO = 0.5
+GOAL_RATIO = 0.35  # issue 17: the default install at <= 0.35 of the plain script (first round: 0.5)
+NO_CHOLMOD = ROOT / "bench" / "no_cholmod"
 
 
 def children_cpu() -> float:
@@ -136,19 +142,26 @@ def main() -> None:
         env.pop(var, None)
     scalescope = str(Path(sys.executable).with_name("scalescope"))
 
-    walls = {"scalescope": [], "baseline": []}
-    cpus = {"scalescope": [], "baseline": []}
+    from service.spectrum import cholmod_available
+
+    programs = ["scalescope", "baseline"] + (["scalescope_fast"] if cholmod_available() else [])
+    walls = {name: [] for name in programs}
+    cpus = {name: [] for name in programs}
     runs = []  # every run with the 1-minute load average before it: the machine is shared
     results = baseline = db_url = None
     for rep in range(args.repeats):
         db_url = f"sqlite:///{tmp / f'rep{rep}.db'}"  # fresh: nothing cached from an earlier repetition
+        default_env = {**env, "DATABASE_URL": db_url,
+                       "PYTHONPATH": str(NO_CHOLMOD) + os.pathsep + env["PYTHONPATH"]}  # SuperLU: pip install .
         commands = {
             "scalescope": ([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"out{rep}"), "--quiet"],
-                           {**env, "DATABASE_URL": db_url}),
+                           default_env),
             "baseline": ([sys.executable, str(ROOT / "bench" / "baseline_script.py"), str(dataset),
                           "--out", str(tmp / f"baseline{rep}.json"), "--processes", "2"], env),
+            "scalescope_fast": ([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"fast{rep}"), "--quiet"],
+                                {**env, "DATABASE_URL": f"sqlite:///{tmp / f'fast{rep}.db'}"}),
         }
-        order = ["scalescope", "baseline"] if rep % 2 == 0 else ["baseline", "scalescope"]  # alternate: load drifts
+        order = programs if rep % 2 == 0 else programs[::-1]  # alternate: load drifts
         for name in order:
             load = os.getloadavg()[0]
             w, c = run(*commands[name])
@@ -160,6 +173,13 @@ def main() -> None:
                   flush=True)
         results = json.loads((tmp / f"out{rep}" / "results.json").read_text())
         baseline = json.loads((tmp / f"baseline{rep}.json").read_text())
+        solvers = set(results["config"]["solver"])
+        if any("cholmod" in s for s in solvers):
+            raise SystemExit(f"the default-install variant used CHOLMOD ({solvers}): bench/no_cholmod not effective")
+        if "scalescope_fast" in programs:
+            fast = json.loads((tmp / f"fast{rep}" / "results.json").read_text())
+            if not any("cholmod" in s for s in fast["config"]["solver"]):
+                raise SystemExit(f"the fast variant did not use CHOLMOD ({fast['config']['solver']})")
 
     med = {k: statistics.median(v) for k, v in walls.items()}
     med_cpu = {k: statistics.median(v) for k, v in cpus.items()}
@@ -175,6 +195,13 @@ def main() -> None:
         "median_cores_used": {k: statistics.median(r["cores_used"] for r in runs if r["program"] == k)
                               for k in walls},
         "goal_met": ratio <= GOAL_RATIO,
+        "variants": {"scalescope": "default install (pip install .): SuperLU",
+                     "scalescope_fast": "image / fast extra: CHOLMOD"},
+        "solvers": {"scalescope": results["config"]["solver"],
+                    **({"scalescope_fast": fast["config"]["solver"]} if "scalescope_fast" in programs else {})},
+        **({"ratio_wall_fast": med["scalescope_fast"] / med["baseline"],
+            "ratio_cpu_fast": med_cpu["scalescope_fast"] / med_cpu["baseline"]} if "scalescope_fast" in programs
+           else {}),
         "same_retrieval_figures": all(f["abs_diff"] < 1e-6 for f in figures.values()),
     }
     doc = {"benchmark": "whole_job", "summary": summary, "retrieval": figures,

@@ -16,6 +16,7 @@ already imported. The server is started once per process and reused by every lat
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing
 import os
 from collections.abc import Sequence
@@ -49,7 +50,27 @@ def _pool_context() -> multiprocessing.context.BaseContext:
 
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(PRELOAD + (["sksparse.cholmod"] if cholmod_available() else []))
+    if not _STOP_AT_EXIT:
+        atexit.register(_stop_forkserver)
+        _STOP_AT_EXIT.append(True)
     return context
+
+
+_STOP_AT_EXIT: list[bool] = []
+
+
+def _stop_forkserver() -> None:
+    """At exit, stop and reap the fork server (it reaped the pool processes): their CPU time is then this
+    process's children's (``time``, getrusage, bench/whole_job.py), and no orphaned server is left behind.
+    Uses the standard library's own (private) stop method; without it the server exits by itself on EOF."""
+    import multiprocessing.forkserver as forkserver
+
+    stop = getattr(getattr(forkserver, "_forkserver", None), "_stop", None)
+    if stop is not None:
+        try:
+            stop()
+        except OSError:
+            pass
 
 
 def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, workers: int | None = None,
