@@ -90,6 +90,12 @@ def configure(app: Celery, settings: Settings) -> Celery:
         },
         result_backend_transport_options={"visibility_timeout": timeout},
         broker_connection_retry_on_startup=True,
+        # Publishing retries through a broker restart (~15 s: 0.5 s, then +0.5 s per try, at most 2 s apart),
+        # so that an upload or `scalescope compute` does not leave a stored mesh without its message; Celery's
+        # default gives up after ~0.6 s.
+        task_publish_retry=True,
+        task_publish_retry_policy={"max_retries": 10, "interval_start": 0.5, "interval_step": 0.5,
+                                   "interval_max": 2.0},
         task_default_queue=queue_name(),
         # one queue per kind of task; `celery worker` without -Q consumes all of them
         task_queues=[Queue(name) for name in queue_names().values()],

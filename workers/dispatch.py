@@ -41,19 +41,36 @@ def submit_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, 
 
     from workers.tasks import compute_mesh_task
 
-    with session_scope(settings) as session:  # visible as queued before any worker picks them up
-        sent_again = []
-        for mesh_id in ids:
-            if repo.require_mesh(session, mesh_id).status != "computing":
-                repo.set_mesh_status(session, mesh_id, "queued")
-                sent_again.append(mesh_id)
-        # a fresh send (e.g. --retry-failed after a poison mesh was failed) starts a fresh count of deliveries
-        repo.reset_attempts(session, sent_again)
+    _mark_queued(ids, settings)
     for mesh_id in ids:
         compute_mesh_task.apply_async(args=(mesh_id,), kwargs=options)
     if not wait:
         return dict.fromkeys(ids, "queued")
     return wait_for_meshes(ids, settings=settings, progress=progress, timeout=timeout)
+
+
+def _mark_queued(ids: list[int], settings: Settings, *, attempts: int = 6) -> None:
+    """Mark the meshes ``queued`` (visible before any worker picks them up; ``computing`` ones are left alone) and
+    start a fresh count of deliveries (e.g. ``--retry-failed`` after a poison mesh was failed), in one transaction.
+
+    A database restart must not leave a stored mesh without its message: the transaction is retried (0.5, 1, 2,
+    4, 4 s) on a transient error before it is given up."""
+    from workers.tasks import TRANSIENT_ERRORS
+
+    for attempt in range(attempts):
+        try:
+            with session_scope(settings) as session:
+                sent_again = []
+                for mesh_id in ids:
+                    if repo.require_mesh(session, mesh_id).status != "computing":
+                        repo.set_mesh_status(session, mesh_id, "queued")
+                        sent_again.append(mesh_id)
+                repo.reset_attempts(session, sent_again)
+            return
+        except TRANSIENT_ERRORS:
+            if attempt == attempts - 1:
+                raise
+            time.sleep(min(4.0, 0.5 * 2 ** attempt))
 
 
 def wait_for_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, progress: bool = True,
