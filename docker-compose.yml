@@ -109,6 +109,8 @@ services:
         condition: service_completed_successfully
 
   # Scale with `docker compose up -d --scale worker=N`: no container_name and no host port, so N copies can run.
+  # It consumes all three queues (meshes, analyses, query blocks: celery without -Q). Dedicated workers on a subset:
+  #   docker compose run -d --name analysis-worker worker scalescope worker --queues analysis,blocks -c 1
   worker:
     <<: *app
     command: ["celery", "-A", "workers.celery_app", "worker", "--loglevel=${SCALESCOPE_LOG_LEVEL:-INFO}", "--concurrency=${SCALESCOPE_WORKERS:-2}"]
