@@ -178,7 +178,8 @@ def main() -> None:
             raise SystemExit(f"the default-install variant used CHOLMOD ({solvers}): bench/no_cholmod not effective")
         if "scalescope_fast" in programs:
             fast = json.loads((tmp / f"fast{rep}" / "results.json").read_text())
-            if not any("cholmod" in s for s in fast["config"]["solver"]):
+            sparse = any("lanczos" in s for s in solvers)  # small meshes (--quick) are solved densely by both
+            if sparse and not any("cholmod" in s for s in fast["config"]["solver"]):
                 raise SystemExit(f"the fast variant did not use CHOLMOD ({fast['config']['solver']})")
 
     med = {k: statistics.median(v) for k, v in walls.items()}
