@@ -159,15 +159,16 @@ def test_celery_reliability_settings(celery_env):
 
 def test_local_pool_processes_are_not_forked_from_the_calling_process(tmp_path):
     """The caller may run threads (the API's job thread); a fork from it could copy a lock another thread holds.
-    The pool's processes come from the forkserver (their parent is not the caller), and a run started from a
-    thread while another thread holds a lock finishes."""
+    Then the pool's processes come from the forkserver (their parent is not the caller), and a run started from a
+    thread while another thread holds a lock finishes; a single-threaded caller (the CLI) forks."""
     import os
     import threading
     from concurrent.futures import ProcessPoolExecutor
 
     from workers import local
 
-    context = local._pool_context()
+    assert local._pool_context(threaded=False).get_start_method() == "fork"
+    context = local._pool_context(threaded=True)
     assert context.get_start_method() == "forkserver"
     with ProcessPoolExecutor(max_workers=1, mp_context=context) as pool:
         assert pool.submit(os.getppid).result(timeout=120) != os.getpid()

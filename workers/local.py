@@ -6,12 +6,16 @@ into one SQLite file serialise on its write lock and sleep in its busy handler),
 exactly those of the Celery path. One BLAS thread per process, no database connection inherited across fork,
 a tqdm progress bar.
 
-Fork safety (issue 17): the pool processes are not forked from this process, which may run threads (the API's
-background job thread under the threaded development server, a database driver's, a BLAS library's): a fork from
-a threaded process copies locks held by other threads and can deadlock the child. They start from a
-``forkserver``: a fresh single-threaded process that imports the heavy modules once (:data:`PRELOAD`) and forks
-each pool process from itself, so a child starts in milliseconds with numpy, scipy, trimesh and the job code
-already imported. The server is started once per process and reused by every later pool.
+Fork safety (issue 17): a fork from a process that runs other threads (the API's background job thread under
+the threaded development server) copies locks those threads hold and can deadlock the child. So when the caller
+runs other threads, the pool processes start from a ``forkserver``: a fresh single-threaded process that imports
+the heavy modules once (:data:`PRELOAD`) and forks each pool process from itself (a child starts in milliseconds
+with numpy, scipy, trimesh and the job code already imported; the server is started once per process and reused
+by every later pool). A single-threaded caller (the CLI: ``scalescope compute`` / ``reproduce``, ``make demo``)
+forks as before, which is safe there and spares the server's start-up (a second interpreter importing
+:data:`PRELOAD` before the first mesh can start): measured on ``make demo`` (2 cores, shared machine, load 4-11,
+4 alternating pairs, each forkserver run right after its fork run) forkserver took 45.8 / 74.5 / 155.9 / 86.6 s
+wall against fork's 38.8 / 52.7 / 122.1 / 68.7 s (every pair slower, +18-42%), CPU 34.7-38.3 vs 35.3-35.6 s (the last two pairs; before, the server's children were not counted).
 """
 
 from __future__ import annotations
@@ -44,10 +48,16 @@ PRELOAD = ["numpy", "scipy.sparse.linalg", "scipy.linalg", "trimesh", "service.m
            "service.spectrum", "service.descriptors", "service.pipeline", "workers.tasks", "threadpoolctl"]
 
 
-def _pool_context() -> multiprocessing.context.BaseContext:
-    """The ``forkserver`` context with :data:`PRELOAD` (and CHOLMOD when installed) preloaded by its server."""
+def _pool_context(threaded: bool | None = None) -> multiprocessing.context.BaseContext:
+    """``fork`` for a single-threaded caller, else the ``forkserver`` context with :data:`PRELOAD` (and CHOLMOD
+    when installed) preloaded by its server. ``threaded`` defaults to whether this process runs other threads."""
+    import threading
+
     from service.spectrum import cholmod_available
 
+    if not (threading.active_count() > 1 if threaded is None else threaded):
+        _preload()  # import the heavy modules once here, not once per forked child
+        return multiprocessing.get_context("fork")
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(PRELOAD + (["sksparse.cholmod"] if cholmod_available() else []))
     if not _STOP_AT_EXIT:
@@ -57,6 +67,13 @@ def _pool_context() -> multiprocessing.context.BaseContext:
 
 
 _STOP_AT_EXIT: list[bool] = []
+
+
+def _preload() -> None:
+    import importlib
+
+    for module in PRELOAD:
+        importlib.import_module(module)
 
 
 def _stop_forkserver() -> None:
@@ -108,7 +125,7 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
                     finish(mesh_id, "done" if work is None else store_outcome(compute_work(work), settings))
             return statuses
 
-        dispose_engines()  # children open no connection; this process reconnects on its next query
+        dispose_engines()  # before a fork: children must not share this process's connections (they open none)
         pool = ProcessPoolExecutor(max_workers=n, mp_context=_pool_context(), initializer=_init_worker)
         pending = iter(ids)
         in_flight: dict = {}
