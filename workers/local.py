@@ -15,7 +15,8 @@ by every later pool). A single-threaded caller (the CLI: ``scalescope compute`` 
 forks as before, which is safe there and spares the server's start-up (a second interpreter importing
 :data:`PRELOAD` before the first mesh can start): measured on ``make demo`` (2 cores, shared machine, load 4-11,
 4 alternating pairs, each forkserver run right after its fork run) forkserver took 45.8 / 74.5 / 155.9 / 86.6 s
-wall against fork's 38.8 / 52.7 / 122.1 / 68.7 s (every pair slower, +18-42%), CPU 34.7-38.3 vs 35.3-35.6 s (the last two pairs; before, the server's children were not counted).
+wall against fork's 38.8 / 52.7 / 122.1 / 68.7 s (every pair slower, +18-42%), CPU 34.7-38.3 vs 35.3-35.6 s
+(the last two pairs; before, the server's children were not counted).
 """
 
 from __future__ import annotations
