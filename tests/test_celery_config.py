@@ -66,3 +66,13 @@ def test_max_attempts_is_parsed_strictly(monkeypatch):
         monkeypatch.setenv("SCALESCOPE_MAX_ATTEMPTS", bad)
         with pytest.raises(ValueError, match="SCALESCOPE_MAX_ATTEMPTS"):
             get_settings()
+
+
+def test_worker_command_refuses_an_unknown_queue_kind(monkeypatch):
+    from click.testing import CliRunner
+
+    from service.cli import cli
+
+    monkeypatch.setenv("CELERY_BROKER_URL", "redis://127.0.0.1:6379/15")
+    result = CliRunner().invoke(cli, ["worker", "--queues", "meshes"])
+    assert result.exit_code == 2 and "unknown queue kind" in result.output, result.output
