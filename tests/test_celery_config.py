@@ -57,6 +57,7 @@ def test_max_attempts_is_parsed_strictly(monkeypatch):
     import pytest
 
     from service.config import get_settings
+    from service.errors import ScaleScopeError
 
     monkeypatch.delenv("SCALESCOPE_MAX_ATTEMPTS", raising=False)
     assert get_settings().max_attempts == 3
@@ -64,7 +65,7 @@ def test_max_attempts_is_parsed_strictly(monkeypatch):
     assert get_settings().max_attempts == 5
     for bad in ("0", "-1", "three"):
         monkeypatch.setenv("SCALESCOPE_MAX_ATTEMPTS", bad)
-        with pytest.raises(ValueError, match="SCALESCOPE_MAX_ATTEMPTS"):
+        with pytest.raises((ValueError, ScaleScopeError), match="SCALESCOPE_MAX_ATTEMPTS"):  # ConfigError on main
             get_settings()
 
 

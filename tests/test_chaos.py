@@ -38,7 +38,12 @@ from service.pipeline import descriptor_grid, required_k_max
 from service.storage.db import dispose_engines, session_scope
 from service.storage.models import Descriptor, Mesh, Spectrum
 from tests import faultkit
-from tests.conftest import ellipsoid_off
+
+try:  # the shared test helpers moved to tests/helpers.py on main
+    from tests.helpers import create_key, ellipsoid_off
+except ImportError:  # pragma: no cover - this branch's layout
+    from tests.api_fixtures import create_key
+    from tests.conftest import ellipsoid_off
 
 pytestmark = [pytest.mark.services, pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -266,8 +271,6 @@ def _comparable(results: dict) -> dict:
 
 
 def test_chaos_upload_compute_analyse_equals_undisturbed_run(chaos_stack):
-    from tests.api_fixtures import create_key
-
     stack = chaos_stack
     files = chaos_files()
     _, key = create_key(stack.settings)
