@@ -192,7 +192,9 @@ def test_worker_sigkilled_mid_spectrum_and_mid_analysis(stack):
                 analysis = session.get(Analysis, analysis_id)
                 return analysis.status if analysis.status in ("done", "failed") else None
 
-        assert faultkit.wait_until(analysis_final, 60, "the analysis") == "done"
+        if faultkit.wait_until(analysis_final, 60, "the analysis") != "done":
+            with session_scope(stack.settings) as session:  # say why (under heavy load: the 12 s time limit)
+                raise AssertionError(f"analysis failed: {session.get(Analysis, analysis_id).error}")
         with session_scope(stack.settings) as session:
             figures = session.scalar(select(func.count()).select_from(Figure).where(Figure.analysis_id == analysis_id))
             analysis = session.get(Analysis, analysis_id)
