@@ -33,6 +33,7 @@ x-app-env: &app-env
   SCALESCOPE_LOG_LEVEL: ${SCALESCOPE_LOG_LEVEL:-INFO}
   SCALESCOPE_TASK_TIME_LIMIT: ${SCALESCOPE_TASK_TIME_LIMIT:-3600}
   SCALESCOPE_DISTRIBUTED_MIN_SHAPES: ${SCALESCOPE_DISTRIBUTED_MIN_SHAPES:-5000}
+  SCALESCOPE_MAX_ATTEMPTS: ${SCALESCOPE_MAX_ATTEMPTS:-3}
   # One BLAS thread per process: parallelism comes from worker processes, and threaded BLAS makes the
   # small eigenproblems of this workload much slower.
   OPENBLAS_NUM_THREADS: "1"
@@ -112,6 +113,8 @@ services:
         condition: service_completed_successfully
 
   # Scale with `docker compose up -d --scale worker=N`: no container_name and no host port, so N copies can run.
+  # It consumes all three queues (meshes, analyses, query blocks: celery without -Q). Dedicated workers on a subset:
+  #   docker compose run -d --name analysis-worker worker scalescope worker --queues analysis,blocks -c 1
   worker:
     <<: *app
     command: ["celery", "-A", "workers.celery_app", "worker", "--loglevel=${SCALESCOPE_LOG_LEVEL:-INFO}", "--concurrency=${SCALESCOPE_WORKERS:-2}"]

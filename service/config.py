@@ -106,6 +106,8 @@ class Settings:
     neighbors_reconcile_seconds: int = setting("SCALESCOPE_NEIGHBORS_RECONCILE_SECONDS", 60, parse_non_negative_int)
     # reads per minute per key (or per client address when reads are open)
     read_rate_per_minute: int = setting("SCALESCOPE_READ_RATE_PER_MINUTE", 6000, parse_positive_int)
+    # deliveries of a mesh job that died (worker lost) before the mesh is failed as a poison mesh
+    max_attempts: int = setting("SCALESCOPE_MAX_ATTEMPTS", 3, parse_positive_int)
 
 
 def default_neighbors_dir() -> str:

@@ -113,6 +113,13 @@ class CeleryEnv:
 TEST_TASK_TIME_LIMIT = 12
 
 
+def all_queues(base: str) -> list[str]:
+    """The mesh, analysis and block queues of a base queue name (workers.celery_app.queue_names)."""
+    from workers.celery_app import queue_names
+
+    return list(queue_names(base).values())
+
+
 class WorkerProcess:
     """One ``celery worker`` subprocess in its own process group (so SIGKILL reaches its pool children too)."""
 
@@ -121,7 +128,7 @@ class WorkerProcess:
         self._log = open(log_path, "wb")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "--pool", "prefork",
-             "-c", str(concurrency), "-Q", env.queue, "--loglevel", "INFO", "--without-gossip",
+             "-c", str(concurrency), "-Q", ",".join(all_queues(env.queue)), "--loglevel", "INFO", "--without-gossip",
              "--without-mingle", "--without-heartbeat", "-n", f"w{uuid.uuid4().hex[:6]}@%h"],
             cwd=REPO, env=env.env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
         )

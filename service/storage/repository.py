@@ -312,6 +312,19 @@ def set_mesh_status(session: Session, mesh_id: int, status: str, *, error: str |
     _bump_version_of_mesh(session, mesh_id)
 
 
+def count_attempt(session: Session, mesh_id: int) -> int:
+    """Count one more delivery of the mesh job (``meshes.attempts`` + 1, atomically in SQL); the new count."""
+    session.execute(update(Mesh).where(Mesh.id == mesh_id).values(attempts=Mesh.attempts + 1))
+    return int(session.scalar(select(Mesh.attempts).where(Mesh.id == mesh_id)))
+
+
+def reset_attempts(session: Session, mesh_ids: Iterable[int]) -> None:
+    """Forget the delivery counts of these meshes (a job that finished, or a mesh sent again on purpose)."""
+    ids = list(mesh_ids)
+    if ids:
+        session.execute(update(Mesh).where(Mesh.id.in_(ids), Mesh.attempts != 0).values(attempts=0))
+
+
 def set_mesh_geometry(session: Session, mesh_id: int, *, n_vertices: int, n_faces: int, area: float) -> None:
     session.execute(
         update(Mesh).where(Mesh.id == mesh_id).values(n_vertices=n_vertices, n_faces=n_faces, area=float(area))
@@ -354,10 +367,16 @@ def save_spectrum(session: Session, mesh_id: int, spectrum: Any, *, k_max: int) 
         solver=str(spectrum.solver),
         seconds=float(spectrum.seconds),
         n_components=int(getattr(spectrum, "n_components", 1)),
+        residual=_optional_float(getattr(spectrum, "residual", None)),
+        orthonormality=_optional_float(getattr(spectrum, "orthonormality", None)),
     )
     session.add(row)
     session.flush()
     return row
+
+
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)
 
 
 def has_spectrum(session: Session, mesh_id: int, k_max: int) -> bool:
@@ -381,7 +400,8 @@ def load_spectrum(session: Session, mesh_id: int, k_max: int | None = None):
     evals = np.frombuffer(row.eigenvalues, dtype=_F64).copy()
     evecs = np.frombuffer(row.eigenvectors, dtype=_F32).reshape(row.n_vertices, row.k).astype(np.float64)
     mass = np.frombuffer(row.mass, dtype=_F64).copy()
-    return SpectrumValue(evals, evecs, mass, row.solver, row.seconds, n_components=row.n_components)
+    return SpectrumValue(evals, evecs, mass, row.solver, row.seconds, n_components=row.n_components,
+                         residual=row.residual, orthonormality=row.orthonormality)
 
 
 # ---------------------------------------------------------------- descriptors
