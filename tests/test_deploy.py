@@ -90,10 +90,12 @@ def compose(raw) -> dict[str, Any]:
 
 
 def config_env_names() -> set[str]:
-    """Every configuration variable the service code reads (service/config.py and the Celery app)."""
-    pattern = re.compile(r"""(?:env|_int|_bool|environ\.get)\(\s*["']((?:DATABASE|CELERY|SCALESCOPE)_[A-Z0-9_]*|DATABASE_URL)["']""")
-    names: set[str] = set()
-    for path in [REPO / "service" / "config.py", *sorted((REPO / "workers").glob("*.py"))]:
+    """Every configuration variable the service code reads (the Settings declarations and the Celery app)."""
+    from service.config import environment_variables
+
+    pattern = re.compile(r"""environ\.get\(\s*["']((?:DATABASE|CELERY|SCALESCOPE)_[A-Z0-9_]*|DATABASE_URL)["']""")
+    names = set(environment_variables().values())
+    for path in sorted((REPO / "workers").glob("*.py")):
         names.update(pattern.findall(path.read_text()))
     return names
 
