@@ -25,12 +25,15 @@ class Collection:
     ``names`` (N,) shape names, ``labels`` (N,) class names, ``descriptors``: key -> (N, 2T) float64 (rows in
     dataset order, i.e. ``labels.csv`` order). ``order`` (N,) optional position of each row in dataset order (for
     a stored dataset, the upload order); it defines each shape's index within its class, hence the folds.
+    ``scales``: optional descriptor name -> (D,) scale of each dimension (imported descriptors); the built-in
+    HKS and WKS use the pooled layout (dimension d belongs to scale d mod T).
     """
 
     names: list[str]
     labels: np.ndarray
     descriptors: dict[str, np.ndarray]
     order: np.ndarray | None = None
+    scales: dict[str, np.ndarray] = field(default_factory=dict)
     codes: np.ndarray = field(init=False, repr=False)
     classes: np.ndarray = field(init=False, repr=False)
 

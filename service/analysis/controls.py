@@ -1,12 +1,14 @@
 """Controls for saliency weighting: random weights, cross-fold weights, and the held-out protocol.
 
-- Random: ``n_random`` weight vectors drawn uniform on [0, 1)^T with ``numpy.random.default_rng(seed)``, each
+- Random: ``n_random`` weight vectors drawn uniform on [0, 1)^S with ``numpy.random.default_rng(seed)``, each
   normalised to sum 1; mean and sample std (ddof = 1) of mAP and hard-5 mAP.
 - Folds: fold f = the shapes whose index within their class (dataset order) is f mod n_folds. A fold's saliency
   comes from leave-one-out retrieval inside the fold only.
 - Cross-fold (the paper): each fold's weights applied to the full set; mean over folds.
 - Held-out (beyond the paper): fold f's weights scored only by queries outside f retrieving among shapes outside
   f, next to the unweighted figures of the same protocol, so no shape both sets and scores the weights.
+
+Every function here reduces per-query AP vectors computed by the engine (:mod:`.engine`).
 """
 
 from __future__ import annotations
@@ -15,59 +17,46 @@ from typing import Any
 
 import numpy as np
 
-from service.analysis.saliency import saliency, saliency_weights
-from service.analysis.terms import ScaleTerms
+from service.analysis.saliency import mean_ap
 from service.analysis.weighting import stack_subset_map, subset_map
 
 
-def random_weights(T: int, n: int, seed: int) -> np.ndarray:
-    """(n, T) non-negative weights, rows summing to 1, deterministic in ``seed``."""
-    W = np.random.default_rng(seed).uniform(0.0, 1.0, size=(n, T))
+def random_weights(S: int, n: int, seed: int) -> np.ndarray:
+    """(n, S) non-negative weights, rows summing to 1, deterministic in ``seed``."""
+    W = np.random.default_rng(seed).uniform(0.0, 1.0, size=(n, S))
     return W / W.sum(axis=1, keepdims=True)
 
 
-def random_control(terms: ScaleTerms, labels: np.ndarray, hard5: list[str], n: int, seed: int) -> dict[str, Any]:
-    """mAP and hard-5 mAP under ``n`` random weightings (ranked as one stack of weighted distance matrices)."""
-    W = random_weights(terms.T, n, seed)
-    ap = np.concatenate([terms.ap(terms.weighted(W[i:i + 8]), non_negative=True) for i in range(0, n, 8)])
-    maps = terms.mean_ap(ap)
+def random_control(ap: np.ndarray, scored: np.ndarray, labels: np.ndarray, hard5: list[str], seed: int
+                   ) -> dict[str, Any]:
+    """mAP and hard-5 mAP statistics of ``ap`` (n, N): the per-query AP under each random weighting."""
+    n = ap.shape[0]
+    maps = mean_ap(ap, scored)
     hard = stack_subset_map(ap, labels, hard5)
     ddof = 1 if n > 1 else 0
     return {"n": int(n), "seed": int(seed), "mAP_mean": float(maps.mean()), "mAP_std": float(maps.std(ddof=ddof)),
             "hard5_mean": float(np.nanmean(hard)), "hard5_std": float(np.nanstd(hard, ddof=ddof))}
 
 
-def fold_weights(X: np.ndarray, codes: np.ndarray, folds: np.ndarray, n_folds: int) -> tuple[list[np.ndarray], list[int]]:
-    """Saliency weights (T,) of each fold (LOO inside the fold) and the number of unscored queries per fold."""
-    weights, unscored = [], []
-    for f in range(n_folds):
-        member = folds == f
-        sal = saliency(ScaleTerms(X[member], codes[member]))
-        weights.append(saliency_weights(sal.global_))
-        unscored.append(sal.n_unscored)
-    return weights, unscored
-
-
-def cross_fold(terms: ScaleTerms, labels: np.ndarray, hard5: list[str], weights: list[np.ndarray]) -> dict[str, Any]:
-    """Each fold's weights applied to the full set: mean mAP and hard-5 mAP over folds, and each fold's."""
-    ap = terms.ap(terms.weighted(np.stack(weights)))  # (F, N)
-    maps = terms.mean_ap(ap)
+def cross_fold(ap: np.ndarray, scored: np.ndarray, labels: np.ndarray, hard5: list[str]) -> dict[str, Any]:
+    """Each fold's weights applied to the full set (``ap`` (F, N)): mean mAP and hard-5 mAP, and each fold's."""
+    maps = mean_ap(ap, scored)
     hard = stack_subset_map(ap, labels, hard5)
     return {"mAP": float(maps.mean()), "hard5_mAP": float(np.nanmean(hard)),
             "per_fold": [{"mAP": float(m), "hard5_mAP": float(h)} for m, h in zip(maps, hard)]}
 
 
-def held_out(X: np.ndarray, codes: np.ndarray, labels: np.ndarray, folds: np.ndarray, hard5: list[str],
-             weights: list[np.ndarray]) -> dict[str, Any]:
-    """Weights of fold f scored on the shapes outside f only (queries and gallery); means over folds."""
+def held_out(per_fold: list[tuple[np.ndarray, np.ndarray, np.ndarray]], labels: np.ndarray, hard5: list[str]
+             ) -> dict[str, Any]:
+    """``per_fold[f]`` = (outside (n_f,) global indices, unweighted AP (n_f,), weighted AP (n_f,)), AP inside
+    the collection of the shapes outside f. Means over folds."""
     rows = []
-    for f, w in enumerate(weights):
-        outside = folds != f
-        sub = ScaleTerms(X[outside], codes[outside])
-        ap = sub.ap(np.stack([sub.full, sub.weighted(w)]))  # (2, n_outside): unweighted, weighted
-        maps = sub.mean_ap(ap)
+    for f, (outside, ap_u, ap_w) in enumerate(per_fold):
+        ap = np.stack([ap_u, ap_w])
+        scored = np.isfinite(ap_u)
+        maps = mean_ap(ap, scored)
         hard = stack_subset_map(ap, labels[outside], hard5)
-        rows.append({"fold": f, "n_shapes": int(outside.sum()), "unweighted_mAP": float(maps[0]),
+        rows.append({"fold": f, "n_shapes": int(outside.size), "unweighted_mAP": float(maps[0]),
                      "mAP": float(maps[1]), "unweighted_hard5_mAP": _f(hard[0]), "hard5_mAP": _f(hard[1])})
     mean = lambda k: _f(np.nanmean([r[k] if r[k] is not None else np.nan for r in rows]))  # noqa: E731
     return {"mAP": mean("mAP"), "hard5_mAP": mean("hard5_mAP"), "unweighted_mAP": mean("unweighted_mAP"),
@@ -79,4 +68,4 @@ def _f(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
-__all__ = ["cross_fold", "fold_weights", "held_out", "random_control", "random_weights", "subset_map"]
+__all__ = ["cross_fold", "held_out", "random_control", "random_weights", "subset_map"]

@@ -4,20 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.analysis.terms import ScaleTerms
-
 GROUP_NAMES = ("short", "mid", "long")
 
 
-def scale_groups(T: int) -> dict[str, np.ndarray]:
-    """Scale indices of each group: thirds of 0..T-1, the larger ones first (T = 32: 0-10, 11-21, 22-31)."""
-    if T < 3:
-        raise ValueError(f"scale groups need T >= 3, got {T}")
-    return dict(zip(GROUP_NAMES, np.array_split(np.arange(T), 3)))
-
-
-def group_metrics(terms: ScaleTerms) -> dict[str, dict[str, float | None]]:
-    """{short, mid, long, full} -> {mAP, P@5, Top-1} using only the scales of each group."""
-    out = {name: terms.metrics(terms.only(idx))[0] for name, idx in scale_groups(terms.T).items()}
-    out["full"] = terms.metrics(terms.full)[0]
-    return out
+def scale_groups(S: int) -> dict[str, np.ndarray]:
+    """Scale indices of each group: thirds of 0..S-1, the larger ones first (S = 32: 0-10, 11-21, 22-31)."""
+    if S < 3:
+        raise ValueError(f"scale groups need at least 3 scales, got {S}")
+    return dict(zip(GROUP_NAMES, np.array_split(np.arange(S), 3)))

@@ -12,27 +12,20 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from service.retrieval import SortedRanking
-
-
-def confusion_matrix(ranking: SortedRanking, codes: np.ndarray, n_classes: int) -> np.ndarray:
+def confusion_matrix(tier_counts: np.ndarray, codes: np.ndarray, n_classes: int) -> np.ndarray:
     """Directed first-tier confusion (C, C): row A = mean over A's scored queries of the class histogram of their
-    |A| - 1 nearest shapes, divided by |A| - 1. ``ranking`` holds the (N, N) leave-one-out ranking."""
-    n = codes.shape[0]
-    tier = ranking.n_rel  # |A| - 1 for each query
-    width = int(tier.max()) if tier.size else 0
+    |A| - 1 nearest shapes, divided by |A| - 1. ``tier_counts`` (k, 3) [query class, retrieved class, count]
+    summed over every query (the engine's ``tier`` output, :func:`service.analysis.engine.first_tier_counts`)."""
     out = np.zeros((n_classes, n_classes))
-    scored = tier > 0
-    if width == 0:
+    sizes = np.bincount(codes, minlength=n_classes)
+    tier = sizes - 1  # |A| - 1 of each class
+    if tier_counts.size == 0 or tier.max(initial=0) <= 0:
         return out
-    retrieved = codes[ranking.columns(width, n)]  # (N, width)
-    inside = (np.arange(width)[None, :] < tier[:, None]) & scored[:, None]
+    counts = np.zeros((n_classes, n_classes), dtype=np.int64)
+    np.add.at(counts, (tier_counts[:, 0], tier_counts[:, 1]), tier_counts[:, 2])
+    n_queries = np.where(tier > 0, sizes, 0)  # every query of a class with another member is scored
+    tier_sum = (n_queries * tier).astype(np.float64)
     # Integer counts first, one division per class: equal counts give bit-equal rates (ties stay ties).
-    flat = (codes[:, None] * n_classes + retrieved)[inside]
-    counts = np.bincount(flat, minlength=n_classes * n_classes).reshape(n_classes, n_classes)
-    tier_sum = np.bincount(codes[scored], weights=tier[scored], minlength=n_classes)  # sum of |A| - 1
-    n_queries = np.bincount(codes[scored], minlength=n_classes)
-    # mean over queries of count_q / (|A| - 1): every query of A has the same |A| - 1.
     per_query_tier = np.where(n_queries > 0, tier_sum / np.maximum(n_queries, 1), 1.0)
     return counts / (np.maximum(n_queries, 1) * per_query_tier)[:, None]
 
@@ -55,11 +48,11 @@ def _corr(fn: Any, x: np.ndarray, y: np.ndarray, name: str) -> dict[str, float |
     return {name: stat if np.isfinite(stat) else None, "p": p if np.isfinite(p) else None}
 
 
-def overlap(ranking: SortedRanking, X: np.ndarray, codes: np.ndarray, classes: np.ndarray, *, n_top: int = 10
+def overlap(tier_counts: np.ndarray, X: np.ndarray, codes: np.ndarray, classes: np.ndarray, *, n_top: int = 10
             ) -> dict[str, Any]:
     """The results.json ``overlap`` document, plus ``pairs`` (every class pair, for the scatter)."""
     C = classes.shape[0]
-    directed = confusion_matrix(ranking, codes, C)
+    directed = confusion_matrix(tier_counts, codes, C)
     sym = 0.5 * (directed + directed.T)
     dist = class_mean_distances(X, codes, C)
     a, b = np.triu_indices(C, k=1)
