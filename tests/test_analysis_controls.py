@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.analysis.controls import cross_fold, fold_weights, held_out, random_control, random_weights
-from service.analysis.saliency import saliency, saliency_weights
-from service.analysis.terms import ScaleTerms
+from service.analysis.controls import random_weights
+from service.analysis.saliency import saliency_weights
+from service.analysis.suite import run_suite
 from service.analysis.weighting import hardest_classes, subset_map
 from service.retrieval import evaluate
 from tests.test_analysis_data import make_collection
@@ -27,8 +27,10 @@ def test_random_weights_are_deterministic_and_normalised():
 
 def test_random_control_matches_evaluate(coll):
     X = coll.get("WKS", T=5)
-    hard = hardest_classes(evaluate(X, coll.labels).ap, coll.labels, 2)
-    got = random_control(ScaleTerms(X, coll.codes), coll.labels, hard, 4, seed=3)
+    doc = run_suite(coll, T=5, n_random=4, seed=3, n_shapley=0, block_rows=7).doc
+    hard = doc["robustness"]["hard5"]
+    assert hard == hardest_classes(evaluate(X, coll.labels).ap, coll.labels, 5)
+    got = doc["robustness"]["random"]
     runs = [evaluate(X, coll.labels, w) for w in random_weights(5, 4, 3)]
     maps = [r.mAP for r in runs]
     hards = [subset_map(r.ap, coll.labels, hard) for r in runs]
@@ -38,11 +40,12 @@ def test_random_control_matches_evaluate(coll):
 
 
 def test_cross_fold_and_held_out_are_direct(coll):
-    X, labels, codes = coll.get("WKS", T=5), coll.labels, coll.codes
+    X, labels = coll.get("WKS", T=5), coll.labels
     folds = coll.folds(3)
-    weights, unscored = fold_weights(X, codes, folds, 3)
-    assert unscored == [0, 0, 0]
-    hard = hardest_classes(evaluate(X, labels).ap, labels, 2)
+    suite = run_suite(coll, T=5, n_random=2, n_shapley=0, block_rows=4)
+    doc = suite.doc
+    assert not any("fold" in n for n in doc["notes"])
+    weights = []
     for f in range(3):  # fold saliency: brute-force LOO inside the fold only, masking by zeroing dims
         inside = folds == f
         base = evaluate(X, labels, query_mask=inside, gallery_mask=inside).mAP
@@ -51,10 +54,10 @@ def test_cross_fold_and_held_out_are_direct(coll):
             Z = X.copy()
             Z[:, [i, 5 + i]] = 0
             s.append(base - evaluate(Z, labels, query_mask=inside, gallery_mask=inside).mAP)
-        np.testing.assert_allclose(weights[f], saliency_weights(np.array(s)), atol=1e-12)
-    cf = cross_fold(ScaleTerms(X, codes), labels, hard, weights)
+        weights.append(saliency_weights(np.array(s)))
+    cf = doc["robustness"]["cross_fold"]
     assert cf["mAP"] == pytest.approx(np.mean([evaluate(X, labels, w).mAP for w in weights]), abs=1e-12)
-    ho = held_out(X, codes, labels, folds, hard, weights)
+    ho = doc["robustness"]["held_out"]
     ref = [evaluate(X, labels, w, query_mask=folds != f, gallery_mask=folds != f).mAP for f, w in enumerate(weights)]
     assert ho["mAP"] == pytest.approx(np.mean(ref), abs=1e-12)
     ref_u = [evaluate(X, labels, query_mask=folds != f, gallery_mask=folds != f).mAP for f in range(3)]
@@ -63,12 +66,9 @@ def test_cross_fold_and_held_out_are_direct(coll):
 
 def test_a_single_member_class_in_a_fold_is_left_out():
     coll = make_collection(n_classes=3, per_class=4, T=4, seed=1)  # 4 members: folds 0, 1, 2, 0
-    folds = coll.folds(3)
-    X = coll.get("WKS", T=4)
-    _, unscored = fold_weights(X, coll.codes, folds, 3)
-    assert unscored == [0, 3, 3]  # folds 1 and 2 hold one member of each class
-    sal = saliency(ScaleTerms(X[folds == 1], coll.codes[folds == 1]))
-    assert np.isnan(sal.map_full)  # nobody scored: no mean
+    notes = run_suite(coll, T=4, n_random=2, n_shapley=0).doc["notes"]
+    assert [n.split(":")[0] for n in notes if n.startswith("fold")] == ["fold 1", "fold 2"]
+    assert "fold 1: 3 queries" in " ".join(notes)  # folds 1 and 2 hold one member of each class
 
 
 def test_hard5_and_subset_map():

@@ -7,8 +7,18 @@ import pytest
 from scipy import stats
 
 from service.analysis.overlap import confusion_matrix, overlap
-from service.analysis.terms import ScaleTerms
+from service.analysis.engine import first_tier_counts
 from service.retrieval import label_codes
+
+
+def _tiers(X, codes):
+    """First-tier counts of every query, in two blocks (the engine reduces blocks the same way)."""
+    from service.analysis.engine import _merge_tiers
+
+    D = ((X[:, None, :] - X[None, :, :]) ** 2).sum(-1)
+    half = X.shape[0] // 2
+    rows = [np.arange(half), np.arange(half, X.shape[0])]
+    return _merge_tiers([first_tier_counts(D[r], codes, r) for r in rows])
 
 
 def _line(points):
@@ -21,14 +31,13 @@ def test_confusion_of_a_hand_made_ranking():
     X = _line([0, 1, 2, 2.5, 3, 8, 8.5, 9, 9.5])
     labels = np.array(list("aaabbbccc"))
     codes, classes = label_codes(labels)
-    terms = ScaleTerms(X, codes)
-    M = confusion_matrix(terms.rank(terms.full), codes, 3)
+    M = confusion_matrix(_tiers(X, codes), codes, 3)
     # First tiers (2 nearest): a0 -> a1,a2; a1 -> a0,a2; a2 -> b2.5, a1 (0.5 < 1);
     # b2.5 -> a2, b3; b3 -> b2.5, a2; b8 -> c8.5, c9; c8.5 -> c9, b8 (0.5 tie: index 5 < 7); c9 -> c8.5, c9.5;
     # c9.5 -> c9, c8.5.
     expected = np.array([[5 / 6, 1 / 6, 0], [2 / 6, 2 / 6, 2 / 6], [0, 1 / 6, 5 / 6]])
     np.testing.assert_allclose(M, expected, atol=1e-12)
-    doc = overlap(terms.rank(terms.full), X, codes, classes)
+    doc = overlap(_tiers(X, codes), X, codes, classes)
     sym = {("a", "b"): (1 / 6 + 2 / 6) / 2, ("a", "c"): 0.0, ("b", "c"): (2 / 6 + 1 / 6) / 2}
     got = {(p["a"], p["b"]): p["confusion"] for p in doc["pairs"]}
     assert got == pytest.approx(sym)
@@ -40,8 +49,7 @@ def test_distances_and_statistics_are_direct():
     X = np.abs(rng.normal(size=(40, 8)))
     labels = np.repeat(list("abcdefgh"), 5)
     codes, classes = label_codes(labels)
-    terms = ScaleTerms(X, codes)
-    doc = overlap(terms.rank(terms.full), X, codes, classes)
+    doc = overlap(_tiers(X, codes), X, codes, classes)
     means = {c: X[labels == c].mean(axis=0) for c in classes}
     means = {c: m / np.linalg.norm(m) for c, m in means.items()}
     # Direct confusion: loops over queries and their first tiers.

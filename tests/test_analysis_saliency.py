@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from service.analysis.fingerprints import fingerprints
-from service.analysis.groups import group_metrics, scale_groups
-from service.analysis.saliency import saliency, saliency_weights
-from service.analysis.terms import ScaleTerms
+from service.analysis.groups import scale_groups
+from service.analysis.saliency import saliency_weights
+from service.analysis.suite import run_suite
 from service.retrieval import evaluate
 from tests.test_analysis_data import make_collection, masked
 
@@ -18,17 +18,21 @@ def coll():
     return make_collection(n_classes=4, per_class=7, T=6, seed=2)
 
 
-def test_fast_path_equals_brute_force_masking(coll):
+@pytest.fixture(scope="module")
+def suite(coll):
+    return run_suite(coll, T=6, n_random=2, n_shapley=0, block_rows=5)  # several blocks of 5 queries
+
+
+def test_fast_path_equals_brute_force_masking(coll, suite):
     X = coll.get("WKS", T=6)
-    sal = saliency(ScaleTerms(X, coll.codes))
     full = evaluate(X, coll.labels)
-    assert sal.map_full == pytest.approx(full.mAP, abs=1e-12)
+    assert suite.doc["retrieval"]["WKS"]["mAP"] == pytest.approx(full.mAP, abs=1e-12)
+    sal = np.array(suite.doc["saliency"]["WKS"])
     for i in range(6):
         brute = evaluate(masked(X, [i]), coll.labels)
-        np.testing.assert_allclose(sal.ap_masked[i], brute.ap, atol=1e-12)
-        assert sal.global_[i] == pytest.approx(full.mAP - brute.mAP, abs=1e-12)
-        np.testing.assert_allclose(sal.per_query[i], full.ap - brute.ap, atol=1e-12)
-    assert np.any(sal.global_ != 0)  # the test would be vacuous on a collection where no scale matters
+        np.testing.assert_allclose(suite.per_query[f"masked/WKS/{i}"], brute.ap, atol=1e-12)
+        assert sal[i] == pytest.approx(full.mAP - brute.mAP, abs=1e-12)
+    assert np.any(sal != 0)  # the test would be vacuous on a collection where no scale matters
 
 
 def test_groups_are_thirds_and_match_evaluate(coll):
@@ -36,7 +40,7 @@ def test_groups_are_thirds_and_match_evaluate(coll):
                                                              list(range(22, 32))]
     assert [len(v) for v in scale_groups(16).values()] == [6, 5, 5]
     X = coll.get("HKS", T=6)
-    got = group_metrics(ScaleTerms(X, coll.codes))
+    got = run_suite(coll, T=6, n_random=2, n_shapley=0).doc["scale_groups"]["HKS"]
     for name, idx in scale_groups(6).items():
         ref = evaluate(masked(X, [i for i in range(6) if i not in idx]), coll.labels)
         assert got[name]["mAP"] == pytest.approx(ref.mAP, abs=1e-12)
@@ -45,11 +49,13 @@ def test_groups_are_thirds_and_match_evaluate(coll):
     assert got["full"]["mAP"] == pytest.approx(evaluate(X, coll.labels).mAP, abs=1e-12)
 
 
-def test_fingerprints_are_class_means_of_per_query_saliency(coll):
-    sal = saliency(ScaleTerms(coll.get("WKS", T=6), coll.codes))
-    fp = fingerprints(sal.per_query, coll.codes, coll.classes)
+def test_fingerprints_are_class_means_of_per_query_saliency(coll, suite):
+    per_query = np.stack([suite.per_query["retrieval/WKS/AP"] - suite.per_query[f"masked/WKS/{i}"]
+                          for i in range(6)])
+    fp = fingerprints(per_query, coll.codes, coll.classes)
+    assert fp == suite.doc["fingerprints"]["WKS"]
     for k, c in enumerate(coll.classes):
-        np.testing.assert_allclose(fp[str(c)], sal.per_query[:, coll.codes == k].mean(axis=1), atol=1e-12)
+        np.testing.assert_allclose(fp[str(c)], per_query[:, coll.codes == k].mean(axis=1), atol=1e-12)
 
 
 def test_saliency_weights():

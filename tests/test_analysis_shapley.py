@@ -8,10 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from service.analysis.interactions import interactions
-from service.analysis.saliency import saliency
-from service.analysis.shapley import shapley
-from service.analysis.terms import ScaleTerms
+from service.analysis import shapley as shapley_mod
+from service.analysis.engine import LocalRunner, Problem, pooled_scale_map, reduce_round, row_blocks
+from service.analysis.suite import run_suite
 from service.retrieval import average_precision, evaluate
 from tests.test_analysis_data import make_collection, masked
 
@@ -22,11 +21,28 @@ def small():
     return coll, coll.get("WKS", T=4)
 
 
+def shapley(coll, X, *, n_permutations, seed, n_blocks=20):
+    """The suite's Shapley computation (plan -> engine blocks -> reduction) on one descriptor matrix."""
+    n_rel = np.bincount(coll.codes)[coll.codes] - 1
+    scored = n_rel > 0
+    T = X.shape[1] // 2
+    pl = shapley_mod.plan(scored, T, n_permutations=n_permutations, n_blocks=n_blocks, seed=seed)
+    tasks = [{"descriptor": "X", "rows": list(range(len(coll))),
+              "variants": [{"name": "full", "full": 1}, {"name": "zero", "zero": 1}]}]
+    for b, block in enumerate(pl.blocks):
+        variants = [{"name": shapley_mod.variant_name(int(p)), "perm": pl.perms[p].tolist(), "upto": T - 1}
+                    for p in np.flatnonzero(pl.owner == b)]
+        tasks += [{"descriptor": "X", "rows": rows.tolist(), "variants": variants} for rows in row_blocks(block, 3)]
+    problem = Problem({"X": X}, {"X": pooled_scale_map(X.shape[1])}, coll.codes)
+    red = reduce_round(len(coll), LocalRunner(1).run(problem, tasks, "shapley"))
+    doc, est = shapley_mod.shapley(pl, red.ap, red.ap["full"], red.ap["zero"], scored)
+    assert est is None
+    return doc
+
+
 def test_interactions_equal_brute_force_pair_masking(small):
     coll, X = small
-    terms = ScaleTerms(X, coll.codes)
-    sal = saliency(terms)
-    doc = interactions(terms, sal.map_full, sal.map_masked)
+    doc = run_suite(coll, T=4, n_random=2, n_shapley=0, descriptors=["WKS"]).doc["interactions"]["WKS"]
     full = evaluate(X, coll.labels).mAP
     single = [full - evaluate(masked(X, [i]), coll.labels).mAP for i in range(4)]
     M = np.array(doc["matrix"])
@@ -61,9 +77,8 @@ def _exact_shapley(X, labels, codes):
 
 def test_shapley_sums_exactly_and_matches_enumeration(small):
     coll, X = small
-    terms = ScaleTerms(X, coll.codes)
     exact, total = _exact_shapley(X, coll.labels, coll.codes)
-    doc = shapley(terms, n_permutations=400, n_blocks=4, seed=1)
+    doc = shapley(coll, X, n_permutations=400, n_blocks=4, seed=1)
     phi, se = np.array(doc["values"]), np.array(doc["stderr"])
     assert doc["sum"] == pytest.approx(total, abs=1e-12)  # efficiency holds exactly, not only on average
     assert abs(doc["sum_check"]) < 1e-12
@@ -71,13 +86,12 @@ def test_shapley_sums_exactly_and_matches_enumeration(small):
     assert np.all(se > 0)
     assert np.all(np.abs(phi - exact) <= 4 * se + 1e-9)
     # One block scores every permutation on every query: a sampling estimate of the same values.
-    one = shapley(terms, n_permutations=200, n_blocks=1, seed=2)
+    one = shapley(coll, X, n_permutations=200, n_blocks=1, seed=2)
     assert np.all(np.abs(np.array(one["values"]) - exact) <= 4 * np.array(one["stderr"]) + 1e-9)
 
 
 def test_shapley_is_deterministic_in_the_seed(small):
     coll, X = small
-    terms = ScaleTerms(X, coll.codes)
-    a, b = shapley(terms, n_permutations=20, seed=5), shapley(terms, n_permutations=20, seed=5)
+    a, b = shapley(coll, X, n_permutations=20, seed=5), shapley(coll, X, n_permutations=20, seed=5)
     assert a["values"] == b["values"]
-    assert shapley(terms, n_permutations=20, seed=6)["values"] != a["values"]
+    assert shapley(coll, X, n_permutations=20, seed=6)["values"] != a["values"]
