@@ -42,7 +42,7 @@ def require_done(analysis: Analysis, what: str) -> None:
 @blp.doc(security=BEARER)
 @blp.arguments(schemas.AnalysisCreate)
 @blp.response(202, schemas.Analysis, headers={"Location": {"schema": {"type": "string"}}})
-@error_responses(blp, 401, 404, 409)
+@error_responses(blp, 401, 404, 409, 422)
 def start_analysis(body, dataset_id: int):
     """Queue an analysis of the dataset's finished descriptors (K, T default to the server's settings).
 
@@ -55,10 +55,17 @@ def start_analysis(body, dataset_id: int):
     if (K, T) not in grid:
         raise Problem(409, f"(K={K}, T={T}) is not a computed parameter set; the workers compute (K, T) in {grid}",
                       code="parameters_not_computed")
+    names, primary = body.get("descriptors"), body.get("primary")
+    if primary and not names:
+        names = ["HKS", "WKS"]
+    if primary and primary not in names:
+        raise Problem(422, f"primary {primary!r} is not among the descriptors {names}", code="invalid_parameters")
     parameters = analysis_parameters(K=K, T=T, hks_c=body["hks_c"], seed=body["seed"], n_random=body["n_random"],
-                                     use_finished=body["use_finished"])
+                                     use_finished=body["use_finished"], descriptors=names, primary=primary,
+                                     exact_budget=body.get("exact_budget"))
     with db() as session:
         dataset = require_dataset(session, dataset_id)
+        _require_descriptors(session, dataset_id, names or [])
         analysis = repo.create_analysis(session, dataset, parameters)
         doc = analysis_doc(analysis, [])
     try:
@@ -66,6 +73,23 @@ def start_analysis(body, dataset_id: int):
     except Exception:
         log.exception("analysis %s stored but not dispatched", doc["id"])
     return doc, 202, {"Location": f"/api/v1/analyses/{doc['id']}"}
+
+
+def _require_descriptors(session, dataset_id: int, names: list[str]) -> None:
+    """422 naming the descriptors the dataset does not have (HKS / WKS are always computed)."""
+    from sqlalchemy import select
+
+    from service.storage.models import DescriptorSet
+
+    imported = [n for n in names if n not in ("HKS", "WKS")]
+    if not imported:
+        return
+    have = set(session.scalars(select(DescriptorSet.name).where(DescriptorSet.dataset_id == dataset_id,
+                                                                DescriptorSet.name.in_(imported))))
+    missing = [n for n in imported if n not in have]
+    if missing:
+        raise Problem(422, f"dataset {dataset_id} has no descriptor {', '.join(map(repr, missing))}; it has HKS, "
+                           f"WKS{''.join(', ' + n for n in sorted(have))}", code="descriptor_not_found")
 
 
 @blp.route("/api/v1/analyses/<id:analysis_id>", methods=["GET"])

@@ -183,6 +183,17 @@ class AnalysisCreate(ma.Schema):
     n_random = fields.Integer(load_default=50, validate=validate.Range(min=0, max=10_000))
     use_finished = fields.Boolean(load_default=False,
                                   metadata={"description": "run on the finished meshes while others compute"})
+    descriptors = fields.List(fields.String(validate=validate.Length(min=1, max=128)), load_default=None,
+                              validate=validate.Length(min=1, max=16),
+                              metadata={"description": "descriptor NAMEs to audit (HKS, WKS or imported sets); "
+                                                       "default HKS and WKS"})
+    primary = fields.String(load_default=None, validate=validate.Length(min=1, max=128),
+                            metadata={"description": "the descriptor that gets fingerprints, overlap, robustness, "
+                                                     "interactions and Shapley (default WKS when listed, else the "
+                                                     "last one)"})
+    exact_budget = fields.Float(load_default=None, validate=validate.Range(min=1.0),
+                                metadata={"description": "query x gallery x variant units up to which interactions "
+                                                         "and Shapley are exact (default 4e10)"})
 
 
 class Analysis(ma.Schema):

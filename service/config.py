@@ -45,7 +45,9 @@ class Settings:
     upload_rate_per_minute: int = 600
     log_level: str = "INFO"
     task_time_limit: int = 3600
-    distributed_min_shapes: int = 5000  # analyses of at least this many shapes run in query blocks on the workers
+    # On Celery: analyses of fewer shapes run their query blocks in the analysis task's own process (below it the
+    # dispatch and database round trips of a block cost more than its work; the blocks are the same).
+    distributed_min_shapes: int = 1000
 
 
 def get_settings() -> Settings:
@@ -68,5 +70,5 @@ def get_settings() -> Settings:
         upload_rate_per_minute=_int("SCALESCOPE_UPLOAD_RATE_PER_MINUTE", 600),
         log_level=env("SCALESCOPE_LOG_LEVEL") or "INFO",
         task_time_limit=_int("SCALESCOPE_TASK_TIME_LIMIT", 3600),
-        distributed_min_shapes=_int("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 5000),
+        distributed_min_shapes=_int("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 1000),
     )

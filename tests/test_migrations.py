@@ -15,7 +15,8 @@ from service.storage.db import alembic_config, make_engine, upgrade
 from service.storage.models import Base
 from tests.conftest import _pg_available, create_database, drop_database
 
-TABLES = {"datasets", "meshes", "spectra", "descriptors", "descriptor_sets", "analyses", "figures", "api_keys"}
+TABLES = {"datasets", "meshes", "spectra", "descriptors", "descriptor_sets", "analyses", "figures", "api_keys",
+          "analysis_blocks"}
 
 
 def _diff(engine) -> list:

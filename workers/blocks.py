@@ -1,294 +1,211 @@
-"""Retrieval of large collections in query blocks spread over Celery workers (issue 7, item 4).
+"""The analysis engine's query blocks on Celery workers: one ``group`` of block tasks per round, results in the DB.
 
-Leave-one-out retrieval is embarrassingly parallel over queries: the AP of a query needs the whole descriptor
-matrix but no other query. So the queries are cut into blocks of ``block_size`` rows; one Celery task per block
-(a ``group``) computes, for every *variant* of the descriptors (the full matrix and each masked one: the
-saliency stage's 1 + T rankings), the per-query AP of its block with ``service.retrieval.evaluate(...,
-query_mask=block)``; the caller reduces the blocks into (V, N) APs and the V mAPs.
+The suite (:mod:`service.analysis.suite`) hands each round's tasks to a runner; :class:`CeleryRunner` is the
+distributed one (:class:`service.analysis.engine.LocalRunner` the in-process / embedded-pool one; both run
+:func:`service.analysis.engine.compute_block`, so there is one code path):
 
-Data path (Redis, the project's broker): the (N, D) matrix and the (N,) class codes are written ONCE under a job
-key (raw float64 / int64 bytes, expiring), never inside task messages (a 10,000 x 64 matrix is 5 MB; 20 messages
-carrying it would be 100 MB of JSON). Each worker process reads them once per job and keeps them while the job
-lasts. Each block pushes its result onto the job's result list; the caller pops until every block has answered,
-so no Celery result backend is needed. Every block is claimed with SET NX before it is computed, so a block is
-computed once even when redelivered, and a caller that is itself a worker process can compute unclaimed blocks
-while it waits (``help_locally``): waiting on subtasks can then never deadlock a busy pool.
+- the round's input (the descriptor matrices, scale maps and codes: one npz) is written ONCE per analysis run
+  into ``analysis_blocks`` (round 0); a worker process reads it once per run and keeps it while the run lasts;
+- the round is a Celery ``group`` of ``scalescope.analysis_block`` tasks (task spec in the message: rows and
+  variants, a few kB), ``acks_late`` and ``task_reject_on_worker_lost`` (celery_app): a worker SIGKILLed in the
+  middle of a block loses that block only, and the broker redelivers it;
+- each block writes its result (npz) into ``analysis_blocks`` under the unique key (run, round, block): a block
+  delivered twice is stored once (``INSERT ... ON CONFLICT DO NOTHING``), and the reduce reads exactly one row per
+  block. No claim, no lock: a duplicate only costs its own compute.
+- a block failing for a real error stores the error instead; the caller fails the analysis at once with it.
+  Transient errors (database or broker unreachable) are retried by Celery (``self.retry``, backoff).
+- the caller (the analysis task, itself on a worker) polls the round's rows, writes progress (stage, fraction)
+  to the analysis row, and meanwhile computes blocks itself from the END of the round (workers take them from
+  the front), so it never idles and never waits on a pool it occupies; where both meet, at most one block per
+  process is computed twice and counted once.
 
-Scaling out: workers on other machines only need the broker URL (and the code); blocks are independent, the
-matrix is fetched once per worker process, and the reduce is a concatenation (see bench/README.md).
+Why the database and not a Celery result backend: the analysis' status and progress already live there (the API
+and CLI read them), block results are large binary arrays (MBs: a backend would base64 them through JSON), they
+survive a broker restart, and no deployment needs a result backend configured (the project has none by default).
 
-Threshold: the analysis job switches to blocks when the collection has at least
-``SCALESCOPE_DISTRIBUTED_MIN_SHAPES`` shapes (default 5000) and a Redis broker is configured.
+Scaling out: workers on other machines need the broker URL and the database URL; memory per worker process is
+the input matrices plus O(block x N) (engine.CHUNK_BYTES + STACK_BYTES), see README.
 """
 
 from __future__ import annotations
 
-import base64
-import json
+import logging
 import os
 import time
 import uuid
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
-import numpy as np
-
+from service.analysis.engine import Problem, compute_block, decode_block, encode_block
 from service.config import Settings, get_settings
 from service.errors import AnalysisError
+from service.storage.db import session_scope
+from service.storage.models import AnalysisBlock
 
-DEFAULT_BLOCK_SIZE = 500  # queries per task: ~3 s of work at N = 10,000 for 33 variants, fine-grained enough
-KEY_PREFIX = "scalescope:blocks:"
-KEY_TTL_SECONDS = 3600
-
-Variant = tuple[int, ...]  # scale indices zeroed (dims i and T + i); () is the full descriptor
-
-
-def distributed_min_shapes(settings: Settings | None = None) -> int:
-    """``SCALESCOPE_DISTRIBUTED_MIN_SHAPES`` (default 5000): collections at least this large go to blocks."""
-    return (settings or get_settings()).distributed_min_shapes
+log = logging.getLogger(__name__)
+POLL_SECONDS = 0.25
+MAX_RETRIES = 5
+_INPUT_ROUND = 0
 
 
-def should_distribute(n_shapes: int, settings: Settings | None = None) -> bool:
-    """True when the collection is large enough and a Redis broker can carry the blocks."""
-    settings = settings or get_settings()
-    broker = settings.broker_url or ""
-    return n_shapes >= distributed_min_shapes(settings) and broker.startswith(("redis://", "rediss://"))
+def _who() -> str:
+    return f"{os.uname().nodename}:{os.getpid()}"
 
 
-def saliency_variants(T: int) -> list[Variant]:
-    """The saliency stage: the full descriptor, then scale i masked for i = 0..T-1 (1 + T variants)."""
-    return [()] + [(i,) for i in range(T)]
+def store_block(settings: Settings, analysis_id: int | None, run: str, round_: int, block: int, *,
+                payload: bytes | None = None, error: str | None = None) -> bool:
+    """Insert one block row unless (run, round, block) exists already; True when this call stored it."""
+    from sqlalchemy.dialects.postgresql import insert as pg_insert
+    from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+
+    values = {"analysis_id": analysis_id, "run": run, "round": round_, "block": block, "payload": payload,
+              "error": error, "worker": _who()}
+    with session_scope(settings) as session:
+        insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
+        stmt = insert(AnalysisBlock).values(**values).on_conflict_do_nothing(
+            index_elements=["run", "round", "block"])
+        return bool(session.execute(stmt).rowcount)
 
 
-def query_blocks(n: int, block_size: int = DEFAULT_BLOCK_SIZE) -> list[tuple[int, int]]:
-    """[start, stop) query ranges covering 0..n-1 in order."""
-    if not isinstance(block_size, (int, np.integer)) or block_size < 1:
-        raise ValueError(f"block_size must be a positive integer, got {block_size!r}")
-    return [(s, min(n, s + block_size)) for s in range(0, n, block_size)]
+def _round_state(settings: Settings, run: str, round_: int) -> tuple[set[int], list[tuple[int, str]]]:
+    from sqlalchemy import select
+
+    with session_scope(settings) as session:
+        rows = session.execute(select(AnalysisBlock.block, AnalysisBlock.error)
+                               .where(AnalysisBlock.run == run, AnalysisBlock.round == round_)).all()
+    return {b for b, _ in rows}, [(b, e) for b, e in rows if e is not None]
 
 
-def masked(X: np.ndarray, scales: Sequence[int]) -> np.ndarray:
-    """Copy of X (N, 2T) with dimensions i and T + i zeroed for every scale i in ``scales`` (no renormalisation)."""
-    T = X.shape[1] // 2
-    bad = [i for i in scales if not 0 <= i < T]
-    if bad:
-        raise ValueError(f"scale indices {bad} are outside 0..{T - 1}")
-    Z = X.copy()
-    idx = list(scales)
-    Z[:, idx] = 0.0
-    Z[:, [T + i for i in idx]] = 0.0
-    return Z
+def _load_round(settings: Settings, run: str, round_: int) -> dict[int, bytes]:
+    from sqlalchemy import select
+
+    with session_scope(settings) as session:
+        return dict(session.execute(select(AnalysisBlock.block, AnalysisBlock.payload)
+                                    .where(AnalysisBlock.run == run, AnalysisBlock.round == round_)).all())
 
 
-def block_ap(X: np.ndarray, codes: np.ndarray, start: int, stop: int, variants: Sequence[Variant]) -> np.ndarray:
-    """AP (V, stop - start) of queries start..stop-1 (gallery: everyone else) for each variant of X (N, 2T)."""
-    n = X.shape[0]
-    if not 0 <= start < stop <= n:
-        raise ValueError(f"query block [{start}, {stop}) is outside 0..{n}")
-    from service.retrieval import evaluate
+def delete_runs(settings: Settings, analysis_id: int) -> None:
+    """Drop every block row of an analysis (its earlier runs, or this run once reduced)."""
+    from sqlalchemy import delete
 
-    query = np.zeros(n, dtype=bool)
-    query[start:stop] = True
-    out = np.empty((len(variants), stop - start))
-    for v, scales in enumerate(variants):
-        out[v] = evaluate(masked(X, scales) if scales else X, codes, query_mask=query).ap[start:stop]
-    return out
+    with session_scope(settings) as session:
+        session.execute(delete(AnalysisBlock).where(AnalysisBlock.analysis_id == analysis_id))
 
 
-@dataclass
-class BlockRetrieval:
-    """Per-query AP (V, N) (NaN: query without a relevant shape) and mAP (V,) of each variant."""
-
-    variants: list[Variant]
-    ap: np.ndarray
-    mAP: np.ndarray
-    n_blocks: int
-    seconds: float
-    computed_by: dict[str, int]  # who computed how many blocks ("caller", or a worker hostname:pid)
-
-    @property
-    def saliency(self) -> np.ndarray:
-        """mAP_full - mAP_mask_i for saliency variants (variant 0 must be the full descriptor)."""
-        if self.variants[0] != ():
-            raise ValueError("saliency needs the full descriptor as variant 0")
-        return self.mAP[0] - self.mAP[1:]
+_PROBLEMS: dict[str, Problem] = {}  # run -> input, in this worker process (one run at a time)
 
 
-def reduce_blocks(parts: Sequence[tuple[int, int, np.ndarray]], n: int, n_variants: int) -> tuple[np.ndarray, np.ndarray]:
-    """Blocks (start, stop, AP (V, B)) -> (AP (V, N), mAP (V,)); every query must be covered exactly once."""
-    ap = np.full((n_variants, n), np.nan)
-    covered = np.zeros(n, dtype=np.int64)
-    for start, stop, block in parts:
-        if block.shape != (n_variants, stop - start):
-            raise AnalysisError(f"block [{start}, {stop}) returned shape {block.shape}")
-        ap[:, start:stop] = block
-        covered[start:stop] += 1
-    if np.any(covered != 1):
-        raise AnalysisError(f"{int(np.sum(covered != 1))} queries were covered {set(covered.tolist())} times")
-    scored = np.isfinite(ap[0])
-    mAP = ap[:, scored].mean(axis=1) if scored.any() else np.full(n_variants, np.nan)
-    return ap, mAP
+def _problem(settings: Settings, run: str) -> Problem:
+    if run not in _PROBLEMS:
+        data = _load_round(settings, run, _INPUT_ROUND).get(0)
+        if data is None:
+            raise AnalysisError(f"analysis run {run}: its input is gone (the analysis was re-run or deleted)")
+        _PROBLEMS.clear()  # never accumulate matrices of finished runs
+        _PROBLEMS[run] = Problem.from_bytes(data)
+    return _PROBLEMS[run]
 
 
-def evaluate_in_process(X: np.ndarray, labels, variants: Sequence[Variant], *,
-                        block_size: int = DEFAULT_BLOCK_SIZE) -> BlockRetrieval:
-    """The same blocks and reduce in this process (reference for the distributed run; small collections)."""
-    from service.retrieval import label_codes
+def run_block(settings: Settings, analysis_id: int | None, run: str, round_: int, block: int,
+              task: Mapping[str, Any]) -> str:
+    """Compute one block and store it (the task body; also what the caller runs when it helps)."""
+    done, _ = _round_state(settings, run, round_)
+    if block in done:
+        return "duplicate"  # delivered twice: the first result counts
+    from workers.tasks import TRANSIENT_ERRORS
 
-    X = _matrix(X)
-    codes = label_codes(labels)[0]
-    started = time.perf_counter()
-    blocks = query_blocks(X.shape[0], block_size)
-    parts = [(s, e, block_ap(X, codes, s, e, variants)) for s, e in blocks]
-    ap, mAP = reduce_blocks(parts, X.shape[0], len(variants))
-    return BlockRetrieval(list(variants), ap, mAP, len(blocks), time.perf_counter() - started,
-                          {"caller": len(blocks)})
-
-
-# ------------------------------------------------------------------------------------------------ Celery path
-
-
-def _matrix(X) -> np.ndarray:
-    A = np.ascontiguousarray(X, dtype=np.float64)
-    if A.ndim != 2 or A.shape[0] < 2 or A.shape[1] % 2:
-        raise AnalysisError(f"descriptors must be an (N, 2T) matrix with N >= 2, got shape {A.shape}")
-    if not np.all(np.isfinite(A)):
-        raise AnalysisError("descriptors contain NaN or infinite values")
-    return A
-
-
-def _redis(settings: Settings):
-    import redis
-
-    if not (settings.broker_url or "").startswith(("redis://", "rediss://")):
-        raise AnalysisError(f"distributed blocks need a Redis broker, CELERY_BROKER_URL is {settings.broker_url!r}")
-    # The read timeout must exceed the BLPOP wait below (redis-py's default would cut a blocking pop short).
-    return redis.Redis.from_url(settings.broker_url, socket_timeout=60, socket_connect_timeout=10)
-
-
-def _encode(a: np.ndarray) -> str:
-    return base64.b64encode(np.ascontiguousarray(a, dtype=np.float64).tobytes()).decode()
-
-
-_JOB_CACHE: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # job -> (X, codes) in this worker process
-
-
-def _job_data(client, job: str) -> tuple[np.ndarray, np.ndarray]:
-    if job not in _JOB_CACHE:
-        raw_x, raw_c, shape = client.mget(f"{KEY_PREFIX}{job}:X", f"{KEY_PREFIX}{job}:codes",
-                                          f"{KEY_PREFIX}{job}:shape")
-        if raw_x is None or raw_c is None or shape is None:
-            raise AnalysisError(f"block job {job}: its descriptors expired or were never written")
-        n, d = json.loads(shape)
-        _JOB_CACHE.clear()  # one job at a time per process: never accumulate matrices
-        _JOB_CACHE[job] = (np.frombuffer(raw_x, dtype=np.float64).reshape(n, d),
-                           np.frombuffer(raw_c, dtype=np.int64))
-    return _JOB_CACHE[job]
-
-
-def _claim_and_compute(client, job: str, start: int, stop: int, variants: Sequence[Variant], who: str) -> bool:
-    """Compute block [start, stop) unless someone claimed it first; push its result (or its error)."""
-    if not client.set(f"{KEY_PREFIX}{job}:claim:{start}", who, nx=True, ex=KEY_TTL_SECONDS):
-        return False
     try:
-        X, codes = _job_data(client, job)
-        ap = block_ap(X, codes, start, stop, [tuple(v) for v in variants])
-        message = {"start": start, "stop": stop, "ap": _encode(ap), "by": who}
-    except Exception as exc:  # the caller must learn about it now, not at its timeout
-        message = {"start": start, "stop": stop, "error": f"{type(exc).__name__}: {exc}", "by": who}
-    client.rpush(f"{KEY_PREFIX}{job}:out", json.dumps(message))
-    client.expire(f"{KEY_PREFIX}{job}:out", KEY_TTL_SECONDS)
-    return True
+        payload = encode_block(compute_block(_problem(settings, run), task))
+    except TRANSIENT_ERRORS:
+        raise  # database or broker unreachable: Celery retries the task
+    except AnalysisError as exc:
+        store_block(settings, analysis_id, run, round_, block, error=exc.detail)
+        return "failed"
+    except Exception as exc:  # a real error (a bug, bad input): the analysis fails at once with it
+        log.exception("analysis block %s/%s/%s failed", run, round_, block)
+        store_block(settings, analysis_id, run, round_, block, error=f"{type(exc).__name__}: {exc}")
+        return "failed"
+    return "stored" if store_block(settings, analysis_id, run, round_, block, payload=payload) else "duplicate"
 
 
 def _register_task():
     from workers.celery_app import app
+    from workers.tasks import TRANSIENT_ERRORS, _retry_delay
 
-    @app.task(name="scalescope.ap_block", acks_late=True, ignore_result=True)
-    def ap_block_task(job: str, start: int, stop: int, variants: list[list[int]]) -> str:
-        client = _redis(get_settings())
-        done = _claim_and_compute(client, job, start, stop, variants, f"{os.uname().nodename}:{os.getpid()}")
-        return "done" if done else "already claimed"
+    @app.task(bind=True, name="scalescope.analysis_block", acks_late=True, max_retries=MAX_RETRIES,
+              ignore_result=True)
+    def analysis_block_task(self, analysis_id: int | None, run: str, round_: int, block: int, task: dict) -> str:
+        try:
+            return run_block(get_settings(), analysis_id, run, round_, block, task)
+        except TRANSIENT_ERRORS as exc:
+            raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries))
 
-    return ap_block_task
+    return analysis_block_task
 
 
-ap_block_task = _register_task()
+analysis_block_task = _register_task()
 
 
-def evaluate_distributed(X: np.ndarray, labels, variants: Sequence[Variant], *, settings: Settings | None = None,
-                         block_size: int = DEFAULT_BLOCK_SIZE, timeout: float = 3600.0,
-                         help_locally: bool = True) -> BlockRetrieval:
-    """Per-query AP of every variant over a Celery group of query blocks, reduced here.
+class CeleryRunner:
+    """Runs each round as a Celery group of block tasks; results reduced from ``analysis_blocks``.
 
-    ``help_locally``: this process also computes unclaimed blocks while it waits (what the analysis job does, so
-    that it never waits idle, nor forever on a pool it occupies itself). Raises :class:`AnalysisError` when a
-    block failed and ``TimeoutError`` when blocks are missing after ``timeout`` seconds.
+    ``help=True``: this process computes blocks from the end of the round while it waits (see module doc).
+    ``local_below``: rounds of collections smaller than this run their blocks in this process only
+    (``SCALESCOPE_DISTRIBUTED_MIN_SHAPES``: below it the dispatch overhead exceeds the work).
     """
-    from celery import group
 
-    from service.retrieval import label_codes
+    def __init__(self, settings: Settings, analysis_id: int | None = None, *, help: bool = True,
+                 local_below: int = 0):
+        self.settings, self.analysis_id, self.help, self.local_below = settings, analysis_id, help, local_below
+        self.run_id = uuid.uuid4().hex
+        self.round = _INPUT_ROUND
+        self.computed_by: dict[str, int] = {}
+        self._input_written = False
 
-    settings = settings or get_settings()
-    X = _matrix(X)
-    codes = np.ascontiguousarray(label_codes(labels)[0], dtype=np.int64)
-    if codes.shape[0] != X.shape[0]:
-        raise AnalysisError(f"{X.shape[0]} descriptors but {codes.shape[0]} labels")
-    variants = [tuple(int(i) for i in v) for v in variants]
-    client = _redis(settings)
-    job = uuid.uuid4().hex
-    keys = [f"{KEY_PREFIX}{job}:{part}" for part in ("X", "codes", "shape")]
-    started = time.perf_counter()
-    pipe = client.pipeline()
-    pipe.set(keys[0], X.tobytes(), ex=KEY_TTL_SECONDS)
-    pipe.set(keys[1], codes.tobytes(), ex=KEY_TTL_SECONDS)
-    pipe.set(keys[2], json.dumps(list(X.shape)), ex=KEY_TTL_SECONDS)
-    pipe.execute()
-    blocks = query_blocks(X.shape[0], block_size)
-    try:
-        group(ap_block_task.s(job, s, e, [list(v) for v in variants]) for s, e in blocks).apply_async()
-        if help_locally:
-            for s, e in blocks:
-                _claim_and_compute(client, job, s, e, variants, "caller")
-        parts, by = [], {}
-        deadline = time.monotonic() + timeout
-        while len(parts) < len(blocks):
-            left = deadline - time.monotonic()
-            item = client.blpop(f"{KEY_PREFIX}{job}:out", timeout=max(1, min(int(left), 5)))
-            if item is None:
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"{len(blocks) - len(parts)} of {len(blocks)} query blocks missing after "
-                                       f"{timeout} s (are workers running on the queue?)")
-                continue
-            message = json.loads(item[1])
-            if "error" in message:
-                raise AnalysisError(f"query block [{message['start']}, {message['stop']}) failed on "
-                                    f"{message['by']}: {message['error']}")
-            block = np.frombuffer(base64.b64decode(message["ap"]), dtype=np.float64)
-            parts.append((message["start"], message["stop"], block.reshape(len(variants), -1)))
-            by[message["by"]] = by.get(message["by"], 0) + 1
-    finally:
-        client.delete(*keys, f"{KEY_PREFIX}{job}:out", *[f"{KEY_PREFIX}{job}:claim:{s}" for s, _ in blocks])
-    ap, mAP = reduce_blocks(parts, X.shape[0], len(variants))
-    return BlockRetrieval(variants, ap, mAP, len(blocks), time.perf_counter() - started, by)
+    def run(self, problem: Problem, tasks: Sequence[Mapping[str, Any]], stage: str,
+            progress: Callable[[str, float], None] | None = None) -> list[dict[str, Any]]:
+        from celery import group
+
+        report = progress or (lambda s, f: None)
+        if problem.n < self.local_below:
+            from service.analysis.engine import LocalRunner
+
+            return LocalRunner(1).run(problem, tasks, stage, progress)
+        if not self._input_written:
+            store_block(self.settings, self.analysis_id, self.run_id, _INPUT_ROUND, 0, payload=problem.to_bytes())
+            _PROBLEMS.clear()
+            _PROBLEMS[self.run_id] = problem  # this process helps with the same object
+            self._input_written = True
+        self.round += 1
+        r, n = self.round, len(tasks)
+        group(analysis_block_task.s(self.analysis_id, self.run_id, r, b, dict(t)) for b, t in enumerate(tasks)
+              ).apply_async()
+        report(stage, 0.0)
+        pending_local = list(range(n - 1, -1, -1)) if self.help else []
+        while True:
+            done, errors = _round_state(self.settings, self.run_id, r)
+            if errors:
+                b, error = min(errors)
+                raise AnalysisError(f"query block {b} of round {r} ({stage}) failed: {error}")
+            report(stage, len(done) / n)
+            if len(done) == n:
+                break
+            while pending_local and pending_local[0] in done:
+                pending_local.pop(0)
+            if pending_local:
+                b = pending_local.pop(0)
+                if run_block(self.settings, self.analysis_id, self.run_id, r, b, tasks[b]) == "stored":
+                    self.computed_by["caller"] = self.computed_by.get("caller", 0) + 1
+            else:
+                time.sleep(POLL_SECONDS)
+        payloads = _load_round(self.settings, self.run_id, r)
+        return [decode_block(payloads[b]) for b in range(n)]
 
 
-def large_collection_results(collection, *, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed: int = 0,
-                             n_random: int = 50, settings: Settings | None = None, progress=None) -> dict:
-    """What the analysis job stores for a collection too large for the (T, N, N) suite: retrieval (mAP) and the
-    ablation saliency of HKS and WKS, from query blocks on the workers (the caller helps). ``seed`` and
-    ``n_random`` are accepted for the job's uniform call and unused (no random control at this size)."""
-    report = progress or (lambda stage, fraction: None)
-    doc: dict = {"retrieval": {}, "saliency": {}, "n_shapes": len(collection),
-                 "n_classes": int(collection.classes.size), "timings": {}, "notes": []}
-    for step, kind in enumerate(("HKS", "WKS")):
-        X = collection.get(kind, K, T, hks_c)
-        result = evaluate_distributed(X, collection.labels, saliency_variants(X.shape[1] // 2), settings=settings)
-        doc["retrieval"][kind] = {"mAP": float(result.mAP[0])}
-        doc["saliency"][kind] = [float(s) for s in result.saliency]
-        doc["timings"][f"blocks_{kind}"] = result.seconds
-        report("saliency", 0.5 * (step + 1))
-    doc["notes"].append(f"{len(collection)} shapes: retrieval and saliency only, computed in query blocks on the "
-                        f"workers (SCALESCOPE_DISTRIBUTED_MIN_SHAPES = {distributed_min_shapes(settings)}); the other "
-                        "statistics need the (T, N, N) terms and were skipped")
-    return doc
+def worker_counts(settings: Settings, run: str) -> dict[str, int]:
+    """{worker: number of blocks it stored} of one run (benchmarks, tests)."""
+    from sqlalchemy import func, select
+
+    with session_scope(settings) as session:
+        return dict(session.execute(select(AnalysisBlock.worker, func.count())
+                                    .where(AnalysisBlock.run == run, AnalysisBlock.round > _INPUT_ROUND)
+                                    .group_by(AnalysisBlock.worker)).all())

@@ -8,7 +8,6 @@ The embedded local pool (workers/local.py) calls the plain functions; Celery cal
 
 from __future__ import annotations
 
-import functools
 import logging
 import tempfile
 import time
@@ -206,10 +205,21 @@ def _mark_failed(settings: Settings, mesh_id: int, reason: str, code: str) -> No
 
 
 def analysis_parameters(*, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed: int = 0, n_random: int = 50,
-                        use_finished: bool = False) -> dict[str, Any]:
-    """The parameters document stored on an analysis row (and compared to find an equal earlier run)."""
-    return {"K": int(K), "T": int(T), "hks_c": str(hks_c), "seed": int(seed), "n_random": int(n_random),
-            "use_finished": bool(use_finished)}
+                        use_finished: bool = False, descriptors: Sequence[str] | None = None,
+                        primary: str | None = None, exact_budget: float | None = None) -> dict[str, Any]:
+    """The parameters document stored on an analysis row (and compared to find an equal earlier run).
+
+    ``descriptors`` / ``primary`` / ``exact_budget`` are stored only when given (a default run's document is the
+    one it always was)."""
+    doc: dict[str, Any] = {"K": int(K), "T": int(T), "hks_c": str(hks_c), "seed": int(seed),
+                           "n_random": int(n_random), "use_finished": bool(use_finished)}
+    if descriptors:
+        doc["descriptors"] = [str(d) for d in descriptors]
+    if primary:
+        doc["primary"] = str(primary)
+    if exact_budget is not None:
+        doc["exact_budget"] = float(exact_budget)
+    return doc
 
 
 class _ProgressWriter:
@@ -276,22 +286,27 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
         analysis.status, analysis.stage, analysis.progress = "running", "loading descriptors", 0.0
         analysis.started_at, analysis.error = utcnow(), None
 
-        grid = descriptor_grid(params["K"], params["T"])
-        keys = descriptor_keys(grid, params["hks_c"])
-        bulk = repo.load_descriptor_matrices(session, dataset_id, keys)  # ONE query
-    if len(bulk.mesh_ids) == 0:
-        raise AnalysisError(f"dataset {dataset_name!r} has no finished mesh with descriptors {keys[0]!r}...")
+        bulk, scales = _load_inputs(session, dataset_id, dataset_name, params)
     if any(label is None for label in bulk.labels):
         raise AnalysisError(f"dataset {dataset_name!r} has meshes without a class label: retrieval needs labels")
     timings["load_descriptors_seconds"] = time.perf_counter() - t0
 
-    collection = Collection(names=bulk.names, labels=bulk.labels, descriptors=bulk.matrices, order=bulk.positions)
+    collection = Collection(names=bulk.names, labels=bulk.labels, descriptors=bulk.matrices, order=bulk.positions,
+                            scales=scales)
     t1 = time.perf_counter()
-    suite = run_analysis
-    if blocks.should_distribute(len(collection), settings):  # (T, N, N) terms would not fit: query blocks
-        suite = functools.partial(blocks.large_collection_results, settings=settings)
-    results = suite(collection, K=params["K"], T=params["T"], hks_c=params["hks_c"], seed=params["seed"],
-                    n_random=params["n_random"], progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
+    runner = _analysis_runner(settings, analysis_id)
+    options = {"descriptors": params.get("descriptors"), "primary": params.get("primary")}
+    if params.get("exact_budget") is not None:
+        options["exact_budget"] = params["exact_budget"]
+    try:
+        results = run_analysis(collection, K=params["K"], T=params["T"], hks_c=params["hks_c"], seed=params["seed"],
+                               n_random=params["n_random"], runner=runner, **options,
+                               progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
+    finally:
+        if broker_kind(settings) == "celery":
+            from workers.blocks import delete_runs
+
+            delete_runs(settings, analysis_id)  # block rows are scratch: reduced into the results above
     timings["run_analysis_seconds"] = time.perf_counter() - t1
     results = dict(results)
     results["config"] = _config_document(settings, dataset_name, params, bulk, counts)
@@ -310,6 +325,52 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
         analysis.status, analysis.stage, analysis.progress = "done", "done", 1.0
         analysis.finished_at = utcnow()
     return "done"
+
+
+def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, Any]):
+    """The descriptor matrices an analysis needs, in ONE query (every matrix in the same row order), and the
+    scale maps of the imported ones (``descriptor_sets``)."""
+    from sqlalchemy import select
+
+    from service.storage.models import DescriptorSet
+
+    names = params.get("descriptors") or ["HKS", "WKS"]
+    builtin = [n for n in names if n in ("HKS", "WKS")]
+    imported = [n for n in names if n not in ("HKS", "WKS")]
+    keys = list(descriptor_keys(descriptor_grid(params["K"], params["T"]), params["hks_c"])) if builtin else []
+    scales: dict[str, Any] = {}
+    if imported:
+        sets = {s.name: s for s in session.scalars(select(DescriptorSet).where(
+            DescriptorSet.dataset_id == dataset_id, DescriptorSet.name.in_(imported)))}
+        missing = [n for n in imported if n not in sets]
+        if missing:
+            raise AnalysisError(f"dataset {dataset_name!r} has no descriptor {', '.join(map(repr, missing))} "
+                                "(import it with `scalescope descriptors import`, or use HKS / WKS)")
+        import numpy as np
+
+        scales = {n: np.asarray(sets[n].scales, dtype=np.int64) for n in imported}
+    bulk = repo.load_descriptor_matrices(session, dataset_id, keys + imported)  # ONE query
+    if len(bulk.mesh_ids) == 0:
+        raise AnalysisError(f"dataset {dataset_name!r} has no finished shape with descriptors "
+                            f"{(keys + imported)[0]!r}...")
+    return bulk, scales
+
+
+def _analysis_runner(settings: Settings, analysis_id: int):
+    """Where the blocks run: Celery workers when a broker is configured, else the embedded pool (in-process for
+    one worker)."""
+    from service.analysis.engine import LocalRunner
+
+    if broker_kind(settings) == "celery":
+        from workers.blocks import CeleryRunner, delete_runs
+
+        delete_runs(settings, analysis_id)  # rows of an earlier (killed) execution of this analysis
+        return CeleryRunner(settings, analysis_id, local_below=settings.distributed_min_shapes)
+    return LocalRunner(settings.workers)
+
+
+def broker_kind(settings: Settings) -> str:
+    return "celery" if settings.broker_url else "local"
 
 
 def _config_document(settings: Settings, dataset_name: str, params: dict[str, Any], bulk, counts) -> dict:
@@ -414,4 +475,4 @@ def _register_tasks():
 
 compute_mesh_task, run_analysis_task = _register_tasks()
 
-from workers import blocks  # noqa: E402  (registers scalescope.ap_block on every worker; used above)
+from workers import blocks  # noqa: E402,F401  (registers scalescope.analysis_block on every worker)

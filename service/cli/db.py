@@ -116,15 +116,29 @@ def compute_dataset(dataset: str | None = None, *, K: int | None = None, T: int 
 
 def analyze_dataset(dataset: str, *, K: int | None = None, T: int | None = None, hks_c: str = "4pi2",
                     seed: int = 0, n_random: int = 50, use_finished: bool = False,
+                    descriptors: list[str] | tuple[str, ...] | None = None, primary: str | None = None,
+                    exact_budget: float | None = None,
                     settings: Settings | None = None, progress: bool = True, timeout: float | None = None) -> int:
-    """Create and run one analysis of ``dataset``; returns its id (AnalysisError if it cannot run)."""
+    """Create and run one analysis of ``dataset``; returns its id (AnalysisError if it cannot run).
+
+    ``descriptors``: the descriptor NAMEs to audit (default HKS and WKS, WKS primary); ``primary`` the one that
+    gets fingerprints, overlap, robustness, per-class, interactions and Shapley (default WKS if listed, else the
+    last one); ``exact_budget``: query x gallery x variant units up to which interactions and Shapley are exact.
+    """
     from workers.dispatch import submit_analysis
     from workers.tasks import analysis_parameters
 
     settings = settings or get_settings()
     ensure_schema(settings)
+    if primary and not descriptors:
+        descriptors = ["HKS", "WKS"]
+    if primary and primary not in descriptors:
+        from service.errors import AnalysisError
+
+        raise AnalysisError(f"--primary {primary!r} is not among the --descriptor names ({', '.join(descriptors)})")
     params = analysis_parameters(K=K or settings.k, T=T or settings.t, hks_c=hks_c, seed=seed,
-                                 n_random=n_random, use_finished=use_finished)
+                                 n_random=n_random, use_finished=use_finished, descriptors=descriptors or None,
+                                 primary=primary, exact_budget=exact_budget)
     with session_scope(settings) as session:
         analysis_id = repo.create_analysis(session, repo.require_dataset(session, dataset), params).id
     submit_analysis(analysis_id, settings=settings, progress=progress, timeout=timeout)
@@ -193,11 +207,22 @@ def register(group: click.Group) -> None:
     @_hks_option
     @click.option("--seed", type=int, default=0, show_default=True)
     @click.option("--n-random", type=int, default=50, show_default=True, help="Random weight vectors (Table 5).")
+    @click.option("--descriptor", "descriptors", multiple=True,
+                  help="Descriptor NAME to audit (repeatable): HKS, WKS or an imported set. Default: HKS and WKS.")
+    @click.option("--primary", default=None,
+                  help="The descriptor that gets fingerprints, overlap, robustness, interactions, Shapley "
+                       "(default: WKS when listed, else the last --descriptor).")
+    @click.option("--exact-budget", type=float, default=None,
+                  help="Query x gallery x variant units up to which interactions and Shapley are exact "
+                       "(beyond: estimated on a seeded query sample, with standard errors). Default 4e10.")
     def analyze(name: str, use_finished: bool, out_dir: str | None, K, T, hks_c: str, seed: int,
-                n_random: int) -> None:
-        """Run the analysis of dataset NAME from the stored descriptors."""
+                n_random: int, descriptors: tuple[str, ...], primary: str | None, exact_budget: float | None) -> None:
+        """Run the analysis of dataset NAME from the stored descriptors (progress: stage and fraction)."""
+        if exact_budget is not None and exact_budget <= 0:
+            raise click.BadParameter("must be a positive number of units", param_hint="--exact-budget")
         analysis_id = analyze_dataset(name, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random,
-                                      use_finished=use_finished)
+                                      use_finished=use_finished, descriptors=list(descriptors) or None,
+                                      primary=primary, exact_budget=exact_budget)
         click.echo(f"analysis {analysis_id} done")
         if out_dir:
             click.echo(f"wrote {export_analysis(analysis_id, out_dir)}")

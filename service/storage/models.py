@@ -236,3 +236,25 @@ class ApiKey(Base):
     prefix: Mapped[str] = mapped_column(String(8))
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class AnalysisBlock(Base):
+    """One query block's result of an analysis run on the workers (or the run's input, round 0).
+
+    ``run`` is a fresh token per execution of an analysis (a redelivered analysis starts a new run and deletes
+    the old one's rows); (run, round, block) is unique, so a block delivered twice is stored -- and counted --
+    once. ``payload`` holds the engine's npz bytes, ``error`` the reason when the block failed for a real error.
+    """
+
+    __tablename__ = "analysis_blocks"
+    __table_args__ = (UniqueConstraint("run", "round", "block", name="uq_analysis_blocks_run_round_block"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    analysis_id: Mapped[int | None] = mapped_column(ForeignKey("analyses.id", ondelete="CASCADE"), index=True)
+    run: Mapped[str] = mapped_column(String(32))
+    round: Mapped[int] = mapped_column(Integer)
+    block: Mapped[int] = mapped_column(Integer)
+    payload: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)
+    error: Mapped[str | None] = mapped_column(Text)
+    worker: Mapped[str | None] = mapped_column(String(128))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
