@@ -138,10 +138,26 @@ def fig2_pr(results: Mapping[str, Any], path: Path) -> str:
 
 
 # ---- Figure 3 ---------------------------------------------------------------------------------------------------
+def primary_descriptor(results: Mapping[str, Any]) -> str:
+    """The analysis' primary descriptor (WKS for the paper's analysis and for results written before the key)."""
+    return str((results.get("descriptors") or {}).get("primary") or "WKS")
+
+
+_EXTRA_COLOURS = ("#7570b3", "#e7298a", "#66a61e", "#e6ab02", "#a6761d", "#666666")
+
+
+def _colour(desc: str, k: int) -> str:
+    return DESC_COLOURS.get(desc, _EXTRA_COLOURS[k % len(_EXTRA_COLOURS)])
+
+
 def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
-    saliency = {d: vector(results, f"saliency.{d}") for d in DESC_COLOURS if d in (results.get("saliency") or {})}
+    # One curve per analysed descriptor (HKS and WKS first, as in the paper, then any other).
+    names = list(results.get("saliency") or {})
+    names = [d for d in DESC_COLOURS if d in names] + [d for d in names if d not in DESC_COLOURS]
+    saliency = {d: vector(results, f"saliency.{d}") for d in names}
     if not saliency:
         raise MissingResult("saliency")
+    primary = primary_descriptor(results)
     groups = results.get("scale_groups") or {}
     fig = Figure(figsize=(12, 4.6), layout="constrained")
     ax_a, ax_b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.5, 1]})
@@ -150,8 +166,9 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
         ax_a.axvspan(sl.start - 0.5, sl.stop - 0.5, color=GROUP_SHADES[name], zorder=0)
         ax_a.text((sl.start + sl.stop - 1) / 2, 1.0, name, transform=ax_a.get_xaxis_transform(), ha="center",
                   va="bottom", fontsize=9, color="0.35")
-    for desc, s in saliency.items():
-        ax_a.plot(np.arange(s.size), s, marker="o", ms=3.5, lw=1.6, color=DESC_COLOURS[desc], label=desc)
+    for k, (desc, s) in enumerate(saliency.items()):
+        ax_a.plot(np.arange(s.size), s, marker="o", ms=3.5, lw=2.2 if desc == primary else 1.6,
+                  color=_colour(desc, k), label=f"{desc} (primary)" if desc == primary and len(saliency) > 1 else desc)
     ax_a.axhline(0, color="0.2", lw=0.8)
     ax_a.set(xlim=(-0.5, T - 0.5), xlabel="Scale index i", ylabel="Saliency s_i = mAP_full - mAP_mask_i")
     ax_a.set_title("(a) Scale saliency", pad=16)
@@ -161,16 +178,19 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
     x = np.arange(len(paper.GROUPS))
     width = 0.38
     drew_bars = False
-    for k, desc in enumerate(DESC_COLOURS):
+    bar_descs = [d for d in saliency if isinstance(groups.get(d), Mapping)]
+    width = 0.76 / max(1, len(bar_descs))
+    for k, desc in enumerate(bar_descs):
         try:
             measured = np.array([number(groups, f"{desc}.{g}.mAP") for g in paper.GROUPS])
         except MissingResult:
             continue
-        offset = (k - 0.5) * width
-        ax_b.bar(x + offset, measured, width, color=DESC_COLOURS[desc], label=f"{desc} (measured)")
-        ref = [paper.SCALE_GROUPS[desc][g]["mAP"] for g in paper.GROUPS]
-        ax_b.scatter(x + offset, ref, marker="D", s=28, facecolor="white", edgecolor="black", zorder=3,
-                     label="paper" if k == 0 else None)
+        offset = (k - (len(bar_descs) - 1) / 2) * width
+        ax_b.bar(x + offset, measured, width, color=_colour(desc, k), label=f"{desc} (measured)")
+        if desc in paper.SCALE_GROUPS:
+            ref = [paper.SCALE_GROUPS[desc][g]["mAP"] for g in paper.GROUPS]
+            ax_b.scatter(x + offset, ref, marker="D", s=28, facecolor="white", edgecolor="black", zorder=3,
+                         label="paper" if k == 0 else None)
         drew_bars = True
     ax_b.set_xticks(x, [f"{g} only" if g != "full" else "full" for g in paper.GROUPS])
     ax_b.set(ylim=(0, 1.05), ylabel="mAP")
@@ -180,16 +200,18 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
     else:
         ax_b.text(0.5, 0.5, "no scale_groups in results", ha="center", va="center", transform=ax_b.transAxes)
     ax_b.grid(alpha=0.3, axis="y")
-    fig.suptitle("Fig. 3: frequency-scale saliency")
+    fig.suptitle("Fig. 3: frequency-scale saliency" + (f" (primary: {primary})" if len(saliency) > 1
+                                                         and primary != "WKS" else ""))
     _save(fig, path)
     return "" if drew_bars else " Panel (b) is empty: the results have no `scale_groups`."
 
 
 # ---- Figure 4 ---------------------------------------------------------------------------------------------------
 def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
-    prints = lookup(results, "fingerprints.WKS")
+    P = primary_descriptor(results)
+    prints = (results.get("fingerprints") or {}).get(P)
     if not isinstance(prints, Mapping) or not prints:
-        raise MissingResult("fingerprints.WKS")
+        raise MissingResult(f"fingerprints.{P}")
     try:
         ranked = [c for c in class_order(results) if c in prints]
     except MissingResult:
@@ -202,7 +224,7 @@ def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
     per_class = results.get("per_class") or {}
 
     def label(c: str) -> str:
-        wks = (per_class.get(c) or {}).get("WKS")
+        wks = (per_class.get(c) or {}).get(P)
         return f"{c} ({float(wks):.2f})" if wks is not None else c
 
     n, T = F.shape
@@ -211,8 +233,8 @@ def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
     vmax = float(np.abs(F).max()) or 1.0  # symmetric limits keep 0 at the colormap's centre
     im = ax_a.imshow(F, aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest")
     ax_a.set_yticks(np.arange(n), [label(c) for c in order])
-    ax_a.set(xlabel="Scale index i", ylabel="Class (WKS mAP), hardest at top",
-             title="(a) WKS class fingerprints F_c(i)")
+    ax_a.set(xlabel="Scale index i", ylabel=f"Class ({P} mAP), hardest at top",
+             title=f"(a) {P} class fingerprints F_c(i)")
     cbar = fig.colorbar(im, ax=ax_a, fraction=0.05, pad=0.02)
     cbar.set_label("mean per-query AP drop")
 
@@ -228,7 +250,7 @@ def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
              title=f"(b) The {k} hardest and {k} easiest classes")
     ax_b.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     ax_b.grid(alpha=0.3)
-    fig.suptitle("Fig. 4: WKS class spectral fingerprints")
+    fig.suptitle(f"Fig. 4: {P} class spectral fingerprints")
     _save(fig, path)
     return ""
 

@@ -87,10 +87,33 @@ def header(results: Mapping[str, Any]) -> list[str]:
             "Paper setup: SHREC'11, 600 shapes, 30 classes, K = 100, T = 32, leave-one-out retrieval.",
             "",
         ]
+    desc = results.get("descriptors")
+    if isinstance(desc, Mapping) and desc.get("analysed"):
+        scales = desc.get("n_scales") or {}
+        listed = ", ".join(f"{d} ({scales[d]} scales)" if d in scales else str(d) for d in desc["analysed"])
+        lines += [f"**Descriptors analysed:** {listed}. **Primary:** {desc.get('primary')} (fingerprints, overlap, "
+                  "robustness, per-class, interactions and Shapley are computed for the primary one).", ""]
     notes = results.get("notes") or []
     if notes:
         lines += ["## Notes from the analysis", "", *[f"- {n}" for n in notes], ""]
     return lines
+
+
+def _primary(results: Mapping[str, Any]) -> str:
+    return str((results.get("descriptors") or {}).get("primary") or "WKS")
+
+
+def _analysed(results: Mapping[str, Any]) -> list[str]:
+    return [str(d) for d in ((results.get("descriptors") or {}).get("analysed") or ("HKS", "WKS"))]
+
+
+def estimate_note(results: Mapping[str, Any], key: str, se: Any = None) -> str:
+    """"estimated from n of N queries, +- SE" when ``key`` (e.g. ``shapley.WKS``) was estimated, else ""."""
+    est = (results.get("estimates") or {}).get(key)
+    if not isinstance(est, Mapping):
+        return ""
+    text = f"estimated from {est.get('n_queries')} of {est.get('N')} queries"
+    return text + (f", ± {fmt(se, 4)}" if se is not None else "")
 
 
 def claims_section(verdicts: Sequence[Verdict]) -> list[str]:
@@ -184,17 +207,19 @@ def table3_scale_groups(results: Mapping[str, Any]) -> list[str]:
     groups = lookup(results, "scale_groups")
     if not isinstance(groups, Mapping) or not groups:
         raise MissingResult("scale_groups")
-    T = _n_scales(results)
-    slices = group_slices(T) if T and T >= 3 else {}
     rows = []
-    for desc in ("HKS", "WKS"):
+    for desc in [d for d in _analysed(results) if d in groups] or ["HKS", "WKS"]:
+        sal = (results.get("saliency") or {}).get(desc)
+        T = len(sal) if sal is not None and desc not in ("HKS", "WKS") else _n_scales(results)
+        slices = group_slices(T) if T and T >= 3 else {}
         for g in paper.GROUPS:
             m = (groups.get(desc) or {}).get(g) or {}
             sl = slices.get(g)
             span = f"{sl.start}–{sl.stop - 1}" if sl else (f"0–{T - 1}" if T and g == "full" else "")
             row: list[Any] = [desc, g, span]
+            ref = paper.SCALE_GROUPS.get(desc, {}).get(g, {})
             for metric in paper.METRICS:
-                row += [_opt(m, metric), _paper(paper.SCALE_GROUPS[desc][g][metric])]
+                row += [_opt(m, metric), _paper(ref.get(metric)) if ref else NO_PAPER]
             rows.append(row)
     return [
         "## Table 3: scale-group ablation (only the named scales kept)",
@@ -288,22 +313,23 @@ def table5_robustness(results: Mapping[str, Any]) -> list[str]:
             return "n/a"
         return fmt(rnd[mean_key]) + (f" ± {fmt(rnd[std_key])}" if std_key in rnd else "")
 
+    P = _primary(results)
     rows = [
-        ("WKS unweighted", _opt(rob.get("unweighted"), "mAP"), fmt(p["unweighted"]["mAP"]),
+        (f"{P} unweighted", _opt(rob.get("unweighted"), "mAP"), fmt(p["unweighted"]["mAP"]),
          _opt(rob.get("unweighted"), "hard5_mAP"), fmt(p["unweighted"]["hard5_mAP"])),
-        ("WKS random-weighted", pm("mAP_mean", "mAP_std"), f"{fmt(p['random']['mAP_mean'])} ± "
+        (f"{P} random-weighted", pm("mAP_mean", "mAP_std"), f"{fmt(p['random']['mAP_mean'])} ± "
          f"{fmt(p['random']['mAP_std'])}", pm("hard5_mean", "hard5_std"),
          f"{fmt(p['random']['hard5_mean'])} ± {fmt(p['random']['hard5_std'])}"),
-        ("WKS cross-fold weighted", _opt(rob.get("cross_fold"), "mAP"), fmt(p["cross_fold"]["mAP"]),
+        (f"{P} cross-fold weighted", _opt(rob.get("cross_fold"), "mAP"), fmt(p["cross_fold"]["mAP"]),
          _opt(rob.get("cross_fold"), "hard5_mAP"), fmt(p["cross_fold"]["hard5_mAP"])),
-        ("WKS saliency-weighted", _opt(rob.get("saliency_weighted"), "mAP"), fmt(p["saliency_weighted"]["mAP"]),
+        (f"{P} saliency-weighted", _opt(rob.get("saliency_weighted"), "mAP"), fmt(p["saliency_weighted"]["mAP"]),
          _opt(rob.get("saliency_weighted"), "hard5_mAP"), fmt(p["saliency_weighted"]["hard5_mAP"])),
     ]
     if isinstance(rob.get("held_out"), Mapping):
-        rows.append(("WKS held-out weighted (beyond the paper)", _opt(rob["held_out"], "mAP"), NO_PAPER,
+        rows.append((f"{P} held-out weighted (beyond the paper)", _opt(rob["held_out"], "mAP"), NO_PAPER,
                      _opt(rob["held_out"], "hard5_mAP"), NO_PAPER))
     lines = [
-        "## Table 5: robustness of saliency-weighted WKS",
+        f"## Table 5: robustness of saliency-weighted {P}",
         "",
         *table(("Method", "Overall mAP", "paper", "Hard-5 mAP", "paper"), rows),
         "",
@@ -426,11 +452,15 @@ def _shapley_lines(results: Mapping[str, Any], desc: str, doc: Mapping[str, Any]
         rows.append((g, f"{sl.start}–{sl.stop - 1}", fmt(phi[sl].sum(), 4, signed=True),
                      fmt(float(np.sqrt(np.nansum(se[sl] ** 2))), 4),
                      fmt(sal[sl].sum(), 4, signed=True) if sal is not None else "n/a"))
+    est = (results.get("estimates") or {}).get(f"shapley.{desc}")
+    if isinstance(est, Mapping) and est.get("values") is not None:
+        se = np.asarray(est["values"], dtype=float)  # permutation and query-sampling error together
     order = np.argsort(-phi, kind="stable")
     top = ", ".join(f"{i} ({fmt(phi[i], 4, signed=True)} ± {fmt(se[i], 4)})" for i in order[:3])
     low = ", ".join(f"{i} ({fmt(phi[i], 4, signed=True)} ± {fmt(se[i], 4)})" for i in order[::-1][:3])
+    note = estimate_note(results, f"shapley.{desc}")
     lines = [f"**Shapley values of the {desc} scales for mAP** ({doc.get('n_permutations', '?')} sampled "
-             "permutations):", "",
+             f"permutations{'; ' + note + ', ± the s.e. shown' if note else ''}):", "",
              *table(("Scale group", "Scales", "sum of Shapley values", "its s.e.", "sum of saliency s_i"), rows,
                     "llrrr"), "",
              f"Largest: scales {top}. Smallest: scales {low}."]
@@ -442,11 +472,15 @@ def _shapley_lines(results: Mapping[str, Any], desc: str, doc: Mapping[str, Any]
     return lines + [""]
 
 
-def _interaction_lines(desc: str, doc: Mapping[str, Any]) -> list[str]:
-    """The strongest pairwise-masking interactions of one descriptor."""
-    rows = [(e["i"], e["j"], fmt(e["interaction"], 4, signed=True)) for e in doc["strongest"]]
+def _interaction_lines(desc: str, doc: Mapping[str, Any], results: Mapping[str, Any] | None = None) -> list[str]:
+    """The strongest pairwise-masking interactions of one descriptor (with their error bars when estimated)."""
+    est = ((results or {}).get("estimates") or {}).get(f"interactions.{desc}")
+    se = np.asarray(est["matrix"], dtype=float) if isinstance(est, Mapping) and est.get("matrix") else None
+    rows = [(e["i"], e["j"], fmt(e["interaction"], 4, signed=True)
+             + (f" ± {fmt(se[e['i'], e['j']], 4)}" if se is not None else "")) for e in doc["strongest"]]
+    note = estimate_note(results or {}, f"interactions.{desc}")
     lines = [f"**Pairwise masking interactions of the {desc} scales** (I_ij = drop(i, j) - drop(i) - drop(j); "
-             f"{doc.get('n_pairs', '?')} pairs), strongest first:", "",
+             f"{doc.get('n_pairs', '?')} pairs{'; ' + note + ', ± SE' if note else ''}), strongest first:", "",
              *table(("scale i", "scale j", "I_ij"), rows, "rrr"), ""]
     matrix = doc.get("matrix")
     if matrix is not None:
@@ -474,7 +508,7 @@ def beyond_the_paper(results: Mapping[str, Any]) -> list[str]:
                     lines += _shapley_lines(results, str(desc), doc)
                     continue
                 if key == "interactions" and isinstance(doc, Mapping) and "strongest" in doc:
-                    lines += _interaction_lines(str(desc), doc)
+                    lines += _interaction_lines(str(desc), doc, results)
                     continue
             except (KeyError, TypeError, ValueError):
                 pass  # an unexpected layout: fall back to the generic summary below
