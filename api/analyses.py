@@ -76,12 +76,14 @@ def start_analysis(body, dataset_id: int):
 
 
 def _require_descriptors(session, dataset_id: int, names: list[str]) -> None:
-    """422 naming the descriptors the dataset does not have (HKS / WKS are always computed)."""
+    """422 naming the imported descriptors the dataset does not have (built-in families are always there)."""
     from sqlalchemy import select
 
     from service.storage.models import DescriptorSet
 
-    imported = [n for n in names if n not in ("HKS", "WKS")]
+    from service.descriptor_files import RESERVED_NAMES
+
+    imported = [n for n in names if n not in RESERVED_NAMES]
     if not imported:
         return
     have = set(session.scalars(select(DescriptorSet.name).where(DescriptorSet.dataset_id == dataset_id,

@@ -331,32 +331,44 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
 
 
 def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, Any]):
-    """The descriptor matrices an analysis needs, in ONE query (every matrix in the same row order), and the
-    scale maps of the imported ones (``descriptor_sets``)."""
-    from sqlalchemy import select
-
-    from service.storage.models import DescriptorSet
+    """The descriptor matrices an analysis needs, every one in the same row order (mesh position), and the scale
+    maps of the non-HKS/WKS ones. HKS and WKS (and the sensitivity grid) come in ONE query; any other NAME (an
+    imported set, SIHKS, ShapeDNA) through ``repository.load_descriptor_set_matrix``; rows are the shapes that
+    have every requested descriptor."""
+    import numpy as np
 
     names = params.get("descriptors") or ["HKS", "WKS"]
     builtin = [n for n in names if n in ("HKS", "WKS")]
-    imported = [n for n in names if n not in ("HKS", "WKS")]
+    others = [n for n in names if n not in ("HKS", "WKS")]
     keys = list(descriptor_keys(descriptor_grid(params["K"], params["T"]), params["hks_c"])) if builtin else []
-    scales: dict[str, Any] = {}
-    if imported:
-        sets = {s.name: s for s in session.scalars(select(DescriptorSet).where(
-            DescriptorSet.dataset_id == dataset_id, DescriptorSet.name.in_(imported)))}
-        missing = [n for n in imported if n not in sets]
-        if missing:
-            raise AnalysisError(f"dataset {dataset_name!r} has no descriptor {', '.join(map(repr, missing))} "
-                                "(import it with `scalescope descriptors import`, or use HKS / WKS)")
-        import numpy as np
-
-        scales = {n: np.asarray(sets[n].scales, dtype=np.int64) for n in imported}
-    bulk = repo.load_descriptor_matrices(session, dataset_id, keys + imported)  # ONE query
-    if len(bulk.mesh_ids) == 0:
+    bulk = repo.load_descriptor_matrices(session, dataset_id, keys) if keys else None
+    sets = {}
+    for name in others:
+        try:
+            sets[name] = repo.load_descriptor_set_matrix(session, dataset_id, name, K=params["K"], T=params["T"],
+                                                         hks_c=params["hks_c"])
+        except repo.NotFoundError as exc:
+            raise AnalysisError(f"dataset {dataset_name!r}: {exc.detail}") from exc
+    if bulk is None:  # only named sets: the first one's rows, intersected below
+        first = sets[others[0]]
+        bulk = repo.DescriptorMatrices(mesh_ids=[int(i) for i in first.mesh_ids], names=list(first.names),
+                                       labels=list(first.labels), positions=[int(p) for p in first.positions],
+                                       matrices={})
+    keep = np.asarray(bulk.mesh_ids, dtype=np.int64)
+    for m in sets.values():
+        keep = keep[np.isin(keep, m.mesh_ids)]
+    if keep.size == 0:
         raise AnalysisError(f"dataset {dataset_name!r} has no finished shape with descriptors "
-                            f"{(keys + imported)[0]!r}...")
-    return bulk, scales
+                            f"{', '.join(keys[:1] + others)}...")
+    rows = np.flatnonzero(np.isin(np.asarray(bulk.mesh_ids, dtype=np.int64), keep))
+    matrices = {k: v[rows] for k, v in bulk.matrices.items()}
+    for name, m in sets.items():
+        at = {int(i): j for j, i in enumerate(m.mesh_ids)}
+        matrices[name] = np.asarray(m.X)[[at[int(i)] for i in keep]]
+    out = repo.DescriptorMatrices(mesh_ids=[int(i) for i in keep], names=[bulk.names[r] for r in rows],
+                                  labels=[bulk.labels[r] for r in rows], positions=[bulk.positions[r] for r in rows],
+                                  matrices=matrices)
+    return out, {name: np.asarray(m.scales, dtype=np.int64) for name, m in sets.items()}
 
 
 def _analysis_runner(settings: Settings, analysis_id: int):

@@ -395,17 +395,19 @@ def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w
     ap_cf = np.stack([red2.ap[f"{P}/crossfold/{f}"] for f in range(len(fold_w))])
     cf = cross_fold(ap_cf, scored, labels, hard5)
     per_query["cross_fold"] = np.where(scored, ap_cf.mean(axis=0), np.nan)
-    ho_parts, ho_sum, ho_n = [], np.zeros(len(codes)), np.zeros(len(codes))
+    # held_out per query: its weighted AP in every fold that scores it, each divided by that fold's number of
+    # scored queries, times (scored queries / folds): so that its nanmean IS the reported mean of fold means.
+    ho_parts, ho_sum, ho_any = [], np.zeros(len(codes)), np.zeros(len(codes), dtype=bool)
     for f in range(len(fold_w)):
         outside = np.flatnonzero(folds != f)
         ap_u, ap_wf = red2.ap[f"heldout{f}/full"][outside], red2.ap[f"heldout{f}/weighted"][outside]
         ho_parts.append((outside, ap_u, ap_wf))
         ok = np.isfinite(ap_wf)
-        ho_sum[outside[ok]] += ap_wf[ok]
-        ho_n[outside[ok]] += 1
+        if ok.any():
+            ho_sum[outside[ok]] += ap_wf[ok] / ok.sum()
+            ho_any[outside[ok]] = True
     ho = held_out(ho_parts, labels, hard5)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        per_query["held_out"] = np.where(ho_n > 0, ho_sum / np.maximum(ho_n, 1), np.nan)
+    per_query["held_out"] = np.where(ho_any, ho_sum * ho_any.sum() / len(fold_w), np.nan)
     gains = [(per_w[c] - per_p[c], per_p[c]) for c in per_p if per_p[c] is not None and per_w[c] is not None]
     if len(gains) >= 3 and np.ptp([g[0] for g in gains]) > 0 and np.ptp([g[1] for g in gains]) > 0:
         res = stats.spearmanr([g[0] for g in gains], [g[1] for g in gains])
