@@ -228,7 +228,7 @@ class AnalysisCreate(ma.Schema):
                                                      "last one)"})
     exact_budget = fields.Float(load_default=None, validate=validate.Range(min=1.0),
                                 metadata={"description": "query x gallery x variant units up to which interactions "
-                                                         "and Shapley are exact (default 4e10)"})
+                                                         "and Shapley are exact (default 2e10)"})
 
 
 class Analysis(ma.Schema):

@@ -52,8 +52,9 @@ WEIGHTED = "WKS saliency-weighted"  # the default primary's weighted entry; "<pr
 DEFAULT_DESCRIPTORS = ("HKS", "WKS")
 DEFAULT_PRIMARY = "WKS"
 # Interactions and Shapley are exact up to this many query x gallery x variant units each, estimated on a seeded
-# sample of queries above it (bench/analysis_scale.py: the rest of the suite at N = 20,000 is ~6e10 units).
-DEFAULT_EXACT_BUDGET = 40_000_000_000
+# sample of queries above it. Measured (bench/analysis_scale.py): ~6e7 units per CPU second; the rest of the suite
+# at N = 20,000 is ~4e10 units, so 2e10 per study keeps the whole suite near 1,400 CPU seconds there.
+DEFAULT_EXACT_BUDGET = 20_000_000_000
 Progress = Callable[[str, float], None]
 
 

@@ -214,7 +214,7 @@ def register(group: click.Group) -> None:
                        "(default: WKS when listed, else the last --descriptor).")
     @click.option("--exact-budget", type=float, default=None,
                   help="Query x gallery x variant units up to which interactions and Shapley are exact "
-                       "(beyond: estimated on a seeded query sample, with standard errors). Default 4e10.")
+                       "(beyond: estimated on a seeded query sample, with standard errors). Default 2e10.")
     def analyze(name: str, use_finished: bool, out_dir: str | None, K, T, hks_c: str, seed: int,
                 n_random: int, descriptors: tuple[str, ...], primary: str | None, exact_budget: float | None) -> None:
         """Run the analysis of dataset NAME from the stored descriptors (progress: stage and fraction)."""
