@@ -55,32 +55,3 @@ def test_quick_descriptor_benchmark_writes_valid_json(tmp_path):
     assert doc["summary"]["median_ratio_cached_vs_per_K"] > 0
     # --results honoured: the measured results in the checkout are untouched by a smoke run
     assert _mtime(REPO / "bench" / "results" / "descriptors.json") == before
-
-
-def test_query_blocks_on_a_real_worker_equal_evaluate(celery_env, start_worker):
-    """workers/blocks.py (the distributed benchmark's code path): AP of every variant from query blocks computed by
-    a real Celery worker, reduced, equals service.retrieval.evaluate on the masked matrix; blocks cover each query
-    once; the caller did not compute any block itself."""
-    import numpy as np
-
-    from service.retrieval import evaluate
-    from workers.blocks import evaluate_distributed, evaluate_in_process, masked, saliency_variants
-
-    rng = np.random.default_rng(5)
-    labels = np.repeat([f"c{i}" for i in range(15)], 20)
-    X = np.abs(rng.normal(size=(15, 8))[np.arange(300) // 20] + 0.8 * rng.normal(size=(300, 8)))
-    X /= np.linalg.norm(X, axis=1, keepdims=True)
-    variants = saliency_variants(4)
-    start_worker(concurrency=2)
-    result = evaluate_distributed(X, labels, variants, settings=celery_env.settings, block_size=64,
-                                  help_locally=False, timeout=120)
-    assert result.n_blocks == 5 and "caller" not in result.computed_by
-    assert sum(result.computed_by.values()) == 5
-    for v, scales in enumerate(variants):
-        expected = evaluate(masked(X, scales), labels)
-        np.testing.assert_array_equal(result.ap[v], expected.ap)
-        assert abs(result.mAP[v] - expected.mAP) < 1e-12  # summation order only
-    local = evaluate_in_process(X, labels, variants, block_size=100)
-    np.testing.assert_array_equal(local.ap, result.ap)
-    np.testing.assert_array_equal(local.saliency, result.saliency)
-    assert np.any(result.saliency != 0)

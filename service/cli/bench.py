@@ -29,8 +29,9 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str], str, bool]] = {
     "eigen": ("eigen.py", [], ["--meshes", "1", "--repeats", "1"], "eigen.json", False),
     "descriptors": ("descriptors.py", [], ["--quick"], "descriptors.json", True),
     "analysis": ("analysis.py", [], ["--sizes", "2000", "--repeats", "1"], "analysis.json", True),
-    # T = 16 (17 rankings) and 2 alternating runs keep it to ~4 minutes on 2 shared cores
-    "distributed": ("distributed.py", ["--T", "16", "--repeats", "2"], ["--quick"], "distributed.json", True),
+    # the whole suite on real Celery workers (1 and 2 processes) at 2k/10k/20k shapes: hours on 2 shared cores
+    "distributed": ("analysis_scale.py", [], ["--sizes", "600", "--workers", "1", "2"], "analysis_scale.json",
+                    True),
     "whole-job": ("whole_job.py", [], ["--quick"], "whole_job.json", True),
     "service": ("service_throughput.py", [], ["--quick"], "service_throughput.json", True),
 }
@@ -118,7 +119,7 @@ def register(group: click.Group) -> None:
         eigen        eigen stage vs pyFM and LaPy (FAUST-5k + a 20k mesh)
         descriptors  18 descriptor sets from cached eigenpairs vs one solve per K
         analysis     analysis suite at 600 and evaluate() at 2k/10k/20k
-        distributed  query blocks over 1 and 2 Celery worker processes (10,000 shapes)
+        distributed  the whole analysis suite on 1 and 2 Celery worker processes (2k-20k shapes)
         whole-job    scalescope reproduce faust-5k vs a plain NumPy/SciPy script
         service      meshes/s through API + 2 workers; neighbours latency at 600 and 100,000 shapes
         """
