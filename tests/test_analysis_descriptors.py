@@ -14,6 +14,7 @@ from click.testing import CliRunner
 from service.analysis.suite import run_suite
 from service.cli import cli
 from service.retrieval import evaluate
+from tests.api_fixtures import api_key, api_settings, app, auth, client, make_app  # noqa: F401 - fixtures
 from tests.test_analysis_data import make_collection
 
 N_CLASSES, PER_CLASS = 6, 8
@@ -120,3 +121,39 @@ def test_every_reported_mean_is_the_nanmean_of_its_per_query_vector():
             assert near(row["WKS_delta"], np.nanmean(pq[key]) - base)
     assert all(v.shape == (len(coll),) and v.dtype == np.float64 for v in pq.values())
     assert suite.codes.shape == (len(coll),)
+
+
+@pytest.mark.services
+def test_analyses_endpoint_takes_descriptors_and_primary(files, client, auth, start_worker):
+    from tests.api_fixtures import new_dataset
+    from tests.faultkit import wait_until
+
+    paths, truth, labels = files
+    dataset_id = new_dataset(client, auth, "desc")
+    form = {"file": (io.BytesIO(paths["MINE"].read_bytes()), "MINE.npz"), "name": "MINE"}
+    assert client.post(f"/api/v1/datasets/{dataset_id}/descriptors", data=form, headers=auth,
+                       content_type="multipart/form-data").status_code == 201
+    url = f"/api/v1/datasets/{dataset_id}/analyses"
+    bad = client.post(url, json={"descriptors": ["MINE", "NOPE"]}, headers=auth)
+    assert bad.status_code == 422 and bad.get_json()["code"] == "descriptor_not_found" and "NOPE" in bad.get_json()["detail"]
+    bad = client.post(url, json={"descriptors": ["MINE"], "primary": "WKS"}, headers=auth)
+    assert bad.status_code == 422 and bad.get_json()["code"] == "invalid_parameters"
+    response = client.post(url, json={"descriptors": ["MINE"], "primary": "MINE", "n_random": 3}, headers=auth)
+    assert response.status_code == 202
+    location = response.headers["Location"]
+    start_worker(concurrency=1)
+    seen = []
+
+    def ended():
+        doc = client.get(location).get_json()
+        seen.append((doc["stage"], doc["progress"]))
+        return doc if doc["status"] in ("done", "failed") else None
+
+    analysis = wait_until(ended, timeout=240, what="analysis", interval=0.2)
+    assert analysis["status"] == "done", analysis["error"]
+    assert analysis["parameters"]["descriptors"] == ["MINE"] and analysis["parameters"]["primary"] == "MINE"
+    results = client.get(f"{location}/results").get_json()
+    X, scales = truth["MINE"]
+    assert results["retrieval"]["MINE"]["mAP"] == pytest.approx(evaluate(X, labels).mAP, abs=1e-12)
+    assert len(results["saliency"]["MINE"]) == 6 and results["descriptors"]["primary"] == "MINE"
+    assert set(results["fingerprints"]) == {"MINE"} and results["estimates"] == {}
