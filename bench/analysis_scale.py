@@ -160,8 +160,9 @@ def main() -> None:
             path = tmp / f"synth-{n}.npz"
             synthetic_npz(n, path)
             t0 = time.perf_counter()
-            res = subprocess.run([str(Path(sys.executable).parent / "scalescope"), "descriptors", "import", f"synth{n}", str(path),
-                                  "--name", "SYNTH"], env=env, cwd=ROOT, capture_output=True, text=True)
+            res = subprocess.run([str(Path(sys.executable).parent / "scalescope"), "descriptors", "import",
+                                  f"synth{n}", str(path), "--name", "SYNTH"], env=env, cwd=ROOT,
+                                 capture_output=True, text=True)
             if res.returncode:
                 raise RuntimeError(res.stdout + res.stderr)
             import_s = time.perf_counter() - t0

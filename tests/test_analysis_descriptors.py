@@ -135,7 +135,8 @@ def test_analyses_endpoint_takes_descriptors_and_primary(files, client, auth, st
                        content_type="multipart/form-data").status_code == 201
     url = f"/api/v1/datasets/{dataset_id}/analyses"
     bad = client.post(url, json={"descriptors": ["MINE", "NOPE"]}, headers=auth)
-    assert bad.status_code == 422 and bad.get_json()["code"] == "descriptor_not_found" and "NOPE" in bad.get_json()["detail"]
+    assert bad.status_code == 422 and bad.get_json()["code"] == "descriptor_not_found"
+    assert "NOPE" in bad.get_json()["detail"]
     bad = client.post(url, json={"descriptors": ["MINE"], "primary": "WKS"}, headers=auth)
     assert bad.status_code == 422 and bad.get_json()["code"] == "invalid_parameters"
     response = client.post(url, json={"descriptors": ["MINE"], "primary": "MINE", "n_random": 3}, headers=auth)
