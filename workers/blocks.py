@@ -84,6 +84,16 @@ def _load_round(settings: Settings, run: str, round_: int) -> dict[int, bytes]:
                                     .where(AnalysisBlock.run == run, AnalysisBlock.round == round_)).all())
 
 
+def _iter_round(settings: Settings, run: str, round_: int, n: int):
+    from sqlalchemy import select
+
+    for b in range(n):
+        with session_scope(settings) as session:
+            data = session.scalar(select(AnalysisBlock.payload).where(
+                AnalysisBlock.run == run, AnalysisBlock.round == round_, AnalysisBlock.block == b))
+        yield decode_block(data)
+
+
 def delete_runs(settings: Settings, analysis_id: int) -> None:
     """Drop every block row of an analysis (its earlier runs, or this run once reduced)."""
     from sqlalchemy import delete
@@ -197,8 +207,7 @@ class CeleryRunner:
                     self.computed_by["caller"] = self.computed_by.get("caller", 0) + 1
             else:
                 time.sleep(POLL_SECONDS)
-        payloads = _load_round(self.settings, self.run_id, r)
-        return [decode_block(payloads[b]) for b in range(n)]
+        return _iter_round(self.settings, self.run_id, r, n)  # one payload in memory at a time
 
 
 def worker_counts(settings: Settings, run: str) -> dict[str, int]:

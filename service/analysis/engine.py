@@ -396,45 +396,75 @@ def _pool_block(task: Mapping[str, Any]) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------------------ reduction
 
 
+class Vectors(Mapping):
+    """Per-query vectors by row name, stored as the (rows, values) pieces the blocks returned; ``vectors[name]``
+    is the dense (N,) (or (N, L)) array, NaN where no block covered a query. Rows that only a few queries have
+    (a Shapley coalition is scored on one query block) so cost their pieces, not N floats each."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self._pieces: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+
+    def add(self, name: str, rows: np.ndarray, values: np.ndarray) -> None:
+        self._pieces.setdefault(name, []).append((rows, np.asarray(values)))
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        pieces = self._pieces[name]
+        out = np.full((self.n,) + pieces[0][1].shape[1:], np.nan)
+        for rows, values in pieces:
+            out[rows] = values
+        return out
+
+    def __iter__(self):
+        return iter(self._pieces)
+
+    def __len__(self) -> int:
+        return len(self._pieces)
+
+    def coverage(self, name: str) -> np.ndarray:
+        seen = np.zeros(self.n, dtype=np.int64)
+        for rows, _ in self._pieces[name]:
+            np.add.at(seen, rows, 1)
+        return seen
+
+
 class Reduced:
     """Per-query vectors (N,) of every row name of a round, NaN where a query was not in any block."""
 
     def __init__(self, n: int):
         self.n = n
-        self.ap: dict[str, np.ndarray] = {}
-        self.p5: dict[str, np.ndarray] = {}
-        self.top1: dict[str, np.ndarray] = {}
-        self.pr: dict[str, np.ndarray] = {}  # (N, L) per-query PR
+        self.ap = Vectors(n)
+        self.p5 = Vectors(n)
+        self.top1 = Vectors(n)
+        self.pr = Vectors(n)  # (N, L) per-query PR
         self.pr_sum: dict[str, list] = {}  # gemm variants: [sum (L,), n]
         self.tier: np.ndarray | None = None
-        self._covered: dict[str, np.ndarray] = {}
 
     def add(self, result: Mapping[str, Any]) -> None:
         rows = np.asarray(result["rows"], dtype=np.int64)
         for part, store in (("ap", self.ap), ("p5", self.p5), ("top1", self.top1)):
             for r, vec in result[part].items():
-                store.setdefault(r, np.full(self.n, np.nan))[rows] = vec
-                if part == "ap":
-                    seen = self._covered.setdefault(r, np.zeros(self.n, dtype=np.int64))
-                    seen[rows] += 1
+                store.add(r, rows, vec)
         for r, val in result["pr"].items():
             if isinstance(val, dict):
                 acc = self.pr_sum.setdefault(r, [np.zeros(np.asarray(val["sum"]).shape), 0])
                 acc[0] = acc[0] + val["sum"]
                 acc[1] += int(val["n"])
             else:
-                self.pr.setdefault(r, np.full((self.n, np.asarray(val).shape[1]), np.nan))[rows] = val
+                self.pr.add(r, rows, val)
         if result.get("tier") is not None:
             self.tier = result["tier"] if self.tier is None else _merge_tiers([self.tier, result["tier"]])
 
     def check_once(self) -> None:
         """Every row name covered each query at most once (a block counted twice would be a bug)."""
-        for r, seen in self._covered.items():
+        for r in self.ap:
+            seen = self.ap.coverage(r)
             if seen.max(initial=0) > 1:
                 raise AnalysisError(f"per-query rows {r!r}: {int((seen > 1).sum())} queries were counted twice")
 
 
 def reduce_round(n: int, results: Iterable[Mapping[str, Any]]) -> Reduced:
+    """Reduce a round's block results (any iterable: a runner may load them one at a time)."""
     red = Reduced(n)
     for res in results:
         red.add(res)

@@ -16,6 +16,7 @@ error over the sampled queries of their per-query contribution (finite-populatio
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -55,7 +56,7 @@ def variant_name(p: int) -> str:
     return f"shapley/{p}"
 
 
-def shapley(pl: ShapleyPlan, prefix_ap: dict[str, np.ndarray], ap_full: np.ndarray, ap_none: np.ndarray,
+def shapley(pl: ShapleyPlan, prefix_ap: Mapping[str, np.ndarray], ap_full: np.ndarray, ap_none: np.ndarray,
             scored: np.ndarray) -> tuple[dict[str, Any], dict | None]:
     """Shapley values (S,) with standard errors and the efficiency check, from the per-query APs of every
     coalition prefix (``prefix_ap["shapley/p/k"]`` (N,), prefixes k = 0..S-2) and of the full / empty ones."""

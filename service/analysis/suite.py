@@ -338,7 +338,7 @@ def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w
     pr_curves: dict[str, Any] = {}
     ap_full = {}
     for name in names:
-        key = f"{name}/full"
+        key = f"{name}/full"  # (Vectors build a dense array per access: read each once)
         retrieval[name] = _metrics(red1, key, scored)
         ap_full[name] = red1.ap[key]
         pr_curves[name] = _pr(red1, key, scored)
@@ -459,8 +459,7 @@ def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w
         notes.append(f"interactions: estimated from {inter_rows.size} of {n_scored} queries (exact budget)")
     shap: dict[str, Any] = {}
     if shap_plan is not None:
-        prefix = {k: v for k, v in red1.ap.items() if k.startswith("shapley/")}
-        shap[P], shap_est = shapley_mod.shapley(shap_plan, prefix, ap_full[P], red1.ap[f"{P}/zero"], scored)
+        shap[P], shap_est = shapley_mod.shapley(shap_plan, red1.ap, ap_full[P], red1.ap[f"{P}/zero"], scored)
         if shap_est is not None:
             estimates[f"shapley.{P}"] = shap_est
             notes.append(f"shapley: estimated from {shap_est['n_queries']} of {n_scored} queries (exact budget)")
