@@ -36,7 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-REDIS_URL = os.environ.get("SCALESCOPE_BENCH_REDIS", "redis://127.0.0.1:6379/15")
+REDIS_URL = os.environ.get("SCALESCOPE_BENCH_REDIS")  # default: a private redis-server started here
 PG_ADMIN = os.environ.get("SCALESCOPE_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
 
 
@@ -128,6 +128,21 @@ def main() -> None:
 
     from sqlalchemy import create_engine, text
 
+    # A private Redis: kombu's Redis transport restores EVERY unacknowledged message of a database once ANY
+    # consumer's visibility timeout has passed, so a shared database (other test sessions with a 19 s timeout)
+    # would redeliver this run's long tasks while they run.
+    redis_proc = None
+    global REDIS_URL
+    if not REDIS_URL:
+        import socket
+
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        redis_proc = subprocess.Popen(["redis-server", "--port", str(port), "--save", "", "--appendonly", "no",
+                                       "--bind", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(1)
+        REDIS_URL = f"redis://127.0.0.1:{port}/0"
     db_name = f"scalescope_bench_{uuid.uuid4().hex[:6]}"
     admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
     with admin.connect() as conn:
@@ -227,6 +242,9 @@ def main() -> None:
         import redis
 
         redis.Redis.from_url(REDIS_URL).delete(queue)
+        if redis_proc is not None:
+            redis_proc.terminate()
+            redis_proc.wait(10)
 
 
 if __name__ == "__main__":

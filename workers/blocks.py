@@ -46,6 +46,12 @@ log = logging.getLogger(__name__)
 POLL_SECONDS = 0.25
 MAX_RETRIES = 5
 _INPUT_ROUND = 0
+HEARTBEAT_SECONDS = 5.0
+LEASE_SECONDS = 30.0  # an input row beaten within this is a live caller: a second delivery of the analysis waits
+
+
+class AnalysisBusy(Exception):
+    """The analysis is being run by a live caller elsewhere (a duplicate delivery of its task)."""
 
 
 def _who() -> str:
@@ -58,8 +64,10 @@ def store_block(settings: Settings, analysis_id: int | None, run: str, round_: i
     from sqlalchemy.dialects.postgresql import insert as pg_insert
     from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 
+    from service.storage.models import utcnow
+
     values = {"analysis_id": analysis_id, "run": run, "round": round_, "block": block, "payload": payload,
-              "error": error, "worker": _who()}
+              "error": error, "worker": _who(), "heartbeat": utcnow() if round_ == _INPUT_ROUND else None}
     with session_scope(settings) as session:
         insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
         stmt = insert(AnalysisBlock).values(**values).on_conflict_do_nothing(
@@ -92,6 +100,40 @@ def _iter_round(settings: Settings, run: str, round_: int, n: int):
             data = session.scalar(select(AnalysisBlock.payload).where(
                 AnalysisBlock.run == run, AnalysisBlock.round == round_, AnalysisBlock.block == b))
         yield decode_block(data)
+
+
+def live_caller(settings: Settings, analysis_id: int) -> bool:
+    """True when a caller of this analysis beat its heartbeat within LEASE_SECONDS (it is alive elsewhere).
+
+    Why: Redis redelivers an unacknowledged message when ANY consumer of the database sweeps it past its own
+    visibility timeout (a deployment sharing the Redis database with a shorter one does), so the analysis task may
+    be delivered twice while its first run is alive; the second must not delete the first's blocks."""
+    from datetime import timedelta
+
+    from sqlalchemy import func, select
+
+    from service.storage.models import utcnow
+
+    with session_scope(settings) as session:
+        last = session.scalar(select(func.max(AnalysisBlock.heartbeat)).where(
+            AnalysisBlock.analysis_id == analysis_id, AnalysisBlock.round == _INPUT_ROUND))
+    if last is None:
+        return False
+    if last.tzinfo is None:  # SQLite returns naive UTC
+        from datetime import timezone
+
+        last = last.replace(tzinfo=timezone.utc)
+    return utcnow() - last < timedelta(seconds=LEASE_SECONDS)
+
+
+def _beat(settings: Settings, run: str) -> None:
+    from sqlalchemy import update
+
+    from service.storage.models import utcnow
+
+    with session_scope(settings) as session:
+        session.execute(update(AnalysisBlock).where(AnalysisBlock.run == run, AnalysisBlock.round == _INPUT_ROUND)
+                        .values(heartbeat=utcnow()))
 
 
 def delete_runs(settings: Settings, analysis_id: int) -> None:
@@ -170,6 +212,18 @@ class CeleryRunner:
         self.round = _INPUT_ROUND
         self.computed_by: dict[str, int] = {}
         self._input_written = False
+        self._stop = None
+
+    def _start_heartbeat(self) -> None:
+        """A daemon thread beats the input row every HEARTBEAT_SECONDS while this process computes or waits."""
+        import threading
+
+        self._stop = threading.Event()
+        threading.Thread(target=_heartbeat_loop, args=(self,), daemon=True, name="analysis-heartbeat").start()
+
+    def close(self) -> None:
+        if self._stop is not None:
+            self._stop.set()
 
     def run(self, problem: Problem, tasks: Sequence[Mapping[str, Any]], stage: str,
             progress: Callable[[str, float], None] | None = None) -> list[dict[str, Any]]:
@@ -185,6 +239,7 @@ class CeleryRunner:
             _PROBLEMS.clear()
             _PROBLEMS[self.run_id] = problem  # this process helps with the same object
             self._input_written = True
+            self._start_heartbeat()
         self.round += 1
         r, n = self.round, len(tasks)
         group(analysis_block_task.s(self.analysis_id, self.run_id, r, b, dict(t)) for b, t in enumerate(tasks)
@@ -208,6 +263,14 @@ class CeleryRunner:
             else:
                 time.sleep(POLL_SECONDS)
         return _iter_round(self.settings, self.run_id, r, n)  # one payload in memory at a time
+
+
+def _heartbeat_loop(runner: "CeleryRunner") -> None:
+    while not runner._stop.wait(HEARTBEAT_SECONDS):
+        try:
+            _beat(runner.settings, runner.run_id)
+        except Exception:  # a missed beat only shortens the lease; the caller's own errors surface elsewhere
+            log.warning("heartbeat of analysis run %s failed", runner.run_id, exc_info=True)
 
 
 def worker_counts(settings: Settings, run: str) -> dict[str, int]:

@@ -255,9 +255,11 @@ def run_analysis_job(analysis_id: int, *, settings: Settings | None = None) -> s
     unless its parameters say ``use_finished``.
     """
     settings = settings or get_settings()
+    from workers.blocks import AnalysisBusy
+
     try:
         return _run_analysis(analysis_id, settings)
-    except TRANSIENT_ERRORS:
+    except (AnalysisBusy, *TRANSIENT_ERRORS):
         raise
     except Exception as exc:
         with session_scope(settings) as session:
@@ -271,6 +273,12 @@ def run_analysis_job(analysis_id: int, *, settings: Settings | None = None) -> s
 
 def _run_analysis(analysis_id: int, settings: Settings) -> str:
     from service.analysis import Collection, run_analysis
+
+    if broker_kind(settings) == "celery":
+        from workers.blocks import AnalysisBusy, live_caller
+
+        if live_caller(settings, analysis_id):  # a second delivery while the first run is alive: leave it
+            raise AnalysisBusy(f"analysis {analysis_id} is being computed by a live caller")
 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -306,6 +314,8 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
                                n_random=params["n_random"], runner=runner, **options,
                                progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
     finally:
+        if hasattr(runner, "close"):
+            runner.close()
         if broker_kind(settings) == "celery":
             from workers.blocks import delete_runs
 
@@ -478,9 +488,18 @@ def _register_tasks():
             raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries))
 
     @app.task(bind=True, name="scalescope.run_analysis", max_retries=MAX_RETRIES, acks_late=True)
-    def run_analysis_task(self, analysis_id: int):
+    def run_analysis_task(self, analysis_id: int, duplicate: bool = False):
+        from workers.blocks import LEASE_SECONDS, AnalysisBusy
+
+        if duplicate:  # a second delivery that waited for the live run: nothing to do once it has ended
+            with session_scope(get_settings()) as session:
+                if repo.require_analysis(session, analysis_id).status in ("done", "failed"):
+                    return "duplicate delivery: the analysis ended in its first run"
         try:
             return run_analysis_job(analysis_id)
+        except AnalysisBusy as exc:  # come back once the live run is over or its lease has expired
+            raise self.retry(exc=exc, countdown=LEASE_SECONDS, max_retries=None,
+                             kwargs={"analysis_id": analysis_id, "duplicate": True})
         except TRANSIENT_ERRORS as exc:
             raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries))
         except ScaleScopeError as exc:  # stored on the row already; no retry for a refused analysis

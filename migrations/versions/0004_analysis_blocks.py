@@ -26,6 +26,7 @@ def upgrade() -> None:
         sa.Column("payload", sa.LargeBinary(), nullable=True),
         sa.Column("error", sa.Text(), nullable=True),
         sa.Column("worker", sa.String(length=128), nullable=True),
+        sa.Column("heartbeat", sa.DateTime(timezone=True), nullable=True),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(["analysis_id"], ["analyses.id"], name=op.f("fk_analysis_blocks_analysis_id_analyses"),
                                 ondelete="CASCADE"),

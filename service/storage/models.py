@@ -257,4 +257,5 @@ class AnalysisBlock(Base):
     payload: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)
     error: Mapped[str | None] = mapped_column(Text)
     worker: Mapped[str | None] = mapped_column(String(128))
+    heartbeat: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))  # input row: the caller is alive
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
