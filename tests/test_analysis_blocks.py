@@ -128,3 +128,50 @@ def test_a_worker_sigkilled_mid_block_costs_only_that_block(celery_env, start_wo
             AnalysisBlock.run == runner.run_id).group_by(AnalysisBlock.round)).all())
     assert per_round[0] == 1 and set(per_round) == {0, 1, 2}
     assert b.proc.poll() is None and a.proc.poll() is not None
+
+
+def test_the_analysis_task_delivered_twice_runs_once(celery_env, tmp_path):
+    """Two deliveries of one analysis at once (what a Redis sweep by another consumer causes): the second sees the
+    first's live heartbeat and waits; the analysis ends done, with the numbers of the in-process suite."""
+    from dataclasses import replace
+
+    from celery import current_app
+
+    from service.analysis import Collection
+    from service.storage import repository as repo
+    from service.storage.models import Analysis
+    from tests.conftest import WorkerProcess, unique_name
+    from tests.faultkit import wait_until
+    from workers.tasks import analysis_parameters
+
+    coll = make_collection(n_classes=6, per_class=10, T=6, seed=4, noise=0.8)
+    X = coll.get("WKS", T=6)
+    settings = celery_env.settings
+    with session_scope(settings) as session:
+        dataset = repo.get_or_create_dataset(session, unique_name("twice"))
+        repo.import_descriptor_set(session, dataset, "MINE", np.array(coll.names), coll.labels, X)
+        aid = repo.create_analysis(session, dataset, analysis_parameters(descriptors=["MINE"], n_random=3)).id
+    env = replace(celery_env, env={**celery_env.env, "SCALESCOPE_DISTRIBUTED_MIN_SHAPES": "0"})
+    worker = WorkerProcess(env, tmp_path / "w.log", concurrency=2)
+    try:
+        worker.wait_ready()
+        for _ in range(2):
+            current_app.send_task("scalescope.run_analysis", args=(aid,), queue=celery_env.queue)
+
+        def ended():
+            with session_scope(settings) as session:
+                a = session.get(Analysis, aid)
+                return (a.status, a.error, a.results) if a.status in ("done", "failed") else None
+
+        status, error, results = wait_until(ended, 180, "the analysis", interval=0.5)
+        assert status == "done", error + "\n" + worker.log()
+        time.sleep(2 * 5)  # a second caller, had it started, would now be writing blocks
+        with session_scope(settings) as session:
+            assert session.scalar(select(func.count()).select_from(AnalysisBlock)
+                                  .where(AnalysisBlock.analysis_id == aid)) == 0
+            assert session.get(Analysis, aid).status == "done"
+    finally:
+        worker.stop()
+    ref = run_suite(Collection(coll.names, coll.labels, {"MINE": X}), descriptors=["MINE"], n_random=3).doc
+    for key in ("retrieval", "saliency", "interactions", "shapley", "robustness"):
+        assert json.loads(json.dumps(results[key])) == json.loads(json.dumps(ref[key])), key

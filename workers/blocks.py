@@ -136,12 +136,42 @@ def _beat(settings: Settings, run: str) -> None:
                         .values(heartbeat=utcnow()))
 
 
-def delete_runs(settings: Settings, analysis_id: int) -> None:
-    """Drop every block row of an analysis (its earlier runs, or this run once reduced)."""
+def delete_run(settings: Settings, run: str) -> None:
+    """Drop every row of one run (scratch: reduced into the results)."""
     from sqlalchemy import delete
 
     with session_scope(settings) as session:
-        session.execute(delete(AnalysisBlock).where(AnalysisBlock.analysis_id == analysis_id))
+        session.execute(delete(AnalysisBlock).where(AnalysisBlock.run == run))
+
+
+def claim_run(settings: Settings, analysis_id: int | None, run: str, payload: bytes) -> bool:
+    """Make ``run`` the analysis' one live run and store its input; False when another caller is alive.
+
+    In one transaction holding the analysis row's lock (two deliveries arriving together serialise here): if no
+    earlier run beat its heartbeat within LEASE_SECONDS, its rows are deleted (a dead caller's leftovers) and this
+    run's input row is written with a fresh heartbeat."""
+    from datetime import timedelta
+
+    from sqlalchemy import delete, func, select
+
+    from service.storage.models import Analysis, utcnow
+
+    with session_scope(settings) as session:
+        if analysis_id is not None:
+            session.execute(select(Analysis.id).where(Analysis.id == analysis_id).with_for_update())
+            last = session.scalar(select(func.max(AnalysisBlock.heartbeat)).where(
+                AnalysisBlock.analysis_id == analysis_id, AnalysisBlock.round == _INPUT_ROUND))
+            if last is not None:
+                if last.tzinfo is None:  # SQLite returns naive UTC
+                    from datetime import timezone
+
+                    last = last.replace(tzinfo=timezone.utc)
+                if utcnow() - last < timedelta(seconds=LEASE_SECONDS):
+                    return False
+            session.execute(delete(AnalysisBlock).where(AnalysisBlock.analysis_id == analysis_id))
+        session.add(AnalysisBlock(analysis_id=analysis_id, run=run, round=_INPUT_ROUND, block=0, payload=payload,
+                                  worker=_who(), heartbeat=utcnow()))
+    return True
 
 
 _PROBLEMS: dict[str, Problem] = {}  # run -> input, in this worker process (one run at a time)
@@ -222,8 +252,11 @@ class CeleryRunner:
         threading.Thread(target=_heartbeat_loop, args=(self,), daemon=True, name="analysis-heartbeat").start()
 
     def close(self) -> None:
+        """Stop the heartbeat and drop this run's rows (only this run's: a live duplicate's stay)."""
         if self._stop is not None:
             self._stop.set()
+        if self._input_written:
+            delete_run(self.settings, self.run_id)
 
     def run(self, problem: Problem, tasks: Sequence[Mapping[str, Any]], stage: str,
             progress: Callable[[str, float], None] | None = None) -> list[dict[str, Any]]:
@@ -235,7 +268,8 @@ class CeleryRunner:
 
             return LocalRunner(1).run(problem, tasks, stage, progress)
         if not self._input_written:
-            store_block(self.settings, self.analysis_id, self.run_id, _INPUT_ROUND, 0, payload=problem.to_bytes())
+            if not claim_run(self.settings, self.analysis_id, self.run_id, problem.to_bytes()):
+                raise AnalysisBusy(f"analysis {self.analysis_id} is being computed by a live caller")
             _PROBLEMS.clear()
             _PROBLEMS[self.run_id] = problem  # this process helps with the same object
             self._input_written = True

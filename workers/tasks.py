@@ -44,6 +44,7 @@ except ImportError:  # pragma: no cover
     pass
 
 MAX_RETRIES = 5
+ANALYSIS_TIME_LIMIT = 7 * 24 * 3600  # seconds: the analysis task (its blocks have the global task time limit)
 
 
 # ------------------------------------------------------------------------------------------------ mesh job
@@ -315,11 +316,7 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
                                progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
     finally:
         if hasattr(runner, "close"):
-            runner.close()
-        if broker_kind(settings) == "celery":
-            from workers.blocks import delete_runs
-
-            delete_runs(settings, analysis_id)  # block rows are scratch: reduced into the results above
+            runner.close()  # block rows are scratch: reduced into the results above
     timings["run_analysis_seconds"] = time.perf_counter() - t1
     results = dict(results)
     results["config"] = _config_document(settings, dataset_name, params, bulk, counts)
@@ -387,9 +384,8 @@ def _analysis_runner(settings: Settings, analysis_id: int):
     from service.analysis.engine import LocalRunner
 
     if broker_kind(settings) == "celery":
-        from workers.blocks import CeleryRunner, delete_runs
+        from workers.blocks import CeleryRunner
 
-        delete_runs(settings, analysis_id)  # rows of an earlier (killed) execution of this analysis
         return CeleryRunner(settings, analysis_id, local_below=settings.distributed_min_shapes)
     return LocalRunner(settings.workers)
 
@@ -487,7 +483,11 @@ def _register_tasks():
                 raise
             raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries))
 
-    @app.task(bind=True, name="scalescope.run_analysis", max_retries=MAX_RETRIES, acks_late=True)
+    # The analysis task waits for its blocks (and computes some): it may run far longer than one mesh or one
+    # block, so it has its own time limit. Past the broker's visibility timeout Redis may deliver it again; the
+    # second delivery finds the first one's heartbeat and waits (workers/blocks.py), so that costs nothing.
+    @app.task(bind=True, name="scalescope.run_analysis", max_retries=MAX_RETRIES, acks_late=True,
+              time_limit=ANALYSIS_TIME_LIMIT, soft_time_limit=ANALYSIS_TIME_LIMIT - 60)
     def run_analysis_task(self, analysis_id: int, duplicate: bool = False):
         from workers.blocks import LEASE_SECONDS, AnalysisBusy
 
