@@ -36,7 +36,12 @@ def class_mean_distances(X: np.ndarray, codes: np.ndarray, n_classes: int) -> np
     np.add.at(sums, codes, X)
     means = sums / np.bincount(codes, minlength=n_classes)[:, None]
     means /= np.linalg.norm(means, axis=1, keepdims=True)
-    sq = np.square(means[:, None, :] - means[None, :, :]).sum(axis=2)
+    # Row blocks of the (C, C, D) differences (1,000 classes x 64 dims would be 512 MB at once); the same
+    # element-wise arithmetic, so the same bits.
+    sq = np.empty((n_classes, n_classes))
+    step = max(1, (16 << 20) // (8 * max(1, n_classes * X.shape[1])))
+    for a in range(0, n_classes, step):
+        sq[a:a + step] = np.square(means[a:a + step, None, :] - means[None, :, :]).sum(axis=2)
     return np.sqrt(sq)
 
 
