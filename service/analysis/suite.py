@@ -238,10 +238,11 @@ def run_suite(
     folds = collection.folds(n_folds)
     for f in range(n_folds):
         members = np.flatnonzero(folds == f)
+        member_list = members.tolist()  # one list shared by the fold's tasks (not a copy per task)
         fold_variants = [{"name": f"fold{f}/full", "full": 1}] + [
             {"name": f"fold{f}/drop/{i}", "drop": [i]} for i in range(SP)]
         for rows in row_blocks(members, block_rows):
-            tasks.append({"descriptor": P, "rows": rows.tolist(), "members": members.tolist(),
+            tasks.append({"descriptor": P, "rows": rows.tolist(), "members": member_list,
                           "variants": fold_variants})
     shap_plan = None
     if n_shapley:
@@ -289,8 +290,9 @@ def run_suite(
         tasks2.append({"descriptor": P, "rows": rows.tolist(), "variants": weighted_variants})
     for f, wf in enumerate(fold_w):
         outside = np.flatnonzero(folds != f)
+        outside_list = outside.tolist()
         for rows in row_blocks(outside, block_rows):
-            tasks2.append({"descriptor": P, "rows": rows.tolist(), "members": outside.tolist(),
+            tasks2.append({"descriptor": P, "rows": rows.tolist(), "members": outside_list,
                            "variants": [{"name": f"heldout{f}/full", "full": 1},
                                         {"name": f"heldout{f}/weighted", "weights": wf.tolist()}]})
     red2 = reduce_round(N, runner.run(problem, tasks2, "blocks: weighting",
