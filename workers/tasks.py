@@ -347,7 +347,9 @@ def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, 
     names = params.get("descriptors") or ["HKS", "WKS"]
     builtin = [n for n in names if n in ("HKS", "WKS")]
     others = [n for n in names if n not in ("HKS", "WKS")]
-    keys = list(descriptor_keys(descriptor_grid(params["K"], params["T"]), params["hks_c"])) if builtin else []
+    # the paper's suite reads HKS and WKS only: meshes stored before SIHKS/ShapeDNA existed still count
+    keys = list(descriptor_keys(descriptor_grid(params["K"], params["T"]), params["hks_c"], families=False)) \
+        if builtin else []
     bulk = repo.load_descriptor_matrices(session, dataset_id, keys) if keys else None
     sets = {}
     for name in others:
