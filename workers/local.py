@@ -107,7 +107,8 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
 
 
 def run_analysis(analysis_id: int, *, settings: Settings | None = None) -> str:
-    """Run an analysis in this process (vectorised and cheap next to the meshes)."""
+    """Run an analysis from this process; its query blocks run in a pool of settings.workers processes (the
+    engine's LocalRunner: the same blocks as on Celery)."""
     from workers.tasks import run_analysis_job
 
     return run_analysis_job(analysis_id, settings=settings)
