@@ -8,7 +8,6 @@ The embedded local pool (workers/local.py) calls the plain functions; Celery cal
 
 from __future__ import annotations
 
-import functools
 import logging
 import tempfile
 import time
@@ -45,6 +44,7 @@ except ImportError:  # pragma: no cover
     pass
 
 MAX_RETRIES = 5  # the analysis task's hand-written retries
+ANALYSIS_TIME_LIMIT = 7 * 24 * 3600  # seconds: the analysis task (its blocks have the global task time limit)
 # Celery's own retry of the mesh task on TRANSIENT_ERRORS: exponential backoff from 2 s, at most 60 s, full jitter
 # (a uniformly random delay up to the backoff: many workers hit by one database restart do not all come back at
 # once); 8 retries span up to ~4 minutes of outage (2+4+8+16+32+60+60+60 s before jitter).
@@ -233,13 +233,22 @@ def _mark_failed(settings: Settings, mesh_id: int, reason: str, code: str) -> No
 
 
 def analysis_parameters(*, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed: int = 0, n_random: int = 50,
-                        use_finished: bool = False, n_boot: int = 1000) -> dict[str, Any]:
+                        use_finished: bool = False, n_boot: int = 1000, descriptors: Sequence[str] | None = None,
+                        primary: str | None = None, exact_budget: float | None = None) -> dict[str, Any]:
     """The parameters document stored on an analysis row (and compared to find an equal earlier run).
 
-    ``n_boot``: bootstrap resamples of the confidence section (0: no intervals, claims not evaluated)."""
-    return {"K": int(K), "T": int(T), "hks_c": str(hks_c), "seed": int(seed), "n_random": int(n_random),
-            "n_boot": int(n_boot),
-            "use_finished": bool(use_finished)}
+    ``n_boot``: bootstrap resamples of the confidence section (0: no intervals, claims not evaluated).
+    ``descriptors`` / ``primary`` / ``exact_budget`` are stored only when given (a default run's document is the
+    one it always was)."""
+    doc: dict[str, Any] = {"K": int(K), "T": int(T), "hks_c": str(hks_c), "seed": int(seed),
+                           "n_random": int(n_random), "n_boot": int(n_boot), "use_finished": bool(use_finished)}
+    if descriptors:
+        doc["descriptors"] = [str(d) for d in descriptors]
+    if primary:
+        doc["primary"] = str(primary)
+    if exact_budget is not None:
+        doc["exact_budget"] = float(exact_budget)
+    return doc
 
 
 class _ProgressWriter:
@@ -272,9 +281,11 @@ def run_analysis_job(analysis_id: int, *, settings: Settings | None = None) -> s
     unless its parameters say ``use_finished``.
     """
     settings = settings or get_settings()
+    from workers.blocks import AnalysisBusy
+
     try:
         return _run_analysis(analysis_id, settings)
-    except TRANSIENT_ERRORS:
+    except (AnalysisBusy, *TRANSIENT_ERRORS):
         raise
     except Exception as exc:
         with session_scope(settings) as session:
@@ -288,6 +299,12 @@ def run_analysis_job(analysis_id: int, *, settings: Settings | None = None) -> s
 
 def _run_analysis(analysis_id: int, settings: Settings) -> str:
     from service.analysis import Collection, run_analysis
+
+    if broker_kind(settings) == "celery":
+        from workers.blocks import AnalysisBusy, live_caller
+
+        if live_caller(settings, analysis_id):  # a second delivery while the first run is alive: leave it
+            raise AnalysisBusy(f"analysis {analysis_id} is being computed by a live caller")
 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -306,24 +323,27 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
         analysis.status, analysis.stage, analysis.progress = "running", "loading descriptors", 0.0
         analysis.started_at, analysis.error = utcnow(), None
 
-        grid = descriptor_grid(params["K"], params["T"])
-        # the paper's suite reads HKS and WKS only: meshes stored before SIHKS/ShapeDNA existed still count
-        keys = descriptor_keys(grid, params["hks_c"], families=False)
-        bulk = repo.load_descriptor_matrices(session, dataset_id, keys)  # ONE query
-    if len(bulk.mesh_ids) == 0:
-        raise AnalysisError(f"dataset {dataset_name!r} has no finished mesh with descriptors {keys[0]!r}...")
+        bulk, scales = _load_inputs(session, dataset_id, dataset_name, params)
     if any(label is None for label in bulk.labels):
         raise AnalysisError(f"dataset {dataset_name!r} has meshes without a class label: retrieval needs labels")
     timings["load_descriptors_seconds"] = time.perf_counter() - t0
 
-    collection = Collection(names=bulk.names, labels=bulk.labels, descriptors=bulk.matrices, order=bulk.positions)
+    collection = Collection(names=bulk.names, labels=bulk.labels, descriptors=bulk.matrices, order=bulk.positions,
+                            scales=scales)
     t1 = time.perf_counter()
-    # analyses stored before the bootstrap have no n_boot: the default
-    suite = functools.partial(run_analysis, n_boot=int(params.get("n_boot", 1000)))
-    if blocks.should_distribute(len(collection), settings):  # (T, N, N) terms would not fit: query blocks
-        suite = functools.partial(blocks.large_collection_results, settings=settings)  # no per-query bootstrap yet
-    results = suite(collection, K=params["K"], T=params["T"], hks_c=params["hks_c"], seed=params["seed"],
-                    n_random=params["n_random"], progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
+    runner = _analysis_runner(settings, analysis_id)
+    options = {"descriptors": params.get("descriptors"), "primary": params.get("primary")}
+    if params.get("exact_budget") is not None:
+        options["exact_budget"] = params["exact_budget"]
+    try:
+        # analyses stored before the bootstrap have no n_boot: the default
+        results = run_analysis(collection, K=params["K"], T=params["T"], hks_c=params["hks_c"], seed=params["seed"],
+                               n_random=params["n_random"], n_boot=int(params.get("n_boot", 1000)), runner=runner,
+                               **options,
+                               progress=_ProgressWriter(settings, analysis_id, (0.0, 0.85)))
+    finally:
+        if hasattr(runner, "close"):
+            runner.close()  # block rows are scratch: reduced into the results above
     timings["run_analysis_seconds"] = time.perf_counter() - t1
     results = dict(results)
     results["config"] = _config_document(settings, dataset_name, params, bulk, counts)
@@ -342,6 +362,65 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
         analysis.status, analysis.stage, analysis.progress = "done", "done", 1.0
         analysis.finished_at = utcnow()
     return "done"
+
+
+def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, Any]):
+    """The descriptor matrices an analysis needs, every one in the same row order (mesh position), and the scale
+    maps of the non-HKS/WKS ones. HKS and WKS (and the sensitivity grid) come in ONE query; any other NAME (an
+    imported set, SIHKS, ShapeDNA) through ``repository.load_descriptor_set_matrix``; rows are the shapes that
+    have every requested descriptor."""
+    import numpy as np
+
+    names = params.get("descriptors") or ["HKS", "WKS"]
+    builtin = [n for n in names if n in ("HKS", "WKS")]
+    others = [n for n in names if n not in ("HKS", "WKS")]
+    # the paper's suite reads HKS and WKS only: meshes stored before SIHKS/ShapeDNA existed still count
+    keys = list(descriptor_keys(descriptor_grid(params["K"], params["T"]), params["hks_c"], families=False)) \
+        if builtin else []
+    bulk = repo.load_descriptor_matrices(session, dataset_id, keys) if keys else None
+    sets = {}
+    for name in others:
+        try:
+            sets[name] = repo.load_descriptor_set_matrix(session, dataset_id, name, K=params["K"], T=params["T"],
+                                                         hks_c=params["hks_c"])
+        except repo.NotFoundError as exc:
+            raise AnalysisError(f"dataset {dataset_name!r}: {exc.detail}") from exc
+    if bulk is None:  # only named sets: the first one's rows, intersected below
+        first = sets[others[0]]
+        bulk = repo.DescriptorMatrices(mesh_ids=[int(i) for i in first.mesh_ids], names=list(first.names),
+                                       labels=list(first.labels), positions=[int(p) for p in first.positions],
+                                       matrices={})
+    keep = np.asarray(bulk.mesh_ids, dtype=np.int64)
+    for m in sets.values():
+        keep = keep[np.isin(keep, m.mesh_ids)]
+    if keep.size == 0:
+        raise AnalysisError(f"dataset {dataset_name!r} has no finished shape with descriptors "
+                            f"{', '.join(keys[:1] + others)}...")
+    rows = np.flatnonzero(np.isin(np.asarray(bulk.mesh_ids, dtype=np.int64), keep))
+    matrices = {k: v[rows] for k, v in bulk.matrices.items()}
+    for name, m in sets.items():
+        at = {int(i): j for j, i in enumerate(m.mesh_ids)}
+        matrices[name] = np.asarray(m.X)[[at[int(i)] for i in keep]]
+    out = repo.DescriptorMatrices(mesh_ids=[int(i) for i in keep], names=[bulk.names[r] for r in rows],
+                                  labels=[bulk.labels[r] for r in rows], positions=[bulk.positions[r] for r in rows],
+                                  matrices=matrices)
+    return out, {name: np.asarray(m.scales, dtype=np.int64) for name, m in sets.items()}
+
+
+def _analysis_runner(settings: Settings, analysis_id: int):
+    """Where the blocks run: Celery workers when a broker is configured, else the embedded pool (in-process for
+    one worker)."""
+    from service.analysis.engine import LocalRunner
+
+    if broker_kind(settings) == "celery":
+        from workers.blocks import CeleryRunner
+
+        return CeleryRunner(settings, analysis_id, local_below=settings.distributed_min_shapes)
+    return LocalRunner(settings.workers)
+
+
+def broker_kind(settings: Settings) -> str:
+    return "celery" if settings.broker_url else "local"
 
 
 def _config_document(settings: Settings, dataset_name: str, params: dict[str, Any], bulk, counts) -> dict:
@@ -443,10 +522,23 @@ def _register_tasks():
     def compute_mesh_task(self, mesh_id: int, hks_c: str = "4pi2", K: int | None = None, T: int | None = None):
         return compute_mesh_job(mesh_id, hks_c=hks_c, K=K, T=T)
 
-    @app.task(bind=True, name="scalescope.run_analysis", max_retries=MAX_RETRIES, acks_late=True)
-    def run_analysis_task(self, analysis_id: int):
+    # The analysis task waits for its blocks (and computes some): it may run far longer than one mesh or one
+    # block, so it has its own time limit. Past the broker's visibility timeout Redis may deliver it again; the
+    # second delivery finds the first one's heartbeat and waits (workers/blocks.py), so that costs nothing.
+    @app.task(bind=True, name="scalescope.run_analysis", max_retries=MAX_RETRIES, acks_late=True,
+              time_limit=ANALYSIS_TIME_LIMIT, soft_time_limit=ANALYSIS_TIME_LIMIT - 60)
+    def run_analysis_task(self, analysis_id: int, duplicate: bool = False):
+        from workers.blocks import LEASE_SECONDS, AnalysisBusy
+
+        if duplicate:  # a second delivery that waited for the live run: nothing to do once it has ended
+            with session_scope(get_settings()) as session:
+                if repo.require_analysis(session, analysis_id).status in ("done", "failed"):
+                    return "duplicate delivery: the analysis ended in its first run"
         try:
             return run_analysis_job(analysis_id)
+        except AnalysisBusy as exc:  # come back once the live run is over or its lease has expired
+            raise self.retry(exc=exc, countdown=LEASE_SECONDS, max_retries=None,
+                             kwargs={"analysis_id": analysis_id, "duplicate": True})
         except TRANSIENT_ERRORS as exc:
             raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries))
         except ScaleScopeError as exc:  # stored on the row already; no retry for a refused analysis
@@ -457,4 +549,4 @@ def _register_tasks():
 
 compute_mesh_task, run_analysis_task = _register_tasks()
 
-from workers import blocks  # noqa: E402  (registers scalescope.ap_block on every worker; used above)
+from workers import blocks  # noqa: E402,F401  (registers scalescope.analysis_block on every worker)
