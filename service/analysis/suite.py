@@ -342,7 +342,7 @@ def _nanmean(x: np.ndarray) -> float:
 def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w, fold_w, fold_unscored, folds,
               scored, matrices, R, n_random, seed, sens_keys, with_both, with_sensitivity, K, T, hks_c, I, J,
               inter_rows, n_scored, shap_plan, notes):
-    codes, classes = collection.codes, collection.classes
+    labels, codes, classes = collection.labels, collection.codes, collection.classes
     per_query: dict[str, np.ndarray] = {}
     retrieval: dict[str, Any] = {}
     pr_curves: dict[str, Any] = {}
