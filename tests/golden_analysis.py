@@ -62,7 +62,7 @@ def shrec_collection(cache: Path | None = None) -> Collection:
     grid = descriptor_grid(100, 32)
     per_mesh = [compute_mesh(Path(e.path).read_bytes(), "obj", k_max=required_k_max(grid, settings),
                              hks_c="4pi2", grid=grid).descriptors for e in entries]
-    keys = {p.key: p for p in per_mesh[0]}
+    keys = {p.key: p for p in per_mesh[0] if p.kind in ("HKS", "WKS")}  # the paper's families, as recorded
     descriptors = {key: np.stack([d[p] for d in per_mesh]) for key, p in keys.items()}
     if cache is not None:
         np.savez(cache, **descriptors)
