@@ -27,7 +27,8 @@ def _description(settings: Settings) -> str:
 
 def create_app(settings: Settings | None = None) -> Flask:
     """The app for ``settings`` (default: from the environment). Does not touch the database until a request."""
-    from api import analyses, datasets, health, meshes, search
+    from api import analyses, datasets, health, meshes, search, signature
+    from api.web import bp as web_pages
     from api.auth import make_rate_limiter
     from api.neighbors import MatrixCache
     from api.openapi import IdConverter, ScaleScopeApi, id_param_schema
@@ -69,7 +70,8 @@ def create_app(settings: Settings | None = None) -> Flask:
     app.url_map.converters["id"] = IdConverter
     api = ScaleScopeApi(app)
     api.register_converter(IdConverter, id_param_schema)
-    for module in (health, datasets, meshes, analyses, search):
+    for module in (health, datasets, meshes, signature, analyses, search):
         api.register_blueprint(module.blp)
+    app.register_blueprint(web_pages)  # the dashboard pages: plain Flask, not part of the OpenAPI document
     register_error_handlers(app)  # after flask-smorest's: problem+json wins
     return app

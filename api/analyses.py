@@ -8,6 +8,7 @@ import re
 from flask import Response, json
 
 from api import jobs, schemas
+from api.caching import etag_of, immutable
 from api.datasets import require_dataset
 from api.openapi import BEARER, Blueprint, error_responses
 from api.problems import Problem
@@ -87,7 +88,7 @@ def analysis_results(analysis_id: int):
         analysis = require_analysis(session, analysis_id)
         require_done(analysis, "results document")
         body = json.dumps(analysis.results)
-    return Response(body, mimetype="application/json")
+    return immutable(Response(body, mimetype="application/json"), etag_of("results", body))
 
 
 @blp.route("/api/v1/analyses/<id:analysis_id>/report", methods=["GET"])
@@ -99,7 +100,7 @@ def analysis_report(analysis_id: int):
         analysis = require_analysis(session, analysis_id)
         require_done(analysis, "report")
         report = analysis.report or ""
-    return Response(report, mimetype="text/markdown")
+    return immutable(Response(report, mimetype="text/markdown"), etag_of("report.md", report))
 
 
 @blp.route("/api/v1/analyses/<id:analysis_id>/figures/<string:name>.png", methods=["GET"])
@@ -117,4 +118,4 @@ def analysis_figure(analysis_id: int, name: str):
         if png is None:
             raise Problem(404, f"analysis {analysis_id} has no figure {name!r}; it has {names}",
                           code="figure_not_found")
-    return Response(png, mimetype="image/png")
+    return immutable(Response(png, mimetype="image/png"), etag_of("figure", png))

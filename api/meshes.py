@@ -12,6 +12,7 @@ from flask import send_file
 from sqlalchemy import select
 
 from api import jobs, neighbors, queries, schemas
+from api.caching import etag_of, immutable
 from api.datasets import require_dataset
 from api.openapi import BEARER, Blueprint, error_responses
 from api.problems import Problem
@@ -176,11 +177,16 @@ def delete_mesh(mesh_id: int):
 def download_mesh(mesh_id: int):
     """The uploaded file exactly as stored."""
     with db() as session:
-        row = session.execute(select(Mesh.data, Mesh.format, Mesh.name).where(Mesh.id == mesh_id)).one_or_none()
+        row = session.execute(select(Mesh.data, Mesh.format, Mesh.name, Mesh.sha256)
+                              .where(Mesh.id == mesh_id)).one_or_none()
         if row is None:
             raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
-    return send_file(io.BytesIO(row.data), mimetype=MEDIA_TYPES.get(row.format, "application/octet-stream"),
-                     as_attachment=True, download_name=row.name or f"mesh-{mesh_id}.{row.format}")
+        if row.data is None:
+            raise Problem(404, f"mesh {mesh_id} is a descriptor-only shape: it has no file", code="mesh_file_missing")
+    response = send_file(io.BytesIO(row.data), mimetype=MEDIA_TYPES.get(row.format, "application/octet-stream"),
+                         as_attachment=True, download_name=row.name or f"mesh-{mesh_id}.{row.format}",
+                         etag=False, conditional=False)
+    return immutable(response, etag_of("file", row.sha256 or hashlib.sha256(row.data).hexdigest()))
 
 
 @blp.route("/api/v1/meshes/<id:mesh_id>/neighbors", methods=["GET"])

@@ -218,3 +218,32 @@ class Liveness(ma.Schema):
 class Readiness(ma.Schema):
     status = fields.String(required=True, validate=validate.OneOf(("ready", "unavailable")))
     checks = fields.Dict(keys=fields.String(), values=fields.String(), required=True)
+
+
+# ---------------------------------------------------------------- per-vertex signatures, geometry, thumbnails
+class SignatureQuery(ma.Schema):
+    descriptor = fields.String(load_default="WKS", validate=validate.OneOf(DESCRIPTOR_KINDS),
+                               metadata={"description": "any per-vertex descriptor kind of service.descriptors"})
+    scale = fields.Integer(required=True, validate=validate.Range(min=0, max=1023),
+                           metadata={"description": "scale index i, 0 <= i < T"})
+    K = fields.Integer(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
+    T = fields.Integer(validate=validate.Range(min=2, max=1024), metadata={"description": "default: settings.t"})
+    hks_c = fields.String(load_default="4pi2", validate=validate.OneOf(HKS_CONSTANTS))
+    wks_sigma = fields.String(load_default="paper", validate=validate.OneOf(WKS_SIGMA_RULES))
+    format = fields.String(validate=validate.OneOf(("json", "binary")),
+                           metadata={"description": "`binary`: application/octet-stream, n float32 little-endian; "
+                                                    "`json` (default unless Accept prefers application/octet-stream)"})
+
+
+class Signature(ma.Schema):
+    mesh_id = fields.Integer(required=True)
+    descriptor = fields.String(required=True)
+    parameters = fields.String(required=True, metadata={"description": "descriptor parameter key"})
+    scale = fields.Integer(required=True)
+    T = fields.Integer(required=True)
+    scale_value = fields.Float(allow_none=True, metadata={"description": "HKS time t_i or WKS energy e_i"})
+    n_vertices = fields.Integer(required=True)
+    min = fields.Float(required=True)
+    max = fields.Float(required=True)
+    values = fields.List(fields.Float(), required=True,
+                         metadata={"description": "one value per vertex, in the stored mesh's vertex order"})

@@ -133,7 +133,10 @@ def analyze_dataset(dataset: str, *, K: int | None = None, T: int | None = None,
 
 def export_analysis(analysis_id: int, out_dir: str | Path, *, settings: Settings | None = None,
                     extra_timings: dict | None = None) -> Path:
-    """Write ``results.json``, ``report.md`` and ``figures/*.png`` of a finished analysis from the database."""
+    """Write ``results.json``, ``report.md``, ``figures/*.png`` and ``report.html`` (the same report with the
+    figures embedded, one file that opens offline) of a finished analysis from the database."""
+    from service.report.html import write_html_report
+
     settings = settings or get_settings()
     out = Path(out_dir).expanduser()
     (out / "figures").mkdir(parents=True, exist_ok=True)
@@ -154,6 +157,7 @@ def export_analysis(analysis_id: int, out_dir: str | Path, *, settings: Settings
     (out / "report.md").write_text(report, encoding="utf-8")
     for name, png in figures.items():
         (out / "figures" / name).write_bytes(png)
+    write_html_report(out / "report.md")
     return out / "results.json"
 
 
@@ -187,7 +191,7 @@ def register(group: click.Group) -> None:
     @group.command("analyze")
     @click.argument("name")
     @click.option("--use-finished", is_flag=True, help="Analyse the finished meshes even if others still compute.")
-    @click.option("--out", "out_dir", type=click.Path(file_okay=False), help="Also write results.json and report.md here.")
+    @click.option("--out", "out_dir", type=click.Path(file_okay=False), help="Also write results.json, report.md, report.html and figures/ here.")
     @click.option("--K", "K", type=int, default=None)
     @click.option("--T", "T", type=int, default=None)
     @_hks_option

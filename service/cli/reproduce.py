@@ -20,7 +20,7 @@ def register(group: click.Group) -> None:
     @group.command("reproduce")
     @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
     @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
-                  help="Where results.json, report.md and figures/ go.")
+                  help="Where results.json, report.md, report.html and figures/ go.")
     @click.option("--K", "K", type=int, default=100, show_default=True, help="Eigenpairs per descriptor.")
     @click.option("--T", "T", type=int, default=32, show_default=True, help="Scales per descriptor.")
     @click.option("--hks-c", "hks_c", type=click.Choice(HKS_CONSTANTS), default="4pi2", show_default=True,
@@ -52,4 +52,4 @@ def register(group: click.Group) -> None:
             "total_seconds": round(time.perf_counter() - started, 3),
         }
         path = export_analysis(analysis_id, out_dir, settings=settings, extra_timings=timings)
-        click.echo(f"analysis {analysis_id}: wrote {path} and report.md in {timings['total_seconds']:.1f} s")
+        click.echo(f"analysis {analysis_id}: wrote {path}, report.md and report.html in {timings['total_seconds']:.1f} s")

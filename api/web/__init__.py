@@ -1,0 +1,249 @@
+"""The dashboard: server-rendered pages over the same database as the API, outside ``/api/v1``.
+
+Pages: ``/`` (datasets and analyses), ``/datasets/<id>`` (meshes, upload, start an analysis),
+``/analyses/<id>`` (the report as HTML, downloads, side-by-side comparison), ``/meshes/<id>`` (3D view coloured
+by a per-vertex signature, nearest shapes). Templates autoescape (names and labels are untrusted text); the
+report body is converted by :mod:`service.report.html` with raw HTML disabled. Every write goes through the
+REST API from the page's scripts with the user's key (kept in the tab's sessionStorage, never in a cookie or a
+URL). All JavaScript is in ``static/`` (three.js vendored from npm, with its licence): the Content-Security-Policy
+forbids inline script and any other origin.
+
+Reads follow ``SCALESCOPE_READ_REQUIRES_KEY``: when set, a page requested without ``Authorization`` is a small
+"key needed" page whose script fetches the same URL with the key from sessionStorage and shows the result.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+from flask import Blueprint, Response, abort, render_template, request, url_for
+from sqlalchemy import func, select
+
+from api import queries
+from api.caching import etag_of, immutable
+from api.state import current_caller, db, settings
+from service import descriptors
+from service.report.html import figure_name, report_body_html, standalone_html
+from service.storage import repository as repo
+from service.storage.models import MESH_STATUSES, Analysis, Dataset, Mesh, Spectrum
+
+bp = Blueprint("web", __name__, template_folder="templates", static_folder="static",
+               static_url_path="/assets")
+
+CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data: blob:; "
+       "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'; form-action 'self'")
+PER_PAGE = 50
+ANALYSIS_COLUMNS = (Analysis.id, Analysis.dataset_id, Analysis.status, Analysis.stage, Analysis.progress,
+                    Analysis.parameters, Analysis.error, Analysis.created_at, Analysis.finished_at)
+
+
+@bp.after_request
+def _headers(response: Response) -> Response:
+    response.headers["Content-Security-Policy"] = CSP
+    response.headers["X-Content-Type-Options"] = "nosniff"
+    response.headers["Referrer-Policy"] = "same-origin"
+    return response
+
+
+@bp.before_request
+def _keyed_reads():
+    """With keyed reads a page needs ``Authorization`` too; without one, the shell that fetches it with the key."""
+    if not settings().read_requires_key or request.endpoint == "web.static":
+        return None
+    if not request.headers.get("Authorization"):
+        return render_template("locked.html"), 401, {"WWW-Authenticate": 'Bearer realm="scalescope"'}
+    current_caller()  # a wrong key is the API's 401 problem
+    return None
+
+
+@bp.app_template_filter("pct")
+def _pct(value) -> str:
+    return f"{100.0 * float(value or 0.0):.0f}%"
+
+
+@bp.app_template_filter("num")
+def _num(value, digits: int = 3) -> str:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        return "n/a"
+    return "n/a" if not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _analysis_rows(session, dataset_id: int | None = None, status: str | None = None) -> list:
+    query = select(*ANALYSIS_COLUMNS).order_by(Analysis.id.desc())
+    if dataset_id is not None:
+        query = query.where(Analysis.dataset_id == dataset_id)
+    if status is not None:
+        query = query.where(Analysis.status == status)
+    return list(session.execute(query))
+
+
+def _dataset_names(session) -> dict[int, str]:
+    return dict(session.execute(select(Dataset.id, Dataset.name)).all())
+
+
+@bp.route("/")
+def index():
+    with db() as session:
+        datasets = list(session.scalars(select(Dataset).order_by(Dataset.id)))
+        counts = queries.status_counts(session, [d.id for d in datasets])
+        analyses: dict[int, list] = {d.id: [] for d in datasets}
+        for row in _analysis_rows(session):
+            analyses.setdefault(row.dataset_id, []).append(row)
+        items = [{"id": d.id, "name": d.name, "created_at": d.created_at, "counts": counts[d.id],
+                  "analyses": analyses.get(d.id, [])} for d in datasets]
+    return render_template("index.html", datasets=items, statuses=MESH_STATUSES)
+
+
+@bp.route("/datasets/<id:dataset_id>")
+def dataset_page(dataset_id: int):
+    status = request.args.get("status") or None
+    label = request.args.get("class") or None
+    if status is not None and status not in MESH_STATUSES:
+        status = None
+    page = max(1, min(request.args.get("page", 1, type=int) or 1, 1_000_000))
+    with db() as session:
+        dataset = session.get(Dataset, dataset_id)
+        if dataset is None:
+            abort(404)
+        counts = queries.status_counts(session, [dataset_id])[dataset_id]
+        meshes, total = repo.list_meshes(session, dataset_id=dataset_id, status=status, label=label,
+                                         offset=(page - 1) * PER_PAGE, limit=PER_PAGE)
+        classes = [c for (c,) in session.execute(
+            select(Mesh.label).where(Mesh.dataset_id == dataset_id, Mesh.label.is_not(None))
+            .group_by(Mesh.label).order_by(Mesh.label))]
+        analyses = _analysis_rows(session, dataset_id)
+        info = {"id": dataset.id, "name": dataset.name, "created_at": dataset.created_at}
+        rows = [{"id": m.id, "name": m.name, "label": m.label, "status": m.status, "error": m.error,
+                 "n_vertices": m.n_vertices, "n_faces": m.n_faces, "position": m.position} for m in meshes]
+    pages = max(1, math.ceil(total / PER_PAGE))
+    return render_template("dataset.html", dataset=info, counts=counts, meshes=rows, total=total, page=page,
+                           pages=pages, per_page=PER_PAGE, status=status, label=label, classes=classes,
+                           statuses=MESH_STATUSES, analyses=analyses, settings=settings())
+
+
+def _retrieval_rows(results: dict) -> list[tuple[str, dict]]:
+    retrieval = (results or {}).get("retrieval") or {}
+    return [(name, metrics) for name, metrics in retrieval.items() if isinstance(metrics, dict)]
+
+
+@bp.route("/analyses/<id:analysis_id>")
+def analysis_page(analysis_id: int):
+    compare_id = request.args.get("compare", type=int)
+    with db() as session:
+        analysis = session.get(Analysis, analysis_id)
+        if analysis is None:
+            abort(404)
+        dataset = session.get(Dataset, analysis.dataset_id)
+        names = _dataset_names(session)
+        done = [r for r in _analysis_rows(session, status="done") if r.id != analysis_id]
+        figures = repo.figure_names(session, analysis_id)
+        body = None
+        if analysis.status == "done":
+            def resolve(src: str) -> str | None:
+                name = figure_name(src)
+                if name is None or name not in figures:
+                    return None
+                return url_for("analyses.analysis_figure", analysis_id=analysis_id, name=name.removesuffix(".png"))
+
+            body = report_body_html(analysis.report or "", resolve)
+        other = None
+        if compare_id is not None and analysis.status == "done":
+            row = session.get(Analysis, compare_id)
+            if row is not None and row.status == "done" and row.id != analysis_id:
+                other = {"id": row.id, "dataset": names.get(row.dataset_id), "parameters": row.parameters,
+                         "retrieval": dict(_retrieval_rows(row.results))}
+        doc = {"id": analysis.id, "dataset_id": analysis.dataset_id, "dataset": dataset.name if dataset else "",
+               "status": analysis.status, "stage": analysis.stage, "progress": analysis.progress or 0.0,
+               "error": analysis.error, "parameters": analysis.parameters, "created_at": analysis.created_at,
+               "finished_at": analysis.finished_at,
+               "retrieval": _retrieval_rows(analysis.results) if analysis.status == "done" else []}
+    methods = [name for name, _ in doc["retrieval"]]
+    if other:
+        methods += [m for m in other["retrieval"] if m not in methods]
+    return render_template("analysis.html", analysis=doc, body=body, done=done, dataset_names=names, other=other,
+                           methods=methods, this_retrieval=dict(doc["retrieval"]))
+
+
+def _saliency(results: dict) -> dict[str, list[float]]:
+    out = {}
+    for kind, values in ((results or {}).get("saliency") or {}).items():
+        if isinstance(values, list) and values and all(isinstance(v, (int, float)) for v in values):
+            out[kind] = [float(v) for v in values]
+    return out
+
+
+def compare_saliency_png(a: tuple[str, dict], b: tuple[str, dict]) -> bytes:
+    """Saliency s_i over the scale index of both analyses, one panel per descriptor kind, both on each panel."""
+    from matplotlib.figure import Figure
+
+    (label_a, sal_a), (label_b, sal_b) = a, b
+    kinds = [k for k in sal_a if k in sal_b] or sorted(set(sal_a) | set(sal_b))
+    fig = Figure(figsize=(4.2 * max(1, len(kinds)), 3.2), dpi=110, layout="constrained")
+    axes = fig.subplots(1, max(1, len(kinds)), squeeze=False)[0]
+    for ax, kind in zip(axes, kinds):
+        for label, sal, style in ((label_a, sal_a, "-"), (label_b, sal_b, "--")):
+            if kind in sal:
+                ax.plot(np.arange(len(sal[kind])), sal[kind], style, marker="o", markersize=3, label=label)
+        ax.axhline(0.0, color="#888", linewidth=0.8)
+        ax.set_title(f"{kind} saliency")
+        ax.set_xlabel("scale index i")
+        ax.set_ylabel("s_i (mAP drop)")
+        ax.legend(fontsize=8)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    return buffer.getvalue()
+
+
+@bp.route("/analyses/<id:analysis_id>/compare/<id:other_id>/saliency.png")
+def compare_png(analysis_id: int, other_id: int):
+    with db() as session:
+        rows = {r.id: r for r in session.scalars(select(Analysis).where(Analysis.id.in_([analysis_id, other_id])))}
+        if len(rows) != 2 or any(r.status != "done" for r in rows.values()):
+            abort(404)
+        a, b = rows[analysis_id], rows[other_id]
+        png = compare_saliency_png((f"analysis {a.id}", _saliency(a.results)), (f"analysis {b.id}", _saliency(b.results)))
+        etag = etag_of("compare", str(a.id), str(a.finished_at), str(b.id), str(b.finished_at))
+    return immutable(Response(png, mimetype="image/png"), etag)
+
+
+@bp.route("/analyses/<id:analysis_id>/report.html")
+def analysis_report_html(analysis_id: int):
+    """The self-contained report (figures embedded), the same file ``scalescope analyze --out`` writes."""
+    with db() as session:
+        analysis = session.get(Analysis, analysis_id)
+        if analysis is None or analysis.status != "done":
+            abort(404)
+        figures = {name: repo.figure_png(session, analysis_id, name) for name in repo.figure_names(session, analysis_id)}
+        text = standalone_html(analysis.report or "", figures)  # byte for byte the file `analyze --out` writes
+    response = Response(text, mimetype="text/html")
+    response.headers["Content-Disposition"] = f'attachment; filename="report-{analysis_id}.html"'
+    return immutable(response, etag_of("report.html", text))
+
+
+@bp.route("/meshes/<id:mesh_id>")
+def mesh_page(mesh_id: int):
+    cfg = settings()
+    with db() as session:
+        mesh = session.get(Mesh, mesh_id)
+        if mesh is None:
+            abort(404)
+        dataset = session.get(Dataset, mesh.dataset_id)
+        names = _dataset_names(session)
+        analyses = [r for r in _analysis_rows(session, status="done")
+                    if (r.parameters or {}).get("T", cfg.t) == cfg.t]
+        n_spectra = session.scalar(select(func.count()).select_from(Spectrum).where(Spectrum.mesh_id == mesh_id))
+        info = {"id": mesh.id, "name": mesh.name, "label": mesh.label, "status": mesh.status, "error": mesh.error,
+                "n_vertices": mesh.n_vertices, "n_faces": mesh.n_faces, "area": mesh.area, "format": mesh.format,
+                "dataset_id": mesh.dataset_id, "dataset": dataset.name if dataset else "",
+                "has_file": mesh.format is not None, "has_spectrum": bool(n_spectra)}
+    return render_template("mesh.html", mesh=info, kinds=descriptors.KINDS, T=cfg.t, K=cfg.k, analyses=analyses,
+                           dataset_names=names)
+
+
+@bp.app_context_processor
+def _template_globals() -> dict:
+    return {"config_read_requires_key": settings().read_requires_key}

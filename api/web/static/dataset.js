@@ -1,0 +1,149 @@
+// Dataset page: upload (a class per file, progress per file), start an analysis, follow progress without a reload.
+import { api, apiJson, apiKey, authHeaders, el, say } from "./common.js";
+
+const root = document.getElementById("dataset");
+const datasetId = root.dataset.datasetId;
+const STATUSES = ["queued", "computing", "done", "failed"];
+
+// ---- upload --------------------------------------------------------------------------------------------------
+const filesInput = document.getElementById("upload-files");
+const list = document.getElementById("upload-list");
+const listBody = list.querySelector("tbody");
+
+function fileRows() {
+  return [...listBody.querySelectorAll("tr")];
+}
+
+filesInput.addEventListener("change", () => {
+  listBody.replaceChildren();
+  const common = document.getElementById("upload-label-all").value.trim();
+  [...filesInput.files].forEach((file, i) => {
+    const label = el("input", { class: "label-input", maxlength: 200, value: common, "aria-label": `class of ${file.name}` });
+    const bar = el("progress", { max: 1, value: 0 });
+    const state = el("span", { class: "muted state" });
+    listBody.append(el("tr", { "data-index": i }, el("td", { text: file.name }), el("td", {}, label), el("td", {}, bar, " ", state)));
+  });
+  list.hidden = filesInput.files.length === 0;
+});
+
+document.getElementById("upload-apply-label").addEventListener("click", () => {
+  const value = document.getElementById("upload-label-all").value.trim();
+  for (const input of listBody.querySelectorAll(".label-input")) input.value = value;
+});
+
+function uploadOne(file, label, row) {
+  // XMLHttpRequest: fetch() has no upload progress events.
+  return new Promise((resolve) => {
+    const xhr = new XMLHttpRequest();
+    const bar = row.querySelector("progress");
+    const state = row.querySelector(".state");
+    xhr.open("POST", `/api/v1/datasets/${datasetId}/meshes`);
+    for (const [name, value] of Object.entries(authHeaders())) xhr.setRequestHeader(name, value);
+    xhr.upload.addEventListener("progress", (event) => {
+      if (event.lengthComputable) bar.value = event.loaded / event.total;
+    });
+    xhr.addEventListener("load", () => {
+      let body = {};
+      try { body = JSON.parse(xhr.responseText); } catch (_) { /* not JSON */ }
+      if (xhr.status === 202) {
+        bar.value = 1;
+        state.textContent = "queued";
+        resolve(true);
+      } else {
+        state.textContent = body.detail || `error ${xhr.status}`;
+        state.className = "error state";
+        resolve(false);
+      }
+    });
+    xhr.addEventListener("error", () => { state.textContent = "network error"; resolve(false); });
+    const data = new FormData();
+    data.append("file", file, file.name);
+    if (label) data.append("label", label);
+    xhr.send(data);
+  });
+}
+
+document.getElementById("upload-form").addEventListener("submit", async (event) => {
+  event.preventDefault();
+  const files = [...filesInput.files];
+  if (!files.length) { say("upload-message", "choose one or more mesh files first", "error"); return; }
+  if (!apiKey()) { say("upload-message", "enter your API key (top right) first", "error"); return; }
+  say("upload-message", `uploading ${files.length} file(s)…`);
+  let ok = 0;
+  const rows = fileRows();
+  for (let i = 0; i < files.length; i++) {
+    const label = rows[i].querySelector(".label-input").value.trim();
+    if (await uploadOne(files[i], label, rows[i])) ok++;
+  }
+  say("upload-message", `${ok} of ${files.length} uploaded`, ok === files.length ? "ok" : "error");
+  refresh();
+});
+
+// ---- analyses -------------------------------------------------------------------------------------------------
+document.getElementById("analysis-form").addEventListener("submit", async (event) => {
+  event.preventDefault();
+  say("analysis-message", "starting…");
+  try {
+    const analysis = await apiJson(`/api/v1/datasets/${datasetId}/analyses`, {
+      method: "POST", headers: { "Content-Type": "application/json" },
+      body: JSON.stringify({ use_finished: document.getElementById("analysis-use-finished").checked }),
+    });
+    location.assign(`/analyses/${analysis.id}`);
+  } catch (error) {
+    say("analysis-message", error.message, "error");
+  }
+});
+
+async function refreshAnalyses() {
+  for (const item of document.querySelectorAll("#analyses li[data-analysis-id]")) {
+    if (!["queued", "running"].includes(item.dataset.status)) continue;
+    const a = await apiJson(`/api/v1/analyses/${item.dataset.analysisId}`);
+    item.dataset.status = a.status;
+    const chip = item.querySelector(".chip");
+    chip.textContent = a.status;
+    chip.className = `chip status-${a.status}`;
+    item.querySelector(".muted").textContent =
+      a.status === "failed" ? (a.error || "") : a.status === "done" ? "done" : `${a.stage || ""} ${Math.round(100 * a.progress)}%`;
+  }
+}
+
+// ---- following the meshes -------------------------------------------------------------------------------------
+function meshRow(m) {
+  const link = el("a", { href: `/meshes/${m.id}`, text: m.name });
+  return el("tr", { "data-mesh-id": m.id },
+    el("td", { class: "num", text: m.position }),
+    el("td", {}, link),
+    el("td", { text: m.label || "" }),
+    el("td", {}, el("span", { class: `chip status-${m.status}`, text: m.status })),
+    el("td", { class: "num", text: m.n_vertices ?? "" }),
+    el("td", { class: "num", text: m.n_faces ?? "" }),
+    el("td", { class: "reason", text: m.error || "" }));
+}
+
+let lastCounts = "";
+async function refresh() {
+  try {
+    const dataset = await apiJson(`/api/v1/datasets/${datasetId}`);
+    for (const s of [...STATUSES, "total"]) {
+      const node = document.querySelector(`#counts [data-count='${s}']`);
+      if (node) node.textContent = dataset.counts[s];
+    }
+    const signature = JSON.stringify(dataset.counts);
+    if (signature !== lastCounts) {
+      lastCounts = signature;
+      const params = new URLSearchParams({ page: root.dataset.page, per_page: root.dataset.perPage });
+      if (root.dataset.status) params.set("status", root.dataset.status);
+      if (root.dataset.class) params.set("class", root.dataset.class);
+      const page = await apiJson(`/api/v1/datasets/${datasetId}/meshes?${params}`);
+      document.querySelector("#meshes tbody").replaceChildren(...page.items.map(meshRow));
+      const pages = Math.max(1, Math.ceil(page.total / page.per_page));
+      document.getElementById("pager-state").textContent = `page ${page.page} of ${pages} · ${page.total} meshes`;
+    }
+    await refreshAnalyses();
+  } catch (error) {
+    if (error.status !== 401) console.warn("refresh failed:", error.message);
+  }
+}
+
+lastCounts = "";
+setInterval(refresh, 2000);
