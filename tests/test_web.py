@@ -83,7 +83,7 @@ def test_report_html_is_self_contained(client, web_data, web_settings, tmp_path)
     sources = re.findall(r'<img[^>]*\ssrc="([^"]*)"', text)
     assert sources and all(s.startswith("data:image/png;base64,") for s in sources)
     assert "<script" not in text and "http://" not in text.replace("http://www.w3.org", "")
-    assert HOSTILE_LABEL not in text and html.escape(HOSTILE_LABEL, quote=False) in text
+    assert HOSTILE_LABEL not in text and html.escape(HOSTILE_LABEL) in text
     assert len(sources) == len(list((tmp_path / "figures").glob("*.png")))
 
 
