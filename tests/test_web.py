@@ -56,7 +56,8 @@ def test_every_page_renders_and_shows_untrusted_text_as_text(client, web_data):
     assert only.count("data-mesh-id=") == 4
     report = page(client, f"/analyses/{web_data.analysis_id}")
     assert "<table" in report and f"/api/v1/analyses/{web_data.analysis_id}/figures/" in report
-    assert "verdict verdict-" in report
+    assert "verdict verdict-" in report and 'class="align-right"' in report
+    assert " style=" not in report  # inline CSS would be refused by the CSP
     assert client.get("/datasets/999999").status_code == 404
     assert client.get("/meshes/2147483647").status_code == 404
 

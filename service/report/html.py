@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable, Mapping
 
 from markdown_it import MarkdownIt
+from markdown_it.token import Token
 
 FigureResolver = Callable[[str], "str | None"]  # "figures/fig2_pr.png" -> URL, or None to keep the text only
 
@@ -40,17 +41,21 @@ def report_body_html(markdown_text: str, resolve_figure: FigureResolver) -> str:
     for token in tokens:
         if token.type == "table_open":
             token.attrSet("class", "report-table")
+        if token.type in ("th_open", "td_open") and token.attrGet("style"):
+            # Column alignment as a class: a style attribute is inline CSS, which the dashboard's CSP refuses.
+            align = str(token.attrGet("style")).removeprefix("text-align:")
+            token.attrs.pop("style", None)
+            token.attrSet("class", f"align-{align}")
         if token.type != "inline" or not token.children:
             continue
         children = token.children
         for i, child in enumerate(children):
             if child.type == "image":
                 url = resolve_figure(str(child.attrGet("src") or ""))
-                if url is None:
-                    child.attrSet("src", "")
+                if url is None:  # a figure that is not there: its alt text, not a broken image
+                    children[i] = Token("text", "", 0, content=f"[{child.content}: figure not available]")
                 else:
                     child.attrSet("src", url)
-                child.attrSet("loading", "lazy")
             elif (child.type == "strong_open" and i + 2 < len(children) and children[i + 1].type == "text"
                   and _VERDICT.match(children[i + 1].content)):
                 slug = re.sub(r"[^a-z]+", "-", children[i + 1].content.lower()).strip("-")
@@ -75,7 +80,7 @@ main{max-width:1100px;margin:0 auto;padding:24px 32px;background:#fff}
 h1{font-size:1.7em;margin-top:0}h2{border-bottom:1px solid #dde2e8;padding-bottom:4px;margin-top:1.8em}
 table.report-table{border-collapse:collapse;margin:12px 0;font-size:13px;display:block;overflow-x:auto;max-width:100%}
 .report-table th,.report-table td{border:1px solid #dde2e8;padding:4px 8px}
-.report-table th{background:#eef1f5}.report-table tr:nth-child(even) td{background:#fafbfc}
+.report-table th{background:#eef1f5}.align-right{text-align:right}.align-center{text-align:center}.report-table tr:nth-child(even) td{background:#fafbfc}
 img{max-width:100%;height:auto;border:1px solid #eef1f5}
 code{background:#f0f2f5;padding:1px 4px;border-radius:3px;font-size:90%}
 .verdict{padding:1px 6px;border-radius:3px;font-size:12px;letter-spacing:.03em}

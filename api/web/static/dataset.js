@@ -47,7 +47,8 @@ function uploadOne(file, label, row) {
       try { body = JSON.parse(xhr.responseText); } catch (_) { /* not JSON */ }
       if (xhr.status === 202) {
         bar.value = 1;
-        state.textContent = "queued";
+        row.dataset.meshId = body.id;
+        state.replaceChildren(el("a", { href: `/meshes/${body.id}`, text: "queued" }));
         resolve(true);
       } else {
         state.textContent = body.detail || `error ${xhr.status}`;
@@ -136,6 +137,11 @@ async function refresh() {
       if (root.dataset.class) params.set("class", root.dataset.class);
       const page = await apiJson(`/api/v1/datasets/${datasetId}/meshes?${params}`);
       document.querySelector("#meshes tbody").replaceChildren(...page.items.map(meshRow));
+      const status = new Map(page.items.map((m) => [String(m.id), m.status]));
+      for (const row of listBody.querySelectorAll("tr[data-mesh-id]")) {
+        const link = row.querySelector(".state a");
+        if (link && status.has(row.dataset.meshId)) link.textContent = status.get(row.dataset.meshId);
+      }
       const pages = Math.max(1, Math.ceil(page.total / page.per_page));
       document.getElementById("pager-state").textContent = `page ${page.page} of ${pages} · ${page.total} meshes`;
     }

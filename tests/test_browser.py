@@ -1,0 +1,269 @@
+"""The dashboard in a real browser: headless Chromium (Debian's chromium + chromium-driver, through Selenium)
+against a live gunicorn on the real PostgreSQL with a real Celery worker.
+
+One journey, as a new user makes it: enter the key, create a dataset, upload meshes through the form (a class
+per file, one of them hostile HTML) and watch them reach done without a reload, start an analysis and see the
+report page appear, compare it with a second analysis, open a mesh page: the WebGL canvas is drawn (its pixels
+are not uniform), moving the scale slider changes it, the nearest shapes show as thumbnails. No page may log a
+console error. Screenshots of every page go to docs/screenshots/ (or $SCALESCOPE_SCREENSHOT_DIR).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import requests
+
+from tests.api_fixtures import api_settings, create_key, shrec_subset  # noqa: F401 - fixtures
+from tests.conftest import WorkerProcess, unique_name
+from tests.test_api_gunicorn import free_port
+from tests.web_fixtures import HOSTILE_LABEL
+
+pytestmark = [pytest.mark.browser, pytest.mark.services, pytest.mark.shared, pytest.mark.timeout(900)]
+REPO = Path(__file__).resolve().parents[1]
+SHOTS = Path(os.environ.get("SCALESCOPE_SCREENSHOT_DIR") or REPO / "docs" / "screenshots")
+TASK_TIME_LIMIT = 300  # a loaded machine must not hit the hard limit mid-analysis
+WAIT = 240  # seconds any one step may take at most
+
+
+def _chromium() -> tuple[str, str] | None:
+    browser = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
+    driver = shutil.which("chromedriver")
+    return (browser, driver) if browser and driver else None
+
+
+@pytest.fixture()
+def browser(tmp_path):
+    found = _chromium()
+    if found is None:
+        pytest.skip("no Chromium: apt-get install -y chromium chromium-driver (.ci/run does it as root)")
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        pytest.skip("selenium is not installed (the dev extra)")
+    options = webdriver.ChromeOptions()
+    options.binary_location = found[0]
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-dev-shm-usage",
+                "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--window-size=1360,1000",
+                f"--user-data-dir={tmp_path / 'chromium-profile'}"):
+        options.add_argument(arg)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(service=Service(found[1], log_output=str(tmp_path / "chromedriver.log")),
+                              options=options)
+    driver.set_page_load_timeout(60)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+@pytest.fixture()
+def live(celery_env, api_settings, tmp_path):
+    """gunicorn (2 workers) and a Celery worker (2 processes) on this session's database, broker and queue."""
+    from workers.celery_app import app, configure
+
+    configure(app, replace(celery_env.settings, task_time_limit=TASK_TIME_LIMIT))
+    env = {**celery_env.env, "SCALESCOPE_TASK_TIME_LIMIT": str(TASK_TIME_LIMIT), "SCALESCOPE_LOG_LEVEL": "WARNING"}
+    worker = WorkerProcess(replace(celery_env, env=env), tmp_path / "worker.log", concurrency=2)
+    port = free_port()
+    log_path = tmp_path / "gunicorn.log"
+    with open(log_path, "wb") as log:
+        server = subprocess.Popen([sys.executable, "-m", "gunicorn", "-w", "2", "--threads", "4", "-b",
+                                   f"127.0.0.1:{port}", "api.wsgi:app"], cwd=REPO, env=env, stdout=log,
+                                  stderr=subprocess.STDOUT, start_new_session=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        worker.wait_ready()
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if requests.get(f"{base}/readyz", timeout=5).status_code == 200:
+                    break
+            except requests.RequestException:
+                pass
+            if server.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"gunicorn did not become ready:\n{log_path.read_text()[-3000:]}")
+            time.sleep(0.2)
+        yield base
+    finally:
+        server.terminate()
+        try:
+            server.wait(15)
+        except subprocess.TimeoutExpired:
+            server.kill()
+        worker.stop()
+        configure(app, celery_env.settings)
+
+
+class Page:
+    """Small helpers over the driver: waits bounded by WAIT, console checks, screenshots."""
+
+    def __init__(self, driver, base: str):
+        from selenium.webdriver.support.ui import WebDriverWait
+
+        self.driver, self.base = driver, base
+        self.wait = WebDriverWait(driver, WAIT, poll_frequency=0.25)
+
+    def open(self, path: str) -> None:
+        self.driver.get(self.base + path)
+
+    def css(self, selector: str):
+        from selenium.webdriver.common.by import By
+
+        return self.driver.find_element(By.CSS_SELECTOR, selector)
+
+    def all(self, selector: str):
+        from selenium.webdriver.common.by import By
+
+        return self.driver.find_elements(By.CSS_SELECTOR, selector)
+
+    def until(self, predicate, what: str):
+        from selenium.common.exceptions import TimeoutException
+
+        try:
+            return self.wait.until(lambda d: predicate())
+        except TimeoutException:
+            raise AssertionError(f"timed out after {WAIT} s waiting for {what} on {self.driver.current_url}") from None
+
+    def no_console_errors(self) -> None:
+        errors = [e for e in self.driver.get_log("browser") if e["level"] == "SEVERE"]
+        assert not errors, f"{len(errors)} console errors on {self.driver.current_url}: {errors[:3]}"
+
+    def shot(self, name: str, max_height: int = 1800) -> None:
+        """The page from its top, as tall as its content (at most ``max_height`` pixels)."""
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        width, height = self.driver.get_window_size().values()
+        content = self.driver.execute_script("return document.documentElement.scrollHeight")
+        self.driver.set_window_size(width, min(max(content + 140, height), max_height))
+        self.driver.execute_script("window.scrollTo(0, 0)")
+        time.sleep(0.3)  # one frame for the resize
+        self.driver.save_screenshot(str(SHOTS / f"{name}.png"))
+        self.driver.set_window_size(width, height)
+
+
+def canvas_pixels(page: Page) -> np.ndarray:
+    from PIL import Image
+
+    png = page.css("#viewer-canvas").screenshot_as_png
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+
+
+def test_a_new_user_uploads_analyses_and_explores_in_the_browser(browser, live, api_settings):
+    from selenium.webdriver.common.keys import Keys
+    from selenium.webdriver.support.ui import Select
+
+    page = Page(browser, live)
+    _, key = create_key(api_settings)
+
+    # ---- home: enter the key once (sessionStorage), create a dataset through the form
+    page.open("/")
+    page.css("#key-input").send_keys(key)
+    page.css("#key-save").click()
+    page.until(lambda: "in this tab" in page.css("#key-state").text, "the key to be kept")
+    assert browser.execute_script("return document.cookie") == ""  # never a cookie
+    name = unique_name("browser")
+    page.css("#dataset-name").send_keys(name)
+    page.css("#create-dataset button").click()
+    page.until(lambda: "/datasets/" in browser.current_url, "the dataset page")
+    dataset_id = int(browser.current_url.rstrip("/").rsplit("/", 1)[1])
+    assert key not in browser.current_url
+
+    # ---- upload 12 meshes (3 classes x 4) through the form, a class per file; follow them to done without reload
+    files = shrec_subset(3, 4)
+    hostile = files[0][1]
+    page.css("#upload-files").send_keys("\n".join(str(p) for p, _ in files))
+    page.until(lambda: len(page.all("#upload-list tbody tr")) == len(files), "one row per chosen file")
+    for row, (_, label) in zip(page.all("#upload-list tbody tr"), files):
+        field = row.find_element("css selector", ".label-input")
+        field.clear()
+        field.send_keys(HOSTILE_LABEL if label == hostile else label)
+    marker = browser.execute_script("window.__same_page = 1; return window.__same_page")
+    page.css("#upload-start").click()
+    page.until(lambda: page.css("#upload-message").text.startswith(f"{len(files)} of {len(files)} uploaded"),
+               "every upload accepted")
+    page.until(lambda: page.css("#counts [data-count='done']").text == str(len(files)), "every mesh done")
+    assert browser.execute_script("return window.__same_page") == marker  # followed without a reload
+    page.until(lambda: len(page.all("#meshes tbody tr .status-done")) == len(files), "the table to show done")
+    assert HOSTILE_LABEL in page.css("#meshes").text  # shown as text, never run
+    page.no_console_errors()
+    page.shot("dataset")
+
+    # ---- start an analysis; the analysis page follows it and shows the report
+    page.css("#analysis-start").click()
+    page.until(lambda: "/analyses/" in browser.current_url, "the analysis page")
+    analysis_id = int(browser.current_url.rsplit("/", 1)[1])
+    page.until(lambda: page.all("#report table"), "the report to appear")
+    assert len(page.all("#report table")) > 5 and page.all("#report .verdict")
+    images = page.all("#report img")
+    assert images
+    page.until(lambda: all(browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", i)
+                           for i in images), "every figure to load")
+    page.no_console_errors()
+    page.shot("analysis")
+
+    # ---- a second analysis (through the API with the same key, K = 50), compared side by side
+    second = requests.post(f"{live}/api/v1/datasets/{dataset_id}/analyses", json={"K": 50, "n_random": 5},
+                           headers={"Authorization": f"Bearer {key}"})
+    assert second.status_code == 202
+    other = second.json()["id"]
+    deadline = time.monotonic() + WAIT
+    while requests.get(f"{live}/api/v1/analyses/{other}").json()["status"] not in ("done", "failed"):
+        assert time.monotonic() < deadline, "second analysis"
+        time.sleep(0.5)
+    page.open(f"/analyses/{analysis_id}")
+    Select(page.css("#compare-select")).select_by_value(str(other))
+    page.until(lambda: "compare=" in browser.current_url and page.all("#compare-table"), "the comparison")
+    rows = page.all("#compare-table tbody tr")
+    assert len(rows) >= 4 and "HKS" in rows[0].text
+    plot = page.css("#compare-plot")
+    page.until(lambda: browser.execute_script("return arguments[0].naturalWidth > 0", plot), "the saliency plot")
+    page.no_console_errors()
+    page.shot("compare", max_height=1100)
+
+    # ---- home again: the dataset with its counts and analyses
+    page.open("/")
+    row = page.css(f"#datasets tr[data-dataset-id='{dataset_id}']")
+    assert str(len(files)) in row.text and f"#{analysis_id}" in row.text
+    page.no_console_errors()
+    page.shot("index")
+
+    # ---- a mesh page: the 3D view is drawn and the slider changes it; neighbours as thumbnails
+    mesh_id = requests.get(f"{live}/api/v1/datasets/{dataset_id}/meshes").json()["items"][5]["id"]
+    page.open(f"/meshes/{mesh_id}")
+    canvas = page.css("#viewer-canvas")
+    page.until(lambda: canvas.get_attribute("data-scale") not in (None, "", "none"), "the first colouring")
+    before = canvas_pixels(page)
+    assert before.reshape(-1, 3).std(axis=0).max() > 10, "the canvas is uniform: nothing was drawn"
+    assert len(np.unique(before.reshape(-1, 3), axis=0)) > 50
+    first_scale = canvas.get_attribute("data-scale")
+    slider = page.css("#signature-scale")
+    slider.send_keys(Keys.END)  # a real keyboard move of the range input: to the last scale
+    last = str(int(slider.get_attribute("max")))
+    page.until(lambda: canvas.get_attribute("data-scale") == last, "the recolouring at the last scale")
+    assert first_scale != last
+    after = canvas_pixels(page)
+    assert np.abs(after - before).sum(axis=2).astype(bool).mean() > 0.01, "moving the slider did not change the view"
+    page.until(lambda: len(page.all("#neighbours li img")) == 8, "eight neighbour thumbnails")
+    page.until(lambda: all(browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", i)
+                           for i in page.all("#neighbours li img")), "the thumbnails to load")
+    Select(page.css("#neighbours-weights")).select_by_value(f"saliency:{analysis_id}")
+    page.css("#neighbours-form button").click()
+    page.until(lambda: "saliency weights" in page.css("#neighbours-message").text, "saliency-weighted neighbours")
+    page.no_console_errors()
+    page.shot("mesh")
+    href = page.css("#neighbours li a").get_attribute("href")
+    page.open(href.replace(live, ""))
+    page.until(lambda: page.css("#viewer-canvas").get_attribute("data-scale") not in (None, "", "none"),
+               "a neighbour's page")
+    page.no_console_errors()
