@@ -23,7 +23,7 @@ def serve(host: str, port: int, debug: bool) -> None:
     settings = get_settings()
     ensure_schema(settings)  # a fresh SQLite file or database works without a separate migrate step
     app = create_app(settings)
-    click.echo(f"ScaleScope API on http://{host}:{port} (OpenAPI at /openapi.json)", err=True)
+    click.echo(f"ScaleScope on http://{host}:{port}/ (dashboard; API under /api/v1, OpenAPI at /openapi.json)", err=True)
     app.run(host=host, port=port, debug=debug, threaded=True, use_reloader=debug)
 
 
