@@ -26,7 +26,7 @@ import requests
 from tests.api_fixtures import api_settings, create_key, shrec_subset  # noqa: F401 - fixtures
 from tests.conftest import WorkerProcess, unique_name
 from tests.test_api_gunicorn import free_port
-from tests.web_fixtures import HOSTILE_LABEL
+from tests.web_fixtures import HOSTILE_LABEL, build_web_data
 
 pytestmark = [pytest.mark.browser, pytest.mark.services, pytest.mark.shared, pytest.mark.timeout(900)]
 REPO = Path(__file__).resolve().parents[1]
@@ -68,40 +68,51 @@ def browser(tmp_path):
         driver.quit()
 
 
-@pytest.fixture()
-def live(celery_env, api_settings, tmp_path):
-    """gunicorn (2 workers) and a Celery worker (2 processes) on this session's database, broker and queue."""
-    from workers.celery_app import app, configure
-
-    configure(app, replace(celery_env.settings, task_time_limit=TASK_TIME_LIMIT))
-    env = {**celery_env.env, "SCALESCOPE_TASK_TIME_LIMIT": str(TASK_TIME_LIMIT), "SCALESCOPE_LOG_LEVEL": "WARNING"}
-    worker = WorkerProcess(replace(celery_env, env=env), tmp_path / "worker.log", concurrency=2)
+def start_gunicorn(env: dict, log_path: Path) -> tuple[subprocess.Popen, str]:
+    """gunicorn (2 workers x 4 threads) on a free loopback port, once /readyz answers 200."""
     port = free_port()
-    log_path = tmp_path / "gunicorn.log"
     with open(log_path, "wb") as log:
         server = subprocess.Popen([sys.executable, "-m", "gunicorn", "-w", "2", "--threads", "4", "-b",
                                    f"127.0.0.1:{port}", "api.wsgi:app"], cwd=REPO, env=env, stdout=log,
                                   stderr=subprocess.STDOUT, start_new_session=True)
     base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if requests.get(f"{base}/readyz", timeout=5).status_code == 200:
+                return server, base
+        except requests.RequestException:
+            pass
+        if server.poll() is not None or time.monotonic() > deadline:
+            stop(server)
+            raise RuntimeError(f"gunicorn did not become ready:\n{log_path.read_text()[-3000:]}")
+        time.sleep(0.2)
+
+
+def stop(server: subprocess.Popen) -> None:
+    server.terminate()
+    try:
+        server.wait(15)
+    except subprocess.TimeoutExpired:
+        server.kill()
+
+
+@pytest.fixture()
+def live(celery_env, api_settings, tmp_path):
+    """gunicorn and a Celery worker (2 processes) on this session's database, broker and queue."""
+    from workers.celery_app import app, configure
+
+    configure(app, replace(celery_env.settings, task_time_limit=TASK_TIME_LIMIT))
+    env = {**celery_env.env, "SCALESCOPE_TASK_TIME_LIMIT": str(TASK_TIME_LIMIT), "SCALESCOPE_LOG_LEVEL": "WARNING"}
+    worker = WorkerProcess(replace(celery_env, env=env), tmp_path / "worker.log", concurrency=2)
+    server = None
     try:
         worker.wait_ready()
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if requests.get(f"{base}/readyz", timeout=5).status_code == 200:
-                    break
-            except requests.RequestException:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"gunicorn did not become ready:\n{log_path.read_text()[-3000:]}")
-            time.sleep(0.2)
+        server, base = start_gunicorn(env, tmp_path / "gunicorn.log")
         yield base
     finally:
-        server.terminate()
-        try:
-            server.wait(15)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        if server is not None:
+            stop(server)
         worker.stop()
         configure(app, celery_env.settings)
 
@@ -148,7 +159,11 @@ class Page:
         self.driver.set_window_size(width, min(max(content + 140, height), max_height))
         self.driver.execute_script("window.scrollTo(0, 0)")
         time.sleep(0.3)  # one frame for the resize
-        self.driver.save_screenshot(str(SHOTS / f"{name}.png"))
+        from PIL import Image
+
+        # 256 colours: a third of the size for the repository, and still crisp for text and the colour map
+        image = Image.open(io.BytesIO(self.driver.get_screenshot_as_png())).convert("RGB")
+        image.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(SHOTS / f"{name}.png", optimize=True)
         self.driver.set_window_size(width, height)
 
 
@@ -159,7 +174,7 @@ def canvas_pixels(page: Page) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
 
 
-def test_a_new_user_uploads_analyses_and_explores_in_the_browser(browser, live, api_settings):
+def test_a_new_user_uploads_analyses_and_explores_in_the_browser(browser, live, api_settings, tmp_path):
     from selenium.webdriver.common.keys import Keys
     from selenium.webdriver.support.ui import Select
 
@@ -182,21 +197,27 @@ def test_a_new_user_uploads_analyses_and_explores_in_the_browser(browser, live, 
     # ---- upload 12 meshes (3 classes x 4) through the form, a class per file; follow them to done without reload
     files = shrec_subset(3, 4)
     hostile = files[0][1]
-    page.css("#upload-files").send_keys("\n".join(str(p) for p, _ in files))
-    page.until(lambda: len(page.all("#upload-list tbody tr")) == len(files), "one row per chosen file")
+    broken = tmp_path / "broken.off"
+    broken.write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n")  # truncated: refused at upload with its reason
+    page.css("#upload-files").send_keys("\n".join([*(str(p) for p, _ in files), str(broken)]))
+    page.until(lambda: len(page.all("#upload-list tbody tr")) == len(files) + 1, "one row per chosen file")
     for row, (_, label) in zip(page.all("#upload-list tbody tr"), files):
         field = row.find_element("css selector", ".label-input")
         field.clear()
         field.send_keys(HOSTILE_LABEL if label == hostile else label)
     marker = browser.execute_script("window.__same_page = 1; return window.__same_page")
     page.css("#upload-start").click()
-    page.until(lambda: page.css("#upload-message").text.startswith(f"{len(files)} of {len(files)} uploaded"),
-               "every upload accepted")
+    page.until(lambda: page.css("#upload-message").text.startswith(f"{len(files)} of {len(files) + 1} uploaded"),
+               "every good file accepted")
+    refused = page.all("#upload-list tbody tr")[-1].find_element("css selector", ".state")
+    assert "broken.off" in refused.text and "error" in refused.get_attribute("class")
     page.until(lambda: page.css("#counts [data-count='done']").text == str(len(files)), "every mesh done")
     assert browser.execute_script("return window.__same_page") == marker  # followed without a reload
     page.until(lambda: len(page.all("#meshes tbody tr .status-done")) == len(files), "the table to show done")
     assert HOSTILE_LABEL in page.css("#meshes").text  # shown as text, never run
-    page.no_console_errors()
+    errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+    # the refused file's 422 is the one error the browser may log on this page
+    assert all("422" in e["message"] for e in errors), errors[:3]
     page.shot("dataset")
 
     # ---- start an analysis; the analysis page follows it and shows the report
@@ -260,6 +281,8 @@ def test_a_new_user_uploads_analyses_and_explores_in_the_browser(browser, live, 
     Select(page.css("#neighbours-weights")).select_by_value(f"saliency:{analysis_id}")
     page.css("#neighbours-form button").click()
     page.until(lambda: "saliency weights" in page.css("#neighbours-message").text, "saliency-weighted neighbours")
+    slider.send_keys(Keys.LEFT * (int(last) - 12))  # back to a mid scale for the screenshot
+    page.until(lambda: canvas.get_attribute("data-scale") == "12", "the recolouring at scale 12")
     page.no_console_errors()
     page.shot("mesh")
     href = page.css("#neighbours li a").get_attribute("href")
@@ -267,3 +290,34 @@ def test_a_new_user_uploads_analyses_and_explores_in_the_browser(browser, live, 
     page.until(lambda: page.css("#viewer-canvas").get_attribute("data-scale") not in (None, "", "none"),
                "a neighbour's page")
     page.no_console_errors()
+
+
+def test_keyed_reads_load_every_page_with_the_key_of_the_tab(browser, celery_env, pg_settings, tmp_path):
+    """SCALESCOPE_READ_REQUIRES_KEY=true: a page asks for the key, then loads itself, its figures, geometry and
+    thumbnails with it (sessionStorage, Authorization header); nothing is shown before."""
+    data = build_web_data(pg_settings)
+    _, key = create_key(pg_settings)
+    env = {**celery_env.env, "SCALESCOPE_READ_REQUIRES_KEY": "true", "SCALESCOPE_LOG_LEVEL": "WARNING"}
+    server, base = start_gunicorn(env, tmp_path / "gunicorn-keyed.log")
+    try:
+        page = Page(browser, base)
+        page.open(f"/analyses/{data.analysis_id}")
+        assert "needs an API key" in page.css("main").text and not page.all("#report")
+        page.css("#key-input").send_keys(key)
+        page.css("#key-save").click()
+        page.until(lambda: page.all("#report table"), "the report loaded with the key")
+        page.until(lambda: all(browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", i)
+                               for i in page.all("#report img")), "the figures fetched with the key")
+        page.open(f"/meshes/{data.mesh_ids[4]}")  # a new page of the same tab: the key is still there
+        page.until(lambda: (page.all("#viewer-canvas") or [None])[0] is not None
+                   and page.css("#viewer-canvas").get_attribute("data-scale") not in (None, "", "none"),
+                   "the 3D view with the key")
+        assert canvas_pixels(page).reshape(-1, 3).std(axis=0).max() > 10
+        page.until(lambda: len(page.all("#neighbours li img")) == 8 and all(
+            browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", i)
+            for i in page.all("#neighbours li img")), "the thumbnails fetched with the key")
+        # the only errors allowed: each page's own 401 before the key was used
+        errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE" and "401" not in e["message"]]
+        assert not errors, errors[:3]
+    finally:
+        stop(server)

@@ -127,7 +127,9 @@ async function refresh() {
     const dataset = await apiJson(`/api/v1/datasets/${datasetId}`);
     for (const s of [...STATUSES, "total"]) {
       const node = document.querySelector(`#counts [data-count='${s}']`);
-      if (node) node.textContent = dataset.counts[s];
+      if (!node) continue;
+      node.textContent = dataset.counts[s];
+      if (s !== "total") node.classList.toggle("zero", dataset.counts[s] === 0);
     }
     const signature = JSON.stringify(dataset.counts);
     if (signature !== lastCounts) {
