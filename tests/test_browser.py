@@ -151,6 +151,17 @@ class Page:
         errors = [e for e in self.driver.get_log("browser") if e["level"] == "SEVERE"]
         assert not errors, f"{len(errors)} console errors on {self.driver.current_url}: {errors[:3]}"
 
+    def shot_at(self, name: str, selector_text: tuple[str, str], height: int = 1000) -> None:
+        """The viewport scrolled to the first ``selector`` element whose text starts with ``text``."""
+        selector, text = selector_text
+        target = next(e for e in self.all(selector) if e.text.startswith(text))
+        self.driver.execute_script("arguments[0].scrollIntoView()", target)
+        time.sleep(0.3)
+        from PIL import Image
+
+        image = Image.open(io.BytesIO(self.driver.get_screenshot_as_png())).convert("RGB")
+        image.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(SHOTS / f"{name}.png", optimize=True)
+
     def shot(self, name: str, max_height: int = 1800) -> None:
         """The page from its top, as tall as its content (at most ``max_height`` pixels)."""
         SHOTS.mkdir(parents=True, exist_ok=True)
@@ -232,6 +243,7 @@ def test_a_new_user_uploads_analyses_and_explores_in_the_browser(browser, live, 
                            for i in images), "every figure to load")
     page.no_console_errors()
     page.shot("analysis")
+    page.shot_at("analysis-tables", ("#report h2", "Table 2"))
 
     # ---- a second analysis (through the API with the same key, K = 50), compared side by side
     second = requests.post(f"{live}/api/v1/datasets/{dataset_id}/analyses", json={"K": 50, "n_random": 5},
