@@ -124,9 +124,10 @@ def _wants_binary(args: dict) -> bool:
 @blp.route("/api/v1/meshes/<id:mesh_id>/signature", methods=["GET"])
 @blp.arguments(schemas.SignatureQuery, location="query")
 @blp.response(200, schemas.Signature, description="JSON; with `format=binary` (or `Accept: "
-              "application/octet-stream`) the body is n float32 little-endian values, the rest in `X-` headers")
-@blp.alt_response(200, success=True, content_type="application/octet-stream",
-                  description="n float32 little-endian values (headers X-Vertex-Count, X-Scale-Value, X-Min, X-Max)")
+              "application/octet-stream`) the body is n float32 little-endian values and the rest is in the headers "
+              "X-Vertex-Count, X-Min, X-Max, X-Scale-Value, X-Parameters")
+@blp.doc(responses={200: {"content": {"application/octet-stream": {
+    "schema": {"type": "string", "format": "binary", "description": "n float32 little-endian values"}}}}})
 @error_responses(blp, 400, 404, 409)
 def mesh_signature(args, mesh_id: int):
     """The per-vertex descriptor of the mesh at scale `scale` (column i of the (n, T) per-vertex signature).

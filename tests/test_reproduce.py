@@ -88,6 +88,8 @@ def test_embedded_reproduce_equals_in_memory_and_computes_nothing_twice(shrec_su
     assert first["timings"]["meshes_computed"] == N_CLASSES * PER_CLASS
     report = (tmp_path / "r1" / "report.md").read_text()
     assert "subset" in report and list((tmp_path / "r1" / "figures").glob("*.png"))
+    page = (tmp_path / "r1" / "report.html").read_text()  # the same report, figures embedded, opens offline
+    assert page.count("data:image/png;base64,") == len(list((tmp_path / "r1" / "figures").glob("*.png")))
 
     second = _reproduce(shrec_subset, tmp_path / "r2", env, "subset")
     assert second["timings"]["meshes_computed"] == 0

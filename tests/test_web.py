@@ -204,7 +204,7 @@ def test_openapi_documents_the_new_endpoints(client):
     names = {p["name"] for p in signature["parameters"]}
     assert {"descriptor", "scale", "format", "K", "T"} <= names
     content = signature["responses"]["200"]["content"]
-    assert "application/json" in content
+    assert "application/json" in content and "application/octet-stream" in content
     assert "/api/v1/meshes/{mesh_id}/thumbnail.png" in spec["paths"] and "/api/v1/meshes/{mesh_id}/geometry" in spec["paths"]
     assert not any(path.startswith(("/datasets", "/meshes", "/analyses")) for path in spec["paths"])
 
