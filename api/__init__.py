@@ -28,13 +28,13 @@ def _description(settings: Settings) -> str:
 def create_app(settings: Settings | None = None) -> Flask:
     """The app for ``settings`` (default: from the environment). Does not touch the database until a request."""
     from api import analyses, datasets, health, meshes, search, signature
-    from api.web import bp as web_pages
     from api.auth import make_rate_limiter
     from api.neighbors import MatrixCache
     from api.openapi import IdConverter, ScaleScopeApi, id_param_schema
     from api.problems import register_error_handlers
     from api.request_log import configure_logging, install_request_logging
     from api.state import EXTENSION, ApiState, current_caller
+    from api.web import bp as web_pages
     from service.storage.db import session_factory
 
     settings = settings or get_settings()

@@ -2,24 +2,16 @@
 
 from __future__ import annotations
 
-from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
-
 from api import queries, schemas
 from api.openapi import BEARER, Blueprint, error_responses
-from api.problems import Problem
+from api.paging import keyset_links
 from api.serialize import dataset_doc
 from api.state import db, key_required
-from service.storage.models import Dataset
+from service.storage import repository as repo
 
 blp = Blueprint("datasets", __name__, description="Named collections of meshes")
 
-
-def require_dataset(session, dataset_id: int) -> Dataset:
-    dataset = session.get(Dataset, dataset_id)
-    if dataset is None:
-        raise Problem(404, f"dataset {dataset_id} does not exist", code="dataset_not_found")
-    return dataset
+require_dataset = repo.require_dataset_by_id  # 404 dataset_not_found through the core error handler
 
 
 @blp.route("/api/v1/datasets", methods=["POST"])
@@ -31,27 +23,30 @@ def require_dataset(session, dataset_id: int) -> Dataset:
 def create_dataset(body):
     """Create an empty dataset; 409 if the name is taken."""
     with db() as session:
-        if session.scalar(select(Dataset.id).where(Dataset.name == body["name"])) is not None:
-            raise Problem(409, f"a dataset named {body['name']!r} already exists", code="duplicate_dataset")
-        dataset = Dataset(name=body["name"])
-        session.add(dataset)
-        try:
-            session.flush()
-        except IntegrityError as exc:  # a concurrent create won the unique name
-            raise Problem(409, f"a dataset named {body['name']!r} already exists",
-                          code="duplicate_dataset") from exc
+        dataset = repo.create_dataset(session, body["name"])  # 409 duplicate_dataset, also for a concurrent one
+        session.flush()
         doc = dataset_doc(dataset, queries.status_counts(session, [dataset.id])[dataset.id])
     return doc, 201, {"Location": f"/api/v1/datasets/{doc['id']}"}
 
 
 @blp.route("/api/v1/datasets", methods=["GET"])
+@blp.arguments(schemas.DatasetListQuery, location="query")
 @blp.response(200, schemas.DatasetList)
-def list_datasets():
-    """Every dataset with its mesh counts by status."""
+def list_datasets(args):
+    """Datasets by id with their mesh counts by status: every one, or keyset pages with `limit` (and `after`);
+    `name` selects one by name. Keyset pages answer with an RFC 8288 `Link` header to the next page."""
+    limit = args.get("limit")
     with db() as session:
-        datasets = list(session.scalars(select(Dataset).order_by(Dataset.id)))
+        datasets = repo.list_datasets(session, name=args.get("name"), after=args.get("after"),
+                                      limit=None if limit is None else limit + 1, by_id=True)
+        more = limit is not None and len(datasets) > limit
+        datasets = datasets[:limit] if limit is not None else datasets
         counts = queries.status_counts(session, [d.id for d in datasets])
-        return {"items": [dataset_doc(d, counts[d.id]) for d in datasets]}
+        items = [dataset_doc(d, counts[d.id]) for d in datasets]
+    if limit is None:
+        return {"items": items}
+    next_after = items[-1]["id"] if more else None
+    return {"items": items, "next_after": next_after}, 200, keyset_links(next_after, limit)
 
 
 @blp.route("/api/v1/datasets/<id:dataset_id>", methods=["GET"])

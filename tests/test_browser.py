@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -23,10 +24,8 @@ import numpy as np
 import pytest
 import requests
 
-from tests.api_fixtures import api_settings, create_key, shrec_subset  # noqa: F401 - fixtures
-from tests.conftest import WorkerProcess, unique_name
-from tests.test_api_gunicorn import free_port
-from tests.web_fixtures import HOSTILE_LABEL, build_web_data
+from tests.helpers import WorkerProcess, create_key, shrec_subset, unique_name
+from tests.web_helpers import HOSTILE_LABEL, build_web_data
 
 pytestmark = [pytest.mark.browser, pytest.mark.services, pytest.mark.shared, pytest.mark.timeout(900)]
 REPO = Path(__file__).resolve().parents[1]
@@ -36,7 +35,8 @@ WAIT = 240  # seconds any one step may take at most
 
 
 def _chromium() -> tuple[str, str] | None:
-    browser = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
+    names = ("chromium", "chromium-browser", "google-chrome")
+    browser = next((shutil.which(n) for n in names if shutil.which(n)), None)
     driver = shutil.which("chromedriver")
     return (browser, driver) if browser and driver else None
 
@@ -66,6 +66,12 @@ def browser(tmp_path):
         yield driver
     finally:
         driver.quit()
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def start_gunicorn(env: dict, log_path: Path) -> tuple[subprocess.Popen, str]:
@@ -178,6 +184,10 @@ class Page:
         self.driver.set_window_size(width, height)
 
 
+def loaded(browser, image) -> bool:
+    return bool(browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", image))
+
+
 def canvas_pixels(page: Page) -> np.ndarray:
     from PIL import Image
 
@@ -212,7 +222,7 @@ def test_a_new_user_uploads_analyses_and_explores_in_the_browser(browser, live, 
     broken.write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n")  # truncated: refused at upload with its reason
     page.css("#upload-files").send_keys("\n".join([*(str(p) for p, _ in files), str(broken)]))
     page.until(lambda: len(page.all("#upload-list tbody tr")) == len(files) + 1, "one row per chosen file")
-    for row, (_, label) in zip(page.all("#upload-list tbody tr"), files):
+    for row, (_, label) in zip(page.all("#upload-list tbody tr")[: len(files)], files, strict=True):
         field = row.find_element("css selector", ".label-input")
         field.clear()
         field.send_keys(HOSTILE_LABEL if label == hostile else label)
@@ -239,7 +249,7 @@ def test_a_new_user_uploads_analyses_and_explores_in_the_browser(browser, live, 
     assert len(page.all("#report table")) > 5 and page.all("#report .verdict")
     images = page.all("#report img")
     assert images
-    page.until(lambda: all(browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", i)
+    page.until(lambda: all(loaded(browser, i)
                            for i in images), "every figure to load")
     page.no_console_errors()
     page.shot("analysis")
@@ -288,7 +298,7 @@ def test_a_new_user_uploads_analyses_and_explores_in_the_browser(browser, live, 
     after = canvas_pixels(page)
     assert np.abs(after - before).sum(axis=2).astype(bool).mean() > 0.01, "moving the slider did not change the view"
     page.until(lambda: len(page.all("#neighbours li img")) == 8, "eight neighbour thumbnails")
-    page.until(lambda: all(browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", i)
+    page.until(lambda: all(loaded(browser, i)
                            for i in page.all("#neighbours li img")), "the thumbnails to load")
     Select(page.css("#neighbours-weights")).select_by_value(f"saliency:{analysis_id}")
     page.css("#neighbours-form button").click()
@@ -318,7 +328,7 @@ def test_keyed_reads_load_every_page_with_the_key_of_the_tab(browser, celery_env
         page.css("#key-input").send_keys(key)
         page.css("#key-save").click()
         page.until(lambda: page.all("#report table"), "the report loaded with the key")
-        page.until(lambda: all(browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", i)
+        page.until(lambda: all(loaded(browser, i)
                                for i in page.all("#report img")), "the figures fetched with the key")
         page.open(f"/meshes/{data.mesh_ids[4]}")  # a new page of the same tab: the key is still there
         page.until(lambda: (page.all("#viewer-canvas") or [None])[0] is not None
@@ -326,7 +336,7 @@ def test_keyed_reads_load_every_page_with_the_key_of_the_tab(browser, celery_env
                    "the 3D view with the key")
         assert canvas_pixels(page).reshape(-1, 3).std(axis=0).max() > 10
         page.until(lambda: len(page.all("#neighbours li img")) == 8 and all(
-            browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth > 0", i)
+            loaded(browser, i)
             for i in page.all("#neighbours li img")), "the thumbnails fetched with the key")
         # the only errors allowed: each page's own 401 before the key was used
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE" and "401" not in e["message"]]

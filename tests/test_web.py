@@ -4,19 +4,23 @@ endpoints, validators (ETag, 304) and report.html. The browser drives the same p
 from __future__ import annotations
 
 import html
-
-from markupsafe import escape
 import re
 from dataclasses import replace
 
 import numpy as np
 import pytest
+from markupsafe import escape
 
-from tests.api_fixtures import create_key
-from tests.web_fixtures import HOSTILE_LABEL, HOSTILE_NAME, web_data  # noqa: F401 - fixture
+from tests.helpers import create_key
+from tests.web_helpers import HOSTILE_LABEL, HOSTILE_NAME, WebData, build_web_data
 
 pytestmark = [pytest.mark.services, pytest.mark.shared]
 INLINE_SCRIPT = re.compile(r"<script(?![^>]*\bsrc=)[^>]*>", re.I)
+
+
+@pytest.fixture(scope="module")
+def web_data(pg_settings) -> WebData:
+    return build_web_data(pg_settings)
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +50,8 @@ def test_every_page_renders_and_shows_untrusted_text_as_text(client, web_data):
              f"/analyses/{web_data.analysis_id}", *(f"/meshes/{m}" for m in web_data.mesh_ids[:2])]
     for path in paths:
         text = page(client, path)
-        assert HOSTILE_LABEL not in text and HOSTILE_NAME not in text and "onerror=" not in text.replace("onerror=&", "")
+        assert HOSTILE_LABEL not in text and HOSTILE_NAME not in text
+        assert "onerror=" not in text.replace("onerror=&", "")  # only ever as escaped text
     index = page(client, "/")
     assert html.escape(web_data.dataset_name) in index and f"/analyses/{web_data.analysis_id}" in index
     dataset = page(client, f"/datasets/{web_data.dataset_id}")
@@ -119,7 +124,7 @@ def test_signature_is_the_per_vertex_descriptor_of_the_stored_spectrum(client, w
 def test_signature_of_a_mesh_without_spectrum_is_409(client, web_settings, web_data):
     from service.storage import repository as repo
     from service.storage.db import session_scope
-    from tests.conftest import ellipsoid_off
+    from tests.helpers import ellipsoid_off
 
     with session_scope(web_settings) as session:
         dataset = session.get(repo.Dataset, web_data.dataset_id)
@@ -160,7 +165,8 @@ def test_immutable_things_have_validators_and_answer_304(client, web_data):
 
     a, mesh_id = web_data.analysis_id, web_data.mesh_ids[3]
     figure = client.get(f"/api/v1/analyses/{a}").get_json()["figures"][0]
-    paths = [f"/api/v1/analyses/{a}/results", f"/api/v1/analyses/{a}/report", f"/api/v1/analyses/{a}/figures/{figure}.png",
+    paths = [f"/api/v1/analyses/{a}/results", f"/api/v1/analyses/{a}/report",
+             f"/api/v1/analyses/{a}/figures/{figure}.png",
              f"/api/v1/meshes/{mesh_id}/file", f"/api/v1/meshes/{mesh_id}/thumbnail.png",
              f"/api/v1/meshes/{mesh_id}/geometry", f"/api/v1/meshes/{mesh_id}/signature?scale=4",
              f"/analyses/{a}/report.html"]
@@ -205,7 +211,7 @@ def test_openapi_documents_the_new_endpoints(client):
     assert {"descriptor", "scale", "format", "K", "T"} <= names
     content = signature["responses"]["200"]["content"]
     assert "application/json" in content and "application/octet-stream" in content
-    assert "/api/v1/meshes/{mesh_id}/thumbnail.png" in spec["paths"] and "/api/v1/meshes/{mesh_id}/geometry" in spec["paths"]
+    assert {"/api/v1/meshes/{mesh_id}/thumbnail.png", "/api/v1/meshes/{mesh_id}/geometry"} <= set(spec["paths"])
     assert not any(path.startswith(("/datasets", "/meshes", "/analyses")) for path in spec["paths"])
 
 

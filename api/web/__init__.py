@@ -184,7 +184,7 @@ def compare_saliency_png(a: tuple[str, dict], b: tuple[str, dict]) -> bytes:
     kinds = [k for k in sal_a if k in sal_b] or sorted(set(sal_a) | set(sal_b))
     fig = Figure(figsize=(4.2 * max(1, len(kinds)), 3.2), dpi=110, layout="constrained")
     axes = fig.subplots(1, max(1, len(kinds)), squeeze=False)[0]
-    for ax, kind in zip(axes, kinds):
+    for ax, kind in zip(axes, kinds, strict=False):  # one panel per kind
         for label, sal, style in ((label_a, sal_a, "-"), (label_b, sal_b, "--")):
             if kind in sal:
                 ax.plot(np.arange(len(sal[kind])), sal[kind], style, marker="o", markersize=3, label=label)
@@ -205,7 +205,8 @@ def compare_png(analysis_id: int, other_id: int):
         if len(rows) != 2 or any(r.status != "done" for r in rows.values()):
             abort(404)
         a, b = rows[analysis_id], rows[other_id]
-        png = compare_saliency_png((f"analysis {a.id}", _saliency(a.results)), (f"analysis {b.id}", _saliency(b.results)))
+        png = compare_saliency_png((f"analysis {a.id}", _saliency(a.results)),
+                                   (f"analysis {b.id}", _saliency(b.results)))
         etag = etag_of("compare", str(a.id), str(a.finished_at), str(b.id), str(b.finished_at))
     return immutable(Response(png, mimetype="image/png"), etag)
 
@@ -217,7 +218,8 @@ def analysis_report_html(analysis_id: int):
         analysis = session.get(Analysis, analysis_id)
         if analysis is None or analysis.status != "done":
             abort(404)
-        figures = {name: repo.figure_png(session, analysis_id, name) for name in repo.figure_names(session, analysis_id)}
+        figures = {name: repo.figure_png(session, analysis_id, name)
+                   for name in repo.figure_names(session, analysis_id)}
         text = standalone_html(analysis.report or "", figures)  # byte for byte the file `analyze --out` writes
     response = Response(text, mimetype="text/html")
     response.headers["Content-Disposition"] = f'attachment; filename="report-{analysis_id}.html"'

@@ -191,7 +191,8 @@ def register(group: click.Group) -> None:
     @group.command("analyze")
     @click.argument("name")
     @click.option("--use-finished", is_flag=True, help="Analyse the finished meshes even if others still compute.")
-    @click.option("--out", "out_dir", type=click.Path(file_okay=False), help="Also write results.json, report.md, report.html and figures/ here.")
+    @click.option("--out", "out_dir", type=click.Path(file_okay=False),
+                  help="Also write results.json, report.md, report.html and figures/ here.")
     @click.option("--K", "K", type=int, default=None)
     @click.option("--T", "T", type=int, default=None)
     @_hks_option

@@ -52,4 +52,5 @@ def register(group: click.Group) -> None:
             "total_seconds": round(time.perf_counter() - started, 3),
         }
         path = export_analysis(analysis_id, out_dir, settings=settings, extra_timings=timings)
-        click.echo(f"analysis {analysis_id}: wrote {path}, report.md and report.html in {timings['total_seconds']:.1f} s")
+        click.echo(f"analysis {analysis_id}: wrote {path}, report.md and report.html "
+                   f"in {timings['total_seconds']:.1f} s")

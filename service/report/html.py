@@ -11,8 +11,8 @@ from __future__ import annotations
 import base64
 import html
 import re
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Callable, Mapping
 
 from markdown_it import MarkdownIt
 from markdown_it.token import Token
@@ -80,7 +80,8 @@ main{max-width:1100px;margin:0 auto;padding:24px 32px;background:#fff}
 h1{font-size:1.7em;margin-top:0}h2{border-bottom:1px solid #dde2e8;padding-bottom:4px;margin-top:1.8em}
 table.report-table{border-collapse:collapse;margin:12px 0;font-size:13px;display:block;overflow-x:auto;max-width:100%}
 .report-table th,.report-table td{border:1px solid #dde2e8;padding:4px 8px}
-.report-table th{background:#eef1f5}.align-right{text-align:right}.align-center{text-align:center}.report-table tr:nth-child(even) td{background:#fafbfc}
+.report-table th{background:#eef1f5}.report-table tr:nth-child(even) td{background:#fafbfc}
+.align-right{text-align:right}.align-center{text-align:center}
 img{max-width:100%;height:auto;border:1px solid #eef1f5}
 code{background:#f0f2f5;padding:1px 4px;border-radius:3px;font-size:90%}
 .verdict{padding:1px 6px;border-radius:3px;font-size:12px;letter-spacing:.03em}

@@ -51,7 +51,29 @@ def get_dataset(session: Session, name: str) -> Dataset | None:
 def require_dataset(session: Session, name: str) -> Dataset:
     dataset = get_dataset(session, name)
     if dataset is None:
-        raise NotFoundError(f"no dataset named {name!r}")
+        raise NotFoundError(f"no dataset named {name!r}", kind="dataset")
+    return dataset
+
+
+def require_dataset_by_id(session: Session, dataset_id: int) -> Dataset:
+    dataset = session.get(Dataset, dataset_id)
+    if dataset is None:
+        raise NotFoundError(f"dataset {dataset_id} does not exist", kind="dataset")
+    return dataset
+
+
+def create_dataset(session: Session, name: str) -> Dataset:
+    """A new empty dataset; :class:`DuplicateNameError` (``duplicate_dataset``) if the name is taken, also when a
+    concurrent creator wins the unique index between our check and our INSERT."""
+    message = f"a dataset named {name!r} already exists"
+    if get_dataset(session, name) is not None:
+        raise DuplicateNameError(message, kind="dataset")
+    try:
+        with session.begin_nested():
+            dataset = Dataset(name=name)
+            session.add(dataset)
+    except IntegrityError as exc:
+        raise DuplicateNameError(message, kind="dataset") from exc
     return dataset
 
 
@@ -72,8 +94,18 @@ def get_or_create_dataset(session: Session, name: str) -> Dataset:
     return dataset
 
 
-def list_datasets(session: Session) -> list[Dataset]:
-    return list(session.scalars(select(Dataset).order_by(Dataset.name)))
+def list_datasets(session: Session, *, name: str | None = None, after: int | None = None,
+                  limit: int | None = None, by_id: bool = False) -> list[Dataset]:
+    """Datasets by name (or by id with ``by_id``; ``after`` is an id, keyset order), optionally one ``name``."""
+    query = select(Dataset)
+    if name is not None:
+        query = query.where(Dataset.name == name)
+    if after is not None:
+        query = query.where(Dataset.id > after)
+    query = query.order_by(Dataset.id if by_id or after is not None else Dataset.name)
+    if limit is not None:
+        query = query.limit(limit)
+    return list(session.scalars(query))
 
 
 def dataset_status_counts(session: Session, dataset_id: int) -> dict[str, int]:
@@ -188,8 +220,20 @@ def get_mesh(session: Session, mesh_id: int) -> Mesh | None:
 def require_mesh(session: Session, mesh_id: int) -> Mesh:
     mesh = session.get(Mesh, mesh_id)
     if mesh is None:
-        raise NotFoundError(f"no mesh with id {mesh_id}")
+        raise NotFoundError(f"mesh {mesh_id} does not exist", kind="mesh")
     return mesh
+
+
+def _mesh_filters(dataset_id: int | None, status: str | None, label: str | None, name: str | None,
+                  sha256: str | None) -> list[Any]:
+    if status is not None and status not in MESH_STATUSES:
+        raise ValueError(f"unknown mesh status {status!r}; expected one of {MESH_STATUSES}")
+    conditions = []
+    for column, value in ((Mesh.dataset_id, dataset_id), (Mesh.status, status), (Mesh.label, label),
+                          (Mesh.name, name), (Mesh.sha256, sha256)):
+        if value is not None:
+            conditions.append(column == value)
+    return conditions
 
 
 def list_meshes(
@@ -198,26 +242,44 @@ def list_meshes(
     dataset_id: int | None = None,
     status: str | None = None,
     label: str | None = None,
+    name: str | None = None,
+    sha256: str | None = None,
     offset: int = 0,
     limit: int | None = 100,
 ) -> tuple[list[Mesh], int]:
     """Meshes ordered by (dataset, position) with optional filters; returns ``(page, total matching)``."""
-    if status is not None and status not in MESH_STATUSES:
-        raise ValueError(f"unknown mesh status {status!r}; expected one of {MESH_STATUSES}")
     if offset < 0 or (limit is not None and limit < 0):
         raise ValueError("offset and limit must be non-negative")
-    conditions = []
-    if dataset_id is not None:
-        conditions.append(Mesh.dataset_id == dataset_id)
-    if status is not None:
-        conditions.append(Mesh.status == status)
-    if label is not None:
-        conditions.append(Mesh.label == label)
+    conditions = _mesh_filters(dataset_id, status, label, name, sha256)
     total = session.scalar(select(func.count()).select_from(Mesh).where(*conditions)) or 0
     query = select(Mesh).where(*conditions).order_by(Mesh.dataset_id, Mesh.position).offset(offset)
     if limit is not None:
         query = query.limit(limit)
     return list(session.scalars(query)), total
+
+
+def list_meshes_after(
+    session: Session,
+    dataset_id: int,
+    *,
+    after: int | None = None,
+    limit: int = 100,
+    status: str | None = None,
+    label: str | None = None,
+    name: str | None = None,
+    sha256: str | None = None,
+) -> list[Mesh]:
+    """Keyset page: up to ``limit`` meshes of the dataset with position > ``after``, in position order.
+
+    No COUNT and no OFFSET: the cost of a page does not grow with how deep it is (the (dataset, position)
+    unique index serves the range scan). The next page starts after the last returned position.
+    """
+    if limit < 1:
+        raise ValueError("limit must be positive")
+    conditions = _mesh_filters(dataset_id, status, label, name, sha256)
+    if after is not None:
+        conditions.append(Mesh.position > after)
+    return list(session.scalars(select(Mesh).where(*conditions).order_by(Mesh.position).limit(limit)))
 
 
 def mesh_ids(session: Session, dataset_id: int, *, statuses: Iterable[str] | None = None) -> list[int]:
@@ -435,7 +497,7 @@ def get_analysis(session: Session, analysis_id: int) -> Analysis | None:
 def require_analysis(session: Session, analysis_id: int) -> Analysis:
     analysis = session.get(Analysis, analysis_id)
     if analysis is None:
-        raise NotFoundError(f"no analysis with id {analysis_id}")
+        raise NotFoundError(f"analysis {analysis_id} does not exist", kind="analysis")
     return analysis
 
 
@@ -495,7 +557,7 @@ def hash_api_key(plaintext: str) -> str:
 def create_api_key(session: Session, name: str) -> tuple[ApiKey, str]:
     """Create a key called ``name``; returns ``(row, plaintext)`` — the plaintext is never stored."""
     if get_api_key_by_name(session, name) is not None:
-        raise DuplicateNameError(f"an API key named {name!r} already exists")
+        raise DuplicateNameError(f"an API key named {name!r} already exists", kind="api_key")
     plaintext = "ss_" + secrets.token_urlsafe(32)
     row = ApiKey(name=name, key_hash=hash_api_key(plaintext), prefix=plaintext[:8])
     session.add(row)

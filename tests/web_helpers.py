@@ -1,4 +1,5 @@
-"""A small computed dataset with a finished analysis, built in-process through the real jobs (no worker needed).
+"""Helpers of the dashboard tests: a small computed dataset with a finished analysis, built in-process through the
+real jobs (no worker needed).
 
 12 SHREC'11 meshes (3 classes x 4); one class label and one mesh name are hostile HTML, so every page and the
 report must show them as text.
@@ -8,10 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import pytest
-
-from tests.api_fixtures import shrec_subset
-from tests.conftest import unique_name
+from tests.helpers import shrec_subset, unique_name
 
 HOSTILE_LABEL = '<img src=x onerror="alert(1)">'
 HOSTILE_NAME = "<script>alert(2)</script>.obj"
@@ -39,7 +37,9 @@ def build_web_data(settings, *, n_classes: int = 3, per_class: int = 4) -> WebDa
         for i, (path, label) in enumerate(files):
             mesh_name = HOSTILE_NAME if i == 1 else path.name
             shown = HOSTILE_LABEL if label == hostile_class else label
-            ids.append(repo.add_mesh(session, dataset, path.read_bytes(), name=mesh_name, fmt=path.suffix[1:].lower(), label=shown).id)
+            mesh = repo.add_mesh(session, dataset, path.read_bytes(), name=mesh_name, fmt=path.suffix[1:].lower(),
+                                 label=shown)
+            ids.append(mesh.id)
         session.flush()
         dataset_id = dataset.id
     for mesh_id in ids:
@@ -50,7 +50,3 @@ def build_web_data(settings, *, n_classes: int = 3, per_class: int = 4) -> WebDa
     run_analysis_job(analysis_id, settings=settings)
     return WebData(dataset_id, name, ids, analysis_id)
 
-
-@pytest.fixture(scope="module")
-def web_data(pg_settings) -> WebData:
-    return build_web_data(pg_settings)
