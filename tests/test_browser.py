@@ -343,3 +343,45 @@ def test_keyed_reads_load_every_page_with_the_key_of_the_tab(browser, celery_env
         assert not errors, errors[:3]
     finally:
         stop(server)
+
+
+def test_a_folder_with_labels_csv_is_uploaded_with_its_classes(browser, celery_env, pg_settings, tmp_path):
+    """The folder picker: exactly the files of the folder's labels.csv, in its order, each with its class."""
+    from service.storage import repository as repo
+    from service.storage.db import session_scope
+
+    folder = tmp_path / "my-meshes"
+    (folder / "meshes").mkdir(parents=True)
+    picked = shrec_subset(2, 2)
+    rows = ["file,class"]
+    for path, label in reversed(picked):  # not alphabetical: the CSV's order must win
+        (folder / "meshes" / path.name).write_bytes(path.read_bytes())
+        rows.append(f"meshes/{path.name},{label}")
+    (folder / "meshes" / "unlisted.obj").write_bytes(picked[0][0].read_bytes())  # not in labels.csv: skipped
+    (folder / "labels.csv").write_text("\n".join(rows) + "\n")
+    with session_scope(pg_settings) as session:
+        dataset_id = repo.get_or_create_dataset(session, unique_name("folder")).id
+    _, key = create_key(pg_settings)
+    env = {**celery_env.env, "SCALESCOPE_LOG_LEVEL": "WARNING"}
+    server, base = start_gunicorn(env, tmp_path / "gunicorn-folder.log")
+    try:
+        page = Page(browser, base)
+        page.open(f"/datasets/{dataset_id}")
+        page.css("#key-input").send_keys(key)
+        page.css("#key-save").click()
+        page.css("#upload-folder").send_keys(str(folder))
+        page.until(lambda: len(page.all("#upload-list tbody tr")) == len(picked), "the listed files")
+        shown = [(r.find_element("css selector", "td").text,
+                  r.find_element("css selector", ".label-input").get_attribute("value"))
+                 for r in page.all("#upload-list tbody tr")]
+        assert shown == [(p.name, c) for p, c in reversed(picked)]
+        page.css("#upload-start").click()
+        page.until(lambda: page.css("#upload-message").text.startswith(f"{len(picked)} of {len(picked)} uploaded"),
+                   "the folder uploaded")
+        page.until(lambda: len(page.all("#meshes tbody tr")) == len(picked), "the meshes in the table")
+        page.no_console_errors()
+    finally:
+        stop(server)
+    with session_scope(pg_settings) as session:
+        meshes, _ = repo.list_meshes(session, dataset_id=dataset_id, offset=0, limit=10)
+        assert [(m.name, m.label) for m in meshes] == [(p.name, c) for p, c in reversed(picked)]

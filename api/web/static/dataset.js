@@ -14,16 +14,54 @@ function fileRows() {
   return [...listBody.querySelectorAll("tr")];
 }
 
-filesInput.addEventListener("change", () => {
+const MESH = /\.(off|obj|ply|stl|glb)$/i;
+let chosen = [];  // [{file, label}] in upload order
+
+function showChosen() {
   listBody.replaceChildren();
-  const common = document.getElementById("upload-label-all").value.trim();
-  [...filesInput.files].forEach((file, i) => {
-    const label = el("input", { class: "label-input", maxlength: 200, value: common, "aria-label": `class of ${file.name}` });
+  chosen.forEach(({ file, label }, i) => {
+    const input = el("input", { class: "label-input", maxlength: 200, value: label, "aria-label": `class of ${file.name}` });
     const bar = el("progress", { max: 1, value: 0 });
     const state = el("span", { class: "muted state" });
-    listBody.append(el("tr", { "data-index": i }, el("td", { text: file.name }), el("td", {}, label), el("td", {}, bar, " ", state)));
+    listBody.append(el("tr", { "data-index": i }, el("td", { text: file.name }), el("td", {}, input), el("td", {}, bar, " ", state)));
   });
-  list.hidden = filesInput.files.length === 0;
+  list.hidden = chosen.length === 0;
+}
+
+filesInput.addEventListener("change", () => {
+  const common = document.getElementById("upload-label-all").value.trim();
+  chosen = [...filesInput.files].map((file) => ({ file, label: common }));
+  showChosen();
+});
+
+// labels.csv of a folder: "file,class" rows, paths relative to the folder (as `scalescope upload` reads them).
+function parseLabels(text) {
+  const labels = new Map();
+  const lines = text.split(/\r?\n/).filter((line) => line.trim());
+  const header = (lines.shift() || "").split(",").map((h) => h.trim().toLowerCase());
+  const fileAt = header.indexOf("file");
+  const classAt = header.indexOf("class");
+  if (fileAt < 0 || classAt < 0) return labels;
+  for (const line of lines) {
+    const cells = line.split(",");
+    if (cells.length > Math.max(fileAt, classAt)) labels.set(cells[fileAt].trim().replace(/^\.\//, ""), cells[classAt].trim());
+  }
+  return labels;
+}
+
+document.getElementById("upload-folder").addEventListener("change", async (event) => {
+  const files = [...event.target.files];
+  const relative = (file) => file.webkitRelativePath.split("/").slice(1).join("/");
+  const csv = files.find((file) => relative(file) === "labels.csv");
+  const labels = csv ? parseLabels(await csv.text()) : new Map();
+  const meshes = files.filter((file) => MESH.test(file.name));
+  // With labels.csv: exactly its files, in its order (as `scalescope upload`); without: every mesh file, sorted.
+  const byPath = new Map(meshes.map((file) => [relative(file), file]));
+  chosen = labels.size
+    ? [...labels].filter(([path]) => byPath.has(path)).map(([path, label]) => ({ file: byPath.get(path), label }))
+    : meshes.sort((a, b) => relative(a).localeCompare(relative(b))).map((file) => ({ file, label: "" }));
+  showChosen();
+  say("upload-message", `${chosen.length} mesh file(s) in the folder${labels.size ? ", classes from labels.csv" : ""}`);
 });
 
 document.getElementById("upload-apply-label").addEventListener("click", () => {
@@ -66,7 +104,7 @@ function uploadOne(file, label, row) {
 
 document.getElementById("upload-form").addEventListener("submit", async (event) => {
   event.preventDefault();
-  const files = [...filesInput.files];
+  const files = chosen.map((c) => c.file);
   if (!files.length) { say("upload-message", "choose one or more mesh files first", "error"); return; }
   if (!apiKey()) { say("upload-message", "enter your API key (top right) first", "error"); return; }
   say("upload-message", `uploading ${files.length} file(s)…`);
