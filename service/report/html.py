@@ -85,7 +85,8 @@ table.report-table{border-collapse:collapse;margin:12px 0;font-size:13px;display
 img{max-width:100%;height:auto;border:1px solid #eef1f5}
 code{background:#f0f2f5;padding:1px 4px;border-radius:3px;font-size:90%}
 .verdict{padding:1px 6px;border-radius:3px;font-size:12px;letter-spacing:.03em}
-.verdict-reproduced{background:#d8f3dc;color:#1b5e20}.verdict-not-reproduced{background:#fde2e1;color:#9b1c1c}
+.verdict-reproduced{background:#d8f3dc;color:#1b5e20}
+.verdict-not-reproduced,.verdict-contradicted{background:#fde2e1;color:#9b1c1c}
 .verdict-not-evaluated,.verdict-inconclusive{background:#eceff3;color:#44505f}
 """
 
