@@ -30,12 +30,13 @@ def _description(settings: Settings) -> str:
 
 def create_app(settings: Settings | None = None) -> Flask:
     """The app for ``settings`` (default: from the environment). Does not touch the database until a request."""
-    from api import analyses, datasets, descriptors, health, meshes, neighbors, search
+    from api import analyses, datasets, descriptors, health, meshes, neighbors, search, signature
     from api.auth import make_rate_limiter
     from api.openapi import IdConverter, ScaleScopeApi, id_param_schema
     from api.problems import register_error_handlers
     from api.request_log import configure_logging, install_request_logging
     from api.state import EXTENSION, ApiState, current_caller, rate_headers, rate_limit_reads
+    from api.web import bp as web_pages
     from service.neighbors import NeighborIndex
     from service.storage.db import session_factory
 
@@ -90,7 +91,8 @@ def create_app(settings: Settings | None = None) -> Flask:
     app.url_map.converters["id"] = IdConverter
     api = ScaleScopeApi(app)
     api.register_converter(IdConverter, id_param_schema)
-    for module in (health, datasets, meshes, descriptors, neighbors, analyses, search):
+    for module in (health, datasets, meshes, signature, descriptors, neighbors, analyses, search):
         api.register_blueprint(module.blp)
+    app.register_blueprint(web_pages)  # the dashboard pages: plain Flask, not part of the OpenAPI document
     register_error_handlers(app)  # after flask-smorest's: problem+json wins
     return app

@@ -11,6 +11,7 @@ from flask import send_file
 from sqlalchemy import select
 
 from api import jobs, queries, schemas
+from api.caching import etag_of, immutable
 from api.datasets import require_dataset
 from api.openapi import BEARER, Blueprint, error_responses
 from api.paging import keyset_links, page_links
@@ -190,11 +191,14 @@ def delete_mesh(mesh_id: int):
 def download_mesh(mesh_id: int):
     """The uploaded file exactly as stored (404 `no_mesh_file` for a descriptor-only shape)."""
     with db() as session:
-        row = session.execute(select(Mesh.data, Mesh.format, Mesh.name).where(Mesh.id == mesh_id)).one_or_none()
+        row = session.execute(select(Mesh.data, Mesh.format, Mesh.name, Mesh.sha256)
+                              .where(Mesh.id == mesh_id)).one_or_none()
         if row is None:
             raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
         if row.data is None:
             raise Problem(404, f"shape {mesh_id} ({row.name!r}) is descriptor-only: it was imported with a "
                                "descriptor matrix and has no mesh file", code="no_mesh_file")
-    return send_file(io.BytesIO(row.data), mimetype=MEDIA_TYPES.get(row.format, "application/octet-stream"),
-                     as_attachment=True, download_name=row.name or f"mesh-{mesh_id}.{row.format}")
+    response = send_file(io.BytesIO(row.data), mimetype=MEDIA_TYPES.get(row.format, "application/octet-stream"),
+                         as_attachment=True, download_name=row.name or f"mesh-{mesh_id}.{row.format}",
+                         etag=False, conditional=False)
+    return immutable(response, etag_of("file", row.sha256 or hashlib.sha256(row.data).hexdigest()))

@@ -1,0 +1,195 @@
+// Dataset page: upload (a class per file, progress per file), start an analysis, follow progress without a reload.
+import { api, apiJson, apiKey, authHeaders, el, say } from "./common.js";
+
+const root = document.getElementById("dataset");
+const datasetId = root.dataset.datasetId;
+const STATUSES = ["queued", "computing", "done", "failed"];
+
+// ---- upload --------------------------------------------------------------------------------------------------
+const filesInput = document.getElementById("upload-files");
+const list = document.getElementById("upload-list");
+const listBody = list.querySelector("tbody");
+
+function fileRows() {
+  return [...listBody.querySelectorAll("tr")];
+}
+
+const MESH = /\.(off|obj|ply|stl|glb)$/i;
+let chosen = [];  // [{file, label}] in upload order
+
+function showChosen() {
+  listBody.replaceChildren();
+  chosen.forEach(({ file, label }, i) => {
+    const input = el("input", { class: "label-input", maxlength: 200, value: label, "aria-label": `class of ${file.name}` });
+    const bar = el("progress", { max: 1, value: 0 });
+    const state = el("span", { class: "muted state" });
+    listBody.append(el("tr", { "data-index": i }, el("td", { text: file.name }), el("td", {}, input), el("td", {}, bar, " ", state)));
+  });
+  list.hidden = chosen.length === 0;
+}
+
+filesInput.addEventListener("change", () => {
+  const common = document.getElementById("upload-label-all").value.trim();
+  chosen = [...filesInput.files].map((file) => ({ file, label: common }));
+  showChosen();
+});
+
+// labels.csv of a folder: "file,class" rows, paths relative to the folder (as `scalescope upload` reads them).
+function parseLabels(text) {
+  const labels = new Map();
+  const lines = text.split(/\r?\n/).filter((line) => line.trim());
+  const header = (lines.shift() || "").split(",").map((h) => h.trim().toLowerCase());
+  const fileAt = header.indexOf("file");
+  const classAt = header.indexOf("class");
+  if (fileAt < 0 || classAt < 0) return labels;
+  for (const line of lines) {
+    const cells = line.split(",");
+    if (cells.length > Math.max(fileAt, classAt)) labels.set(cells[fileAt].trim().replace(/^\.\//, ""), cells[classAt].trim());
+  }
+  return labels;
+}
+
+document.getElementById("upload-folder").addEventListener("change", async (event) => {
+  const files = [...event.target.files];
+  const relative = (file) => file.webkitRelativePath.split("/").slice(1).join("/");
+  const csv = files.find((file) => relative(file) === "labels.csv");
+  const labels = csv ? parseLabels(await csv.text()) : new Map();
+  const meshes = files.filter((file) => MESH.test(file.name));
+  // With labels.csv: exactly its files, in its order (as `scalescope upload`); without: every mesh file, sorted.
+  const byPath = new Map(meshes.map((file) => [relative(file), file]));
+  chosen = labels.size
+    ? [...labels].filter(([path]) => byPath.has(path)).map(([path, label]) => ({ file: byPath.get(path), label }))
+    : meshes.sort((a, b) => relative(a).localeCompare(relative(b))).map((file) => ({ file, label: "" }));
+  showChosen();
+  say("upload-message", `${chosen.length} mesh file(s) in the folder${labels.size ? ", classes from labels.csv" : ""}`);
+});
+
+document.getElementById("upload-apply-label").addEventListener("click", () => {
+  const value = document.getElementById("upload-label-all").value.trim();
+  for (const input of listBody.querySelectorAll(".label-input")) input.value = value;
+});
+
+function uploadOne(file, label, row) {
+  // XMLHttpRequest: fetch() has no upload progress events.
+  return new Promise((resolve) => {
+    const xhr = new XMLHttpRequest();
+    const bar = row.querySelector("progress");
+    const state = row.querySelector(".state");
+    xhr.open("POST", `/api/v1/datasets/${datasetId}/meshes`);
+    for (const [name, value] of Object.entries(authHeaders())) xhr.setRequestHeader(name, value);
+    xhr.upload.addEventListener("progress", (event) => {
+      if (event.lengthComputable) bar.value = event.loaded / event.total;
+    });
+    xhr.addEventListener("load", () => {
+      let body = {};
+      try { body = JSON.parse(xhr.responseText); } catch (_) { /* not JSON */ }
+      if (xhr.status === 202) {
+        bar.value = 1;
+        row.dataset.meshId = body.id;
+        state.replaceChildren(el("a", { href: `/meshes/${body.id}`, text: "queued" }));
+        resolve(true);
+      } else {
+        state.textContent = body.detail || `error ${xhr.status}`;
+        state.className = "error state";
+        resolve(false);
+      }
+    });
+    xhr.addEventListener("error", () => { state.textContent = "network error"; resolve(false); });
+    const data = new FormData();
+    data.append("file", file, file.name);
+    if (label) data.append("label", label);
+    xhr.send(data);
+  });
+}
+
+document.getElementById("upload-form").addEventListener("submit", async (event) => {
+  event.preventDefault();
+  const files = chosen.map((c) => c.file);
+  if (!files.length) { say("upload-message", "choose one or more mesh files first", "error"); return; }
+  if (!apiKey()) { say("upload-message", "enter your API key (top right) first", "error"); return; }
+  say("upload-message", `uploading ${files.length} file(s)…`);
+  let ok = 0;
+  const rows = fileRows();
+  for (let i = 0; i < files.length; i++) {
+    const label = rows[i].querySelector(".label-input").value.trim();
+    if (await uploadOne(files[i], label, rows[i])) ok++;
+  }
+  say("upload-message", `${ok} of ${files.length} uploaded`, ok === files.length ? "ok" : "error");
+  refresh();
+});
+
+// ---- analyses -------------------------------------------------------------------------------------------------
+document.getElementById("analysis-form").addEventListener("submit", async (event) => {
+  event.preventDefault();
+  say("analysis-message", "starting…");
+  try {
+    const analysis = await apiJson(`/api/v1/datasets/${datasetId}/analyses`, {
+      method: "POST", headers: { "Content-Type": "application/json" },
+      body: JSON.stringify({ use_finished: document.getElementById("analysis-use-finished").checked }),
+    });
+    location.assign(`/analyses/${analysis.id}`);
+  } catch (error) {
+    say("analysis-message", error.message, "error");
+  }
+});
+
+async function refreshAnalyses() {
+  for (const item of document.querySelectorAll("#analyses li[data-analysis-id]")) {
+    if (!["queued", "running"].includes(item.dataset.status)) continue;
+    const a = await apiJson(`/api/v1/analyses/${item.dataset.analysisId}`);
+    item.dataset.status = a.status;
+    const chip = item.querySelector(".chip");
+    chip.textContent = a.status;
+    chip.className = `chip status-${a.status}`;
+    item.querySelector(".muted").textContent =
+      a.status === "failed" ? (a.error || "") : a.status === "done" ? "done" : `${a.stage || ""} ${Math.round(100 * a.progress)}%`;
+  }
+}
+
+// ---- following the meshes -------------------------------------------------------------------------------------
+function meshRow(m) {
+  const link = el("a", { href: `/meshes/${m.id}`, text: m.name });
+  return el("tr", { "data-mesh-id": m.id },
+    el("td", { class: "num", text: m.position }),
+    el("td", {}, link),
+    el("td", { text: m.label || "" }),
+    el("td", {}, el("span", { class: `chip status-${m.status}`, text: m.status })),
+    el("td", { class: "num", text: m.n_vertices ?? "" }),
+    el("td", { class: "num", text: m.n_faces ?? "" }),
+    el("td", { class: "reason", text: m.error || "" }));
+}
+
+let lastCounts = "";
+async function refresh() {
+  try {
+    const dataset = await apiJson(`/api/v1/datasets/${datasetId}`);
+    for (const s of [...STATUSES, "total"]) {
+      const node = document.querySelector(`#counts [data-count='${s}']`);
+      if (!node) continue;
+      node.textContent = dataset.counts[s];
+      if (s !== "total") node.classList.toggle("zero", dataset.counts[s] === 0);
+    }
+    const signature = JSON.stringify(dataset.counts);
+    if (signature !== lastCounts) {
+      lastCounts = signature;
+      const params = new URLSearchParams({ page: root.dataset.page, per_page: root.dataset.perPage });
+      if (root.dataset.status) params.set("status", root.dataset.status);
+      if (root.dataset.class) params.set("class", root.dataset.class);
+      const page = await apiJson(`/api/v1/datasets/${datasetId}/meshes?${params}`);
+      document.querySelector("#meshes tbody").replaceChildren(...page.items.map(meshRow));
+      const status = new Map(page.items.map((m) => [String(m.id), m.status]));
+      for (const row of listBody.querySelectorAll("tr[data-mesh-id]")) {
+        const link = row.querySelector(".state a");
+        if (link && status.has(row.dataset.meshId)) link.textContent = status.get(row.dataset.meshId);
+      }
+      const pages = Math.max(1, Math.ceil(page.total / page.per_page));
+      document.getElementById("pager-state").textContent = `page ${page.page} of ${pages} · ${page.total} meshes`;
+    }
+    await refreshAnalyses();
+  } catch (error) {
+    if (error.status !== 401) console.warn("refresh failed:", error.message);
+  }
+}
+
+lastCounts = "";
+setInterval(refresh, 2000);
