@@ -28,6 +28,7 @@ COPY pyproject.toml README.md ./
 COPY service ./service
 COPY workers ./workers
 COPY api ./api
+COPY cli ./cli
 COPY migrations ./migrations
 RUN pip install --no-deps . \
     && python -c "from service.spectrum import cholmod_available; assert cholmod_available()"

@@ -17,7 +17,7 @@ from api.state import db, key_required, settings
 from service.pipeline import descriptor_grid
 from service.storage import repository as repo
 from service.storage.models import Analysis
-from workers.tasks import analysis_parameters
+from service.usecases import analysis_parameters
 
 blp = Blueprint("analyses", __name__, description="Saliency analyses, their results, report and figures")
 log = logging.getLogger("api.analyses")
@@ -76,9 +76,8 @@ def _require_descriptors(session, dataset_id: int, names: list[str]) -> None:
     """422 naming the imported descriptors the dataset does not have (built-in families are always there)."""
     from sqlalchemy import select
 
-    from service.storage.models import DescriptorSet
-
     from service.descriptor_files import RESERVED_NAMES
+    from service.storage.models import DescriptorSet
 
     imported = [n for n in names if n not in RESERVED_NAMES]
     if not imported:

@@ -163,7 +163,7 @@ def search(session: Session, dataset_id: int, choice: Choice, Q: np.ndarray, wei
     answers, n_live = index().search(session, dataset_id, choice.key, choice.D, Q, wd, k, exclude, state)
     return [
         [{"rank": i + 1, "id": m, "name": name, "label": label, "distance": d}
-         for i, (m, d, name, label) in enumerate(zip(a.mesh_ids, a.distances, a.names, a.labels))]
+         for i, (m, d, name, label) in enumerate(zip(a.mesh_ids, a.distances, a.names, a.labels, strict=False))]
         for a in answers
     ], n_live
 
@@ -271,7 +271,7 @@ def batch_neighbors(body, dataset_id: int):
             docs.append({"index": j})
         answers, n_live = search(session, dataset_id, choice, Q, weights, body["k"], exclude)
         return {**header_doc(dataset_id=dataset_id, choice=choice, weights=weights, n_live=n_live),
-                "results": [{"query": d, "neighbors": a} for d, a in zip(docs, answers)]}
+                "results": [{"query": d, "neighbors": a} for d, a in zip(docs, answers, strict=False)]}
 
 
 def rate_limited_request() -> bool:

@@ -195,7 +195,7 @@ def main() -> None:
                     while True:
                         with session_scope(settings) as session:
                             a = session.get(Analysis, aid)
-                            status, stage, progress, error = a.status, a.stage, a.progress, a.error
+                            status, error = a.status, a.error
                         if status in ("done", "failed"):
                             break
                         time.sleep(2)
@@ -210,7 +210,7 @@ def main() -> None:
                 row = {"N": n, "workers": w, "status": status, "error": error, "wall_s": round(wall, 1),
                        "cpu_s_workers": stats["cpu_s_pool_processes"], **stats,
                        "run_analysis_s": round(timings.get("run_analysis_seconds", float("nan")), 1),
-                       "import_s": round(import_s, 1), "estimated": sorted((results.get("estimates") or {})),
+                       "import_s": round(import_s, 1), "estimated": sorted(results.get("estimates") or {}),
                        "estimates_n_queries": {k: v.get("n_queries") for k, v in
                                                (results.get("estimates") or {}).items()},
                        "mAP": ((results.get("retrieval") or {}).get("SYNTH") or {}).get("mAP"),

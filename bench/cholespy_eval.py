@@ -33,8 +33,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from descriptors import shared_root  # noqa: E402
 
+from cli.bench import write_result  # noqa: E402
 from service import spectrum as S  # noqa: E402
-from service.cli.bench import write_result  # noqa: E402
 from service.laplacian import cotangent_stiffness, lumped_mass  # noqa: E402
 from service.mesh import load_mesh  # noqa: E402
 

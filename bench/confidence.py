@@ -57,7 +57,7 @@ def inputs(n: int, per_class: int = 20, seed: int = 0):
     a, b = np.triu_indices(C, 1)
     d = rng.uniform(0.02, 0.5, a.size)
     pairs = [{"a": classes[i], "b": classes[j], "distance": float(x), "confusion": float(max(0, 0.4 - x))}
-             for i, j, x in zip(a, b, d)]
+             for i, j, x in zip(a, b, d, strict=False)]
     results = {"retrieval": {n: {} for n in names}, "saliency": {"HKS": [0.0] * 32, "WKS": [0.0] * 32},
                "overlap": {"pairs": pairs}, "sensitivity": sens}
     return pq, codes, results
@@ -71,7 +71,7 @@ def plain(pq: dict, codes: np.ndarray, n_boot: int, seed: int) -> float:
     draws = [rng.integers(0, m.size, size=(n_boot, m.size)) for m in members]
     out = np.empty((n_boot, V.shape[0]))
     for b in range(n_boot):
-        idx = np.concatenate([m[d[b]] for m, d in zip(members, draws)])
+        idx = np.concatenate([m[d[b]] for m, d in zip(members, draws, strict=False)])
         out[b] = np.nanmean(V[:, idx], axis=1)
     return float(out.sum())
 

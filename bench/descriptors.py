@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.cli.bench import write_result  # noqa: E402
+from cli.bench import write_result  # noqa: E402
 from service.descriptors import SENSITIVITY_GRID, descriptor_sets  # noqa: E402
 from service.mesh import Mesh, load_mesh  # noqa: E402
 from service.spectrum import compute_spectrum  # noqa: E402

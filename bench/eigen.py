@@ -32,9 +32,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.meshgen import shared_datasets  # noqa: E402
 from service.mesh import Mesh, load_mesh  # noqa: E402
 from service.spectrum import cholmod_available, compute_spectrum  # noqa: E402
-from tests.meshgen import shared_datasets  # noqa: E402
 
 K = 100  # ScaleScope's K; pyFM and LaPy count the constant mode, hence k = K + 1
 

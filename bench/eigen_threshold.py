@@ -26,9 +26,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.meshgen import torus  # noqa: E402
 from service.mesh import Mesh  # noqa: E402
-from service.spectrum import compute_spectrum, _best_sparse  # noqa: E402
-from tests.meshgen import torus  # noqa: E402
+from service.spectrum import _best_sparse, compute_spectrum  # noqa: E402
 
 SIZES = [(13, 12), (16, 12), (20, 15), (24, 18), (28, 21), (32, 24), (36, 27), (40, 30), (48, 33)]
 REPEATS = 3

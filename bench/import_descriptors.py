@@ -38,7 +38,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests.helpers import create_database, drop_database
+from bench.faultkit import create_database, drop_database  # noqa: E402
 
 PER_CLASS = 20
 
@@ -101,7 +101,7 @@ def run_cli(url: str, path: Path, dataset: str, database: str) -> dict:
     server = BackendCpu(url, database)
     server.start()
     start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", "from service.cli import main; main()", "descriptors", "import",
+    proc = subprocess.run([sys.executable, "-c", "from cli import main; main()", "descriptors", "import",
                            dataset, str(path), "--name", "BENCH", "--no-progress"], cwd=ROOT, env=env,
                           capture_output=True, text=True)
     wall = time.perf_counter() - start

@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from service_throughput import PG_ADMIN, REDIS_URL, Server, admin, free_port  # noqa: E402
 
-from service.cli.bench import write_result  # noqa: E402
+from cli.bench import write_result  # noqa: E402
 
 D = 64
 K = 10

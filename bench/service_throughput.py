@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 import api_load  # noqa: E402  (the load client of the API engineer)
 from descriptors import shared_root  # noqa: E402
 
-from service.cli.bench import write_result  # noqa: E402
+from cli.bench import write_result  # noqa: E402
 
 PG_ADMIN = os.environ.get("SCALESCOPE_BENCH_PG", "postgresql://postgres@127.0.0.1:5432/postgres")
 REDIS_URL = os.environ.get("SCALESCOPE_BENCH_REDIS", "redis://127.0.0.1:6379/15")
@@ -193,7 +193,7 @@ def bulk_synthetic(settings, name: str, n: int, T: int = 32, K: int = 100, seed:
                 fields = {"kind": p.kind, "K": p.K, "T": p.T, "hks_c": p.hks_c, "wks_sigma": p.wks_sigma,
                           "key": p.key}
                 session.execute(insert(Descriptor), [{"mesh_id": m, "vector": row.tobytes(), **fields}
-                                                     for m, row in zip(ids, X)])
+                                                     for m, row in zip(ids, X, strict=False)])
     return {"dataset": name, "rows": n, "keys": [p.key for p in params], "insert_s": time.perf_counter() - started}
 
 

@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from tests import faultkit  # noqa: E402 - the RSS readers and the private-server helpers
+from bench import faultkit  # noqa: E402 - the RSS readers and the private-server helpers
 
 FINAL = ("done", "failed")
 
@@ -263,7 +263,7 @@ def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, work
 
 
 def stack(seconds: float, *, api_workers: int = 2, worker_concurrency: int = 2, **options) -> dict:
-    """Start private PostgreSQL, Redis, gunicorn and a Celery worker (tests/faultkit.py), soak, stop them all."""
+    """Start private PostgreSQL, Redis, gunicorn and a Celery worker (bench/faultkit.py), soak, stop them all."""
     import tempfile
     import uuid
 

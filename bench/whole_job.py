@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from descriptors import shared_root  # noqa: E402
 
-from service.cli.bench import write_result  # noqa: E402
+from cli.bench import write_result  # noqa: E402
 
 GOAL_RATIO = 0.35  # issue 17: the default install at <= 0.35 of the plain script (first round: 0.5)
 NO_CHOLMOD = ROOT / "bench" / "no_cholmod"

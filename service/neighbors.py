@@ -608,7 +608,7 @@ class NeighborIndex:
                     still.append(qi)
                     continue
                 ids, ds, names, labels = [], [], [], []
-                for r, d in zip(rows[j][:kk[j]], dists[j][:kk[j]]):
+                for r, d in zip(rows[j][:kk[j]], dists[j][:kk[j]], strict=False):
                     mesh_id, name, label = live[int(m.desc_ids[r])]
                     if mesh_id == exclude[qi]:
                         continue

@@ -383,7 +383,7 @@ def per_class_map(ap: np.ndarray, labels: Any) -> dict[str, float | None]:
     ok = np.isfinite(ap)
     sums = np.bincount(codes[ok], weights=ap[ok], minlength=classes.shape[0])
     counts = np.bincount(codes[ok], minlength=classes.shape[0])
-    return {str(c): (float(s / n) if n else None) for c, s, n in zip(classes, sums, counts)}
+    return {str(c): (float(s / n) if n else None) for c, s, n in zip(classes, sums, counts, strict=False)}
 
 
 @dataclass

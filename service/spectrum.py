@@ -57,13 +57,10 @@ from service.errors import SolverError, TooFewVerticesError
 from service.laplacian import cotangent_stiffness, lumped_mass
 from service.mesh import Mesh
 
-# solver="auto" solves densely while n_vertices <= DENSE_VERTICES_PER_MODE * n_modes. Measured with
-# bench/eigen_threshold.py (regular tori of 156..1,584 vertices, median CPU time of 3 interleaved runs, one BLAS
-# thread; symmetric meshes, the costly case for Lanczos): with the interior-shift unrestarted Lanczos, CHOLMOD beats
-# dense eigh from n = 768 for 151 modes (K_max = 150: 0.035 s vs 0.059 s; at 588 0.039 s vs 0.036 s) and for 101
-# modes (0.037 s vs 0.049 s; at 588 0.033 s vs 0.030 s); SuperLU from n = 1,200 for 151 modes (0.115 s vs
-# 0.146 s; at 972 0.096 s vs 0.091 s) and from 768 for 101 modes (0.042 s vs 0.047 s). That is 4 to 8 vertices
-# per mode; 6 is within a few milliseconds of the best choice for both backends (was 8 with ARPACK).
+# solver="auto" solves densely while n_vertices <= DENSE_VERTICES_PER_MODE * n_modes: below that a dense eigh is
+# faster than shift-invert Lanczos on both sparse backends. The crossover lies between 4 and 8 vertices per mode
+# (measured by bench/eigen_threshold.py; the figures are in bench/README.md), and 6 is within a few milliseconds
+# of the best choice for CHOLMOD and SuperLU alike.
 DENSE_VERTICES_PER_MODE = 6
 DENSE_MAX_VERTICES = DENSE_VERTICES_PER_MODE * 151
 
@@ -134,7 +131,7 @@ class Spectrum:
     def n_vertices(self) -> int:
         return int(self.eigenvectors.shape[0])
 
-    def truncate(self, k: int) -> "Spectrum":
+    def truncate(self, k: int) -> Spectrum:
         """The first ``k`` eigenpairs (1 <= k <= self.k): the same solve serves every K <= K_max."""
         if not 1 <= k <= self.k:
             raise ValueError(f"cannot truncate a spectrum of {self.k} eigenpairs to k={k}")

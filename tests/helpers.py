@@ -22,8 +22,11 @@ from pathlib import Path
 
 import pytest
 
+from bench.faultkit import PG_ADMIN_URL
+from bench.faultkit import create_database as create_database  # re-exported: the tests import it from here
+from bench.faultkit import drop_database as drop_database
+
 REPO = Path(__file__).resolve().parents[1]
-PG_ADMIN_URL = os.environ.get("SCALESCOPE_TEST_PG_ADMIN", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
 TEST_DATABASE = os.environ.get("SCALESCOPE_TEST_DATABASE", "scalescope_test")
 REDIS_HOST, REDIS_PORT = "127.0.0.1", 6379
 
@@ -57,30 +60,6 @@ def pg_unavailable() -> str | None:
     except Exception as exc:  # noqa: BLE001 - any failure means "not available" here
         return f"PostgreSQL not reachable at {PG_ADMIN_URL}: {type(exc).__name__}"
     return None
-
-
-def create_database(name: str, *, drop_first: bool = False) -> str:
-    """Create database ``name`` (via the ``postgres`` database) if absent; returns its URL."""
-    from sqlalchemy import create_engine, text
-
-    engine = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with engine.connect() as conn:
-        if drop_first:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        exists = conn.execute(text("SELECT 1 FROM pg_database WHERE datname = :n"), {"n": name}).scalar()
-        if not exists:
-            conn.execute(text(f'CREATE DATABASE "{name}"'))
-    engine.dispose()
-    return PG_ADMIN_URL.rsplit("/", 1)[0] + "/" + name
-
-
-def drop_database(name: str) -> None:
-    from sqlalchemy import create_engine, text
-
-    engine = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with engine.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    engine.dispose()
 
 
 def unique_name(prefix: str = "t") -> str:
@@ -229,7 +208,7 @@ def sphere_obj(subdivisions: int = 3) -> bytes:
     """A valid closed mesh (642 vertices at s=3) as OBJ bytes."""
     import numpy as np
 
-    from tests.meshgen import icosphere
+    from bench.meshgen import icosphere
 
     vertices, faces = icosphere(subdivisions)
     buffer = io.StringIO()

@@ -21,7 +21,7 @@ def add_shapes(settings, dataset_id: int, X: np.ndarray, *, key: str = "NNTEST",
             {"dataset_id": dataset_id, "name": f"{prefix}{start + i}", "label": None if labels is None else labels[i],
              "status": "done", "position": start + i} for i in range(X.shape[0])]).all()
         session.execute(insert(Descriptor), [
-            {"mesh_id": m, "kind": "import", "key": key, "vector": x.tobytes()} for m, x in zip(ids, X)])
+            {"mesh_id": m, "kind": "import", "key": key, "vector": x.tobytes()} for m, x in zip(ids, X, strict=False)])
         repo.bump_dataset_version(session, dataset_id)
     return list(ids)
 

@@ -131,7 +131,7 @@ def test_openapi_marks_exactly_the_write_endpoints_as_keyed(client):
 
 def test_keys_are_stored_as_sha256_only(api_settings, pg_engine):
     """`scalescope apikey create` prints the key once; the table holds its sha256 and an 8-character prefix."""
-    from service.cli import cli
+    from cli import cli
 
     env = {"DATABASE_URL": api_settings.database_url}
     name = unique_name("cli-key")
@@ -209,7 +209,7 @@ def test_upload_rate_limit_is_per_key_and_shared_by_api_processes(make_app, api_
 def test_rate_limit_holds_when_redis_is_unreachable():
     """The Redis limiter falls back to a per-process window instead of letting every upload through."""
     from api.auth import RedisRateLimiter
-    from tests.faultkit import free_port
+    from bench.faultkit import free_port
 
     limiter = RedisRateLimiter(f"redis://127.0.0.1:{free_port()}/0", limit=2)
     assert limiter.hit("k") is None and limiter.hit("k") is None

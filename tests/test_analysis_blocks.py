@@ -137,10 +137,10 @@ def test_the_analysis_task_delivered_twice_runs_once(celery_env, tmp_path):
 
     from celery import current_app
 
+    from bench.faultkit import wait_until
     from service.analysis import Collection
     from service.storage import repository as repo
     from service.storage.models import Analysis
-    from tests.faultkit import wait_until
     from tests.helpers import WorkerProcess, unique_name
     from workers.tasks import analysis_parameters
 

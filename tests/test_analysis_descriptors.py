@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from cli import cli
 from service.analysis.suite import run_suite
-from service.cli import cli
 from service.retrieval import evaluate
 from tests.test_analysis_data import make_collection
 
@@ -124,7 +124,7 @@ def test_every_reported_mean_is_the_nanmean_of_its_per_query_vector():
 
 @pytest.mark.services
 def test_analyses_endpoint_takes_descriptors_and_primary(files, client, auth, start_worker):
-    from tests.faultkit import wait_until
+    from bench.faultkit import wait_until
     from tests.helpers import new_dataset
 
     paths, truth, labels = files

@@ -28,7 +28,7 @@ def assert_same(got, want, path="", tol=1e-12):
             assert_same(got[k], want[k], f"{path}.{k}", tol)
     elif isinstance(want, list):
         assert isinstance(got, list) and len(got) == len(want), f"{path}: length {len(got)} != {len(want)}"
-        for i, (g, w) in enumerate(zip(got, want)):
+        for i, (g, w) in enumerate(zip(got, want, strict=False)):
             assert_same(g, w, f"{path}[{i}]", tol)
     elif isinstance(want, float) and not isinstance(want, bool):
         assert isinstance(got, (int, float)) and math.isfinite(got), f"{path}: {got!r} != {want!r}"

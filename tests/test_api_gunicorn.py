@@ -83,7 +83,7 @@ def test_gunicorn_serves_the_api_over_http(gunicorn, api_settings):
     X = rng.random((3, 64))
     X /= np.linalg.norm(X, axis=1, keepdims=True)
     with session_scope(api_settings) as session:
-        for mesh_id, vector in zip(ids, X):
+        for mesh_id, vector in zip(ids, X, strict=False):
             repo.save_descriptors(session, mesh_id, {DescriptorParams("WKS"): vector})
             repo.set_mesh_status(session, mesh_id, "done")
     for _ in range(4):  # several requests: both workers build their own cache

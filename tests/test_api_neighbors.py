@@ -97,7 +97,7 @@ def test_imported_descriptor_every_weights_kind_single_and_batch(client, api_set
         expected = [brute(X, positions, X[49], wd, 12, 49), brute(X, positions, vectors[0], wd, 12),
                     brute(X, positions, X[7], wd, 12, 7), brute(X, positions, vectors[1], wd, 12),
                     brute(X, positions, X[55], wd, 12)]
-        for result, (rows, d), q in zip(results, expected, queries):
+        for result, (rows, d), q in zip(results, expected, queries, strict=False):
             assert [n["id"] for n in result["neighbors"]] == [ids[r] for r in rows], (spec, q.keys())
             np.testing.assert_allclose([n["distance"] for n in result["neighbors"]], d, rtol=1e-12, atol=1e-15)
         assert [r["query"]["index"] for r in results] == list(range(5)) and results[0]["query"]["id"] == ids[49]
@@ -227,7 +227,7 @@ def test_two_gunicorn_processes_share_one_file_while_the_dataset_grows_and_shrin
             batch = requests.post(f"{base}/api/v1/datasets/{dataset_id}/neighbors", timeout=30, json={
                 "descriptor": "NNTEST", "weights": spec, "k": 5, "queries": [{"vector": X[r].tolist()} for r in sub[:9]]})
             assert batch.status_code == 200, batch.text
-            for r, result in zip(sub[:9], batch.json()["results"]):
+            for r, result in zip(sub[:9], batch.json()["results"], strict=False):
                 rows, _ = brute(X[sub], sub, X[r], wd, 5)
                 assert [n["id"] for n in result["neighbors"]] == [ids[sub[x]] for x in rows]
 

@@ -29,10 +29,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from sqlalchemy import func, select
 
+from bench.meshgen import grid, icosphere, quad_cube, two_spheres
 from service.errors import MeshError
 from service.mesh import SUPPORTED_FORMATS, load_mesh
 from tests.helpers import new_dataset, off_bytes, upload
-from tests.meshgen import grid, icosphere, quad_cube, two_spheres
 
 K_MAX = 150  # the default solve: a stored mesh needs K_MAX + 1 vertices
 MIN_VERTICES = K_MAX + 1
@@ -295,7 +295,7 @@ def _cli_env(tmp_path: Path, **extra: str) -> dict[str, str]:
 
 
 def _run_cli(args: list[str], env: dict[str, str]):
-    from service.cli import cli
+    from cli import cli
 
     return CliRunner().invoke(cli, args, env=env)
 
@@ -395,7 +395,7 @@ def test_cli_ingest_refuses_an_oversized_file_before_reading_it(tmp_path):
         handle.truncate(64 * 2**20)
     _write_dataset(folder, [("good.off", "a"), ("huge.off", "a")])
     env = {**os.environ, **_cli_env(tmp_path, SCALESCOPE_MAX_UPLOAD_BYTES=str(2**20))}
-    done = subprocess.run([sys.executable, "-c", "from service.cli import main; main()", "ingest", str(folder)],
+    done = subprocess.run([sys.executable, "-c", "from cli import main; main()", "ingest", str(folder)],
                           env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2, done.stderr
     assert "error [file_too_large]: huge.off" in done.stderr and "Traceback" not in done.stderr

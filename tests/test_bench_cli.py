@@ -10,8 +10,8 @@ from pathlib import Path
 
 from click.testing import CliRunner
 
-from service.cli import cli
-from service.cli.bench import BENCHMARKS
+from cli import cli
+from cli.bench import BENCHMARKS
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -72,7 +72,7 @@ def test_max_attempts_is_parsed_strictly(monkeypatch):
 def test_worker_command_refuses_an_unknown_queue_kind(monkeypatch):
     from click.testing import CliRunner
 
-    from service.cli import cli
+    from cli import cli
 
     monkeypatch.setenv("CELERY_BROKER_URL", "redis://127.0.0.1:6379/15")
     result = CliRunner().invoke(cli, ["worker", "--queues", "meshes"])

@@ -1,7 +1,7 @@
 """Chaos: a 100-mesh dataset uploaded through the API, computed by 2 Celery workers and analysed, while a seeded
 chaos loop kills random worker processes, restarts Redis and restarts PostgreSQL at random moments.
 
-Everything runs on PRIVATE servers (tests/faultkit.py): a PostgreSQL cluster and a Redis of this test alone, the
+Everything runs on PRIVATE servers (bench/faultkit.py): a PostgreSQL cluster and a Redis of this test alone, the
 API under gunicorn, two ``celery worker`` processes (concurrency 1 each: a main process and one pool process).
 First an undisturbed pass (same stack, no faults) gives the reference results; then the same files go into a
 second dataset under chaos. At the end every mesh of the chaos pass is ``done`` exactly once (one row per file,
@@ -33,11 +33,11 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
+from bench import faultkit
 from service.config import Settings
 from service.pipeline import descriptor_grid, required_k_max
 from service.storage.db import dispose_engines, session_scope
 from service.storage.models import Descriptor, Mesh, Spectrum
-from tests import faultkit
 
 try:  # the shared test helpers moved to tests/helpers.py on main
     from tests.helpers import create_key, ellipsoid_off
@@ -211,7 +211,7 @@ class Chaos:
         self.plan = first
         self.thread = threading.Thread(target=self._run, name="chaos", daemon=True)
 
-    def __enter__(self) -> "Chaos":
+    def __enter__(self) -> Chaos:
         self.thread.start()
         return self
 

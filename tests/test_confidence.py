@@ -297,7 +297,7 @@ def test_every_estimate_is_the_suites_own_number(suites):
 def test_n_boot_option_is_checked_before_anything_runs(tmp_path):
     from click.testing import CliRunner
 
-    from service.cli import cli
+    from cli import cli
 
     for command in (["reproduce", str(tmp_path), "--out", str(tmp_path / "out")], ["analyze", "nothing"]):
         result = CliRunner().invoke(cli, [*command, "--n-boot", "5"])

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from service.cli import cli
+from cli import cli
 from service.datasets import LabelledFile, read_labels, shrec11, synthetic, write_labels
 from service.errors import DatasetError
 

@@ -294,13 +294,13 @@ def test_non_editable_install_holds_what_compose_runs(tmp_path):
     (wheel,) = tmp_path.glob("scalescope-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     versions = [p.relative_to(REPO).as_posix() for p in (REPO / "migrations" / "versions").glob("*.py")]
-    expected = {"service/config.py", "service/cli/__init__.py", "service/cli/upload.py", "migrations/env.py",
+    expected = {"service/config.py", "cli/__init__.py", "cli/upload.py", "migrations/env.py",
                 "migrations/script.py.mako", "workers/celery_app.py", *versions}
     if (REPO / "api" / "wsgi.py").exists():
         expected.add("api/wsgi.py")
     assert expected <= names, sorted(expected - names)
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
-    assert "scalescope = service.cli:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
+    assert "scalescope = cli:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
 
 
 # ---------------------------------------------------------------- every command the compose file runs
@@ -315,7 +315,7 @@ def test_every_command_resolves_here(compose):
     assert re.search(r"^script_location = %\(here\)s/migrations$", alembic_ini, re.M)
     assert (REPO / "migrations" / "env.py").is_file()
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
-    assert pyproject["project"]["scripts"]["scalescope"] == "service.cli:main"  # `compose exec api scalescope`
+    assert pyproject["project"]["scripts"]["scalescope"] == "cli:main"  # `compose exec api scalescope`
     celery_app = compose["services"]["worker"]["command"][2]
     assert (REPO / Path(*celery_app.split("."))).with_suffix(".py").is_file()
     module, _, attr = compose["services"]["api"]["command"][1].partition(":")
@@ -434,7 +434,7 @@ def _wait_until(condition, timeout: float, what: str, procs: list[subprocess.Pop
     while time.monotonic() < deadline:
         if condition():
             return
-        for proc, log in zip(procs, logs):
+        for proc, log in zip(procs, logs, strict=False):
             if proc.poll() is not None:
                 pytest.fail(f"{proc.args[0]} exited with {proc.returncode} while waiting for {what}:\n"
                             + log.read_text()[-3000:])

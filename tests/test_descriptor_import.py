@@ -279,7 +279,7 @@ def _stored(settings, dataset: str, name: str):
 
 
 def test_cli_import_list_and_every_bad_file(pg_settings, tmp_path, monkeypatch):
-    from service.cli import cli
+    from cli import cli
 
     monkeypatch.setenv("DATABASE_URL", pg_settings.database_url)
     dataset = unique_name("cli")
@@ -307,10 +307,10 @@ def test_cli_process_prints_the_code_and_exits_2(pg_settings, tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(BAD_FILES["duplicate_names"][0])
     env = {"DATABASE_URL": pg_settings.database_url, "PATH": "/usr/bin:/bin"}
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "descriptors", "import", unique_name("p"), str(bad),
+    proc = subprocess.run([sys.executable, "-m", "cli", "descriptors", "import", unique_name("p"), str(bad),
                            "--name", "MINE"], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
-    if "No module named service.cli.__main__" in proc.stderr:
-        proc = subprocess.run([sys.executable, "-c", "from service.cli import main; main()", "descriptors",
+    if "No module named cli.__main__" in proc.stderr:
+        proc = subprocess.run([sys.executable, "-c", "from cli import main; main()", "descriptors",
                                "import", unique_name("p"), str(bad), "--name", "MINE"], cwd=REPO, env=env,
                               capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr

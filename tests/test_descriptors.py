@@ -244,15 +244,15 @@ def test_descriptor_sets_custom_grid_and_options(spec):
         D.descriptor_sets(spec, grid=[])
 
 
-# --- on a real mesh spectrum (when service.spectrum and tests/meshgen.py have landed) ----------------------
+# --- on a real mesh spectrum (when service.spectrum and bench/meshgen.py have landed) ----------------------
 
 
 def _real_icosphere_spectrum(K: int):
     spectrum_mod = pytest.importorskip("service.spectrum", reason="service.spectrum not available yet")
     try:
-        from tests.meshgen import icosphere
+        from bench.meshgen import icosphere
     except ImportError:
-        pytest.skip("tests/meshgen.py (icosphere) not available yet")
+        pytest.skip("bench/meshgen.py (icosphere) not available yet")
     from service.mesh import Mesh
 
     mesh = icosphere(3)

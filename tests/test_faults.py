@@ -1,4 +1,4 @@
-"""Faults with real processes on loopback: each test runs on a PRIVATE PostgreSQL and Redis (tests/faultkit.py),
+"""Faults with real processes on loopback: each test runs on a PRIVATE PostgreSQL and Redis (bench/faultkit.py),
 so killing and restarting them does not disturb other tests or colleagues.
 
 - a Celery worker SIGKILLed while one child computes a FAUST spectrum and the other runs an analysis;
@@ -26,12 +26,12 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
+from bench import faultkit
 from service.config import Settings
 from service.pipeline import descriptor_grid, required_k_max
 from service.storage import repository as repo
 from service.storage.db import dispose_engines, session_scope
 from service.storage.models import Analysis, Dataset, Descriptor, Figure, Mesh, Spectrum
-from tests import faultkit
 from tests.helpers import ellipsoid_off, shared_dataset
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
@@ -267,7 +267,7 @@ def test_redis_without_persistence_loses_queued_tasks_and_compute_recovers_them(
         import sys
 
         # the recovery step: `scalescope compute --dataset NAME` re-sends every queued mesh
-        done = subprocess.run([sys.executable, "-c", "from service.cli import main; main()", "compute", "--dataset",
+        done = subprocess.run([sys.executable, "-c", "from cli import main; main()", "compute", "--dataset",
                                name], env=env, capture_output=True, text=True, timeout=120, cwd=faultkit.REPO)
         assert done.returncode == 0, done.stderr[-3000:]
         assert "4 mesh(es) computed via celery" in done.stdout and "0 failed" in done.stdout, done.stdout
@@ -429,7 +429,7 @@ def test_poison_mesh_fails_after_max_attempts_and_retry_failed_sends_it_again(st
         assert worker.alive() and "WorkerLostError" in worker.log(200_000)  # the pool really lost its children
 
         def retry_failed(env) -> str:
-            done = subprocess.run([sys.executable, "-c", "from service.cli import main; main()", "compute",
+            done = subprocess.run([sys.executable, "-c", "from cli import main; main()", "compute",
                                    "--dataset", name, "--retry-failed"], env=env, capture_output=True, text=True,
                                   timeout=180, cwd=faultkit.REPO)
             assert done.returncode == 0, done.stderr[-3000:]

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from bench.meshgen import grid, icosphere, torus
 from service.laplacian import cotangent_stiffness, lumped_mass
-from tests.meshgen import grid, icosphere, torus
 
 
 @pytest.fixture(scope="module", params=["sphere", "torus", "grid"])

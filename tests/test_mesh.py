@@ -7,9 +7,7 @@ import struct
 import numpy as np
 import pytest
 
-from service import errors
-from service.mesh import SUPPORTED_FORMATS, Mesh, load_mesh, repair_mesh, validate_mesh
-from tests.meshgen import (
+from bench.meshgen import (
     icosphere,
     quad_cube,
     shared_datasets,
@@ -19,6 +17,8 @@ from tests.meshgen import (
     write_off_polygons,
     write_ply_polygons,
 )
+from service import errors
+from service.mesh import SUPPORTED_FORMATS, Mesh, load_mesh, repair_mesh, validate_mesh
 
 
 @pytest.fixture(scope="module")

@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as sla
 
+from bench.meshgen import icosphere, two_spheres
 from service.descriptors import DescriptorParams, global_descriptor
 from service.errors import SolverError
 from service.mesh import Mesh
 from service.spectrum import compute_spectrum
 from tests.helpers import off_bytes
-from tests.meshgen import icosphere, two_spheres
 
 
 def _noisy_sphere(subdivisions: int, seed: int = 0, noise: float = 0.02) -> Mesh:

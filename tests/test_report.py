@@ -44,7 +44,7 @@ def make_results(seed: int = 0, classes: list[str] = CLASSES, T: int = T) -> dic
     wks_map = np.sort(rng.uniform(0.35, 1.0, n))  # hardest first, as CLASSES is ordered
     per_class = {
         c: {"HKS": float(rng.uniform(0.3, 0.9)), "WKS": float(w), "WKS-weighted": float(min(1.0, w + 0.1))}
-        for c, w in zip(classes, wks_map)
+        for c, w in zip(classes, wks_map, strict=False)
     }
     pairs = []
     for i in range(n):
@@ -66,7 +66,7 @@ def make_results(seed: int = 0, classes: list[str] = CLASSES, T: int = T) -> dic
         "pr_curves": prs,
         "saliency": saliency,
         "scale_groups": scale_groups,
-        "fingerprints": {"WKS": {c: rng.normal(0, 0.02 * (1 - w), T).tolist() for c, w in zip(classes, wks_map)}},
+        "fingerprints": {"WKS": {c: rng.normal(0, 0.02 * (1 - w), T).tolist() for c, w in zip(classes, wks_map, strict=False)}},
         "class_order": list(classes),
         "overlap": {"n_pairs": len(pairs), "pearson": {"r": 0.31, "p": 1e-5}, "spearman": {"rho": 0.52, "p": 2e-9},
                     "top_quartile_confusion": 0.21, "bottom_quartile_confusion": 0.003, "top_pairs": top_pairs,
@@ -301,7 +301,6 @@ def test_a_verdict_follows_its_interval(claim):
     base = make_results(seed=1)
     assert _verdict(base, claim) == "REPRODUCED"
     spec = next(c for c in CLAIMS if c.key == claim)
-    q = base["confidence"]["quantities"]
     if spec.op == "equiv":
         outside = {"estimate": 3 * spec.threshold, "lo": 2 * spec.threshold, "hi": 4 * spec.threshold}
     else:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from service.cli import cli
+from cli import cli
 from tests.helpers import shared_dataset, unique_name
 
 N_CLASSES, PER_CLASS = 4, 5  # 20 meshes of ~250 vertices: seconds, not minutes

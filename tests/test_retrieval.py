@@ -30,7 +30,7 @@ def _reference(D, labels, queries, gallery):
         p5[q] = sum(rel[:5]) / 5
         top1[q] = float(rel[0])
         recalls = np.arange(1, m + 1) / m
-        curves[q] = [max(p for p, rc in zip(precisions, recalls) if rc >= level - 1e-12) for level in
+        curves[q] = [max(p for p, rc in zip(precisions, recalls, strict=False) if rc >= level - 1e-12) for level in
                      np.linspace(0, 1, 11)]
     return ap, p5, top1, curves
 

@@ -51,7 +51,7 @@ def test_survivor_ranking_equals_the_full_sort(seed):
         ap[group], p5[group] = ranking.average_precision(), ranking.precision_at(5)
         w = ranking.keys.shape[1]
         # Every row is the full ranking cut after its last relevant item, then padding.
-        for g, row in zip(group, ranking.keys):
+        for g, row in zip(group, ranking.keys, strict=False):
             cut = int(np.flatnonzero((full.keys[g] & 1) == 0).max()) + 1
             assert np.array_equal(row[:cut], full.keys[g, :cut]) and np.all(row[cut:] == PAD_KEY) and cut <= w
         seen += list(group)

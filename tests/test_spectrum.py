@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from bench.meshgen import grid, icosphere, shared_datasets, torus, two_spheres
 from service import spectrum as spectrum_module
 from service.errors import SolverError, TooFewVerticesError
 from service.laplacian import cotangent_stiffness, lumped_mass
 from service.mesh import Mesh, load_mesh
 from service.spectrum import Spectrum, compute_spectrum, solve_eigenproblem
-from tests.meshgen import grid, icosphere, shared_datasets, torus, two_spheres
 
 SPARSE = ["superlu"] + (["cholmod"] if spectrum_module.cholmod_available() else [])
 ALL = ["dense", "scipy-default", *SPARSE]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bench.meshgen import two_spheres
 from tests.helpers import off_bytes, unique_name
-from tests.meshgen import two_spheres
 
 pytestmark = pytest.mark.services
 

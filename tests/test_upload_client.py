@@ -16,7 +16,7 @@ import pytest
 import requests
 from click.testing import CliRunner
 
-from service.cli import cli
+from cli import cli
 from tests.test_deploy import (
     BIN,
     REDIS_HOST,
@@ -94,7 +94,7 @@ def make_folder(root: Path, files: list[Path], labels: list[str] | None) -> Path
     for path in files:
         shutil.copy(path, folder / "meshes" / path.name)
     if labels is not None:
-        rows = [f"meshes/{p.name},{label}" for p, label in zip(files, labels)]
+        rows = [f"meshes/{p.name},{label}" for p, label in zip(files, labels, strict=False)]
         (folder / "labels.csv").write_text("file,class\n" + "\n".join(rows) + "\n")
     return folder
 

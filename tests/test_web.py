@@ -78,7 +78,7 @@ def test_markdown_report_converts_every_table_and_figure(client, web_data):
 
 
 def test_report_html_is_self_contained(client, web_data, web_settings, tmp_path):
-    from service.cli.db import export_analysis
+    from service.usecases import export_analysis
 
     response = client.get(f"/analyses/{web_data.analysis_id}/report.html")
     assert response.status_code == 200 and response.mimetype == "text/html"

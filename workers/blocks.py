@@ -34,6 +34,7 @@ import os
 import time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
+from datetime import UTC
 from typing import Any
 
 from service.analysis.engine import Problem, compute_block, decode_block, encode_block
@@ -120,9 +121,8 @@ def live_caller(settings: Settings, analysis_id: int) -> bool:
     if last is None:
         return False
     if last.tzinfo is None:  # SQLite returns naive UTC
-        from datetime import timezone
 
-        last = last.replace(tzinfo=timezone.utc)
+        last = last.replace(tzinfo=UTC)
     return utcnow() - last < timedelta(seconds=LEASE_SECONDS)
 
 
@@ -163,9 +163,8 @@ def claim_run(settings: Settings, analysis_id: int | None, run: str, payload: by
                 AnalysisBlock.analysis_id == analysis_id, AnalysisBlock.round == _INPUT_ROUND))
             if last is not None:
                 if last.tzinfo is None:  # SQLite returns naive UTC
-                    from datetime import timezone
 
-                    last = last.replace(tzinfo=timezone.utc)
+                    last = last.replace(tzinfo=UTC)
                 if utcnow() - last < timedelta(seconds=LEASE_SECONDS):
                     return False
             session.execute(delete(AnalysisBlock).where(AnalysisBlock.analysis_id == analysis_id))
@@ -299,7 +298,7 @@ class CeleryRunner:
         return _iter_round(self.settings, self.run_id, r, n)  # one payload in memory at a time
 
 
-def _heartbeat_loop(runner: "CeleryRunner") -> None:
+def _heartbeat_loop(runner: CeleryRunner) -> None:
     while not runner._stop.wait(HEARTBEAT_SECONDS):
         try:
             _beat(runner.settings, runner.run_id)

@@ -1,12 +1,12 @@
 """The Celery application, configured from :func:`service.config.get_settings` (the same settings as the API).
 
-Reliability choices (issue 4): a task is acknowledged only after it finished (``acks_late``) and is re-queued
+Reliability choices: a task is acknowledged only after it finished (``acks_late``) and is re-queued
 if its worker process dies (``task_reject_on_worker_lost``); each worker process reserves one task at a time
 (prefetch 1: mesh tasks are long and uneven); the broker's visibility timeout exceeds the task time limit, so a
 task that is merely slow is never handed to a second worker while the first still runs, while a task whose
 worker was SIGKILLed is redelivered once the timeout passes.
 
-Queues (issue 17): mesh, analysis and block tasks are routed to three queues, so that an analysis never waits
+Queues: mesh, analysis and block tasks are routed to three queues, so that an analysis never waits
 behind thousands of queued meshes and workers can be dedicated to one kind of work (``scalescope worker --queues
 analysis``). Their names derive from ``SCALESCOPE_CELERY_QUEUE`` (default ``scalescope``; lets several deployments
 or test sessions share one Redis): meshes on ``<base>`` itself (messages queued before the split are still

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 from tqdm import tqdm
 
@@ -18,6 +19,34 @@ from service.storage.db import session_scope
 from service.storage.models import Analysis, Mesh
 
 POLL_SECONDS = 0.5
+
+
+@dataclass(frozen=True)
+class CeleryOrLocal:
+    """The project's :class:`service.usecases.Dispatcher`: Celery when ``settings`` name a broker, else the
+    embedded local pool; both wait for the work and read its outcome from the database."""
+
+    settings: Settings
+
+    @property
+    def kind(self) -> str:
+        return broker_kind(self.settings)
+
+    def redelivery_seconds(self) -> int:
+        from workers.celery_app import visibility_timeout
+
+        return visibility_timeout(self.settings)
+
+    def submit_meshes(self, mesh_ids: Sequence[int], **options) -> dict[int, str]:
+        return submit_meshes(mesh_ids, settings=self.settings, **options)
+
+    def submit_analysis(self, analysis_id: int, **options) -> None:
+        submit_analysis(analysis_id, settings=self.settings, **options)
+
+
+def dispatcher(settings: Settings | None = None) -> CeleryOrLocal:
+    """The dispatcher of ``settings`` (default: from the environment) for :mod:`service.usecases`."""
+    return CeleryOrLocal(settings or get_settings())
 
 
 def broker_kind(settings: Settings | None = None) -> str:

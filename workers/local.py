@@ -6,7 +6,7 @@ into one SQLite file serialise on its write lock and sleep in its busy handler),
 exactly those of the Celery path. One BLAS thread per process, no database connection inherited across fork,
 a tqdm progress bar.
 
-Fork safety (issue 17): a fork from a process that runs other threads (the API's background job thread under
+Fork safety: a fork from a process that runs other threads (the API's background job thread under
 the threaded development server) copies locks those threads hold and can deadlock the child. So when the caller
 runs other threads, the pool processes start from a ``forkserver``: a fresh single-threaded process that imports
 the heavy modules once (:data:`PRELOAD`) and forks each pool process from itself (a child starts in milliseconds
@@ -134,10 +134,10 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
         def refill() -> None:
             # keep 2 meshes per process queued, claimed (marked computing) in one transaction per refill
             while len(in_flight) < 2 * n:
-                batch = [mesh_id for _, mesh_id in zip(range(2 * n - len(in_flight)), pending)]
+                batch = [mesh_id for _, mesh_id in zip(range(2 * n - len(in_flight)), pending, strict=False)]
                 if not batch:
                     return
-                for mesh_id, work in zip(batch, claim_meshes(batch, settings=settings, **options)):
+                for mesh_id, work in zip(batch, claim_meshes(batch, settings=settings, **options), strict=False):
                     if work is None:
                         finish(mesh_id, "done")
                     else:
@@ -151,7 +151,7 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
                 for future in done:
                     del in_flight[future]
                 refill()  # before writing: no process waits for this process's database write
-                for outcome, status in zip(outcomes, store_outcomes(outcomes, settings)):
+                for outcome, status in zip(outcomes, store_outcomes(outcomes, settings), strict=False):
                     finish(outcome.mesh_id, status)
             return statuses
     finally:

@@ -31,6 +31,7 @@ from service.pipeline import (
 from service.storage import repository as repo
 from service.storage.db import session_scope
 from service.storage.models import utcnow
+from service.usecases import analysis_parameters
 
 log = logging.getLogger(__name__)
 
@@ -186,7 +187,7 @@ def store_outcomes(outcomes: Sequence[MeshOutcome], settings: Settings | None = 
             if repo.require_mesh(session, outcomes[0].mesh_id).status == "done":
                 return ["done"]
         raise
-    for outcome, status in zip(outcomes, statuses):
+    for outcome, status in zip(outcomes, statuses, strict=False):
         if status == "done":
             log.info("mesh %s done in %.2f s", outcome.mesh_id, outcome.seconds)
     return statuses
@@ -230,25 +231,6 @@ def _mark_failed(settings: Settings, mesh_id: int, reason: str, code: str) -> No
 
 
 # ------------------------------------------------------------------------------------------------ analysis job
-
-
-def analysis_parameters(*, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed: int = 0, n_random: int = 50,
-                        use_finished: bool = False, n_boot: int = 1000, descriptors: Sequence[str] | None = None,
-                        primary: str | None = None, exact_budget: float | None = None) -> dict[str, Any]:
-    """The parameters document stored on an analysis row (and compared to find an equal earlier run).
-
-    ``n_boot``: bootstrap resamples of the confidence section (0: no intervals, claims not evaluated).
-    ``descriptors`` / ``primary`` / ``exact_budget`` are stored only when given (a default run's document is the
-    one it always was)."""
-    doc: dict[str, Any] = {"K": int(K), "T": int(T), "hks_c": str(hks_c), "seed": int(seed),
-                           "n_random": int(n_random), "n_boot": int(n_boot), "use_finished": bool(use_finished)}
-    if descriptors:
-        doc["descriptors"] = [str(d) for d in descriptors]
-    if primary:
-        doc["primary"] = str(primary)
-    if exact_budget is not None:
-        doc["exact_budget"] = float(exact_budget)
-    return doc
 
 
 class _ProgressWriter:

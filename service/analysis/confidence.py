@@ -205,7 +205,7 @@ class _Table:
     def run(self, rs: Resampler) -> None:
         V = np.stack(self.rows) if self.rows else np.empty((0, rs.N))
         with np.errstate(invalid="ignore"), _quiet():
-            self.est = dict(zip(self.names, np.nanmean(V, axis=1) if len(V) else []))
+            self.est = dict(zip(self.names, np.nanmean(V, axis=1) if len(V) else [], strict=False))
         boot = rs.means(V) if len(V) else np.empty((rs.n_boot, 0))
         self.boot = {n: boot[:, k] for k, n in enumerate(self.names)}
 

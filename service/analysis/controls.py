@@ -43,7 +43,7 @@ def cross_fold(ap: np.ndarray, scored: np.ndarray, labels: np.ndarray, hard5: li
     maps = mean_ap(ap, scored)
     hard = stack_subset_map(ap, labels, hard5)
     return {"mAP": float(maps.mean()), "hard5_mAP": float(np.nanmean(hard)),
-            "per_fold": [{"mAP": float(m), "hard5_mAP": float(h)} for m, h in zip(maps, hard)]}
+            "per_fold": [{"mAP": float(m), "hard5_mAP": float(h)} for m, h in zip(maps, hard, strict=False)]}
 
 
 def held_out(per_fold: list[tuple[np.ndarray, np.ndarray, np.ndarray]], labels: np.ndarray, hard5: list[str]

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+
 def confusion_matrix(tier_counts: np.ndarray, codes: np.ndarray, n_classes: int) -> np.ndarray:
     """Directed first-tier confusion (C, C): row A = mean over A's scored queries of the class histogram of their
     |A| - 1 nearest shapes, divided by |A| - 1. ``tier_counts`` (k, 3) [query class, retrieved class, count]

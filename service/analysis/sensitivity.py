@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from service.analysis.collection import Collection, descriptor_key
-from service.descriptors import SENSITIVITY_GRID, KINDS
+from service.descriptors import KINDS, SENSITIVITY_GRID
 from service.retrieval import evaluate
 
 

@@ -222,7 +222,7 @@ def run_suite(
             base += [{"name": f"{P}/random/{j}", "weights": R[j].tolist()} for j in range(n_random)]
             if n_shapley:
                 base.append({"name": f"{P}/zero", "zero": 1})
-        pair_variants = [{"name": f"{P}/pair/{i}/{j}", "drop": [int(i), int(j)]} for i, j in zip(I, J)]
+        pair_variants = [{"name": f"{P}/pair/{i}/{j}", "drop": [int(i), int(j)]} for i, j in zip(I, J, strict=False)]
         for rows in row_blocks(all_rows, block_rows):
             variants = list(base)
             if name == P and inter_exact:
@@ -461,7 +461,7 @@ def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w
         notes.append("sensitivity: computed for the built-in spectral families (HKS, WKS) only; none was analysed")
 
     estimates: dict[str, Any] = {}
-    pair_ap = np.stack([red1.ap[f"{P}/pair/{i}/{j}"][inter_rows] for i, j in zip(I, J)])
+    pair_ap = np.stack([red1.ap[f"{P}/pair/{i}/{j}"][inter_rows] for i, j in zip(I, J, strict=False)])
     inter_doc, inter_est = interactions(pair_ap, ap_full[P], inter_rows, sal[P].map_full, sal[P].map_masked,
                                         n_scored_total=n_scored)
     if inter_est is not None:

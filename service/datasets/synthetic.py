@@ -111,7 +111,7 @@ def _pose(unit_vertices: np.ndarray, proto: _Prototype, rng: np.random.Generator
         normals.append(normal)
         lengths.append(length)
     # Articulation: rotate the part of each limb beyond its joint, blending over a short band so the bend is smooth.
-    for e, profile, root, normal, length in zip(proto.extrusions, profiles, roots, normals, lengths):
+    for e, profile, root, normal, length in zip(proto.extrusions, profiles, roots, normals, lengths, strict=False):
         if not e.bends:
             continue
         axis = _unit(np.cross(normal, rng.standard_normal(3)))

@@ -15,8 +15,9 @@ which the report turns into "skipped: ..." instead of a crash.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -327,7 +328,7 @@ CLAIMS: Sequence[_Claim] = (
     _Claim("gain_concentrates_on_hard_classes", "The per-class gain is negatively correlated with the baseline "
            "per-class mAP.", f"Spearman {_P.GAIN_VS_BASELINE_SPEARMAN} (p < 0.01)",
            "Spearman rho of (per-class gain, per-class unweighted WKS mAP)", "<", 0.0),
-    # --- issue 18 ---
+    # --- the claims of the paper's abstract, results and discussion beyond the first nine ---
     _Claim("weighting_improves_overall", "Saliency-weighted WKS improves overall mAP (the headline).",
            "0.810 -> 0.867 (+0.057)", "saliency-weighted WKS mAP - WKS mAP", ">", 0.0),
     _Claim("weighted_beats_short_only", "Saliency-weighted WKS outperforms the short-only WKS baseline (Table 3).",

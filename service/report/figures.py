@@ -8,9 +8,10 @@ skipped and the reason returned, never raised.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from matplotlib import rc_context
@@ -320,7 +321,7 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
     bars_m = ax_b.bar(x - width / 2, measured, width, color="#5e3c99", label="measured")
     bars_p = ax_b.bar(x + width / 2, ref, width, color="#bdbdbd", edgecolor="black", label="paper")
     for bars, values in ((bars_m, measured), (bars_p, ref)):
-        for bar, v in zip(bars, values):
+        for bar, v in zip(bars, values, strict=False):
             ax_b.text(bar.get_x() + bar.get_width() / 2, bar.get_height(), f"{v:.4f}", ha="center", va="bottom",
                       fontsize=9)
     ax_b.set_xticks(x, ["25% most similar", "25% least similar"])
@@ -436,7 +437,7 @@ def fig6_wks_vertices(results: Mapping[str, Any], path: Path, mesh_provider: Mes
     fig = Figure(figsize=(3.4 * len(scales) + 1.2, 3.2 * len(meshes) + 0.6), layout="constrained")
     axes = np.atleast_2d(fig.subplots(len(meshes), len(scales), squeeze=False))
     for r, (role, cls, info, vertices, faces, wks) in enumerate(meshes):
-        for c, (i, group) in enumerate(zip(scales, ("short", "mid", "long"))):
+        for c, (i, group) in enumerate(zip(scales, ("short", "mid", "long"), strict=False)):
             ax = axes[r, c]
             draw_mesh(ax, vertices, faces, percentile_normalise(wks[:, i]), cmap)
             if r == 0:

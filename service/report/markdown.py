@@ -7,7 +7,8 @@ one-line "skipped" note naming the key, so a partial results document still yiel
 from __future__ import annotations
 
 import json
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -6,8 +6,8 @@ space); :func:`paper_class_name` maps the stored SHREC'11 names (``dino_ske``) o
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from types import MappingProxyType
-from typing import Mapping
 
 # Metric names as the results document spells them.
 METRICS = ("mAP", "P@5", "Top-1")

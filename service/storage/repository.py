@@ -8,11 +8,11 @@ Arrays go in and out as NumPy; the byte layout is fixed here (float64 / float32,
 from __future__ import annotations
 
 import hashlib
-from datetime import datetime
 import secrets
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple
+from datetime import datetime
+from typing import Any, NamedTuple
 
 import numpy as np
 from sqlalchemy import delete, false, func, insert, select, text, update
@@ -32,7 +32,6 @@ from service.storage.models import (
     Spectrum,
     utcnow,
 )
-
 
 _F64 = np.dtype("<f8")
 _F32 = np.dtype("<f4")
@@ -654,7 +653,7 @@ def meshes_to_compute(session: Session, dataset_id: int, keys: Sequence[str], *,
     return list(session.scalars(query))
 
 
-# ================================================================ imported descriptor sets (issue 11)
+# ================================================================ imported descriptor sets
 #
 # An imported set NAME of a dataset = one ``descriptor_sets`` row (shape and dimension-to-scale map) plus one
 # ``descriptors`` row (kind "import", key NAME, vector (D,) float64) per shape. Rows are matched by shape name to
@@ -752,7 +751,7 @@ def _copy_meshes_postgresql(cursor, dataset_id: int, ids: np.ndarray, names: lis
             stop = min(start + IMPORT_BATCH_ROWS, len(ids))
             lines = [f"{i}\t{dataset_id}\t{_copy_text(n)}\t{_copy_text(lab)}" + tail.format(p)
                      for i, n, lab, p in zip(ids[start:stop].tolist(), names[start:stop], labels[start:stop],
-                                             positions[start:stop].tolist())]
+                                             positions[start:stop].tolist(), strict=False)]
             copy.write("".join(lines).encode("utf-8"))
             tick(stop - start)
 
@@ -1020,7 +1019,7 @@ def load_descriptor_set_matrix(session: Session, dataset_id: int, name: str, *, 
     return DescriptorSetMatrix(mesh_ids=ids, positions=positions, names=names, labels=labels, X=X, scales=scales)
 
 # ---------------------------------------------------------------------------------------------------------------
-# Neighbour index (issue 13): the row streams and look-ups of service/neighbors.py. Added here, nothing above changed.
+# Neighbour index: the row streams and look-ups of service/neighbors.py.
 
 
 def neighbor_rows_after(session: Session, dataset_id: int, key: str, after_descriptor_id: int, *,

@@ -1,4 +1,5 @@
-"""Helpers of the fault and soak tests: PRIVATE PostgreSQL and Redis servers, process groups, RSS, waiting.
+"""Helpers of the benchmarks and the fault tests: PRIVATE PostgreSQL and Redis servers, process groups, RSS,
+waiting, and scratch databases on the local PostgreSQL (:func:`create_database`, :func:`drop_database`).
 
 Fault tests restart or kill servers; doing that to the machine's shared PostgreSQL (5432) or Redis (6379) would
 break every other test and colleague. So each fault test gets its own servers on free loopback ports:
@@ -29,6 +30,8 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
+# the local PostgreSQL's maintenance database, where databases of tests and benchmarks are created and dropped
+PG_ADMIN_URL = os.environ.get("SCALESCOPE_TEST_PG_ADMIN", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
 
 
 # ------------------------------------------------------------------------------------------------ generic
@@ -296,7 +299,7 @@ class PrivateRedis:
     def close(self) -> None:
         self.stop(crash=True)
 
-    def __enter__(self) -> "PrivateRedis":
+    def __enter__(self) -> PrivateRedis:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -410,7 +413,7 @@ class PrivatePostgres:
                 pass
         shutil.rmtree(self.root, ignore_errors=True)
 
-    def __enter__(self) -> "PrivatePostgres":
+    def __enter__(self) -> PrivatePostgres:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -443,3 +446,27 @@ def send_analysis(app, queue: str, analysis_id: int) -> None:
     from workers.celery_app import queue_names
 
     app.send_task("scalescope.run_analysis", args=(analysis_id,), queue=queue_names(queue)["analysis"])
+
+
+def create_database(name: str, *, drop_first: bool = False) -> str:
+    """Create database ``name`` (via the ``postgres`` database) if absent; returns its URL."""
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with engine.connect() as conn:
+        if drop_first:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        exists = conn.execute(text("SELECT 1 FROM pg_database WHERE datname = :n"), {"n": name}).scalar()
+        if not exists:
+            conn.execute(text(f'CREATE DATABASE "{name}"'))
+    engine.dispose()
+    return PG_ADMIN_URL.rsplit("/", 1)[0] + "/" + name
+
+
+def drop_database(name: str) -> None:
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with engine.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    engine.dispose()

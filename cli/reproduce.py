@@ -1,6 +1,6 @@
 """``scalescope reproduce DATASET_DIR --out DIR``: ingest, compute, analyse and report through the database.
 
-Exactly the ingest / compute / analyze path of service/cli/db.py, on whatever DATABASE_URL and broker are
+Exactly the ingest / compute / analyze path of cli/db.py, on whatever DATABASE_URL and broker are
 configured (default: a SQLite file and the local process pool). Re-running on the same data computes no mesh
 twice: meshes are matched by sha256, spectra and descriptors already stored are reused; only the (cheap)
 analysis runs again.
@@ -12,15 +12,10 @@ import time
 
 import click
 
-from service.cli.db import (
-    HKS_CONSTANTS,
-    analyze_dataset,
-    compute_dataset,
-    export_analysis,
-    ingest_dataset,
-    n_boot_option,
-)
+from cli.db import HKS_CONSTANTS, n_boot_option
 from service.config import get_settings
+from service.usecases import analyze_dataset, compute_dataset, export_analysis, ingest_dataset
+from workers.dispatch import dispatcher
 
 
 def register(group: click.Group) -> None:
@@ -41,16 +36,17 @@ def register(group: click.Group) -> None:
                   n_random: int, n_boot: int, quiet: bool) -> None:
         """Reproduce the paper's tables and figures on the labelled meshes of DATASET_DIR."""
         settings = get_settings()
+        work = dispatcher(settings)
         started = time.perf_counter()
         ingested = ingest_dataset(dataset_dir, dataset=dataset, settings=settings)
         click.echo(f"ingest: {len(ingested.added)} new mesh(es), {len(ingested.duplicates)} already stored "
                    f"in dataset {ingested.dataset!r}", err=True)
-        computed = compute_dataset(ingested.dataset, K=K, T=T, hks_c=hks_c, settings=settings,
+        computed = compute_dataset(work, ingested.dataset, K=K, T=T, hks_c=hks_c, settings=settings,
                                    progress=not quiet)
         click.echo(f"compute: {computed.submitted} mesh(es) via {computed.broker} in {computed.seconds:.1f} s, "
                    f"{computed.failed} failed", err=True)
         t_analysis = time.perf_counter()
-        analysis_id = analyze_dataset(ingested.dataset, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random,
+        analysis_id = analyze_dataset(work, ingested.dataset, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random,
                                       n_boot=n_boot,
                                       settings=settings, progress=not quiet)
         timings = {

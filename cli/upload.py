@@ -3,7 +3,7 @@
 It talks HTTP only (``requests``), so it runs on any machine that can reach the API: no database, no broker.
 Uploads are resumable: files whose sha256 the dataset already holds are skipped without sending them, and a
 ``409`` duplicate answer counts as done, so re-running the same command after an interruption sends only what
-is missing. Paths used (issue 5): ``/api/v1/datasets``, ``/api/v1/datasets/{id}/meshes``,
+is missing. Paths used: ``/api/v1/datasets``, ``/api/v1/datasets/{id}/meshes``,
 ``/api/v1/datasets/{id}/analyses``, ``/api/v1/analyses/{id}[/report]``.
 """
 
@@ -13,9 +13,10 @@ import csv
 import hashlib
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import click
 import requests
@@ -267,17 +268,18 @@ def wait_for_meshes(
 # ---- click commands ----------------------------------------------------------------------------------------
 
 _url_option = click.option(
-    "--url", envvar="SCALESCOPE_URL", required=True, help="Base URL of the API, e.g. http://host:8000 [SCALESCOPE_URL]."
+    "--url", envvar="SCALESCOPE_URL", show_envvar=True, required=True,
+    help="Base URL of the API, e.g. http://host:8000."
 )
 _key_option = click.option(
-    "--key", envvar="SCALESCOPE_API_KEY", default=None, help="API key (Bearer) [SCALESCOPE_API_KEY]."
+    "--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, default=None, help="API key (Bearer)."
 )
 
 
 @click.command("upload")
 @click.argument("folder", metavar="DIR", type=click.Path(path_type=Path, file_okay=False))
 @_url_option
-@click.option("--key", envvar="SCALESCOPE_API_KEY", required=True, help="API key with write access [SCALESCOPE_API_KEY].")
+@click.option("--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, required=True, help="API key with write access.")
 @click.option("--dataset", "dataset_name", default=None, help="Dataset name (default: the folder's name).")
 @click.option(
     "--labels",
@@ -330,7 +332,7 @@ def remote_group() -> None:
 @remote_group.command("analyze")
 @click.argument("name")
 @_url_option
-@click.option("--key", envvar="SCALESCOPE_API_KEY", required=True, help="API key with write access [SCALESCOPE_API_KEY].")
+@click.option("--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, required=True, help="API key with write access.")
 @click.option("--descriptor", type=click.Choice(["HKS", "WKS"]), default="WKS", show_default=True,
               help="The descriptor whose saliency drives the weighting.")
 @click.option("--K", "k", type=int, default=None, help="Eigenpairs (server default when omitted).")

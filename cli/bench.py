@@ -1,6 +1,6 @@
 """``scalescope bench [eigen|descriptors|analysis|distributed|whole-job|service|all] [--quick]``.
 
-Runs the benchmark scripts of the checkout's ``bench/`` folder (issue 7) as subprocesses, one BLAS thread each,
+Runs the benchmark scripts of the checkout's ``bench/`` folder as subprocesses, one BLAS thread each,
 and writes their JSON to ``bench/results/`` (``bench/results/quick/`` with ``--quick``, so a smoke run never
 overwrites the measured results). Benchmarks are never part of the tests.
 
@@ -114,7 +114,7 @@ def register(group: click.Group) -> None:
     @click.option("--results", "results_dir", type=click.Path(file_okay=False), default=None,
                   help="Folder for the JSON results (default bench/results, or bench/results/quick with --quick).")
     def bench(benchmark: str, quick: bool, results_dir: str | None) -> None:
-        """Run one benchmark of issue 7, or all of them in turn.
+        """Run one benchmark, or all of them in turn.
 
         \b
         eigen        eigen stage vs pyFM and LaPy (FAUST-5k + a 20k mesh)

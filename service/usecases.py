@@ -1,23 +1,60 @@
-"""``scalescope ingest | compute | analyze | worker | db upgrade``: the database-backed batch path.
+"""The use cases every shell runs: ingest a folder, compute what is missing, analyse, export an analysis.
 
-The same functions back ``scalescope reproduce`` (service/cli/reproduce.py), so both run one code path.
+The CLI, the workers and the API call these functions; none of them is written twice. Where work runs (the
+embedded process pool or Celery workers) is a shell's business: the functions that start work take a
+:class:`Dispatcher` (``workers.dispatch.dispatcher(settings)`` is the project's), so the core imports no shell.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
-
-import click
+from typing import Any, Protocol
 
 from service.config import Settings, get_settings
 from service.storage import repository as repo
-from service.storage.db import backend_name, ensure_schema, session_scope
+from service.storage.db import ensure_schema, session_scope
 
-HKS_CONSTANTS = ("4pi2", "4ln10")
+
+class Dispatcher(Protocol):
+    """Where mesh and analysis jobs run. ``kind`` is ``"local"`` (the embedded pool) or ``"celery"``."""
+
+    kind: str
+
+    def redelivery_seconds(self) -> int:
+        """Seconds after which an unacknowledged job is delivered again (a ``computing`` mesh older than this
+        lost its message)."""
+
+    def submit_meshes(self, mesh_ids: Sequence[int], *, progress: bool, timeout: float | None,
+                      **options: Any) -> dict[int, str]:
+        """Run the mesh jobs; returns each mesh's final status (waits until they end)."""
+
+    def submit_analysis(self, analysis_id: int, *, progress: bool, timeout: float | None) -> None:
+        """Run the analysis job (waits until it ends)."""
+
+
+def analysis_parameters(*, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed: int = 0, n_random: int = 50,
+                        use_finished: bool = False, n_boot: int = 1000, descriptors: Sequence[str] | None = None,
+                        primary: str | None = None, exact_budget: float | None = None) -> dict[str, Any]:
+    """The parameters document stored on an analysis row (and compared to find an equal earlier run).
+
+    ``n_boot``: bootstrap resamples of the confidence section (0: no intervals, claims not evaluated).
+    ``descriptors`` / ``primary`` / ``exact_budget`` are stored only when given (a default run's document is the
+    one it always was)."""
+    doc: dict[str, Any] = {"K": int(K), "T": int(T), "hks_c": str(hks_c), "seed": int(seed),
+                           "n_random": int(n_random), "n_boot": int(n_boot), "use_finished": bool(use_finished)}
+    if descriptors:
+        doc["descriptors"] = [str(d) for d in descriptors]
+    if primary:
+        doc["primary"] = str(primary)
+    if exact_budget is not None:
+        doc["exact_budget"] = float(exact_budget)
+    return doc
+
 
 
 @dataclass
@@ -84,14 +121,13 @@ class ComputeSummary:
         return sum(s == "failed" for s in self.statuses.values())
 
 
-def compute_dataset(dataset: str | None = None, *, K: int | None = None, T: int | None = None,
+def compute_dataset(dispatcher: Dispatcher, dataset: str | None = None, *, K: int | None = None,
+                    T: int | None = None,
                     hks_c: str = "4pi2", retry_failed: bool = False, settings: Settings | None = None,
                     progress: bool = True, timeout: float | None = None) -> ComputeSummary:
     """Compute every mesh that still needs work (all datasets when ``dataset`` is None); nothing twice."""
     from service.pipeline import descriptor_grid, descriptor_keys
     from service.storage.models import utcnow
-    from workers.celery_app import visibility_timeout
-    from workers.dispatch import broker_kind, submit_meshes
 
     settings = settings or get_settings()
     started = time.perf_counter()
@@ -101,31 +137,20 @@ def compute_dataset(dataset: str | None = None, *, K: int | None = None, T: int 
     # On Celery a 'computing' mesh belongs to a worker (or is redelivered after the visibility timeout).
     # A 'computing' mesh untouched for longer than the visibility timeout lost its message with the broker
     # (a Redis restart without persistence): its task cannot still be running, so it is sent again.
-    local = broker_kind(settings) == "local"
+    local = dispatcher.kind == "local"
     statuses = ["queued"] + (["computing"] if local else [])
-    stale = None if local else utcnow() - timedelta(seconds=visibility_timeout(settings))
+    stale = None if local else utcnow() - timedelta(seconds=dispatcher.redelivery_seconds())
     if retry_failed:
         statuses.append("failed")
     with session_scope(settings) as session:
         datasets = [repo.require_dataset(session, dataset)] if dataset else repo.list_datasets(session)
         ids = [i for ds in datasets
                for i in repo.meshes_to_compute(session, ds.id, keys, statuses=statuses, stale_computing_before=stale)]
-    result = submit_meshes(ids, settings=settings, progress=progress, timeout=timeout, hks_c=hks_c, K=K, T=T)
-    return ComputeSummary(len(ids), result, time.perf_counter() - started, broker_kind(settings))
+    result = dispatcher.submit_meshes(ids, progress=progress, timeout=timeout, hks_c=hks_c, K=K, T=T)
+    return ComputeSummary(len(ids), result, time.perf_counter() - started, dispatcher.kind)
 
 
-def _check_n_boot(ctx, param, value: int) -> int:
-    if value != 0 and value < 10:
-        raise click.BadParameter("must be 0 (no intervals) or at least 10")
-    return value
-
-
-n_boot_option = click.option(
-    "--n-boot", "n_boot", type=int, default=1000, show_default=True, callback=_check_n_boot,
-    help="Bootstrap resamples for the intervals and three-way claim verdicts (seeded from --seed; 0: none).")
-
-
-def analyze_dataset(dataset: str, *, K: int | None = None, T: int | None = None, hks_c: str = "4pi2",
+def analyze_dataset(dispatcher: Dispatcher, dataset: str, *, K: int | None = None, T: int | None = None, hks_c: str = "4pi2",
                     seed: int = 0, n_random: int = 50, use_finished: bool = False, n_boot: int = 1000,
                     descriptors: list[str] | tuple[str, ...] | None = None, primary: str | None = None,
                     exact_budget: float | None = None,
@@ -136,9 +161,6 @@ def analyze_dataset(dataset: str, *, K: int | None = None, T: int | None = None,
     gets fingerprints, overlap, robustness, per-class, interactions and Shapley (default WKS if listed, else the
     last one); ``exact_budget``: query x gallery x variant units up to which interactions and Shapley are exact.
     """
-    from workers.dispatch import submit_analysis
-    from workers.tasks import analysis_parameters
-
     settings = settings or get_settings()
     ensure_schema(settings)
     if primary and not descriptors:
@@ -152,7 +174,7 @@ def analyze_dataset(dataset: str, *, K: int | None = None, T: int | None = None,
                                  descriptors=descriptors or None, primary=primary, exact_budget=exact_budget)
     with session_scope(settings) as session:
         analysis_id = repo.create_analysis(session, repo.require_dataset(session, dataset), params).id
-    submit_analysis(analysis_id, settings=settings, progress=progress, timeout=timeout)
+    dispatcher.submit_analysis(analysis_id, progress=progress, timeout=timeout)
     return analysis_id
 
 
@@ -184,96 +206,3 @@ def export_analysis(analysis_id: int, out_dir: str | Path, *, settings: Settings
         (out / "figures" / name).write_bytes(png)
     write_html_report(out / "report.md")
     return out / "results.json"
-
-
-def _hks_option(f):
-    return click.option("--hks-c", "hks_c", type=click.Choice(HKS_CONSTANTS), default="4pi2", show_default=True,
-                        help="HKS time-range constant: the paper's 4 pi^2 or Sun et al.'s 4 ln 10.")(f)
-
-
-def register(group: click.Group) -> None:
-    @group.command("ingest")
-    @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
-    @click.option("--dataset", help="Dataset name (default: the folder's name).")
-    def ingest(dataset_dir: str, dataset: str | None) -> None:
-        """Store the meshes listed in DATASET_DIR/labels.csv in the database (duplicates are skipped)."""
-        summary = ingest_dataset(dataset_dir, dataset=dataset)
-        click.echo(f"dataset {summary.dataset!r}: {len(summary.added)} mesh(es) added, "
-                   f"{len(summary.duplicates)} already stored ({summary.seconds:.1f} s)")
-
-    @group.command("compute")
-    @click.option("--dataset", help="Only this dataset (default: every dataset).")
-    @click.option("--K", "K", type=int, default=None, help="Also compute this K (default SCALESCOPE_K).")
-    @click.option("--T", "T", type=int, default=None, help="Also compute this T (default SCALESCOPE_T).")
-    @_hks_option
-    @click.option("--retry-failed", is_flag=True, help="Try failed meshes again.")
-    def compute(dataset: str | None, K: int | None, T: int | None, hks_c: str, retry_failed: bool) -> None:
-        """Compute spectra and descriptors of every mesh that needs them (Celery if a broker is set, else local)."""
-        summary = compute_dataset(dataset, K=K, T=T, hks_c=hks_c, retry_failed=retry_failed)
-        click.echo(f"{summary.submitted} mesh(es) computed via {summary.broker} in {summary.seconds:.1f} s, "
-                   f"{summary.failed} failed")
-
-    @group.command("analyze")
-    @click.argument("name")
-    @click.option("--use-finished", is_flag=True, help="Analyse the finished meshes even if others still compute.")
-    @click.option("--out", "out_dir", type=click.Path(file_okay=False),
-                  help="Also write results.json, report.md, report.html and figures/ here.")
-    @click.option("--K", "K", type=int, default=None)
-    @click.option("--T", "T", type=int, default=None)
-    @_hks_option
-    @click.option("--seed", type=int, default=0, show_default=True)
-    @click.option("--n-random", type=int, default=50, show_default=True, help="Random weight vectors (Table 5).")
-    @click.option("--descriptor", "descriptors", multiple=True,
-                  help="Descriptor NAME to audit (repeatable): HKS, WKS or an imported set. Default: HKS and WKS.")
-    @click.option("--primary", default=None,
-                  help="The descriptor that gets fingerprints, overlap, robustness, interactions, Shapley "
-                       "(default: WKS when listed, else the last --descriptor).")
-    @click.option("--exact-budget", type=float, default=None,
-                  help="Query x gallery x variant units up to which interactions and Shapley are exact "
-                       "(beyond: estimated on a seeded query sample, with standard errors). Default 2e10.")
-    @n_boot_option
-    def analyze(name: str, use_finished: bool, out_dir: str | None, K, T, hks_c: str, seed: int,
-                n_random: int, descriptors: tuple[str, ...], primary: str | None, exact_budget: float | None,
-                n_boot: int) -> None:
-        """Run the analysis of dataset NAME from the stored descriptors (progress: stage and fraction)."""
-        if exact_budget is not None and exact_budget <= 0:
-            raise click.BadParameter("must be a positive number of units", param_hint="--exact-budget")
-        analysis_id = analyze_dataset(name, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random,
-                                      use_finished=use_finished, n_boot=n_boot, descriptors=list(descriptors) or None,
-                                      primary=primary, exact_budget=exact_budget)
-        click.echo(f"analysis {analysis_id} done")
-        if out_dir:
-            click.echo(f"wrote {export_analysis(analysis_id, out_dir)}")
-
-    @group.command("worker")
-    @click.option("--concurrency", "-c", type=int, default=None, help="Worker processes (default SCALESCOPE_WORKERS).")
-    @click.option("--loglevel", default=None, help="Celery log level (default SCALESCOPE_LOG_LEVEL).")
-    @click.option("--queues", "-Q", "queues", default="all", show_default=True,
-                  help="Kinds of task to consume, comma-separated: mesh, analysis, blocks (or all).")
-    def worker(concurrency: int | None, loglevel: str | None, queues: str) -> None:
-        """Start a Celery worker (prefork) on CELERY_BROKER_URL."""
-        settings = get_settings()
-        if not settings.broker_url:
-            raise click.UsageError("CELERY_BROKER_URL is not set: without a broker the local pool needs no worker")
-        from workers.celery_app import app, parse_queue_kinds
-
-        try:
-            names = parse_queue_kinds(queues)
-        except ValueError as exc:
-            raise click.BadParameter(str(exc), param_hint="--queues") from None
-        ensure_schema(settings)
-        app.worker_main(["worker", "--pool", "prefork", "-c", str(concurrency or settings.workers),
-                         "-Q", ",".join(names), "--loglevel", loglevel or settings.log_level])
-
-    @group.group("db")
-    def db_group() -> None:
-        """Database schema management."""
-
-    @db_group.command("upgrade")
-    def db_upgrade() -> None:
-        """Run the Alembic migrations up to the newest revision (alembic upgrade head)."""
-        from service.storage.db import upgrade
-
-        settings = get_settings()
-        upgrade(settings)
-        click.echo(f"{backend_name(settings.database_url)} schema at head")

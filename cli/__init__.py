@@ -1,24 +1,14 @@
-"""The ``scalescope`` command: one click group, each family of subcommands in its own module."""
+"""The ``scalescope`` command: one click group, each family of subcommands in its own module (a shell over
+:mod:`service.usecases` and the core, beside ``api`` and ``workers``; options that have an environment variable
+show it in ``--help``)."""
 
 from __future__ import annotations
 
-import importlib
 import sys
 
 import click
 
 from service.errors import ScaleScopeError
-
-# Each module defines ``register(group)``; kept as a list so that every family lives in its own file.
-_COMMAND_MODULES = [
-    "service.cli.reproduce",
-    "service.cli.dataset",
-    "service.cli.db",
-    "service.cli.server",
-    "service.cli.upload",
-    "service.cli.bench",
-    "service.cli.descriptors",
-]
 
 
 @click.group()
@@ -27,14 +17,15 @@ def cli() -> None:
     """ScaleScope: frequency-scale saliency audits of HKS/WKS shape retrieval."""
 
 
-for _name in _COMMAND_MODULES:
-    try:
-        _module = importlib.import_module(_name)
-    except ModuleNotFoundError as exc:
-        if exc.name != _name:  # a real missing dependency inside the module must surface
-            raise
-        continue
-    _module.register(cli)
+def _register_commands(group: click.Group) -> None:
+    """Every family of subcommands, each from its own module, in the order ``scalescope --help`` lists them."""
+    from cli import bench, dataset, db, descriptors, reproduce, server, upload
+
+    for module in (reproduce, dataset, db, descriptors, server, upload, bench):
+        module.register(group)
+
+
+_register_commands(cli)
 
 
 def main() -> None:
