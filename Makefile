@@ -40,8 +40,9 @@ demo: install
 	OPENBLAS_NUM_THREADS=1 $(BIN)/scalescope dataset synthetic $(DEMO)/synthetic
 	OPENBLAS_NUM_THREADS=1 $(BIN)/scalescope reproduce $(DEMO)/synthetic --out $(DEMO)/results
 
-# Whole test suite (starts PostgreSQL/Redis if they are down).
+# Lint (ruff, configured in pyproject.toml), then the whole test suite (starts PostgreSQL/Redis if they are down).
 test: dev
+	$(BIN)/ruff check .
 	bash .ci/services
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
 
