@@ -30,7 +30,8 @@ require_analysis = repo.require_analysis  # 404 analysis_not_found through the c
 def require_done(analysis: Analysis, what: str) -> None:
     if analysis.status != "done":
         detail = f"analysis {analysis.id} is {analysis.status}"
-        detail += f" ({analysis.error})" if analysis.error else f" at stage {analysis.stage!r}" if analysis.stage else ""
+        detail += (f" ({analysis.error})" if analysis.error
+                   else f" at stage {analysis.stage!r}" if analysis.stage else "")
         raise Problem(409, f"{detail}: its {what} exists once it is done", code="analysis_not_done")
 
 

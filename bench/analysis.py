@@ -29,7 +29,8 @@ from service.analysis import Collection, descriptor_key, run_analysis  # noqa: E
 from service.retrieval import evaluate, label_codes  # noqa: E402
 
 
-def synthetic(n: int, T: int = 32, per_class: int = 20, noise: float = 1.2, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def synthetic(n: int, T: int = 32, per_class: int = 20, noise: float = 1.2,
+              seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     n_classes = max(2, n // per_class)
     codes = np.arange(n) % n_classes
@@ -148,8 +149,10 @@ def main() -> None:
         print("evaluate", n, json.dumps(row), flush=True)
     if len(rows) >= 2:
         logn = np.log([r["N"] for r in rows])
-        out["evaluate_growth_exponent_wall"] = float(np.polyfit(logn, np.log([r["scalescope"]["wall_s"] for r in rows]), 1)[0])
-        out["evaluate_growth_exponent_cpu"] = float(np.polyfit(logn, np.log([r["scalescope"]["cpu_s"] for r in rows]), 1)[0])
+        out["evaluate_growth_exponent_wall"] = float(
+            np.polyfit(logn, np.log([r["scalescope"]["wall_s"] for r in rows]), 1)[0])
+        out["evaluate_growth_exponent_cpu"] = float(
+            np.polyfit(logn, np.log([r["scalescope"]["cpu_s"] for r in rows]), 1)[0])
     out["evaluate"] = rows
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

@@ -98,10 +98,12 @@ def main() -> None:
         w_only, c_only = timed(lambda: Resampler(codes, args.n_boot, bootstrap_rng(0)))
         scale = 10 if n > 5000 else 1
         bw, bc = timed(lambda: plain(pq, codes, args.n_boot // scale, 0))
-        row = {"n_shapes": n, "per_class": args.per_class, "n_classes": int(codes.max() + 1), "n_vectors": len(pq), "n_boot": args.n_boot,
+        row = {"n_shapes": n, "per_class": args.per_class, "n_classes": int(codes.max() + 1), "n_vectors": len(pq),
+               "n_boot": args.n_boot,
                "load_1min_before": load, "confidence_section_wall_s": wall, "confidence_section_cpu_s": cpu,
                "draw_W_wall_s": w_only, "overlap_part_wall_s": doc["seconds_overlap"],
-               "overlap_n_boot": doc["overlap"].get("n_boot"), "overlap_pairs": doc["overlap"].get("n_pairs"), "W_MB": 8 * args.n_boot * n / 1e6,
+               "overlap_n_boot": doc["overlap"].get("n_boot"), "overlap_pairs": doc["overlap"].get("n_pairs"),
+               "W_MB": 8 * args.n_boot * n / 1e6,
                "baseline_plain_wall_s": bw * scale, "baseline_plain_cpu_s": bc * scale,
                "baseline_scaled_from_n_boot": args.n_boot // scale,
                "ratio_wall": wall / (bw * scale), "ratio_cpu": cpu / (bc * scale),

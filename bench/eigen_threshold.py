@@ -59,7 +59,8 @@ def main() -> None:
                   f"(cpu {row[f'{sparse}_median_cpu_s']:.3f}s)", flush=True)
     crossover = {}
     for k in (150, 100):
-        dense_wins = [r["n_vertices"] for r in rows if r["k"] == k and r["dense_median_cpu_s"] <= r[f"{sparse}_median_cpu_s"]]
+        dense_wins = [r["n_vertices"] for r in rows
+                      if r["k"] == k and r["dense_median_cpu_s"] <= r[f"{sparse}_median_cpu_s"]]
         crossover[k] = max(dense_wins) if dense_wins else None
         print(f"K={k}: dense is faster up to n={crossover[k]}")
     out = {

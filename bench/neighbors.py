@@ -17,7 +17,8 @@ serves the API with a fresh neighbour-index folder; ONE client thread then measu
 The machine is shared: ``uptime`` (1-minute load) is recorded beside every stage, and the server's CPU seconds
 (utime + stime of the gunicorn processes) beside wall times.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/neighbors.py --sizes 600,100000,1000000 --out bench/results/neighbors.json
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/neighbors.py --sizes 600,100000,1000000 \\
+        --out bench/results/neighbors.json
 """
 
 from __future__ import annotations

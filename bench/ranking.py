@@ -67,7 +67,8 @@ def compare(a, b) -> dict:
         x, y = getattr(a, key), getattr(b, key)
         same = np.array_equal(x, y, equal_nan=True)
         diff = np.abs(x - y)
-        out[key] = {"identical": bool(same), "max_abs_diff": float(np.nanmax(diff)) if np.any(np.isfinite(diff)) else 0.0,
+        out[key] = {"identical": bool(same),
+                    "max_abs_diff": float(np.nanmax(diff)) if np.any(np.isfinite(diff)) else 0.0,
                     "n_different": int(np.sum(~((x == y) | (np.isnan(x) & np.isnan(y)))))}
     out["means_identical"] = bool(a.mAP == b.mAP and a.p_at_5 == b.p_at_5 and a.top1 == b.top1)
     return out
@@ -145,7 +146,8 @@ def main() -> None:
     print(uptime, flush=True)
     try:
         from threadpoolctl import threadpool_info
-        blas = [{k: i.get(k) for k in ("internal_api", "version", "num_threads", "architecture")} for i in threadpool_info()]
+        blas = [{k: i.get(k) for k in ("internal_api", "version", "num_threads", "architecture")}
+                for i in threadpool_info()]
     except Exception:  # pragma: no cover - informational only
         blas = None
     out = {

@@ -286,9 +286,9 @@ def sihks(evals: Any, evecs: Any, T: int = SIHKS_T, *, alpha: float = SIHKS_ALPH
 
     ``evals`` (K,) positive ascending, ``evecs`` (n, K) M-orthonormal. The grid and the ``decay`` option are in
     the module docstring. h (n, L) = phi^2 @ exp(-lambda t) (``decay="lambda1"``: exp(-(lambda - lambda_1) t),
-    floored at the smallest normal float64 where it underflows); the forward difference of log h (n, L - 1) goes through the DFT along tau (numpy.fft's convention, only the T kept
-    frequencies formed) and the magnitudes of frequencies 0..T-1 are kept (frequency 0 = log h(end) -
-    log h(start)). Dimensionless.
+    floored at the smallest normal float64 where it underflows); the forward difference of log h (n, L - 1) goes through
+    the DFT along tau (numpy.fft's convention, only the T kept frequencies formed) and the magnitudes of frequencies
+    0..T-1 are kept (frequency 0 = log h(end) - log h(start)). Dimensionless.
     """
     lam, phi = _check_pairs(evals, evecs)
     T = _check_T(T)

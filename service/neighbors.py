@@ -1,8 +1,8 @@
 """Exact weighted k nearest shapes over one shared, memory-mapped descriptor matrix per (dataset, descriptor).
 
-The distance is the paper's weighted distance with one weight per *dimension* ``wd`` (D,): d_w(x, y) = sum_d wd_d (x_d - y_d)^2. For the built-in pooled descriptors wd = [w, w]
-(scale i owns dims i and T + i, the paper's d_w); for an imported set wd = w[scales]. Ranking: ascending
-distance, ties by upload position.
+The distance is the paper's weighted distance with one weight per *dimension* ``wd`` (D,):
+d_w(x, y) = sum_d wd_d (x_d - y_d)^2. For the built-in pooled descriptors wd = [w, w] (scale i owns dims i and T + i,
+the paper's d_w); for an imported set wd = w[scales]. Ranking: ascending distance, ties by upload position.
 
 How a query is answered exactly without a float64 pass over the whole matrix
 -----------------------------------------------------------------------------
@@ -38,8 +38,9 @@ gone is tombstoned in the shared file and the query re-ranked, so a deleted shap
 reconciliation (``(count, sum of descriptor ids)`` in the database against the file's live rows, at most every
 ``reconcile_seconds`` after a change, after every change up to ``reconcile_rows`` rows) drops deleted rows from the
 count of shapes compared and catches what an id watermark cannot see (a transaction that committed a lower id
-after a higher one: its rows appear within ``reconcile_seconds``); a missed row triggers a rebuild. When the capacity is exhausted, or a third of the rows are
-tombstones, the file is rebuilt and the old one marked superseded (every process re-maps on its next query).
+after a higher one: its rows appear within ``reconcile_seconds``); a missed row triggers a rebuild. When the capacity is
+exhausted, or a third of the rows are tombstones, the file is rebuilt and the old one marked superseded (every process
+re-maps on its next query).
 
 Per process, attached matrices and their per-weight-vector norms are bounded in bytes (LRU).
 """

@@ -17,8 +17,8 @@ the BLAS form ``|x|^2 + |y|^2 - 2 x.y`` (:func:`squared_distances`) is not: Open
 pair differently depending on where it falls in the tiling, so twin rows can differ in the last bit. They are
 never formed for a whole row: a float32 BLAS product with a proven error bound (:func:`_prefilter_bound`) decides
 every comparison except those within the bound of a relevant item's distance, and only those few (29 per row
-on average at N = 20,000, 19 of them the relevant items themselves) get their exact distance. Hence the floor of a leave-one-out ranking: one float32 product of N^2 x D
-multiply-adds plus one read of it.
+on average at N = 20,000, 19 of them the relevant items themselves) get their exact distance. Hence the floor of a
+leave-one-out ranking: one float32 product of N^2 x D multiply-adds plus one read of it.
 
 The older key-packing primitives (:func:`pack_keys`, :func:`sort_tags`, :func:`rank_relevant`, :func:`rank_rows`,
 :class:`SortedRanking`) are kept for their callers: each distance is packed with its column index into ONE int64
@@ -130,7 +130,8 @@ def index_bits(n_columns: int) -> int:
     return max(1, int(n_columns - 1).bit_length()) + 1
 
 
-def sort_tags(codes: np.ndarray, rows: np.ndarray, gallery: np.ndarray, columns: np.ndarray | None = None) -> np.ndarray:
+def sort_tags(codes: np.ndarray, rows: np.ndarray, gallery: np.ndarray,
+              columns: np.ndarray | None = None) -> np.ndarray:
     """Low-bit tags (Q, C) for query ``rows`` (Q,) against gallery ``columns`` (C,) (default: all N).
 
     Tag = (global column index << 1) | (1 if not relevant); excluded items (the query itself, columns outside
@@ -540,8 +541,8 @@ def evaluate(
     Each query (``query_mask``, default all) ranks the gallery (``gallery_mask``, default all) minus itself by
     squared (optionally per-scale ``weights`` (T,)) distance, the direct form sum_k (x_k - y_k)^2 of the
     sqrt(w)-scaled rows (module docstring), ties by index. Queries are processed ``block_size`` rows at a time
-    (the PR curve is summed per block), with products of at most 64 x N float32 values at once. The PR curve is the mean over
-    scored queries of the interpolated precision at ``recall_levels`` (default the 11-point grid 0, 0.1, ..., 1).
+    (the PR curve is summed per block), with products of at most 64 x N float32 values at once. The PR curve is the mean
+    over scored queries of the interpolated precision at ``recall_levels`` (default the 11-point grid 0, 0.1, ..., 1).
     """
     A = _descriptors(X)
     n = A.shape[0]

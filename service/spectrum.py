@@ -20,9 +20,9 @@ Lanczos is only the fallback past a step budget (``LANCZOS_MAX_STEPS_PER_MODE``)
 Gram-Schmidt pass each, Ritz vectors by one GEMM, and simplicial solves 3x faster than supernodal ones for a
 single right-hand side. The first attempt shifts into the wanted band (:func:`_interior_attempt`: 195 steps
 instead of 240, accepted only when the inertia of its LDL^T confirms it found every eigenvalue below the shift);
-otherwise the shift is ``sigma`` < 0 below the whole spectrum, as before. Measured in bench/results/eigen.json against pyFM and LaPy. ``LANCZOS_TOL`` = 1e-8 is
-ARPACK's residual criterion |r_i| <= tol theta_i: eigenvalues agree with a tol=0 ARPACK reference to ~1e-14
-(requirement 1e-8); tol = 1e-4 would still give 2e-9 but saves only ~8% of the steps.
+otherwise the shift is ``sigma`` < 0 below the whole spectrum, as before. Measured in bench/results/eigen.json against
+pyFM and LaPy. ``LANCZOS_TOL`` = 1e-8 is ARPACK's residual criterion |r_i| <= tol theta_i: eigenvalues agree with a
+tol=0 ARPACK reference to ~1e-14 (requirement 1e-8); tol = 1e-4 would still give 2e-9 but saves only ~8% of the steps.
 
 Threshold and parameters were measured on this machine (2-core AMD EPYC, OPENBLAS_NUM_THREADS=1) with
 ``bench/eigen_threshold.py``: see :data:`DENSE_MAX_VERTICES`.

@@ -150,8 +150,9 @@ def compute_dataset(dispatcher: Dispatcher, dataset: str | None = None, *, K: in
     return ComputeSummary(len(ids), result, time.perf_counter() - started, dispatcher.kind)
 
 
-def analyze_dataset(dispatcher: Dispatcher, dataset: str, *, K: int | None = None, T: int | None = None, hks_c: str = "4pi2",
-                    seed: int = 0, n_random: int = 50, use_finished: bool = False, n_boot: int = 1000,
+def analyze_dataset(dispatcher: Dispatcher, dataset: str, *, K: int | None = None, T: int | None = None,
+                    hks_c: str = "4pi2", seed: int = 0, n_random: int = 50, use_finished: bool = False,
+                    n_boot: int = 1000,
                     descriptors: list[str] | tuple[str, ...] | None = None, primary: str | None = None,
                     exact_budget: float | None = None,
                     settings: Settings | None = None, progress: bool = True, timeout: float | None = None) -> int:

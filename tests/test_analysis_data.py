@@ -17,7 +17,8 @@ def make_collection(n_classes: int = 5, per_class: int = 6, T: int = 6, seed: in
         for K, t in grid:
             t = t or T
             centres = np.abs(rng.normal(size=(n_classes, 2 * t)))
-            X = np.abs(centres[np.repeat(np.arange(n_classes), per_class)] + noise * rng.normal(size=(labels.size, 2 * t)))
+            X = np.abs(centres[np.repeat(np.arange(n_classes), per_class)]
+                       + noise * rng.normal(size=(labels.size, 2 * t)))
             descriptors[descriptor_key(kind, K, t)] = X / np.linalg.norm(X, axis=1, keepdims=True)
     return Collection([f"shape{i}" for i in range(labels.size)], labels, descriptors)
 

@@ -87,6 +87,7 @@ def test_missing_descriptors_are_a_clear_error():
     with pytest.raises(AnalysisError, match=descriptor_key("HKS", 100, 32)):
         run_analysis(coll)  # T = 32 by default: the collection only has T = 6
     lonely = Collection(["a", "b"], np.array(["x", "x"]),
-                        {descriptor_key("HKS", 100, T): np.eye(2, 2 * T), descriptor_key("WKS", 100, T): np.eye(2, 2 * T)})
+                        {descriptor_key("HKS", 100, T): np.eye(2, 2 * T),
+                         descriptor_key("WKS", 100, T): np.eye(2, 2 * T)})
     with pytest.raises(AnalysisError, match="2 classes"):
         run_analysis(lonely, T=T)

@@ -225,7 +225,8 @@ def test_two_gunicorn_processes_share_one_file_while_the_dataset_grows_and_shrin
                                            atol=1e-15)
                 assert got.json()["collection_size"] == int(live.sum())
             batch = requests.post(f"{base}/api/v1/datasets/{dataset_id}/neighbors", timeout=30, json={
-                "descriptor": "NNTEST", "weights": spec, "k": 5, "queries": [{"vector": X[r].tolist()} for r in sub[:9]]})
+                "descriptor": "NNTEST", "weights": spec, "k": 5,
+                "queries": [{"vector": X[r].tolist()} for r in sub[:9]]})
             assert batch.status_code == 200, batch.text
             for r, result in zip(sub[:9], batch.json()["results"], strict=False):
                 rows, _ = brute(X[sub], sub, X[r], wd, 5)

@@ -41,7 +41,8 @@ def _per_query(seed: int = 0, sizes=(5, 9, 7, 4, 6), S: int = 4) -> tuple[dict, 
     for a in range(len(sizes)):
         for b in range(a + 1, len(sizes)):
             d = float(rng.uniform(0.05, 0.5))
-            pairs.append({"a": classes[a], "b": classes[b], "distance": d, "confusion": float(max(0.0, 0.5 - d + 0.1 * rng.normal()) + 0.01)})
+            pairs.append({"a": classes[a], "b": classes[b], "distance": d,
+                          "confusion": float(max(0.0, 0.5 - d + 0.1 * rng.normal()) + 0.01)})
     results = {"retrieval": {"WKS": {}, WEIGHTED: {}, "HKS": {}}, "saliency": {"WKS": [0.0] * S},
                "overlap": {"pairs": pairs}}
     return pq, codes, results

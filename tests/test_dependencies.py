@@ -81,6 +81,7 @@ def test_lock_files_pin_every_declared_dependency(lock):
             assert "==" in line, f"{path}: unpinned line {line!r}"
     assert text.count("--hash=sha256:") >= len(pinned)
     project = _project()
-    declared = [*project["dependencies"], *(r for extra in LOCKS[lock] for r in project["optional-dependencies"][extra])]
+    declared = [*project["dependencies"],
+                *(r for extra in LOCKS[lock] for r in project["optional-dependencies"][extra])]
     stale = sorted({_name(r) for r in declared} - set(pinned) - {"scalescope"})
     assert not stale, f"{path} lacks {stale}: pyproject.toml changed, run `make lock`"

@@ -422,7 +422,8 @@ def write_meshes(folder: Path) -> int:
     rows = ["file,class"]
     for i in range(6):
         label, squash = ("round", 0.0) if i % 2 == 0 else ("squashed", 0.5)
-        vertices = sphere.vertices * (1.0, 1.0 + 0.05 * i, 1.0 - squash) + rng.normal(scale=1e-3, size=sphere.vertices.shape)
+        vertices = (sphere.vertices * (1.0, 1.0 + 0.05 * i, 1.0 - squash)
+                    + rng.normal(scale=1e-3, size=sphere.vertices.shape))
         trimesh.Trimesh(vertices, sphere.faces, process=False).export(folder / f"shape{i}.off")
         rows.append(f"shape{i}.off,{label}")
     (folder / "labels.csv").write_text("\n".join(rows) + "\n")
@@ -489,7 +490,8 @@ def test_stack_runs_as_compose_says(compose, tmp_path):
 
             _wait_until(ready, 60, "the API's /readyz", [api, worker], logs)
             # The api healthcheck, as written (its port is the container's 8000: here the free port).
-            api_check = [a.replace("127.0.0.1:8000", f"127.0.0.1:{port}") for a in services["api"]["healthcheck"]["test"][1:]]
+            api_check = [a.replace("127.0.0.1:8000", f"127.0.0.1:{port}")
+                         for a in services["api"]["healthcheck"]["test"][1:]]
             assert subprocess.run(api_check, env=envs["api"], timeout=30).returncode == 0
             # The worker healthcheck (CMD-SHELL): pings this worker's own node until it answers.
             worker_check = services["worker"]["healthcheck"]["test"]

@@ -62,7 +62,7 @@ def test_both_decay_rules_are_scale_invariant_and_differ_as_documented(scaled_sp
             return np.diff(np.maximum(np.log(heat), D.SIHKS_LOG_FLOOR), axis=1)
 
     for decay in ("none", "lambda1"):
-        def g(s):
+        def g(s, decay=decay):
             return D.pool(D.sihks(scaled_spectra[s].eigenvalues, scaled_spectra[s].eigenvectors, 16, decay=decay,
                                   anchor="absolute"))
         for s in (0.5, 2.0):

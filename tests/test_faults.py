@@ -36,7 +36,9 @@ from tests.helpers import ellipsoid_off, shared_dataset
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
-TIME_LIMIT = 12  # seconds (an analysis with its report takes 2.5-5 s under load); visibility timeout = 1.2 * 12 + 5 = 19.4 s: how long a killed worker's task waits
+# seconds (an analysis with its report takes 2.5-5 s under load); visibility timeout = 1.2 * 12 + 5 = 19.4 s: how
+# long a killed worker's task waits
+TIME_LIMIT = 12
 
 
 @dataclass
@@ -401,8 +403,8 @@ def test_short_soak_holds_with_no_errors(stack):
 
 def test_poison_mesh_fails_after_max_attempts_and_retry_failed_sends_it_again(stack):
     """A mesh whose job kills its worker process every time (tests/crashing_worker.py's trigger
-    SCALESCOPE_TEST_CRASH_MESH, like an out-of-memory kill) ends ``failed`` "worker lost 3 times" while the other meshes finish; ``scalescope
-    compute --retry-failed`` starts a fresh count (and, with the cause gone, computes it)."""
+    SCALESCOPE_TEST_CRASH_MESH, like an out-of-memory kill) ends ``failed`` "worker lost 3 times" while the other meshes
+    finish; ``scalescope compute --retry-failed`` starts a fresh count (and, with the cause gone, computes it)."""
     import subprocess
     import sys
 
@@ -435,7 +437,8 @@ def test_poison_mesh_fails_after_max_attempts_and_retry_failed_sends_it_again(st
             assert done.returncode == 0, done.stderr[-3000:]
             return done.stdout
 
-        # still deadly (the crashing worker still runs): sent again with a fresh count, so it fails after three more lost workers (not at once)
+        # still deadly (the crashing worker still runs): sent again with a fresh count, so it fails after three more
+        # lost workers (not at once)
         assert "1 mesh(es) computed via celery" in retry_failed(crashing)
         with session_scope(stack.settings) as session:
             mesh = session.get(Mesh, poison)

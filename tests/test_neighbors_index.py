@@ -23,7 +23,7 @@ def collection(rng, n, D, n_dupes=0):
     """Unit rows with exact duplicates (ties: only the upload position can order them)."""
     X = rng.standard_normal((n, D))
     X /= np.linalg.norm(X, axis=1, keepdims=True)
-    for i in range(n_dupes):
+    for _ in range(n_dupes):
         X[rng.integers(n)] = X[rng.integers(n)]
     return X
 
@@ -74,7 +74,7 @@ def test_exact_against_brute_force_for_every_weights_kind_with_ties(pg_settings,
     ids = add_shapes(pg_settings, dataset, X)
     live = np.ones(len(ids), bool)
     index = nn.NeighborIndex(tmp_path, 1 << 30)
-    for name, wd in weight_kinds(rng, D).items():
+    for wd in weight_kinds(rng, D).values():
         for qrow in (99, 120, 0, 2999, int(rng.integers(3000))):
             check(index, pg_settings, dataset, ids, X, live, X[qrow], wd, 10, exclude=qrow)
             check(index, pg_settings, dataset, ids, X, live, X[qrow], wd, 50)

@@ -66,7 +66,8 @@ def make_results(seed: int = 0, classes: list[str] = CLASSES, T: int = T) -> dic
         "pr_curves": prs,
         "saliency": saliency,
         "scale_groups": scale_groups,
-        "fingerprints": {"WKS": {c: rng.normal(0, 0.02 * (1 - w), T).tolist() for c, w in zip(classes, wks_map, strict=False)}},
+        "fingerprints": {"WKS": {c: rng.normal(0, 0.02 * (1 - w), T).tolist()
+                                 for c, w in zip(classes, wks_map, strict=False)}},
         "class_order": list(classes),
         "overlap": {"n_pairs": len(pairs), "pearson": {"r": 0.31, "p": 1e-5}, "spearman": {"rho": 0.52, "p": 2e-9},
                     "top_quartile_confusion": 0.21, "bottom_quartile_confusion": 0.003, "top_pairs": top_pairs,

@@ -75,7 +75,8 @@ def _assert_retrieval_equal(measured: dict, expected: dict) -> None:
 
 
 def test_embedded_reproduce_equals_in_memory_and_computes_nothing_twice(shrec_subset, in_memory_retrieval, tmp_path):
-    env = {"DATABASE_URL": f"sqlite:///{tmp_path / 'scalescope.db'}", "CELERY_BROKER_URL": "", "SCALESCOPE_WORKERS": "2"}
+    env = {"DATABASE_URL": f"sqlite:///{tmp_path / 'scalescope.db'}", "CELERY_BROKER_URL": "",
+           "SCALESCOPE_WORKERS": "2"}
     first = _reproduce(shrec_subset, tmp_path / "r1", env, "subset")
     config = first["config"]
     assert (config["K"], config["T"], config["hks_c"]) == (100, 32, "4pi2")

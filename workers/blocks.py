@@ -218,7 +218,7 @@ def _register_task():
         try:
             return run_block(get_settings(), analysis_id, run, round_, block, task)
         except TRANSIENT_ERRORS as exc:
-            raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries))
+            raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries)) from exc
 
     return analysis_block_task
 

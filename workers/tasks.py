@@ -520,9 +520,9 @@ def _register_tasks():
             return run_analysis_job(analysis_id)
         except AnalysisBusy as exc:  # come back once the live run is over or its lease has expired
             raise self.retry(exc=exc, countdown=LEASE_SECONDS, max_retries=None,
-                             kwargs={"analysis_id": analysis_id, "duplicate": True})
+                             kwargs={"analysis_id": analysis_id, "duplicate": True}) from exc
         except TRANSIENT_ERRORS as exc:
-            raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries))
+            raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries)) from exc
         except ScaleScopeError as exc:  # stored on the row already; no retry for a refused analysis
             return f"failed: {exc.detail}"
 

@@ -302,7 +302,7 @@ def encode_block(result: Mapping[str, Any]) -> bytes:
     """One block's result as npz bytes (what a Celery worker stores)."""
     arrays: dict[str, np.ndarray] = {"rows": np.asarray(result["rows"])}
     for part in ("ap", "p5", "top1"):
-        for k, (r, vec) in enumerate(result[part].items()):
+        for r, vec in result[part].items():
             arrays[f"{part}|{r}"] = np.asarray(vec)
     for r, val in result["pr"].items():
         if isinstance(val, dict):

@@ -66,7 +66,8 @@ def _safe_members(tar: tarfile.TarFile) -> list[tarfile.TarInfo]:
     members = tar.getmembers()
     for m in members:
         path = PurePosixPath(m.name)
-        if path.is_absolute() or m.name.startswith(("/", "\\")) or ".." in path.parts or re.match(r"^[A-Za-z]:", m.name):
+        if (path.is_absolute() or m.name.startswith(("/", "\\")) or ".." in path.parts
+                or re.match(r"^[A-Za-z]:", m.name)):
             raise DatasetError(f"unsafe path in archive: {m.name!r}")
         if not (m.isfile() or m.isdir()):
             raise DatasetError(f"archive member {m.name!r} is a link or special file: refusing to unpack")

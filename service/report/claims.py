@@ -301,7 +301,8 @@ CLAIMS: Sequence[_Claim] = (
     _Claim("short_scales_dominate", "Short scales dominate retrieval (for HKS and WKS).",
            "HKS short 0.699 / mid 0.625 / long 0.348 / full 0.714; WKS short 0.836 / mid 0.683 / long 0.362 / "
            "full 0.810 (smallest margin +0.035)",
-           f"smallest of short - mid, short - long, short - full + {SHORT_CLOSE_TO_FULL:g} over HKS and WKS (mAP)", ">", 0.0,
+           f"smallest of short - mid, short - long, short - full + {SHORT_CLOSE_TO_FULL:g} over HKS and WKS (mAP)",
+           ">", 0.0,
            evidence=_diffs("HKS short-mid", "HKS short-long", "HKS short-full", "WKS short-mid", "WKS short-long",
                            "WKS short-full")),
     _Claim("long_scales_harmful", "Long scales are harmful (for HKS and WKS).",

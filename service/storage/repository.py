@@ -1105,7 +1105,7 @@ def _neighbor_rows_copy(session: Session, dataset_id: int, key: str, chunk: int)
         return
     width = int(first)
     record = np.dtype([("nf", ">i2"), ("l0", ">i4"), ("id", ">i8"), ("l1", ">i4"), ("mesh", ">i8"),
-                       ("l2", ">i4"), ("pos", ">i8"), ("l3", ">i4"), ("vec", "V%d" % width)])
+                       ("l2", ">i4"), ("pos", ">i8"), ("l3", ">i4"), ("vec", f"V{width}")])
     sql = ("COPY (SELECT d.id::int8, d.mesh_id::int8, m.position::int8, d.vector FROM descriptors d "
            "JOIN meshes m ON m.id = d.mesh_id WHERE d.key = %s AND m.dataset_id = %s AND m.status = 'done') "
            "TO STDOUT (FORMAT BINARY)")
