@@ -401,3 +401,23 @@ def test_shapley_sum_mismatch_is_reported():
     results["shapley"]["WKS"]["mAP_none"] = 0.2
     text = render_markdown(results, evaluate_claims(results), [])
     assert "(NOT equal)" in text
+
+
+def test_untrusted_class_names_cannot_break_a_table(tmp_path):
+    """A label with '|' or a line break stays one cell of one row in every table of the report."""
+    hostile = ["ant | bee", "cat\nrow", "dog\\| x", *CLASSES[3:]]
+    text = write_report(make_results(classes=hostile), tmp_path).read_text()
+    lines = text.splitlines()
+    expected, checked = None, 0
+    for i, line in enumerate(lines):
+        if not line.startswith("| "):
+            expected = None
+            continue
+        cells = re.sub(r"\\.", "", line).count(" | ")  # separators that are not escaped
+        if expected is None:  # a table's header: its alignment row follows
+            assert re.match(r"^\| :?-+:? \|", lines[i + 1]), line
+            expected = cells
+        assert cells == expected, line
+        checked += 1
+    assert checked > 50
+    assert "ant \\| bee" in text and "cat row" in text and "dog\\\\\\| x" in text

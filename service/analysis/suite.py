@@ -47,7 +47,6 @@ from service.analysis.saliency import saliency, saliency_weights
 from service.analysis.weighting import hardest_classes, subset_map
 from service.descriptors import KINDS, SENSITIVITY_GRID, combine
 from service.errors import AnalysisError
-from service.report.claims import evaluate_claims
 from service.retrieval import DEFAULT_RECALL_LEVELS, per_class_map, relevant_counts
 
 WEIGHTED = "WKS saliency-weighted"  # the default primary's weighted entry; "<primary> saliency-weighted" in general
@@ -310,6 +309,9 @@ def run_suite(
     lap("reduce")
     doc["timings"] = timings
     if n_boot:  # the confidence section and the three-way claims, from the per-query vectors only
+        # imported here: service.report.claims reads service.analysis.confidence, whose package imports this module
+        from service.report.claims import evaluate_claims
+
         doc = _json_safe(doc)
         doc["confidence"] = confidence_section(per_query, codes, doc, n_boot=n_boot, seed=seed)
         doc["claims"] = [v.as_dict() for v in evaluate_claims(doc)]

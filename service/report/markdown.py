@@ -29,12 +29,20 @@ from service.report.figures import FigureOutcome, class_order, quartile_confusio
 NO_PAPER = "—"  # the paper has no number for this cell
 
 
+def table_cell(value: Any) -> str:
+    """``value`` as the text of one table cell: class names and labels are untrusted, so a ``|`` (which would end
+    the cell) is escaped, a backslash before it too, and a line break (which would end the table) becomes a space."""
+    text = str(value).replace("\\", "\\\\").replace("|", "\\|")
+    return " ".join(text.splitlines()) if text else text
+
+
 def table(headers: Sequence[str], rows: Iterable[Sequence[Any]], align: str | None = None) -> list[str]:
     """A GitHub markdown table; ``align`` is one character per column ("l" or "r"), numbers right by default."""
     align = align or "l" + "r" * (len(headers) - 1)
     marks = {"l": ":---", "r": "---:", "c": ":---:"}
-    lines = ["| " + " | ".join(headers) + " |", "| " + " | ".join(marks[a] for a in align) + " |"]
-    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    lines = ["| " + " | ".join(table_cell(h) for h in headers) + " |",
+             "| " + " | ".join(marks[a] for a in align) + " |"]
+    lines += ["| " + " | ".join(table_cell(c) for c in row) + " |" for row in rows]
     return lines
 
 
