@@ -16,7 +16,9 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-OWN = {"service", "workers", "api", "migrations", "tests", "bench"}
+OWN = {"service", "workers", "api", "cli", "migrations", "tests", "bench"}
+# imported only when their optional extra is installed (the code checks for them): module -> distribution
+OPTIONAL_MODULES = {"sksparse": "scikit-sparse"}
 LOCKS = {"base": [], "dev": ["dev"], "dev-fast": ["dev", "fast"], "image": ["fast"]}  # lock file -> extras it covers
 
 
@@ -47,6 +49,9 @@ def _distributions(modules: dict[str, set[str]]) -> dict[str, set[str]]:
     owners = packages_distributions()
     out: dict[str, set[str]] = {}
     for module, files in modules.items():
+        if module not in owners and module in OPTIONAL_MODULES:  # the extra is not installed here
+            out.setdefault(_name(OPTIONAL_MODULES[module]), set()).update(files)
+            continue
         if module not in owners:
             pytest.fail(f"{module} (imported by {sorted(files)}) is not installed: declare it in pyproject.toml")
         for dist in owners[module]:
@@ -58,7 +63,7 @@ def test_every_imported_package_is_declared():
     project = _project()
     runtime = {_name(r) for r in project["dependencies"]}
     extras = {k: {_name(r) for r in v} for k, v in project["optional-dependencies"].items()}
-    core = _distributions(_imports(["service", "workers", "api", "migrations"]))
+    core = _distributions(_imports(["service", "workers", "api", "cli", "migrations"]))
     missing = {d: sorted(f) for d, f in core.items() if d not in runtime | extras["fast"]}
     assert not missing, f"imported by the service but not in [project] dependencies: {missing}"
     # tests may use the dev extra too; bench's optional baselines (pyFM) are documented in bench/README.md
