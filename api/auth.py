@@ -7,7 +7,6 @@ Keys from ``SCALESCOPE_API_KEYS`` (settings.api_keys) are accepted too, hashed o
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import logging
 import secrets
@@ -16,19 +15,16 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from api.problems import Problem
 from service.config import Settings
-from service.storage.models import ApiKey
+from service.storage import repository as repo
 
 log = logging.getLogger("api.auth")
 
 
-def hash_key(key: str) -> str:
-    """sha256 hex of the plaintext key (64 characters): the only form that is stored (as the repository's)."""
-    return hashlib.sha256(key.encode("utf-8")).hexdigest()
+hash_key = repo.hash_api_key  # sha256 hex of the plaintext key: the only form that is stored
 
 
 @dataclass(frozen=True)
@@ -53,7 +49,7 @@ def authenticate(session: Session, settings: Settings, header: str | None) -> Ca
     for env_key in settings.api_keys:
         if hmac.compare_digest(hash_key(env_key), digest):
             return Caller(f"env:{env_key[:8]}")
-    row = session.scalar(select(ApiKey).where(ApiKey.key_hash == digest))
+    row = repo.get_api_key_by_hash(session, digest)
     # The lookup is by hash (a preimage is needed to exploit its timing); confirm in constant time anyway.
     if row is None or not hmac.compare_digest(row.key_hash, digest):
         raise Problem(401, "invalid API key", code="invalid_api_key", headers=challenge)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from api import queries, schemas
+from api import schemas
 from api.openapi import BEARER, Blueprint, error_responses
 from api.paging import keyset_links
 from api.serialize import dataset_doc
@@ -25,7 +25,7 @@ def create_dataset(body):
     with db() as session:
         dataset = repo.create_dataset(session, body["name"])  # 409 duplicate_dataset, also for a concurrent one
         session.flush()
-        doc = dataset_doc(dataset, queries.status_counts(session, [dataset.id])[dataset.id])
+        doc = dataset_doc(dataset, repo.status_counts(session, [dataset.id])[dataset.id])
     return doc, 201, {"Location": f"/api/v1/datasets/{doc['id']}"}
 
 
@@ -41,7 +41,7 @@ def list_datasets(args):
                                       limit=None if limit is None else limit + 1, by_id=True)
         more = limit is not None and len(datasets) > limit
         datasets = datasets[:limit] if limit is not None else datasets
-        counts = queries.status_counts(session, [d.id for d in datasets])
+        counts = repo.status_counts(session, [d.id for d in datasets])
         items = [dataset_doc(d, counts[d.id]) for d in datasets]
     if limit is None:
         return {"items": items}
@@ -56,4 +56,4 @@ def show_dataset(dataset_id: int):
     """One dataset with its mesh counts by status (queued, computing, done, failed, total)."""
     with db() as session:
         dataset = require_dataset(session, dataset_id)
-        return dataset_doc(dataset, queries.status_counts(session, [dataset_id])[dataset_id])
+        return dataset_doc(dataset, repo.status_counts(session, [dataset_id])[dataset_id])

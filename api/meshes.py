@@ -10,7 +10,7 @@ import re
 from flask import send_file
 from sqlalchemy import select
 
-from api import jobs, queries, schemas
+from api import jobs, schemas
 from api.caching import etag_of, immutable
 from api.datasets import require_dataset
 from api.openapi import BEARER, Blueprint, error_responses
@@ -149,8 +149,8 @@ def list_meshes(args, dataset_id: int):
             rows, total = repo.list_meshes(session, dataset_id=dataset_id, offset=(page - 1) * per_page,
                                            limit=per_page, **filters)
         ids = [m.id for m in rows]
-        eigen = queries.eigen_summaries(session, ids)
-        keys = queries.descriptor_keys(session, ids)
+        eigen = repo.eigen_summaries(session, ids)
+        keys = repo.descriptor_keys_of(session, ids)
         items = [mesh_doc(m, eigenvalues=eigen.get(m.id), descriptors=keys[m.id]) for m in rows]
         positions = [m.position for m in rows]
     if keyset:
@@ -167,8 +167,8 @@ def show_mesh(mesh_id: int):
     """Status, error, vertex/face counts, area, the eigenvalue summary and the stored descriptor keys."""
     with db() as session:
         mesh = require_mesh(session, mesh_id)
-        return mesh_doc(mesh, eigenvalues=queries.eigen_summaries(session, [mesh_id]).get(mesh_id),
-                        descriptors=queries.descriptor_keys(session, [mesh_id])[mesh_id])
+        return mesh_doc(mesh, eigenvalues=repo.eigen_summaries(session, [mesh_id]).get(mesh_id),
+                        descriptors=repo.descriptor_keys_of(session, [mesh_id])[mesh_id])
 
 
 @blp.route("/api/v1/meshes/<id:mesh_id>", methods=["DELETE"])

@@ -185,7 +185,7 @@ def test_key_comparison_is_constant_time():
             assert not names & secret_names, ast.unparse(node)
     # the plaintext never reaches the database query: only its hash does
     source = inspect.getsource(api.auth.authenticate)
-    assert "ApiKey.key_hash == digest" in source and "ApiKey.key_hash == token" not in source
+    assert "get_api_key_by_hash(session, digest)" in source and "get_api_key_by_hash(session, token)" not in source
 
 
 def test_upload_rate_limit_is_per_key_and_shared_by_api_processes(make_app, api_settings):

@@ -21,7 +21,6 @@ import numpy as np
 from flask import Blueprint, Response, abort, render_template, request, url_for
 from sqlalchemy import func, select
 
-from api import queries
 from api.caching import etag_of, immutable
 from api.state import current_caller, db, settings
 from service import descriptors
@@ -89,7 +88,7 @@ def _dataset_names(session) -> dict[int, str]:
 def index():
     with db() as session:
         datasets = list(session.scalars(select(Dataset).order_by(Dataset.id)))
-        counts = queries.status_counts(session, [d.id for d in datasets])
+        counts = repo.status_counts(session, [d.id for d in datasets])
         analyses: dict[int, list] = {d.id: [] for d in datasets}
         for row in _analysis_rows(session):
             analyses.setdefault(row.dataset_id, []).append(row)
@@ -109,7 +108,7 @@ def dataset_page(dataset_id: int):
         dataset = session.get(Dataset, dataset_id)
         if dataset is None:
             abort(404)
-        counts = queries.status_counts(session, [dataset_id])[dataset_id]
+        counts = repo.status_counts(session, [dataset_id])[dataset_id]
         meshes, total = repo.list_meshes(session, dataset_id=dataset_id, status=status, label=label,
                                          offset=(page - 1) * PER_PAGE, limit=PER_PAGE)
         classes = [c for (c,) in session.execute(

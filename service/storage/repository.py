@@ -593,6 +593,11 @@ def get_api_key_by_name(session: Session, name: str) -> ApiKey | None:
     return session.scalar(select(ApiKey).where(ApiKey.name == name))
 
 
+def get_api_key_by_hash(session: Session, key_hash: str) -> ApiKey | None:
+    """The key (revoked or not) whose sha256 hex is ``key_hash``, else None."""
+    return session.scalar(select(ApiKey).where(ApiKey.key_hash == key_hash))
+
+
 def find_active_api_key(session: Session, plaintext: str) -> ApiKey | None:
     """The non-revoked key whose hash matches ``plaintext``, else None."""
     return session.scalar(
@@ -1226,3 +1231,65 @@ def neighbor_request(session: Session, mesh_id: int, key: str, set_name: str | N
     return {"dataset_id": row.dataset_id, "name": row.name, "label": row.label, "status": row.status,
             "vector": row.vector, "state": (int(row.version or 0), created),
             "set": None if row.n_dims is None else (int(row.n_dims), int(row.n_scales), list(row.scales))}
+
+
+# ================================================================ read models of the API (one statement each)
+
+
+def status_counts(session: Session, dataset_ids: list[int]) -> dict[int, dict[str, int]]:
+    """``{dataset_id: {queued, computing, done, failed, total}}`` in one grouped query."""
+    counts = {d: {s: 0 for s in MESH_STATUSES} | {"total": 0} for d in dataset_ids}
+    if not dataset_ids:
+        return counts
+    rows = session.execute(
+        select(Mesh.dataset_id, Mesh.status, func.count())
+        .where(Mesh.dataset_id.in_(dataset_ids))
+        .group_by(Mesh.dataset_id, Mesh.status)
+    )
+    for dataset_id, status, n in rows:
+        counts[dataset_id][status] = n
+        counts[dataset_id]["total"] += n
+    return counts
+
+
+def descriptor_keys_of(session: Session, mesh_ids: list[int]) -> dict[int, list[str]]:
+    """Stored descriptor parameter keys per mesh."""
+    keys: dict[int, list[str]] = {m: [] for m in mesh_ids}
+    if mesh_ids:
+        for mesh_id, key in session.execute(
+            select(Descriptor.mesh_id, Descriptor.key).where(Descriptor.mesh_id.in_(mesh_ids)).order_by(Descriptor.key)
+        ):
+            keys[mesh_id].append(key)
+    return keys
+
+
+def eigen_summaries(session: Session, mesh_ids: list[int]) -> dict[int, dict]:
+    """For each mesh with a spectrum: K_max, count, min, max, the 10 smallest eigenvalues, solver, seconds and the
+    solve's certificate (residual, orthonormality; None for spectra stored before it existed)."""
+    out: dict[int, dict] = {}
+    if not mesh_ids:
+        return out
+    rows = session.execute(
+        select(Spectrum.mesh_id, Spectrum.k_max, Spectrum.eigenvalues, Spectrum.solver, Spectrum.seconds,
+               Spectrum.residual, Spectrum.orthonormality)
+        .where(Spectrum.mesh_id.in_(mesh_ids))
+        .order_by(Spectrum.mesh_id, Spectrum.k_max.desc())
+    )
+    for mesh_id, k_max, blob, solver, seconds, residual, orthonormality in rows:
+        if mesh_id in out:  # several K_max: show the largest
+            continue
+        evals = np.frombuffer(blob, dtype="<f8")
+        if evals.size == 0:
+            continue
+        out[mesh_id] = {
+            "k_max": k_max,
+            "count": int(evals.size),
+            "min": float(evals.min()),
+            "max": float(evals.max()),
+            "first": [float(x) for x in evals[:10]],
+            "solver": solver,
+            "seconds": float(seconds),
+            "residual": residual,
+            "orthonormality": orthonormality,
+        }
+    return out
