@@ -99,7 +99,7 @@ class Settings:
     task_time_limit: int = setting("SCALESCOPE_TASK_TIME_LIMIT", 3600, parse_positive_int)
     # On Celery: analyses of fewer shapes run their query blocks in the analysis task's own process (below it the
     # dispatch and database round trips of a block cost more than its work; the blocks are the same).
-    distributed_min_shapes: int = setting("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 1000, parse_positive_int)
+    distributed_min_shapes: int = setting("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 1000, parse_non_negative_int)
     # neighbour index (service/neighbors.py): shared memory-mapped files, a per-process byte bound (LRU)
     neighbors_cache_bytes: int = setting("SCALESCOPE_NEIGHBORS_CACHE_BYTES", 2 * 1024**3, parse_positive_int)
     neighbors_cache_dir: str = setting("SCALESCOPE_NEIGHBORS_CACHE_DIR",

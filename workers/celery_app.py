@@ -105,7 +105,8 @@ def configure(app: Celery, settings: Settings) -> Celery:
     return app
 
 
-app = configure(Celery("scalescope", include=["workers.tasks"]), get_settings())
+# Every worker imports both task modules: the mesh and analysis jobs, and the analysis blocks.
+app = configure(Celery("scalescope", include=["workers.tasks", "workers.blocks"]), get_settings())
 
 
 @worker_init.connect

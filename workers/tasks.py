@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from celery import Task
 from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy.exc import IntegrityError, OperationalError
 
@@ -32,6 +33,7 @@ from service.storage import repository as repo
 from service.storage.db import session_scope
 from service.storage.models import utcnow
 from service.usecases import analysis_parameters
+from workers.celery_app import app
 
 log = logging.getLogger(__name__)
 
@@ -481,54 +483,47 @@ def _retry_delay(retries: int) -> int:
     return min(60, 2 ** (retries + 1))  # 2, 4, 8, 16, 32 s
 
 
-def _register_tasks():
-    from celery import Task
-
-    from workers.celery_app import app
-
-    class MeshTask(Task):
-        """Marks the mesh ``failed`` once Celery's retries of a transient error are exhausted (best effort: the
-        database may still be down; then the mesh stays ``computing`` and `scalescope compute` re-sends it)."""
-
-        def on_failure(self, exc, task_id, args, kwargs, einfo):
-            if isinstance(exc, TRANSIENT_ERRORS) and args:
-                try:
-                    _mark_failed(get_settings(), int(args[0]), f"gave up after {self.max_retries} retries: {exc}",
-                                 "transient_error")
-                except TRANSIENT_ERRORS:
-                    log.warning("mesh %s: retries exhausted and the database is still unavailable", args[0])
-
-    # Transient errors (database or broker unavailable) are retried by Celery; a bad mesh never raises here
-    # (compute_work turns MeshError/SolverError into a `failed` outcome), so it is never retried.
-    @app.task(bind=True, base=MeshTask, name="scalescope.compute_mesh", acks_late=True, **MESH_RETRY_OPTIONS)
-    def compute_mesh_task(self, mesh_id: int, hks_c: str = "4pi2", K: int | None = None, T: int | None = None):
-        return compute_mesh_job(mesh_id, hks_c=hks_c, K=K, T=T)
-
-    # The analysis task waits for its blocks (and computes some): it may run far longer than one mesh or one
-    # block, so it has its own time limit. Past the broker's visibility timeout Redis may deliver it again; the
-    # second delivery finds the first one's heartbeat and waits (workers/blocks.py), so that costs nothing.
-    @app.task(bind=True, name="scalescope.run_analysis", max_retries=MAX_RETRIES, acks_late=True,
-              time_limit=ANALYSIS_TIME_LIMIT, soft_time_limit=ANALYSIS_TIME_LIMIT - 60)
-    def run_analysis_task(self, analysis_id: int, duplicate: bool = False):
-        from workers.blocks import LEASE_SECONDS, AnalysisBusy
-
-        if duplicate:  # a second delivery that waited for the live run: nothing to do once it has ended
-            with session_scope(get_settings()) as session:
-                if repo.require_analysis(session, analysis_id).status in ("done", "failed"):
-                    return "duplicate delivery: the analysis ended in its first run"
-        try:
-            return run_analysis_job(analysis_id)
-        except AnalysisBusy as exc:  # come back once the live run is over or its lease has expired
-            raise self.retry(exc=exc, countdown=LEASE_SECONDS, max_retries=None,
-                             kwargs={"analysis_id": analysis_id, "duplicate": True}) from exc
-        except TRANSIENT_ERRORS as exc:
-            raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries)) from exc
-        except ScaleScopeError as exc:  # stored on the row already; no retry for a refused analysis
-            return f"failed: {exc.detail}"
-
-    return compute_mesh_task, run_analysis_task
+# ------------------------------------------------------------------------------------------------ Celery tasks
 
 
-compute_mesh_task, run_analysis_task = _register_tasks()
+class MeshTask(Task):
+    """Marks the mesh ``failed`` once Celery's retries of a transient error are exhausted (best effort: the
+    database may still be down; then the mesh stays ``computing`` and `scalescope compute` re-sends it)."""
 
-from workers import blocks  # noqa: E402,F401  (registers scalescope.analysis_block on every worker)
+    def on_failure(self, exc, task_id, args, kwargs, einfo):
+        if isinstance(exc, TRANSIENT_ERRORS) and args:
+            try:
+                _mark_failed(get_settings(), int(args[0]), f"gave up after {self.max_retries} retries: {exc}",
+                             "transient_error")
+            except TRANSIENT_ERRORS:
+                log.warning("mesh %s: retries exhausted and the database is still unavailable", args[0])
+
+
+# Transient errors (database or broker unavailable) are retried by Celery; a bad mesh never raises here
+# (compute_work turns MeshError/SolverError into a `failed` outcome), so it is never retried.
+@app.task(bind=True, base=MeshTask, name="scalescope.compute_mesh", acks_late=True, **MESH_RETRY_OPTIONS)
+def compute_mesh_task(self, mesh_id: int, hks_c: str = "4pi2", K: int | None = None, T: int | None = None):
+    return compute_mesh_job(mesh_id, hks_c=hks_c, K=K, T=T)
+
+
+# The analysis task waits for its blocks (and computes some): it may run far longer than one mesh or one
+# block, so it has its own time limit. Past the broker's visibility timeout Redis may deliver it again; the
+# second delivery finds the first one's heartbeat and waits (workers/blocks.py), so that costs nothing.
+@app.task(bind=True, name="scalescope.run_analysis", max_retries=MAX_RETRIES, acks_late=True,
+          time_limit=ANALYSIS_TIME_LIMIT, soft_time_limit=ANALYSIS_TIME_LIMIT - 60)
+def run_analysis_task(self, analysis_id: int, duplicate: bool = False):
+    from workers.blocks import LEASE_SECONDS, AnalysisBusy
+
+    if duplicate:  # a second delivery that waited for the live run: nothing to do once it has ended
+        with session_scope(get_settings()) as session:
+            if repo.require_analysis(session, analysis_id).status in ("done", "failed"):
+                return "duplicate delivery: the analysis ended in its first run"
+    try:
+        return run_analysis_job(analysis_id)
+    except AnalysisBusy as exc:  # come back once the live run is over or its lease has expired
+        raise self.retry(exc=exc, countdown=LEASE_SECONDS, max_retries=None,
+                         kwargs={"analysis_id": analysis_id, "duplicate": True}) from exc
+    except TRANSIENT_ERRORS as exc:
+        raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries)) from exc
+    except ScaleScopeError as exc:  # stored on the row already; no retry for a refused analysis
+        return f"failed: {exc.detail}"

@@ -315,7 +315,9 @@ def run_suite(
         doc = _json_safe(doc)
         doc["confidence"] = confidence_section(per_query, codes, doc, n_boot=n_boot, seed=seed)
         doc["claims"] = [v.as_dict() for v in evaluate_claims(doc)]
-        timings["confidence"] = doc["confidence"]["seconds"]
+        # a timing: kept with the others, so that the section depends on the data and the seed only
+        doc["timings"]["confidence"] = doc["confidence"].pop("seconds")
+        doc["timings"]["confidence_overlap"] = doc["confidence"].pop("seconds_overlap", None)
     report("reduce", 1.0)
     return SuiteResult(_json_safe(doc), per_query, codes)
 

@@ -179,6 +179,7 @@ def claims_section(verdicts: Sequence[Verdict]) -> list[str]:
 
 def confidence_section_lines(results: Mapping[str, Any]) -> list[str]:
     """How the intervals were made, per-scale significance after Holm, the paired differences, the overlap."""
+    boot_seconds = (results.get("timings") or {}).get("confidence")  # a timing, kept out of the section
     conf = lookup(results, "confidence")
     method = conf.get("method") or {}
     lines = [
@@ -188,8 +189,7 @@ def confidence_section_lines(results: Mapping[str, Any]) -> list[str]:
         f"{method.get('stream', '')}): {method.get('unit', 'queries resampled within their class')}; the per-query "
         "values are reused, nothing is re-ranked. Percentile 95% intervals; p is the two-sided bootstrap p-value "
         "(twice the fraction of resamples on the other side of zero, floored at 1/n_boot). "
-        + (f"Bootstrap time {float(conf['seconds']):.2f} s." if isinstance(conf.get("seconds"), (int, float))
-           else ""),
+        + (f"Bootstrap time {float(boot_seconds):.2f} s." if isinstance(boot_seconds, (int, float)) else ""),
         "",
     ]
     sig = conf.get("saliency_significance") or {}
