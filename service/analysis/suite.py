@@ -44,6 +44,7 @@ from service.analysis.groups import GROUP_NAMES, scale_groups
 from service.analysis.interactions import interactions, pairs
 from service.analysis.overlap import overlap
 from service.analysis.saliency import saliency, saliency_weights
+from service.analysis.sensitivity import sensitivity_table
 from service.analysis.weighting import hardest_classes, subset_map
 from service.descriptors import KINDS, SENSITIVITY_GRID, combine
 from service.errors import AnalysisError
@@ -447,20 +448,8 @@ def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w
         for key in sens_keys:
             kind, k, t = key.split("/")[0], int(key.split("/")[1][1:]), int(key.split("/")[2][1:])
             per_query[f"sensitivity/{kind}/K{k}/T{t}"] = red1.ap["sens:" + key]
-        base = {kind: sens_map.get(descriptor_key(kind, K, T, hks_c)) for kind in KINDS}
-        missing = []
-        for k, t in SENSITIVITY_GRID:
-            row: dict[str, Any] = {"K": k, "T": t}
-            for kind in KINDS:
-                value = sens_map.get(descriptor_key(kind, k, t, hks_c))
-                if value is None:
-                    missing.append(descriptor_key(kind, k, t, hks_c))
-                row[f"{kind}_delta"] = (value - base[kind]) if value is not None and base[kind] is not None else None
-            if row["HKS_delta"] is not None or row["WKS_delta"] is not None:
-                sens.append(row)
-        if missing:
-            notes.append(f"sensitivity: {len(missing)} of {2 * len(SENSITIVITY_GRID)} grid descriptor sets are not "
-                         f"in the collection and were skipped: {', '.join(missing)}")
+        sens, sens_notes = sensitivity_table(sens_map.get, K=K, T=T, hks_c=hks_c)
+        notes += sens_notes
     else:
         notes.append("sensitivity: computed for the built-in spectral families (HKS, WKS) only; none was analysed")
 
