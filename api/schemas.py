@@ -253,22 +253,22 @@ class NeighborAnswer(ma.Schema):
     neighbors = fields.List(fields.Nested(Neighbor), required=True, metadata={"description": "nearest first"})
 
 
-class Neighbors(ma.Schema):
-    query = fields.Dict(required=True, metadata={"description": "the stored mesh id, or the uploaded file name"})
+class _NeighborsContext(ma.Schema):
+    """What every neighbours answer states: where it searched, with which descriptor and weights."""
+
     dataset_id = fields.Integer(required=True)
     descriptor = fields.String(required=True)
     parameters = fields.String(required=True, metadata={"description": "descriptor parameter key"})
     weights = fields.Nested(WeightsInfo, required=True)
     collection_size = fields.Integer(required=True, metadata={"description": "shapes compared"})
+
+
+class Neighbors(_NeighborsContext):
+    query = fields.Dict(required=True, metadata={"description": "the stored mesh id, or the uploaded file name"})
     neighbors = fields.List(fields.Nested(Neighbor), required=True, metadata={"description": "nearest first"})
 
 
-class NeighborsBatchResult(ma.Schema):
-    dataset_id = fields.Integer(required=True)
-    descriptor = fields.String(required=True)
-    parameters = fields.String(required=True, metadata={"description": "descriptor key"})
-    weights = fields.Nested(WeightsInfo, required=True)
-    collection_size = fields.Integer(required=True, metadata={"description": "shapes compared"})
+class NeighborsBatchResult(_NeighborsContext):
     results = fields.List(fields.Nested(NeighborAnswer), required=True, metadata={"description": "in query order"})
 
 

@@ -80,6 +80,15 @@ def _analysis_rows(session, dataset_id: int | None = None, status: str | None = 
     return list(session.execute(query))
 
 
+def _page_of(session, model, row_id: int):
+    """``(row, its dataset, {dataset id: name}, finished analyses)`` for the page of one analysis or mesh (404 when
+    there is no such row)."""
+    row = session.get(model, row_id)
+    if row is None:
+        abort(404)
+    return row, session.get(Dataset, row.dataset_id), _dataset_names(session), _analysis_rows(session, status="done")
+
+
 def _dataset_names(session) -> dict[int, str]:
     return dict(session.execute(select(Dataset.id, Dataset.name)).all())
 
@@ -133,12 +142,8 @@ def _retrieval_rows(results: dict) -> list[tuple[str, dict]]:
 def analysis_page(analysis_id: int):
     compare_id = request.args.get("compare", type=int)
     with db() as session:
-        analysis = session.get(Analysis, analysis_id)
-        if analysis is None:
-            abort(404)
-        dataset = session.get(Dataset, analysis.dataset_id)
-        names = _dataset_names(session)
-        done = [r for r in _analysis_rows(session, status="done") if r.id != analysis_id]
+        analysis, dataset, names, done = _page_of(session, Analysis, analysis_id)
+        done = [r for r in done if r.id != analysis_id]
         figures = repo.figure_names(session, analysis_id)
         body = None
         if analysis.status == "done":
@@ -229,13 +234,8 @@ def analysis_report_html(analysis_id: int):
 def mesh_page(mesh_id: int):
     cfg = settings()
     with db() as session:
-        mesh = session.get(Mesh, mesh_id)
-        if mesh is None:
-            abort(404)
-        dataset = session.get(Dataset, mesh.dataset_id)
-        names = _dataset_names(session)
-        analyses = [r for r in _analysis_rows(session, status="done")
-                    if (r.parameters or {}).get("T", cfg.t) == cfg.t]
+        mesh, dataset, names, analyses = _page_of(session, Mesh, mesh_id)
+        analyses = [r for r in analyses if (r.parameters or {}).get("T", cfg.t) == cfg.t]
         n_spectra = session.scalar(select(func.count()).select_from(Spectrum).where(Spectrum.mesh_id == mesh_id))
         info = {"id": mesh.id, "name": mesh.name, "label": mesh.label, "status": mesh.status, "error": mesh.error,
                 "n_vertices": mesh.n_vertices, "n_faces": mesh.n_faces, "area": mesh.area, "format": mesh.format,
