@@ -21,7 +21,7 @@ from pathlib import Path
 
 import click
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[1]
 BENCH_DIR = REPO / "bench"
 
 # name -> (script, full-run arguments, --quick arguments, JSON file the script writes, accepts --out)

@@ -35,7 +35,7 @@ from sqlalchemy import func, select
 
 from bench import faultkit
 from service.config import Settings
-from service.pipeline import descriptor_grid, required_k_max
+from service.pipeline import descriptor_grid, descriptor_keys, required_k_max
 from service.storage.db import dispose_engines, session_scope
 from service.storage.models import Descriptor, Mesh, Spectrum
 
@@ -144,9 +144,12 @@ def _call(session, method: str, url: str, deadline: float, ok=(200, 201, 202), *
     raise AssertionError(f"{method} {url}: no answer before the deadline (last: {last})")
 
 
-def run_pass(stack: ChaosStack, key: str, name: str, files, deadline: float) -> tuple[int, int, dict]:
+def run_pass(stack: ChaosStack, key: str, name: str, files, deadline: float,
+             gate: threading.Event | None = None) -> tuple[int, int, dict]:
     """Upload every file into a new dataset, wait until every mesh is done, analyse it; (dataset id, analysis id,
-    results document)."""
+    results document). With ``gate``, the second half of the files is uploaded only once it is set (the chaos
+    loop's first round of faults, one of each kind, has happened while the first half was in flight), so a fast
+    machine cannot finish the pass before every kind of fault."""
     import requests
 
     auth = {"Authorization": f"Bearer {key}"}
@@ -158,7 +161,9 @@ def run_pass(stack: ChaosStack, key: str, name: str, files, deadline: float) -> 
                                                      deadline).json()["items"] if d["name"] == name)
         else:
             dataset_id = created.json()["id"]
-        for file_name, data, label in files:
+        for i, (file_name, data, label) in enumerate(files):
+            if gate is not None and i == len(files) // 2:
+                assert gate.wait(max(1.0, deadline - time.monotonic())), "the chaos loop's first round never ended"
             _call(session, "POST", f"{stack.base}/api/v1/datasets/{dataset_id}/meshes", deadline, headers=auth,
                   files={"file": (file_name, data)}, data={"label": label})
 
@@ -209,6 +214,7 @@ class Chaos:
         first = list(self.KINDS)
         self.rng.shuffle(first)
         self.plan = first
+        self.planned = threading.Event()  # set once every kind of fault has happened once
         self.thread = threading.Thread(target=self._run, name="chaos", daemon=True)
 
     def __enter__(self) -> Chaos:
@@ -225,8 +231,11 @@ class Chaos:
                 kind = self.plan.pop(0) if self.plan else self.rng.choice(self.KINDS)
                 detail = getattr(self, kind)()
                 self.faults.append((round(time.monotonic() - self.started, 1), kind, detail))
+                if not self.plan:
+                    self.planned.set()
         except BaseException as exc:  # noqa: BLE001 - reported by the test
             self.error = exc
+            self.planned.set()  # nobody waits for a round that will not come
 
     def kill_worker_process(self) -> str:
         stack = self.stack
@@ -280,7 +289,8 @@ def test_chaos_upload_compute_analyse_equals_undisturbed_run(chaos_stack):
 
     t1 = time.monotonic()
     with Chaos(stack, CHAOS_SEED) as chaos:
-        dataset_id, analysis_id, disturbed = run_pass(stack, key, "chaos", files, time.monotonic() + DEADLINE)
+        dataset_id, analysis_id, disturbed = run_pass(stack, key, "chaos", files, time.monotonic() + DEADLINE,
+                                                      gate=chaos.planned)
     chaos_s = time.monotonic() - t1
     assert chaos.error is None, f"the chaos loop itself failed: {chaos.error!r}"
     kinds = [kind for _, kind, _ in chaos.faults]
@@ -290,7 +300,7 @@ def test_chaos_upload_compute_analyse_equals_undisturbed_run(chaos_stack):
 
     # every mesh done exactly once: one row per file, one spectrum at k_max, one descriptor per key
     grid = descriptor_grid(stack.settings.k, stack.settings.t)
-    k_max, n_keys = required_k_max(grid, stack.settings), 2 * len(grid)
+    k_max, n_keys = required_k_max(grid, stack.settings), len(descriptor_keys(grid, "4pi2"))
     with session_scope(stack.settings) as session:
         meshes = session.execute(select(Mesh.id, Mesh.name, Mesh.status, Mesh.attempts)
                                  .where(Mesh.dataset_id == dataset_id)).all()

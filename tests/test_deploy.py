@@ -284,7 +284,7 @@ def test_non_editable_install_holds_what_compose_runs(tmp_path):
     src.mkdir()
     for name in ("pyproject.toml", pyproject["project"]["readme"]):
         shutil.copy(REPO / name, src / name)
-    for package in ("service", "workers", "api", "migrations"):
+    for package in ("service", "workers", "api", "cli", "migrations"):
         shutil.copytree(REPO / package, src / package, ignore=shutil.ignore_patterns("__pycache__"))
     done = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), "."],

@@ -81,8 +81,11 @@ def stack(tmp_path):
         url = pg.create_database("faults")
         queue = f"faults-{uuid.uuid4().hex[:8]}"
         settings = Settings(database_url=url, broker_url=redis_server.url(), workers=1, task_time_limit=TIME_LIMIT)
+        # the rate limits are raised: these tests measure faults and load, and a fast machine's soak would
+        # otherwise meet the per-key read limit (429s counted as errors)
         env = faultkit.service_env(url, redis_server.url(), queue, SCALESCOPE_TASK_TIME_LIMIT=str(TIME_LIMIT),
-                                   SCALESCOPE_LOG_LEVEL="INFO")
+                                   SCALESCOPE_LOG_LEVEL="INFO", SCALESCOPE_READ_RATE_PER_MINUTE="10000000",
+                                   SCALESCOPE_UPLOAD_RATE_PER_MINUTE="10000000")
         logs = tmp_path / "logs"
         logs.mkdir()
         yield Stack(pg, redis_server, settings, env, queue, faultkit.producer(redis_server.url(), queue, TIME_LIMIT),
