@@ -36,6 +36,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.faultkit import all_queues  # noqa: E402 - after the checkout is on sys.path
+
 REDIS_URL = os.environ.get("SCALESCOPE_BENCH_REDIS")  # default: a private redis-server started here
 PG_ADMIN = os.environ.get("SCALESCOPE_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
 
@@ -90,7 +92,8 @@ class Worker:
         self.log_path = log_path
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "--pool", "prefork",
-             "-c", str(concurrency), "-Q", queue, "--loglevel", "WARNING", "--without-gossip", "--without-mingle",
+             "-c", str(concurrency), "-Q", all_queues(queue), "--loglevel", "WARNING", "--without-gossip",
+             "--without-mingle",
              "--without-heartbeat", "-n", f"bench{uuid.uuid4().hex[:6]}@%h"],
             cwd=ROOT, env=env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
         deadline = time.monotonic() + 120

@@ -215,13 +215,18 @@ def service_env(database_url: str, broker_url: str, queue: str, **extra: str) ->
     return env
 
 
+def all_queues(base: str) -> str:
+    """``-Q`` of a worker that consumes every kind of task (mesh, analysis, blocks) of the base queue name."""
+    from workers.celery_app import queue_names
+
+    return ",".join(queue_names(base).values())
+
+
 def celery_worker(env: dict[str, str], log_path: Path, *, concurrency: int = 1,
                   app: str = "workers.celery_app") -> Service:
     """``celery worker --pool prefork`` on the mesh, analysis and block queues of ``env`` (started; call
     ``wait_for_log(' ready.')``). ``app="tests.crashing_worker"`` adds the poison-mesh trigger."""
-    from workers.celery_app import queue_names
-
-    queues = ",".join(queue_names(env["SCALESCOPE_CELERY_QUEUE"]).values())
+    queues = all_queues(env["SCALESCOPE_CELERY_QUEUE"])
     return Service(
         [sys.executable, "-m", "celery", "-A", app, "worker", "--pool", "prefork",
          "-c", str(concurrency), "-Q", queues, "--loglevel", "INFO",

@@ -40,6 +40,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 import api_load  # noqa: E402  (the load client of the API engineer)
 from descriptors import shared_root  # noqa: E402
 
+from bench.faultkit import all_queues  # noqa: E402
 from cli.bench import write_result  # noqa: E402
 
 PG_ADMIN = os.environ.get("SCALESCOPE_BENCH_PG", "postgresql://postgres@127.0.0.1:5432/postgres")
@@ -250,7 +251,7 @@ def main() -> None:
         base = f"http://127.0.0.1:{port}"
         cpu_before = children_cpu()
         servers.append(Server([sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "--pool",
-                               "prefork", "-c", "2", "-Q", queue, "--loglevel", "INFO", "--without-gossip",
+                               "prefork", "-c", "2", "-Q", all_queues(queue), "--loglevel", "INFO", "--without-gossip",
                                "--without-mingle", "--without-heartbeat", "-n", f"bench{uuid.uuid4().hex[:6]}@%h"],
                               env, tmp / "celery.log", lambda s: b" ready." in s.log_path.read_bytes()))
         servers.append(Server([sys.executable, "-m", "gunicorn", "-w", "2", "--threads", "4", "-b",
