@@ -4,18 +4,15 @@ and shrinks. Every answer is compared with a float64 brute-force ranking written
 
 from __future__ import annotations
 
-import subprocess
-import sys
-import time
 import uuid
 
 import numpy as np
 import pytest
 import requests
 
+from bench import faultkit
 from tests.helpers import unique_name
 from tests.neighbor_data import add_shapes, delete_shapes
-from tests.test_api_gunicorn import REPO, free_port
 
 pytestmark = pytest.mark.services
 
@@ -175,25 +172,14 @@ def test_two_gunicorn_processes_share_one_file_while_the_dataset_grows_and_shrin
     from service.storage.db import session_scope
 
     cache_dir = tmp_path / "index"
-    port = free_port()
+    port = faultkit.free_port()
     env = {**celery_env.env, "SCALESCOPE_NEIGHBORS_CACHE_DIR": str(cache_dir), "SCALESCOPE_LOG_LEVEL": "WARNING",
            "SCALESCOPE_READ_RATE_PER_MINUTE": "1000000"}
     log_path = tmp_path / "gunicorn.log"
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "gunicorn", "-w", "2", "--threads", "2", "-b",
-                                 f"127.0.0.1:{port}", "api.wsgi:app"], cwd=REPO, env=env, stdout=log,
-                                stderr=subprocess.STDOUT, start_new_session=True)
+    api = faultkit.gunicorn(env, log_path, port, workers=2, threads=2)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if requests.get(f"{base}/healthz", timeout=5).status_code == 200:
-                    break
-            except requests.RequestException:
-                pass
-            assert proc.poll() is None and time.monotonic() < deadline, log_path.read_text()[-3000:]
-            time.sleep(0.2)
+        faultkit.wait_http_ready(api, base)
         rng = np.random.default_rng(8)
         D = 16
         with session_scope(api_settings) as session:
@@ -247,11 +233,7 @@ def test_two_gunicorn_processes_share_one_file_while_the_dataset_grows_and_shrin
         assert len(files) == 1, files  # one file for both processes, appended to, never rebuilt
         assert "Traceback" not in log_path.read_text()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        api.stop()
 
 
 def test_batch_endpoint_is_in_the_openapi_document(client):
