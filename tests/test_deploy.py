@@ -535,3 +535,85 @@ def test_stack_runs_as_compose_says(compose, tmp_path):
             assert report.read_text() == requests.get(f"{url}/api/v1/analyses/{analysis_id}/report", timeout=10).text
             assert "WKS" in report.read_text()
             assert api.poll() is None and worker.poll() is None
+
+
+# ---------------------------------------------------------------- the image's build stage, run here
+def _host_has_debian_packages(names: list[str]) -> list[str]:
+    """The names among ``names`` that dpkg does not report as installed on this host."""
+    missing = []
+    for name in names:
+        done = subprocess.run(["dpkg", "-s", name], capture_output=True, text=True)
+        if done.returncode or "install ok installed" not in done.stdout:
+            missing.append(name)
+    return missing
+
+
+@pytest.mark.slow
+def test_dockerfile_build_stage_runs_here(tmp_path):
+    """No engine runs here, so the build stage's instructions are carried out as written, in a scratch root:
+    its ``apt-get install`` packages must already be on this host (CI's .ci/run installs libsuitesparse-dev),
+    every other RUN line runs in a shell with ``/opt/venv`` and ``/src`` moved under tmp_path, COPY copies from
+    the checkout, ENV and WORKDIR apply. The stage ends by asserting that CHOLMOD loads from the installed (not
+    editable) package; then the final stage's CHOLMOD check runs with that venv from outside the sources."""
+    if shutil.which("dpkg") is None:
+        pytest.skip("not a Debian host: the build stage's apt packages cannot be checked")
+    stages = dockerfile_stages()
+    build = stages[0]
+    roots = {"/opt/venv": str(tmp_path / "opt" / "venv"), "/src": str(tmp_path / "src")}
+
+    def moved(text: str) -> str:
+        for old, new in roots.items():
+            text = re.sub(rf"{re.escape(old)}(?=[/\s:]|$)", new, text)
+        return text
+
+    env = {"HOME": str(tmp_path), "PATH": os.environ["PATH"], "OPENBLAS_NUM_THREADS": "1",
+           "PIP_CACHE_DIR": os.environ.get("PIP_CACHE_DIR", str(Path.home() / ".cache" / "pip"))}
+    workdir = tmp_path
+    ran = []
+    for line in build[1:]:
+        op, _, rest = line.partition(" ")
+        op = op.upper()
+        if op == "ENV":
+            for name, value in re.findall(r"(\w+)=(\S+)", rest):
+                env[name] = moved(value).replace("$PATH", env["PATH"])
+        elif op == "WORKDIR":
+            workdir = Path(moved(rest.strip()))
+            workdir.mkdir(parents=True, exist_ok=True)
+        elif op == "COPY":
+            *sources, dest = rest.split()
+            target = workdir / dest if not dest.startswith("/") else Path(moved(dest))
+            for source in sources:
+                origin = REPO / source.removeprefix("./")
+                if origin.is_dir():
+                    shutil.copytree(origin, target if len(sources) == 1 and not dest.endswith("/") else
+                                    target / origin.name, ignore=shutil.ignore_patterns("__pycache__"),
+                                    dirs_exist_ok=True)
+                else:
+                    target.mkdir(parents=True, exist_ok=True) if dest.endswith("/") else None
+                    shutil.copy(origin, target / origin.name if dest.endswith("/") else target)
+        elif op == "RUN" and "apt-get install" in rest:
+            packages = [p for p in re.search(r"apt-get install ([^&]*)", rest).group(1).split()
+                        if not p.startswith("-")]
+            missing = _host_has_debian_packages(packages)
+            if missing:
+                pytest.skip(f"the build stage needs {missing} on this host (apt-get install them; .ci/run does)")
+            ran.append("apt:" + " ".join(packages))
+        elif op == "RUN":
+            command = moved(rest)
+            done = subprocess.run(["bash", "-euo", "pipefail", "-c", command], cwd=workdir, env=env,
+                                  capture_output=True, text=True, timeout=900)
+            assert done.returncode == 0, f"RUN {command}\n{done.stdout[-2000:]}\n{done.stderr[-4000:]}"
+            ran.append(command)
+        else:
+            raise AssertionError(f"the build stage uses {op}, which this test does not carry out")
+    assert any("import sksparse.cholmod" in c for c in ran) and any("cholmod_available" in c for c in ran)
+    # The final stage's check, with the venv the runtime stage copies, from a folder without the sources.
+    check = next(line for line in stages[-1] if line.startswith("RUN python -c") and "cholmod_available" in line)
+    python = Path(roots["/opt/venv"]) / "bin" / "python"
+    code = re.search(r'-c "(.*)"$', check).group(1)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    done = subprocess.run([str(python), "-c", code + "; import service; print(service.__file__)"], cwd=elsewhere,
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().startswith(roots["/opt/venv"])  # the installed package, not the checkout
