@@ -7,205 +7,127 @@ from __future__ import annotations
 
 
 class ScaleScopeError(Exception):
-    """Base of every error ScaleScope raises on purpose."""
+    """Base of every error ScaleScope raises on purpose.
+
+    A subclass declares its ``code`` and, where it differs from its parent's, its ``http_status`` as class
+    keywords: ``class EmptyFileError(MeshError, code="empty_file")``; both stay plain class attributes.
+    """
 
     code = "error"
     http_status = 500
+
+    def __init_subclass__(cls, code: str | None = None, http_status: int | None = None, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if code is not None:
+            cls.code = code
+        if http_status is not None:
+            cls.http_status = http_status
 
     def __init__(self, detail: str):
         super().__init__(detail)
         self.detail = detail
 
 
-class MeshError(ScaleScopeError):
+class MeshError(ScaleScopeError, code="mesh_invalid", http_status=422):
     """A mesh that cannot be used: the message says exactly why."""
 
-    code = "mesh_invalid"
-    http_status = 422
 
-
-class EmptyFileError(MeshError):
-    code = "empty_file"
-
-
-class FileTooLargeError(MeshError):
-    code = "file_too_large"
-    http_status = 413
-
-
-class UnsupportedFormatError(MeshError):
-    code = "unsupported_format"
-    http_status = 415
-
-
-class MeshParseError(MeshError):
-    code = "parse_error"
-
-
-class NonTriangularFacesError(MeshError):
-    code = "non_triangular_faces"
-
-
-class NonFiniteCoordinatesError(MeshError):
-    code = "non_finite_coordinates"
-
-
-class DegenerateFacesError(MeshError):
-    code = "degenerate_faces"
-
-
-class UnreferencedVerticesError(MeshError):
-    code = "unreferenced_vertices"
-
-
-class TooFewVerticesError(MeshError):
-    code = "too_few_vertices"
-
-
-class TooManyVerticesError(MeshError):
-    code = "too_many_vertices"
-    http_status = 413
-
-
-class DisconnectedMeshError(MeshError):
-    code = "disconnected_mesh"
-
-
-class ConfigError(ScaleScopeError, ValueError):
+class ConfigError(ScaleScopeError, ValueError, code="config_invalid", http_status=500):
     """An environment variable whose value does not parse (the message names the variable)."""
 
-    code = "config_invalid"
-    http_status = 500
 
-
-class SolverError(ScaleScopeError):
+class SolverError(ScaleScopeError, code="solver_failed", http_status=500):
     """The eigensolver failed after every retry."""
 
-    code = "solver_failed"
-    http_status = 500
 
-
-class DatasetError(ScaleScopeError):
+class DatasetError(ScaleScopeError, code="dataset_invalid", http_status=400):
     """A dataset folder, labels file or archive that cannot be used."""
 
-    code = "dataset_invalid"
-    http_status = 400
 
-
-class AnalysisError(ScaleScopeError):
+class AnalysisError(ScaleScopeError, code="analysis_invalid", http_status=409):
     """An analysis that cannot run on the given collection (too few classes, missing descriptors...)."""
 
-    code = "analysis_invalid"
-    http_status = 409
 
-
-class DuplicateMeshError(ScaleScopeError):
+class DuplicateMeshError(ScaleScopeError, code="duplicate_mesh", http_status=409):
     """The same bytes (sha256) are already in this dataset."""
-
-    code = "duplicate_mesh"
-    http_status = 409
 
     def __init__(self, detail: str, existing_id: int):
         super().__init__(detail)
         self.existing_id = existing_id
 
 
-class NotFoundError(ScaleScopeError):
+class _KindError(ScaleScopeError):
+    """An error about a thing of some ``kind`` (dataset, mesh, ...): with a kind, ``code`` is ``kind_code`` of it."""
+
+    kind_code = "{kind}"
+
+    def __init__(self, detail: str, kind: str | None = None):
+        super().__init__(detail)
+        self.kind = kind
+        if kind:
+            self.code = self.kind_code.format(kind=kind)
+
+
+class NotFoundError(_KindError, code="not_found", http_status=404):
     """A stored thing that does not exist; ``kind`` names it (dataset, mesh, analysis, figure, ...).
 
     ``code`` is ``<kind>_not_found`` (``mesh_not_found``: the API's public codes) or ``not_found`` without a kind.
     """
 
-    code = "not_found"
-    http_status = 404
-
-    def __init__(self, detail: str, kind: str | None = None):
-        super().__init__(detail)
-        self.kind = kind
-        if kind:
-            self.code = f"{kind}_not_found"
+    kind_code = "{kind}_not_found"
 
 
-class DuplicateNameError(ScaleScopeError):
+class DuplicateNameError(_KindError, code="duplicate_name", http_status=409):
     """A name that must be unique (a dataset, an API key) is taken; ``code`` is ``duplicate_<kind>``
     (``duplicate_dataset``) or ``duplicate_name`` without a kind."""
 
-    code = "duplicate_name"
-    http_status = 409
-
-    def __init__(self, detail: str, kind: str | None = None):
-        super().__init__(detail)
-        self.kind = kind
-        if kind:
-            self.code = f"duplicate_{kind}"
+    kind_code = "duplicate_{kind}"
 
 
-class DescriptorImportError(ScaleScopeError):
+class DescriptorImportError(ScaleScopeError, code="descriptor_invalid", http_status=422):
     """An imported descriptor matrix (.npz) that cannot be used: the message names the problem.
 
     Nothing is stored when one is raised (an earlier import of the same NAME is untouched).
     """
 
-    code = "descriptor_invalid"
-    http_status = 422
 
-
-class DescriptorFileNotNpzError(DescriptorImportError):
-    code = "descriptor_not_npz"
-
-
-class DescriptorMissingArrayError(DescriptorImportError):
-    code = "descriptor_missing_array"
-
-
-class DescriptorArrayError(DescriptorImportError):
-    """An array of the wrong rank or dtype (e.g. X not 2-D float32/float64, names not strings)."""
-
-    code = "descriptor_bad_array"
-
-
-class DescriptorLengthMismatchError(DescriptorImportError):
-    code = "descriptor_length_mismatch"
-
-
-class DescriptorDuplicateNamesError(DescriptorImportError):
-    code = "descriptor_duplicate_names"
-
-
-class DescriptorNonFiniteError(DescriptorImportError):
-    code = "descriptor_non_finite"
-
-
-class DescriptorOddDimensionError(DescriptorImportError):
-    code = "descriptor_odd_dimension"
-
-
-class DescriptorScalesError(DescriptorImportError):
+class DescriptorScalesError(DescriptorImportError, code="descriptor_bad_scales"):
     """``scales`` of the wrong length, out of [0, S), not integers, or a scale without any dimension."""
 
-    code = "descriptor_bad_scales"
 
-
-class DescriptorEmptyScaleError(DescriptorScalesError):
-    code = "descriptor_empty_scale"
-
-
-class DescriptorTooFewShapesError(DescriptorImportError):
-    code = "descriptor_too_few_shapes"
-
-
-class DescriptorNameError(DescriptorImportError):
+class DescriptorNameError(DescriptorImportError, code="descriptor_name_invalid"):
     """The NAME of an imported set is empty, too long or unprintable, or matches an existing shape ambiguously."""
 
-    code = "descriptor_name_invalid"
 
+# The leaf errors differ only in parent, code, HTTP status ("-": the parent's) and meaning: one row each, made
+# into classes of this module below (importable by name like the classes above).
+_LEAVES = """
+EmptyFileError                MeshError             empty_file                 -   No bytes, or only white space.
+FileTooLargeError             MeshError             file_too_large             413 More bytes than the limit.
+UnsupportedFormatError        MeshError             unsupported_format         415 Not a supported format.
+MeshParseError                MeshError             parse_error                -   Unparsable, or wrong array shapes.
+NonTriangularFacesError       MeshError             non_triangular_faces       -   Faces of other than 3 vertices.
+NonFiniteCoordinatesError     MeshError             non_finite_coordinates     -   A NaN or inf coordinate.
+DegenerateFacesError          MeshError             degenerate_faces           -   Repeated vertex or zero area.
+UnreferencedVerticesError     MeshError             unreferenced_vertices      -   Vertices no face uses.
+TooFewVerticesError           MeshError             too_few_vertices           -   Fewer vertices than K + 1.
+TooManyVerticesError          MeshError             too_many_vertices          413 More vertices than the limit.
+DisconnectedMeshError         MeshError             disconnected_mesh          -   Not raised (they are accepted).
+DescriptorFileNotNpzError     DescriptorImportError descriptor_not_npz         -   No file, or not an .npz.
+DescriptorMissingArrayError   DescriptorImportError descriptor_missing_array   -   No X, names or labels.
+DescriptorArrayError          DescriptorImportError descriptor_bad_array       -   An array of wrong rank or dtype.
+DescriptorLengthMismatchError DescriptorImportError descriptor_length_mismatch -   Rows != names.
+DescriptorDuplicateNamesError DescriptorImportError descriptor_duplicate_names -   A repeated name.
+DescriptorNonFiniteError      DescriptorImportError descriptor_non_finite      -   A NaN or infinite value in X.
+DescriptorOddDimensionError   DescriptorImportError descriptor_odd_dimension   -   Odd D, no scales.
+DescriptorEmptyScaleError     DescriptorScalesError descriptor_empty_scale     -   A scale without dimensions.
+DescriptorTooFewShapesError   DescriptorImportError descriptor_too_few_shapes  -   Fewer than 2 shapes.
+DescriptorReservedNameError   DescriptorNameError   descriptor_reserved_name   -   HKS, WKS, SIHKS, ShapeDNA.
+DescriptorFileTooLargeError   DescriptorImportError file_too_large             413 More bytes than the limit.
+"""
 
-class DescriptorReservedNameError(DescriptorNameError):
-    """The NAME is a built-in descriptor family (HKS, WKS, SIHKS, ShapeDNA)."""
-
-    code = "descriptor_reserved_name"
-
-
-class DescriptorFileTooLargeError(DescriptorImportError):
-    code = "file_too_large"
-    http_status = 413
+for _name, _parent, _code, _status, _doc in (row.split(maxsplit=4) for row in _LEAVES.strip().splitlines()):
+    globals()[_name] = type(_name, (globals()[_parent],), {"__doc__": _doc, "__module__": __name__,
+                                                            "__qualname__": _name},
+                            code=_code, http_status=None if _status == "-" else int(_status))
+del _name, _parent, _code, _status, _doc
