@@ -89,18 +89,16 @@ def read_labels(dataset_dir: str | Path) -> list[LabelledFile]:
             missing.append(rel)
         entries.append(LabelledFile(path, label))
 
-    if empty:
-        raise DatasetError(f"{labels_path}: empty file or class at {_first(empty)}")
-    if absolute:
-        raise DatasetError(f"{labels_path}: paths must be relative to the dataset folder: {_first(absolute)}")
-    if escaping:
-        raise DatasetError(f"{labels_path}: paths must stay inside the dataset folder (no '..'): {_first(escaping)}")
-    if unprintable:
-        raise DatasetError(f"{labels_path}: control characters in a file or class at {_first(unprintable)}")
-    if duplicates:
-        raise DatasetError(f"{labels_path}: duplicate paths: {_first(duplicates)}")
-    if missing:
-        raise DatasetError(f"{labels_path}: {len(missing)} mesh file(s) not found: {_first(missing)}")
+    # The first kind of problem found, in this order, with its first few places.
+    problems = [(empty, "empty file or class at {}"),
+                (absolute, "paths must be relative to the dataset folder: {}"),
+                (escaping, "paths must stay inside the dataset folder (no '..'): {}"),
+                (unprintable, "control characters in a file or class at {}"),
+                (duplicates, "duplicate paths: {}"),
+                (missing, f"{len(missing)} mesh file(s) not found: {{}}")]
+    for found, message in problems:
+        if found:
+            raise DatasetError(f"{labels_path}: " + message.format(_first(found)))
     return entries
 
 

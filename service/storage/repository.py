@@ -12,7 +12,7 @@ import secrets
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 from sqlalchemy import delete, false, func, insert, select, text, update
@@ -32,6 +32,8 @@ from service.storage.models import (
     Spectrum,
     utcnow,
 )
+
+_Row = TypeVar("_Row")
 
 _F64 = np.dtype("<f8")
 _F32 = np.dtype("<f4")
@@ -55,11 +57,16 @@ def require_dataset(session: Session, name: str) -> Dataset:
     return dataset
 
 
+def _require(session: Session, model: type[_Row], row_id: int, kind: str) -> _Row:
+    """The row of ``model`` with primary key ``row_id``; :class:`NotFoundError` ``<kind>_not_found`` if none."""
+    row = session.get(model, row_id)
+    if row is None:
+        raise NotFoundError(f"{kind} {row_id} does not exist", kind=kind)
+    return row
+
+
 def require_dataset_by_id(session: Session, dataset_id: int) -> Dataset:
-    dataset = session.get(Dataset, dataset_id)
-    if dataset is None:
-        raise NotFoundError(f"dataset {dataset_id} does not exist", kind="dataset")
-    return dataset
+    return _require(session, Dataset, dataset_id, "dataset")
 
 
 def create_dataset(session: Session, name: str) -> Dataset:
@@ -218,10 +225,7 @@ def get_mesh(session: Session, mesh_id: int) -> Mesh | None:
 
 
 def require_mesh(session: Session, mesh_id: int) -> Mesh:
-    mesh = session.get(Mesh, mesh_id)
-    if mesh is None:
-        raise NotFoundError(f"mesh {mesh_id} does not exist", kind="mesh")
-    return mesh
+    return _require(session, Mesh, mesh_id, "mesh")
 
 
 def _mesh_filters(dataset_id: int | None, status: str | None, label: str | None, name: str | None,
@@ -519,10 +523,7 @@ def get_analysis(session: Session, analysis_id: int) -> Analysis | None:
 
 
 def require_analysis(session: Session, analysis_id: int) -> Analysis:
-    analysis = session.get(Analysis, analysis_id)
-    if analysis is None:
-        raise NotFoundError(f"analysis {analysis_id} does not exist", kind="analysis")
-    return analysis
+    return _require(session, Analysis, analysis_id, "analysis")
 
 
 def list_analyses(session: Session, dataset_id: int | None = None, status: str | None = None) -> list[Analysis]:
