@@ -13,7 +13,7 @@ Descriptor-only shapes (imported, no file) are ``meshes`` rows with ``data``, ``
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Any
+from typing import Annotated, Any
 
 from sqlalchemy import (
     JSON,
@@ -53,6 +53,17 @@ def utcnow() -> datetime:
     return datetime.now(UTC)
 
 
+# Columns that recur across tables, declared once (SQLAlchemy 2 ``Annotated`` mappings, copied per column).
+IntPk = Annotated[int, mapped_column(Integer, primary_key=True)]
+CreatedAt = Annotated[datetime, mapped_column(DateTime(timezone=True), default=utcnow)]
+UpdatedAt = Annotated[datetime, mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)]
+
+
+def owner(table: str, **kwargs: Any) -> Any:
+    """The foreign key to the owning row in ``table`` (``<table>.id``): deleting the owner deletes this row."""
+    return mapped_column(ForeignKey(f"{table}.id", ondelete="CASCADE"), **kwargs)
+
+
 class Base(DeclarativeBase):
     metadata = MetaData(naming_convention=NAMING_CONVENTION)
 
@@ -62,9 +73,9 @@ class Dataset(Base):
 
     __tablename__ = "datasets"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     name: Mapped[str] = mapped_column(String(200), unique=True)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
     # bumped by every change to the dataset's shapes or descriptors: caches compare it instead of counting rows
     version: Mapped[int] = mapped_column(BigInteger, default=0, server_default="0")
 
@@ -84,8 +95,8 @@ class Mesh(Base):
         Index("ix_meshes_dataset_status", "dataset_id", "status"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
+    id: Mapped[IntPk]
+    dataset_id: Mapped[int] = owner("datasets")
     name: Mapped[str] = mapped_column(String(500))
     label: Mapped[str | None] = mapped_column(String(200))
     sha256: Mapped[str | None] = mapped_column(String(64))  # null for descriptor-only shapes
@@ -99,8 +110,8 @@ class Mesh(Base):
     error_code: Mapped[str | None] = mapped_column(String(64))
     position: Mapped[int] = mapped_column(Integer)  # upload order within the dataset: the collection order
     attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")  # deliveries of the mesh job
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
+    created_at: Mapped[CreatedAt]
+    updated_at: Mapped[UpdatedAt]
 
     dataset: Mapped[Dataset] = relationship(back_populates="meshes")
     spectra: Mapped[list[Spectrum]] = relationship(
@@ -117,8 +128,8 @@ class Spectrum(Base):
     __tablename__ = "spectra"
     __table_args__ = (UniqueConstraint("mesh_id", "k_max", name="uq_spectra_mesh_kmax"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    mesh_id: Mapped[int] = mapped_column(ForeignKey("meshes.id", ondelete="CASCADE"), index=True)
+    id: Mapped[IntPk]
+    mesh_id: Mapped[int] = owner("meshes", index=True)
     k_max: Mapped[int] = mapped_column(Integer)
     n_vertices: Mapped[int] = mapped_column(Integer)  # eigenvectors shape = (n_vertices, k)
     k: Mapped[int] = mapped_column(Integer)  # number of eigenpairs actually stored (== k_max)
@@ -132,7 +143,7 @@ class Spectrum(Base):
     # eigenpair certificate: max_i ||L phi_i - lambda_i M phi_i|| / lambda_K and max |Phi^T M Phi - I|
     residual: Mapped[float | None] = mapped_column(Float)
     orthonormality: Mapped[float | None] = mapped_column(Float)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
 
     mesh: Mapped[Mesh] = relationship(back_populates="spectra")
 
@@ -150,8 +161,8 @@ class Descriptor(Base):
         Index("ix_descriptors_key", "key"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    mesh_id: Mapped[int] = mapped_column(ForeignKey("meshes.id", ondelete="CASCADE"), index=True)
+    id: Mapped[IntPk]
+    mesh_id: Mapped[int] = owner("meshes", index=True)
     kind: Mapped[str] = mapped_column(String(16))  # HKS | WKS | SIHKS | ShapeDNA | import
     K: Mapped[int | None] = mapped_column(Integer)
     T: Mapped[int | None] = mapped_column(Integer)
@@ -169,16 +180,16 @@ class DescriptorSet(Base):
     __tablename__ = "descriptor_sets"
     __table_args__ = (UniqueConstraint("dataset_id", "name", name="uq_descriptor_sets_dataset_name"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
+    id: Mapped[IntPk]
+    dataset_id: Mapped[int] = owner("datasets")
     name: Mapped[str] = mapped_column(String(128))
     source: Mapped[str] = mapped_column(String(16))  # "import"
     n_shapes: Mapped[int] = mapped_column(Integer)
     n_dims: Mapped[int] = mapped_column(Integer)
     n_scales: Mapped[int] = mapped_column(Integer)
     scales: Mapped[list[int]] = mapped_column(JSONDocument)  # (D,) scale index of each dimension
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, onupdate=utcnow)
+    created_at: Mapped[CreatedAt]
+    updated_at: Mapped[UpdatedAt]
 
 
 class Analysis(Base):
@@ -191,8 +202,8 @@ class Analysis(Base):
         Index("ix_analyses_dataset_status", "dataset_id", "status"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
+    id: Mapped[IntPk]
+    dataset_id: Mapped[int] = owner("datasets")
     parameters: Mapped[dict[str, Any]] = mapped_column(JSONDocument)
     status: Mapped[str] = mapped_column(String(16), default="queued")
     stage: Mapped[str | None] = mapped_column(String(64))
@@ -201,7 +212,7 @@ class Analysis(Base):
     results: Mapped[dict[str, Any] | None] = mapped_column(JSONDocument)
     report: Mapped[str | None] = mapped_column(Text)  # report.md
     error: Mapped[str | None] = mapped_column(Text)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 
@@ -217,8 +228,8 @@ class Figure(Base):
     __tablename__ = "figures"
     __table_args__ = (UniqueConstraint("analysis_id", "name", name="uq_figures_analysis_name"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    analysis_id: Mapped[int] = mapped_column(ForeignKey("analyses.id", ondelete="CASCADE"))
+    id: Mapped[IntPk]
+    analysis_id: Mapped[int] = owner("analyses")
     name: Mapped[str] = mapped_column(String(200))
     png: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)
 
@@ -230,11 +241,11 @@ class ApiKey(Base):
 
     __tablename__ = "api_keys"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    id: Mapped[IntPk]
     name: Mapped[str] = mapped_column(String(200), unique=True)
     key_hash: Mapped[str] = mapped_column(String(64), unique=True)  # sha256 hex of the plaintext key
     prefix: Mapped[str] = mapped_column(String(8))
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 
 
@@ -249,8 +260,8 @@ class AnalysisBlock(Base):
     __tablename__ = "analysis_blocks"
     __table_args__ = (UniqueConstraint("run", "round", "block", name="uq_analysis_blocks_run_round_block"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    analysis_id: Mapped[int | None] = mapped_column(ForeignKey("analyses.id", ondelete="CASCADE"), index=True)
+    id: Mapped[IntPk]
+    analysis_id: Mapped[int | None] = owner("analyses", index=True)
     run: Mapped[str] = mapped_column(String(32))
     round: Mapped[int] = mapped_column(Integer)
     block: Mapped[int] = mapped_column(Integer)
@@ -258,4 +269,4 @@ class AnalysisBlock(Base):
     error: Mapped[str | None] = mapped_column(Text)
     worker: Mapped[str | None] = mapped_column(String(128))
     heartbeat: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))  # input row: the caller is alive
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[CreatedAt]
