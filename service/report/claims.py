@@ -49,6 +49,15 @@ def lookup(results: Mapping[str, Any], path: str) -> Any:
     return node
 
 
+def confidence_part(results: Mapping[str, Any], *keys: str) -> Any:
+    """``results["confidence"][k1][k2]...``, or ``{}`` where a level is missing or null (a lenient :func:`lookup`
+    for the optional parts of the bootstrap section)."""
+    node = results.get("confidence") or {}
+    for key in keys:
+        node = node.get(key) or {}
+    return node
+
+
 def number(results: Mapping[str, Any], path: str) -> float:
     """A finite float at ``path`` (:class:`MissingResult` when absent, not numeric or NaN)."""
     value = lookup(results, path)
@@ -248,7 +257,7 @@ def decide(op: str, threshold: float, lo: float | None, hi: float | None) -> str
 
 def _diff(results: Mapping[str, Any], name: str, label: str | None = None) -> str:
     """One paired difference of the confidence section as text: "label +0.012 [+0.003, +0.020], p = 0.004"."""
-    d = ((results.get("confidence") or {}).get("differences") or {}).get(name)
+    d = confidence_part(results, "differences", name)
     if not d:
         return ""
     return (f"{label or name} {fmt(d.get('estimate'), signed=True)} [{fmt(d.get('lo'), signed=True)}, "
@@ -270,18 +279,19 @@ def _overlap_evidence(results: Mapping[str, Any]) -> str:
     return "; ".join(parts) + ("; interval from resampling classes (class pairs share classes)" if parts else "")
 
 
-def _oscillation_evidence(results: Mapping[str, Any]) -> str:
-    q = (((results.get("confidence") or {}).get("quantities") or {}).get("hard_classes_oscillate") or {})
+def _quantity_evidence(name: str, text: Callable[[Mapping[str, Any]], str]) -> Callable[[Mapping[str, Any]], str]:
+    """Evidence from the bootstrap quantity ``name`` as ``text(quantity)``; "" when the results have none."""
+    return lambda r: text(q) if (q := confidence_part(r, "quantities", name)) else ""
+
+
+def _oscillation_text(q: Mapping[str, Any]) -> str:
     tv = q.get("total_variation") or {}
-    if not q:
-        return ""
     return (f"sign changes per fingerprint, hardest {q.get('hard_sign_changes')} vs easiest "
             f"{q.get('easy_sign_changes')}; total variation hardest - easiest {fmt(tv.get('estimate'), 4)} "
             f"[{fmt(tv.get('lo'), 4)}, {fmt(tv.get('hi'), 4)}]")
 
 
-def _patterns_evidence(results: Mapping[str, Any]) -> str:
-    q = (((results.get("confidence") or {}).get("quantities") or {}).get("distinct_hks_wks_patterns") or {})
+def _patterns_text(q: Mapping[str, Any]) -> str:
     groups = q.get("argmax_group") or {}
     if not groups:
         return ""
@@ -290,7 +300,7 @@ def _patterns_evidence(results: Mapping[str, Any]) -> str:
 
 
 def _holm_evidence(results: Mapping[str, Any]) -> str:
-    sig = (results.get("confidence") or {}).get("saliency_significance") or {}
+    sig = confidence_part(results, "saliency_significance")
     return "; ".join(f"{d}: {v['above']} of {v['n_scales']} scales significantly > 0, {v['below']} < 0 (Holm)"
                      for d, v in sig.items())
 
@@ -343,10 +353,10 @@ CLAIMS: Sequence[_Claim] = (
     _Claim("hard_classes_oscillate", "Hard categories exhibit unstable, oscillating scale dependence (easy ones "
            "flat).", "qualitative (Fig. 4: bird2, dino ske oscillate; flamingo, two balls flat)",
            "mean sign changes along the WKS fingerprint, 5 hardest - 5 easiest classes", ">", 0.0,
-           evidence=_oscillation_evidence),
+           evidence=_quantity_evidence("hard_classes_oscillate", _oscillation_text)),
     _Claim("distinct_hks_wks_patterns", "HKS and WKS exhibit distinct scale dependence.",
            "qualitative (Fig. 3)", "Spearman rho between the HKS and WKS saliency curves over scale position", "<",
-           DISTINCT_RHO, evidence=_patterns_evidence),
+           DISTINCT_RHO, evidence=_quantity_evidence("distinct_hks_wks_patterns", _patterns_text)),
     _Claim("wks_low_energy", "WKS concentrates its discriminative power at low energy scales.",
            "qualitative (Fig. 3, Discussion)", "share of the positive WKS saliency in the first third of the scales",
            ">", CONCENTRATED_SHARE, evidence=_diffs("WKS mean saliency short", "WKS mean saliency long")),
@@ -387,7 +397,7 @@ CLAIM_IDS = tuple(c.key for c in CLAIMS)
 def evaluate_claims(results: Mapping[str, Any]) -> list[Verdict]:
     """Every claim of :data:`CLAIMS` decided on ``results["confidence"]``; NOT EVALUATED when it lacks the
     claim's quantity (e.g. results written before the bootstrap, or a descriptor set the analysis did not have)."""
-    quantities = ((results.get("confidence") or {}).get("quantities") or {}) if isinstance(results, Mapping) else {}
+    quantities = confidence_part(results, "quantities") if isinstance(results, Mapping) else {}
     out = []
     for c in CLAIMS:
         q = quantities.get(c.key)

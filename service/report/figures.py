@@ -21,7 +21,15 @@ from matplotlib.figure import Figure
 
 from service.errors import ScaleScopeError
 from service.report import paper
-from service.report.claims import MissingResult, group_slices, lookup, number, retrieval_number, vector
+from service.report.claims import (
+    MissingResult,
+    confidence_part,
+    group_slices,
+    lookup,
+    number,
+    retrieval_number,
+    vector,
+)
 
 DPI = 130
 STYLE = {
@@ -167,7 +175,7 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
         ax_a.axvspan(sl.start - 0.5, sl.stop - 0.5, color=GROUP_SHADES[name], zorder=0)
         ax_a.text((sl.start + sl.stop - 1) / 2, 1.0, name, transform=ax_a.get_xaxis_transform(), ha="center",
                   va="bottom", fontsize=9, color="0.35")
-    bands = ((results.get("confidence") or {}).get("saliency") or {})
+    bands = confidence_part(results, "saliency")
     for k, (desc, s) in enumerate(saliency.items()):
         band = bands.get(desc) or {}
         lo, hi = band.get("lo"), band.get("hi")

@@ -251,7 +251,7 @@ def table1_sensitivity(results: Mapping[str, Any]) -> list[str]:
 
 # ---- Table 2: retrieval -----------------------------------------------------------------------------------------
 def _retrieval_ci(results: Mapping[str, Any], method: str) -> Mapping[str, Any]:
-    table_ci = (results.get("confidence") or {}).get("retrieval") or {}
+    table_ci = claims_mod.confidence_part(results, "retrieval")
     wanted = "".join(str(method).split()).lower()
     for key, value in table_ci.items():
         if "".join(str(key).split()).lower() == wanted and isinstance(value, Mapping):
