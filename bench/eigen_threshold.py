@@ -15,9 +15,6 @@ Writes bench/results/eigen_threshold.json and prints the crossover per K.
 
 from __future__ import annotations
 
-import json
-import os
-import platform
 import statistics
 import sys
 import time
@@ -27,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.meshgen import torus  # noqa: E402
+from bench.record import machine, write_result  # noqa: E402
 from service.mesh import Mesh  # noqa: E402
 from service.spectrum import _best_sparse, compute_spectrum  # noqa: E402
 
@@ -64,15 +62,11 @@ def main() -> None:
         crossover[k] = max(dense_wins) if dense_wins else None
         print(f"K={k}: dense is faster up to n={crossover[k]}")
     out = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "cpus": os.cpu_count(), "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS")},
+        "machine": machine(),
         "sparse_solver": sparse, "repeats": REPEATS, "rows": rows,
         "dense_faster_up_to": {str(k): v for k, v in crossover.items()},
     }
-    path = ROOT / "bench" / "results" / "eigen_threshold.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
-    print(f"wrote {path}")
+    write_result("eigen_threshold", out)
 
 
 if __name__ == "__main__":
