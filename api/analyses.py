@@ -10,7 +10,7 @@ from flask import Response, json
 from api import jobs, schemas
 from api.caching import etag_of, immutable
 from api.datasets import require_dataset
-from api.openapi import BEARER, Blueprint, error_responses
+from api.openapi import BEARER, Blueprint, error_responses, get
 from api.problems import Problem
 from api.serialize import analysis_doc
 from api.state import db, key_required, settings
@@ -75,25 +75,19 @@ def start_analysis(body, dataset_id: int):
 
 def _require_descriptors(session, dataset_id: int, names: list[str]) -> None:
     """422 naming the imported descriptors the dataset does not have (built-in families are always there)."""
-    from sqlalchemy import select
-
     from service.descriptor_files import RESERVED_NAMES
-    from service.storage.models import DescriptorSet
 
     imported = [n for n in names if n not in RESERVED_NAMES]
     if not imported:
         return
-    have = set(session.scalars(select(DescriptorSet.name).where(DescriptorSet.dataset_id == dataset_id,
-                                                                DescriptorSet.name.in_(imported))))
+    have = repo.descriptor_set_names(session, dataset_id, imported)
     missing = [n for n in imported if n not in have]
     if missing:
         raise Problem(422, f"dataset {dataset_id} has no descriptor {', '.join(map(repr, missing))}; it has HKS, "
                            f"WKS{''.join(', ' + n for n in sorted(have))}", code="descriptor_not_found")
 
 
-@blp.route("/api/v1/analyses/<id:analysis_id>", methods=["GET"])
-@blp.response(200, schemas.Analysis)
-@error_responses(blp, 404)
+@get(blp, "/api/v1/analyses/<id:analysis_id>", schemas.Analysis, errors=(404,))
 def show_analysis(analysis_id: int):
     """Status (queued, running, done, failed), stage, progress 0-1, timings, error, figure names."""
     with db() as session:
@@ -101,9 +95,8 @@ def show_analysis(analysis_id: int):
         return analysis_doc(analysis, repo.figure_names(session, analysis_id))
 
 
-@blp.route("/api/v1/analyses/<id:analysis_id>/results", methods=["GET"])
-@blp.response(200, schemas.AnalysisResults, description="the whole results document")
-@error_responses(blp, 404, 409)
+@get(blp, "/api/v1/analyses/<id:analysis_id>/results", schemas.AnalysisResults, errors=(404, 409),
+     description="the whole results document")
 def analysis_results(analysis_id: int):
     """The results document: saliency, scale_groups, fingerprints, overlap, retrieval, robustness, ..."""
     with db() as session:
@@ -113,9 +106,8 @@ def analysis_results(analysis_id: int):
     return immutable(Response(body, mimetype="application/json"), etag_of("results", body))
 
 
-@blp.route("/api/v1/analyses/<id:analysis_id>/report", methods=["GET"])
-@blp.response(200, description="report.md", content_type="text/markdown")
-@error_responses(blp, 404, 409)
+@get(blp, "/api/v1/analyses/<id:analysis_id>/report", errors=(404, 409),
+     description="report.md", content_type="text/markdown")
 def analysis_report(analysis_id: int):
     """The report as Markdown (figures are referenced as `figures/<name>.png`)."""
     with db() as session:
@@ -125,9 +117,8 @@ def analysis_report(analysis_id: int):
     return immutable(Response(report, mimetype="text/markdown"), etag_of("report.md", report))
 
 
-@blp.route("/api/v1/analyses/<id:analysis_id>/figures/<string:name>.png", methods=["GET"])
-@blp.response(200, description="the figure", content_type="image/png")
-@error_responses(blp, 404, 409)
+@get(blp, "/api/v1/analyses/<id:analysis_id>/figures/<string:name>.png", errors=(404, 409),
+     description="the figure", content_type="image/png")
 def analysis_figure(analysis_id: int, name: str):
     """One figure of the report as PNG (names in the analysis document's `figures`)."""
     with db() as session:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from api import schemas
-from api.openapi import BEARER, Blueprint, error_responses
+from api.openapi import BEARER, Blueprint, error_responses, get
 from api.paging import keyset_links
 from api.serialize import dataset_doc
 from api.state import db, key_required
@@ -29,9 +29,7 @@ def create_dataset(body):
     return doc, 201, {"Location": f"/api/v1/datasets/{doc['id']}"}
 
 
-@blp.route("/api/v1/datasets", methods=["GET"])
-@blp.arguments(schemas.DatasetListQuery, location="query")
-@blp.response(200, schemas.DatasetList)
+@get(blp, "/api/v1/datasets", schemas.DatasetList, query=schemas.DatasetListQuery)
 def list_datasets(args):
     """Datasets by id with their mesh counts by status: every one, or keyset pages with `limit` (and `after`);
     `name` selects one by name. Keyset pages answer with an RFC 8288 `Link` header to the next page."""
@@ -49,9 +47,7 @@ def list_datasets(args):
     return {"items": items, "next_after": next_after}, 200, keyset_links(next_after, limit)
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>", methods=["GET"])
-@blp.response(200, schemas.Dataset)
-@error_responses(blp, 404)
+@get(blp, "/api/v1/datasets/<id:dataset_id>", schemas.Dataset, errors=(404,))
 def show_dataset(dataset_id: int):
     """One dataset with its mesh counts by status (queued, computing, done, failed, total)."""
     with db() as session:

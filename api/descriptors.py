@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from api import schemas
 from api.datasets import require_dataset
-from api.openapi import BEARER, Blueprint, error_responses
+from api.openapi import BEARER, Blueprint, error_responses, get
 from api.state import db, key_required, rate_limit_uploads, settings
 from service.descriptor_files import check_set_name, read_descriptor_file
 from service.storage import repository as repo
@@ -51,9 +51,7 @@ def import_descriptors(form, dataset_id: int):
     return doc, 201, {"Location": f"/api/v1/datasets/{dataset_id}/descriptors"}
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>/descriptors", methods=["GET"])
-@blp.response(200, schemas.DescriptorSetList)
-@error_responses(blp, 404)
+@get(blp, "/api/v1/datasets/<id:dataset_id>/descriptors", schemas.DescriptorSetList, errors=(404,))
 def list_descriptors(dataset_id: int):
     """The dataset's imported descriptor sets: name, N shapes, D dimensions, S scales, scale map, source."""
     with db() as session:

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from flask import current_app
-from sqlalchemy import text
 
 from api import schemas
 from api.openapi import Blueprint
 from api.state import settings, state
+from service.storage import repository as repo
 
 blp = Blueprint("health", __name__, description="Liveness and readiness probes")
 
@@ -22,7 +22,7 @@ def healthz():
 def _check_database() -> str:
     try:
         with state().sessions() as session:
-            session.execute(text("SELECT 1")).scalar_one()
+            repo.ping(session)
         return "ok"
     except Exception as exc:  # any failure means not ready; say which
         current_app.logger.warning("readiness: database: %s", exc)

@@ -8,12 +8,11 @@ import logging
 import re
 
 from flask import send_file
-from sqlalchemy import select
 
 from api import jobs, schemas
 from api.caching import etag_of, immutable
 from api.datasets import require_dataset
-from api.openapi import BEARER, Blueprint, error_responses
+from api.openapi import BEARER, Blueprint, error_responses, get
 from api.paging import keyset_links, page_links
 from api.problems import Problem
 from api.serialize import mesh_doc
@@ -22,7 +21,6 @@ from service.errors import MeshError
 from service.mesh import SUPPORTED_FORMATS, load_mesh
 from service.pipeline import descriptor_grid, required_k_max
 from service.storage import repository as repo
-from service.storage.models import Mesh
 
 blp = Blueprint("meshes", __name__, description="Upload meshes, follow their computation, nearest shapes")
 log = logging.getLogger("api.meshes")
@@ -124,10 +122,7 @@ def upload_meshes(form, dataset_id: int):
     return {"id": ids[0], "meshes": docs}, 202, {"Location": f"/api/v1/meshes/{ids[0]}"}
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>/meshes", methods=["GET"])
-@blp.arguments(schemas.MeshListQuery, location="query")
-@blp.response(200, schemas.MeshPage)
-@error_responses(blp, 404)
+@get(blp, "/api/v1/datasets/<id:dataset_id>/meshes", schemas.MeshPage, query=schemas.MeshListQuery, errors=(404,))
 def list_meshes(args, dataset_id: int):
     """The meshes of a dataset in upload order, filtered by `class`, `status`, `name` and `sha256`.
 
@@ -160,9 +155,7 @@ def list_meshes(args, dataset_id: int):
             page_links(page, per_page, total))
 
 
-@blp.route("/api/v1/meshes/<id:mesh_id>", methods=["GET"])
-@blp.response(200, schemas.Mesh)
-@error_responses(blp, 404)
+@get(blp, "/api/v1/meshes/<id:mesh_id>", schemas.Mesh, errors=(404,))
 def show_mesh(mesh_id: int):
     """Status, error, vertex/face counts, area, the eigenvalue summary and the stored descriptor keys."""
     with db() as session:
@@ -184,17 +177,12 @@ def delete_mesh(mesh_id: int):
     return ""
 
 
-@blp.route("/api/v1/meshes/<id:mesh_id>/file", methods=["GET"])
-@blp.response(200, description="the original file, byte for byte",
-              content_type="application/octet-stream")
-@error_responses(blp, 404)
+@get(blp, "/api/v1/meshes/<id:mesh_id>/file", errors=(404,),
+     description="the original file, byte for byte", content_type="application/octet-stream")
 def download_mesh(mesh_id: int):
     """The uploaded file exactly as stored (404 `no_mesh_file` for a descriptor-only shape)."""
     with db() as session:
-        row = session.execute(select(Mesh.data, Mesh.format, Mesh.name, Mesh.sha256)
-                              .where(Mesh.id == mesh_id)).one_or_none()
-        if row is None:
-            raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
+        row = repo.mesh_file(session, mesh_id)  # 404 mesh_not_found through the core error handler
         if row.data is None:
             raise Problem(404, f"shape {mesh_id} ({row.name!r}) is descriptor-only: it was imported with a "
                                "descriptor matrix and has no mesh file", code="no_mesh_file")

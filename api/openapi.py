@@ -66,6 +66,20 @@ def error_responses(blp: Blueprint, *statuses: int):
     return decorator
 
 
+def get(blp: Blueprint, path: str, schema=None, *, query=None, errors: tuple[int, ...] = (), **response):
+    """A read endpoint: ``GET path``, its ``query`` arguments (a schema, if any), the 200 response (``schema``, or
+    ``description``/``content_type`` in ``response``) and the documented ``errors`` statuses, in the order
+    flask-smorest needs them (the same as stacking ``route``, ``arguments``, ``response``, ``error_responses``)."""
+
+    def decorator(func):
+        func = blp.response(200, schema, **response)(error_responses(blp, *errors)(func))
+        if query is not None:
+            func = blp.arguments(query, location="query")(func)
+        return blp.route(path, methods=["GET"])(func)
+
+    return decorator
+
+
 MAX_ID = 2**31 - 1  # PostgreSQL integer: a larger id in a path is a 404, never a database error
 
 

@@ -19,11 +19,10 @@ from collections import OrderedDict
 
 import numpy as np
 from flask import Response, current_app, json, request
-from sqlalchemy import select
 
 from api import schemas
 from api.caching import etag_of, immutable
-from api.openapi import Blueprint, error_responses
+from api.openapi import Blueprint, error_responses, get
 from api.problems import Problem
 from api.state import db, settings
 from service import descriptors
@@ -31,7 +30,6 @@ from service.descriptors import DescriptorParams
 from service.errors import MeshError
 from service.mesh import load_mesh
 from service.storage import repository as repo
-from service.storage.models import Mesh
 
 blp = Blueprint("mesh views", __name__, description="Per-vertex signatures, geometry and thumbnails of meshes")
 
@@ -73,17 +71,9 @@ def _caches() -> dict[str, LRU]:
     return caches
 
 
-def _mesh_row(session, mesh_id: int):
-    row = session.execute(select(Mesh.id, Mesh.name, Mesh.status, Mesh.sha256, Mesh.format)
-                          .where(Mesh.id == mesh_id)).one_or_none()
-    if row is None:
-        raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
-    return row
-
-
 def _parsed_mesh(session, mesh_id: int):
     """The stored file parsed as the workers parse it (``compute_mesh``: no repair), or a problem."""
-    row = session.execute(select(Mesh.data, Mesh.format, Mesh.name).where(Mesh.id == mesh_id)).one()
+    row = repo.mesh_file(session, mesh_id)
     if row.data is None:
         raise Problem(404, f"mesh {mesh_id} is a descriptor-only shape: it has no geometry", code="no_mesh_file")
     cfg = settings()
@@ -142,7 +132,7 @@ def mesh_signature(args, mesh_id: int):
         raise Problem(400, f"scale={scale}: the descriptor has T={params.T} scales (0 to {params.T - 1})",
                       code="invalid_scale")
     with db() as session:
-        mesh = _mesh_row(session, mesh_id)
+        mesh = repo.mesh_header(session, mesh_id)
         cache = _caches()["signature"]
         cache_key = (mesh_id, mesh.sha256, params.key)
         hit = cache.get(cache_key)
@@ -173,14 +163,13 @@ def mesh_signature(args, mesh_id: int):
     return immutable(Response(json.dumps(doc), mimetype="application/json"), etag + "j")
 
 
-@blp.route("/api/v1/meshes/<id:mesh_id>/geometry", methods=["GET"])
-@blp.response(200, description="little-endian: uint32 n, uint32 m, n x 3 float32 vertices, m x 3 uint32 faces",
-              content_type="application/octet-stream")
-@error_responses(blp, 404, 409)
+@get(blp, "/api/v1/meshes/<id:mesh_id>/geometry", errors=(404, 409),
+     description="little-endian: uint32 n, uint32 m, n x 3 float32 vertices, m x 3 uint32 faces",
+     content_type="application/octet-stream")
 def mesh_geometry(mesh_id: int):
     """Vertices and faces of the stored file as parsed for its spectrum (the signature's vertex order)."""
     with db() as session:
-        row = _mesh_row(session, mesh_id)
+        row = repo.mesh_header(session, mesh_id)
         mesh = _parsed_mesh(session, mesh_id)
     body = (struct.pack("<II", mesh.n_vertices, mesh.n_faces)
             + np.ascontiguousarray(mesh.vertices, dtype="<f4").tobytes()
@@ -204,13 +193,12 @@ def render_thumbnail(vertices: np.ndarray, faces: np.ndarray, pixels: int = THUM
     return buffer.getvalue()
 
 
-@blp.route("/api/v1/meshes/<id:mesh_id>/thumbnail.png", methods=["GET"])
-@blp.response(200, description="a small PNG render of the mesh", content_type="image/png")
-@error_responses(blp, 404, 409)
+@get(blp, "/api/v1/meshes/<id:mesh_id>/thumbnail.png", errors=(404, 409),
+     description="a small PNG render of the mesh", content_type="image/png")
 def mesh_thumbnail(mesh_id: int):
     """A thumbnail of the mesh, rendered on the server the first time it is asked for and kept."""
     with db() as session:
-        row = _mesh_row(session, mesh_id)
+        row = repo.mesh_header(session, mesh_id)
         cache = _caches()["thumbnail"]
         key = (mesh_id, row.sha256)
         png = cache.get(key)

@@ -60,3 +60,53 @@ def test_the_rule_sees_a_forbidden_import(tmp_path):
     bad = tmp_path / "x.py"
     bad.write_text("def f():\n    from workers.dispatch import submit_meshes\n    import api.state\n")
     assert {top for top, _ in imported_packages(bad)} == {"workers", "api"}
+
+
+# The repository (service/storage/repository.py) is the only database code: the shells hold sessions (the unit of
+# work of a request or a command) but build no statements and query through no session method of their own.
+SHELLS = ("api", "cli")
+ALLOWED_SQLALCHEMY = {"sqlalchemy.orm": {"Session", "sessionmaker"}, "sqlalchemy.exc": None}  # None: any name
+SESSION_QUERIES = {"execute", "scalar", "scalars", "get", "add", "add_all", "delete", "merge", "query"}
+# api/neighbors.py queries descriptor sets and analyses itself; it belongs to another change in flight. Remove it
+# here when its queries move into the repository (test_database_exemptions_are_still_needed says when).
+DATABASE_EXEMPT = {"api/neighbors.py"}
+
+
+def database_code(path: Path) -> list[str]:
+    """``line: what`` for every SQLAlchemy statement import and every query through a ``session`` in ``path``."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            out += [f"{node.lineno}: import {a.name}" for a in node.names if a.name.split(".")[0] == "sqlalchemy"]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").split(".")[0] == "sqlalchemy":
+            allowed = ALLOWED_SQLALCHEMY.get(node.module, set())
+            out += [f"{node.lineno}: from {node.module} import {a.name}" for a in node.names
+                    if allowed is not None and a.name not in allowed]
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr in SESSION_QUERIES
+              and isinstance(node.func.value, ast.Name) and node.func.value.id == "session"):
+            out.append(f"{node.lineno}: session.{node.func.attr}(...)")
+    return out
+
+
+def shell_files() -> list[Path]:
+    return [p for shell in SHELLS for p in sorted((REPO / shell).rglob("*.py"))]
+
+
+def test_the_repository_is_the_only_database_code():
+    found = [f"{p.relative_to(REPO)}:{what}" for p in shell_files()
+             if p.relative_to(REPO).as_posix() not in DATABASE_EXEMPT for what in database_code(p)]
+    assert not found, "move these queries into service/storage/repository.py:\n" + "\n".join(found)
+
+
+def test_database_exemptions_are_still_needed():
+    assert all(database_code(REPO / name) for name in DATABASE_EXEMPT), "an exempt file is clean: drop it"
+
+
+def test_the_database_rule_sees_queries(tmp_path):
+    bad = tmp_path / "x.py"
+    bad.write_text("from sqlalchemy import select, func\nfrom sqlalchemy.orm import Session, aliased\n"
+                   "from sqlalchemy.exc import IntegrityError\nimport sqlalchemy.sql\n"
+                   "def f(session):\n    session.flush()\n    return session.scalar(select(func.count()))\n")
+    assert [line.split(": ", 1)[1] for line in database_code(bad)] == [
+        "from sqlalchemy import select", "from sqlalchemy import func", "from sqlalchemy.orm import aliased",
+        "import sqlalchemy.sql", "session.scalar(...)"]

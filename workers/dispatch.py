@@ -16,7 +16,6 @@ from tqdm import tqdm
 from service.config import Settings, get_settings
 from service.storage import repository as repo
 from service.storage.db import session_scope
-from service.storage.models import Analysis, Mesh
 
 POLL_SECONDS = 0.5
 
@@ -105,15 +104,13 @@ def _mark_queued(ids: list[int], settings: Settings, *, attempts: int = 6) -> No
 def wait_for_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, progress: bool = True,
                     timeout: float | None = None) -> dict[int, str]:
     """Poll the database until no given mesh is queued/computing; ``{id: status}``. TimeoutError on timeout."""
-    from sqlalchemy import select
-
     settings = settings or get_settings()
     ids = list(mesh_ids)
     deadline = None if timeout is None else time.monotonic() + timeout
     with tqdm(total=len(ids), desc="meshes", unit="mesh", disable=not progress) as bar:
         while True:
             with session_scope(settings) as session:
-                statuses = dict(session.execute(select(Mesh.id, Mesh.status).where(Mesh.id.in_(ids))).all())
+                statuses = repo.mesh_statuses(session, ids)
             finished = sum(s in ("done", "failed") for s in statuses.values())
             bar.update(finished - bar.n)
             if finished == len(statuses):
@@ -141,7 +138,7 @@ def submit_analysis(analysis_id: int, *, settings: Settings | None = None, wait:
     with tqdm(total=100, desc="analysis", unit="%", disable=not progress) as bar:
         while True:
             with session_scope(settings) as session:
-                analysis = session.get(Analysis, analysis_id)
+                analysis = repo.get_analysis(session, analysis_id)
                 status, stage, fraction, error = analysis.status, analysis.stage, analysis.progress, analysis.error
             bar.set_description(f"analysis: {stage or status}")
             bar.update(int(round(100 * (fraction or 0.0))) - bar.n)

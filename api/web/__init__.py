@@ -19,14 +19,13 @@ import math
 
 import numpy as np
 from flask import Blueprint, Response, abort, render_template, request, url_for
-from sqlalchemy import func, select
 
 from api.caching import etag_of, immutable
 from api.state import current_caller, db, settings
 from service import descriptors
 from service.report.html import figure_name, report_body_html, standalone_html
 from service.storage import repository as repo
-from service.storage.models import MESH_STATUSES, Analysis, Dataset, Mesh, Spectrum
+from service.storage.models import MESH_STATUSES
 
 bp = Blueprint("web", __name__, template_folder="templates", static_folder="static",
                static_url_path="/assets")
@@ -34,8 +33,6 @@ bp = Blueprint("web", __name__, template_folder="templates", static_folder="stat
 CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data: blob:; "
        "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'; form-action 'self'")
 PER_PAGE = 50
-ANALYSIS_COLUMNS = (Analysis.id, Analysis.dataset_id, Analysis.status, Analysis.stage, Analysis.progress,
-                    Analysis.parameters, Analysis.error, Analysis.created_at, Analysis.finished_at)
 
 
 @bp.after_request
@@ -71,35 +68,23 @@ def _num(value, digits: int = 3) -> str:
     return "n/a" if not math.isfinite(x) else f"{x:.{digits}f}"
 
 
-def _analysis_rows(session, dataset_id: int | None = None, status: str | None = None) -> list:
-    query = select(*ANALYSIS_COLUMNS).order_by(Analysis.id.desc())
-    if dataset_id is not None:
-        query = query.where(Analysis.dataset_id == dataset_id)
-    if status is not None:
-        query = query.where(Analysis.status == status)
-    return list(session.execute(query))
-
-
-def _page_of(session, model, row_id: int):
-    """``(row, its dataset, {dataset id: name}, finished analyses)`` for the page of one analysis or mesh (404 when
-    there is no such row)."""
-    row = session.get(model, row_id)
+def _page_of(session, get, row_id: int):
+    """``(row, its dataset, {dataset id: name}, finished analyses)`` for the page of one analysis or mesh (``get``:
+    the repository's getter; 404 when there is no such row)."""
+    row = get(session, row_id)
     if row is None:
         abort(404)
-    return row, session.get(Dataset, row.dataset_id), _dataset_names(session), _analysis_rows(session, status="done")
-
-
-def _dataset_names(session) -> dict[int, str]:
-    return dict(session.execute(select(Dataset.id, Dataset.name)).all())
+    return (row, repo.get_dataset_by_id(session, row.dataset_id), repo.dataset_names(session),
+            repo.analysis_summaries(session, status="done"))
 
 
 @bp.route("/")
 def index():
     with db() as session:
-        datasets = list(session.scalars(select(Dataset).order_by(Dataset.id)))
+        datasets = repo.list_datasets(session, by_id=True)
         counts = repo.status_counts(session, [d.id for d in datasets])
         analyses: dict[int, list] = {d.id: [] for d in datasets}
-        for row in _analysis_rows(session):
+        for row in repo.analysis_summaries(session):
             analyses.setdefault(row.dataset_id, []).append(row)
         items = [{"id": d.id, "name": d.name, "created_at": d.created_at, "counts": counts[d.id],
                   "analyses": analyses.get(d.id, [])} for d in datasets]
@@ -114,16 +99,14 @@ def dataset_page(dataset_id: int):
         status = None
     page = max(1, min(request.args.get("page", 1, type=int) or 1, 1_000_000))
     with db() as session:
-        dataset = session.get(Dataset, dataset_id)
+        dataset = repo.get_dataset_by_id(session, dataset_id)
         if dataset is None:
             abort(404)
         counts = repo.status_counts(session, [dataset_id])[dataset_id]
         meshes, total = repo.list_meshes(session, dataset_id=dataset_id, status=status, label=label,
                                          offset=(page - 1) * PER_PAGE, limit=PER_PAGE)
-        classes = [c for (c,) in session.execute(
-            select(Mesh.label).where(Mesh.dataset_id == dataset_id, Mesh.label.is_not(None))
-            .group_by(Mesh.label).order_by(Mesh.label))]
-        analyses = _analysis_rows(session, dataset_id)
+        classes = repo.class_labels(session, dataset_id)
+        analyses = repo.analysis_summaries(session, dataset_id)
         info = {"id": dataset.id, "name": dataset.name, "created_at": dataset.created_at}
         rows = [{"id": m.id, "name": m.name, "label": m.label, "status": m.status, "error": m.error,
                  "n_vertices": m.n_vertices, "n_faces": m.n_faces, "position": m.position} for m in meshes]
@@ -142,7 +125,7 @@ def _retrieval_rows(results: dict) -> list[tuple[str, dict]]:
 def analysis_page(analysis_id: int):
     compare_id = request.args.get("compare", type=int)
     with db() as session:
-        analysis, dataset, names, done = _page_of(session, Analysis, analysis_id)
+        analysis, dataset, names, done = _page_of(session, repo.get_analysis, analysis_id)
         done = [r for r in done if r.id != analysis_id]
         figures = repo.figure_names(session, analysis_id)
         body = None
@@ -156,7 +139,7 @@ def analysis_page(analysis_id: int):
             body = report_body_html(analysis.report or "", resolve)
         other = None
         if compare_id is not None and analysis.status == "done":
-            row = session.get(Analysis, compare_id)
+            row = repo.get_analysis(session, compare_id)
             if row is not None and row.status == "done" and row.id != analysis_id:
                 other = {"id": row.id, "dataset": names.get(row.dataset_id), "parameters": row.parameters,
                          "retrieval": dict(_retrieval_rows(row.results))}
@@ -205,7 +188,7 @@ def compare_saliency_png(a: tuple[str, dict], b: tuple[str, dict]) -> bytes:
 @bp.route("/analyses/<id:analysis_id>/compare/<id:other_id>/saliency.png")
 def compare_png(analysis_id: int, other_id: int):
     with db() as session:
-        rows = {r.id: r for r in session.scalars(select(Analysis).where(Analysis.id.in_([analysis_id, other_id])))}
+        rows = repo.analyses_by_id(session, [analysis_id, other_id])
         if len(rows) != 2 or any(r.status != "done" for r in rows.values()):
             abort(404)
         a, b = rows[analysis_id], rows[other_id]
@@ -219,7 +202,7 @@ def compare_png(analysis_id: int, other_id: int):
 def analysis_report_html(analysis_id: int):
     """The self-contained report (figures embedded), the same file ``scalescope analyze --out`` writes."""
     with db() as session:
-        analysis = session.get(Analysis, analysis_id)
+        analysis = repo.get_analysis(session, analysis_id)
         if analysis is None or analysis.status != "done":
             abort(404)
         figures = {name: repo.figure_png(session, analysis_id, name)
@@ -234,9 +217,9 @@ def analysis_report_html(analysis_id: int):
 def mesh_page(mesh_id: int):
     cfg = settings()
     with db() as session:
-        mesh, dataset, names, analyses = _page_of(session, Mesh, mesh_id)
+        mesh, dataset, names, analyses = _page_of(session, repo.get_mesh, mesh_id)
         analyses = [r for r in analyses if (r.parameters or {}).get("T", cfg.t) == cfg.t]
-        n_spectra = session.scalar(select(func.count()).select_from(Spectrum).where(Spectrum.mesh_id == mesh_id))
+        n_spectra = repo.spectrum_count(session, mesh_id)
         info = {"id": mesh.id, "name": mesh.name, "label": mesh.label, "status": mesh.status, "error": mesh.error,
                 "n_vertices": mesh.n_vertices, "n_faces": mesh.n_faces, "area": mesh.area, "format": mesh.format,
                 "dataset_id": mesh.dataset_id, "dataset": dataset.name if dataset else "",

@@ -43,6 +43,11 @@ def sha256_hex(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def ping(session: Session) -> None:
+    """One round trip to the database (readiness); raises whatever the driver raises when it is not there."""
+    session.execute(text("SELECT 1")).scalar_one()
+
+
 # ---------------------------------------------------------------- datasets
 
 
@@ -113,6 +118,15 @@ def list_datasets(session: Session, *, name: str | None = None, after: int | Non
     if limit is not None:
         query = query.limit(limit)
     return list(session.scalars(query))
+
+
+def get_dataset_by_id(session: Session, dataset_id: int) -> Dataset | None:
+    return session.get(Dataset, dataset_id)
+
+
+def dataset_names(session: Session) -> dict[int, str]:
+    """``{dataset id: name}`` of every dataset."""
+    return dict(session.execute(select(Dataset.id, Dataset.name)).all())
 
 
 def dataset_status_counts(session: Session, dataset_id: int) -> dict[str, int]:
@@ -226,6 +240,50 @@ def get_mesh(session: Session, mesh_id: int) -> Mesh | None:
 
 def require_mesh(session: Session, mesh_id: int) -> Mesh:
     return _require(session, Mesh, mesh_id, "mesh")
+
+
+class MeshHeader(NamedTuple):
+    id: int
+    name: str
+    status: str
+    sha256: str | None
+    format: str | None
+
+
+class MeshFile(NamedTuple):
+    data: bytes | None  # None for a descriptor-only shape
+    format: str | None
+    name: str
+    sha256: str | None
+
+
+def mesh_header(session: Session, mesh_id: int) -> MeshHeader:
+    """Identity, status and content hash of a mesh without its file; ``mesh_not_found`` if there is none."""
+    row = session.execute(select(Mesh.id, Mesh.name, Mesh.status, Mesh.sha256, Mesh.format)
+                          .where(Mesh.id == mesh_id)).one_or_none()
+    if row is None:
+        raise NotFoundError(f"mesh {mesh_id} does not exist", kind="mesh")
+    return MeshHeader(*row)
+
+
+def mesh_file(session: Session, mesh_id: int) -> MeshFile:
+    """The stored file of a mesh (``data`` None for a descriptor-only shape); ``mesh_not_found`` if there is none."""
+    row = session.execute(select(Mesh.data, Mesh.format, Mesh.name, Mesh.sha256)
+                          .where(Mesh.id == mesh_id)).one_or_none()
+    if row is None:
+        raise NotFoundError(f"mesh {mesh_id} does not exist", kind="mesh")
+    return MeshFile(*row)
+
+
+def mesh_statuses(session: Session, mesh_ids: Sequence[int]) -> dict[int, str]:
+    """``{mesh id: status}`` of the given meshes that exist."""
+    return dict(session.execute(select(Mesh.id, Mesh.status).where(Mesh.id.in_(list(mesh_ids)))).all())
+
+
+def class_labels(session: Session, dataset_id: int) -> list[str]:
+    """The distinct class labels of a dataset's meshes, sorted."""
+    return list(session.scalars(select(Mesh.label).where(Mesh.dataset_id == dataset_id, Mesh.label.is_not(None))
+                                .group_by(Mesh.label).order_by(Mesh.label)))
 
 
 def _mesh_filters(dataset_id: int | None, status: str | None, label: str | None, name: str | None,
@@ -388,6 +446,11 @@ def has_spectrum(session: Session, mesh_id: int, k_max: int) -> bool:
     ) > 0
 
 
+def spectrum_count(session: Session, mesh_id: int) -> int:
+    """How many spectra (any k_max) a mesh has stored."""
+    return session.scalar(select(func.count()).select_from(Spectrum).where(Spectrum.mesh_id == mesh_id)) or 0
+
+
 def load_spectrum(session: Session, mesh_id: int, k_max: int | None = None):
     """The stored spectrum as a ``service.spectrum.Spectrum`` (eigenvectors back to float64).
 
@@ -533,6 +596,25 @@ def list_analyses(session: Session, dataset_id: int | None = None, status: str |
     if status is not None:
         query = query.where(Analysis.status == status)
     return list(session.scalars(query))
+
+
+ANALYSIS_SUMMARY_COLUMNS = (Analysis.id, Analysis.dataset_id, Analysis.status, Analysis.stage, Analysis.progress,
+                            Analysis.parameters, Analysis.error, Analysis.created_at, Analysis.finished_at)
+
+
+def analysis_summaries(session: Session, dataset_id: int | None = None, status: str | None = None) -> list[Any]:
+    """Rows of :data:`ANALYSIS_SUMMARY_COLUMNS` (no results document, no report), newest first."""
+    query = select(*ANALYSIS_SUMMARY_COLUMNS).order_by(Analysis.id.desc())
+    if dataset_id is not None:
+        query = query.where(Analysis.dataset_id == dataset_id)
+    if status is not None:
+        query = query.where(Analysis.status == status)
+    return list(session.execute(query))
+
+
+def analyses_by_id(session: Session, analysis_ids: Sequence[int]) -> dict[int, Analysis]:
+    """``{id: analysis}`` of the given analyses that exist."""
+    return {a.id: a for a in session.scalars(select(Analysis).where(Analysis.id.in_(list(analysis_ids))))}
 
 
 def latest_analysis(session: Session, dataset_id: int, parameters: Mapping[str, Any] | None = None,
@@ -707,6 +789,12 @@ def list_descriptor_sets(session: Session, dataset_id: int) -> list[DescriptorSe
 def get_descriptor_set(session: Session, dataset_id: int, name: str) -> DescriptorSet | None:
     return session.scalar(
         select(DescriptorSet).where(DescriptorSet.dataset_id == dataset_id, DescriptorSet.name == name))
+
+
+def descriptor_set_names(session: Session, dataset_id: int, names: Iterable[str]) -> set[str]:
+    """Which of ``names`` are imported descriptor sets of the dataset."""
+    return set(session.scalars(select(DescriptorSet.name).where(DescriptorSet.dataset_id == dataset_id,
+                                                                DescriptorSet.name.in_(list(names)))))
 
 
 def _match_names(session: Session, dataset_id: int, names: np.ndarray) -> np.ndarray:
