@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.meshgen import shared_datasets  # noqa: E402
-from bench.record import machine, write_result  # noqa: E402
+from cli.bench import machine_info, write_result  # noqa: E402
 from service.mesh import Mesh, load_mesh  # noqa: E402
 from service.spectrum import cholmod_available, compute_spectrum  # noqa: E402
 
@@ -113,12 +113,12 @@ def main() -> None:
                   f"{k} {v:.1e}" for k, v in row["max_rel_eigenvalue_diff_vs_pyfm"].items() if k != "pyfm"),
               flush=True)
     out = {
-        "machine": machine(python=platform.python_version(), load_average_1_5_15min_at_start=load_start,
-                           load_average_1_5_15min_at_end=os.getloadavg()),
+        "machine": {**machine_info(), "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                    "load_average_1_5_15min_at_start": load_start, "load_average_1_5_15min_at_end": os.getloadavg()},
         "cholmod_available": cholmod_available(),
         "k_scalescope": K, "k_pyfm_lapy": K + 1, "repeats": args.repeats, "rows": rows,
     }
-    write_result("eigen", out)
+    print(f"wrote {write_result(ROOT / 'bench' / 'results' / 'eigen.json', out)}")
 
 
 if __name__ == "__main__":

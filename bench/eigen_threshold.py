@@ -15,6 +15,8 @@ Writes bench/results/eigen_threshold.json and prints the crossover per K.
 
 from __future__ import annotations
 
+import os
+import platform
 import statistics
 import sys
 import time
@@ -24,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.meshgen import torus  # noqa: E402
-from bench.record import machine, write_result  # noqa: E402
+from cli.bench import machine_info, write_result  # noqa: E402
 from service.mesh import Mesh  # noqa: E402
 from service.spectrum import _best_sparse, compute_spectrum  # noqa: E402
 
@@ -62,11 +64,11 @@ def main() -> None:
         crossover[k] = max(dense_wins) if dense_wins else None
         print(f"K={k}: dense is faster up to n={crossover[k]}")
     out = {
-        "machine": machine(),
+        "machine": {**machine_info(), "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
         "sparse_solver": sparse, "repeats": REPEATS, "rows": rows,
         "dense_faster_up_to": {str(k): v for k, v in crossover.items()},
     }
-    write_result("eigen_threshold", out)
+    print(f"wrote {write_result(ROOT / 'bench' / 'results' / 'eigen_threshold.json', out)}")
 
 
 if __name__ == "__main__":
