@@ -17,11 +17,14 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
+from bench import faultkit
 from bench.faultkit import PG_ADMIN_URL
 from bench.faultkit import create_database as create_database  # re-exported: the tests import it from here
 from bench.faultkit import drop_database as drop_database
@@ -139,6 +142,53 @@ class WorkerProcess:
             except subprocess.TimeoutExpired:
                 self.kill()
         self._log.close()
+
+
+@dataclass
+class PrivateServers:
+    """A private PostgreSQL and Redis, and the settings/environment that bind this process and children to them."""
+
+    pg: faultkit.PrivatePostgres
+    redis: faultkit.PrivateRedis
+    settings: object  # service.config.Settings
+    env: dict[str, str]
+    queue: str
+    logs: Path
+
+
+@contextmanager
+def private_servers(tmp_path: Path, name: str, task_time_limit: int, **env: str) -> Iterator[PrivateServers]:
+    """Own PostgreSQL (database ``name``, migrated) and Redis servers for tests that stop, crash or restart them.
+
+    Skips the test when the server binaries are not installed; ``env`` is added to the children's environment
+    (:func:`bench.faultkit.service_env`). On exit the pooled connections go before the servers do.
+    """
+    from service.config import Settings
+    from service.storage.db import dispose_engines
+
+    if faultkit.shutil.which("redis-server") is None:
+        pytest.skip("redis-server not installed")
+    try:
+        pg = faultkit.PrivatePostgres()
+    except (RuntimeError, KeyError) as exc:  # no server binaries, or no postgres user to run them as
+        pytest.skip(f"cannot start a private PostgreSQL: {exc}")
+    redis_server = None
+    try:
+        redis_server = faultkit.PrivateRedis(tmp_path / "redis")
+        url = pg.create_database(name)
+        queue = f"{name}-{uuid.uuid4().hex[:8]}"
+        settings = Settings(database_url=url, broker_url=redis_server.url(), workers=1,
+                            task_time_limit=task_time_limit)
+        child_env = faultkit.service_env(url, redis_server.url(), queue,
+                                         SCALESCOPE_TASK_TIME_LIMIT=str(task_time_limit), **env)
+        logs = tmp_path / "logs"
+        logs.mkdir()
+        yield PrivateServers(pg, redis_server, settings, child_env, queue, logs)
+    finally:
+        dispose_engines()  # pooled connections to the private server must not outlive it
+        if redis_server is not None:
+            redis_server.close()
+        pg.close()
 
 
 def off_bytes(vertices, faces) -> bytes:

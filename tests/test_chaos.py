@@ -26,7 +26,6 @@ import random
 import signal
 import threading
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,13 +35,9 @@ from sqlalchemy import func, select
 from bench import faultkit
 from service.config import Settings
 from service.pipeline import descriptor_grid, descriptor_keys, required_k_max
-from service.storage.db import dispose_engines, session_scope
+from service.storage.db import session_scope
 from service.storage.models import Descriptor, Mesh, Spectrum
-
-try:  # the shared test helpers moved to tests/helpers.py on main
-    from tests.helpers import create_key, ellipsoid_off
-except ImportError:  # pragma: no cover - this branch's layout
-    from tests.helpers import create_key, ellipsoid_off
+from tests.helpers import create_key, ellipsoid_off, private_servers
 
 pytestmark = [pytest.mark.services, pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -82,40 +77,21 @@ class ChaosStack:
 
 @pytest.fixture()
 def chaos_stack(tmp_path):
-    if faultkit.shutil.which("redis-server") is None:
-        pytest.skip("redis-server not installed")
-    try:
-        pg = faultkit.PrivatePostgres()
-    except (RuntimeError, KeyError) as exc:
-        pytest.skip(f"cannot start a private PostgreSQL: {exc}")
-    redis_server = None
-    stack = None
-    try:
-        redis_server = faultkit.PrivateRedis(tmp_path / "redis")
-        url = pg.create_database("chaos")
-        queue = f"chaos-{uuid.uuid4().hex[:8]}"
-        settings = Settings(database_url=url, broker_url=redis_server.url(), workers=1, task_time_limit=TIME_LIMIT)
-        env = faultkit.service_env(url, redis_server.url(), queue, SCALESCOPE_TASK_TIME_LIMIT=str(TIME_LIMIT),
-                                   SCALESCOPE_LOG_LEVEL="INFO", SCALESCOPE_UPLOAD_RATE_PER_MINUTE="100000")
-        logs = tmp_path / "logs"
-        logs.mkdir()
-        stack = ChaosStack(pg, redis_server, settings, env, logs)
-        stack.workers = [stack.start_worker(i) for i in range(2)]
-        for worker in stack.workers:
-            worker.wait_for_log(" ready.", timeout=90)
-        port = faultkit.free_port()
-        stack.base = f"http://127.0.0.1:{port}"
-        stack.api = faultkit.gunicorn(env, logs / "api.log", port, workers=2, threads=2)
-        faultkit.wait_http_ready(stack.api, stack.base, timeout=90)
-        yield stack
-    finally:
-        if stack is not None:
+    with private_servers(tmp_path, "chaos", TIME_LIMIT, SCALESCOPE_LOG_LEVEL="INFO",
+                         SCALESCOPE_UPLOAD_RATE_PER_MINUTE="100000") as s:
+        stack = ChaosStack(s.pg, s.redis, s.settings, s.env, s.logs)
+        try:
+            stack.workers = [stack.start_worker(i) for i in range(2)]
+            for worker in stack.workers:
+                worker.wait_for_log(" ready.", timeout=90)
+            port = faultkit.free_port()
+            stack.base = f"http://127.0.0.1:{port}"
+            stack.api = faultkit.gunicorn(s.env, s.logs / "api.log", port, workers=2, threads=2)
+            faultkit.wait_http_ready(stack.api, stack.base, timeout=90)
+            yield stack
+        finally:
             for service in [*stack.workers, *([stack.api] if stack.api else [])]:
                 service.stop()
-        dispose_engines()
-        if redis_server is not None:
-            redis_server.close()
-        pg.close()
 
 
 # ------------------------------------------------------------------------------------------------ clients

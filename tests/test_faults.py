@@ -30,9 +30,9 @@ from bench import faultkit
 from service.config import Settings
 from service.pipeline import descriptor_grid, required_k_max
 from service.storage import repository as repo
-from service.storage.db import dispose_engines, session_scope
+from service.storage.db import session_scope
 from service.storage.models import Analysis, Dataset, Descriptor, Figure, Mesh, Spectrum
-from tests.helpers import ellipsoid_off, shared_dataset
+from tests.helpers import ellipsoid_off, private_servers, shared_dataset
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
@@ -69,32 +69,13 @@ class Stack:
 
 @pytest.fixture()
 def stack(tmp_path):
-    if faultkit.shutil.which("redis-server") is None:
-        pytest.skip("redis-server not installed")
-    try:
-        pg = faultkit.PrivatePostgres()
-    except (RuntimeError, KeyError) as exc:  # no server binaries, or no postgres user to run them as
-        pytest.skip(f"cannot start a private PostgreSQL: {exc}")
-    redis_server = None
-    try:
-        redis_server = faultkit.PrivateRedis(tmp_path / "redis")
-        url = pg.create_database("faults")
-        queue = f"faults-{uuid.uuid4().hex[:8]}"
-        settings = Settings(database_url=url, broker_url=redis_server.url(), workers=1, task_time_limit=TIME_LIMIT)
-        # the rate limits are raised: these tests measure faults and load, and a fast machine's soak would
-        # otherwise meet the per-key read limit (429s counted as errors)
-        env = faultkit.service_env(url, redis_server.url(), queue, SCALESCOPE_TASK_TIME_LIMIT=str(TIME_LIMIT),
-                                   SCALESCOPE_LOG_LEVEL="INFO", SCALESCOPE_READ_RATE_PER_MINUTE="10000000",
-                                   SCALESCOPE_UPLOAD_RATE_PER_MINUTE="10000000")
-        logs = tmp_path / "logs"
-        logs.mkdir()
-        yield Stack(pg, redis_server, settings, env, queue, faultkit.producer(redis_server.url(), queue, TIME_LIMIT),
-                    logs)
-    finally:
-        dispose_engines()  # pooled connections to the private server must not outlive it
-        if redis_server is not None:
-            redis_server.close()
-        pg.close()
+    # the rate limits are raised: these tests measure faults and load, and a fast machine's soak would otherwise
+    # meet the per-key read limit (429s counted as errors)
+    with private_servers(tmp_path, "faults", TIME_LIMIT, SCALESCOPE_LOG_LEVEL="INFO",
+                         SCALESCOPE_READ_RATE_PER_MINUTE="10000000",
+                         SCALESCOPE_UPLOAD_RATE_PER_MINUTE="10000000") as s:
+        yield Stack(s.pg, s.redis, s.settings, s.env, s.queue, faultkit.producer(s.redis.url(), s.queue, TIME_LIMIT),
+                    s.logs)
 
 
 def faust_files(n: int) -> list[tuple[str, bytes]]:
