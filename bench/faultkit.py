@@ -255,6 +255,31 @@ def wait_http_ready(service: Service, base: str, timeout: float = 60) -> None:
     wait_until(ready, timeout, f"{base}/healthz")
 
 
+def started(service: Service, ready: Callable[[], bool], timeout: float = 90) -> Service:
+    """``service`` once ``ready()`` is true; if it exits or ``timeout`` s pass first, it is stopped and a
+    RuntimeError carries the end of its log (benchmarks start their servers this way)."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        if not service.alive() or time.monotonic() > deadline:
+            service.stop()
+            raise RuntimeError(f"{service.argv[:4]} did not start:\n{service.log(3000)}")
+        time.sleep(0.2)
+    return service
+
+
+def http_ok(base: str, path: str = "/readyz") -> Callable[[], bool]:
+    """A readiness probe for :func:`started`: ``GET base+path`` answers 200 (connection errors: not yet)."""
+    import requests
+
+    def ok() -> bool:
+        try:
+            return requests.get(f"{base}{path}", timeout=2).status_code == 200
+        except requests.RequestException:
+            return False
+
+    return ok
+
+
 # ------------------------------------------------------------------------------------------------ Redis
 
 

@@ -21,9 +21,6 @@ import csv
 import hashlib
 import os
 import resource
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -40,7 +37,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 import api_load  # noqa: E402  (the load client of the API engineer)
 from descriptors import shared_root  # noqa: E402
 
-from bench.faultkit import all_queues  # noqa: E402
+from bench import faultkit  # noqa: E402
 from cli.bench import write_result  # noqa: E402
 
 PG_ADMIN = os.environ.get("SCALESCOPE_BENCH_PG", "postgresql://postgres@127.0.0.1:5432/postgres")
@@ -53,12 +50,6 @@ def children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def admin(sql: str) -> None:
     import psycopg
 
@@ -66,41 +57,19 @@ def admin(sql: str) -> None:
         conn.execute(sql)
 
 
-class Server:
-    """A subprocess in its own process group, ready when ``ready()`` is true; SIGTERM then SIGKILL to stop."""
+# bench/neighbors.py starts its API with these names; faultkit.started(faultkit.Service(...), ready) is the same.
+free_port = faultkit.free_port
+
+
+class Server(faultkit.Service):
+    """A :class:`bench.faultkit.Service` returned once ``ready(self)`` is true (:func:`bench.faultkit.started`)."""
 
     def __init__(self, args: list[str], env: dict, log: Path, ready, timeout: float = 90):
-        self.log_path, self._log = log, open(log, "wb")
-        self.proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-        deadline = time.monotonic() + timeout
-        while not ready(self):
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError(f"{args[:4]} did not start:\n{log.read_text()[-3000:]}")
-            time.sleep(0.2)
+        super().__init__(args, log, env, cwd=ROOT)
+        faultkit.started(self, lambda: ready(self), timeout)
 
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(10)
-        self._log.close()
-
-
-def http_ready(base: str):
-    import requests
-
-    def ready(_server) -> bool:
-        try:
-            return requests.get(f"{base}/readyz", timeout=2).status_code == 200
-        except requests.RequestException:
-            return False
-
-    return ready
+    def stop(self, timeout: float = 30) -> None:
+        super().stop(timeout)
 
 
 def labelled(folder: Path, limit: int | None) -> list[tuple[Path, str]]:
@@ -231,14 +200,11 @@ def main() -> None:
     db_url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{db_name}"
     queue = f"scalescope-bench-{uuid.uuid4().hex[:8]}"
     tmp = Path(tempfile.mkdtemp(prefix="scalescope-bench-service-"))
-    env = {**os.environ, "DATABASE_URL": db_url, "CELERY_BROKER_URL": REDIS_URL, "SCALESCOPE_CELERY_QUEUE": queue,
-           "SCALESCOPE_API_KEYS": API_KEY, "SCALESCOPE_UPLOAD_RATE_PER_MINUTE": "1000000",
-           "SCALESCOPE_LOG_LEVEL": "WARNING", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
-           "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    env.pop("CELERY_RESULT_BACKEND", None)
+    env = faultkit.service_env(db_url, REDIS_URL, queue, SCALESCOPE_API_KEYS=API_KEY,
+                               SCALESCOPE_UPLOAD_RATE_PER_MINUTE="1000000", SCALESCOPE_LOG_LEVEL="WARNING")
     os.environ.update({k: env[k] for k in ("DATABASE_URL", "CELERY_BROKER_URL", "SCALESCOPE_CELERY_QUEUE")})
     admin(f'CREATE DATABASE "{db_name}"')
-    servers: list[Server] = []
+    servers: list[faultkit.Service] = []
     doc: dict = {"benchmark": "service_throughput", "database": "throwaway PostgreSQL " + db_name,
                  "redis": REDIS_URL, "gunicorn": "-w 2 --threads 4", "celery_worker_processes": 2}
     try:
@@ -250,12 +216,10 @@ def main() -> None:
         port = free_port()
         base = f"http://127.0.0.1:{port}"
         cpu_before = children_cpu()
-        servers.append(Server([sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "--pool",
-                               "prefork", "-c", "2", "-Q", all_queues(queue), "--loglevel", "INFO", "--without-gossip",
-                               "--without-mingle", "--without-heartbeat", "-n", f"bench{uuid.uuid4().hex[:6]}@%h"],
-                              env, tmp / "celery.log", lambda s: b" ready." in s.log_path.read_bytes()))
-        servers.append(Server([sys.executable, "-m", "gunicorn", "-w", "2", "--threads", "4", "-b",
-                               f"127.0.0.1:{port}", "api.wsgi:app"], env, tmp / "gunicorn.log", http_ready(base)))
+        worker = faultkit.celery_worker(env, tmp / "celery.log", concurrency=2)
+        servers.append(faultkit.started(worker, lambda: b" ready." in worker.log_path.read_bytes()))
+        api = faultkit.gunicorn(env, tmp / "gunicorn.log", port, workers=2, threads=4)
+        servers.append(faultkit.started(api, faultkit.http_ok(base)))
 
         uploads = []
         for folder, name, limit in ((root / "faust-5k", "faust5k", faust_n),
@@ -285,7 +249,7 @@ def main() -> None:
         dispose_engines()
     finally:
         for server in reversed(servers):
-            server.stop()
+            server.stop(30)
         doc["server_cpu_s (gunicorn + celery, incl. start-up)"] = children_cpu() - cpu_before \
             if "cpu_before" in locals() else None
         import redis

@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import io
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -95,13 +94,6 @@ class CeleryEnv:
 TEST_TASK_TIME_LIMIT = 12
 
 
-def all_queues(base: str) -> list[str]:
-    """The mesh, analysis and block queues of a base queue name (workers.celery_app.queue_names)."""
-    from workers.celery_app import queue_names
-
-    return list(queue_names(base).values())
-
-
 class WorkerProcess:
     """One ``celery worker`` subprocess in its own process group (so SIGKILL reaches its pool children too)."""
 
@@ -110,7 +102,7 @@ class WorkerProcess:
         self._log = open(log_path, "wb")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "--pool", "prefork",
-             "-c", str(concurrency), "-Q", ",".join(all_queues(env.queue)), "--loglevel", "INFO", "--without-gossip",
+             "-c", str(concurrency), "-Q", faultkit.all_queues(env.queue), "--loglevel", "INFO", "--without-gossip",
              "--without-mingle", "--without-heartbeat", "-n", f"w{uuid.uuid4().hex[:6]}@%h"],
             cwd=REPO, env=env.env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
         )
@@ -130,17 +122,10 @@ class WorkerProcess:
 
     def kill(self) -> None:
         """SIGKILL the whole worker (main process and pool children): a crash, no cleanup."""
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(10)
+        faultkit.kill_group(self.proc)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.kill()
+        faultkit.stop_group(self.proc, 15)
         self._log.close()
 
 
