@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from api import schemas
 from api.openapi import BEARER, Blueprint, error_responses, get
-from api.paging import keyset_links
+from api.paging import fetch_limit, keyset_links, keyset_page
 from api.serialize import dataset_doc
 from api.state import db, key_required
 from service.storage import repository as repo
@@ -35,15 +35,13 @@ def list_datasets(args):
     `name` selects one by name. Keyset pages answer with an RFC 8288 `Link` header to the next page."""
     limit = args.get("limit")
     with db() as session:
-        datasets = repo.list_datasets(session, name=args.get("name"), after=args.get("after"),
-                                      limit=None if limit is None else limit + 1, by_id=True)
-        more = limit is not None and len(datasets) > limit
-        datasets = datasets[:limit] if limit is not None else datasets
+        datasets, next_after = keyset_page(repo.list_datasets(session, name=args.get("name"), after=args.get("after"),
+                                                              limit=fetch_limit(limit), by_id=True),
+                                           limit, key=lambda d: d.id)
         counts = repo.status_counts(session, [d.id for d in datasets])
         items = [dataset_doc(d, counts[d.id]) for d in datasets]
     if limit is None:
         return {"items": items}
-    next_after = items[-1]["id"] if more else None
     return {"items": items, "next_after": next_after}, 200, keyset_links(next_after, limit)
 
 

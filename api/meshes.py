@@ -13,7 +13,7 @@ from api import jobs, schemas
 from api.caching import etag_of, immutable
 from api.datasets import require_dataset
 from api.openapi import BEARER, Blueprint, error_responses, get
-from api.paging import keyset_links, page_links
+from api.paging import fetch_limit, keyset_links, keyset_page, page_links
 from api.problems import Problem
 from api.serialize import mesh_doc
 from api.state import db, key_required, rate_limit_uploads, settings
@@ -136,9 +136,10 @@ def list_meshes(args, dataset_id: int):
         if keyset:
             limit = args.get("limit", 100)
             after = args.get("after")
-            rows = repo.list_meshes_after(session, dataset_id, after=None if after in (None, -1) else after,
-                                          limit=limit + 1, **filters)
-            more, rows = len(rows) > limit, rows[:limit]
+            rows, next_after = keyset_page(
+                repo.list_meshes_after(session, dataset_id, after=None if after in (None, -1) else after,
+                                       limit=fetch_limit(limit), **filters),
+                limit, key=lambda m: m.position)
         else:
             page, per_page = args["page"], args["per_page"]
             rows, total = repo.list_meshes(session, dataset_id=dataset_id, offset=(page - 1) * per_page,
@@ -147,9 +148,7 @@ def list_meshes(args, dataset_id: int):
         eigen = repo.eigen_summaries(session, ids)
         keys = repo.descriptor_keys_of(session, ids)
         items = [mesh_doc(m, eigenvalues=eigen.get(m.id), descriptors=keys[m.id]) for m in rows]
-        positions = [m.position for m in rows]
     if keyset:
-        next_after = positions[-1] if more and positions else None
         return {"items": items, "limit": limit, "next_after": next_after}, 200, keyset_links(next_after, limit)
     return ({"items": items, "total": total, "page": page, "per_page": per_page}, 200,
             page_links(page, per_page, total))

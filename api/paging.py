@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
 from urllib.parse import urlencode
 
 from flask import request
@@ -20,6 +21,26 @@ def link_header(links: dict[str, dict[str, Any]]) -> dict[str, str]:
         query = {k: v for k, v in query.items() if v is not None}
         parts.append(f'<{request.base_url}?{urlencode(query)}>; rel="{rel}"')
     return {"Link": ", ".join(parts)} if parts else {}
+
+
+Row = TypeVar("Row")
+
+
+def keyset_page(rows: Sequence[Row], limit: int | None, key: Callable[[Row], int]) -> tuple[list[Row], int | None]:
+    """The page and the ``after`` of the next one (None on the last page, or without a ``limit``).
+
+    ``rows`` are fetched with ``limit + 1`` (:func:`fetch_limit`): the one extra row says whether a next page
+    exists without a COUNT; ``key`` is the keyset position of a row (the next page starts after the last one).
+    """
+    if limit is None or len(rows) <= limit:
+        return list(rows), None
+    page = list(rows[:limit])
+    return page, key(page[-1])
+
+
+def fetch_limit(limit: int | None) -> int | None:
+    """How many rows to fetch for a keyset page of ``limit`` (one more; None: every row)."""
+    return None if limit is None else limit + 1
 
 
 def keyset_links(next_after: int | None, limit: int) -> dict[str, str]:
