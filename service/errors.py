@@ -10,7 +10,8 @@ class ScaleScopeError(Exception):
     """Base of every error ScaleScope raises on purpose.
 
     A subclass declares its ``code`` and, where it differs from its parent's, its ``http_status`` as class
-    keywords: ``class EmptyFileError(MeshError, code="empty_file")``; both stay plain class attributes.
+    keywords: ``class MeshError(ScaleScopeError, code="mesh_invalid", http_status=422)``; both stay plain class
+    attributes.
     """
 
     code = "error"
