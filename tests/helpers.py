@@ -12,16 +12,18 @@ from __future__ import annotations
 import csv
 import io
 import os
-import signal
 import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
+from bench import faultkit
 from bench.faultkit import PG_ADMIN_URL
 from bench.faultkit import create_database as create_database  # re-exported: the tests import it from here
 from bench.faultkit import drop_database as drop_database
@@ -92,13 +94,6 @@ class CeleryEnv:
 TEST_TASK_TIME_LIMIT = 12
 
 
-def all_queues(base: str) -> list[str]:
-    """The mesh, analysis and block queues of a base queue name (workers.celery_app.queue_names)."""
-    from workers.celery_app import queue_names
-
-    return list(queue_names(base).values())
-
-
 class WorkerProcess:
     """One ``celery worker`` subprocess in its own process group (so SIGKILL reaches its pool children too)."""
 
@@ -107,7 +102,7 @@ class WorkerProcess:
         self._log = open(log_path, "wb")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "--pool", "prefork",
-             "-c", str(concurrency), "-Q", ",".join(all_queues(env.queue)), "--loglevel", "INFO", "--without-gossip",
+             "-c", str(concurrency), "-Q", faultkit.all_queues(env.queue), "--loglevel", "INFO", "--without-gossip",
              "--without-mingle", "--without-heartbeat", "-n", f"w{uuid.uuid4().hex[:6]}@%h"],
             cwd=REPO, env=env.env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
         )
@@ -127,18 +122,58 @@ class WorkerProcess:
 
     def kill(self) -> None:
         """SIGKILL the whole worker (main process and pool children): a crash, no cleanup."""
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(10)
+        faultkit.kill_group(self.proc)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.kill()
+        faultkit.stop_group(self.proc, 15)
         self._log.close()
+
+
+@dataclass
+class PrivateServers:
+    """A private PostgreSQL and Redis, and the settings/environment that bind this process and children to them."""
+
+    pg: faultkit.PrivatePostgres
+    redis: faultkit.PrivateRedis
+    settings: object  # service.config.Settings
+    env: dict[str, str]
+    queue: str
+    logs: Path
+
+
+@contextmanager
+def private_servers(tmp_path: Path, name: str, task_time_limit: int, **env: str) -> Iterator[PrivateServers]:
+    """Own PostgreSQL (database ``name``, migrated) and Redis servers for tests that stop, crash or restart them.
+
+    Skips the test when the server binaries are not installed; ``env`` is added to the children's environment
+    (:func:`bench.faultkit.service_env`). On exit the pooled connections go before the servers do.
+    """
+    from service.config import Settings
+    from service.storage.db import dispose_engines
+
+    if faultkit.shutil.which("redis-server") is None:
+        pytest.skip("redis-server not installed")
+    try:
+        pg = faultkit.PrivatePostgres()
+    except (RuntimeError, KeyError) as exc:  # no server binaries, or no postgres user to run them as
+        pytest.skip(f"cannot start a private PostgreSQL: {exc}")
+    redis_server = None
+    try:
+        redis_server = faultkit.PrivateRedis(tmp_path / "redis")
+        url = pg.create_database(name)
+        queue = f"{name}-{uuid.uuid4().hex[:8]}"
+        settings = Settings(database_url=url, broker_url=redis_server.url(), workers=1,
+                            task_time_limit=task_time_limit)
+        child_env = faultkit.service_env(url, redis_server.url(), queue,
+                                         SCALESCOPE_TASK_TIME_LIMIT=str(task_time_limit), **env)
+        logs = tmp_path / "logs"
+        logs.mkdir()
+        yield PrivateServers(pg, redis_server, settings, child_env, queue, logs)
+    finally:
+        dispose_engines()  # pooled connections to the private server must not outlive it
+        if redis_server is not None:
+            redis_server.close()
+        pg.close()
 
 
 def off_bytes(vertices, faces) -> bytes:
