@@ -100,35 +100,89 @@ class DescriptorNameError(DescriptorImportError, code="descriptor_name_invalid")
     """The NAME of an imported set is empty, too long or unprintable, or matches an existing shape ambiguously."""
 
 
-# The leaf errors differ only in parent, code, HTTP status ("-": the parent's) and meaning: one row each, made
-# into classes of this module below (importable by name like the classes above).
-_LEAVES = """
-EmptyFileError                MeshError             empty_file                 -   No bytes, or only white space.
-FileTooLargeError             MeshError             file_too_large             413 More bytes than the limit.
-UnsupportedFormatError        MeshError             unsupported_format         415 Not a supported format.
-MeshParseError                MeshError             parse_error                -   Unparsable, or wrong array shapes.
-NonTriangularFacesError       MeshError             non_triangular_faces       -   Faces of other than 3 vertices.
-NonFiniteCoordinatesError     MeshError             non_finite_coordinates     -   A NaN or inf coordinate.
-DegenerateFacesError          MeshError             degenerate_faces           -   Repeated vertex or zero area.
-UnreferencedVerticesError     MeshError             unreferenced_vertices      -   Vertices no face uses.
-TooFewVerticesError           MeshError             too_few_vertices           -   Fewer vertices than K + 1.
-TooManyVerticesError          MeshError             too_many_vertices          413 More vertices than the limit.
-DisconnectedMeshError         MeshError             disconnected_mesh          -   Not raised (they are accepted).
-DescriptorFileNotNpzError     DescriptorImportError descriptor_not_npz         -   No file, or not an .npz.
-DescriptorMissingArrayError   DescriptorImportError descriptor_missing_array   -   No X, names or labels.
-DescriptorArrayError          DescriptorImportError descriptor_bad_array       -   An array of wrong rank or dtype.
-DescriptorLengthMismatchError DescriptorImportError descriptor_length_mismatch -   Rows != names.
-DescriptorDuplicateNamesError DescriptorImportError descriptor_duplicate_names -   A repeated name.
-DescriptorNonFiniteError      DescriptorImportError descriptor_non_finite      -   A NaN or infinite value in X.
-DescriptorOddDimensionError   DescriptorImportError descriptor_odd_dimension   -   Odd D, no scales.
-DescriptorEmptyScaleError     DescriptorScalesError descriptor_empty_scale     -   A scale without dimensions.
-DescriptorTooFewShapesError   DescriptorImportError descriptor_too_few_shapes  -   Fewer than 2 shapes.
-DescriptorReservedNameError   DescriptorNameError   descriptor_reserved_name   -   HKS, WKS, SIHKS, ShapeDNA.
-DescriptorFileTooLargeError   DescriptorImportError file_too_large             413 More bytes than the limit.
-"""
+class EmptyFileError(MeshError, code="empty_file"):
+    """No bytes, or only white space."""
 
-for _name, _parent, _code, _status, _doc in (row.split(maxsplit=4) for row in _LEAVES.strip().splitlines()):
-    globals()[_name] = type(_name, (globals()[_parent],), {"__doc__": _doc, "__module__": __name__,
-                                                            "__qualname__": _name},
-                            code=_code, http_status=None if _status == "-" else int(_status))
-del _name, _parent, _code, _status, _doc
+
+class FileTooLargeError(MeshError, code="file_too_large", http_status=413):
+    """More bytes than the limit."""
+
+
+class UnsupportedFormatError(MeshError, code="unsupported_format", http_status=415):
+    """Not a supported format."""
+
+
+class MeshParseError(MeshError, code="parse_error"):
+    """Unparsable, or wrong array shapes."""
+
+
+class NonTriangularFacesError(MeshError, code="non_triangular_faces"):
+    """Faces of other than 3 vertices."""
+
+
+class NonFiniteCoordinatesError(MeshError, code="non_finite_coordinates"):
+    """A NaN or inf coordinate."""
+
+
+class DegenerateFacesError(MeshError, code="degenerate_faces"):
+    """Repeated vertex or zero area."""
+
+
+class UnreferencedVerticesError(MeshError, code="unreferenced_vertices"):
+    """Vertices no face uses."""
+
+
+class TooFewVerticesError(MeshError, code="too_few_vertices"):
+    """Fewer vertices than K + 1."""
+
+
+class TooManyVerticesError(MeshError, code="too_many_vertices", http_status=413):
+    """More vertices than the limit."""
+
+
+class DisconnectedMeshError(MeshError, code="disconnected_mesh"):
+    """Not raised (they are accepted)."""
+
+
+class DescriptorFileNotNpzError(DescriptorImportError, code="descriptor_not_npz"):
+    """No file, or not an .npz."""
+
+
+class DescriptorMissingArrayError(DescriptorImportError, code="descriptor_missing_array"):
+    """No X, names or labels."""
+
+
+class DescriptorArrayError(DescriptorImportError, code="descriptor_bad_array"):
+    """An array of wrong rank or dtype."""
+
+
+class DescriptorLengthMismatchError(DescriptorImportError, code="descriptor_length_mismatch"):
+    """Rows != names."""
+
+
+class DescriptorDuplicateNamesError(DescriptorImportError, code="descriptor_duplicate_names"):
+    """A repeated name."""
+
+
+class DescriptorNonFiniteError(DescriptorImportError, code="descriptor_non_finite"):
+    """A NaN or infinite value in X."""
+
+
+class DescriptorOddDimensionError(DescriptorImportError, code="descriptor_odd_dimension"):
+    """Odd D, no scales."""
+
+
+class DescriptorEmptyScaleError(DescriptorScalesError, code="descriptor_empty_scale"):
+    """A scale without dimensions."""
+
+
+class DescriptorTooFewShapesError(DescriptorImportError, code="descriptor_too_few_shapes"):
+    """Fewer than 2 shapes."""
+
+
+class DescriptorReservedNameError(DescriptorNameError, code="descriptor_reserved_name"):
+    """HKS, WKS, SIHKS, ShapeDNA."""
+
+
+class DescriptorFileTooLargeError(DescriptorImportError, code="file_too_large", http_status=413):
+    """More bytes than the limit."""
