@@ -5,7 +5,9 @@ One journey, as a new user makes it: enter the key, create a dataset, upload mes
 per file, one of them hostile HTML) and watch them reach done without a reload, start an analysis and see the
 report page appear, compare it with a second analysis, open a mesh page: the WebGL canvas is drawn (its pixels
 are not uniform), moving the scale slider changes it, the nearest shapes show as thumbnails. No page may log a
-console error. Screenshots of every page go to docs/screenshots/ (or $SCALESCOPE_SCREENSHOT_DIR).
+console error. Screenshots of every page go to a temporary folder, or to $SCALESCOPE_SCREENSHOT_DIR when set
+(``SCALESCOPE_SCREENSHOT_DIR=docs/screenshots`` refreshes the README's pictures; a plain test run leaves the checkout
+unchanged).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -29,7 +32,7 @@ from tests.web_helpers import HOSTILE_LABEL, build_web_data
 
 pytestmark = [pytest.mark.browser, pytest.mark.services, pytest.mark.shared, pytest.mark.timeout(900)]
 REPO = Path(__file__).resolve().parents[1]
-SHOTS = Path(os.environ.get("SCALESCOPE_SCREENSHOT_DIR") or REPO / "docs" / "screenshots")
+SHOTS = Path(os.environ.get("SCALESCOPE_SCREENSHOT_DIR") or Path(tempfile.gettempdir()) / "scalescope-screenshots")
 TASK_TIME_LIMIT = 300  # a loaded machine must not hit the hard limit mid-analysis
 WAIT = 240  # seconds any one step may take at most
 
