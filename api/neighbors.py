@@ -160,7 +160,8 @@ def search(session: Session, dataset_id: int, choice: Choice, Q: np.ndarray, wei
            exclude: list[int | None], state: tuple[int, int] | None = None) -> tuple[list[list[dict]], int]:
     """Answers (response items) for the queries Q (B, D) and the number of shapes compared."""
     wd = nn.dimension_weights(weights.values, choice.scales)
-    answers, n_live = index().search(session, dataset_id, choice.key, choice.D, Q, wd, k, exclude, state)
+    answers, n_live = index().search(session, dataset_id, choice.key, choice.D, Q, wd, k, exclude, state,
+                                     reuse=weights.kind != "explicit")
     return [
         [{"rank": i + 1, "id": m, "name": name, "label": label, "distance": d}
          for i, (m, d, name, label) in enumerate(zip(a.mesh_ids, a.distances, a.names, a.labels, strict=False))]

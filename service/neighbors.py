@@ -209,19 +209,18 @@ class SharedMatrix:
         """Float64 rows (m, D) by ``pread`` (sorted for locality; page cache, not this process's memory)."""
         rows = np.asarray(rows, dtype=np.int64)
         out = np.empty((rows.shape[0], self.D), dtype=np.float64)
+        if rows.size == 0:
+            return out
         width = 8 * self.D
         order = np.argsort(rows, kind="stable")
-        i = 0
         sorted_rows = rows[order]
-        while i < sorted_rows.shape[0]:  # coalesce runs of consecutive rows into one read
-            j = i + 1
-            while j < sorted_rows.shape[0] and sorted_rows[j] <= sorted_rows[j - 1] + 1:
-                j += 1
+        # runs of consecutive (or repeated) rows are read in one call
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(sorted_rows) > 1) + 1, [sorted_rows.size]])
+        for i, j in zip(starts[:-1].tolist(), starts[1:].tolist(), strict=True):
             start, stop = int(sorted_rows[i]), int(sorted_rows[j - 1]) + 1
             block = np.frombuffer(os.pread(self.fd, width * (stop - start), self.x64_offset + width * start),
                                   dtype="<f8").reshape(stop - start, self.D)
             out[order[i:j]] = block[sorted_rows[i:j] - start]
-            i = j
         return out
 
     def write_rows(self, start: int, desc_ids, mesh_ids, positions, X64: np.ndarray) -> None:
@@ -264,6 +263,167 @@ def create_file(path: Path, D: int, cap: int, version: int, created: int) -> Non
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# the lower-bound filter of a reused weight vector (uniform, saliency:<id>)
+
+PROJ_MAGIC = 0x5353_4E50_0001  # "SSNP" + format 1
+PROJ_DIMS = 16  # projected coordinates m: (m + 1) float32 per row, 68 MB per million rows
+PROJ_SAMPLE_ROWS = 65_536  # rows the principal axes are estimated from
+PROJ_PROBE = 256  # rows of smallest projected distance whose float32 bounds give tau0
+PROJ_BLOCK_ELEMENTS = 1 << 21  # queries x rows of projected values per GEMM block (8 MB of float32)
+# (p_h slots)
+(P_MAGIC, P_D, P_M, P_CAP, P_N) = range(5)
+(P_S, P_BUNC, P_BC) = range(3)
+
+
+def _proj_layout(D: int, m: int, cap: int) -> dict[str, tuple[int, int]]:
+    sections, offset = {}, 4096
+    for name, nbytes in (("mu", 8 * D), ("sw", 8 * D), ("basis", 8 * m * D), ("P", 4 * cap * (m + 1))):
+        sections[name] = (offset, nbytes)
+        offset = (offset + nbytes + 4095) // 4096 * 4096
+    sections["end"] = (offset, 0)
+    return sections
+
+
+class Projection:
+    """Rows projected on the top m principal axes of the w-weighted, centred rows, shared by the host's processes.
+
+    With y(x) = sqrt(wd) (x - mu) and Pi the (m, D) basis (orthonormal rows up to round-off, spectral norm s),
+    ||Pi (y(q) - y(x))||^2 <= s^2 d_w(q, x): the projections' squared distance bounds s^2 d_w from below and is
+    scanned over m + 1 float32 per row instead of D. Row i holds p = fl32(Pi y(x32_i)) and fl32(|p|^2), stored
+    coordinate-major ((m + 1, N)), so one GEMV with [-2 p_q, 1] gives g = |p|^2 - 2 p.p_q for every row.
+    Rounding: x -> x32 moves Pi y by <= s u ||sqrt(wd) x||, p -> fl32 by <= u s ||y||, p_q by <= u s ||y(q)||,
+    in all delta = 1.01 u s (sqrt(b_unc) + sqrt(b_c) + sqrt(A_c)), with b_unc, b_c the largest uncentred and
+    centred weighted squared norms of the rows and A_c = ||y(q)||^2; the GEMV errs by <= kappa_{m+1} (|p_q|^2 +
+    2 |p|^2). So a row with d_w <= tau has g <= thr(tau) := (s sqrt(tau) + delta)^2 + E - |p_q|^2, with
+    E = 2 kappa_{m+1} s^2 (1 + 4u) (A_c + b_c). Rows appended later are projected on the same axes (still a
+    bound; a rebuilt index file gets new axes).
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.fd = os.open(path, os.O_RDWR)
+        try:
+            head = np.frombuffer(os.pread(self.fd, 64, 0), dtype="<i8")
+            if head[P_MAGIC] != PROJ_MAGIC:
+                raise NeighborError(f"{path} is not a ScaleScope projection file")
+            self.D, self.m, self.cap = int(head[P_D]), int(head[P_M]), int(head[P_CAP])
+            self.sections = _proj_layout(self.D, self.m, self.cap)
+            self._mm = mmap.mmap(self.fd, self.sections["end"][0], mmap.MAP_SHARED,
+                                 mmap.PROT_READ | mmap.PROT_WRITE)
+        except BaseException:
+            os.close(self.fd)
+            raise
+        buf = memoryview(self._mm)
+        self.header = np.frombuffer(buf[:128], dtype="<i8")
+        self.meta = np.frombuffer(buf[128:256], dtype="<f8")
+
+        def view(name, dtype, shape):
+            off, n = self.sections[name]
+            return np.frombuffer(buf[off:off + n], dtype=dtype).reshape(shape)
+
+        self.mu = view("mu", "<f8", (self.D,))
+        self.sw = view("sw", "<f8", (self.D,))
+        self.basis = view("basis", "<f8", (self.m, self.D))
+        self.PT = view("P", "<f4", (self.m + 1, self.cap))  # coordinate-major: a GEMV streams m + 1 rows
+
+    @property
+    def n(self) -> int:
+        return int(self.header[P_N])
+
+    @property
+    def nbytes(self) -> int:
+        return self.sections["end"][0]
+
+    def write(self, X32: np.ndarray, start: int) -> None:
+        """Project rows [start, start + len(X32)) (the caller holds the file's lock, then publishes n)."""
+        step = 1 << 15
+        for s in range(0, X32.shape[0], step):
+            X = X32[s:s + step].astype(np.float64)
+            b_unc = float((np.square(X) @ np.square(self.sw)).max(initial=0.0))
+            Y = (X - self.mu) * self.sw
+            b_c = float(np.square(Y).sum(axis=1).max(initial=0.0))
+            p = (Y @ self.basis.T).astype(np.float32)
+            cols = slice(start + s, start + s + p.shape[0])
+            self.PT[:self.m, cols] = p.T
+            self.PT[self.m, cols] = np.square(p.astype(np.float64)).sum(axis=1)
+            self.meta[P_BUNC] = max(self.meta[P_BUNC], b_unc * (1 + 8 * U32))
+            self.meta[P_BC] = max(self.meta[P_BC], b_c * (1 + 8 * U32))
+
+    def query(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For queries Q (B, D): the GEMV operand (m + 1, B) float32, |p_q|^2 (B,), delta (B,) and E (B,)."""
+        Yq = (Q - self.mu) * self.sw
+        Ac = np.square(Yq).sum(axis=1)
+        pq = (Yq @ self.basis.T).astype(np.float32)  # (B, m)
+        operand = np.empty((self.m + 1, Q.shape[0]), dtype=np.float32)
+        operand[:self.m] = -2 * pq.T
+        operand[self.m] = 1
+        qn = np.square(pq.astype(np.float64)).sum(axis=1)
+        s, b_unc, b_c = (float(x) for x in self.meta[[P_S, P_BUNC, P_BC]])
+        delta = 1.01 * U32 * s * (np.sqrt(b_unc) + np.sqrt(b_c) + np.sqrt(Ac))
+        E = 2 * kappa(self.m + 1) * s * s * (1 + 4 * U32) * (Ac + b_c)
+        return operand, qn, delta, E
+
+    def close(self) -> None:
+        self.header = self.meta = self.mu = self.sw = self.basis = self.PT = None
+        try:
+            self._mm.close()
+        except BufferError:
+            pass
+        os.close(self.fd)
+
+
+def sample_rows(n: int, size: int, run: int = 512) -> np.ndarray:
+    """About ``size`` row indices of [0, n) in evenly spread runs of ``run`` consecutive rows (all rows when
+    n <= size): a sample a coordinate-major scan reads run by run, not cache line by cache line."""
+    if n <= size:
+        return np.arange(n)
+    starts = np.linspace(0, n - run, size // run).astype(np.int64)
+    return (starts[:, None] + np.arange(run)).ravel()
+
+
+def principal_axes(X32: np.ndarray, alive: np.ndarray, wd: np.ndarray, m: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mu (D,), sqrt(wd) (D,), basis (m, D)): the top m principal axes of the weighted live rows (a sample)."""
+    live = np.flatnonzero(alive)
+    if live.size > PROJ_SAMPLE_ROWS:
+        live = live[np.linspace(0, live.size - 1, PROJ_SAMPLE_ROWS).astype(np.int64)]
+    X = X32[live].astype(np.float64)
+    mu = X.mean(axis=0) if X.shape[0] else np.zeros(X32.shape[1])
+    sw = np.sqrt(wd)
+    Y = (X - mu) * sw
+    _, vectors = np.linalg.eigh(Y.T @ Y)
+    return mu, sw, np.ascontiguousarray(vectors[:, ::-1][:, :m].T)
+
+
+def create_projection(path: Path, m: SharedMatrix, wd: np.ndarray, n: int) -> None:
+    """Build the projection file of rows [0, n) of ``m`` for ``wd`` into a temporary file, then rename it."""
+    dims = min(PROJ_DIMS, m.D)
+    mu, sw, basis = principal_axes(m.X32[:n], m.alive[:n] == 1, wd, dims)
+    sections = _proj_layout(m.D, dims, m.cap)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.truncate(sections["end"][0])
+    try:
+        head = np.zeros(8, dtype="<i8")
+        head[[P_MAGIC, P_D, P_M, P_CAP]] = [PROJ_MAGIC, m.D, dims, m.cap]
+        with open(tmp, "r+b") as f:
+            f.write(head.tobytes())
+        p = Projection(tmp)
+        try:
+            p.mu[:], p.sw[:], p.basis[:] = mu, sw, basis
+            p.meta[P_S] = float(np.linalg.norm(basis, 2)) * (1 + 1e-9)
+            p.write(m.X32[:n], 0)
+            p.header[P_N] = n
+            p._mm.flush()
+        finally:
+            p.close()
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+# ---------------------------------------------------------------------------------------------------------------
 # per-process registry
 
 
@@ -273,12 +433,20 @@ class Attached:
     key: tuple[int, str]
     lock: threading.Lock = field(default_factory=threading.Lock)
     norms: OrderedDict = field(default_factory=OrderedDict)  # weight key -> (B_low (cap,) float32, n valid)
+    projections: OrderedDict = field(default_factory=OrderedDict)  # weight key -> Projection (mapped, shared)
     last_reconcile: float = 0.0
     reconciled_version: int = -1
 
     @property
     def nbytes(self) -> int:
-        return self.matrix.mapped_bytes + sum(v[0].nbytes for v in self.norms.values())
+        return (self.matrix.mapped_bytes + sum(v[0].nbytes for v in self.norms.values())
+                + sum(p.nbytes for p in self.projections.values()))
+
+    def close(self) -> None:
+        for p in self.projections.values():
+            p.close()
+        self.projections.clear()
+        self.matrix.close()
 
 
 @dataclass(frozen=True)
@@ -295,15 +463,19 @@ class NeighborIndex:
     """Exact weighted k-NN over shared index files; one instance per process (thread-safe)."""
 
     MAX_NORMS_PER_MATRIX = 8
+    MAX_PROJECTIONS_PER_MATRIX = 4  # mapped per process
+    MAX_PROJECTION_FILES = 6  # kept on disk per index file
 
     def __init__(self, cache_dir: str | os.PathLike, cache_bytes: int, *, namespace: str = "",
-                 reconcile_seconds: float = 60.0, reconcile_rows: int = 20_000, sessions=None):
+                 reconcile_seconds: float = 60.0, reconcile_rows: int = 20_000, sessions=None,
+                 projection_min_rows: int = 20_000):
         self.dir = Path(cache_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.cache_bytes = int(cache_bytes)
         self.namespace = hashlib.sha256(namespace.encode()).hexdigest()[:12]
         self.reconcile_seconds = reconcile_seconds
         self.reconcile_rows = reconcile_rows  # up to this many rows, reconcile after every change (cheap there)
+        self.projection_min_rows = projection_min_rows  # below it the full float32 pass is as cheap
         # with a session factory, reconciliations of large collections run in a background thread (an O(N)
         # aggregate: seconds at 1M rows on a loaded machine, not to be paid by a query)
         self.sessions = sessions
@@ -424,7 +596,7 @@ class NeighborIndex:
                 old = self._entries.pop((dataset_id, key), None)
                 self._entries[(dataset_id, key)] = entry
             if old is not None:
-                old.matrix.close()
+                old.close()
         if entry.matrix.version < version or entry.matrix.header[H_DIRTY]:
             entry = self._sync(session, entry, dataset_id, key, D, version)
         self._reconcile_later(session, entry, dataset_id, key, version)
@@ -525,7 +697,7 @@ class NeighborIndex:
         with self._lock:
             entry = self._entries.pop(key, None)
         if entry is not None:
-            entry.matrix.close()
+            entry.close()
 
     def _evict(self) -> None:
         with self._lock:
@@ -534,7 +706,7 @@ class NeighborIndex:
                 victims.append(self._entries.popitem(last=False)[1])
         for victim in victims:
             log.info("neighbour index of dataset %s %s evicted (cache over %d bytes)", *victim.key, self.cache_bytes)
-            victim.matrix.close()
+            victim.close()
 
     def nbytes_locked(self) -> int:
         return sum(e.nbytes for e in self._entries.values())
@@ -553,7 +725,7 @@ class NeighborIndex:
         with self._lock:
             entries, self._entries = list(self._entries.values()), OrderedDict()
         for entry in entries:
-            entry.matrix.close()
+            entry.close()
 
     # ---- norms
     def _norms(self, entry: Attached, wd: np.ndarray, n: int) -> np.ndarray:
@@ -580,12 +752,13 @@ class NeighborIndex:
 
     # ---- search
     def search(self, session: Session, dataset_id: int, key: str, D: int, Q: np.ndarray, wd: np.ndarray, k: int,
-               exclude_mesh_ids: list[int | None] | None = None, state: tuple[int, int] | None = None
-               ) -> tuple[list[Answer], int]:
+               exclude_mesh_ids: list[int | None] | None = None, state: tuple[int, int] | None = None,
+               reuse: bool = False) -> tuple[list[Answer], int]:
         """The k nearest live rows to every query of ``Q`` (B, D), nearest first, ties by position.
 
-        ``exclude_mesh_ids[j]`` (a stored query's own mesh) is never returned. Returns the answers and the
-        number of live shapes compared.
+        ``exclude_mesh_ids[j]`` (a stored query's own mesh) is never returned; ``reuse``: the weight vector is
+        one that will be asked again (see :meth:`_rank`). Returns the answers and the number of live shapes
+        compared.
         """
         Q = np.ascontiguousarray(Q, dtype=np.float64)
         wd = np.ascontiguousarray(wd, dtype=np.float64)
@@ -598,7 +771,7 @@ class NeighborIndex:
         for _ in range(8):  # each round tombstones what the database no longer has; rarely more than one
             n = m.n
             kk = [min(k + (exclude[j] is not None), n) for j in pending]
-            rows, dists = self._rank(entry, n, Q[pending], wd, max(kk) if kk else 0)
+            rows, dists = self._rank(entry, n, Q[pending], wd, max(kk) if kk else 0, reuse)
             flat = {int(r) for j in range(len(pending)) for r in rows[j]}
             desc = m.desc_ids[sorted(flat)] if flat else np.empty(0, dtype=np.int64)
             live = repo.neighbor_live_rows(session, desc.tolist())
@@ -624,9 +797,13 @@ class NeighborIndex:
             raise NeighborError("the collection changed faster than the neighbour query could settle")
         return answers, m.n_live
 
-    def _rank(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, kk: int
+    def _rank(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, kk: int, reuse: bool = False
               ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Exact top-kk live rows of [0, n) per query: (rows, float64 distances) lists, ranked."""
+        """Exact top-kk live rows of [0, n) per query: (rows, float64 distances) lists, ranked.
+
+        ``reuse``: the weight vector will be asked again (uniform, a saliency): scan its shared projection file
+        (:class:`Projection`) instead of the whole float32 matrix; queries it cannot narrow take the full pass.
+        """
         m = entry.matrix
         B = Q.shape[0]
         if kk == 0 or n == 0:
@@ -638,19 +815,155 @@ class NeighborIndex:
         if not safe:
             candidates = [np.flatnonzero(alive == 1)] * B
         else:
-            candidates = self._candidates(entry, n, Q, wd, A, kk, alive if has_dead else None)
+            candidates = [None] * B
+            if reuse and n >= self.projection_min_rows:
+                candidates = self._projected_candidates(entry, self._projection(entry, wd, n), n, Q, wd, A, kk,
+                                                        alive if has_dead else None)
+            rest = [j for j in range(B) if candidates[j] is None]
+            if rest:
+                full = self._candidates(entry, n, Q[rest], wd, A[rest], kk, alive if has_dead else None)
+                for j, c in zip(rest, full, strict=True):
+                    candidates[j] = c
         union = np.unique(np.concatenate(candidates)) if B > 1 else candidates[0]
         X64 = m.read_rows64(union)
-        where = {int(r): i for i, r in enumerate(union)} if B > 1 else None
         out_rows, out_d = [], []
         positions = m.positions[:n]
         for j in range(B):
             cand = candidates[j]
-            sub = X64 if B == 1 else X64[[where[int(r)] for r in cand]]
+            sub = X64 if B == 1 else X64[np.searchsorted(union, cand)]
             d = exact_distances(Q[j:j + 1], sub, wd)[0] if cand.size else np.empty(0)
             order = np.lexsort((positions[cand], d))[:kk]
             out_rows.append(cand[order]), out_d.append(d[order])
         return out_rows, out_d
+
+    # ---- the projection filter of a reused weight vector
+    def _projection(self, entry: Attached, wd: np.ndarray, n: int) -> Projection:
+        """The shared projection file of (this index file, wd), built or extended to cover rows [0, n)."""
+        wkey = wd.tobytes()
+        m = entry.matrix
+        with entry.lock:
+            p = entry.projections.get(wkey)
+            if p is not None:
+                entry.projections.move_to_end(wkey)
+        if p is None:
+            inode = os.fstat(m.fd).st_ino  # a rebuilt index file is another inode: its projections are new
+            path = m.path.with_name(f"{m.path.name}.{inode}.{hashlib.sha256(wkey).hexdigest()[:16]}.proj")
+            if not path.exists():
+                fd = self._exclusive(path)
+                try:
+                    if not path.exists():
+                        self._prune_projections(m.path, inode)
+                        create_projection(path, m, wd, n)
+                finally:
+                    self._release(fd)
+            p = Projection(path)
+            with entry.lock:
+                old = entry.projections.pop(wkey, None)
+                entry.projections[wkey] = p
+                victims = [old] if old is not None else []
+                while len(entry.projections) > self.MAX_PROJECTIONS_PER_MATRIX:
+                    victims.append(entry.projections.popitem(last=False)[1])
+            for victim in victims:
+                victim.close()
+        if p.n < n:  # rows appended since: project them (cost proportional to the new rows)
+            fd = self._exclusive(p.path)
+            try:
+                if p.n < n:
+                    start = p.n
+                    p.write(m.X32[start:n], start)
+                    p.header[P_N] = n
+            finally:
+                self._release(fd)
+        return p
+
+    def _prune_projections(self, index_path: Path, inode: int) -> None:
+        """Delete the projection files of superseded index files, and the oldest beyond MAX_PROJECTION_FILES
+        (a process still mapping one keeps its pages until it lets go)."""
+        files = []
+        for f in index_path.parent.glob(index_path.name + ".*.proj"):
+            try:
+                if f.name.split(".")[-3] != str(inode):
+                    f.unlink(missing_ok=True)
+                else:
+                    files.append((f.stat().st_mtime, f))
+            except (OSError, IndexError):
+                continue
+        for _, f in sorted(files)[:max(0, len(files) + 1 - self.MAX_PROJECTION_FILES)]:
+            f.unlink(missing_ok=True)
+
+    def _projected_candidates(self, entry: Attached, p: Projection, n: int, Q: np.ndarray, wd: np.ndarray,
+                              A: np.ndarray, kk: int, alive: np.ndarray | None) -> list[np.ndarray | None]:
+        """Rows that may hold each query's top kk, from one pass over the projections (a GEMM over the batch);
+        None: the filter would keep too many rows, that query takes the full pass.
+
+        With g the projected values of the rows (:class:`Projection`), per query:
+        1. on a sample of at most PROJ_SAMPLE_ROWS rows, the PROJ_PROBE * (sample / n) rows of smallest
+           g; tau0 = the kk-th smallest of their float32 upper bounds a + E (any kk live rows' upper bounds bound
+           the kk-th distance d_kk from above);
+        2. one pass: rows with g <= thr(tau0), i.e. every row with d <= tau0;
+        3. their float32 bounds: tau1 = min(tau0, kk-th smallest upper bound), keep rows with a - E <= tau1.
+        Every row with d <= d_kk (the top kk and every row tied with the kk-th) survives all three steps.
+        """
+        m = entry.matrix
+        B = Q.shape[0]
+        PT, X32 = p.PT[:, :n], m.X32[:n]
+        operand, qn, delta, E = p.query(Q)  # (m + 1, B) float32
+        s = float(p.meta[P_S])
+        qw32 = (Q * wd).astype(np.float32)
+        srows = sample_rows(n, PROJ_SAMPLE_ROWS)
+        if alive is not None:
+            srows = srows[alive[srows] == 1]
+        tau0 = np.full(B, np.inf)
+        c = max(6 * kk, PROJ_PROBE * srows.size // n)
+        if srows.size >= c:
+            Gs = operand.T @ PT[:, srows]  # (B, s)
+            for j in range(B):
+                t = np.partition(Gs[j], c - 1)[c - 1] if c < srows.size else np.inf
+                probe = srows[Gs[j] <= t]
+                _, up = self._bounds32(X32[probe], qw32[j], wd, A[j])
+                tau0[j] = np.partition(up, kk - 1)[kk - 1]
+        thr = (s * np.sqrt(tau0 * (1 + 1e-12)) + delta) ** 2 + E - qn
+        thr = np.nextafter(thr.astype(np.float32), np.float32(np.inf))[:, None]
+        limit = max(4096, n // 8)
+        block = max(4096, PROJ_BLOCK_ELEMENTS // B)
+        counts = np.zeros(B, dtype=np.int64)
+        found_r, found_c = [], []
+        for s0 in range(0, n, block):
+            e = min(n, s0 + block)
+            g = operand.T @ PT[:, s0:e]  # (B, bm)
+            if alive is not None:
+                g[:, alive[s0:e] == 0] = np.nan  # never <= any threshold
+            hit = np.flatnonzero(g <= thr)  # flat (query, row) indices: one call for the block
+            c_, r = np.divmod(hit, e - s0)
+            found_r.append(r + s0), found_c.append(c_)
+            counts += np.bincount(c_, minlength=B)
+            thr[counts > limit] = -np.inf  # too many: stop collecting, the full pass answers it
+        r, c_ = np.concatenate(found_r), np.concatenate(found_c)
+        order = np.argsort(c_, kind="stable")  # by query, rows ascending within each (blocks in order)
+        bounds = np.searchsorted(c_[order], np.arange(B + 1))
+        out: list[np.ndarray | None] = []
+        for j in range(B):
+            if counts[j] > limit:
+                out.append(None)
+                continue
+            rows = r[order[bounds[j]:bounds[j + 1]]]
+            if rows.size > kk:
+                low, up = self._bounds32(X32[rows], qw32[j], wd, A[j])
+                tau1 = min(tau0[j], np.partition(up, kk - 1)[kk - 1])
+                rows = rows[low <= tau1 * (1 + 4 * U32)]
+            out.append(rows)
+        return out
+
+    @staticmethod
+    def _bounds32(X: np.ndarray, qw32: np.ndarray, wd: np.ndarray, A: float) -> tuple[np.ndarray, np.ndarray]:
+        """a - E and a + E (float64 (r,)) of the float32 rows X (r, D) for one query (the module docstring)."""
+        kap = kappa(X.shape[1])
+        Blow = np.square(X) @ (wd * (1 - kap)).astype(np.float32)
+        low32 = X @ qw32
+        low32 *= np.float32(-2.0)
+        low32 += Blow
+        low = low32.astype(np.float64) + A * (1 - kap)
+        return low, low + 2 * kap * (A + Blow.astype(np.float64) / (1 - kap))
 
     def _candidates(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, A: np.ndarray, kk: int,
                     alive: np.ndarray | None) -> list[np.ndarray]:
