@@ -484,6 +484,8 @@ class NeighborIndex:
         self.builds = 0  # files this process built (observable in tests and benchmarks)
         self.appended = 0  # rows this process appended to shared files
         self.rebuilds = 0
+        self.projected = 0  # queries answered through a projection file
+        self.full_passes = 0  # queries answered by the full float32 pass
 
     # ---- files and locks
     def path_of(self, dataset_id: int, key: str) -> Path:
@@ -820,6 +822,8 @@ class NeighborIndex:
                 candidates = self._projected_candidates(entry, self._projection(entry, wd, n), n, Q, wd, A, kk,
                                                         alive if has_dead else None)
             rest = [j for j in range(B) if candidates[j] is None]
+            self.projected += B - len(rest) if reuse and n >= self.projection_min_rows else 0
+            self.full_passes += len(rest)
             if rest:
                 full = self._candidates(entry, n, Q[rest], wd, A[rest], kk, alive if has_dead else None)
                 for j, c in zip(rest, full, strict=True):
