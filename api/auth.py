@@ -112,18 +112,31 @@ class MemoryRateLimiter:
                              max(oldest + self.window - now, 0.001))
 
 
-class RedisRateLimiter:
-    """The same sliding window in a Redis sorted set, shared by every gunicorn worker and API replica."""
+MAX_RESERVE = 50  # events reserved per Redis round trip at most
 
-    def __init__(self, url: str, limit: int, window: float = 60.0, name: str = "upload"):
+
+class RedisRateLimiter:
+    """The same sliding window in a Redis sorted set, shared by every gunicorn worker and API replica.
+
+    ``reserve`` > 0 (reads): a process that calls Redis takes up to ``reserve`` events more than it needs while
+    they fit, and spends them locally until they run out or leave the window (one Redis round trip per
+    ``reserve + 1`` reads instead of one per read). Every admitted event was counted in Redis when it was
+    reserved, so nothing is admitted over the limit; an identity loses at most ``reserve`` unused slots per
+    process, and ``remaining`` is the count Redis reported at the last reservation less what was spent since.
+    """
+
+    def __init__(self, url: str, limit: int, window: float = 60.0, name: str = "upload", reserve: int = 0):
         import redis
 
         self.limit = limit
         self.window = window
         self.name = name
+        self.reserve = min(int(reserve), MAX_RESERVE)  # one ZADD per event in the script: keep it short
         self._redis = redis.Redis.from_url(url, socket_timeout=2, socket_connect_timeout=2)
         self._script = self._redis.register_script(_SLIDING_WINDOW_LUA)
         self._fallback = MemoryRateLimiter(limit, window, name)
+        self._held: dict[str, list[float]] = {}  # identity -> [events left, expiry (monotonic), remaining, reset at]
+        self._lock = threading.Lock()
 
     def hit(self, identity: str, n: int = 1) -> float | None:
         rate = self.check(identity, n)
@@ -132,35 +145,53 @@ class RedisRateLimiter:
     def check(self, identity: str, n: int = 1) -> RateState:
         import redis
 
+        now = time.monotonic()
+        if self.reserve:
+            with self._lock:
+                held = self._held.get(identity)
+                if held is not None and held[1] > now and held[0] >= n:
+                    held[0] -= n
+                    held[2] = max(0, held[2] - n)
+                    return RateState(True, self.limit, int(held[2]), max(held[3] - now, 0.001))
         try:
-            allowed, count, reset = self._script(
+            allowed, count, reset, taken = self._script(
                 keys=[f"scalescope:ratelimit:{self.name}:{identity}"],
-                args=[time.time(), self.window, self.limit, n, secrets.token_hex(8)],
+                args=[time.time(), self.window, self.limit, n, secrets.token_hex(8), n + self.reserve],
             )
         except redis.RedisError as exc:  # the limit must not take the API down with the broker
             log.warning("rate limit falls back to this process: %s", exc)
             return self._fallback.check(identity, n)
-        return RateState(bool(int(allowed)), self.limit, max(0, self.limit - int(count)),
-                         max(float(reset), 0.001))
+        remaining = max(0, self.limit - int(count))
+        reset = max(float(reset), 0.001)
+        if self.reserve and int(allowed):
+            with self._lock:
+                if len(self._held) > 10_000:  # identities come and go: forget the expired ones
+                    self._held = {i: h for i, h in self._held.items() if h[1] > now}
+                self._held[identity] = [int(taken) - n, now + self.window, remaining + int(taken) - n, now + reset]
+            remaining += int(taken) - n  # slots this process holds are still the caller's
+        return RateState(bool(int(allowed)), self.limit, remaining, reset)
 
 
 # Check and record atomically in Redis, so that concurrent workers cannot both pass the last slot.
 _SLIDING_WINDOW_LUA = """
 local key = KEYS[1]
 local now, window, limit, n = tonumber(ARGV[1]), tonumber(ARGV[2]), tonumber(ARGV[3]), tonumber(ARGV[4])
+local want = tonumber(ARGV[6] or ARGV[4])
 redis.call('ZREMRANGEBYSCORE', key, '-inf', now - window)
 local count = redis.call('ZCARD', key)
 local allowed = 0
+local take = 0
 if count + n <= limit then
-  for i = 1, n do redis.call('ZADD', key, now, ARGV[5] .. ':' .. i) end
+  take = math.min(want, limit - count)
+  for i = 1, take do redis.call('ZADD', key, now, ARGV[5] .. ':' .. i) end
   redis.call('EXPIRE', key, math.ceil(window) + 1)
-  count = count + n
+  count = count + take
   allowed = 1
 end
 local oldest = redis.call('ZRANGE', key, 0, 0, 'WITHSCORES')
 local first = now
 if oldest[2] then first = tonumber(oldest[2]) end
-return {allowed, count, tostring(first + window - now)}
+return {allowed, count, tostring(first + window - now), take}
 """
 
 
@@ -172,5 +203,6 @@ def make_rate_limiter(settings: Settings, name: str = "upload") -> MemoryRateLim
     limit = settings.upload_rate_per_minute if name == "upload" else settings.read_rate_per_minute
     url = settings.broker_url or ""
     if url.startswith(("redis://", "rediss://", "unix://")):
-        return RedisRateLimiter(url, limit, name=name)
+        # reads are many: reserve 1% of the budget (at most MAX_RESERVE) per round trip
+        return RedisRateLimiter(url, limit, name=name, reserve=limit // 100 if name == "read" else 0)
     return MemoryRateLimiter(limit, name=name)

@@ -152,6 +152,13 @@ def resolve_descriptor(session: Session, dataset_id: int, args: dict) -> Choice:
                            None if row is None else (int(row.n_dims), int(row.n_scales), list(row.scales)))
 
 
+def reads_only(session: Session) -> Session:
+    """A neighbours request only reads: statements in autocommit, without the BEGIN and COMMIT round trips
+    (each sees the latest commit; the index checks its answer rows against the database in any case)."""
+    session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
+    return session
+
+
 def index() -> nn.NeighborIndex:
     return state().index
 
@@ -204,6 +211,7 @@ def mesh_neighbors(args, mesh_id: int):
     builtin = builtin_choice(args)
     key = builtin.key if builtin is not None else args["descriptor"]
     with db() as session:
+        reads_only(session)
         # one query for the mesh, its vector, the dataset's version and the imported set's scale map
         row = repo.neighbor_request(session, mesh_id, key, None if builtin is not None else key)
         if row is None:
@@ -241,6 +249,7 @@ def batch_neighbors(body, dataset_id: int):
                       code="too_many_queries")
     rate_limit_reads(len(queries) - 1)  # the request itself already counted one
     with db() as session:
+        reads_only(session)
         require_dataset(session, dataset_id)
         choice = resolve_descriptor(session, dataset_id, body)
         weights = parse_weights(body["weights"], T=choice.n_scales, kind=choice.name, session=session)

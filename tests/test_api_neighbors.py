@@ -271,3 +271,26 @@ def test_builtin_families_with_their_own_scale_maps(client, api_settings):
         assert [n["id"] for n in got.get_json()["neighbors"]] == [ids[r] for r in rows]
         np.testing.assert_allclose([n["distance"] for n in got.get_json()["neighbors"]], d, rtol=1e-12, atol=1e-15)
         assert got.get_json()["parameters"] == params.key
+
+
+def test_read_rate_reservations_never_admit_over_the_limit_across_processes(celery_settings):
+    """Two limiters (two API processes) reserving slots for one identity: never more than the limit admitted in
+    the window, at most ``reserve`` slots per process lost, and far fewer Redis round trips than reads."""
+    from api.auth import RedisRateLimiter
+
+    name = f"test-{uuid.uuid4().hex[:8]}"
+    a, b = (RedisRateLimiter(celery_settings.broker_url, 300, name=name, reserve=3) for _ in range(2))
+    calls = 0
+    for limiter in (a, b):
+        script = limiter._script
+
+        def counted(*args, _script=script, **kw):
+            nonlocal calls
+            calls += 1
+            return _script(*args, **kw)
+
+        limiter._script = counted
+    admitted = [(a, b)[i % 3 == 0].check("addr:x").allowed for i in range(400)]
+    assert 300 - 2 * 3 <= sum(admitted) <= 300
+    assert not any(admitted[310:]) and calls < 400 / 2
+    assert b.check("addr:x").remaining == 0
