@@ -8,7 +8,7 @@ How a query is answered exactly without a float64 pass over the whole matrix
 -----------------------------------------------------------------------------
 The index file holds every row twice: float32 (scanned; memory-mapped and shared by every process of the host)
 and float64 (never mapped: only candidate rows are read with ``os.pread``, so they cost page cache, not process
-memory). With A = sum wd q^2 (float64) and B(x) = sum wd x32^2 (float32, cached per weight vector), one BLAS
+memory). With A = sum wd q^2 (float64) and B(x) = sum wd x32^2 (float32, in the same pass), one BLAS
 product G = X32 (wd q) gives the approximation a(x) = A + B(x) - 2 G(x) of d_w(q, x). Rounding x to float32
 moves sqrt(d_w) by at most u ||x||_w (u = 2^-24, triangle inequality in the w-norm), and the float32 products and
 sums of D terms err by at most gamma_D (A + B) (Cauchy-Schwarz bounds |sum wd q x| by (A + B) / 2); the float64
@@ -42,7 +42,17 @@ after a higher one: its rows appear within ``reconcile_seconds``); a missed row 
 exhausted, or a third of the rows are tombstones, the file is rebuilt and the old one marked superseded (every process
 re-maps on its next query).
 
-Per process, attached matrices and their per-weight-vector norms are bounded in bytes (LRU).
+Reused weight vectors: a projection filter
+------------------------------------------
+Uniform weights and ``saliency:<id>`` are asked again and again; for them (``reuse``) a second shared file per
+(index file, weight vector) holds every row projected on the top 16 principal axes of the weighted rows
+(:class:`Projection`: 68 bytes per row, coordinate-major). The projections' squared distance bounds d_w from
+below, with a rigorous float32 margin, so one GEMV (a GEMM for a batch) over 17 float32 per row instead of 64
+finds every row that can be within the k-th distance; those rows' float32 bounds and float64 rows finish as
+above. How much it prunes depends on the data: smooth, correlated descriptors (HKS/WKS) keep ~k rows;
+structureless ones keep most rows, and then the query takes the full pass (the answer is exact either way).
+
+Per process, attached matrices and their projection files are bounded in bytes (LRU).
 """
 
 from __future__ import annotations
@@ -76,6 +86,7 @@ U32 = 2.0**-24
 FLOAT32_SAFE_ABS = 1e18  # beyond this the float32 squares (and the bound) could overflow
 SAMPLE_STRIDE = 64  # tau0 from every 64th row: ~ the (64 k)-th distance, so step 2 keeps ~64 k rows
 BLOCK_ELEMENTS = 1 << 22  # rows x queries per GEMM block (16 MB of float32)
+FUSED_BLOCK_ROWS = 16_384  # rows per block of the full pass: 4 MB at D = 64, still cached for the second product
 
 
 class _Overflow(Exception):
@@ -432,15 +443,13 @@ class Attached:
     matrix: SharedMatrix
     key: tuple[int, str]
     lock: threading.Lock = field(default_factory=threading.Lock)
-    norms: OrderedDict = field(default_factory=OrderedDict)  # weight key -> (B_low (cap,) float32, n valid)
     projections: OrderedDict = field(default_factory=OrderedDict)  # weight key -> Projection (mapped, shared)
     last_reconcile: float = 0.0
     reconciled_version: int = -1
 
     @property
     def nbytes(self) -> int:
-        return (self.matrix.mapped_bytes + sum(v[0].nbytes for v in self.norms.values())
-                + sum(p.nbytes for p in self.projections.values()))
+        return self.matrix.mapped_bytes + sum(p.nbytes for p in self.projections.values())
 
     def close(self) -> None:
         for p in self.projections.values():
@@ -462,7 +471,6 @@ class Answer:
 class NeighborIndex:
     """Exact weighted k-NN over shared index files; one instance per process (thread-safe)."""
 
-    MAX_NORMS_PER_MATRIX = 8
     MAX_PROJECTIONS_PER_MATRIX = 4  # mapped per process
     MAX_PROJECTION_FILES = 6  # kept on disk per index file
 
@@ -715,7 +723,7 @@ class NeighborIndex:
 
     @property
     def nbytes(self) -> int:
-        """Bytes this process holds mapped or cached (matrices' mapped sections + cached norms)."""
+        """Bytes this process holds mapped (matrices' mapped sections + projection files)."""
         with self._lock:
             return self.nbytes_locked()
 
@@ -728,29 +736,6 @@ class NeighborIndex:
             entries, self._entries = list(self._entries.values()), OrderedDict()
         for entry in entries:
             entry.close()
-
-    # ---- norms
-    def _norms(self, entry: Attached, wd: np.ndarray, n: int) -> np.ndarray:
-        """(1 - kappa) B(x) for rows [0, n): float32, cached per weight vector, extended for appended rows."""
-        wkey = wd.tobytes()
-        m = entry.matrix
-        k = 1.0 - kappa(m.D)
-        with entry.lock:
-            cached = entry.norms.get(wkey)
-            if cached is None:
-                cached = [np.zeros(m.cap, dtype=np.float32), 0]
-                entry.norms[wkey] = cached
-                while len(entry.norms) > self.MAX_NORMS_PER_MATRIX:
-                    entry.norms.popitem(last=False)
-            entry.norms.move_to_end(wkey)
-            if cached[1] < n:
-                w32 = (wd * k).astype(np.float32)
-                step = 1 << 16
-                for s in range(cached[1], n, step):
-                    block = m.X32[s:min(n, s + step)]
-                    cached[0][s:s + block.shape[0]] = np.square(block) @ w32
-                cached[1] = n
-            return cached[0]
 
     # ---- search
     def search(self, session: Session, dataset_id: int, key: str, D: int, Q: np.ndarray, wd: np.ndarray, k: int,
@@ -971,11 +956,13 @@ class NeighborIndex:
 
     def _candidates(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, A: np.ndarray, kk: int,
                     alive: np.ndarray | None) -> list[np.ndarray]:
-        """Rows whose lower bound a - E is within the k-th upper bound (steps 1-2 of the module docstring)."""
+        """Rows whose lower bound a - E is within the k-th upper bound (steps 1-2 of the module docstring): one
+        pass over the float32 matrix, the weighted norms B(x) computed block by block in the same pass (a block
+        is still in cache for its product), so a new weight vector costs no second pass and no stored norms."""
         m = entry.matrix
         kap = kappa(m.D)
         B = Q.shape[0]
-        Blow = self._norms(entry, wd, n)[:n]  # (1 - kappa) B(x)
+        w32 = (wd * (1 - kap)).astype(np.float32)  # Blow = (1 - kappa) B(x) in float32
         Qw = (Q * wd).astype(np.float32)  # (B, D)
         X32 = m.X32[:n]
         up_scale = (1 + kap) / (1 - kap)
@@ -984,30 +971,34 @@ class NeighborIndex:
         srows = np.arange(0, n, stride)
         if alive is not None:
             srows = srows[alive[srows] == 1]
-        G = (X32[srows] @ Qw.T).astype(np.float64)  # (s, B)
-        up = Blow[srows, None].astype(np.float64) * up_scale + A[None, :] * (1 + kap) - 2.0 * G
+        Xs = X32[srows]
+        G = (Xs @ Qw.T).astype(np.float64)  # (s, B)
+        up = (np.square(Xs) @ w32)[:, None].astype(np.float64) * up_scale + A[None, :] * (1 + kap) - 2.0 * G
         if srows.shape[0] >= kk:
             tau0 = np.partition(up, kk - 1, axis=0)[kk - 1]
         else:
             tau0 = np.full(B, np.inf)
         # 2. one pass: rows with a - E <= tau0 (in float32: threshold rounded up, kappa covers the rest)
         thr = np.nextafter((tau0 - A * (1 - kap)).astype(np.float32), np.float32(np.inf))
-        block = max(4096, BLOCK_ELEMENTS // max(B, 1))
-        found_r, found_c, found_low = [], [], []
+        block = min(FUSED_BLOCK_ROWS, max(1024, BLOCK_ELEMENTS // max(B, 1)))
+        squares = np.empty((block, m.D), dtype=np.float32)
+        found_r, found_c, found_low, found_b = [], [], [], []
         for s in range(0, n, block):
             e = min(n, s + block)
-            low = X32[s:e] @ Qw.T  # (bm, B)
+            Xb = X32[s:e]
+            Bb = np.square(Xb, out=squares[:e - s]) @ w32  # (bm,)
+            low = Xb @ Qw.T  # (bm, B)
             low *= np.float32(-2.0)
-            low += Blow[s:e, None]
+            low += Bb[:, None]
             if alive is not None:
                 low[alive[s:e] == 0] = np.nan  # never <= any threshold, even an infinite one
             r, c = np.nonzero(low <= thr[None, :])
-            found_r.append(r + s), found_c.append(c), found_low.append(low[r, c])
+            found_r.append(r + s), found_c.append(c), found_low.append(low[r, c]), found_b.append(Bb[r])
         r = np.concatenate(found_r)
         c = np.concatenate(found_c)
         low = np.concatenate(found_low).astype(np.float64) + A[c] * (1 - kap)  # a - E per candidate
         # tau1: the k-th smallest upper bound among each query's candidates; keep those with a - E <= tau1
-        upper = low + 2 * kap * (A[c] + Blow[r].astype(np.float64) / (1 - kap))
+        upper = low + 2 * kap * (A[c] + np.concatenate(found_b).astype(np.float64) / (1 - kap))
         out = []
         order = np.argsort(c, kind="stable")
         bounds = np.searchsorted(c[order], np.arange(B + 1))
