@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from flask import request
+from flask import jsonify, request
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -164,16 +164,25 @@ def index() -> nn.NeighborIndex:
 
 
 def search(session: Session, dataset_id: int, choice: Choice, Q: np.ndarray, weights: Weights, k: int,
-           exclude: list[int | None], state: tuple[int, int] | None = None) -> tuple[list[list[dict]], int]:
-    """Answers (response items) for the queries Q (B, D) and the number of shapes compared."""
+           exclude: list[int | None], state: tuple[int, int] | None = None, *, label_key: str = "label"
+           ) -> tuple[list[list[dict]], int]:
+    """Answers (response items) for the queries Q (B, D) and the number of shapes compared. ``label_key``:
+    ``label`` for a ``schemas.Neighbor`` to dump, ``class`` for JSON as dumped (:func:`answer`)."""
     wd = nn.dimension_weights(weights.values, choice.scales)
     answers, n_live = index().search(session, dataset_id, choice.key, choice.D, Q, wd, k, exclude, state,
                                      reuse=weights.kind != "explicit")
     return [
-        [{"rank": i + 1, "id": m, "name": name, "label": label, "distance": d}
+        [{"rank": i + 1, "id": m, "name": name, label_key: label, "distance": d}
          for i, (m, d, name, label) in enumerate(zip(a.mesh_ids, a.distances, a.names, a.labels, strict=False))]
         for a in answers
     ], n_live
+
+
+def answer(doc: dict):
+    """The response as it would be dumped by its schema (``schemas.Neighbors``/``NeighborsBatchResult``, which
+    still document it): every value is already plain JSON, and marshmallow's per-field dump of up to 1,000 x k
+    neighbours cost more than the search at 100 queries."""
+    return jsonify(doc)
 
 
 def header_doc(*, dataset_id: int, choice: Choice, weights: Weights, n_live: int) -> dict:
@@ -222,10 +231,10 @@ def mesh_neighbors(args, mesh_id: int):
         if row["vector"] is None or row["status"] != "done":
             raise descriptor_missing(mesh_id, row["status"], choice)
         q = np.frombuffer(row["vector"], dtype="<f8")[None, :]
-        (items,), n_live = search(session, dataset_id, choice, q, weights, args["k"], [mesh_id], row["state"])
-        return {"query": {"id": mesh_id, "name": row["name"], "class": row["label"]},
-                **header_doc(dataset_id=dataset_id, choice=choice, weights=weights, n_live=n_live),
-                "neighbors": items}
+        (items,), n_live = search(session, dataset_id, choice, q, weights, args["k"], [mesh_id], row["state"],
+                                  label_key="class")
+        return answer({**header_doc(dataset_id=dataset_id, choice=choice, weights=weights, n_live=n_live),
+                       "query": {"id": mesh_id, "name": row["name"], "class": row["label"]}, "neighbors": items})
 
 
 @blp.route("/api/v1/datasets/<id:dataset_id>/neighbors", methods=["POST"])
@@ -279,9 +288,9 @@ def batch_neighbors(body, dataset_id: int):
                 raise Problem(422, f"queries[{j}].vector has non-finite values", code="non_finite_vector")
             Q[j] = v
             docs.append({"index": j})
-        answers, n_live = search(session, dataset_id, choice, Q, weights, body["k"], exclude)
-        return {**header_doc(dataset_id=dataset_id, choice=choice, weights=weights, n_live=n_live),
-                "results": [{"query": d, "neighbors": a} for d, a in zip(docs, answers, strict=False)]}
+        answers, n_live = search(session, dataset_id, choice, Q, weights, body["k"], exclude, label_key="class")
+        return answer({**header_doc(dataset_id=dataset_id, choice=choice, weights=weights, n_live=n_live),
+                       "results": [{"query": d, "neighbors": a} for d, a in zip(docs, answers, strict=False)]})
 
 
 def rate_limited_request() -> bool:

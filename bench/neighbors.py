@@ -103,6 +103,68 @@ def make_matrix(n: int, seed: int) -> np.ndarray:
     return X
 
 
+def make_smooth(n: int, seed: int) -> np.ndarray:
+    """HKS-like rows (D = 64 = 2 x 32 scales): two smooth decaying curves per shape around 2,000 cluster centres,
+    with 0.2 % noise: neighbouring scales are strongly correlated, as in real heat/wave kernel signatures (the
+    clustered unit rows of :func:`make_matrix` are isotropic: every direction carries the same variance)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 1, D // 2)
+    centres = rng.uniform(0, 1, (2000, 4))
+    X = np.empty((n, D), dtype=np.float32)
+    for s in range(0, n, 100_000):
+        m = min(100_000, n - s)
+        p = centres[rng.integers(0, 2000, m)] + 0.05 * rng.standard_normal((m, 4))
+        X[s:s + m, :D // 2] = np.exp(-(3 * p[:, :1] + 0.5) * t) * (1 + p[:, 1:2])
+        X[s:s + m, D // 2:] = np.exp(-(3 * p[:, 2:3] + 0.5) * t ** 0.7) * (1 + p[:, 3:4])
+    X += 0.002 * rng.standard_normal(X.shape).astype(np.float32)
+    return X
+
+
+def pruning(X32: np.ndarray, sal: np.ndarray, work: Path, queries: int = 30) -> dict:
+    """In this process, without HTTP or database: how many rows the projection filter keeps for a stored query
+    (k + 1), and the core's time with the filter and with the full float32 pass, per weights kind."""
+    from service import neighbors as nn
+
+    n = X32.shape[0]
+    folder = work / "pruning"
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir()
+    nn.create_file(folder / "m.idx", D, n, 1, 0)
+    m = nn.SharedMatrix(folder / "m.idx")
+    step = 100_000
+    for s in range(0, n, step):
+        e = min(n, s + step)
+        m.write_rows(s, np.arange(s + 1, e + 1), np.arange(s + 1, e + 1), np.arange(s, e), X32[s:e].astype(np.float64))
+    m.header[nn.H_N] = n
+    index = nn.NeighborIndex(folder, 1 << 40)
+    entry = nn.Attached(m, (0, NAME))
+    w = np.maximum(sal, 0) / np.maximum(sal, 0).sum()
+    rng = np.random.default_rng(5)
+    out = {}
+    for kind, wd in (("uniform", np.ones(D)), ("saliency", np.concatenate([w, w]))):
+        t = time.perf_counter()
+        p = index._projection(entry, wd, n)  # noqa: SLF001 - the bench measures the core's stages
+        build = time.perf_counter() - t
+        kept, fast, full = [], [], []
+        for qi in rng.integers(0, n, queries):
+            q = X32[qi:qi + 1].astype(np.float64)
+            A = (np.square(q) * wd).sum(axis=1)
+            (rows,) = index._projected_candidates(entry, p, n, q, wd, A, K + 1, None)  # noqa: SLF001
+            kept.append(-1 if rows is None else int(rows.size))
+            t = time.perf_counter()
+            index._rank(entry, n, q, wd, K + 1, True)  # noqa: SLF001
+            fast.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            index._rank(entry, n, q, wd, K + 1, False)  # noqa: SLF001
+            full.append(time.perf_counter() - t)
+        out[kind] = {"projection_build_s": round(build, 2), "rows_kept_median": int(np.median(kept)),
+                     "rows_kept_max": int(max(kept)), "fell_back": int(sum(k < 0 for k in kept)),
+                     "core_projected": summary(fast), "core_full_pass": summary(full)}
+    entry.close()
+    shutil.rmtree(folder, ignore_errors=True)
+    return {**out, "load_1m": load()}
+
+
 def add_one_shape(settings, dataset_id: int, x: np.ndarray, tag: str) -> None:
     """What a worker does for a new mesh: the mesh row, its descriptor, the version bump, one transaction."""
     from sqlalchemy import func, insert, select
@@ -284,6 +346,9 @@ def run_size(n: int, args, work: Path) -> dict:
         shutil.rmtree(cache, ignore_errors=True)
         out["baseline_in_process"] = baselines(X32)
         b = out["baseline_in_process"]
+        out["pruning_in_process"] = {"clustered_bench_rows": pruning(X32, sal, work),
+                                     "smooth_hks_like_rows": pruning(make_smooth(n, seed=n), sal, work)}
+        print(f"[{n}] pruning {out['pruning_in_process']}", flush=True)
         out["ratio_p50_uniform_vs_previous"] = round(out["latency"]["uniform"]["p50_ms"]
                                                      / b["previous_uniform"]["p50_ms"], 3)
         print(f"[{n}] baselines {b}", flush=True)

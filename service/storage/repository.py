@@ -1178,11 +1178,15 @@ def neighbor_live_rows(session: Session, descriptor_ids: Sequence[int]) -> dict[
     ids = sorted({int(i) for i in descriptor_ids})
     if not ids:
         return {}
-    rows = session.execute(
-        select(Descriptor.id, Mesh.id, Mesh.name, Mesh.label).join(Mesh, Mesh.id == Descriptor.mesh_id)
-        .where(Descriptor.id.in_(ids), Mesh.status == "done")
-    )
-    return {int(d): (int(m), name, label) for d, m, name, label in rows}
+    # Two primary-key look-ups, status checked here: joined (or filtered on status) in SQL, the statistics of a
+    # fresh import (meshes estimated at a few hundred rows) made the planner hash all 1M meshes (0.9 s).
+    mesh_of = dict(session.execute(select(Descriptor.id, Descriptor.mesh_id).where(Descriptor.id.in_(ids))).all())
+    if not mesh_of:
+        return {}
+    meshes = {m: (name, label) for m, name, label, status in session.execute(
+        select(Mesh.id, Mesh.name, Mesh.label, Mesh.status).where(Mesh.id.in_(sorted(set(mesh_of.values())))))
+        if status == "done"}
+    return {int(d): (int(m), *meshes[m]) for d, m in mesh_of.items() if m in meshes}
 
 
 def neighbor_query_vectors(session: Session, dataset_id: int, key: str, mesh_ids: Sequence[int]
@@ -1192,12 +1196,13 @@ def neighbor_query_vectors(session: Session, dataset_id: int, key: str, mesh_ids
     ids = sorted({int(i) for i in mesh_ids})
     if not ids:
         return {}
+    # by primary key, the dataset checked here (ANDed in SQL, a fresh import's statistics scan the dataset index)
     rows = session.execute(
-        select(Mesh.id, Mesh.name, Mesh.label, Mesh.status, Descriptor.vector)
+        select(Mesh.id, Mesh.dataset_id, Mesh.name, Mesh.label, Mesh.status, Descriptor.vector)
         .outerjoin(Descriptor, (Descriptor.mesh_id == Mesh.id) & (Descriptor.key == key))
-        .where(Mesh.id.in_(ids), Mesh.dataset_id == dataset_id)
+        .where(Mesh.id.in_(ids))
     )
-    return {int(m): (vec, name, label, status) for m, name, label, status, vec in rows}
+    return {int(m): (vec, name, label, status) for m, ds, name, label, status, vec in rows if ds == dataset_id}
 
 
 def neighbor_descriptor_ids(session: Session, dataset_id: int, key: str) -> np.ndarray:
