@@ -57,11 +57,13 @@ Per process, attached matrices and their projection files are bounded in bytes (
 
 from __future__ import annotations
 
+import ctypes
 import fcntl
 import hashlib
 import logging
 import mmap
 import os
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -85,7 +87,6 @@ HEADER_BYTES = HEADER_INTS * 8
 U32 = 2.0**-24
 FLOAT32_SAFE_ABS = 1e18  # beyond this the float32 squares (and the bound) could overflow
 SAMPLE_STRIDE = 64  # tau0 from every 64th row: ~ the (64 k)-th distance, so step 2 keeps ~64 k rows
-BLOCK_ELEMENTS = 1 << 22  # rows x queries per GEMM block (16 MB of float32)
 FUSED_BLOCK_ROWS = 16_384  # rows per block of the full pass: 4 MB at D = 64, still cached for the second product
 
 
@@ -280,7 +281,9 @@ PROJ_MAGIC = 0x5353_4E50_0001  # "SSNP" + format 1
 PROJ_DIMS = 16  # projected coordinates m: (m + 1) float32 per row, 68 MB per million rows
 PROJ_SAMPLE_ROWS = 65_536  # rows the principal axes are estimated from
 PROJ_PROBE = 256  # rows of smallest projected distance whose float32 bounds give tau0
-PROJ_BLOCK_ELEMENTS = 1 << 21  # queries x rows of projected values per GEMM block (8 MB of float32)
+PROJ_FULL_ELEMENTS = 1 << 20  # queries x rows up to which every g of a request is formed at once (4 MB)
+PROJ_SAMPLE_GROUP = 16  # queries per product over the sample (16 x 65,536 float32 = 4 MB)
+PROJ_BLOCK_ELEMENTS = 1 << 20  # queries x rows of projected values per GEMM block (4 MB of float32)
 # (p_h slots)
 (P_MAGIC, P_D, P_M, P_CAP, P_N) = range(5)
 (P_S, P_BUNC, P_BC) = range(3)
@@ -489,6 +492,7 @@ class NeighborIndex:
         self.sessions = sessions
         self._entries: OrderedDict[tuple[int, str], Attached] = OrderedDict()
         self._lock = threading.Lock()
+        self._local = threading.local()  # per-thread scratch buffers
         self.builds = 0  # files this process built (observable in tests and benchmarks)
         self.appended = 0  # rows this process appended to shared files
         self.rebuilds = 0
@@ -753,6 +757,7 @@ class NeighborIndex:
         exclude = list(exclude_mesh_ids) if exclude_mesh_ids is not None else [None] * B
         entry = self.attached(session, dataset_id, key, D, state)
         m = entry.matrix
+        full_before = self.full_passes
         answers: list[Answer | None] = [None] * B
         pending = list(range(B))
         for _ in range(8):  # each round tombstones what the database no longer has; rarely more than one
@@ -782,6 +787,8 @@ class NeighborIndex:
                 break
         if pending:
             raise NeighborError("the collection changed faster than the neighbour query could settle")
+        if B > 1 or self.full_passes > full_before:
+            trim_heap()
         return answers, m.n_live
 
     def _rank(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, kk: int, reuse: bool = False
@@ -902,13 +909,28 @@ class NeighborIndex:
         srows = sample_rows(n, PROJ_SAMPLE_ROWS)
         if alive is not None:
             srows = srows[alive[srows] == 1]
+        # a few queries: their g for every row at once (the sample read from it); a large batch: the sample's
+        # product first, then row blocks that stay in cache
+        G = None
+        if B * n <= PROJ_FULL_ELEMENTS:
+            G = self._scratch("g", (B, n))
+            if B == 1:  # a GEMV proper (BLAS takes the (1, m + 1) x (m + 1, n) product slower)
+                np.matmul(operand[:, 0], PT, out=G[0])
+            else:
+                np.matmul(operand.T, PT, out=G)
         tau0 = np.full(B, np.inf)
         c = max(6 * kk, PROJ_PROBE * srows.size // n)
         if srows.size >= c:
-            Gs = operand.T @ PT[:, srows]  # (B, s)
+            Ps = PT[:, srows] if G is None else None  # (m + 1, s)
             for j in range(B):
-                t = np.partition(Gs[j], c - 1)[c - 1] if c < srows.size else np.inf
-                probe = srows[Gs[j] <= t]
+                if G is not None:
+                    gs = G[j, srows]
+                else:
+                    if j % PROJ_SAMPLE_GROUP == 0:
+                        Gs = operand[:, j:j + PROJ_SAMPLE_GROUP].T @ Ps  # (<= group, s)
+                    gs = Gs[j % PROJ_SAMPLE_GROUP]
+                t = np.partition(gs, c - 1)[c - 1] if c < srows.size else np.inf
+                probe = srows[gs <= t]
                 _, up = self._bounds32(X32[probe], qw32[j], wd, A[j])
                 tau0[j] = np.partition(up, kk - 1)[kk - 1]
         thr = (s * np.sqrt(tau0 * (1 + 1e-12)) + delta) ** 2 + E - qn
@@ -917,9 +939,13 @@ class NeighborIndex:
         block = max(4096, PROJ_BLOCK_ELEMENTS // B)
         counts = np.zeros(B, dtype=np.int64)
         found_r, found_c = [], []
+        if G is not None:
+            block = n
+        else:
+            buf = self._scratch("g", (B, min(block, n)))
         for s0 in range(0, n, block):
             e = min(n, s0 + block)
-            g = operand.T @ PT[:, s0:e]  # (B, bm)
+            g = G if G is not None else np.matmul(operand.T, PT[:, s0:e], out=buf[:, :e - s0])  # (B, bm)
             if alive is not None:
                 g[:, alive[s0:e] == 0] = np.nan  # never <= any threshold
             hit = np.flatnonzero(g <= thr)  # flat (query, row) indices: one call for the block
@@ -942,6 +968,16 @@ class NeighborIndex:
                 rows = rows[low <= tau1 * (1 + 4 * U32)]
             out.append(rows)
         return out
+
+    def _scratch(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A float32 buffer of ``shape`` reused by this thread's queries: a fresh multi-MB array page-faults on
+        every use (a 4 MB GEMV output alone costs more than the GEMV). Kept at its largest size."""
+        size = int(np.prod(shape))
+        have = getattr(self._local, name, None)
+        if have is None or have.size < size:
+            have = np.empty(size, dtype=np.float32)
+            setattr(self._local, name, have)
+        return have[:size].reshape(shape)
 
     @staticmethod
     def _bounds32(X: np.ndarray, qw32: np.ndarray, wd: np.ndarray, A: float) -> tuple[np.ndarray, np.ndarray]:
@@ -980,14 +1016,15 @@ class NeighborIndex:
             tau0 = np.full(B, np.inf)
         # 2. one pass: rows with a - E <= tau0 (in float32: threshold rounded up, kappa covers the rest)
         thr = np.nextafter((tau0 - A * (1 - kap)).astype(np.float32), np.float32(np.inf))
-        block = min(FUSED_BLOCK_ROWS, max(1024, BLOCK_ELEMENTS // max(B, 1)))
-        squares = np.empty((block, m.D), dtype=np.float32)
+        block = min(FUSED_BLOCK_ROWS, max(1024, PROJ_BLOCK_ELEMENTS // max(B, 1)))  # lows: <= 4 MB
+        squares = self._scratch("squares", (block, m.D))
+        lows = self._scratch("lows", (block, B))
         found_r, found_c, found_low, found_b = [], [], [], []
         for s in range(0, n, block):
             e = min(n, s + block)
             Xb = X32[s:e]
             Bb = np.square(Xb, out=squares[:e - s]) @ w32  # (bm,)
-            low = Xb @ Qw.T  # (bm, B)
+            low = np.matmul(Xb, Qw.T, out=lows[:e - s])  # (bm, B)
             low *= np.float32(-2.0)
             low += Bb[:, None]
             if alive is not None:
@@ -1009,6 +1046,23 @@ class NeighborIndex:
                 idx = idx[low[idx] <= tau1 * (1 + 4 * U32)]
             out.append(np.sort(r[idx]))
         return out
+
+
+def _libc():
+    try:
+        return ctypes.CDLL("libc.so.6") if sys.platform.startswith("linux") else None
+    except OSError:
+        return None
+
+
+_LIBC = _libc()
+
+
+def trim_heap() -> None:
+    """Give freed heap pages back to the system. A batch's or a full pass's temporaries (tens of MB) would
+    otherwise stay in glibc's heap and count as this process's memory (PSS) for as long as it lives."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
 
 
 def _vectors(blobs: list[bytes] | np.ndarray, D: int) -> np.ndarray:
