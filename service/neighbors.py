@@ -897,8 +897,9 @@ class NeighborIndex:
            g; tau0 = the kk-th smallest of their float32 upper bounds a + E (any kk live rows' upper bounds bound
            the kk-th distance d_kk from above);
         2. one pass: rows with g <= thr(tau0), i.e. every row with d <= tau0;
-        3. their float32 bounds: tau1 = min(tau0, kk-th smallest upper bound), keep rows with a - E <= tau1.
-        Every row with d <= d_kk (the top kk and every row tied with the kk-th) survives all three steps.
+        3. tau1 = min(tau0, kk-th smallest upper bound of the 4 kk hits of smallest g); hits with g <= thr(tau1);
+        4. their float32 bounds: tau2 = min(tau1, kk-th smallest upper bound), keep rows with a - E <= tau2.
+        Every row with d <= d_kk (the top kk and every row tied with the kk-th) survives all four steps.
         """
         m = entry.matrix
         B = Q.shape[0]
@@ -938,7 +939,7 @@ class NeighborIndex:
         limit = max(4096, n // 8)
         block = max(4096, PROJ_BLOCK_ELEMENTS // B)
         counts = np.zeros(B, dtype=np.int64)
-        found_r, found_c = [], []
+        found_r, found_c, found_g = [], [], []
         if G is not None:
             block = n
         else:
@@ -950,10 +951,10 @@ class NeighborIndex:
                 g[:, alive[s0:e] == 0] = np.nan  # never <= any threshold
             hit = np.flatnonzero(g <= thr)  # flat (query, row) indices: one call for the block
             c_, r = np.divmod(hit, e - s0)
-            found_r.append(r + s0), found_c.append(c_)
+            found_r.append(r + s0), found_c.append(c_), found_g.append(g.ravel()[hit])
             counts += np.bincount(c_, minlength=B)
             thr[counts > limit] = -np.inf  # too many: stop collecting, the full pass answers it
-        r, c_ = np.concatenate(found_r), np.concatenate(found_c)
+        r, c_, gv = np.concatenate(found_r), np.concatenate(found_c), np.concatenate(found_g)
         order = np.argsort(c_, kind="stable")  # by query, rows ascending within each (blocks in order)
         bounds = np.searchsorted(c_[order], np.arange(B + 1))
         out: list[np.ndarray | None] = []
@@ -961,11 +962,20 @@ class NeighborIndex:
             if counts[j] > limit:
                 out.append(None)
                 continue
-            rows = r[order[bounds[j]:bounds[j + 1]]]
+            idx = order[bounds[j]:bounds[j + 1]]
+            rows, gj = r[idx], gv[idx]
+            tau = tau0[j]
+            if rows.size > 8 * kk:  # a tighter tau from the hits' best rows by g: fewer float32 rows to read
+                best = np.argpartition(gj, 4 * kk - 1)[:4 * kk]
+                _, up = self._bounds32(X32[rows[best]], qw32[j], wd, A[j])
+                tau = min(tau, np.partition(up, kk - 1)[kk - 1])
+                keep = gj <= np.nextafter(np.float32((s * np.sqrt(tau * (1 + 1e-12)) + delta[j]) ** 2 + E[j] - qn[j]),
+                                          np.float32(np.inf))
+                rows = rows[keep]
             if rows.size > kk:
                 low, up = self._bounds32(X32[rows], qw32[j], wd, A[j])
-                tau1 = min(tau0[j], np.partition(up, kk - 1)[kk - 1])
-                rows = rows[low <= tau1 * (1 + 4 * U32)]
+                tau = min(tau, np.partition(up, kk - 1)[kk - 1])
+                rows = rows[low <= tau * (1 + 4 * U32)]
             out.append(rows)
         return out
 
