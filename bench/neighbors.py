@@ -12,7 +12,10 @@ serves the API with a fresh neighbour-index folder; ONE client thread then measu
   transaction), then the next query, against the query latency measured in between (median extra ms);
 - memory: the sum of the API processes' PSS (``/proc/PID/smaps_rollup``) against the matrix bytes;
 - baselines in the same run, in this process: the previous implementation's per-request work (float64
-  ``retrieval.squared_distances`` over the whole matrix + argpartition) and the new core without HTTP.
+  ``retrieval.squared_distances`` over the whole matrix + argpartition) and one float32 GEMV over the matrix;
+- the projection filter in this process, without HTTP: rows left for the float64 re-rank and the core's time
+  with the filter against the full float32 pass, on the benchmark's clustered rows (isotropic: every direction
+  carries about the same variance) and on smooth HKS-like rows of the same size (:func:`make_smooth`).
 
 The machine is shared: ``uptime`` (1-minute load) is recorded beside every stage, and the server's CPU seconds
 (utime + stime of the gunicorn processes) beside wall times.
