@@ -788,6 +788,9 @@ class NeighborIndex:
         if pending:
             raise NeighborError("the collection changed faster than the neighbour query could settle")
         if B > 1 or self.full_passes > full_before:
+            # a batch's or a full pass's buffers are not kept for the next query (PSS), nor is the heap they left
+            for name in ("squares", "lows") + (("g",) if B > 1 else ()):
+                self._local.__dict__.pop(name, None)
             trim_heap()
         return answers, m.n_live
 
@@ -981,7 +984,8 @@ class NeighborIndex:
 
     def _scratch(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """A float32 buffer of ``shape`` reused by this thread's queries: a fresh multi-MB array page-faults on
-        every use (a 4 MB GEMV output alone costs more than the GEMV). Kept at its largest size."""
+        every use (a 4 MB GEMV output alone costs more than the GEMV). Single projected queries keep theirs;
+        batches and full passes drop theirs afterwards (see :meth:`search`)."""
         size = int(np.prod(shape))
         have = getattr(self._local, name, None)
         if have is None or have.size < size:
