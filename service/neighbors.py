@@ -8,7 +8,7 @@ How a query is answered exactly without a float64 pass over the whole matrix
 -----------------------------------------------------------------------------
 The index file holds every row twice: float32 (scanned; memory-mapped and shared by every process of the host)
 and float64 (never mapped: only candidate rows are read with ``os.pread``, so they cost page cache, not process
-memory). With A = sum wd q^2 (float64) and B(x) = sum wd x32^2 (float32, cached per weight vector), one BLAS
+memory). With A = sum wd q^2 (float64) and B(x) = sum wd x32^2 (float32, in the same pass), one BLAS
 product G = X32 (wd q) gives the approximation a(x) = A + B(x) - 2 G(x) of d_w(q, x). Rounding x to float32
 moves sqrt(d_w) by at most u ||x||_w (u = 2^-24, triangle inequality in the w-norm), and the float32 products and
 sums of D terms err by at most gamma_D (A + B) (Cauchy-Schwarz bounds |sum wd q x| by (A + B) / 2); the float64
@@ -42,16 +42,28 @@ after a higher one: its rows appear within ``reconcile_seconds``); a missed row 
 exhausted, or a third of the rows are tombstones, the file is rebuilt and the old one marked superseded (every process
 re-maps on its next query).
 
-Per process, attached matrices and their per-weight-vector norms are bounded in bytes (LRU).
+Reused weight vectors: a projection filter
+------------------------------------------
+Uniform weights and ``saliency:<id>`` are asked again and again; for them (``reuse``) a second shared file per
+(index file, weight vector) holds every row projected on the top 16 principal axes of the weighted rows
+(:class:`Projection`: 68 bytes per row, coordinate-major). The projections' squared distance bounds d_w from
+below, with a rigorous float32 margin, so one GEMV (a GEMM for a batch) over 17 float32 per row instead of 64
+finds every row that can be within the k-th distance; those rows' float32 bounds and float64 rows finish as
+above. How much it prunes depends on the data: smooth, correlated descriptors (HKS/WKS) keep ~k rows;
+structureless ones keep most rows, and then the query takes the full pass (the answer is exact either way).
+
+Per process, attached matrices and their projection files are bounded in bytes (LRU).
 """
 
 from __future__ import annotations
 
+import ctypes
 import fcntl
 import hashlib
 import logging
 import mmap
 import os
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -75,7 +87,7 @@ HEADER_BYTES = HEADER_INTS * 8
 U32 = 2.0**-24
 FLOAT32_SAFE_ABS = 1e18  # beyond this the float32 squares (and the bound) could overflow
 SAMPLE_STRIDE = 64  # tau0 from every 64th row: ~ the (64 k)-th distance, so step 2 keeps ~64 k rows
-BLOCK_ELEMENTS = 1 << 22  # rows x queries per GEMM block (16 MB of float32)
+FUSED_BLOCK_ROWS = 16_384  # rows per block of the full pass: 4 MB at D = 64, still cached for the second product
 
 
 class _Overflow(Exception):
@@ -209,19 +221,18 @@ class SharedMatrix:
         """Float64 rows (m, D) by ``pread`` (sorted for locality; page cache, not this process's memory)."""
         rows = np.asarray(rows, dtype=np.int64)
         out = np.empty((rows.shape[0], self.D), dtype=np.float64)
+        if rows.size == 0:
+            return out
         width = 8 * self.D
         order = np.argsort(rows, kind="stable")
-        i = 0
         sorted_rows = rows[order]
-        while i < sorted_rows.shape[0]:  # coalesce runs of consecutive rows into one read
-            j = i + 1
-            while j < sorted_rows.shape[0] and sorted_rows[j] <= sorted_rows[j - 1] + 1:
-                j += 1
+        # runs of consecutive (or repeated) rows are read in one call
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(sorted_rows) > 1) + 1, [sorted_rows.size]])
+        for i, j in zip(starts[:-1].tolist(), starts[1:].tolist(), strict=True):
             start, stop = int(sorted_rows[i]), int(sorted_rows[j - 1]) + 1
             block = np.frombuffer(os.pread(self.fd, width * (stop - start), self.x64_offset + width * start),
                                   dtype="<f8").reshape(stop - start, self.D)
             out[order[i:j]] = block[sorted_rows[i:j] - start]
-            i = j
         return out
 
     def write_rows(self, start: int, desc_ids, mesh_ids, positions, X64: np.ndarray) -> None:
@@ -264,6 +275,169 @@ def create_file(path: Path, D: int, cap: int, version: int, created: int) -> Non
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# the lower-bound filter of a reused weight vector (uniform, saliency:<id>)
+
+PROJ_MAGIC = 0x5353_4E50_0001  # "SSNP" + format 1
+PROJ_DIMS = 16  # projected coordinates m: (m + 1) float32 per row, 68 MB per million rows
+PROJ_SAMPLE_ROWS = 65_536  # rows the principal axes are estimated from
+PROJ_PROBE = 256  # rows of smallest projected distance whose float32 bounds give tau0
+PROJ_FULL_ELEMENTS = 1 << 20  # queries x rows up to which every g of a request is formed at once (4 MB)
+PROJ_SAMPLE_GROUP = 16  # queries per product over the sample (16 x 65,536 float32 = 4 MB)
+PROJ_BLOCK_ELEMENTS = 1 << 20  # queries x rows of projected values per GEMM block (4 MB of float32)
+# (p_h slots)
+(P_MAGIC, P_D, P_M, P_CAP, P_N) = range(5)
+(P_S, P_BUNC, P_BC) = range(3)
+
+
+def _proj_layout(D: int, m: int, cap: int) -> dict[str, tuple[int, int]]:
+    sections, offset = {}, 4096
+    for name, nbytes in (("mu", 8 * D), ("sw", 8 * D), ("basis", 8 * m * D), ("P", 4 * cap * (m + 1))):
+        sections[name] = (offset, nbytes)
+        offset = (offset + nbytes + 4095) // 4096 * 4096
+    sections["end"] = (offset, 0)
+    return sections
+
+
+class Projection:
+    """Rows projected on the top m principal axes of the w-weighted, centred rows, shared by the host's processes.
+
+    With y(x) = sqrt(wd) (x - mu) and Pi the (m, D) basis (orthonormal rows up to round-off, spectral norm s),
+    ||Pi (y(q) - y(x))||^2 <= s^2 d_w(q, x): the projections' squared distance bounds s^2 d_w from below and is
+    scanned over m + 1 float32 per row instead of D. Row i holds p = fl32(Pi y(x32_i)) and fl32(|p|^2), stored
+    coordinate-major ((m + 1, N)), so one GEMV with [-2 p_q, 1] gives g = |p|^2 - 2 p.p_q for every row.
+    Rounding: x -> x32 moves Pi y by <= s u ||sqrt(wd) x||, p -> fl32 by <= u s ||y||, p_q by <= u s ||y(q)||,
+    in all delta = 1.01 u s (sqrt(b_unc) + sqrt(b_c) + sqrt(A_c)), with b_unc, b_c the largest uncentred and
+    centred weighted squared norms of the rows and A_c = ||y(q)||^2; the GEMV errs by <= kappa_{m+1} (|p_q|^2 +
+    2 |p|^2). So a row with d_w <= tau has g <= thr(tau) := (s sqrt(tau) + delta)^2 + E - |p_q|^2, with
+    E = 2 kappa_{m+1} s^2 (1 + 4u) (A_c + b_c). Rows appended later are projected on the same axes (still a
+    bound; a rebuilt index file gets new axes).
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.fd = os.open(path, os.O_RDWR)
+        try:
+            head = np.frombuffer(os.pread(self.fd, 64, 0), dtype="<i8")
+            if head[P_MAGIC] != PROJ_MAGIC:
+                raise NeighborError(f"{path} is not a ScaleScope projection file")
+            self.D, self.m, self.cap = int(head[P_D]), int(head[P_M]), int(head[P_CAP])
+            self.sections = _proj_layout(self.D, self.m, self.cap)
+            self._mm = mmap.mmap(self.fd, self.sections["end"][0], mmap.MAP_SHARED,
+                                 mmap.PROT_READ | mmap.PROT_WRITE)
+        except BaseException:
+            os.close(self.fd)
+            raise
+        buf = memoryview(self._mm)
+        self.header = np.frombuffer(buf[:128], dtype="<i8")
+        self.meta = np.frombuffer(buf[128:256], dtype="<f8")
+
+        def view(name, dtype, shape):
+            off, n = self.sections[name]
+            return np.frombuffer(buf[off:off + n], dtype=dtype).reshape(shape)
+
+        self.mu = view("mu", "<f8", (self.D,))
+        self.sw = view("sw", "<f8", (self.D,))
+        self.basis = view("basis", "<f8", (self.m, self.D))
+        self.PT = view("P", "<f4", (self.m + 1, self.cap))  # coordinate-major: a GEMV streams m + 1 rows
+
+    @property
+    def n(self) -> int:
+        return int(self.header[P_N])
+
+    @property
+    def nbytes(self) -> int:
+        return self.sections["end"][0]
+
+    def write(self, X32: np.ndarray, start: int) -> None:
+        """Project rows [start, start + len(X32)) (the caller holds the file's lock, then publishes n)."""
+        step = 1 << 15
+        for s in range(0, X32.shape[0], step):
+            X = X32[s:s + step].astype(np.float64)
+            b_unc = float((np.square(X) @ np.square(self.sw)).max(initial=0.0))
+            Y = (X - self.mu) * self.sw
+            b_c = float(np.square(Y).sum(axis=1).max(initial=0.0))
+            p = (Y @ self.basis.T).astype(np.float32)
+            cols = slice(start + s, start + s + p.shape[0])
+            self.PT[:self.m, cols] = p.T
+            self.PT[self.m, cols] = np.square(p.astype(np.float64)).sum(axis=1)
+            self.meta[P_BUNC] = max(self.meta[P_BUNC], b_unc * (1 + 8 * U32))
+            self.meta[P_BC] = max(self.meta[P_BC], b_c * (1 + 8 * U32))
+
+    def query(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For queries Q (B, D): the GEMV operand (m + 1, B) float32, |p_q|^2 (B,), delta (B,) and E (B,)."""
+        Yq = (Q - self.mu) * self.sw
+        Ac = np.square(Yq).sum(axis=1)
+        pq = (Yq @ self.basis.T).astype(np.float32)  # (B, m)
+        operand = np.empty((self.m + 1, Q.shape[0]), dtype=np.float32)
+        operand[:self.m] = -2 * pq.T
+        operand[self.m] = 1
+        qn = np.square(pq.astype(np.float64)).sum(axis=1)
+        s, b_unc, b_c = (float(x) for x in self.meta[[P_S, P_BUNC, P_BC]])
+        delta = 1.01 * U32 * s * (np.sqrt(b_unc) + np.sqrt(b_c) + np.sqrt(Ac))
+        E = 2 * kappa(self.m + 1) * s * s * (1 + 4 * U32) * (Ac + b_c)
+        return operand, qn, delta, E
+
+    def close(self) -> None:
+        self.header = self.meta = self.mu = self.sw = self.basis = self.PT = None
+        try:
+            self._mm.close()
+        except BufferError:
+            pass
+        os.close(self.fd)
+
+
+def sample_rows(n: int, size: int, run: int = 512) -> np.ndarray:
+    """About ``size`` row indices of [0, n) in evenly spread runs of ``run`` consecutive rows (all rows when
+    n <= size): a sample a coordinate-major scan reads run by run, not cache line by cache line."""
+    if n <= size:
+        return np.arange(n)
+    starts = np.linspace(0, n - run, size // run).astype(np.int64)
+    return (starts[:, None] + np.arange(run)).ravel()
+
+
+def principal_axes(X32: np.ndarray, alive: np.ndarray, wd: np.ndarray, m: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mu (D,), sqrt(wd) (D,), basis (m, D)): the top m principal axes of the weighted live rows (a sample)."""
+    live = np.flatnonzero(alive)
+    if live.size > PROJ_SAMPLE_ROWS:
+        live = live[np.linspace(0, live.size - 1, PROJ_SAMPLE_ROWS).astype(np.int64)]
+    X = X32[live].astype(np.float64)
+    mu = X.mean(axis=0) if X.shape[0] else np.zeros(X32.shape[1])
+    sw = np.sqrt(wd)
+    Y = (X - mu) * sw
+    _, vectors = np.linalg.eigh(Y.T @ Y)
+    return mu, sw, np.ascontiguousarray(vectors[:, ::-1][:, :m].T)
+
+
+def create_projection(path: Path, m: SharedMatrix, wd: np.ndarray, n: int) -> None:
+    """Build the projection file of rows [0, n) of ``m`` for ``wd`` into a temporary file, then rename it."""
+    dims = min(PROJ_DIMS, m.D)
+    mu, sw, basis = principal_axes(m.X32[:n], m.alive[:n] == 1, wd, dims)
+    sections = _proj_layout(m.D, dims, m.cap)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.truncate(sections["end"][0])
+    try:
+        head = np.zeros(8, dtype="<i8")
+        head[[P_MAGIC, P_D, P_M, P_CAP]] = [PROJ_MAGIC, m.D, dims, m.cap]
+        with open(tmp, "r+b") as f:
+            f.write(head.tobytes())
+        p = Projection(tmp)
+        try:
+            p.mu[:], p.sw[:], p.basis[:] = mu, sw, basis
+            p.meta[P_S] = float(np.linalg.norm(basis, 2)) * (1 + 1e-9)
+            p.write(m.X32[:n], 0)
+            p.header[P_N] = n
+            p._mm.flush()
+        finally:
+            p.close()
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+# ---------------------------------------------------------------------------------------------------------------
 # per-process registry
 
 
@@ -272,13 +446,19 @@ class Attached:
     matrix: SharedMatrix
     key: tuple[int, str]
     lock: threading.Lock = field(default_factory=threading.Lock)
-    norms: OrderedDict = field(default_factory=OrderedDict)  # weight key -> (B_low (cap,) float32, n valid)
+    projections: OrderedDict = field(default_factory=OrderedDict)  # weight key -> Projection (mapped, shared)
     last_reconcile: float = 0.0
     reconciled_version: int = -1
 
     @property
     def nbytes(self) -> int:
-        return self.matrix.mapped_bytes + sum(v[0].nbytes for v in self.norms.values())
+        return self.matrix.mapped_bytes + sum(p.nbytes for p in self.projections.values())
+
+    def close(self) -> None:
+        for p in self.projections.values():
+            p.close()
+        self.projections.clear()
+        self.matrix.close()
 
 
 @dataclass(frozen=True)
@@ -294,24 +474,30 @@ class Answer:
 class NeighborIndex:
     """Exact weighted k-NN over shared index files; one instance per process (thread-safe)."""
 
-    MAX_NORMS_PER_MATRIX = 8
+    MAX_PROJECTIONS_PER_MATRIX = 4  # mapped per process
+    MAX_PROJECTION_FILES = 6  # kept on disk per index file
 
     def __init__(self, cache_dir: str | os.PathLike, cache_bytes: int, *, namespace: str = "",
-                 reconcile_seconds: float = 60.0, reconcile_rows: int = 20_000, sessions=None):
+                 reconcile_seconds: float = 60.0, reconcile_rows: int = 20_000, sessions=None,
+                 projection_min_rows: int = 20_000):
         self.dir = Path(cache_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.cache_bytes = int(cache_bytes)
         self.namespace = hashlib.sha256(namespace.encode()).hexdigest()[:12]
         self.reconcile_seconds = reconcile_seconds
         self.reconcile_rows = reconcile_rows  # up to this many rows, reconcile after every change (cheap there)
+        self.projection_min_rows = projection_min_rows  # below it the full float32 pass is as cheap
         # with a session factory, reconciliations of large collections run in a background thread (an O(N)
         # aggregate: seconds at 1M rows on a loaded machine, not to be paid by a query)
         self.sessions = sessions
         self._entries: OrderedDict[tuple[int, str], Attached] = OrderedDict()
         self._lock = threading.Lock()
+        self._local = threading.local()  # per-thread scratch buffers
         self.builds = 0  # files this process built (observable in tests and benchmarks)
         self.appended = 0  # rows this process appended to shared files
         self.rebuilds = 0
+        self.projected = 0  # queries answered through a projection file
+        self.full_passes = 0  # queries answered by the full float32 pass
 
     # ---- files and locks
     def path_of(self, dataset_id: int, key: str) -> Path:
@@ -424,7 +610,7 @@ class NeighborIndex:
                 old = self._entries.pop((dataset_id, key), None)
                 self._entries[(dataset_id, key)] = entry
             if old is not None:
-                old.matrix.close()
+                old.close()
         if entry.matrix.version < version or entry.matrix.header[H_DIRTY]:
             entry = self._sync(session, entry, dataset_id, key, D, version)
         self._reconcile_later(session, entry, dataset_id, key, version)
@@ -525,7 +711,7 @@ class NeighborIndex:
         with self._lock:
             entry = self._entries.pop(key, None)
         if entry is not None:
-            entry.matrix.close()
+            entry.close()
 
     def _evict(self) -> None:
         with self._lock:
@@ -534,14 +720,14 @@ class NeighborIndex:
                 victims.append(self._entries.popitem(last=False)[1])
         for victim in victims:
             log.info("neighbour index of dataset %s %s evicted (cache over %d bytes)", *victim.key, self.cache_bytes)
-            victim.matrix.close()
+            victim.close()
 
     def nbytes_locked(self) -> int:
         return sum(e.nbytes for e in self._entries.values())
 
     @property
     def nbytes(self) -> int:
-        """Bytes this process holds mapped or cached (matrices' mapped sections + cached norms)."""
+        """Bytes this process holds mapped (matrices' mapped sections + projection files)."""
         with self._lock:
             return self.nbytes_locked()
 
@@ -553,39 +739,17 @@ class NeighborIndex:
         with self._lock:
             entries, self._entries = list(self._entries.values()), OrderedDict()
         for entry in entries:
-            entry.matrix.close()
-
-    # ---- norms
-    def _norms(self, entry: Attached, wd: np.ndarray, n: int) -> np.ndarray:
-        """(1 - kappa) B(x) for rows [0, n): float32, cached per weight vector, extended for appended rows."""
-        wkey = wd.tobytes()
-        m = entry.matrix
-        k = 1.0 - kappa(m.D)
-        with entry.lock:
-            cached = entry.norms.get(wkey)
-            if cached is None:
-                cached = [np.zeros(m.cap, dtype=np.float32), 0]
-                entry.norms[wkey] = cached
-                while len(entry.norms) > self.MAX_NORMS_PER_MATRIX:
-                    entry.norms.popitem(last=False)
-            entry.norms.move_to_end(wkey)
-            if cached[1] < n:
-                w32 = (wd * k).astype(np.float32)
-                step = 1 << 16
-                for s in range(cached[1], n, step):
-                    block = m.X32[s:min(n, s + step)]
-                    cached[0][s:s + block.shape[0]] = np.square(block) @ w32
-                cached[1] = n
-            return cached[0]
+            entry.close()
 
     # ---- search
     def search(self, session: Session, dataset_id: int, key: str, D: int, Q: np.ndarray, wd: np.ndarray, k: int,
-               exclude_mesh_ids: list[int | None] | None = None, state: tuple[int, int] | None = None
-               ) -> tuple[list[Answer], int]:
+               exclude_mesh_ids: list[int | None] | None = None, state: tuple[int, int] | None = None,
+               reuse: bool = False) -> tuple[list[Answer], int]:
         """The k nearest live rows to every query of ``Q`` (B, D), nearest first, ties by position.
 
-        ``exclude_mesh_ids[j]`` (a stored query's own mesh) is never returned. Returns the answers and the
-        number of live shapes compared.
+        ``exclude_mesh_ids[j]`` (a stored query's own mesh) is never returned; ``reuse``: the weight vector is
+        one that will be asked again (see :meth:`_rank`). Returns the answers and the number of live shapes
+        compared.
         """
         Q = np.ascontiguousarray(Q, dtype=np.float64)
         wd = np.ascontiguousarray(wd, dtype=np.float64)
@@ -593,12 +757,13 @@ class NeighborIndex:
         exclude = list(exclude_mesh_ids) if exclude_mesh_ids is not None else [None] * B
         entry = self.attached(session, dataset_id, key, D, state)
         m = entry.matrix
+        full_before = self.full_passes
         answers: list[Answer | None] = [None] * B
         pending = list(range(B))
         for _ in range(8):  # each round tombstones what the database no longer has; rarely more than one
             n = m.n
             kk = [min(k + (exclude[j] is not None), n) for j in pending]
-            rows, dists = self._rank(entry, n, Q[pending], wd, max(kk) if kk else 0)
+            rows, dists = self._rank(entry, n, Q[pending], wd, max(kk) if kk else 0, reuse)
             flat = {int(r) for j in range(len(pending)) for r in rows[j]}
             desc = m.desc_ids[sorted(flat)] if flat else np.empty(0, dtype=np.int64)
             live = repo.neighbor_live_rows(session, desc.tolist())
@@ -622,11 +787,20 @@ class NeighborIndex:
                 break
         if pending:
             raise NeighborError("the collection changed faster than the neighbour query could settle")
+        if B > 1 or self.full_passes > full_before:
+            # a batch's or a full pass's buffers are not kept for the next query (PSS), nor is the heap they left
+            for name in ("squares", "lows") + (("g",) if B > 1 else ()):
+                self._local.__dict__.pop(name, None)
+            trim_heap()
         return answers, m.n_live
 
-    def _rank(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, kk: int
+    def _rank(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, kk: int, reuse: bool = False
               ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Exact top-kk live rows of [0, n) per query: (rows, float64 distances) lists, ranked."""
+        """Exact top-kk live rows of [0, n) per query: (rows, float64 distances) lists, ranked.
+
+        ``reuse``: the weight vector will be asked again (uniform, a saliency): scan its shared projection file
+        (:class:`Projection`) instead of the whole float32 matrix; queries it cannot narrow take the full pass.
+        """
         m = entry.matrix
         B = Q.shape[0]
         if kk == 0 or n == 0:
@@ -638,27 +812,207 @@ class NeighborIndex:
         if not safe:
             candidates = [np.flatnonzero(alive == 1)] * B
         else:
-            candidates = self._candidates(entry, n, Q, wd, A, kk, alive if has_dead else None)
+            candidates = [None] * B
+            if reuse and n >= self.projection_min_rows:
+                candidates = self._projected_candidates(entry, self._projection(entry, wd, n), n, Q, wd, A, kk,
+                                                        alive if has_dead else None)
+            rest = [j for j in range(B) if candidates[j] is None]
+            self.projected += B - len(rest) if reuse and n >= self.projection_min_rows else 0
+            self.full_passes += len(rest)
+            if rest:
+                full = self._candidates(entry, n, Q[rest], wd, A[rest], kk, alive if has_dead else None)
+                for j, c in zip(rest, full, strict=True):
+                    candidates[j] = c
         union = np.unique(np.concatenate(candidates)) if B > 1 else candidates[0]
         X64 = m.read_rows64(union)
-        where = {int(r): i for i, r in enumerate(union)} if B > 1 else None
         out_rows, out_d = [], []
         positions = m.positions[:n]
         for j in range(B):
             cand = candidates[j]
-            sub = X64 if B == 1 else X64[[where[int(r)] for r in cand]]
+            sub = X64 if B == 1 else X64[np.searchsorted(union, cand)]
             d = exact_distances(Q[j:j + 1], sub, wd)[0] if cand.size else np.empty(0)
             order = np.lexsort((positions[cand], d))[:kk]
             out_rows.append(cand[order]), out_d.append(d[order])
         return out_rows, out_d
 
+    # ---- the projection filter of a reused weight vector
+    def _projection(self, entry: Attached, wd: np.ndarray, n: int) -> Projection:
+        """The shared projection file of (this index file, wd), built or extended to cover rows [0, n)."""
+        wkey = wd.tobytes()
+        m = entry.matrix
+        with entry.lock:
+            p = entry.projections.get(wkey)
+            if p is not None:
+                entry.projections.move_to_end(wkey)
+        if p is None:
+            inode = os.fstat(m.fd).st_ino  # a rebuilt index file is another inode: its projections are new
+            path = m.path.with_name(f"{m.path.name}.{inode}.{hashlib.sha256(wkey).hexdigest()[:16]}.proj")
+            if not path.exists():
+                fd = self._exclusive(path)
+                try:
+                    if not path.exists():
+                        self._prune_projections(m.path, inode)
+                        create_projection(path, m, wd, n)
+                finally:
+                    self._release(fd)
+            p = Projection(path)
+            with entry.lock:
+                old = entry.projections.pop(wkey, None)
+                entry.projections[wkey] = p
+                victims = [old] if old is not None else []
+                while len(entry.projections) > self.MAX_PROJECTIONS_PER_MATRIX:
+                    victims.append(entry.projections.popitem(last=False)[1])
+            for victim in victims:
+                victim.close()
+        if p.n < n:  # rows appended since: project them (cost proportional to the new rows)
+            fd = self._exclusive(p.path)
+            try:
+                if p.n < n:
+                    start = p.n
+                    p.write(m.X32[start:n], start)
+                    p.header[P_N] = n
+            finally:
+                self._release(fd)
+        return p
+
+    def _prune_projections(self, index_path: Path, inode: int) -> None:
+        """Delete the projection files of superseded index files, and the oldest beyond MAX_PROJECTION_FILES
+        (a process still mapping one keeps its pages until it lets go)."""
+        files = []
+        for f in index_path.parent.glob(index_path.name + ".*.proj"):
+            try:
+                if f.name.split(".")[-3] != str(inode):
+                    f.unlink(missing_ok=True)
+                else:
+                    files.append((f.stat().st_mtime, f))
+            except (OSError, IndexError):
+                continue
+        for _, f in sorted(files)[:max(0, len(files) + 1 - self.MAX_PROJECTION_FILES)]:
+            f.unlink(missing_ok=True)
+
+    def _projected_candidates(self, entry: Attached, p: Projection, n: int, Q: np.ndarray, wd: np.ndarray,
+                              A: np.ndarray, kk: int, alive: np.ndarray | None) -> list[np.ndarray | None]:
+        """Rows that may hold each query's top kk, from one pass over the projections (a GEMM over the batch);
+        None: the filter would keep too many rows, that query takes the full pass.
+
+        With g the projected values of the rows (:class:`Projection`), per query:
+        1. on a sample of at most PROJ_SAMPLE_ROWS rows, the PROJ_PROBE * (sample / n) rows of smallest
+           g; tau0 = the kk-th smallest of their float32 upper bounds a + E (any kk live rows' upper bounds bound
+           the kk-th distance d_kk from above);
+        2. one pass: rows with g <= thr(tau0), i.e. every row with d <= tau0;
+        3. tau1 = min(tau0, kk-th smallest upper bound of the 4 kk hits of smallest g); hits with g <= thr(tau1);
+        4. their float32 bounds: tau2 = min(tau1, kk-th smallest upper bound), keep rows with a - E <= tau2.
+        Every row with d <= d_kk (the top kk and every row tied with the kk-th) survives all four steps.
+        """
+        m = entry.matrix
+        B = Q.shape[0]
+        PT, X32 = p.PT[:, :n], m.X32[:n]
+        operand, qn, delta, E = p.query(Q)  # (m + 1, B) float32
+        s = float(p.meta[P_S])
+        qw32 = (Q * wd).astype(np.float32)
+        srows = sample_rows(n, PROJ_SAMPLE_ROWS)
+        if alive is not None:
+            srows = srows[alive[srows] == 1]
+        # a few queries: their g for every row at once (the sample read from it); a large batch: the sample's
+        # product first, then row blocks that stay in cache
+        G = None
+        if B * n <= PROJ_FULL_ELEMENTS:
+            G = self._scratch("g", (B, n))
+            if B == 1:  # a GEMV proper (BLAS takes the (1, m + 1) x (m + 1, n) product slower)
+                np.matmul(operand[:, 0], PT, out=G[0])
+            else:
+                np.matmul(operand.T, PT, out=G)
+        tau0 = np.full(B, np.inf)
+        c = max(6 * kk, PROJ_PROBE * srows.size // n)
+        if srows.size >= c:
+            Ps = PT[:, srows] if G is None else None  # (m + 1, s)
+            for j in range(B):
+                if G is not None:
+                    gs = G[j, srows]
+                else:
+                    if j % PROJ_SAMPLE_GROUP == 0:
+                        Gs = operand[:, j:j + PROJ_SAMPLE_GROUP].T @ Ps  # (<= group, s)
+                    gs = Gs[j % PROJ_SAMPLE_GROUP]
+                t = np.partition(gs, c - 1)[c - 1] if c < srows.size else np.inf
+                probe = srows[gs <= t]
+                _, up = self._bounds32(X32[probe], qw32[j], wd, A[j])
+                tau0[j] = np.partition(up, kk - 1)[kk - 1]
+        thr = (s * np.sqrt(tau0 * (1 + 1e-12)) + delta) ** 2 + E - qn
+        thr = np.nextafter(thr.astype(np.float32), np.float32(np.inf))[:, None]
+        limit = max(4096, n // 8)
+        block = max(4096, PROJ_BLOCK_ELEMENTS // B)
+        counts = np.zeros(B, dtype=np.int64)
+        found_r, found_c, found_g = [], [], []
+        if G is not None:
+            block = n
+        else:
+            buf = self._scratch("g", (B, min(block, n)))
+        for s0 in range(0, n, block):
+            e = min(n, s0 + block)
+            g = G if G is not None else np.matmul(operand.T, PT[:, s0:e], out=buf[:, :e - s0])  # (B, bm)
+            if alive is not None:
+                g[:, alive[s0:e] == 0] = np.nan  # never <= any threshold
+            hit = np.flatnonzero(g <= thr)  # flat (query, row) indices: one call for the block
+            c_, r = np.divmod(hit, e - s0)
+            found_r.append(r + s0), found_c.append(c_), found_g.append(g.ravel()[hit])
+            counts += np.bincount(c_, minlength=B)
+            thr[counts > limit] = -np.inf  # too many: stop collecting, the full pass answers it
+        r, c_, gv = np.concatenate(found_r), np.concatenate(found_c), np.concatenate(found_g)
+        order = np.argsort(c_, kind="stable")  # by query, rows ascending within each (blocks in order)
+        bounds = np.searchsorted(c_[order], np.arange(B + 1))
+        out: list[np.ndarray | None] = []
+        for j in range(B):
+            if counts[j] > limit:
+                out.append(None)
+                continue
+            idx = order[bounds[j]:bounds[j + 1]]
+            rows, gj = r[idx], gv[idx]
+            tau = tau0[j]
+            if rows.size > 8 * kk:  # a tighter tau from the hits' best rows by g: fewer float32 rows to read
+                best = np.argpartition(gj, 4 * kk - 1)[:4 * kk]
+                _, up = self._bounds32(X32[rows[best]], qw32[j], wd, A[j])
+                tau = min(tau, np.partition(up, kk - 1)[kk - 1])
+                keep = gj <= np.nextafter(np.float32((s * np.sqrt(tau * (1 + 1e-12)) + delta[j]) ** 2 + E[j] - qn[j]),
+                                          np.float32(np.inf))
+                rows = rows[keep]
+            if rows.size > kk:
+                low, up = self._bounds32(X32[rows], qw32[j], wd, A[j])
+                tau = min(tau, np.partition(up, kk - 1)[kk - 1])
+                rows = rows[low <= tau * (1 + 4 * U32)]
+            out.append(rows)
+        return out
+
+    def _scratch(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A float32 buffer of ``shape`` reused by this thread's queries: a fresh multi-MB array page-faults on
+        every use (a 4 MB GEMV output alone costs more than the GEMV). Single projected queries keep theirs;
+        batches and full passes drop theirs afterwards (see :meth:`search`)."""
+        size = int(np.prod(shape))
+        have = getattr(self._local, name, None)
+        if have is None or have.size < size:
+            have = np.empty(size, dtype=np.float32)
+            setattr(self._local, name, have)
+        return have[:size].reshape(shape)
+
+    @staticmethod
+    def _bounds32(X: np.ndarray, qw32: np.ndarray, wd: np.ndarray, A: float) -> tuple[np.ndarray, np.ndarray]:
+        """a - E and a + E (float64 (r,)) of the float32 rows X (r, D) for one query (the module docstring)."""
+        kap = kappa(X.shape[1])
+        Blow = np.square(X) @ (wd * (1 - kap)).astype(np.float32)
+        low32 = X @ qw32
+        low32 *= np.float32(-2.0)
+        low32 += Blow
+        low = low32.astype(np.float64) + A * (1 - kap)
+        return low, low + 2 * kap * (A + Blow.astype(np.float64) / (1 - kap))
+
     def _candidates(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, A: np.ndarray, kk: int,
                     alive: np.ndarray | None) -> list[np.ndarray]:
-        """Rows whose lower bound a - E is within the k-th upper bound (steps 1-2 of the module docstring)."""
+        """Rows whose lower bound a - E is within the k-th upper bound (steps 1-2 of the module docstring): one
+        pass over the float32 matrix, the weighted norms B(x) computed block by block in the same pass (a block
+        is still in cache for its product), so a new weight vector costs no second pass and no stored norms."""
         m = entry.matrix
         kap = kappa(m.D)
         B = Q.shape[0]
-        Blow = self._norms(entry, wd, n)[:n]  # (1 - kappa) B(x)
+        w32 = (wd * (1 - kap)).astype(np.float32)  # Blow = (1 - kappa) B(x) in float32
         Qw = (Q * wd).astype(np.float32)  # (B, D)
         X32 = m.X32[:n]
         up_scale = (1 + kap) / (1 - kap)
@@ -667,30 +1021,35 @@ class NeighborIndex:
         srows = np.arange(0, n, stride)
         if alive is not None:
             srows = srows[alive[srows] == 1]
-        G = (X32[srows] @ Qw.T).astype(np.float64)  # (s, B)
-        up = Blow[srows, None].astype(np.float64) * up_scale + A[None, :] * (1 + kap) - 2.0 * G
+        Xs = X32[srows]
+        G = (Xs @ Qw.T).astype(np.float64)  # (s, B)
+        up = (np.square(Xs) @ w32)[:, None].astype(np.float64) * up_scale + A[None, :] * (1 + kap) - 2.0 * G
         if srows.shape[0] >= kk:
             tau0 = np.partition(up, kk - 1, axis=0)[kk - 1]
         else:
             tau0 = np.full(B, np.inf)
         # 2. one pass: rows with a - E <= tau0 (in float32: threshold rounded up, kappa covers the rest)
         thr = np.nextafter((tau0 - A * (1 - kap)).astype(np.float32), np.float32(np.inf))
-        block = max(4096, BLOCK_ELEMENTS // max(B, 1))
-        found_r, found_c, found_low = [], [], []
+        block = min(FUSED_BLOCK_ROWS, max(1024, PROJ_BLOCK_ELEMENTS // max(B, 1)))  # lows: <= 4 MB
+        squares = self._scratch("squares", (block, m.D))
+        lows = self._scratch("lows", (block, B))
+        found_r, found_c, found_low, found_b = [], [], [], []
         for s in range(0, n, block):
             e = min(n, s + block)
-            low = X32[s:e] @ Qw.T  # (bm, B)
+            Xb = X32[s:e]
+            Bb = np.square(Xb, out=squares[:e - s]) @ w32  # (bm,)
+            low = np.matmul(Xb, Qw.T, out=lows[:e - s])  # (bm, B)
             low *= np.float32(-2.0)
-            low += Blow[s:e, None]
+            low += Bb[:, None]
             if alive is not None:
                 low[alive[s:e] == 0] = np.nan  # never <= any threshold, even an infinite one
             r, c = np.nonzero(low <= thr[None, :])
-            found_r.append(r + s), found_c.append(c), found_low.append(low[r, c])
+            found_r.append(r + s), found_c.append(c), found_low.append(low[r, c]), found_b.append(Bb[r])
         r = np.concatenate(found_r)
         c = np.concatenate(found_c)
         low = np.concatenate(found_low).astype(np.float64) + A[c] * (1 - kap)  # a - E per candidate
         # tau1: the k-th smallest upper bound among each query's candidates; keep those with a - E <= tau1
-        upper = low + 2 * kap * (A[c] + Blow[r].astype(np.float64) / (1 - kap))
+        upper = low + 2 * kap * (A[c] + np.concatenate(found_b).astype(np.float64) / (1 - kap))
         out = []
         order = np.argsort(c, kind="stable")
         bounds = np.searchsorted(c[order], np.arange(B + 1))
@@ -701,6 +1060,23 @@ class NeighborIndex:
                 idx = idx[low[idx] <= tau1 * (1 + 4 * U32)]
             out.append(np.sort(r[idx]))
         return out
+
+
+def _libc():
+    try:
+        return ctypes.CDLL("libc.so.6") if sys.platform.startswith("linux") else None
+    except OSError:
+        return None
+
+
+_LIBC = _libc()
+
+
+def trim_heap() -> None:
+    """Give freed heap pages back to the system. A batch's or a full pass's temporaries (tens of MB) would
+    otherwise stay in glibc's heap and count as this process's memory (PSS) for as long as it lives."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
 
 
 def _vectors(blobs: list[bytes] | np.ndarray, D: int) -> np.ndarray:
