@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from flask import jsonify, request
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from api import schemas
@@ -26,7 +25,6 @@ from service import neighbors as nn
 from service.descriptors import DescriptorParams
 from service.pipeline import descriptor_grid
 from service.storage import repository as repo
-from service.storage.models import Analysis, DescriptorSet
 
 blp = Blueprint("neighbors", __name__, description="Nearest shapes (exact, weighted)")
 
@@ -77,7 +75,7 @@ def parse_weights(spec: str, *, T: int, kind: str, session: Session) -> Weights:
         if not raw_id.isdigit() or not 0 < int(raw_id) < 2**31:
             raise Problem(400, f"weights={spec!r}: expected saliency:<analysis id>, e.g. saliency:3",
                           code="invalid_weights")
-        analysis = session.get(Analysis, int(raw_id))
+        analysis = repo.get_analysis(session, int(raw_id))
         if analysis is None:
             raise Problem(404, f"analysis {raw_id} does not exist", code="analysis_not_found")
         if analysis.status != "done" or not analysis.results:
@@ -146,8 +144,7 @@ def resolve_descriptor(session: Session, dataset_id: int, args: dict) -> Choice:
     choice = builtin_choice(args)
     if choice is not None:
         return choice
-    row = session.scalar(select(DescriptorSet).where(DescriptorSet.dataset_id == dataset_id,
-                                                     DescriptorSet.name == args["descriptor"]))
+    row = repo.get_descriptor_set(session, dataset_id, args["descriptor"])
     return imported_choice(dataset_id, args["descriptor"],
                            None if row is None else (int(row.n_dims), int(row.n_scales), list(row.scales)))
 

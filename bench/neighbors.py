@@ -42,7 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from service_throughput import PG_ADMIN, REDIS_URL, Server, admin, free_port  # noqa: E402
+import faultkit  # noqa: E402
+from service_throughput import PG_ADMIN, REDIS_URL, admin  # noqa: E402
 
 from cli.bench import write_result  # noqa: E402
 
@@ -262,7 +263,7 @@ def run_size(n: int, args, work: Path) -> dict:
         # ---- gunicorn, 2 workers, a fresh index folder
         cache = work / f"index-{n}"
         shutil.rmtree(cache, ignore_errors=True)
-        port = free_port()
+        port = faultkit.free_port()
         base = f"http://127.0.0.1:{port}"
         genv = {**env, "CELERY_BROKER_URL": REDIS_URL, "SCALESCOPE_NEIGHBORS_CACHE_DIR": str(cache),
                 "SCALESCOPE_READ_RATE_PER_MINUTE": str(10**9), "SCALESCOPE_LOG_LEVEL": "WARNING"}
@@ -281,9 +282,9 @@ def run_size(n: int, args, work: Path) -> dict:
 
         started = time.perf_counter()
         # as deployed (docker-compose.yml): 2 workers, --timeout=120
-        server = Server([str(ROOT / ".venv/bin/gunicorn"), "-w", "2", "--timeout", "120", "-b", f"127.0.0.1:{port}",
-                         "api.wsgi:app"],
-                        genv, work / f"gunicorn-{n}.log", ready=_healthz(base))
+        server = faultkit.started(faultkit.Service(
+            [str(ROOT / ".venv/bin/gunicorn"), "-w", "2", "--timeout", "120", "-b", f"127.0.0.1:{port}",
+             "api.wsgi:app"], work / f"gunicorn-{n}.log", genv, cwd=ROOT), faultkit.http_ok(base, "/healthz"))
         up = time.perf_counter() - started
         first, body = ask({})
         cold = time.perf_counter() - started
@@ -363,18 +364,6 @@ def run_size(n: int, args, work: Path) -> dict:
             admin(f"DROP DATABASE IF EXISTS {db} WITH (FORCE)")
         except Exception as exc:  # noqa: BLE001
             print(f"could not drop {db}: {exc}", file=sys.stderr)
-
-
-def _healthz(base: str):
-    import requests
-
-    def ready(_server) -> bool:
-        try:
-            return requests.get(f"{base}/healthz", timeout=2).status_code == 200
-        except requests.RequestException:
-            return False
-
-    return ready
 
 
 def main() -> None:

@@ -57,21 +57,6 @@ def admin(sql: str) -> None:
         conn.execute(sql)
 
 
-# bench/neighbors.py starts its API with these names; faultkit.started(faultkit.Service(...), ready) is the same.
-free_port = faultkit.free_port
-
-
-class Server(faultkit.Service):
-    """A :class:`bench.faultkit.Service` returned once ``ready(self)`` is true (:func:`bench.faultkit.started`)."""
-
-    def __init__(self, args: list[str], env: dict, log: Path, ready, timeout: float = 90):
-        super().__init__(args, log, env, cwd=ROOT)
-        faultkit.started(self, lambda: ready(self), timeout)
-
-    def stop(self, timeout: float = 30) -> None:
-        super().stop(timeout)
-
-
 def labelled(folder: Path, limit: int | None) -> list[tuple[Path, str]]:
     with open(folder / "labels.csv", newline="") as fh:
         rows = [(folder / r["file"], r["class"]) for r in csv.DictReader(fh)]
@@ -213,7 +198,7 @@ def main() -> None:
 
         settings = get_settings()
         ensure_schema(settings)
-        port = free_port()
+        port = faultkit.free_port()
         base = f"http://127.0.0.1:{port}"
         cpu_before = children_cpu()
         worker = faultkit.celery_worker(env, tmp / "celery.log", concurrency=2)

@@ -67,9 +67,9 @@ def test_the_rule_sees_a_forbidden_import(tmp_path):
 SHELLS = ("api", "cli")
 ALLOWED_SQLALCHEMY = {"sqlalchemy.orm": {"Session", "sessionmaker"}, "sqlalchemy.exc": None}  # None: any name
 SESSION_QUERIES = {"execute", "scalar", "scalars", "get", "add", "add_all", "delete", "merge", "query"}
-# api/neighbors.py queries descriptor sets and analyses itself; it belongs to another change in flight. Remove it
-# here when its queries move into the repository (test_database_exemptions_are_still_needed says when).
-DATABASE_EXEMPT = {"api/neighbors.py"}
+# Files allowed to keep queries of their own while they move into the repository (none now; the test below fails
+# when a listed file is clean, so the list cannot go stale).
+DATABASE_EXEMPT: set[str] = set()
 
 
 def database_code(path: Path) -> list[str]:
