@@ -76,13 +76,23 @@ INPUTS = {
 }
 
 
-def input_digest(collection: Collection) -> str:
-    """sha256 over names, labels and every matrix (sorted keys): the test refuses to compare other inputs."""
+# Inputs computed by the eigen solver: their last bits differ between CPUs and BLAS kernels (measured: the
+# shrec-600 matrices hash differently on two machines while every result agrees to 5e-14), so their digest covers
+# names, labels and keys, and the matrices are checked through the results (1e-12).
+COMPUTED = {"shrec-600"}
+
+
+def input_digest(collection: Collection, matrices: bool = True) -> str:
+    """sha256 over names, labels and every matrix (sorted keys; without the matrices' bytes when ``matrices`` is
+    False): the test refuses to compare other inputs."""
     h = hashlib.sha256()
     h.update(json.dumps([collection.names, collection.labels.tolist()]).encode())
     for key in sorted(collection.descriptors):
         h.update(key.encode())
-        h.update(np.ascontiguousarray(collection.descriptors[key]).tobytes())
+        if matrices:
+            h.update(np.ascontiguousarray(collection.descriptors[key]).tobytes())
+        else:
+            h.update(str(collection.descriptors[key].shape).encode())
     return h.hexdigest()
 
 
@@ -95,7 +105,8 @@ def main(names: list[str]) -> None:
         started = time.perf_counter()
         results = run_analysis(coll, **RUN)
         results.pop("timings", None)
-        doc[name] = {"digest": input_digest(coll), "run": RUN, "results": results,
+        doc[name] = {"digest": input_digest(coll), "digest_without_matrices": input_digest(coll, matrices=False),
+                     "run": RUN, "results": results,
                      "seconds": time.perf_counter() - started}
         FIXTURE.write_text(json.dumps(doc, sort_keys=True))
         print(name, f"{doc[name]['seconds']:.1f} s", flush=True)

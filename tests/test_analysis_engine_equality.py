@@ -2,7 +2,8 @@
 
 Expected values: tests/fixtures/analysis_golden.json, written by ``python -m tests.golden_analysis`` with the old
 implementation (commit 01ac27a) on the seeded inputs that this test regenerates (input digests are compared
-first, so a different input can never pass or fail silently).
+first, so a different input can never pass or fail silently; for the solver-computed SHREC input the digest covers
+names, labels and keys, see ``tests/golden_analysis.COMPUTED``).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import math
 import pytest
 
 from service.analysis import run_analysis
-from tests.golden_analysis import FIXTURE, INPUTS, RUN, input_digest
+from tests.golden_analysis import COMPUTED, FIXTURE, INPUTS, RUN, input_digest
 
 GOLDEN = json.loads(FIXTURE.read_text())
 
@@ -39,7 +40,11 @@ def assert_same(got, want, path="", tol=1e-12):
 
 def _check(name: str, runner=None) -> dict:
     coll = INPUTS[name](None)
-    assert input_digest(coll) == GOLDEN[name]["digest"], "the seeded input is not the one the fixture was made from"
+    if name in COMPUTED:
+        assert input_digest(coll, matrices=False) == GOLDEN[name]["digest_without_matrices"], \
+            "the input's names, labels or keys are not those the fixture was made from"
+    else:
+        assert input_digest(coll) == GOLDEN[name]["digest"], "the seeded input is not the one the fixture was made from"
     doc = run_analysis(coll, **RUN, runner=runner)
     want = GOLDEN[name]["results"]
     want.pop("notes", None), doc.pop("notes")  # wording checked elsewhere; numbers here
