@@ -55,6 +55,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.linalg.blas import dgemm
 
 KINDS = ("HKS", "WKS")  # the paper's families: the sensitivity grid and HKS+WKS are computed for these
 FAMILIES = ("HKS", "WKS", "SIHKS", "ShapeDNA")  # every built-in family (stored by the workers)
@@ -304,7 +305,9 @@ def sihks(evals: Any, evecs: Any, T: int = SIHKS_T, *, alpha: float = SIHKS_ALPH
         raise ValueError(f"the tau grid has {t.size} samples: at most {n_freq} frequencies, got T = {T}")
     phi2 = np.square(phi)
     start = phi2.sum(axis=1)  # (n,) h at t -> 0: the per-vertex level the log is taken relative to
-    return _sihks_from_heat((phi2 / start[:, None]) @ _sihks_kernel(lam, t, decay), T, np.ones_like(start))
+    active = _sihks_unfloored(lam, t, decay)
+    heat = (phi2 / start[:, None]) @ _sihks_kernel(lam, t[:active], decay)
+    return _sihks_from_heat(heat, T, np.ones_like(start), t.size, out=heat)
 
 
 def _sihks_kernel(lam: np.ndarray, t: np.ndarray, decay: str) -> np.ndarray:
@@ -330,12 +333,38 @@ def _difference_dft(L: int, T: int) -> np.ndarray:
     return out
 
 
-def _sihks_from_heat(h: np.ndarray, T: int, start: np.ndarray) -> np.ndarray:
-    """(n, T) |DFT(diff(log h))| at frequencies 0..T-1 from the (n, L) heat signal h, whose value at t -> 0 is
-    ``start`` (n,): log(h / start) is floored at ``SIHKS_LOG_FLOOR`` (the end of the signal; see the module)."""
+def _sihks_unfloored(lam: np.ndarray, t: np.ndarray, decay: str) -> int:
+    """How many leading samples of the ascending times ``t`` (L,) can have a log-HKS above the floor.
+
+    With ``decay="none"`` every kernel entry exp(-lambda_k t) is <= exp(-lambda_1 t), so log(h / h(t -> 0)) <=
+    -lambda_1 t: once lambda_1 t exceeds -SIHKS_LOG_FLOOR + 1 (a margin far above rounding) the signal is exactly
+    the floor, and those samples need neither the product nor the log (105 of the 641 default samples when the
+    grid is anchored at lambda_1). ``decay="lambda1"`` has no such bound: every sample is computed.
+    """
+    if decay != "none":
+        return int(t.size)
+    return max(1, int(np.searchsorted(lam[0] * t, 1.0 - SIHKS_LOG_FLOOR, side="right")))
+
+
+def _sihks_from_heat(h: np.ndarray, T: int, start: np.ndarray, n_samples: int | None = None, *,
+                     out: np.ndarray | None = None) -> np.ndarray:
+    """(n, T) |DFT(diff(log h))| at frequencies 0..T-1 from the heat signal h, whose value at t -> 0 is
+    ``start`` (n,): log(h / start) is floored at ``SIHKS_LOG_FLOOR`` (the end of the signal; see the module).
+
+    ``h`` (n, A) holds the first A of the grid's ``n_samples`` (default A) samples; the others are at the floor
+    (:func:`_sihks_unfloored`) and enter the DFT as one constant row sum. ``out`` (n, A): a buffer for log h
+    (``h`` itself when the caller no longer needs it).
+    """
+    n_samples = h.shape[1] if n_samples is None else n_samples
+    dft = _difference_dft(n_samples, T)
+    active = h.shape[1]
     with np.errstate(divide="ignore"):  # h underflowing to 0 takes the floor
-        log_h = np.maximum(np.log(h) - np.log(start)[:, None], SIHKS_LOG_FLOOR)
-    parts = log_h @ _difference_dft(h.shape[1], T)
+        log_h = np.log(h, out=out)
+    log_h -= np.log(start)[:, None]
+    np.maximum(log_h, SIHKS_LOG_FLOOR, out=log_h)
+    parts = log_h @ dft[:active]
+    if active < n_samples:
+        parts += SIHKS_LOG_FLOOR * dft[active:].sum(axis=0)
     return np.hypot(parts[:, :T], parts[:, T:])
 
 
@@ -397,7 +426,12 @@ def pool(per_vertex_descriptor: Any) -> np.ndarray:
     d = np.asarray(per_vertex_descriptor, dtype=np.float64)
     if d.ndim != 2 or d.shape[0] == 0 or d.shape[1] == 0:
         raise ValueError(f"per-vertex descriptor must have shape (n, T) with n, T >= 1, got {d.shape}")
-    g = np.concatenate([d.mean(axis=0), d.max(axis=0)])
+    return _pooled(d.mean(axis=0), d.max(axis=0))
+
+
+def _pooled(mean: np.ndarray, peak: np.ndarray) -> np.ndarray:
+    """:func:`pool` from the vertex mean (T,) and vertex max (T,) of a per-vertex descriptor."""
+    g = np.concatenate([mean, peak])
     norm = np.linalg.norm(g)
     if not math.isfinite(norm) or norm == 0.0:
         raise ValueError("cannot normalise a global descriptor whose norm is zero or not finite")
@@ -466,9 +500,11 @@ def descriptor_sets(
             params = [DescriptorParams(kind, K, T, hks_c=hks_c, wks_sigma=wks_sigma) for T in Ts]
             filters = np.concatenate([_filters(lam, p) for p in params], axis=1)  # (K, sum T)
             responses = phi2[:, :K] @ filters  # (n, sum T)
+            # one reduction over the vertices for every T of this K, then pooled per T (= pool of each slice)
+            means, peaks = responses.mean(axis=0), responses.max(axis=0)
             start = 0
             for p in params:
-                out[p] = pool(responses[:, start:start + p.T])
+                out[p] = _pooled(means[start:start + p.T], peaks[start:start + p.T])
                 start += p.T
     return out
 
@@ -504,17 +540,21 @@ def family_sets(spectrum: Any, Ks: Iterable[int], *, sihks_T: int = SIHKS_T,
     lam_max, phi_max = _leading_pairs(spectrum, Ks[-1])
     area = surface_area(spectrum)
     t = SIHKS_ALPHA ** sihks_taus() / (lam_max[0] if SIHKS_ANCHOR == "lambda1" else 1.0)
-    kernel = _sihks_kernel(lam_max, t, SIHKS_DECAY)  # (K_max, L)
-    phi2 = np.square(phi_max)
+    active = _sihks_unfloored(lam_max, t, SIHKS_DECAY)
+    kernel = _sihks_kernel(lam_max, t[:active], SIHKS_DECAY)  # (K_max, A): the samples above the floor
+    phi2 = np.square(phi_max, order="F")  # Fortran order: its column blocks go to BLAS without a copy
     phi2 /= phi2.sum(axis=1, keepdims=True)  # rows sum to 1 at K_max: h stays far above float64 underflow
-    heat = np.zeros((phi2.shape[0], kernel.shape[1]))
+    # heat (n, A) is accumulated in place by BLAS (C = A B + C on its transpose, which is Fortran-ordered)
+    heat = np.zeros((phi2.shape[0], active))
+    log_h = np.empty_like(heat)
     start = np.zeros(phi2.shape[0])
     out: dict[DescriptorParams, np.ndarray] = {}
     done = 0
     for K in Ks:
-        heat += phi2[:, done:K] @ kernel[done:K]
+        heat = dgemm(1.0, kernel[done:K].T, phi2[:, done:K], trans_b=1, beta=1.0, c=heat.T, overwrite_c=1).T
         start += phi2[:, done:K].sum(axis=1)
         done = K
-        out[DescriptorParams("SIHKS", K, sihks_T)] = pool(_sihks_from_heat(heat, _check_T(sihks_T), start))
+        sihks_K = _sihks_from_heat(heat, _check_T(sihks_T), start, t.size, out=log_h)
+        out[DescriptorParams("SIHKS", K, sihks_T)] = pool(sihks_K)
         out[DescriptorParams("ShapeDNA", K, min(shapedna_T, K))] = shapedna(lam_max[:K], area)
     return out
