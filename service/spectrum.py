@@ -21,8 +21,11 @@ Gram-Schmidt pass each, Ritz vectors by one GEMM, and simplicial solves 3x faste
 single right-hand side. The first attempt shifts into the wanted band (:func:`_interior_attempt`: 195 steps
 instead of 240, accepted only when the inertia of its LDL^T confirms it found every eigenvalue below the shift);
 otherwise the shift is ``sigma`` < 0 below the whole spectrum, as before. Measured in bench/results/eigen.json against
-pyFM and LaPy. ``LANCZOS_TOL`` = 1e-8 is ARPACK's residual criterion |r_i| <= tol theta_i: eigenvalues agree with a
-tol=0 ARPACK reference to ~1e-14 (requirement 1e-8); tol = 1e-4 would still give 2e-9 but saves only ~8% of the steps.
+pyFM and LaPy. Lanczos stops when every wanted pair meets both ARPACK's criterion |r_i| <= ``LANCZOS_TOL`` theta_i
+(1e-8) and ``LANCZOS_RESIDUAL`` (1e-8) on the certificate's residual of L phi = lambda M phi, computed exactly from the
+Lanczos relation at each check (one sparse product): ARPACK's criterion alone lets that residual reach 2e-7 .. 3e-6
+on FAUST-5k (20x to 1000x tol, depending on the mesh) when it is tested as soon as it can be met, i.e. up to the
+certificate's bound. Eigenvalues agree with a tol=0 ARPACK reference to ~1e-14 (requirement 1e-8).
 
 Threshold and parameters were measured on this machine (2-core AMD EPYC, OPENBLAS_NUM_THREADS=1) with
 ``bench/eigen_threshold.py``: see :data:`DENSE_MAX_VERTICES`.
@@ -44,6 +47,7 @@ is raised when no attempt passes (a dense or ``scipy-default`` solve has no retr
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -65,6 +69,9 @@ DENSE_VERTICES_PER_MODE = 6
 DENSE_MAX_VERTICES = DENSE_VERTICES_PER_MODE * 151
 
 LANCZOS_TOL = 1e-8
+# Stopping test on the certificate's own quantity: every Ritz pair's ||A psi - lambda psi|| / lambda_K (exact from the
+# Lanczos relation, see _full_lanczos) at most this, 100x inside RESIDUAL_BOUND.
+LANCZOS_RESIDUAL = 1e-8
 # Step budget of the unrestarted Lanczos per wanted mode (it needs ~2.4); past it ARPACK's restarted one runs.
 # Memory: one basis row of n doubles per step taken (K_max = 150 at 200k vertices: ~360 steps, 0.6 GB, against
 # ARPACK's 236-vector basis, 0.4 GB); the array is allocated for the whole budget but only touched as it grows.
@@ -331,8 +338,9 @@ def _shift_invert_lanczos(
     def apply(x: np.ndarray) -> np.ndarray:
         return sqrt_mass * solve(sqrt_mass * x)
 
+    residual = (shift, _shifted_operator(stiffness, sqrt_mass, shift))
     if attempt is None and wanted > 0:
-        theta, psi = _largest(apply, wanted, null, rng, interior)
+        theta, psi = _largest(apply, wanted, null, rng, interior, residual)
     evals = np.concatenate([zero, shift + 1.0 / theta])
     psi = np.concatenate([null, psi], axis=1)
 
@@ -343,7 +351,7 @@ def _shift_invert_lanczos(
         if missing <= 0:
             break
         extra = min(missing + 2, n - psi.shape[1] - 1)
-        t2, p2 = _largest(apply, extra, psi, rng, interior)
+        t2, p2 = _largest(apply, extra, psi, rng, interior, residual)
         evals = np.concatenate([evals, shift + 1.0 / t2])
         psi = np.concatenate([psi, p2], axis=1)
     else:
@@ -371,7 +379,7 @@ def _interior_attempt(stiffness: sp.spmatrix, mass: np.ndarray, null: np.ndarray
         solve, n_below = _factorize_indefinite((stiffness - shift * sp.diags(mass)).tocsc(), backend)
         found = _full_lanczos(lambda x: sqrt_mass * solve(sqrt_mass * x), wanted, null,
                               rng.standard_normal(len(mass)), int(LANCZOS_MAX_STEPS_PER_MODE * (wanted + 5)),
-                              absolute=True)
+                              absolute=True, residual=(shift, _shifted_operator(stiffness, sqrt_mass, shift)))
     except _retryable_errors():
         return None
     if found is None:
@@ -386,13 +394,15 @@ def _interior_attempt(stiffness: sp.spmatrix, mass: np.ndarray, null: np.ndarray
     return shift, solve, theta, psi
 
 
-def _largest(apply, k: int, deflate: np.ndarray, rng: np.random.Generator, absolute: bool = False):
+def _largest(apply, k: int, deflate: np.ndarray, rng: np.random.Generator, absolute: bool = False,
+             residual=None):
     """The k eigenpairs (theta (k,), psi (n, k)) of largest theta (largest |theta| if ``absolute``) of the
     symmetric x -> apply(x) on the complement of the orthonormal ``deflate`` (n, c): unrestarted Lanczos first,
-    ARPACK's restarted Lanczos (bounded memory) if that exhausts its step budget."""
+    ARPACK's restarted Lanczos (bounded memory) if that exhausts its step budget. ``residual``: see
+    :func:`_full_lanczos`."""
     n, c = deflate.shape
     found = _full_lanczos(apply, k, deflate, rng.standard_normal(n), int(LANCZOS_MAX_STEPS_PER_MODE * (k + 5)),
-                          absolute=absolute)
+                          absolute=absolute, residual=residual)
     if found is None:
         ncv = min(n - c - 1, max(k + 20, int(1.5 * k) + 10))
         found = _lanczos(apply, n, k, ncv, rng, deflate if c else None, "LM" if absolute else "LA")
@@ -402,6 +412,11 @@ def _largest(apply, k: int, deflate: np.ndarray, rng: np.random.Generator, absol
 def _symmetric_apply(stiffness: sp.spmatrix, sqrt_mass: np.ndarray, x: np.ndarray) -> np.ndarray:
     """A x for A = M^-1/2 L M^-1/2, x (n, c)."""
     return (stiffness @ (x / sqrt_mass[:, None])) / sqrt_mass[:, None]
+
+
+def _shifted_operator(stiffness: sp.spmatrix, sqrt_mass: np.ndarray, shift: float):
+    """x (n,) -> (A - shift) x, A = M^-1/2 L M^-1/2 (the operator whose inverse the shift-invert Lanczos runs)."""
+    return lambda x: (stiffness @ (x / sqrt_mass)) / sqrt_mass - shift * x
 
 
 def _null_basis(stiffness: sp.spmatrix, sqrt_mass: np.ndarray) -> np.ndarray:
@@ -420,7 +435,7 @@ def _null_basis(stiffness: sp.spmatrix, sqrt_mass: np.ndarray) -> np.ndarray:
 
 
 def _full_lanczos(
-    apply, k: int, null: np.ndarray, v0: np.ndarray, max_steps: int, *, absolute: bool = False
+    apply, k: int, null: np.ndarray, v0: np.ndarray, max_steps: int, *, absolute: bool = False, residual=None
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The k eigenpairs of largest theta (largest |theta| if ``absolute``) of the symmetric x -> apply(x) on the
     complement of ``null`` (n, c), by Lanczos without restarts and with full reorthogonalisation.
@@ -430,8 +445,11 @@ def _full_lanczos(
     second only on heavy cancellation, never seen) keeps the basis orthonormal to ~1e-15, so the Ritz vectors
     need no further orthogonalisation. Against ARPACK this drops the implicit restarts (BLAS-2 V Q updates of
     n x ncv x k each) and the Ritz vector computation becomes one GEMM. Converged when every wanted Ritz pair has
-    residual |beta_m s_mi| <= LANCZOS_TOL |theta_i| (ARPACK's criterion). Returns (theta (k,), psi (n, k)), or None
-    when ``max_steps`` (memory: max_steps x n doubles, touched only as used) is reached or the space is invariant.
+    residual |beta_m s_mi| <= LANCZOS_TOL |theta_i| (ARPACK's criterion) and, when ``residual`` = (s, x -> (A - s) x)
+    is given (apply = (A - s)^-1), the eigenpair lambda_i = s + 1 / theta_i of A has ||A psi_i - lambda_i psi_i|| <=
+    LANCZOS_RESIDUAL max_i |lambda_i|: from apply(psi_i) = theta_i psi_i + beta_m s_mi v_{m+1}, that norm is exactly
+    |beta_m s_mi| ||(A - s) v_{m+1}|| / |theta_i| (one product with A per check). Returns (theta (k,), psi (n, k)), or
+    None when ``max_steps`` (memory: max_steps x n doubles, touched only as used) is reached or the space is invariant.
     """
     n = v0.size
     max_steps = min(max_steps, n - null.shape[1])
@@ -441,8 +459,11 @@ def _full_lanczos(
     alpha, beta = np.empty(max_steps), np.empty(max_steps)
     v = v0 - null @ (v0 @ null)
     basis[0] = v / np.linalg.norm(v)
-    # ~2.4 k steps are needed (FAUST, K=100); a check (tridiagonal eigh) costs about three steps at 5k vertices
-    check, every = min(max_steps, 2 * k), max(5, k // 10)
+    # Steps to convergence on FAUST-5k: 1.8 k (K = 150) .. 1.95 k (K = 100) with the interior shift, ~2.4 k below
+    # the spectrum; the last pairs converge at about one per 1.5 steps. A check (tridiagonal eigh) costs about two
+    # late steps, so the first comes at 1.75 k and the next after 1.5 steps per pair still unconverged (3 ..
+    # ``every`` steps).
+    check, every = min(max_steps, -(-7 * k // 4)), max(5, k // 10)
     for j in range(max_steps):
         w = apply(basis[j])
         w -= null @ (w @ null)
@@ -450,10 +471,10 @@ def _full_lanczos(
             w -= beta[j - 1] * basis[j - 1]
         alpha[j] = basis[j] @ w
         w -= alpha[j] * basis[j]
-        before = np.linalg.norm(w)
+        before = math.sqrt(w @ w)
         for _ in range(2):
             w -= (basis[: j + 1] @ w) @ basis[: j + 1]
-            beta[j] = np.linalg.norm(w)
+            beta[j] = math.sqrt(w @ w)
             if beta[j] > 0.5 * before:  # little cancellation: one pass reached rounding level
                 break
             before = beta[j]
@@ -461,11 +482,19 @@ def _full_lanczos(
         if j + 1 >= check or invariant:
             theta, s = la.eigh_tridiagonal(alpha[: j + 1], beta[:j])
             top = np.argsort(np.abs(theta) if absolute else theta)[::-1][:k]
-            if top.size == k and np.all(np.abs(beta[j] * s[-1, top]) <= LANCZOS_TOL * np.abs(theta[top])):
+            ritz = np.abs(beta[j] * s[-1, top])
+            converged = ritz <= LANCZOS_TOL * np.abs(theta[top])
+            if residual is not None and not invariant:
+                shift, shifted = residual
+                next_residual = shifted(w / beta[j])
+                amplification = math.sqrt(next_residual @ next_residual)
+                converged &= ritz * amplification <= (LANCZOS_RESIDUAL * np.abs(shift + 1.0 / theta[top]).max()
+                                                      * np.abs(theta[top]))
+            if top.size == k and np.all(converged):
                 return theta[top], (s[:, top].T @ basis[: j + 1]).T
             if invariant:
                 return None
-            check = j + 1 + every
+            check = j + 1 + min(every, max(3, -(-3 * (k - int(converged.sum())) // 2)))
         basis[j + 1] = w / beta[j]
     return None
 
