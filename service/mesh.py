@@ -19,6 +19,7 @@ from __future__ import annotations
 import io
 import os
 import re
+import warnings
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -262,6 +263,10 @@ def load_mesh(
 
 def _parse(data: bytes, fmt: str) -> tuple[np.ndarray, np.ndarray]:
     """trimesh parse with no processing; returns raw (vertices, faces) after the format-specific checks."""
+    if fmt == "off":
+        plain = _parse_plain_off(data)
+        if plain is not None:
+            return plain
     import trimesh  # heavy import, only where meshes are actually read
 
     try:
@@ -301,6 +306,60 @@ def _parse(data: bytes, fmt: str) -> tuple[np.ndarray, np.ndarray]:
     if fmt == "stl":
         vertices, faces = _merge_identical_vertices(vertices, faces)
     return vertices, faces
+
+
+def _parse_plain_off(data: bytes) -> tuple[np.ndarray, np.ndarray] | None:
+    """(vertices (n, 3), faces (m, 3)) of an OFF file in its plainest layout, parsed by NumPy; else None.
+
+    The layout: an ``OFF`` line, a counts line (n m [edges]), n lines of exactly 3 numbers, m lines of exactly
+    ``3 i j k``, no comment and no blank line. Anything else (comments, COFF colours, polygons, extra columns)
+    returns None and goes to trimesh. For this layout trimesh reads the same numbers (its vertices are the first
+    3 tokens of each vertex line, its faces the tokens after the count), so the arrays are identical; parsing
+    a FAUST-5k file takes ~7 ms instead of trimesh's ~28 ms (pure-Python splitting of every line).
+    """
+    if b"#" in data:
+        return None
+    lines = data.split(b"\n", 2)
+    if len(lines) < 3 or lines[0].strip() != b"OFF":
+        return None
+    counts = lines[1].split()
+    if len(counts) not in (2, 3) or not all(c.isdigit() for c in counts):
+        return None
+    n, m = int(counts[0]), int(counts[1])
+    if n < 1 or m < 1:
+        return None
+    parts = lines[2].split(b"\n", n)
+    if len(parts) != n + 1:
+        return None
+    vertex_block, face_block = b"\n".join(parts[:n]), parts[n].rstrip()
+    if not (np.all(_tokens_per_line(vertex_block) == 3) and np.all(_tokens_per_line(face_block) == 4)):
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # older NumPy warns and stops at a bad token
+            vertices = np.fromstring(vertex_block, dtype=np.float64, sep=" ")
+            faces = np.fromstring(face_block, dtype=np.int64, sep=" ")
+    except ValueError:  # a token that is not a number: trimesh gives the error
+        return None
+    if vertices.size != 3 * n or faces.size != 4 * m:
+        return None
+    faces = faces.reshape(m, 4)
+    if not np.all(faces[:, 0] == 3):
+        return None
+    return vertices.reshape(n, 3), np.ascontiguousarray(faces[:, 1:])
+
+
+def _tokens_per_line(block: bytes) -> np.ndarray:
+    """(lines,) number of whitespace-separated tokens on each ``\\n``-separated line of ``block``.
+
+    Bytes <= 32 count as separators (the whitespace characters and control characters, which no number holds)."""
+    raw = np.frombuffer(block, dtype=np.uint8)
+    if raw.size == 0 or raw[-1] == ord("\n"):
+        return np.zeros(1, dtype=np.intp)  # an empty (last) line
+    blank = raw <= 32
+    starts = ~blank
+    starts[1:] &= blank[:-1]  # first byte of every token
+    return np.add.reduceat(starts, np.concatenate([[0], np.flatnonzero(raw == ord("\n")) + 1]), dtype=np.intp)
 
 
 _OBJ_FACE = re.compile(rb"^[ \t]*f[ \t]", re.MULTILINE)

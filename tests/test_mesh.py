@@ -239,3 +239,31 @@ def test_every_shared_mesh_loads_unchanged():
     for path in paths:
         mesh = load_mesh(path)
         assert mesh.n_faces > 0 and 250 <= mesh.n_vertices <= 5100, path
+
+
+def test_plain_off_is_read_by_numpy_exactly_as_trimesh_reads_it(tmp_path):
+    import io
+
+    import trimesh
+
+    from service.mesh import _parse_plain_off
+
+    rng = np.random.default_rng(3)
+    vertices, faces = icosphere(2)
+    vertices = vertices * (1.0 + 0.01 * rng.standard_normal(vertices.shape)) * 1e-5  # 17 significant digits
+    body = "".join(f"{float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in vertices)
+    body += "".join(f"3 {a} {b} {c} \n" for a, b, c in faces)
+    plain = f"OFF\n{len(vertices)} {len(faces)} 0\n{body}".encode()
+    for data in (plain, plain.replace(b"\n", b"\r\n")):
+        fast = _parse_plain_off(data)
+        ref = trimesh.load(io.BytesIO(data), file_type="off", process=False, maintain_order=True)
+        assert fast is not None
+        assert np.array_equal(fast[0], ref.vertices) and np.array_equal(fast[1], ref.faces)
+        assert np.array_equal(load_mesh(data, fmt="off").vertices, ref.vertices)
+    # anything but the plainest layout goes to trimesh: a comment, a colour column, a blank line, a quad
+    head = f"OFF\n{len(vertices)} {len(faces)} 0\n"
+    for other in (b"# made by hand\n" + plain, plain.replace(b"\n3 ", b"\n3 0 ", 1),
+                  plain.replace(b" 0\n", b" 0\n\n", 1), (head + body.replace(f"3 {faces[0][0]} ", "4 0 ", 1)).encode()):
+        assert _parse_plain_off(other) is None
+    with pytest.raises(errors.NonTriangularFacesError):
+        load_mesh(write_off_polygons(tmp_path / "q.off", vertices[:4], [[0, 1, 2, 3]]))
