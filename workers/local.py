@@ -160,7 +160,13 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
 
 def run_analysis(analysis_id: int, *, settings: Settings | None = None) -> str:
     """Run an analysis from this process; its query blocks run in a pool of settings.workers processes (the
-    engine's LocalRunner: the same blocks as on Celery)."""
+    engine's LocalRunner: the same blocks as on Celery).
+
+    The compiled ranking kernel is loaded here first (as the Celery worker does at start-up): the engine forks a
+    new pool for every round, and each of its processes would otherwise load numba and the kernel's cache itself
+    (~0.5 s CPU each, 2 rounds x 2 processes on FAUST-5k)."""
+    from service.retrieval import warm_up
     from workers.tasks import run_analysis_job
 
+    warm_up()
     return run_analysis_job(analysis_id, settings=settings)
