@@ -13,6 +13,9 @@ descriptor seconds measured on 10 stored spectra).
 
 Default dataset: faust-5k (100 meshes of ~5k vertices). ``--quick``: 30 SHREC'11 meshes (5 classes x 6).
 
+Before the timed runs, numba's on-disk cache of the ranking kernel is made (a one-time cost per install, reported
+as ``ranking_kernel_cache_untimed_s``), so that whichever program runs first does not pay it.
+
 Install variants (issue 17), each repetition runs all of them: ``scalescope`` is the default install (``pip
 install .``: scikit-sparse hidden by bench/no_cholmod, so the eigen stage uses SciPy's SuperLU) and
 ``scalescope_fast`` the image's install (the fast extra: CHOLMOD), when scikit-sparse is installed here. The
@@ -148,6 +151,10 @@ def main() -> None:
     walls = {name: [] for name in programs}
     cpus = {name: [] for name in programs}
     runs = []  # every run with the 1-minute load average before it: the machine is shared
+    # numba compiles the ranking kernel into its on-disk cache once per install (the first analysis of a fresh
+    # checkout pays it); made here, before any timed run, so that no repetition or variant pays it
+    warm_wall, warm_cpu = run([sys.executable, "-c", "from service.retrieval import warm_up; warm_up()"], env)
+    print(f"ranking kernel cache: {warm_wall:.1f} s wall, {warm_cpu:.1f} s CPU (once, not timed)", flush=True)
     results = baseline = db_url = None
     for rep in range(args.repeats):
         db_url = f"sqlite:///{tmp / f'rep{rep}.db'}"  # fresh: nothing cached from an earlier repetition
@@ -204,6 +211,7 @@ def main() -> None:
             "ratio_cpu_fast": med_cpu["scalescope_fast"] / med_cpu["baseline"]} if "scalescope_fast" in programs
            else {}),
         "same_retrieval_figures": all(f["abs_diff"] < 1e-6 for f in figures.values()),
+        "ranking_kernel_cache_untimed_s": {"wall": warm_wall, "cpu": warm_cpu},
     }
     doc = {"benchmark": "whole_job", "summary": summary, "retrieval": figures,
            "all_wall_s": walls, "all_cpu_s": cpus, "runs": runs,

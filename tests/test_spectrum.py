@@ -372,3 +372,19 @@ def test_solve_past_the_bounds_retries_then_raises_solver_error(bumpy_torus, sol
         compute_spectrum(bumpy_torus, 30, solver=solver)
     if solver != "dense":  # one message per shift tried
         assert info.value.detail.count("certificate failed") == len(spectrum_module._RETRY_SHIFT_FACTORS)
+
+
+@pytest.mark.parametrize("solver", SPARSE)
+def test_lanczos_stops_on_the_certificates_residual(solver):
+    """FAUST's tr_reg_032 at K = 50 and 100: ARPACK's criterion alone (|r| <= 1e-8 theta) let the residual of
+    L phi = lambda M phi reach 3.7e-7 (K = 100) and past the certificate's bound at every shift (K = 50)."""
+    root = shared_datasets()
+    path = None if root is None else root / "faust-5k" / "meshes" / "tr_reg_032.off"
+    if path is None or not path.is_file():
+        pytest.skip("shared FAUST-5k dataset not found beside the repo (set SCALESCOPE_SHARED)")
+    mesh = load_mesh(path)
+    for k in (50, 100):
+        spec = compute_spectrum(mesh, k, solver=solver)
+        assert spec.solver == f"lanczos-{solver}"
+        # the stopping test's value is exact up to rounding: a little above LANCZOS_RESIDUAL at most
+        assert spec.residual <= 1.5 * spectrum_module.LANCZOS_RESIDUAL, (k, spec.residual)
