@@ -79,7 +79,7 @@ LANCZOS_MAX_STEPS_PER_MODE = 4
 # Interior shift of the first Lanczos attempt as a fraction of Weyl's lambda_K (measured in _interior_attempt: any
 # fraction of the true lambda_K below 0.5 is valid, Weyl overestimated it by 7-10% on FAUST), for K >= 20 modes
 # (below, Weyl's law is a poor guide and the saving small); residual bound |A psi - lambda psi| / lambda_K that
-# accepts the attempt (measured: ~3e-8 at tol 1e-8; a factorisation gone wrong gives O(1)).
+# accepts the attempt (Lanczos stops at <= LANCZOS_RESIDUAL = 1e-8; a factorisation gone wrong gives O(1)).
 _INTERIOR_SHIFT_OF_WEYL = 0.35
 _INTERIOR_MIN_MODES = 20
 _INTERIOR_MAX_RESIDUAL = 1e-6  # = RESIDUAL_BOUND: an attempt the certificate would refuse falls back at once
@@ -91,10 +91,10 @@ _UNIT_SPHERE_SHIFT = -0.01
 # Retries after a failure: shifts further from zero make (L - sigma M) better conditioned.
 _RETRY_SHIFT_FACTORS = (1.0, 10.0, 100.0)
 
-# Certificate bounds (see the module docstring). Measured with LANCZOS_TOL = 1e-8, K_max = 150: FAUST-5k relative
-# residuals 2e-12 .. 5e-10 (CHOLMOD and SuperLU), SHREC'11 (dense eigh) ~2e-15; orthonormality errors 2e-15 ..
-# 1e-14 everywhere (full reorthogonalisation). The bounds leave a factor >= 2000 above the worst measured value,
-# while a factorisation gone wrong gives O(1e-3 .. 1). Cost: 8 ms per FAUST-5k solve of ~250 ms CPU (3%).
+# Certificate bounds (see the module docstring). Lanczos stops at LANCZOS_RESIDUAL (1e-8), so FAUST-5k relative
+# residuals end at 1e-10 .. 1e-8 (CHOLMOD and SuperLU), SHREC'11 (dense eigh) at ~2e-15; orthonormality errors
+# 2e-15 .. 1e-14 everywhere (full reorthogonalisation). The bounds leave a factor >= 100 above the stopping value,
+# while a factorisation gone wrong gives O(1e-3 .. 1). Cost: ~11 ms per FAUST-5k solve of ~250 ms CPU (4%).
 RESIDUAL_BOUND = 1e-6
 ORTHONORMALITY_BOUND = 1e-8
 
