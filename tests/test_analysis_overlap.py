@@ -77,3 +77,43 @@ def test_distances_and_statistics_are_direct():
     assert doc["bottom_quartile_confusion"] == pytest.approx(conf[order[-7:]].mean())
     top = sorted(range(28), key=lambda k: -conf[k])[:10]
     assert [p["confusion"] for p in doc["top_pairs"]] == pytest.approx(list(conf[top]))
+
+
+def test_a_bounded_pair_list_keeps_every_statistic_over_all_pairs():
+    """Above the listing cap: every confused pair and the closest ones are listed; the statistics, the top
+    pairs and the confidence section's class resampling are those of the full list."""
+    from service.analysis.confidence import confidence_section
+    from service.analysis.overlap import pair_arrays
+    from service.errors import AnalysisError
+
+    rng = np.random.default_rng(7)
+    labels = np.repeat([f"k{i:02d}" for i in range(12)], 4)
+    X = np.abs(rng.normal(size=(labels.size, 6))) + 0.3 * np.repeat(rng.random((12, 6)), 4, axis=0)
+    codes, classes = label_codes(labels)
+    tiers = _tiers(X, codes)
+    full = overlap(tiers, X, codes, classes)
+    pa = pair_arrays(tiers, X, codes, classes.size)
+    bounded = overlap(tiers, X, codes, classes, pairs=pa, pairs_listed_max=5)
+    assert full["n_pairs"] == bounded["n_pairs"] == 66 and len(full["pairs"]) == 66 and "pairs_total" not in full
+    for key in ("pearson", "spearman", "top_quartile_confusion", "bottom_quartile_confusion", "top_pairs"):
+        assert bounded[key] == full[key], key
+    by_name = {(p["a"], p["b"]): p for p in full["pairs"]}
+    closest = sorted(full["pairs"], key=lambda p: p["distance"])[:5]
+    want = [p for p in full["pairs"] if p["confusion"] > 0 or p in closest]  # the same (a, b) order
+    assert 5 < len(want) < 66, "the check needs confused and unconfused pairs beyond the closest five"
+    assert bounded["pairs"] == want
+    assert bounded["pairs_total"] == 66 and bounded["pairs_listed"] == len(want)
+    dists = sorted(p["distance"] for p in full["pairs"])
+    assert bounded["closest_quartile_max_distance"] == dists[15]  # the 66 // 4 = 16 closest
+    assert bounded["farthest_quartile_min_distance"] == dists[-16]
+    assert all(by_name[(p["a"], p["b"])] == p for p in bounded["pairs"])
+
+    ap = rng.random(labels.size)
+    pq = {"retrieval/WKS/AP": ap}
+    results = {"retrieval": {"WKS": {}}, "saliency": {}}
+    want_conf = confidence_section(pq, codes, {**results, "overlap": full}, n_boot=200, seed=3)
+    got = confidence_section(pq, codes, {**results, "overlap": bounded}, n_boot=200, seed=3, pairs=pa)
+    assert want_conf["overlap"]["n_pairs"] == 66
+    assert got["overlap"] == want_conf["overlap"]
+    with pytest.raises(AnalysisError, match="subset"):
+        confidence_section(pq, codes, {**results, "overlap": bounded}, n_boot=200, seed=3)

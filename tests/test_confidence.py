@@ -304,3 +304,22 @@ def test_n_boot_option_is_checked_before_anything_runs(tmp_path):
         result = CliRunner().invoke(cli, [*command, "--n-boot", "5"])
         assert result.exit_code == 2 and "at least 10" in result.output
     assert "--n-boot" in CliRunner().invoke(cli, ["reproduce", "--help"]).output
+
+
+def test_the_compact_count_matrix_gives_the_float64_products_bit_for_bit():
+    """W is stored as small unsigned counts and multiplied in float64 slices of replicates: the resampled means
+    are exactly those of one float64 product over all of W (every slice at least W_ROWS replicates)."""
+    from service.analysis.confidence import W_ROWS, Resampler
+
+    rng = np.random.default_rng(2)
+    codes = np.repeat(np.arange(60), 20)[rng.permutation(1200)]
+    V = rng.random((7, 1200))
+    V[2, ::13] = np.nan
+    for n_boot in (10, W_ROWS + 1, 1000):
+        rs = Resampler(codes, n_boot, bootstrap_rng(5))
+        assert rs.W.dtype == np.uint8 and rs.W.shape == (n_boot, 1200)
+        finite = np.isfinite(V)
+        W = rs.W.astype(np.float64)
+        num = W @ np.where(finite, V, 0.0).T
+        den = W @ finite.T.astype(np.float64)
+        assert np.array_equal(rs.means(V), num / den)

@@ -37,6 +37,7 @@ DEFAULT_N_BOOT = 1000
 LEVEL = 0.95
 ALPHA = 0.05  # Holm's family-wise level over the S scales
 STREAM = 14  # second entropy word of the bootstrap's random stream
+W_ROWS = 64  # replicates per float64 slice of the count matrix (W_ROWS x N x 8 bytes: 26 MB at N = 50,000)
 
 # Claim-quantity constants (the rules in service/report/claims.py quote them).
 SHORT_CLOSE_TO_FULL = 0.05  # "short dominates": short-only mAP >= full mAP - this
@@ -54,9 +55,11 @@ def bootstrap_rng(seed: int) -> np.random.Generator:
 
 
 class Resampler:
-    """Within-class query resampling as a count matrix W (n_boot, N) float64, drawn once.
+    """Within-class query resampling as a count matrix W (n_boot, N), drawn once.
 
-    ``codes`` (N,) int class codes. Memory 8 n_boot N bytes (160 MB at N = 20,000, n_boot = 1000).
+    ``codes`` (N,) int class codes. W holds the counts in the smallest unsigned type that holds the largest class
+    (uint8 up to 255 members: n_boot N bytes, 50 MB at N = 50,000, n_boot = 1000); the products run on float64
+    slices of :data:`W_ROWS` replicates (``W_ROWS`` x N x 8 bytes), never on a float64 copy of all of W.
     """
 
     def __init__(self, codes: np.ndarray, n_boot: int, rng: np.random.Generator):
@@ -68,7 +71,8 @@ class Resampler:
         self.codes, self.n_boot, self.N = codes, int(n_boot), codes.size
         self.classes = np.unique(codes)
         self.members = [np.flatnonzero(codes == c) for c in self.classes]
-        W = np.zeros((self.n_boot, self.N))
+        largest = max(m.size for m in self.members)
+        W = np.zeros((self.n_boot, self.N), dtype=np.min_scalar_type(largest))
         rows = np.arange(self.n_boot)[:, None]
         for members in self.members:
             n_c = members.size
@@ -78,6 +82,17 @@ class Resampler:
             W[:, members] = np.bincount(flat, minlength=self.n_boot * n_c).reshape(self.n_boot, n_c)
         self.W = W
 
+    def _product(self, M: np.ndarray) -> np.ndarray:
+        """W @ M (N, K) float64 -> (n_boot, K), on float64 slices of the replicates.
+
+        Every slice has at least W_ROWS rows (the remainder joins the last one): BLAS then computes each output
+        element in the same order as one product over all of W (a slice of a few rows may take another path)."""
+        bounds = list(range(0, self.n_boot, W_ROWS))[: max(1, self.n_boot // W_ROWS)] + [self.n_boot]
+        out = np.empty((self.n_boot, M.shape[1]))
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=False):
+            out[lo:hi] = self.W[lo:hi].astype(np.float64) @ M
+        return out
+
     def means(self, V: np.ndarray) -> np.ndarray:
         """Resampled means over the scored (finite) queries of each row of V (M, N) -> (n_boot, M).
 
@@ -85,9 +100,9 @@ class Resampler:
         scored queries it drew. A replicate that drew no scored query is NaN."""
         V = np.atleast_2d(np.asarray(V, dtype=np.float64))
         finite = np.isfinite(V)
-        num = self.W @ np.where(finite, V, 0.0).T  # (B, M)
+        num = self._product(np.where(finite, V, 0.0).T)  # (B, M)
         patterns, inverse = np.unique(finite, axis=0, return_inverse=True)  # few distinct NaN patterns
-        den = (self.W @ patterns.T.astype(np.float64))[:, np.ravel(inverse)]
+        den = self._product(patterns.T.astype(np.float64))[:, np.ravel(inverse)]
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
 
@@ -99,7 +114,7 @@ class Resampler:
         index = {int(c): k for k, c in enumerate(self.classes)}
         for j, c in enumerate(classes):
             m = self.members[index[int(c)]]
-            Wc = self.W[:, m]
+            Wc = self.W[:, m].astype(np.float64)
             num = Wc @ np.where(finite[:, m], V[:, m], 0.0).T
             den = Wc @ finite[:, m].T.astype(np.float64)
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -204,6 +219,7 @@ class _Table:
 
     def run(self, rs: Resampler) -> None:
         V = np.stack(self.rows) if self.rows else np.empty((0, rs.N))
+        self.rows = []  # (M, N) once, not twice, while the products run
         with np.errstate(invalid="ignore"), _quiet():
             self.est = dict(zip(self.names, np.nanmean(V, axis=1) if len(V) else [], strict=False))
         boot = rs.means(V) if len(V) else np.empty((rs.n_boot, 0))
@@ -235,9 +251,11 @@ def _sensitivity_base_K(results: Mapping[str, Any], S: int) -> int | None:
 
 
 def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, results: Mapping[str, Any], *,
-                       n_boot: int = DEFAULT_N_BOOT, seed: int = 0) -> dict[str, Any]:
+                       n_boot: int = DEFAULT_N_BOOT, seed: int = 0, pairs: Any = None) -> dict[str, Any]:
     """The ``confidence`` section from the per-query vectors (notes/per_query.md), class codes (N,) and the
     results document (only its ``retrieval``/``saliency`` names, ``overlap.pairs`` and ``sensitivity`` rows).
+    ``pairs``: the overlap's :class:`service.analysis.overlap.PairArrays` (every class pair; the suite passes
+    them, so that the document may list a subset).
 
     Keys: ``retrieval.<name>.<metric>`` {lo, hi}; ``saliency.<desc>`` {lo [S], hi [S], p [S]};
     ``saliency_significance.<desc>`` (Holm over the S scales); ``differences.<name>`` {estimate, lo, hi, p};
@@ -394,7 +412,7 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
 
     # Overlap correlations and quartile ratio from class resampling.
     t_overlap = time.perf_counter()
-    out["overlap"] = _overlap_intervals(results, rng, rs.n_boot)
+    out["overlap"] = _overlap_intervals(results, rng, rs.n_boot, pairs, rs.classes.size)
     out["seconds_overlap"] = time.perf_counter() - t_overlap
 
     # The deciding quantity of every claim.
@@ -563,25 +581,40 @@ def _weighted_pearson(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> float:
 OVERLAP_PAIR_REPLICATES = 1e8  # work bound of the class resampling: n_boot is lowered to keep P * n_boot below it
 
 
-def _overlap_intervals(results: Mapping[str, Any], rng: np.random.Generator, n_boot: int) -> dict[str, Any]:
-    """Spearman / Pearson of (-distance, confusion) and the closest/farthest-quartile confusion ratio, with
-    intervals from resampling classes (all pairs of distinct drawn classes).
-
-    A draw of C classes in which class a appears c_a times holds the pair (a, b) exactly c_a c_b times, so every
-    replicate is a weighting of the original P pairs (weights c_a c_b): O(P) per replicate instead of building
-    the drawn pairs, with the same statistics as the expanded list (ties averaged in the ranks). With very many
-    classes (P n_boot > 1e8, e.g. 1,000 classes) the class resampling uses max(200, 1e8 / P) replicates (stated
-    as ``n_boot`` of the section); the draws are taken from the stream all the same."""
-    pairs = (results.get("overlap") or {}).get("pairs") or []
+def _listed_pairs(results: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """(a, b, distance, confusion, C) from the document's ``overlap.pairs`` (class index: sorted class names)."""
+    overlap = results.get("overlap") or {}
+    pairs = overlap.get("pairs") or []
+    if overlap.get("pairs_listed", len(pairs)) < overlap.get("pairs_total", len(pairs)):
+        raise AnalysisError("overlap.pairs lists a subset of the class pairs: the confidence of the overlap needs "
+                            "all of them (pass the pair arrays)")
     names = sorted({p["a"] for p in pairs} | {p["b"] for p in pairs})
-    C = len(names)
-    if C < 3:
-        return {}
     index = {n: k for k, n in enumerate(names)}
     a = np.array([index[p["a"]] for p in pairs])
     b = np.array([index[p["b"]] for p in pairs])
     dist = np.array([float(p["distance"]) for p in pairs])
     conf = np.array([float(p["confusion"]) for p in pairs])
+    return a, b, dist, conf, len(names)
+
+
+def _overlap_intervals(results: Mapping[str, Any], rng: np.random.Generator, n_boot: int, pairs: Any = None,
+                       n_classes: int = 0) -> dict[str, Any]:
+    """Spearman / Pearson of (-distance, confusion) and the closest/farthest-quartile confusion ratio, with
+    intervals from resampling classes (all pairs of distinct drawn classes).
+
+    A draw of C classes in which class a appears c_a times holds the pair (a, b) exactly c_a c_b times, so every
+    replicate is a weighting of the original P pairs (weights c_a c_b): O(P) per replicate instead of building
+    the drawn pairs, with the same statistics as the expanded list (ties averaged in the ranks). ``pairs``: the
+    :class:`service.analysis.overlap.PairArrays` of all C = ``n_classes`` classes (codes = sorted class names),
+    else they are read from the document's ``overlap.pairs`` (which must list every pair). With very many
+    classes (P n_boot > 1e8, e.g. 1,000 classes) the class resampling uses max(200, 1e8 / P) replicates (stated
+    as ``n_boot`` of the section); the draws are taken from the stream all the same."""
+    if pairs is None:
+        a, b, dist, conf, C = _listed_pairs(results)
+    else:
+        a, b, dist, conf, C = pairs.a, pairs.b, pairs.distance, pairs.confusion, int(n_classes)
+    if C < 3:
+        return {}
     ok = np.isfinite(dist) & np.isfinite(conf) & (a != b)
     a, b, dist, conf = a[ok], b[ok], dist[ok], conf[ok]
     by_distance = np.argsort(dist, kind="stable")

@@ -3,25 +3,37 @@
 confusion(A, B) = 1/2 [mean over A's queries of the fraction of their first tier (the |A| - 1 nearest shapes)
 that lies in B  +  the same from B to A]; distance(A, B) = L2 distance between the class-mean descriptors, each
 mean renormalised to unit norm.
+
+The C (C - 1) / 2 class pairs are held as compact arrays (:class:`PairArrays`: class indices, distance,
+confusion; 3.1 M pairs = 75 MB at 2,500 classes) and every statistic (correlations, quartile means, the class
+resampling of the confidence section) is computed over ALL of them. Only the ``pairs`` list of the document is
+bounded: up to :data:`PAIRS_LISTED_MAX` pairs it lists every pair (the results of every collection below about
+9,000 shapes at 20 per class); above it, every pair with confusion > 0 and the ``PAIRS_LISTED_MAX`` closest
+pairs, in the same (a, b) order, with ``pairs_total`` / ``pairs_listed`` saying so (listing 3.1 M pairs would
+be ~250 MB of JSON and ~1 GB of Python objects in the analysis task).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy import stats
+
+# Pairs listed in ``overlap.pairs``: every pair up to this many (C <= 447 classes); beyond, the confused and
+# the closest ones (module doc). ~80 bytes of JSON per listed pair.
+PAIRS_LISTED_MAX = 100_000
 
 
 def confusion_matrix(tier_counts: np.ndarray, codes: np.ndarray, n_classes: int) -> np.ndarray:
     """Directed first-tier confusion (C, C): row A = mean over A's scored queries of the class histogram of their
     |A| - 1 nearest shapes, divided by |A| - 1. ``tier_counts`` (k, 3) [query class, retrieved class, count]
     summed over every query (the engine's ``tier`` output, :func:`service.analysis.engine.first_tier_counts`)."""
-    out = np.zeros((n_classes, n_classes))
     sizes = np.bincount(codes, minlength=n_classes)
     tier = sizes - 1  # |A| - 1 of each class
     if tier_counts.size == 0 or tier.max(initial=0) <= 0:
-        return out
+        return np.zeros((n_classes, n_classes))
     counts = np.zeros((n_classes, n_classes), dtype=np.int64)
     np.add.at(counts, (tier_counts[:, 0], tier_counts[:, 1]), tier_counts[:, 2])
     n_queries = np.where(tier > 0, sizes, 0)  # every query of a class with another member is scored
@@ -43,7 +55,7 @@ def class_mean_distances(X: np.ndarray, codes: np.ndarray, n_classes: int) -> np
     step = max(1, (16 << 20) // (8 * max(1, n_classes * X.shape[1])))
     for a in range(0, n_classes, step):
         sq[a:a + step] = np.square(means[a:a + step, None, :] - means[None, :, :]).sum(axis=2)
-    return np.sqrt(sq)
+    return np.sqrt(sq, out=sq)
 
 
 def _corr(fn: Any, x: np.ndarray, y: np.ndarray, name: str) -> dict[str, float | None]:
@@ -54,27 +66,73 @@ def _corr(fn: Any, x: np.ndarray, y: np.ndarray, name: str) -> dict[str, float |
     return {name: stat if np.isfinite(stat) else None, "p": p if np.isfinite(p) else None}
 
 
-def overlap(tier_counts: np.ndarray, X: np.ndarray, codes: np.ndarray, classes: np.ndarray, *, n_top: int = 10
-            ) -> dict[str, Any]:
-    """The results.json ``overlap`` document, plus ``pairs`` (every class pair, for the scatter)."""
+@dataclass
+class PairArrays:
+    """Every class pair a < b (P = C (C - 1) / 2, in ``np.triu_indices`` order): class codes ``a``, ``b`` (P,)
+    int, ``distance`` and symmetric ``confusion`` (P,) float64."""
+
+    a: np.ndarray
+    b: np.ndarray
+    distance: np.ndarray
+    confusion: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.a.size)
+
+
+def pair_arrays(tier_counts: np.ndarray, X: np.ndarray, codes: np.ndarray, n_classes: int) -> PairArrays:
+    """Confusion and class-mean distance of every class pair, from the first-tier counts and the matrix X (N, D).
+
+    Memory: 16 C^2 bytes of (C, C) matrices while they are built, then 12 C^2 bytes of (P,) arrays (C = 2,500
+    classes: 100 MB, then 75 MB)."""
+    a, b = (i.astype(np.int32) for i in np.triu_indices(n_classes, k=1))
+    directed = confusion_matrix(tier_counts, codes, n_classes)
+    conf = 0.5 * (directed[a, b] + directed[b, a])  # (sym = (M + M.T) / 2)[a, b], element by element
+    del directed
+    return PairArrays(a, b, class_mean_distances(X, codes, n_classes)[a, b], conf)
+
+
+def listed_pairs(pairs: PairArrays, limit: int = PAIRS_LISTED_MAX) -> np.ndarray:
+    """Indices (ascending) of the pairs the document lists: all of them up to ``limit``, else every pair with
+    confusion > 0 and the ``limit`` closest ones (distance, ties by position)."""
+    if pairs.n <= limit:
+        return np.arange(pairs.n)
+    keep = pairs.confusion > 0
+    keep[np.argsort(pairs.distance, kind="stable")[:limit]] = True
+    return np.flatnonzero(keep)
+
+
+def overlap(tier_counts: np.ndarray, X: np.ndarray, codes: np.ndarray, classes: np.ndarray, *, n_top: int = 10,
+            pairs: PairArrays | None = None, pairs_listed_max: int = PAIRS_LISTED_MAX) -> dict[str, Any]:
+    """The results.json ``overlap`` document: statistics over every class pair, ``top_pairs``, and ``pairs``
+    (for the scatter; all of them up to ``pairs_listed_max``, see the module doc). ``pairs``: the
+    :func:`pair_arrays` of the same inputs when the caller has them already."""
     C = classes.shape[0]
-    directed = confusion_matrix(tier_counts, codes, C)
-    sym = 0.5 * (directed + directed.T)
-    dist = class_mean_distances(X, codes, C)
-    a, b = np.triu_indices(C, k=1)
-    conf, d = sym[a, b], dist[a, b]
-    n_pairs = int(a.size)
+    pa = pairs if pairs is not None else pair_arrays(tier_counts, X, codes, C)
+    a, b, conf, d = pa.a, pa.b, pa.confusion, pa.distance
+    n_pairs = pa.n
     quarter = max(1, n_pairs // 4)
     by_distance = np.argsort(d, kind="stable")
     by_confusion = np.lexsort((np.arange(n_pairs), -conf))[: min(n_top, n_pairs)]
     pair = lambda k: {"a": str(classes[a[k]]), "b": str(classes[b[k]]), "confusion": float(conf[k]),  # noqa: E731
                       "distance": float(d[k])}
-    return {
+    listed = listed_pairs(pa, pairs_listed_max)
+    doc = {
         "n_pairs": n_pairs,
         "pearson": _corr(stats.pearsonr, -d, conf, "r"),
         "spearman": _corr(stats.spearmanr, -d, conf, "rho"),
         "top_quartile_confusion": float(conf[by_distance[:quarter]].mean()) if n_pairs else None,
         "bottom_quartile_confusion": float(conf[by_distance[-quarter:]].mean()) if n_pairs else None,
         "top_pairs": [pair(k) for k in by_confusion],
-        "pairs": [pair(k) for k in range(n_pairs)],
+        "pairs": [pair(k) for k in listed],
     }
+    if listed.size < n_pairs:  # what the bounded list holds, and where its scatter's quartiles begin
+        doc.update({
+            "pairs_total": n_pairs, "pairs_listed": int(listed.size),
+            "pairs_rule": f"every pair with confusion > 0 and the {pairs_listed_max} closest pairs (of {n_pairs}); "
+                          "every statistic is over all pairs",
+            "closest_quartile_max_distance": float(d[by_distance[quarter - 1]]),
+            "farthest_quartile_min_distance": float(d[by_distance[-quarter]]),
+        })
+    return doc

@@ -42,7 +42,7 @@ from service.analysis.engine import (
 from service.analysis.fingerprints import fingerprints
 from service.analysis.groups import GROUP_NAMES, scale_groups
 from service.analysis.interactions import interactions, pairs
-from service.analysis.overlap import overlap
+from service.analysis.overlap import PAIRS_LISTED_MAX, overlap, pair_arrays
 from service.analysis.saliency import saliency, saliency_weights
 from service.analysis.sensitivity import sensitivity_table
 from service.analysis.weighting import hardest_classes, subset_map
@@ -142,6 +142,7 @@ def run_suite(
     block_rows: int = DEFAULT_BLOCK_ROWS,
     runner: Any = None,
     n_boot: int = DEFAULT_N_BOOT,
+    pairs_listed_max: int = PAIRS_LISTED_MAX,
     progress: Progress | None = None,
 ) -> SuiteResult:
     """Run the suite on ``descriptors`` (default HKS and WKS, WKS primary: the paper's analysis).
@@ -150,6 +151,7 @@ def run_suite(
     ``n_folds`` class-balanced folds; ``exact_budget`` query x gallery x variant units of the interactions and of
     the Shapley study each, beyond which they are estimated on a seeded sample of queries (``estimates``);
     ``n_boot`` bootstrap replicates for the ``confidence`` section and the three-way ``claims`` (0 skips both).
+    ``pairs_listed_max``: class pairs listed in ``overlap.pairs`` (all up to it; see service.analysis.overlap).
     ``runner.run(problem, tasks, stage, progress)`` computes the blocks (default: this process).
     ``progress(stage, fraction)`` is called as blocks finish.
     """
@@ -303,10 +305,10 @@ def run_suite(
                                       lambda stage, fr: report(stage, 0.75 + 0.15 * fr)))
     lap("round2")
 
-    doc, per_query = _assemble(
+    doc, per_query, class_pairs = _assemble(
         collection, names, P, weighted_name, S, groups, red1, red2, sal, w, fold_w, fold_unscored, folds, scored,
         matrices, R, n_random, seed, sens_keys, with_both, with_sensitivity, K, T, hks_c, I, J, inter_rows,
-        n_scored, shap_plan, notes)
+        n_scored, shap_plan, notes, pairs_listed_max)
     lap("reduce")
     doc["timings"] = timings
     if n_boot:  # the confidence section and the three-way claims, from the per-query vectors only
@@ -314,7 +316,7 @@ def run_suite(
         from service.report.claims import evaluate_claims
 
         doc = _json_safe(doc)
-        doc["confidence"] = confidence_section(per_query, codes, doc, n_boot=n_boot, seed=seed)
+        doc["confidence"] = confidence_section(per_query, codes, doc, n_boot=n_boot, seed=seed, pairs=class_pairs)
         doc["claims"] = [v.as_dict() for v in evaluate_claims(doc)]
         # a timing: kept with the others, so that the section depends on the data and the seed only
         doc["timings"]["confidence"] = doc["confidence"].pop("seconds")
@@ -346,7 +348,7 @@ def _nanmean(x: np.ndarray) -> float:
 
 def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w, fold_w, fold_unscored, folds,
               scored, matrices, R, n_random, seed, sens_keys, with_both, with_sensitivity, K, T, hks_c, I, J,
-              inter_rows, n_scored, shap_plan, notes):
+              inter_rows, n_scored, shap_plan, notes, pairs_listed_max):
     labels, codes, classes = collection.labels, collection.codes, collection.classes
     per_query: dict[str, np.ndarray] = {}
     retrieval: dict[str, Any] = {}
@@ -362,8 +364,9 @@ def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w
         per_query[f"retrieval/{name}/Top-1"] = red1.top1[key]
         for i in range(S[name]):
             per_query[f"masked/{name}/{i}"] = red1.ap[f"{name}/drop/{i}"]
-    overlap_doc = overlap(red1.tier if red1.tier is not None else np.zeros((0, 3), dtype=np.int64),
-                          matrices[P], codes, classes)
+    tier = red1.tier if red1.tier is not None else np.zeros((0, 3), dtype=np.int64)
+    class_pairs = pair_arrays(tier, matrices[P], codes, classes.size)  # every class pair, compact (the statistics')
+    overlap_doc = overlap(tier, matrices[P], codes, classes, pairs=class_pairs, pairs_listed_max=pairs_listed_max)
     if with_both:
         pr_sum, n_pr = red1.pr_sum["HKS+WKS"]
         retrieval["HKS+WKS"] = {"mAP": _none(_nanmean(red1.ap["HKS+WKS"])), "P@5": _none(_nanmean(red1.p5["HKS+WKS"])),
@@ -489,7 +492,7 @@ def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w
         "n_classes": int(classes.size),
         "notes": notes,
     }
-    return doc, per_query
+    return doc, per_query, class_pairs
 
 
 def _none(x: float) -> float | None:

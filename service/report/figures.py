@@ -60,6 +60,9 @@ def _canonical(name: str) -> str:
     return "".join(str(name).split()).lower()
 
 
+FIG4_MAX_ROWS = 100  # class rows of Figure 4's heatmap (the hardest and easiest halves beyond)
+
+
 def _save(fig: Figure, path: Path) -> None:
     fig.savefig(path, dpi=DPI, bbox_inches="tight", facecolor="white")
 
@@ -238,13 +241,19 @@ def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
         return f"{c} ({float(wks):.2f})" if wks is not None else c
 
     n, T = F.shape
-    fig = Figure(figsize=(13, max(4.5, 0.27 * n + 1.8)), layout="constrained")
+    # One row per class up to FIG4_MAX_ROWS; beyond, the hardest and easiest halves of that many (the figure's
+    # height, hence its raster, grows with the rows: 2,500 classes would be a 0.8 GB image).
+    shown = np.arange(n) if n <= FIG4_MAX_ROWS else np.r_[0:FIG4_MAX_ROWS // 2, n - FIG4_MAX_ROWS // 2:n]
+    fig = Figure(figsize=(13, max(4.5, 0.27 * shown.size + 1.8)), layout="constrained")
     ax_a, ax_b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.25, 1]})
     vmax = float(np.abs(F).max()) or 1.0  # symmetric limits keep 0 at the colormap's centre
-    im = ax_a.imshow(F, aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest")
-    ax_a.set_yticks(np.arange(n), [label(c) for c in order])
+    im = ax_a.imshow(F[shown], aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest")
+    ax_a.set_yticks(np.arange(shown.size), [label(order[i]) for i in shown])
+    what = "" if shown.size == n else f": the {shown.size // 2} hardest and {shown.size // 2} easiest of {n} classes"
     ax_a.set(xlabel="Scale index i", ylabel=f"Class ({P} mAP), hardest at top",
-             title=f"(a) {P} class fingerprints F_c(i)")
+             title=f"(a) {P} class fingerprints F_c(i){what}")
+    if shown.size < n:
+        ax_a.axhline(shown.size // 2 - 0.5, color="black", lw=1.5)
     cbar = fig.colorbar(im, ax=ax_a, fraction=0.05, pad=0.02)
     cbar.set_label("mean per-query AP drop")
 
@@ -290,12 +299,20 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
 
     fig = Figure(figsize=(12, 4.8), layout="constrained")
     ax_a, ax_b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.5, 1]})
-    order = np.argsort(distance, kind="stable")
-    q = max(1, distance.size // 4)
     colours = np.full(distance.size, "#999999", dtype=object)
-    colours[order[:q]] = "#d7301f"
-    colours[order[-q:]] = "#2b8cbe"
-    ax_a.scatter(distance, confusion, s=18, c=list(colours), alpha=0.8, edgecolor="none")
+    total = int(overlap.get("pairs_total", distance.size))
+    if total > distance.size:  # a bounded list (service.analysis.overlap): the quartiles of all pairs, by distance
+        colours[distance <= float(overlap["closest_quartile_max_distance"])] = "#d7301f"
+        colours[distance >= float(overlap["farthest_quartile_min_distance"])] = "#2b8cbe"
+        what = f"{distance.size} of {total} class pairs (every confused pair and the closest)"
+    else:
+        order = np.argsort(distance, kind="stable")
+        q = max(1, distance.size // 4)
+        colours[order[:q]] = "#d7301f"
+        colours[order[-q:]] = "#2b8cbe"
+        what = f"{distance.size} class pairs"
+    ax_a.scatter(distance, confusion, s=18 if distance.size <= 20_000 else 4, c=list(colours), alpha=0.8,
+                 edgecolor="none", rasterized=True)
     # Name the most confused pairs, as Table 4 does; labels stacked in a free column so they never overlap.
     for k, idx in enumerate(np.argsort(-confusion, kind="stable")[:4]):
         ax_a.annotate(f"{names[idx][0]} / {names[idx][1]} ({confusion[idx]:.2f})", (distance[idx], confusion[idx]),
@@ -308,7 +325,7 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
         except MissingResult:
             pass
     ax_a.set(xlabel="Distance between unit-norm class-mean descriptors", ylabel="Confusion rate",
-             title=f"(a) {distance.size} class pairs" + (f": {', '.join(stats)}" if stats else ""))
+             title=f"(a) {what}" + (f": {', '.join(stats)}" if stats else ""))
     ax_a.scatter([], [], c="#d7301f", s=18, label="25% closest")
     ax_a.scatter([], [], c="#2b8cbe", s=18, label="25% farthest")
     ax_a.legend(loc="upper right")

@@ -349,15 +349,22 @@ def table4_pairs(results: Mapping[str, Any]) -> list[str]:
     if pairs:
         by_key = {frozenset((paper.paper_class_name(p["a"]), paper.paper_class_name(p["b"]))): p for p in pairs}
         confusions = np.array([float(p["confusion"]) for p in pairs])
+        # a bounded list holds every pair with confusion > 0 (service.analysis.overlap), so ranks stay exact
+        total = int(overlap.get("pairs_total", len(pairs)))
+        names = {paper.paper_class_name(str(c)) for p in pairs for c in (p["a"], p["b"])}
         ref_rows = []
         for a, b, conf, dist in paper.TOP_PAIRS:
             m = by_key.get(frozenset((a, b)))
+            if m is None and total > len(pairs) and {a, b} <= names:  # an unlisted pair: confusion 0
+                rank = int(np.sum(confusions > 0)) + 1
+                ref_rows.append((a, b, fmt(0.0), fmt(conf), "n/a", fmt(dist), f"{rank} of {total} (tied)"))
+                continue
             if m is None:
                 ref_rows.append((a, b, "n/a", fmt(conf), "n/a", fmt(dist), "n/a"))
                 continue
             rank = int(np.sum(confusions > float(m["confusion"]))) + 1
             ref_rows.append((a, b, fmt(m["confusion"]), fmt(conf), fmt(m["distance"]), fmt(dist),
-                             f"{rank} of {len(pairs)}"))
+                             f"{rank} of {total}"))
         lines += [
             "The paper's four pairs on this data:",
             "",
