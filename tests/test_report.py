@@ -421,3 +421,26 @@ def test_untrusted_class_names_cannot_break_a_table(tmp_path):
         checked += 1
     assert checked > 50
     assert "ant \\| bee" in text and "cat row" in text and "dog\\\\\\| x" in text
+
+
+def test_a_large_collection_report_has_bounded_figures_and_exact_pair_ranks(tmp_path):
+    """600 classes: Figure 4 draws the 50 hardest and 50 easiest rows (its height does not grow with the
+    classes), and a bounded overlap.pairs list (service.analysis.overlap) ranks pairs among ALL pairs."""
+    from service.report.figures import FIG4_MAX_ROWS
+
+    classes = CLASSES + [f"k{i:04d}" for i in range(594)]
+    results = make_results(classes=classes)
+    listed = [p for p in results["overlap"]["pairs"] if p["confusion"] > 0][:500]
+    total = len(results["overlap"]["pairs"])
+    results["overlap"].update(pairs=listed, pairs_total=total, pairs_listed=len(listed), n_pairs=total,
+                              closest_quartile_max_distance=0.1, farthest_quartile_min_distance=0.3)
+    out = tmp_path / "big"
+    text = write_report(results, out).read_text()
+    width, height = _png_size(out / "figures" / "fig4_fingerprints.png")
+    small = tmp_path / "small"
+    write_report(make_results(classes=classes[:FIG4_MAX_ROWS]), small)
+    assert _png_size(small / "figures" / "fig4_fingerprints.png")[1] == pytest.approx(height, rel=0.05)
+    assert (out / "figures" / "fig5_overlap.png").is_file()
+    pair = next(line for line in text.splitlines() if "| dinosaur | dino ske |" in line)  # the paper's rows
+    rank = sum(p["confusion"] > 0.6 for p in listed) + 1
+    assert pair.rstrip().endswith(f"| {rank} of {total} |")
