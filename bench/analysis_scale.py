@@ -5,9 +5,9 @@ unit-norm rows, seeded) is written as an .npz and imported with ``scalescope des
 PostgreSQL database of its own; then for 1 and 2 worker processes (``celery worker -c W``) one analysis
 (``--descriptor SYNTH``, every section, interactions and Shapley exact up to the default ``--exact-budget``) is
 run through the normal job (the analysis task runs on a worker and fans its blocks out to the others).
-``--min-shapes`` runs each (N, W) once per value of ``SCALESCOPE_DISTRIBUTED_MIN_SHAPES`` (0: blocks always on
-the workers; a value above N: every block in the analysis task's own process), which is how its default is
-measured.
+``--compare-local N ...`` runs each of those sizes (not part of the table or its fit) twice per worker count:
+blocks dispatched to the workers (``SCALESCOPE_DISTRIBUTED_MIN_SHAPES=0``, as in the table) and every block in the
+analysis task's own process (the setting above N): what the setting's default rests on.
 
 Recorded per run: wall seconds (dispatch to done), CPU seconds of the worker processes (/proc of the pool
 processes, read before they stop), peak RSS of every worker process (VmHWM of the pool children and the main
@@ -21,7 +21,7 @@ full ranking (first-tier confusion) of every query; the other per-query vectors 
 its statistics are not the point, its memory is.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/analysis_scale.py [--sizes 2000 10000 20000]
-        [--workers 1 2] [--min-shapes 0] [--memory-probe 50000] [--out bench/results/analysis_scale.json]
+        [--workers 1 2] [--compare-local 600 2000] [--memory-probe 50000] [--out bench/results/analysis_scale.json]
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ sys.path.insert(0, str(ROOT))
 from bench.faultkit import all_queues  # noqa: E402 - after the checkout is on sys.path
 
 REDIS_URL = os.environ.get("SCALESCOPE_BENCH_REDIS")  # default: a private redis-server started here
+LOCAL = 10**9  # SCALESCOPE_DISTRIBUTED_MIN_SHAPES for "every block in the analysis task's process"
 PG_ADMIN = os.environ.get("SCALESCOPE_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
 
 
@@ -242,7 +243,7 @@ def summarise(doc: dict, workers: list[int]) -> None:
     fits = {}
     for w in sorted(set(workers)):
         pts = sorted((r["N"], r["wall_s"], r["cpu_s_workers"]) for r in doc["runs"]
-                     if r["workers"] == w and r["status"] == "done" and r.get("distributed", True))
+                     if r["workers"] == w and r["status"] == "done" and r["purpose"] == "table")
         if len({p[0] for p in pts}) < 2:
             continue
         logn = np.log([p[0] for p in pts])
@@ -257,20 +258,29 @@ def summarise(doc: dict, workers: list[int]) -> None:
                                       "regime (small N) and the budgeted one (interactions and Shapley sampled "
                                       "at a fixed cost): past the budget the suite grows like N^2"}
     speed = {}
-    for n in sorted({r["N"] for r in doc["runs"]}):
+    for n in sorted({r["N"] for r in doc["runs"] if r["purpose"] == "table"}):
         by = {r["workers"]: r["wall_s"] for r in doc["runs"] if r["N"] == n and r["status"] == "done"
-              and r.get("distributed", True)}
+              and r["purpose"] == "table"}
         if 1 in by and 2 in by:
             speed[str(n)] = round(by[1] / by[2], 2)
     doc["speedup_1_to_2_workers"] = speed
+    compare = {}
+    for r in doc["runs"]:
+        if r["purpose"] == "compare-local" and r["status"] == "done":
+            mode = "dispatched" if r["distributed"] else "in the analysis task's process"
+            compare.setdefault(f"N={r['N']} workers={r['workers']}", {})[mode] = {
+                k: r[k] for k in ("wall_s", "cpu_s_workers", "run_analysis_s")}
+    if compare:
+        doc["local_vs_dispatched"] = compare
     pts = sorted((r["N"], max(r["peak_rss_mib_per_pool_process"] or [0])) for r in doc["runs"]
-                 if r["status"] == "done")
+                 if r["status"] == "done" and r["purpose"] == "table")
     if len({p[0] for p in pts}) >= 2:
         a1, a0 = np.polyfit([p[0] for p in pts], [p[1] for p in pts], 1)
         doc["memory_model"] = {"peak_rss_mib_analysis_process": f"{a0:.0f} + {a1 * 1000:.2f} N/1000",
                                "modelled_peak_rss_mib_at_50000": round(float(a0 + a1 * 5e4)),
                                "note": "linear fit of the largest pool-process peak (the analysis task's process) "
-                                       "over every run; the probe below measures it at 50,000"}
+                                       "over the table's runs (meaningful from 2,000 shapes on, where a block's "
+                                       "working set has reached its constant bound); memory_probe measures it"}
 
 
 
@@ -279,8 +289,8 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="*", default=[2000, 10000, 20000])
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2])
     parser.add_argument("--skip", nargs="*", default=[], help="N:W pairs not to run (e.g. 20000:1)")
-    parser.add_argument("--min-shapes", type=int, nargs="*", default=[0],
-                        help="values of SCALESCOPE_DISTRIBUTED_MIN_SHAPES to run each (N, W) with (0: dispatch)")
+    parser.add_argument("--compare-local", type=int, nargs="*", default=[600, 2000],
+                        help="sizes run both dispatched and with every block in the analysis task's process")
     parser.add_argument("--memory-probe", type=int, nargs="*", default=[50000],
                         help="sizes of the in-process memory probe (none: skip it)")
     parser.add_argument("--probe-child", type=int, help=argparse.SUPPRESS)
@@ -335,7 +345,8 @@ def main() -> None:
            "runs": []}
     out = Path(args.out)
     try:
-        for n in args.sizes:
+        plan = [(n, "table", [0]) for n in args.sizes] + [(n, "compare-local", [0, LOCAL]) for n in args.compare_local]
+        for n, purpose, min_values in plan:
             path = tmp / f"synth-{n}.npz"
             synthetic_npz(n, path)
             t0 = time.perf_counter()
@@ -345,7 +356,7 @@ def main() -> None:
             if res.returncode:
                 raise RuntimeError(res.stdout + res.stderr)
             import_s = time.perf_counter() - t0
-            for w, min_shapes in [(w, m) for w in args.workers for m in args.min_shapes]:
+            for w, min_shapes in [(w, m) for w in args.workers for m in min_values]:
                 if f"{n}:{w}" in args.skip:
                     continue
                 worker = Worker({**env, "SCALESCOPE_DISTRIBUTED_MIN_SHAPES": str(min_shapes)}, queue, w,
@@ -373,7 +384,8 @@ def main() -> None:
                     a = session.get(Analysis, aid)
                     results = a.results or {}
                     timings = a.timings or {}
-                row = {"N": n, "workers": w, "distributed_min_shapes": min_shapes, "distributed": n >= min_shapes,
+                row = {"N": n, "workers": w, "purpose": purpose, "distributed_min_shapes": min_shapes,
+                       "distributed": n >= min_shapes,
                        "status": status, "error": error, "wall_s": round(wall, 1),
                        "cpu_s_workers": stats["cpu_s_pool_processes"], **stats,
                        "run_analysis_s": round(timings.get("run_analysis_seconds", float("nan")), 1),

@@ -29,9 +29,10 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str], str, bool]] = {
     "eigen": ("eigen.py", [], ["--meshes", "1", "--repeats", "1"], "eigen.json", False),
     "descriptors": ("descriptors.py", [], ["--quick"], "descriptors.json", True),
     "analysis": ("analysis.py", [], ["--sizes", "2000", "--repeats", "1"], "analysis.json", True),
-    # the whole suite on real Celery workers (1 and 2 processes) at 2k/10k/20k shapes: hours on 2 shared cores
-    "distributed": ("analysis_scale.py", [], ["--sizes", "600", "--workers", "1", "2"], "analysis_scale.json",
-                    True),
+    # the whole suite on real Celery workers (1 and 2 processes) at 2k/10k/20k shapes and the memory probe at 50k:
+    # ~40 min on a quiet 2-core machine (bench/README.md)
+    "distributed": ("analysis_scale.py", [], ["--sizes", "600", "--workers", "1", "2", "--memory-probe"],
+                    "analysis_scale.json", True),
     "whole-job": ("whole_job.py", [], ["--quick"], "whole_job.json", True),
     "service": ("service_throughput.py", [], ["--quick"], "service_throughput.json", True),
     "confidence": ("confidence.py", [], ["--sizes", "600", "2000"], "confidence.json", True),

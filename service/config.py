@@ -97,8 +97,10 @@ class Settings:
     upload_rate_per_minute: int = setting("SCALESCOPE_UPLOAD_RATE_PER_MINUTE", 600, parse_positive_int)
     log_level: str = setting("SCALESCOPE_LOG_LEVEL", "INFO", parse_log_level)
     task_time_limit: int = setting("SCALESCOPE_TASK_TIME_LIMIT", 3600, parse_positive_int)
-    # On Celery: analyses of fewer shapes run their query blocks in the analysis task's own process (below it the
-    # dispatch and database round trips of a block cost more than its work; the blocks are the same).
+    # On Celery: analyses of fewer shapes run their query blocks in the analysis task's own process (the same
+    # blocks). Measured (bench/analysis_scale.py --compare-local, bench/README.md): dispatching costs ~30 % more
+    # CPU at 600 shapes (+1.3-2.0 s of 5-7 s) and ~20 % at 2,000 (+4-6 s of 26-31 s), while only free worker
+    # processes can divide the wall time: the break-even on 2 free processes lies between 600 and 2,000 shapes.
     distributed_min_shapes: int = setting("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 1000, parse_non_negative_int)
     # neighbour index (service/neighbors.py): shared memory-mapped files, a per-process byte bound (LRU)
     neighbors_cache_bytes: int = setting("SCALESCOPE_NEIGHBORS_CACHE_BYTES", 2 * 1024**3, parse_positive_int)

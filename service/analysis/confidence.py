@@ -93,14 +93,19 @@ class Resampler:
             out[lo:hi] = self.W[lo:hi].astype(np.float64) @ M
         return out
 
-    def means(self, V: np.ndarray) -> np.ndarray:
+    def means(self, V: np.ndarray, *, overwrite: bool = False) -> np.ndarray:
         """Resampled means over the scored (finite) queries of each row of V (M, N) -> (n_boot, M).
 
         NaN entries are unscored queries: they get weight 0 (indicator weights), so a replicate averages the
-        scored queries it drew. A replicate that drew no scored query is NaN."""
+        scored queries it drew. A replicate that drew no scored query is NaN. ``overwrite``: V (float64) may be
+        zeroed in place at its NaNs (no (M, N) copy)."""
         V = np.atleast_2d(np.asarray(V, dtype=np.float64))
         finite = np.isfinite(V)
-        num = self._product(np.where(finite, V, 0.0).T)  # (B, M)
+        if overwrite:
+            V[~finite] = 0.0
+        else:
+            V = np.where(finite, V, 0.0)
+        num = self._product(V.T)  # (B, M)
         patterns, inverse = np.unique(finite, axis=0, return_inverse=True)  # few distinct NaN patterns
         den = self._product(patterns.T.astype(np.float64))[:, np.ravel(inverse)]
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -222,7 +227,7 @@ class _Table:
         self.rows = []  # (M, N) once, not twice, while the products run
         with np.errstate(invalid="ignore"), _quiet():
             self.est = dict(zip(self.names, np.nanmean(V, axis=1) if len(V) else [], strict=False))
-        boot = rs.means(V) if len(V) else np.empty((rs.n_boot, 0))
+        boot = rs.means(V, overwrite=True) if len(V) else np.empty((rs.n_boot, 0))
         self.boot = {n: boot[:, k] for k, n in enumerate(self.names)}
 
     def __contains__(self, name: str) -> bool:

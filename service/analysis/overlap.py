@@ -15,6 +15,7 @@ be ~250 MB of JSON and ~1 GB of Python objects in the analysis task).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -103,6 +104,12 @@ def listed_pairs(pairs: PairArrays, limit: int = PAIRS_LISTED_MAX) -> np.ndarray
     return np.flatnonzero(keep)
 
 
+def _safe(x: float) -> float | None:
+    """A JSON value: the float, None for NaN / inf (the results document's rule)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
 def overlap(tier_counts: np.ndarray, X: np.ndarray, codes: np.ndarray, classes: np.ndarray, *, n_top: int = 10,
             pairs: PairArrays | None = None, pairs_listed_max: int = PAIRS_LISTED_MAX) -> dict[str, Any]:
     """The results.json ``overlap`` document: statistics over every class pair, ``top_pairs``, and ``pairs``
@@ -115,8 +122,8 @@ def overlap(tier_counts: np.ndarray, X: np.ndarray, codes: np.ndarray, classes: 
     quarter = max(1, n_pairs // 4)
     by_distance = np.argsort(d, kind="stable")
     by_confusion = np.lexsort((np.arange(n_pairs), -conf))[: min(n_top, n_pairs)]
-    pair = lambda k: {"a": str(classes[a[k]]), "b": str(classes[b[k]]), "confusion": float(conf[k]),  # noqa: E731
-                      "distance": float(d[k])}
+    pair = lambda k: {"a": str(classes[a[k]]), "b": str(classes[b[k]]), "confusion": _safe(conf[k]),  # noqa: E731
+                      "distance": _safe(d[k])}
     listed = listed_pairs(pa, pairs_listed_max)
     doc = {
         "n_pairs": n_pairs,

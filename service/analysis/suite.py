@@ -311,18 +311,23 @@ def run_suite(
         n_scored, shap_plan, notes, pairs_listed_max)
     lap("reduce")
     doc["timings"] = timings
+    # JSON-safe once; overlap.pairs is built JSON-safe (service.analysis.overlap) and not copied (~0.4 kB a pair)
+    listed = doc["overlap"]["pairs"]
+    doc["overlap"]["pairs"] = []
+    doc = _json_safe(doc)
+    doc["overlap"]["pairs"] = listed
     if n_boot:  # the confidence section and the three-way claims, from the per-query vectors only
         # imported here: service.report.claims reads service.analysis.confidence, whose package imports this module
         from service.report.claims import evaluate_claims
 
-        doc = _json_safe(doc)
         doc["confidence"] = confidence_section(per_query, codes, doc, n_boot=n_boot, seed=seed, pairs=class_pairs)
-        doc["claims"] = [v.as_dict() for v in evaluate_claims(doc)]
+        doc["claims"] = _json_safe([v.as_dict() for v in evaluate_claims(doc)])
+        doc["confidence"] = _json_safe(doc["confidence"])
         # a timing: kept with the others, so that the section depends on the data and the seed only
         doc["timings"]["confidence"] = doc["confidence"].pop("seconds")
         doc["timings"]["confidence_overlap"] = doc["confidence"].pop("seconds_overlap", None)
     report("reduce", 1.0)
-    return SuiteResult(_json_safe(doc), per_query, codes)
+    return SuiteResult(doc, per_query, codes)
 
 
 def _sample(scored: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
