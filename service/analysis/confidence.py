@@ -575,10 +575,13 @@ class _WeightedRanks:
 def _weighted_pearson(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> float:
     """Pearson r of the multiset where (x_k, y_k) appears w_k times (raw moments: six dot products)."""
     total = w.sum()
-    wx, wy = w * x, w * y
-    sx, sy = wx.sum(), wy.sum()
-    cov = float(wx @ y) - sx * sy / total
-    vx, vy = float(wx @ x) - sx * sx / total, float(wy @ y) - sy * sy / total
+    wx = w * x
+    sx, xx, xy = wx.sum(), float(wx @ x), float(wx @ y)
+    del wx  # (three P-long temporaries at a time, not four: P = 3.1 M class pairs at 2,500 classes)
+    wy = w * y
+    sy, yy = wy.sum(), float(wy @ y)
+    cov = xy - sx * sy / total
+    vx, vy = xx - sx * sx / total, yy - sy * sy / total
     den = math.sqrt(vx * vy) if vx > 0 and vy > 0 else 0.0
     return cov / den if den > 0 else float("nan")
 
@@ -621,9 +624,12 @@ def _overlap_intervals(results: Mapping[str, Any], rng: np.random.Generator, n_b
     if C < 3:
         return {}
     ok = np.isfinite(dist) & np.isfinite(conf) & (a != b)
-    a, b, dist, conf = a[ok], b[ok], dist[ok], conf[ok]
+    if not ok.all():  # (no copy of P-long arrays when every pair is usable, as the suite's always are)
+        a, b, dist, conf = a[ok], b[ok], dist[ok], conf[ok]
+    del ok
     by_distance = np.argsort(dist, kind="stable")
     a, b, dist, conf = a[by_distance], b[by_distance], dist[by_distance], conf[by_distance]  # closest first
+    del by_distance
     x = -dist
     rank_y = _WeightedRanks(conf)
     if np.all(np.diff(dist) > 0):  # no tied distances: x = -dist is strictly decreasing, its ranks need no sort

@@ -122,7 +122,8 @@ def overlap(tier_counts: np.ndarray, X: np.ndarray, codes: np.ndarray, classes: 
     quarter = max(1, n_pairs // 4)
     by_distance = np.argsort(d, kind="stable")
     by_confusion = np.lexsort((np.arange(n_pairs), -conf))[: min(n_top, n_pairs)]
-    pair = lambda k: {"a": str(classes[a[k]]), "b": str(classes[b[k]]), "confusion": _safe(conf[k]),  # noqa: E731
+    names = [str(c) for c in classes]  # one str per class, shared by its pairs (not one per pair)
+    pair = lambda k: {"a": names[a[k]], "b": names[b[k]], "confusion": _safe(conf[k]),  # noqa: E731
                       "distance": _safe(d[k])}
     listed = listed_pairs(pa, pairs_listed_max)
     doc = {

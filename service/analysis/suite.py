@@ -309,6 +309,7 @@ def run_suite(
         collection, names, P, weighted_name, S, groups, red1, red2, sal, w, fold_w, fold_unscored, folds, scored,
         matrices, R, n_random, seed, sens_keys, with_both, with_sensitivity, K, T, hks_c, I, J, inter_rows,
         n_scored, shap_plan, notes, pairs_listed_max)
+    del red1, red2, problem, tasks, tasks2  # reduced into per_query and doc: not held through the bootstrap
     lap("reduce")
     doc["timings"] = timings
     # JSON-safe once; overlap.pairs is built JSON-safe (service.analysis.overlap) and not copied (~0.4 kB a pair)
