@@ -231,7 +231,8 @@ class CeleryRunner:
 
     ``help=True``: this process computes blocks from the end of the round while it waits (see module doc).
     ``local_below``: rounds of collections smaller than this run their blocks in this process only
-    (``SCALESCOPE_DISTRIBUTED_MIN_SHAPES``: below it the dispatch overhead exceeds the work).
+    (``SCALESCOPE_DISTRIBUTED_MIN_SHAPES``: dispatching costs 20-30 % more CPU at 600-2,000 shapes, and only
+    free worker processes turn it into a shorter wall time; measured in bench/README.md).
     """
 
     def __init__(self, settings: Settings, analysis_id: int | None = None, *, help: bool = True,
