@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from service.errors import AnalysisError
-from service.report.claims import evaluate_claims
-from service.report.figures import MeshProvider, render_figures
-from service.report.markdown import render_markdown
+
+if TYPE_CHECKING:
+    from service.report.figures import MeshProvider
 
 __all__ = ["write_report"]
 
@@ -27,6 +27,12 @@ def write_report(results: Mapping[str, Any], out_dir: Path, *, mesh_provider: Me
     if not isinstance(results, Mapping):
         raise AnalysisError(f"the results document must be a mapping (a parsed results.json), got "
                             f"{type(results).__name__}")
+    # Imported here, not at the top: the API's pages import service.report.html, which must not pull matplotlib
+    # and the analysis statistics into every API process (about 95 MB of each gunicorn worker's memory).
+    from service.report.claims import evaluate_claims
+    from service.report.figures import render_figures
+    from service.report.markdown import render_markdown
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = render_figures(results, out_dir / FIGURE_DIR, mesh_provider=mesh_provider)
