@@ -64,7 +64,7 @@ def test_the_rule_sees_a_forbidden_import(tmp_path):
 
 # The repository (service/storage/repository.py) is the only database code: the shells hold sessions (the unit of
 # work of a request or a command) but build no statements and query through no session method of their own.
-SHELLS = ("api", "cli")
+SHELLS = ("api", "cli", "workers")
 ALLOWED_SQLALCHEMY = {"sqlalchemy.orm": {"Session", "sessionmaker"}, "sqlalchemy.exc": None}  # None: any name
 SESSION_QUERIES = {"execute", "scalar", "scalars", "get", "add", "add_all", "delete", "merge", "query"}
 # Files allowed to keep queries of their own while they move into the repository (none now; the test below fails

@@ -34,14 +34,15 @@ import os
 import time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
-from datetime import UTC
+from datetime import timedelta
 from typing import Any
 
 from service.analysis.engine import Problem, compute_block, decode_block, encode_block
 from service.config import Settings, get_settings
 from service.errors import AnalysisError
+from service.storage import repository
 from service.storage.db import session_scope
-from service.storage.models import AnalysisBlock
+from service.storage.models import utcnow
 
 log = logging.getLogger(__name__)
 POLL_SECONDS = 0.25
@@ -62,44 +63,27 @@ def _who() -> str:
 def store_block(settings: Settings, analysis_id: int | None, run: str, round_: int, block: int, *,
                 payload: bytes | None = None, error: str | None = None) -> bool:
     """Insert one block row unless (run, round, block) exists already; True when this call stored it."""
-    from sqlalchemy.dialects.postgresql import insert as pg_insert
-    from sqlalchemy.dialects.sqlite import insert as sqlite_insert
-
-    from service.storage.models import utcnow
-
     values = {"analysis_id": analysis_id, "run": run, "round": round_, "block": block, "payload": payload,
               "error": error, "worker": _who(), "heartbeat": utcnow() if round_ == _INPUT_ROUND else None}
     with session_scope(settings) as session:
-        insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
-        stmt = insert(AnalysisBlock).values(**values).on_conflict_do_nothing(
-            index_elements=["run", "round", "block"])
-        return bool(session.execute(stmt).rowcount)
+        return repository.insert_block(session, values)
 
 
 def _round_state(settings: Settings, run: str, round_: int) -> tuple[set[int], list[tuple[int, str]]]:
-    from sqlalchemy import select
-
     with session_scope(settings) as session:
-        rows = session.execute(select(AnalysisBlock.block, AnalysisBlock.error)
-                               .where(AnalysisBlock.run == run, AnalysisBlock.round == round_)).all()
+        rows = repository.block_errors(session, run, round_)
     return {b for b, _ in rows}, [(b, e) for b, e in rows if e is not None]
 
 
 def _load_round(settings: Settings, run: str, round_: int) -> dict[int, bytes]:
-    from sqlalchemy import select
-
     with session_scope(settings) as session:
-        return dict(session.execute(select(AnalysisBlock.block, AnalysisBlock.payload)
-                                    .where(AnalysisBlock.run == run, AnalysisBlock.round == round_)).all())
+        return repository.block_payloads(session, run, round_)
 
 
 def _iter_round(settings: Settings, run: str, round_: int, n: int):
-    from sqlalchemy import select
-
     for b in range(n):
         with session_scope(settings) as session:
-            data = session.scalar(select(AnalysisBlock.payload).where(
-                AnalysisBlock.run == run, AnalysisBlock.round == round_, AnalysisBlock.block == b))
+            data = repository.block_payload(session, run, round_, b)
         yield decode_block(data)
 
 
@@ -109,39 +93,20 @@ def live_caller(settings: Settings, analysis_id: int) -> bool:
     Why: Redis redelivers an unacknowledged message when ANY consumer of the database sweeps it past its own
     visibility timeout (a deployment sharing the Redis database with a shorter one does), so the analysis task may
     be delivered twice while its first run is alive; the second must not delete the first's blocks."""
-    from datetime import timedelta
-
-    from sqlalchemy import func, select
-
-    from service.storage.models import utcnow
-
     with session_scope(settings) as session:
-        last = session.scalar(select(func.max(AnalysisBlock.heartbeat)).where(
-            AnalysisBlock.analysis_id == analysis_id, AnalysisBlock.round == _INPUT_ROUND))
-    if last is None:
-        return False
-    if last.tzinfo is None:  # SQLite returns naive UTC
-
-        last = last.replace(tzinfo=UTC)
-    return utcnow() - last < timedelta(seconds=LEASE_SECONDS)
+        last = repository.last_block_heartbeat(session, analysis_id, _INPUT_ROUND)
+    return last is not None and utcnow() - last < timedelta(seconds=LEASE_SECONDS)
 
 
 def _beat(settings: Settings, run: str) -> None:
-    from sqlalchemy import update
-
-    from service.storage.models import utcnow
-
     with session_scope(settings) as session:
-        session.execute(update(AnalysisBlock).where(AnalysisBlock.run == run, AnalysisBlock.round == _INPUT_ROUND)
-                        .values(heartbeat=utcnow()))
+        repository.beat_blocks(session, run, _INPUT_ROUND)
 
 
 def delete_run(settings: Settings, run: str) -> None:
     """Drop every row of one run (scratch: reduced into the results)."""
-    from sqlalchemy import delete
-
     with session_scope(settings) as session:
-        session.execute(delete(AnalysisBlock).where(AnalysisBlock.run == run))
+        repository.delete_block_run(session, run)
 
 
 def claim_run(settings: Settings, analysis_id: int | None, run: str, payload: bytes) -> bool:
@@ -150,26 +115,15 @@ def claim_run(settings: Settings, analysis_id: int | None, run: str, payload: by
     In one transaction holding the analysis row's lock (two deliveries arriving together serialise here): if no
     earlier run beat its heartbeat within LEASE_SECONDS, its rows are deleted (a dead caller's leftovers) and this
     run's input row is written with a fresh heartbeat."""
-    from datetime import timedelta
-
-    from sqlalchemy import delete, func, select
-
-    from service.storage.models import Analysis, utcnow
-
     with session_scope(settings) as session:
         if analysis_id is not None:
-            session.execute(select(Analysis.id).where(Analysis.id == analysis_id).with_for_update())
-            last = session.scalar(select(func.max(AnalysisBlock.heartbeat)).where(
-                AnalysisBlock.analysis_id == analysis_id, AnalysisBlock.round == _INPUT_ROUND))
-            if last is not None:
-                if last.tzinfo is None:  # SQLite returns naive UTC
-
-                    last = last.replace(tzinfo=UTC)
-                if utcnow() - last < timedelta(seconds=LEASE_SECONDS):
-                    return False
-            session.execute(delete(AnalysisBlock).where(AnalysisBlock.analysis_id == analysis_id))
-        session.add(AnalysisBlock(analysis_id=analysis_id, run=run, round=_INPUT_ROUND, block=0, payload=payload,
-                                  worker=_who(), heartbeat=utcnow()))
+            repository.lock_analysis(session, analysis_id)
+            last = repository.last_block_heartbeat(session, analysis_id, _INPUT_ROUND)
+            if last is not None and utcnow() - last < timedelta(seconds=LEASE_SECONDS):
+                return False
+            repository.delete_analysis_blocks(session, analysis_id)
+        repository.add_block(session, analysis_id=analysis_id, run=run, round=_INPUT_ROUND, block=0,
+                             payload=payload, worker=_who(), heartbeat=utcnow())
     return True
 
 
@@ -309,9 +263,5 @@ def _heartbeat_loop(runner: CeleryRunner) -> None:
 
 def worker_counts(settings: Settings, run: str) -> dict[str, int]:
     """{worker: number of blocks it stored} of one run (benchmarks, tests)."""
-    from sqlalchemy import func, select
-
     with session_scope(settings) as session:
-        return dict(session.execute(select(AnalysisBlock.worker, func.count())
-                                    .where(AnalysisBlock.run == run, AnalysisBlock.round > _INPUT_ROUND)
-                                    .group_by(AnalysisBlock.worker)).all())
+        return repository.blocks_per_worker(session, run, _INPUT_ROUND)
