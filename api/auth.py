@@ -72,7 +72,19 @@ class RateState:
         return max(1, int(self.reset + 0.999))
 
 
-class MemoryRateLimiter:
+class _RateLimiter:
+    """What both limiters share: ``hit`` on top of their ``check``."""
+
+    def check(self, identity: str, n: int = 1) -> RateState:
+        raise NotImplementedError
+
+    def hit(self, identity: str, n: int = 1) -> float | None:
+        """Record ``n`` events now; ``None`` if allowed, else the seconds to wait (nothing recorded)."""
+        rate = self.check(identity, n)
+        return None if rate.allowed else rate.reset
+
+
+class MemoryRateLimiter(_RateLimiter):
     """Sliding window of ``limit`` events per ``window`` seconds per identity, inside one process."""
 
     def __init__(self, limit: int, window: float = 60.0, name: str = "upload"):
@@ -90,11 +102,6 @@ class MemoryRateLimiter:
         self._last_sweep = now
         for identity in [i for i, events in self._events.items() if not events or events[-1] <= now - self.window]:
             del self._events[identity]
-
-    def hit(self, identity: str, n: int = 1) -> float | None:
-        """Record ``n`` events now; ``None`` if allowed, else the seconds to wait (nothing recorded)."""
-        rate = self.check(identity, n)
-        return None if rate.allowed else rate.reset
 
     def check(self, identity: str, n: int = 1) -> RateState:
         """Record ``n`` events now if they fit; the decision with what remains (nothing recorded if refused)."""
@@ -115,7 +122,7 @@ class MemoryRateLimiter:
 MAX_RESERVE = 50  # events reserved per Redis round trip at most
 
 
-class RedisRateLimiter:
+class RedisRateLimiter(_RateLimiter):
     """The same sliding window in a Redis sorted set, shared by every gunicorn worker and API replica.
 
     ``reserve`` > 0 (reads): a process that calls Redis takes up to ``reserve`` events more than it needs while
@@ -137,10 +144,6 @@ class RedisRateLimiter:
         self._fallback = MemoryRateLimiter(limit, window, name)
         self._held: dict[str, list[float]] = {}  # identity -> [events left, expiry (monotonic), remaining, reset at]
         self._lock = threading.Lock()
-
-    def hit(self, identity: str, n: int = 1) -> float | None:
-        rate = self.check(identity, n)
-        return None if rate.allowed else rate.reset
 
     def check(self, identity: str, n: int = 1) -> RateState:
         import redis
