@@ -258,22 +258,22 @@ class MeshFile(NamedTuple):
     sha256: str | None
 
 
-def mesh_header(session: Session, mesh_id: int) -> MeshHeader:
-    """Identity, status and content hash of a mesh without its file; ``mesh_not_found`` if there is none."""
-    row = session.execute(select(Mesh.id, Mesh.name, Mesh.status, Mesh.sha256, Mesh.format)
-                          .where(Mesh.id == mesh_id)).one_or_none()
+def _mesh_columns(session: Session, mesh_id: int, *columns) -> Any:
+    """The given columns of one mesh's row; ``mesh_not_found`` (as :func:`require_mesh`) if there is none."""
+    row = session.execute(select(*columns).where(Mesh.id == mesh_id)).one_or_none()
     if row is None:
         raise NotFoundError(f"mesh {mesh_id} does not exist", kind="mesh")
-    return MeshHeader(*row)
+    return row
+
+
+def mesh_header(session: Session, mesh_id: int) -> MeshHeader:
+    """Identity, status and content hash of a mesh without its file; ``mesh_not_found`` if there is none."""
+    return MeshHeader(*_mesh_columns(session, mesh_id, Mesh.id, Mesh.name, Mesh.status, Mesh.sha256, Mesh.format))
 
 
 def mesh_file(session: Session, mesh_id: int) -> MeshFile:
     """The stored file of a mesh (``data`` None for a descriptor-only shape); ``mesh_not_found`` if there is none."""
-    row = session.execute(select(Mesh.data, Mesh.format, Mesh.name, Mesh.sha256)
-                          .where(Mesh.id == mesh_id)).one_or_none()
-    if row is None:
-        raise NotFoundError(f"mesh {mesh_id} does not exist", kind="mesh")
-    return MeshFile(*row)
+    return MeshFile(*_mesh_columns(session, mesh_id, Mesh.data, Mesh.format, Mesh.name, Mesh.sha256))
 
 
 def mesh_statuses(session: Session, mesh_ids: Sequence[int]) -> dict[int, str]:
@@ -590,13 +590,16 @@ def require_analysis(session: Session, analysis_id: int) -> Analysis:
     return _require(session, Analysis, analysis_id, "analysis")
 
 
-def list_analyses(session: Session, dataset_id: int | None = None, status: str | None = None) -> list[Analysis]:
-    query = select(Analysis).order_by(Analysis.id)
+def _analysis_filters(query, dataset_id: int | None, status: str | None):
     if dataset_id is not None:
         query = query.where(Analysis.dataset_id == dataset_id)
     if status is not None:
         query = query.where(Analysis.status == status)
-    return list(session.scalars(query))
+    return query
+
+
+def list_analyses(session: Session, dataset_id: int | None = None, status: str | None = None) -> list[Analysis]:
+    return list(session.scalars(_analysis_filters(select(Analysis).order_by(Analysis.id), dataset_id, status)))
 
 
 ANALYSIS_SUMMARY_COLUMNS = (Analysis.id, Analysis.dataset_id, Analysis.status, Analysis.stage, Analysis.progress,
@@ -606,11 +609,7 @@ ANALYSIS_SUMMARY_COLUMNS = (Analysis.id, Analysis.dataset_id, Analysis.status, A
 def analysis_summaries(session: Session, dataset_id: int | None = None, status: str | None = None) -> list[Any]:
     """Rows of :data:`ANALYSIS_SUMMARY_COLUMNS` (no results document, no report), newest first."""
     query = select(*ANALYSIS_SUMMARY_COLUMNS).order_by(Analysis.id.desc())
-    if dataset_id is not None:
-        query = query.where(Analysis.dataset_id == dataset_id)
-    if status is not None:
-        query = query.where(Analysis.status == status)
-    return list(session.execute(query))
+    return list(session.execute(_analysis_filters(query, dataset_id, status)))
 
 
 def analyses_by_id(session: Session, analysis_ids: Sequence[int]) -> dict[int, Analysis]:
