@@ -255,13 +255,18 @@ class SharedMatrix:
         return int(rows.size)
 
     def close(self) -> None:
-        """Unmap and close. A superseded file was renamed over, so its blocks go with the last mapping."""
-        self.header = self.desc_ids = self.mesh_ids = self.positions = self.alive = self.X32 = None
+        """Unmap once no query uses the mapping. Another thread's in-flight query may still hold this object (it
+        was dropped or replaced while that query ran), so the views stay valid and the descriptor is closed only
+        when the last reference goes (``__del__``). A superseded file was renamed over: its blocks go with it."""
         try:
             self._mm.close()
         except BufferError:  # a view still referenced by an in-flight query: the mapping dies with it
             pass
-        os.close(self.fd)
+
+    def __del__(self) -> None:
+        fd, self.fd = getattr(self, "fd", None), None
+        if fd is not None:
+            os.close(fd)
 
 
 def create_file(path: Path, D: int, cap: int, version: int, created: int) -> None:
@@ -378,12 +383,16 @@ class Projection:
         return operand, qn, delta, E
 
     def close(self) -> None:
-        self.header = self.meta = self.mu = self.sw = self.basis = self.PT = None
+        """As :meth:`SharedMatrix.close`: an in-flight query may still hold this projection."""
         try:
             self._mm.close()
         except BufferError:
             pass
-        os.close(self.fd)
+
+    def __del__(self) -> None:
+        fd, self.fd = getattr(self, "fd", None), None
+        if fd is not None:
+            os.close(fd)
 
 
 def sample_rows(n: int, size: int, run: int = 512) -> np.ndarray:
