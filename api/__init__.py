@@ -62,7 +62,8 @@ def create_app(settings: Settings | None = None) -> Flask:
         sessions=sessions,
         index=NeighborIndex(settings.neighbors_cache_dir, settings.neighbors_cache_bytes,
                             namespace=settings.database_url,
-                            reconcile_seconds=settings.neighbors_reconcile_seconds, sessions=sessions),
+                            reconcile_seconds=settings.neighbors_reconcile_seconds, sessions=sessions,
+                            batch_threads=settings.neighbors_batch_threads),
         limiter=make_rate_limiter(settings),
         read_limiter=make_rate_limiter(settings, "read"),
     )

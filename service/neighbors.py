@@ -67,6 +67,7 @@ import sys
 import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -289,6 +290,7 @@ PROJ_PROBE = 256  # rows of smallest projected distance whose float32 bounds giv
 PROJ_FULL_ELEMENTS = 1 << 20  # queries x rows up to which every g of a request is formed at once (4 MB)
 PROJ_SAMPLE_GROUP = 16  # queries per product over the sample (16 x 65,536 float32 = 4 MB)
 PROJ_BLOCK_ELEMENTS = 1 << 20  # queries x rows of projected values per GEMM block (4 MB of float32)
+BATCH_SPLIT_QUERIES = 16  # a batch is divided over threads only into parts of at least this many queries
 # (p_h slots)
 (P_MAGIC, P_D, P_M, P_CAP, P_N) = range(5)
 (P_S, P_BUNC, P_BC) = range(3)
@@ -488,7 +490,7 @@ class NeighborIndex:
 
     def __init__(self, cache_dir: str | os.PathLike, cache_bytes: int, *, namespace: str = "",
                  reconcile_seconds: float = 60.0, reconcile_rows: int = 20_000, sessions=None,
-                 projection_min_rows: int = 20_000):
+                 projection_min_rows: int = 20_000, batch_threads: int = 1):
         self.dir = Path(cache_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.cache_bytes = int(cache_bytes)
@@ -496,6 +498,11 @@ class NeighborIndex:
         self.reconcile_seconds = reconcile_seconds
         self.reconcile_rows = reconcile_rows  # up to this many rows, reconcile after every change (cheap there)
         self.projection_min_rows = projection_min_rows  # below it the full float32 pass is as cheap
+        # a batch's queries are ranked in up to this many threads (the request's own and a pool): NumPy and BLAS
+        # release the GIL, so the parts run on separate cores; each part scans the matrix itself
+        self.batch_threads = max(1, int(batch_threads))
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_pid = 0
         # with a session factory, reconciliations of large collections run in a background thread (an O(N)
         # aggregate: seconds at 1M rows on a loaded machine, not to be paid by a query)
         self.sessions = sessions
@@ -746,7 +753,11 @@ class NeighborIndex:
 
     def close(self) -> None:
         with self._lock:
+            pool = self._pool if self._pool_pid == os.getpid() else None
+            self._pool = None
             entries, self._entries = list(self._entries.values()), OrderedDict()
+        if pool is not None:  # outside the lock: a running part takes it to count
+            pool.shutdown(wait=True)
         for entry in entries:
             entry.close()
 
@@ -809,7 +820,40 @@ class NeighborIndex:
 
         ``reuse``: the weight vector will be asked again (uniform, a saliency): scan its shared projection file
         (:class:`Projection`) instead of the whole float32 matrix; queries it cannot narrow take the full pass.
+        A batch of at least 2 x BATCH_SPLIT_QUERIES queries is divided into up to ``batch_threads`` contiguous
+        parts ranked at once (each query's answer is the same whichever part ranks it).
         """
+        parts = min(self.batch_threads, Q.shape[0] // BATCH_SPLIT_QUERIES)
+        if parts < 2:
+            return self._rank_part(entry, n, Q, wd, kk, reuse)
+        chunks = np.array_split(np.arange(Q.shape[0]), parts)
+        futures = [self._executor().submit(self._pooled_part, entry, n, Q[c], wd, kk, reuse) for c in chunks[1:]]
+        try:
+            results = [self._rank_part(entry, n, Q[chunks[0]], wd, kk, reuse)]
+        finally:
+            wait(futures)  # no part outlives the request (the matrix may be closed after it)
+        results += [f.result() for f in futures]
+        return [r for rows, _ in results for r in rows], [d for _, ds in results for d in ds]
+
+    def _executor(self) -> ThreadPoolExecutor:
+        """The batch threads of this process (created after a fork: a pool's threads do not survive one)."""
+        with self._lock:
+            if self._pool is None or self._pool_pid != os.getpid():
+                self._pool = ThreadPoolExecutor(self.batch_threads - 1, thread_name_prefix="neighbors-batch")
+                self._pool_pid = os.getpid()
+            return self._pool
+
+    def _pooled_part(self, *args) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """:meth:`_rank_part` in a pool thread, which then drops its scratch buffers (see :meth:`search`)."""
+        try:
+            return self._rank_part(*args)
+        finally:
+            for name in ("g", "squares", "lows"):
+                self._local.__dict__.pop(name, None)
+
+    def _rank_part(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, kk: int, reuse: bool
+                   ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """:meth:`_rank` for queries Q (B, D) in the calling thread."""
         m = entry.matrix
         B = Q.shape[0]
         if kk == 0 or n == 0:
@@ -826,8 +870,9 @@ class NeighborIndex:
                 candidates = self._projected_candidates(entry, self._projection(entry, wd, n), n, Q, wd, A, kk,
                                                         alive if has_dead else None)
             rest = [j for j in range(B) if candidates[j] is None]
-            self.projected += B - len(rest) if reuse and n >= self.projection_min_rows else 0
-            self.full_passes += len(rest)
+            with self._lock:  # batch parts count from several threads
+                self.projected += B - len(rest) if reuse and n >= self.projection_min_rows else 0
+                self.full_passes += len(rest)
             if rest:
                 full = self._candidates(entry, n, Q[rest], wd, A[rest], kk, alive if has_dead else None)
                 for j, c in zip(rest, full, strict=True):
@@ -946,8 +991,7 @@ class NeighborIndex:
                 probe = srows[gs <= t]
                 _, up = self._bounds32(X32[probe], qw32[j], wd, A[j])
                 tau0[j] = np.partition(up, kk - 1)[kk - 1]
-        thr = (s * np.sqrt(tau0 * (1 + 1e-12)) + delta) ** 2 + E - qn
-        thr = np.nextafter(thr.astype(np.float32), np.float32(np.inf))[:, None]
+        thr = _projected_threshold(s, tau0, delta, E, qn)[:, None]
         limit = max(4096, n // 8)
         block = max(4096, PROJ_BLOCK_ELEMENTS // B)
         counts = np.zeros(B, dtype=np.int64)
@@ -981,9 +1025,7 @@ class NeighborIndex:
                 best = np.argpartition(gj, 4 * kk - 1)[:4 * kk]
                 _, up = self._bounds32(X32[rows[best]], qw32[j], wd, A[j])
                 tau = min(tau, np.partition(up, kk - 1)[kk - 1])
-                keep = gj <= np.nextafter(np.float32((s * np.sqrt(tau * (1 + 1e-12)) + delta[j]) ** 2 + E[j] - qn[j]),
-                                          np.float32(np.inf))
-                rows = rows[keep]
+                rows = rows[gj <= _projected_threshold(s, tau, delta[j], E[j], qn[j])]
             if rows.size > kk:
                 low, up = self._bounds32(X32[rows], qw32[j], wd, A[j])
                 tau = min(tau, np.partition(up, kk - 1)[kk - 1])
@@ -1069,6 +1111,13 @@ class NeighborIndex:
                 idx = idx[low[idx] <= tau1 * (1 + 4 * U32)]
             out.append(np.sort(r[idx]))
         return out
+
+
+def _projected_threshold(s: float, tau, delta, E, qn):
+    """thr(tau) of :class:`Projection` rounded up to float32: every row with d_w <= tau has g <= thr(tau)
+    (scalars, or (B,) arrays for B queries)."""
+    thr = (s * np.sqrt(np.asarray(tau) * (1 + 1e-12)) + delta) ** 2 + E - qn
+    return np.nextafter(np.asarray(thr).astype(np.float32), np.float32(np.inf))
 
 
 def _libc():

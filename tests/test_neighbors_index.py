@@ -228,3 +228,39 @@ def test_reconciliation_in_the_background_drops_deleted_rows_from_the_count(pg_s
         assert time.monotonic() < deadline, n_live
         time.sleep(0.2)
     assert index.builds == 1 and index.rebuilds == 0
+
+
+@pytest.mark.parametrize("backend", ["postgresql", "sqlite"])
+def test_answer_rows_are_looked_up_alike_on_both_databases(backend, pg_settings, tmp_path):
+    """The look-ups behind every answer (``= ANY(array)`` on PostgreSQL, an expanded IN on SQLite): deleted rows,
+    replaced descriptors and shapes not ``done`` are left out, other datasets' meshes are not queried."""
+    from sqlalchemy import select, update
+
+    from service.config import Settings
+    from service.storage.db import upgrade
+    from service.storage.models import Descriptor, Mesh
+
+    settings = pg_settings
+    if backend == "sqlite":
+        settings = Settings(database_url=f"sqlite:///{tmp_path / 'nn.db'}")
+        upgrade(settings)
+    with session_scope(settings) as session:
+        mine, other = (repo.get_or_create_dataset(session, unique_name(n)).id for n in ("nnlk", "nnlk-other"))
+    X = np.random.default_rng(31).standard_normal((40, 6))
+    ids = add_shapes(settings, mine, X)
+    foreign = add_shapes(settings, other, X[:3])
+    with session_scope(settings) as session:
+        desc = dict(session.execute(  # mesh id -> descriptor id
+            select(Descriptor.mesh_id, Descriptor.id).where(Descriptor.mesh_id.in_(ids))).all())
+        session.execute(update(Mesh).where(Mesh.id.in_(ids[5:7])).values(status="computing"))
+    delete_shapes(settings, ids[10:13])
+    replace_vector(settings, ids[20], X[20] + 1)
+    asked = [desc[m] for m in ids] + [10**9]
+    with session_scope(settings) as session:
+        live = repo.neighbor_live_rows(session, asked)
+        stored = repo.neighbor_query_vectors(session, mine, "NNTEST", ids[:8] + foreign + [ids[11]])
+    gone = set(ids[5:7]) | set(ids[10:13]) | {ids[20]}
+    assert set(live) == {desc[m] for m in ids if m not in gone}
+    assert all(live[desc[m]] == (m, f"s{i}", None) for i, m in enumerate(ids) if m not in gone)
+    assert sorted(stored) == ids[:8]  # neither the other dataset's meshes nor the deleted one
+    assert stored[ids[0]][0] == X[0].tobytes() and stored[ids[5]][3] == "computing"

@@ -79,6 +79,34 @@ def test_projection_narrows_correlated_data_and_stays_exact_with_ties(pg_setting
     assert index.projected >= 3 * (6 + 35) and len(list(tmp_path.glob("*.proj"))) == 3
 
 
+def test_a_batch_divided_over_threads_answers_exactly_and_in_order(pg_settings, tmp_path):
+    """batch_threads = 3 over 70 queries: three parts at once (projection, full pass and explicit weights), every
+    answer equal to the brute force and in the order asked, each query counted once."""
+    dataset = new_dataset(pg_settings)
+    rng = np.random.default_rng(25)
+    D = 16
+    X = np.vstack([smooth(rng, 4000, D), rng.standard_normal((1000, D))])  # narrowed and not narrowed rows
+    X[300:340] = X[299]
+    ids = add_shapes(pg_settings, dataset, X)
+    live = np.ones(len(ids), bool)
+    index = projected_index(tmp_path, batch_threads=3)
+    qrows = np.concatenate([rng.integers(5000, size=60), np.arange(299, 309)])
+    Q = X[qrows]
+    for name, wd in weight_kinds(rng, D).items():
+        before = index.projected + index.full_passes
+        with session_scope(pg_settings) as session:
+            answers, _ = index.search(session, dataset, "NNTEST", D, Q, wd, 12, [ids[r] for r in qrows],
+                                      reuse=name != "explicit")
+        assert len(answers) == len(qrows)
+        for j, ans in enumerate(answers):
+            rows, d = reference(X, live, Q[j], wd, 12, qrows[j])
+            assert ans.mesh_ids == [ids[r] for r in rows], (name, j)
+            np.testing.assert_allclose(ans.distances, d, rtol=1e-12, atol=1e-15)
+        assert index.projected + index.full_passes == before + len(qrows)
+    assert index._pool is not None and index._pool._max_workers == 2  # noqa: SLF001 - the parts ran in the pool
+    index.close()
+
+
 def test_ties_exactly_at_the_threshold_with_different_projections(pg_settings, tmp_path):
     dataset = new_dataset(pg_settings)
     """Signed permutations of one integer vector are all exactly as far from q = 0 (uniform weights) but project

@@ -774,6 +774,17 @@ def _is_postgresql(session: Session) -> bool:
     return session.get_bind().dialect.name == "postgresql"
 
 
+def _id_in(session: Session, column, ids: list[int]):
+    """``column IN ids`` for a long sorted id list: one array parameter on PostgreSQL (``= ANY``; an expanded
+    IN of 1,100 parameters costs ~25 ms to bind and parse), the expanded IN elsewhere."""
+    if _is_postgresql(session):
+        from sqlalchemy import any_, bindparam
+        from sqlalchemy.dialects.postgresql import ARRAY, BIGINT
+
+        return column == any_(bindparam(None, ids, type_=ARRAY(BIGINT)))
+    return column.in_(ids)
+
+
 def _driver_connection(session: Session):
     """The DBAPI (psycopg) connection under the session, inside the session's current transaction."""
     session.flush()
@@ -1269,12 +1280,13 @@ def neighbor_live_rows(session: Session, descriptor_ids: Sequence[int]) -> dict[
         return {}
     # Two primary-key look-ups, status checked here: joined (or filtered on status) in SQL, the statistics of a
     # fresh import (meshes estimated at a few hundred rows) made the planner hash all 1M meshes (0.9 s).
-    mesh_of = dict(session.execute(select(Descriptor.id, Descriptor.mesh_id).where(Descriptor.id.in_(ids))).all())
+    mesh_of = dict(session.execute(
+        select(Descriptor.id, Descriptor.mesh_id).where(_id_in(session, Descriptor.id, ids))).all())
     if not mesh_of:
         return {}
-    meshes = {m: (name, label) for m, name, label, status in session.execute(
-        select(Mesh.id, Mesh.name, Mesh.label, Mesh.status).where(Mesh.id.in_(sorted(set(mesh_of.values())))))
-        if status == "done"}
+    rows = session.execute(select(Mesh.id, Mesh.name, Mesh.label, Mesh.status)
+                           .where(_id_in(session, Mesh.id, sorted(set(mesh_of.values())))))
+    meshes = {m: (name, label) for m, name, label, status in rows if status == "done"}
     return {int(d): (int(m), *meshes[m]) for d, m in mesh_of.items() if m in meshes}
 
 
@@ -1289,7 +1301,7 @@ def neighbor_query_vectors(session: Session, dataset_id: int, key: str, mesh_ids
     rows = session.execute(
         select(Mesh.id, Mesh.dataset_id, Mesh.name, Mesh.label, Mesh.status, Descriptor.vector)
         .outerjoin(Descriptor, (Descriptor.mesh_id == Mesh.id) & (Descriptor.key == key))
-        .where(Mesh.id.in_(ids))
+        .where(_id_in(session, Mesh.id, ids))
     )
     return {int(m): (vec, name, label, status) for m, ds, name, label, status, vec in rows if ds == dataset_id}
 
