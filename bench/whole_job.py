@@ -153,7 +153,8 @@ def main() -> None:
     runs = []  # every run with the 1-minute load average before it: the machine is shared
     # numba compiles the ranking kernel into its on-disk cache once per install (the first analysis of a fresh
     # checkout pays it); made here, before any timed run, so that no repetition or variant pays it
-    warm_wall, warm_cpu = run([sys.executable, "-c", "from service.retrieval import warm_up; warm_up()"], env)
+    warm = "import service._ldl_kernel\nfrom service.retrieval import warm_up\nwarm_up()"  # and the LDL^T solve
+    warm_wall, warm_cpu = run([sys.executable, "-c", warm], env)
     print(f"ranking kernel cache: {warm_wall:.1f} s wall, {warm_cpu:.1f} s CPU (once, not timed)", flush=True)
     results = baseline = db_url = None
     for rep in range(args.repeats):

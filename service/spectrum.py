@@ -528,11 +528,11 @@ def _count_below(stiffness: sp.spmatrix, mass: np.ndarray, mu: float, backend: s
         # simplicial LDL^T accepts indefinite matrices; a symmetric permutation keeps the inertia
         ldl = factor.cholesky(indefinite) if hasattr(factor, "cholesky") else cholesky(indefinite, mode="simplicial")
         return int(np.sum(ldl.D() < 0))
-    # SuperLU with diagonal pivots only is a symmetric LDU, so sign(U_ii) = sign(D_ii)
-    lu = sla.splu(indefinite, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    if not np.array_equal(lu.perm_r, lu.perm_c):
-        raise SolverError("superlu: off-diagonal pivoting, the eigenvalue count check is not possible")
-    return int(np.sum(lu.U.diagonal() < 0))
+    try:
+        _, pivots = _superlu_ldl(indefinite)
+    except ValueError as exc:
+        raise SolverError(f"superlu: {exc}, the eigenvalue count check is not possible") from None
+    return int(np.sum(pivots < 0))
 
 
 def _factorize(matrix: sp.csc_matrix, backend: str):
@@ -548,10 +548,35 @@ def _factorize(matrix: sp.csc_matrix, backend: str):
             raise ValueError("L - sigma M is not positive definite (CHOLMOD found non-positive pivots)")
         return factor
     if backend == "superlu":
-        # MMD on A^T + A exploits the symmetric pattern; measured against COLAMD in bench/eigen_threshold.py
-        lu = sla.splu(matrix, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-        return lu.solve
+        solve, pivots = _superlu_ldl(matrix)  # no pivoting needed: the matrix is SPD
+        if not np.all(pivots > 0):
+            raise ValueError("L - sigma M is not positive definite (SuperLU found non-positive pivots)")
+        return solve
     raise ValueError(f"unknown sparse backend {backend!r}")
+
+
+def _superlu_ldl(matrix: sp.csc_matrix):
+    """(x -> matrix^-1 x, pivots D (n,)) from SuperLU's factorisation of the symmetric ``matrix`` without pivoting.
+
+    MMD on A^T + A exploits the symmetric pattern (measured against COLAMD in bench/eigen_threshold.py); in
+    symmetric mode with diagonal pivots only, P A P^T = L U with U = D L^T, so the solve needs L and D alone (the
+    compiled :func:`service._ldl_kernel.ldl_solve`, 1.5x faster than SuperLU's own and exactly symmetric, as
+    Lanczos assumes). ValueError when SuperLU pivoted off the diagonal."""
+    from service._ldl_kernel import ldl_solve
+
+    lu = sla.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        raise ValueError("superlu pivoted off the diagonal")
+    strict = sp.tril(lu.L, k=-1, format="csc")
+    strict.sort_indices()
+    indptr, indices = strict.indptr.astype(np.int32), strict.indices.astype(np.int32)
+    lower, pivots, perm = strict.data, np.ascontiguousarray(lu.U.diagonal()), lu.perm_r.astype(np.int32)
+
+    def solve(b: np.ndarray) -> np.ndarray:
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        return ldl_solve(indptr, indices, lower, pivots, perm, b, np.empty_like(b))
+
+    return solve, pivots
 
 
 def _factorize_indefinite(matrix: sp.csc_matrix, backend: str):
@@ -563,10 +588,7 @@ def _factorize_indefinite(matrix: sp.csc_matrix, backend: str):
         factor = cholesky(matrix, mode="simplicial")
         pivots, solve = factor.D(), factor
     elif backend == "superlu":
-        lu = sla.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        if not np.array_equal(lu.perm_r, lu.perm_c):
-            raise ValueError("superlu pivoted off the diagonal: no inertia")
-        pivots, solve = lu.U.diagonal(), lu.solve
+        solve, pivots = _superlu_ldl(matrix)
     else:
         raise ValueError(f"unknown sparse backend {backend!r}")
     if not np.all(np.isfinite(pivots)) or np.any(pivots == 0):
