@@ -7,7 +7,7 @@ serves the API with a fresh neighbour-index folder; ONE client thread then measu
 - cold start: from starting gunicorn to the first neighbours answer (the first process builds the shared file);
 - k = 10 latency (p50/p90/p99) for uniform, ``saliency:<analysis id>`` and explicit weights (a new random weight
   vector per request: its norms are computed for every request, the worst case);
-- a batch of 100 stored ids (``POST /datasets/{id}/neighbors``);
+- a batch of 100 stored ids (``POST /datasets/{id}/neighbors``), ranked in ``--batch-threads`` threads;
 - one new upload: a shape stored the way a worker stores it (mesh + descriptor row + version bump, in one
   transaction), then the next query, against the query latency measured in between (median extra ms);
 - memory: the sum of the API processes' PSS (``/proc/PID/smaps_rollup``) against the matrix bytes;
@@ -266,6 +266,7 @@ def run_size(n: int, args, work: Path) -> dict:
         port = faultkit.free_port()
         base = f"http://127.0.0.1:{port}"
         genv = {**env, "CELERY_BROKER_URL": REDIS_URL, "SCALESCOPE_NEIGHBORS_CACHE_DIR": str(cache),
+                "SCALESCOPE_NEIGHBORS_BATCH_THREADS": str(args.batch_threads),
                 "SCALESCOPE_READ_RATE_PER_MINUTE": str(10**9), "SCALESCOPE_LOG_LEVEL": "WARNING"}
         rng = np.random.default_rng(3)
 
@@ -321,7 +322,7 @@ def run_size(n: int, args, work: Path) -> dict:
                               json={"descriptor": NAME, "k": K, "queries": [{"id": i} for i in ids]})
             batch.append(time.perf_counter() - t)
             assert r.status_code == 200 and len(r.json()["results"]) == 100, r.text
-        out["batch_100"] = {**summary(batch), "server_cpu_ms_per_request":
+        out["batch_100"] = {**summary(batch), "batch_threads": args.batch_threads, "server_cpu_ms_per_request":
                             round((cpu_seconds(pids) - cpu0) / len(batch) * 1e3, 2), "load_1m": load()}
         print(f"[{n}] batch of 100: {out['batch_100']}", flush=True)
         # ---- one new upload, then the next query; plain queries in between are the reference
@@ -371,6 +372,8 @@ def main() -> None:
     parser.add_argument("--sizes", default="600,100000,1000000")
     parser.add_argument("--requests", type=int, default=200, help="timed requests per weights kind")
     parser.add_argument("--batches", type=int, default=10)
+    parser.add_argument("--batch-threads", type=int, default=2,
+                        help="SCALESCOPE_NEIGHBORS_BATCH_THREADS of the server (its default: 2)")
     parser.add_argument("--uploads", type=int, default=15)
     parser.add_argument("--out", default=str(ROOT / "bench/results/neighbors.json"))
     parser.add_argument("--quick", action="store_true", help="600 shapes, 30 requests")

@@ -9,7 +9,8 @@ Solvers (``solver=``):
   :data:`DENSE_VERTICES_PER_MODE` vertices per requested mode (906 vertices at K_max = 150).
 - ``"cholmod"``: shift-invert Lanczos on S (L - sigma M)^-1 S, S = M^1/2, with a CHOLMOD simplicial LDL^T
   factor (scikit-sparse, the optional ``fast`` extra). ``"auto"`` above the threshold when it is installed.
-- ``"superlu"``: the same Lanczos with SciPy's SuperLU factor (pure-SciPy fallback).
+- ``"superlu"``: the same Lanczos with SciPy's SuperLU factor without pivoting (the default install), whose L and
+  D are solved as L D L^T by a compiled kernel (:mod:`service._ldl_kernel`, 1.5x faster than SuperLU's solve).
 - ``"scipy-default"``: ``eigsh(L, k, M, sigma=-0.01)`` exactly as pyFM and LaPy call it (the baseline).
 
 The Lanczos (see :func:`_full_lanczos`): the zero modes (constant per component) are projected out instead of
