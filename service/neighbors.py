@@ -88,7 +88,8 @@ HEADER_BYTES = HEADER_INTS * 8
 U32 = 2.0**-24
 FLOAT32_SAFE_ABS = 1e18  # beyond this the float32 squares (and the bound) could overflow
 SAMPLE_STRIDE = 64  # tau0 from every 64th row: ~ the (64 k)-th distance, so step 2 keeps ~64 k rows
-FUSED_BLOCK_ROWS = 16_384  # rows per block of the full pass: 4 MB at D = 64, still cached for the second product
+FUSED_BLOCK_ROWS = 8_192  # rows per block of the full pass: 2 MB at D = 64, still cached for the second product
+# (measured at 1M x 64: 12 % faster than 16,384 rows, 4,096 no better, 1,024 20 % slower)
 
 
 class _Overflow(Exception):
