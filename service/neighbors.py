@@ -840,6 +840,7 @@ class NeighborIndex:
         """The batch threads of this process (created after a fork: a pool's threads do not survive one)."""
         with self._lock:
             if self._pool is None or self._pool_pid != os.getpid():
+                share_main_heap()
                 self._pool = ThreadPoolExecutor(self.batch_threads - 1, thread_name_prefix="neighbors-batch")
                 self._pool_pid = os.getpid()
             return self._pool
@@ -1129,6 +1130,15 @@ def _libc():
 
 
 _LIBC = _libc()
+
+
+def share_main_heap() -> None:
+    """Threads created from now on allocate from glibc's main heap (``M_ARENA_MAX`` = 1) instead of an arena of
+    their own: a batch thread's arena kept ~40 MB per API process after each batch (in-process at 1M x 64, 100
+    queries), which :func:`trim_heap` did not give back; with the main heap the process ends where a batch on one
+    thread ends, at the same speed (alternated runs, within noise)."""
+    if _LIBC is not None:
+        _LIBC.mallopt(-8, 1)  # M_ARENA_MAX (malloc.h)
 
 
 def trim_heap() -> None:
