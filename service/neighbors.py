@@ -292,6 +292,7 @@ PROJ_FULL_ELEMENTS = 1 << 20  # queries x rows up to which every g of a request 
 PROJ_SAMPLE_GROUP = 16  # queries per product over the sample (16 x 65,536 float32 = 4 MB)
 PROJ_BLOCK_ELEMENTS = 1 << 20  # queries x rows of projected values per GEMM block (4 MB of float32)
 BATCH_SPLIT_QUERIES = 16  # a batch is divided over threads only into parts of at least this many queries
+ROW_SPLIT_MIN_ROWS = 262_144  # an undivided request's full float32 pass is divided over threads from this many rows
 # (p_h slots)
 (P_MAGIC, P_D, P_M, P_CAP, P_N) = range(5)
 (P_S, P_BUNC, P_BC) = range(3)
@@ -826,7 +827,7 @@ class NeighborIndex:
         """
         parts = min(self.batch_threads, Q.shape[0] // BATCH_SPLIT_QUERIES)
         if parts < 2:
-            return self._rank_part(entry, n, Q, wd, kk, reuse)
+            return self._rank_part(entry, n, Q, wd, kk, reuse, split_rows=True)
         chunks = np.array_split(np.arange(Q.shape[0]), parts)
         futures = [self._executor().submit(self._pooled_part, entry, n, Q[c], wd, kk, reuse) for c in chunks[1:]]
         try:
@@ -853,9 +854,9 @@ class NeighborIndex:
             for name in ("g", "squares", "lows"):
                 self._local.__dict__.pop(name, None)
 
-    def _rank_part(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, kk: int, reuse: bool
-                   ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """:meth:`_rank` for queries Q (B, D) in the calling thread."""
+    def _rank_part(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, kk: int, reuse: bool,
+                   split_rows: bool = False) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """:meth:`_rank` for queries Q (B, D) in the calling thread (``split_rows``: see :meth:`_candidates`)."""
         m = entry.matrix
         B = Q.shape[0]
         if kk == 0 or n == 0:
@@ -876,7 +877,7 @@ class NeighborIndex:
                 self.projected += B - len(rest) if reuse and n >= self.projection_min_rows else 0
                 self.full_passes += len(rest)
             if rest:
-                full = self._candidates(entry, n, Q[rest], wd, A[rest], kk, alive if has_dead else None)
+                full = self._candidates(entry, n, Q[rest], wd, A[rest], kk, alive if has_dead else None, split_rows)
                 for j, c in zip(rest, full, strict=True):
                     candidates[j] = c
         union = np.unique(np.concatenate(candidates)) if B > 1 else candidates[0]
@@ -1058,10 +1059,12 @@ class NeighborIndex:
         return low, low + 2 * kap * (A + Blow.astype(np.float64) / (1 - kap))
 
     def _candidates(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, A: np.ndarray, kk: int,
-                    alive: np.ndarray | None) -> list[np.ndarray]:
+                    alive: np.ndarray | None, split_rows: bool = False) -> list[np.ndarray]:
         """Rows whose lower bound a - E is within the k-th upper bound (steps 1-2 of the module docstring): one
         pass over the float32 matrix, the weighted norms B(x) computed block by block in the same pass (a block
-        is still in cache for its product), so a new weight vector costs no second pass and no stored norms."""
+        is still in cache for its product), so a new weight vector costs no second pass and no stored norms.
+        ``split_rows``: the pass over at least ROW_SPLIT_MIN_ROWS rows is divided into ``batch_threads``
+        contiguous row ranges scanned at once (only from a request's own thread, never from a batch part)."""
         m = entry.matrix
         kap = kappa(m.D)
         B = Q.shape[0]
@@ -1084,25 +1087,19 @@ class NeighborIndex:
         # 2. one pass: rows with a - E <= tau0 (in float32: threshold rounded up, kappa covers the rest)
         thr = np.nextafter((tau0 - A * (1 - kap)).astype(np.float32), np.float32(np.inf))
         block = min(FUSED_BLOCK_ROWS, max(1024, PROJ_BLOCK_ELEMENTS // max(B, 1)))  # lows: <= 4 MB
-        squares = self._scratch("squares", (block, m.D))
-        lows = self._scratch("lows", (block, B))
-        found_r, found_c, found_low, found_b = [], [], [], []
-        for s in range(0, n, block):
-            e = min(n, s + block)
-            Xb = X32[s:e]
-            Bb = np.square(Xb, out=squares[:e - s]) @ w32  # (bm,)
-            low = np.matmul(Xb, Qw.T, out=lows[:e - s])  # (bm, B)
-            low *= np.float32(-2.0)
-            low += Bb[:, None]
-            if alive is not None:
-                low[alive[s:e] == 0] = np.nan  # never <= any threshold, even an infinite one
-            r, c = np.nonzero(low <= thr[None, :])
-            found_r.append(r + s), found_c.append(c), found_low.append(low[r, c]), found_b.append(Bb[r])
-        r = np.concatenate(found_r)
-        c = np.concatenate(found_c)
-        low = np.concatenate(found_low).astype(np.float64) + A[c] * (1 - kap)  # a - E per candidate
+        parts = self.batch_threads if split_rows and n >= ROW_SPLIT_MIN_ROWS else 1
+        edges = [n * i // parts // block * block for i in range(parts)] + [n]  # whole blocks per part
+        scans = [self._executor().submit(self._scan, X32, a, b, block, w32, Qw, thr, alive)
+                 for a, b in zip(edges[1:-1], edges[2:], strict=True)]
+        try:
+            found = [self._scan(X32, 0, edges[1], block, w32, Qw, thr, alive)]
+        finally:
+            wait(scans)
+        found += [f.result() for f in scans]  # in row order: each query's rows stay ascending
+        r, c, low, b = (np.concatenate(x) for x in zip(*found, strict=True))
+        low = low.astype(np.float64) + A[c] * (1 - kap)  # a - E per candidate
         # tau1: the k-th smallest upper bound among each query's candidates; keep those with a - E <= tau1
-        upper = low + 2 * kap * (A[c] + np.concatenate(found_b).astype(np.float64) / (1 - kap))
+        upper = low + 2 * kap * (A[c] + b.astype(np.float64) / (1 - kap))
         out = []
         order = np.argsort(c, kind="stable")
         bounds = np.searchsorted(c[order], np.arange(B + 1))
@@ -1113,6 +1110,29 @@ class NeighborIndex:
                 idx = idx[low[idx] <= tau1 * (1 + 4 * U32)]
             out.append(np.sort(r[idx]))
         return out
+
+
+    def _scan(self, X32: np.ndarray, start: int, stop: int, block: int, w32: np.ndarray, Qw: np.ndarray,
+              thr: np.ndarray, alive: np.ndarray | None) -> tuple[np.ndarray, ...]:
+        """Step 2 of :meth:`_candidates` over rows [start, stop): (rows, query indices, float32 a - E - A (1 -
+        kappa), float32 (1 - kappa) B(x)) of every (row, query) with a - E <= tau0, by row then query."""
+        squares = self._scratch("squares", (block, X32.shape[1]))
+        lows = self._scratch("lows", (block, Qw.shape[0]))
+        found_r, found_c, found_low, found_b = [], [], [], []
+        for s in range(start, stop, block):
+            e = min(stop, s + block)
+            Xb = X32[s:e]
+            Bb = np.square(Xb, out=squares[:e - s]) @ w32  # (bm,)
+            low = np.matmul(Xb, Qw.T, out=lows[:e - s])  # (bm, B)
+            low *= np.float32(-2.0)
+            low += Bb[:, None]
+            if alive is not None:
+                low[alive[s:e] == 0] = np.nan  # never <= any threshold, even an infinite one
+            r, c = np.nonzero(low <= thr[None, :])
+            found_r.append(r + s), found_c.append(c), found_low.append(low[r, c]), found_b.append(Bb[r])
+        if not found_r:
+            return (np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.float32), np.empty(0, np.float32))
+        return tuple(np.concatenate(x) for x in (found_r, found_c, found_low, found_b))
 
 
 def _projected_threshold(s: float, tau, delta, E, qn):

@@ -107,6 +107,33 @@ def test_a_batch_divided_over_threads_answers_exactly_and_in_order(pg_settings, 
     index.close()
 
 
+def test_a_full_pass_divided_by_rows_answers_exactly(pg_settings, tmp_path, monkeypatch):
+    """One query's full float32 pass over row ranges in 3 threads (the threshold lowered so that 6,000 rows
+    split, small blocks so that each range holds several): exact with ties across range edges and deleted rows."""
+    monkeypatch.setattr(nn, "ROW_SPLIT_MIN_ROWS", 1000)
+    monkeypatch.setattr(nn, "FUSED_BLOCK_ROWS", 256)
+    dataset = new_dataset(pg_settings)
+    rng = np.random.default_rng(26)
+    D = 16
+    X = rng.standard_normal((6000, D))
+    X[1990:2010] = X[1989]  # 21 equal rows across the first range edge (rows 1,792 / 3,840 at 3 parts)
+    X[3830:3850] = X[1989]
+    ids = add_shapes(pg_settings, dataset, X)
+    delete_shapes(pg_settings, ids[1995:1998])
+    live = np.ones(len(ids), bool)
+    live[1995:1998] = False
+    index = projected_index(tmp_path, batch_threads=3)
+    for name, wd in weight_kinds(rng, D).items():
+        for qrow in (1989, 0, 5999, int(rng.integers(6000))):
+            with session_scope(pg_settings) as session:
+                (ans,), _ = index.search(session, dataset, "NNTEST", D, X[qrow][None], wd, 30, None, reuse=False)
+            rows, d = reference(X, live, X[qrow], wd, 30)
+            assert ans.mesh_ids == [ids[r] for r in rows], (name, qrow)
+            np.testing.assert_allclose(ans.distances, d, rtol=1e-12, atol=1e-15)
+    assert index.full_passes >= 12 and index._pool is not None  # noqa: SLF001 - the ranges ran in the pool
+    index.close()
+
+
 def test_ties_exactly_at_the_threshold_with_different_projections(pg_settings, tmp_path):
     dataset = new_dataset(pg_settings)
     """Signed permutations of one integer vector are all exactly as far from q = 0 (uniform weights) but project
