@@ -17,7 +17,7 @@ Before the timed runs, numba's on-disk cache of the ranking kernel is made (a on
 as ``ranking_kernel_cache_untimed_s``), so that whichever program runs first does not pay it.
 
 Install variants (issue 17), each repetition runs all of them: ``scalescope`` is the default install (``pip
-install .``: scikit-sparse hidden by bench/no_cholmod, so the eigen stage uses SciPy's SuperLU) and
+install .``: scikit-sparse hidden by bench/no_cholmod, so the eigen stage uses QDLDL) and
 ``scalescope_fast`` the image's install (the fast extra: CHOLMOD), when scikit-sparse is installed here. The
 ratios against the baseline of the same run are reported for both; ``goal_met`` is the default install's.
 """
@@ -153,14 +153,13 @@ def main() -> None:
     runs = []  # every run with the 1-minute load average before it: the machine is shared
     # numba compiles the ranking kernel into its on-disk cache once per install (the first analysis of a fresh
     # checkout pays it); made here, before any timed run, so that no repetition or variant pays it
-    warm = "import service._ldl_kernel\nfrom service.retrieval import warm_up\nwarm_up()"  # and the LDL^T solve
-    warm_wall, warm_cpu = run([sys.executable, "-c", warm], env)
+    warm_wall, warm_cpu = run([sys.executable, "-c", "from service.retrieval import warm_up; warm_up()"], env)
     print(f"ranking kernel cache: {warm_wall:.1f} s wall, {warm_cpu:.1f} s CPU (once, not timed)", flush=True)
     results = baseline = db_url = None
     for rep in range(args.repeats):
         db_url = f"sqlite:///{tmp / f'rep{rep}.db'}"  # fresh: nothing cached from an earlier repetition
         default_env = {**env, "DATABASE_URL": db_url,
-                       "PYTHONPATH": str(NO_CHOLMOD) + os.pathsep + env["PYTHONPATH"]}  # SuperLU: pip install .
+                       "PYTHONPATH": str(NO_CHOLMOD) + os.pathsep + env["PYTHONPATH"]}  # QDLDL: pip install .
         commands = {
             "scalescope": ([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"out{rep}"), "--quiet"],
                            default_env),
@@ -204,7 +203,7 @@ def main() -> None:
         "median_cores_used": {k: statistics.median(r["cores_used"] for r in runs if r["program"] == k)
                               for k in walls},
         "goal_met": ratio <= GOAL_RATIO,
-        "variants": {"scalescope": "default install (pip install .): SuperLU",
+        "variants": {"scalescope": "default install (pip install .): QDLDL",
                      "scalescope_fast": "image / fast extra: CHOLMOD"},
         "solvers": {"scalescope": results["config"]["solver"],
                     **({"scalescope_fast": fast["config"]["solver"]} if "scalescope_fast" in programs else {})},

@@ -9,8 +9,10 @@ Solvers (``solver=``):
   :data:`DENSE_VERTICES_PER_MODE` vertices per requested mode (906 vertices at K_max = 150).
 - ``"cholmod"``: shift-invert Lanczos on S (L - sigma M)^-1 S, S = M^1/2, with a CHOLMOD simplicial LDL^T
   factor (scikit-sparse, the optional ``fast`` extra). ``"auto"`` above the threshold when it is installed.
-- ``"superlu"``: the same Lanczos with SciPy's SuperLU factor without pivoting (the default install), whose L and
-  D are solved as L D L^T by a compiled kernel (:mod:`service._ldl_kernel`, 1.5x faster than SuperLU's solve).
+- ``"qdldl"``: the same Lanczos with QDLDL's LDL^T (AMD ordering, no pivoting; the ``qdldl`` wheel, a dependency
+  of the default install): ``"auto"`` without CHOLMOD. FAUST-5k: solve 0.19 ms against SuperLU's 0.40 and
+  CHOLMOD's 0.15, factorisation 8 ms against 11 and 6 (bench/README.md, section 5).
+- ``"superlu"``: the same Lanczos with SciPy's SuperLU factor (pure-SciPy fallback, when qdldl cannot be imported).
 - ``"scipy-default"``: ``eigsh(L, k, M, sigma=-0.01)`` exactly as pyFM and LaPy call it (the baseline).
 
 The Lanczos (see :func:`_full_lanczos`): the zero modes (constant per component) are projected out instead of
@@ -84,7 +86,7 @@ LANCZOS_MAX_STEPS_PER_MODE = 4
 _INTERIOR_SHIFT_OF_WEYL = 0.35
 _INTERIOR_MIN_MODES = 20
 _INTERIOR_MAX_RESIDUAL = 1e-6  # = RESIDUAL_BOUND: an attempt the certificate would refuse falls back at once
-SOLVERS = ("auto", "dense", "cholmod", "superlu", "scipy-default")
+SOLVERS = ("auto", "dense", "cholmod", "qdldl", "superlu", "scipy-default")
 
 # Shift for the unit sphere (area 4 pi, lambda_1 = 2); scaled by 4 pi / area so that it stays a small fraction
 # of lambda_1 whatever the mesh units (pyFM's fixed -0.01 is huge for a mesh in millimetres).
@@ -282,7 +284,25 @@ def _retryable_errors() -> tuple[type[BaseException], ...]:
 
 
 def _best_sparse() -> str:
-    return "cholmod" if cholmod_available() else "superlu"
+    return "cholmod" if cholmod_available() else "qdldl" if qdldl_available() else "superlu"
+
+
+def qdldl_available() -> bool:
+    """Whether the ``qdldl`` wheel (QDLDL's LDL^T, a dependency of the default install) is importable."""
+    try:
+        import qdldl  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _qdldl(matrix: sp.csc_matrix):
+    """(x -> matrix^-1 x, pivots D (n,)) from QDLDL's P A P^T = L D L^T (AMD ordering, no pivoting) of the
+    symmetric ``matrix``; RuntimeError when a pivot is zero (QDLDL's "not quasi-definite")."""
+    import qdldl
+
+    factor = qdldl.Solver(sp.triu(matrix, format="csc"))
+    return factor.solve, np.asarray(factor.factors()[1])
 
 
 def cholmod_available() -> bool:
@@ -529,11 +549,16 @@ def _count_below(stiffness: sp.spmatrix, mass: np.ndarray, mu: float, backend: s
         # simplicial LDL^T accepts indefinite matrices; a symmetric permutation keeps the inertia
         ldl = factor.cholesky(indefinite) if hasattr(factor, "cholesky") else cholesky(indefinite, mode="simplicial")
         return int(np.sum(ldl.D() < 0))
-    try:
-        _, pivots = _superlu_ldl(indefinite)
-    except ValueError as exc:
-        raise SolverError(f"superlu: {exc}, the eigenvalue count check is not possible") from None
-    return int(np.sum(pivots < 0))
+    if backend == "qdldl":  # an LDL^T without pivoting: sign(D_ii) are the inertia
+        try:
+            return int(np.sum(_qdldl(indefinite)[1] < 0))
+        except RuntimeError as exc:
+            raise SolverError(f"qdldl: {exc}, the eigenvalue count check is not possible") from None
+    # SuperLU with diagonal pivots only is a symmetric LDU, so sign(U_ii) = sign(D_ii)
+    lu = sla.splu(indefinite, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        raise SolverError("superlu: off-diagonal pivoting, the eigenvalue count check is not possible")
+    return int(np.sum(lu.U.diagonal() < 0))
 
 
 def _factorize(matrix: sp.csc_matrix, backend: str):
@@ -548,36 +573,16 @@ def _factorize(matrix: sp.csc_matrix, backend: str):
         if not np.all(factor.D() > 0):
             raise ValueError("L - sigma M is not positive definite (CHOLMOD found non-positive pivots)")
         return factor
-    if backend == "superlu":
-        solve, pivots = _superlu_ldl(matrix)  # no pivoting needed: the matrix is SPD
+    if backend == "qdldl":
+        solve, pivots = _qdldl(matrix)
         if not np.all(pivots > 0):
-            raise ValueError("L - sigma M is not positive definite (SuperLU found non-positive pivots)")
+            raise ValueError("L - sigma M is not positive definite (QDLDL found non-positive pivots)")
         return solve
+    if backend == "superlu":
+        # MMD on A^T + A exploits the symmetric pattern; measured against COLAMD in bench/eigen_threshold.py
+        lu = sla.splu(matrix, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        return lu.solve
     raise ValueError(f"unknown sparse backend {backend!r}")
-
-
-def _superlu_ldl(matrix: sp.csc_matrix):
-    """(x -> matrix^-1 x, pivots D (n,)) from SuperLU's factorisation of the symmetric ``matrix`` without pivoting.
-
-    MMD on A^T + A exploits the symmetric pattern (measured against COLAMD in bench/eigen_threshold.py); in
-    symmetric mode with diagonal pivots only, P A P^T = L U with U = D L^T, so the solve needs L and D alone (the
-    compiled :func:`service._ldl_kernel.ldl_solve`, 1.5x faster than SuperLU's own and exactly symmetric, as
-    Lanczos assumes). ValueError when SuperLU pivoted off the diagonal."""
-    from service._ldl_kernel import ldl_solve
-
-    lu = sla.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    if not np.array_equal(lu.perm_r, lu.perm_c):
-        raise ValueError("superlu pivoted off the diagonal")
-    strict = sp.tril(lu.L, k=-1, format="csc")
-    strict.sort_indices()
-    indptr, indices = strict.indptr.astype(np.int32), strict.indices.astype(np.int32)
-    lower, pivots, perm = strict.data, np.ascontiguousarray(lu.U.diagonal()), lu.perm_r.astype(np.int32)
-
-    def solve(b: np.ndarray) -> np.ndarray:
-        b = np.ascontiguousarray(b, dtype=np.float64)
-        return ldl_solve(indptr, indices, lower, pivots, perm, b, np.empty_like(b))
-
-    return solve, pivots
 
 
 def _factorize_indefinite(matrix: sp.csc_matrix, backend: str):
@@ -588,8 +593,13 @@ def _factorize_indefinite(matrix: sp.csc_matrix, backend: str):
 
         factor = cholesky(matrix, mode="simplicial")
         pivots, solve = factor.D(), factor
+    elif backend == "qdldl":
+        solve, pivots = _qdldl(matrix)
     elif backend == "superlu":
-        solve, pivots = _superlu_ldl(matrix)
+        lu = sla.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        if not np.array_equal(lu.perm_r, lu.perm_c):
+            raise ValueError("superlu pivoted off the diagonal: no inertia")
+        pivots, solve = lu.U.diagonal(), lu.solve
     else:
         raise ValueError(f"unknown sparse backend {backend!r}")
     if not np.all(np.isfinite(pivots)) or np.any(pivots == 0):

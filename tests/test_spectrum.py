@@ -15,7 +15,7 @@ from service.laplacian import cotangent_stiffness, lumped_mass
 from service.mesh import Mesh, load_mesh
 from service.spectrum import Spectrum, compute_spectrum, solve_eigenproblem
 
-SPARSE = ["superlu"] + (["cholmod"] if spectrum_module.cholmod_available() else [])
+SPARSE = ["superlu", "qdldl"] + (["cholmod"] if spectrum_module.cholmod_available() else [])
 ALL = ["dense", "scipy-default", *SPARSE]
 
 
@@ -87,12 +87,14 @@ def test_auto_picks_dense_for_small_meshes_and_lanczos_for_large(sphere):
     assert compute_spectrum(sphere, 20).solver.startswith("lanczos-")  # 642 > 6 * 21
 
 
-def test_superlu_fallback_when_cholmod_is_absent(monkeypatch, bumpy_torus):
+def test_qdldl_then_superlu_when_cholmod_is_absent(monkeypatch, bumpy_torus):
     monkeypatch.setitem(sys.modules, "sksparse.cholmod", None)  # what an install without the fast extra sees
     monkeypatch.setitem(sys.modules, "sksparse", None)
     assert not spectrum_module.cholmod_available()
     spec = compute_spectrum(bumpy_torus, 10, solver="auto")
-    assert spec.solver == "lanczos-superlu"
+    assert spec.solver == "lanczos-qdldl"  # the default install
+    monkeypatch.setitem(sys.modules, "qdldl", None)
+    assert compute_spectrum(bumpy_torus, 10, solver="auto").solver == "lanczos-superlu"
 
 
 def test_truncation_equals_the_prefix_of_one_solve(bumpy_torus):
@@ -388,23 +390,3 @@ def test_lanczos_stops_on_the_certificates_residual(solver):
         assert spec.solver == f"lanczos-{solver}"
         # the stopping test's value is exact up to rounding: a little above LANCZOS_RESIDUAL at most
         assert spec.residual <= 1.5 * spectrum_module.LANCZOS_RESIDUAL, (k, spec.residual)
-
-
-@pytest.mark.parametrize("shift", [-0.01, 0.3])
-def test_superlu_ldl_solve_equals_a_dense_solve(bumpy_torus, shift):
-    """The compiled LDL^T solve from SuperLU's factor, for an SPD shift below the spectrum and an indefinite one
-    inside it: a dense solve's solution, the inertia of the dense eigenvalues, a symmetric operator."""
-    L = cotangent_stiffness(bumpy_torus.vertices, bumpy_torus.faces)
-    mass = lumped_mass(bumpy_torus.vertices, bumpy_torus.faces)
-    A = (L - shift * 100 * float(mass.mean()) * sp.diags(mass)).tocsc()
-    solve, pivots = spectrum_module._superlu_ldl(A)
-    dense = A.toarray()
-    b, c = np.random.default_rng(4).standard_normal((2, A.shape[0]))
-    x = solve(b)
-    np.testing.assert_allclose(x, np.linalg.solve(dense, b), rtol=0, atol=1e-9 * np.abs(x).max())
-    assert np.linalg.norm(A @ x - b) <= 1e-12 * np.linalg.norm(dense, 2) * np.linalg.norm(x)
-    assert abs(c @ x - b @ solve(c)) <= 1e-12 * np.linalg.norm(c) * np.linalg.norm(x)
-    assert int(np.sum(pivots < 0)) == int(np.sum(np.linalg.eigvalsh(dense) < 0)) > (0 if shift > 0 else -1)
-    if shift > 0:
-        with pytest.raises(ValueError, match="not positive definite"):
-            spectrum_module._factorize(A, "superlu")

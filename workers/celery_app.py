@@ -112,9 +112,7 @@ app = configure(Celery("scalescope", include=["workers.tasks", "workers.blocks"]
 @worker_init.connect
 def _load_ranking_kernel(**_kwargs) -> None:
     """In the worker's main process, before the pool forks: every child inherits the compiled ranking kernel
-    instead of paying numba's start-up (~1-3 s) inside its first analysis task's time limit; the same for the
-    eigensolver's compiled LDL^T solve (compiled or loaded at import)."""
-    import service._ldl_kernel  # noqa: F401
+    instead of paying numba's start-up (~1-3 s) inside its first analysis task's time limit."""
     from service.retrieval import warm_up
 
     warm_up()

@@ -46,8 +46,7 @@ def _init_worker() -> None:
 # Imported once by the fork server, inherited by every pool process it forks (the pool runs
 # workers.tasks.compute_work, so that module and what it imports are needed in every child anyway).
 PRELOAD = ["numpy", "scipy.sparse.linalg", "scipy.linalg", "trimesh", "service.mesh", "service.laplacian",
-           "service.spectrum", "service._ldl_kernel", "service.descriptors", "service.pipeline", "workers.tasks",
-           "threadpoolctl"]
+           "service.spectrum", "service.descriptors", "service.pipeline", "workers.tasks", "threadpoolctl"]
 
 
 def _pool_context(threaded: bool | None = None) -> multiprocessing.context.BaseContext:
