@@ -829,7 +829,8 @@ class NeighborIndex:
         if parts < 2:
             return self._rank_part(entry, n, Q, wd, kk, reuse, split_rows=True)
         chunks = np.array_split(np.arange(Q.shape[0]), parts)
-        futures = [self._executor().submit(self._pooled_part, entry, n, Q[c], wd, kk, reuse) for c in chunks[1:]]
+        futures = [self._executor().submit(self._pooled, self._rank_part, entry, n, Q[c], wd, kk, reuse)
+                   for c in chunks[1:]]
         try:
             results = [self._rank_part(entry, n, Q[chunks[0]], wd, kk, reuse)]
         finally:
@@ -846,10 +847,10 @@ class NeighborIndex:
                 self._pool_pid = os.getpid()
             return self._pool
 
-    def _pooled_part(self, *args) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """:meth:`_rank_part` in a pool thread, which then drops its scratch buffers (see :meth:`search`)."""
+    def _pooled(self, fn, *args):
+        """``fn(*args)`` in a pool thread, which then drops its scratch buffers (see :meth:`search`)."""
         try:
-            return self._rank_part(*args)
+            return fn(*args)
         finally:
             for name in ("g", "squares", "lows"):
                 self._local.__dict__.pop(name, None)
@@ -1089,7 +1090,7 @@ class NeighborIndex:
         block = min(FUSED_BLOCK_ROWS, max(1024, PROJ_BLOCK_ELEMENTS // max(B, 1)))  # lows: <= 4 MB
         parts = self.batch_threads if split_rows and n >= ROW_SPLIT_MIN_ROWS else 1
         edges = [n * i // parts // block * block for i in range(parts)] + [n]  # whole blocks per part
-        scans = [self._executor().submit(self._scan, X32, a, b, block, w32, Qw, thr, alive)
+        scans = [self._executor().submit(self._pooled, self._scan, X32, a, b, block, w32, Qw, thr, alive)
                  for a, b in zip(edges[1:-1], edges[2:], strict=True)]
         try:
             found = [self._scan(X32, 0, edges[1], block, w32, Qw, thr, alive)]
