@@ -107,7 +107,7 @@ class Settings:
     neighbors_cache_dir: str = setting("SCALESCOPE_NEIGHBORS_CACHE_DIR",
                                        default_factory=lambda: default_neighbors_dir())
     neighbors_reconcile_seconds: int = setting("SCALESCOPE_NEIGHBORS_RECONCILE_SECONDS", 60, parse_non_negative_int)
-    # threads a batch of neighbour queries is ranked in, per request (1: the request's thread alone)
+    # threads one neighbours request uses: a batch's parts, or a full pass's row ranges (1: the request's own)
     neighbors_batch_threads: int = setting("SCALESCOPE_NEIGHBORS_BATCH_THREADS", 2, parse_positive_int)
     # reads per minute per key (or per client address when reads are open)
     read_rate_per_minute: int = setting("SCALESCOPE_READ_RATE_PER_MINUTE", 6000, parse_positive_int)

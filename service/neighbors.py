@@ -811,8 +811,7 @@ class NeighborIndex:
             raise NeighborError("the collection changed faster than the neighbour query could settle")
         if B > 1 or self.full_passes > full_before:
             # a batch's or a full pass's buffers are not kept for the next query (PSS), nor is the heap they left
-            for name in ("squares", "lows") + (("g",) if B > 1 else ()):
-                self._local.__dict__.pop(name, None)
+            self._drop_scratch("squares", "lows", *(("g",) if B > 1 else ()))
             trim_heap()
         return answers, m.n_live
 
@@ -852,8 +851,7 @@ class NeighborIndex:
         try:
             return fn(*args)
         finally:
-            for name in ("g", "squares", "lows"):
-                self._local.__dict__.pop(name, None)
+            self._drop_scratch("g", "squares", "lows")
 
     def _rank_part(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, kk: int, reuse: bool,
                    split_rows: bool = False) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -1037,6 +1035,11 @@ class NeighborIndex:
             out.append(rows)
         return out
 
+    def _drop_scratch(self, *names: str) -> None:
+        """Forget this thread's scratch buffers ``names`` (see :meth:`_scratch`)."""
+        for name in names:
+            self._local.__dict__.pop(name, None)
+
     def _scratch(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """A float32 buffer of ``shape`` reused by this thread's queries: a fresh multi-MB array page-faults on
         every use (a 4 MB GEMV output alone costs more than the GEMV). Single projected queries keep theirs;
@@ -1111,7 +1114,6 @@ class NeighborIndex:
                 idx = idx[low[idx] <= tau1 * (1 + 4 * U32)]
             out.append(np.sort(r[idx]))
         return out
-
 
     def _scan(self, X32: np.ndarray, start: int, stop: int, block: int, w32: np.ndarray, Qw: np.ndarray,
               thr: np.ndarray, alive: np.ndarray | None) -> tuple[np.ndarray, ...]:

@@ -15,7 +15,8 @@ from datetime import datetime
 from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
-from sqlalchemy import delete, false, func, insert, select, text, update
+from sqlalchemy import any_, bindparam, delete, false, func, insert, select, text, update
+from sqlalchemy.dialects.postgresql import ARRAY, BIGINT
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -778,9 +779,6 @@ def _id_in(session: Session, column, ids: list[int]):
     """``column IN ids`` for a long sorted id list: one array parameter on PostgreSQL (``= ANY``; an expanded
     IN of 1,100 parameters costs ~25 ms to bind and parse), the expanded IN elsewhere."""
     if _is_postgresql(session):
-        from sqlalchemy import any_, bindparam
-        from sqlalchemy.dialects.postgresql import ARRAY, BIGINT
-
         return column == any_(bindparam(None, ids, type_=ARRAY(BIGINT)))
     return column.in_(ids)
 
