@@ -93,10 +93,47 @@ def test_a_real_error_in_a_block_fails_the_round_at_once(celery_env, start_worke
     assert time.monotonic() - started < 30  # at once, not at a timeout
 
 
+def test_block_messages_lost_by_the_broker_are_sent_again(celery_env, start_worker):
+    """Two block messages vanish from the queue before any worker reads them (what a worker SIGKILLed between
+    kombu's BRPOP and its unacked record leaves: the message is in neither place, and no redelivery comes). A
+    caller that does not help sends exactly those again once the round stalls; the suite ends with the
+    in-process numbers and every block stored once."""
+    import base64
+
+    import redis
+
+    from tests.helpers import REDIS_HOST, REDIS_PORT
+    from workers.blocks import CeleryRunner
+    from workers.celery_app import queue_names
+
+    coll = make_collection(n_classes=6, per_class=10, T=6, seed=7, noise=0.8)
+    options = {"T": 6, "n_random": 4, "n_shapley": 8, "block_rows": 8}
+    local = run_suite(coll, **options)
+    runner = CeleryRunner(celery_env.settings, help=False, stall_seconds=10)
+    client = redis.Redis(host=REDIS_HOST, port=REDIS_PORT, db=celery_env.redis_db)
+    lost: list[int] = []
+
+    def progress(stage: str, fraction: float) -> None:
+        if lost or not stage.startswith("blocks"):
+            return
+        for _ in range(2):  # no worker runs yet: the round's messages are all still queued
+            message = json.loads(client.rpop(queue_names(celery_env.queue)["blocks"]))
+            lost.append(json.loads(base64.b64decode(message["body"]))[0][3])  # args: (analysis, run, round, block)
+        start_worker(concurrency=1)
+
+    remote = run_suite(coll, runner=runner, progress=progress, **options)
+    assert len(lost) == 2
+    assert runner.resent == [(1, b) for b in sorted(lost)]  # only the lost ones, only once
+    assert _doc(remote) == _doc(local)
+    rows = _rows(celery_env.settings, runner.run_id)
+    assert len(rows) == len(set(rows)) and {b for r, b in rows if r == 1} >= set(lost)
+
+
 @pytest.mark.slow
 def test_a_worker_sigkilled_mid_block_costs_only_that_block(celery_env, start_worker):
     """Worker A is SIGKILLed (with its pool child) while it computes a block; its message is redelivered after
-    the visibility timeout to worker B; the caller does not help, so the redelivery alone completes the round.
+    the visibility timeout to worker B; the caller does not help, so the redelivery alone completes the round (or,
+    when the kill fell between kombu's pop and its unacked record, the caller's re-send after the stall).
     The results equal the undisturbed in-process run and every block is stored exactly once."""
     from workers.blocks import CeleryRunner, worker_counts
 

@@ -33,13 +33,27 @@ def test_mesh_analysis_and_block_tasks_have_their_own_queues(monkeypatch):
     routes = app.conf.task_routes
     assert routes["scalescope.compute_mesh"] == {"queue": "team-a"}  # meshes keep the base name
     assert routes["scalescope.run_analysis"] == {"queue": "team-a.analysis"}
-    assert routes["scalescope.ap_block"] == {"queue": "team-a.blocks"}
+    assert routes["scalescope.analysis_block"] == {"queue": "team-a.blocks"}
     assert sorted(q.name for q in app.conf.task_queues) == ["team-a", "team-a.analysis", "team-a.blocks"]
     assert parse_queue_kinds("all") == list(queue_names().values())
     assert parse_queue_kinds("analysis, blocks") == ["team-a.analysis", "team-a.blocks"]
     for bad in ("analyses", "", "mesh,,blocks"):
         with pytest.raises(ValueError, match="unknown queue kind"):
             parse_queue_kinds(bad)
+
+
+def test_every_routed_task_is_a_registered_task_on_its_own_queue():
+    """The routes name the tasks the workers register: a renamed task must not fall back to the mesh queue."""
+    import workers.blocks  # noqa: F401  (registers the block task)
+    import workers.tasks  # noqa: F401
+    from workers.celery_app import TASK_KIND, app, queue_names
+
+    names = queue_names(app.conf.task_default_queue)
+    assert set(TASK_KIND.values()) == set(names)
+    for task, kind in TASK_KIND.items():
+        assert task in app.tasks, f"route for {task}, which no worker registers"
+        queue = app.amqp.router.route({}, task)["queue"]
+        assert queue.name == names[kind]
 
 
 def test_mesh_task_retries_only_transient_errors_with_backoff_and_jitter():

@@ -18,6 +18,11 @@ distributed one (:class:`service.analysis.engine.LocalRunner` the in-process / e
   to the analysis row, and meanwhile computes blocks itself from the END of the round (workers take them from
   the front), so it never idles and never waits on a pool it occupies; where both meet, at most one block per
   process is computed twice and counted once.
+- a caller that does not help re-sends the missing blocks when no block of the round was stored for
+  :func:`resend_after` seconds (twice the visibility timeout): kombu's Redis transport pops a message (BRPOP)
+  before it records it as unacknowledged, so a worker SIGKILLed between the two loses the message for good
+  (kombu issue #305), and redelivery alone would then wait forever. A re-sent block that was only slow is
+  stored once all the same.
 
 Why the database and not a Celery result backend: the analysis' status and progress already live there (the API
 and CLI read them), block results are large binary arrays (MBs: a backend would base64 them through JSON), they
@@ -180,6 +185,21 @@ def _register_task():
 analysis_block_task = _register_task()
 
 
+def resend_after(settings: Settings) -> float:
+    """Seconds without a stored block after which a non-helping caller re-sends the round's missing blocks: any
+    message still held by a dead worker has been restored by then (visibility timeout plus kombu's sweep)."""
+    from workers.celery_app import visibility_timeout
+
+    return 2.0 * visibility_timeout(settings)
+
+
+def _publish(analysis_id: int | None, run: str, round_: int, tasks: Sequence[Mapping[str, Any]],
+             blocks: Sequence[int]) -> None:
+    from celery import group
+
+    group(analysis_block_task.s(analysis_id, run, round_, b, dict(tasks[b])) for b in blocks).apply_async()
+
+
 class CeleryRunner:
     """Runs each round as a Celery group of block tasks; results reduced from ``analysis_blocks``.
 
@@ -187,11 +207,15 @@ class CeleryRunner:
     ``local_below``: rounds of collections smaller than this run their blocks in this process only
     (``SCALESCOPE_DISTRIBUTED_MIN_SHAPES``: dispatching costs 20-30 % more CPU at 600-2,000 shapes, and only
     free worker processes turn it into a shorter wall time; measured in bench/README.md).
+    ``stall_seconds``: with ``help=False``, the missing blocks are sent again after this long without a stored
+    block (default :func:`resend_after`); a helping caller computes them itself instead.
     """
 
     def __init__(self, settings: Settings, analysis_id: int | None = None, *, help: bool = True,
-                 local_below: int = 0):
+                 local_below: int = 0, stall_seconds: float | None = None):
         self.settings, self.analysis_id, self.help, self.local_below = settings, analysis_id, help, local_below
+        self.stall_seconds = resend_after(settings) if stall_seconds is None else float(stall_seconds)
+        self.resent: list[tuple[int, int]] = []  # (round, block) of every re-sent block
         self.run_id = uuid.uuid4().hex
         self.round = _INPUT_ROUND
         self.computed_by: dict[str, int] = {}
@@ -214,8 +238,6 @@ class CeleryRunner:
 
     def run(self, problem: Problem, tasks: Sequence[Mapping[str, Any]], stage: str,
             progress: Callable[[str, float], None] | None = None) -> list[dict[str, Any]]:
-        from celery import group
-
         report = progress or (lambda s, f: None)
         if problem.n < self.local_below:
             from service.analysis.engine import LocalRunner
@@ -230,10 +252,10 @@ class CeleryRunner:
             self._start_heartbeat()
         self.round += 1
         r, n = self.round, len(tasks)
-        group(analysis_block_task.s(self.analysis_id, self.run_id, r, b, dict(t)) for b, t in enumerate(tasks)
-              ).apply_async()
+        _publish(self.analysis_id, self.run_id, r, tasks, range(n))
         report(stage, 0.0)
         pending_local = list(range(n - 1, -1, -1)) if self.help else []
+        stored, progressed = 0, time.monotonic()
         while True:
             done, errors = _round_state(self.settings, self.run_id, r)
             if errors:
@@ -242,6 +264,15 @@ class CeleryRunner:
             report(stage, len(done) / n)
             if len(done) == n:
                 break
+            if len(done) > stored:
+                stored, progressed = len(done), time.monotonic()
+            elif not self.help and time.monotonic() - progressed > self.stall_seconds:
+                missing = [b for b in range(n) if b not in done]
+                log.warning("analysis run %s round %s: no block stored for %.0f s, sending blocks %s again",
+                            self.run_id, r, self.stall_seconds, missing)
+                _publish(self.analysis_id, self.run_id, r, tasks, missing)
+                self.resent += [(r, b) for b in missing]
+                progressed = time.monotonic()
             while pending_local and pending_local[0] in done:
                 pending_local.pop(0)
             if pending_local:
