@@ -128,11 +128,12 @@ def celery_env(pg_url, tmp_path_factory) -> CeleryEnv:
 
 @pytest.fixture()
 def start_worker(celery_env, tmp_path):
-    """Factory: ``start_worker(concurrency=1) -> WorkerProcess`` (ready); all are stopped after the test."""
+    """Factory: ``start_worker(concurrency=1, queues=None) -> WorkerProcess`` (ready; ``queues``: its ``-Q``, default
+    every queue); all are stopped after the test."""
     started: list[WorkerProcess] = []
 
-    def start(concurrency: int = 1) -> WorkerProcess:
-        worker = WorkerProcess(celery_env, tmp_path / f"worker-{len(started)}.log", concurrency)
+    def start(concurrency: int = 1, queues: str | None = None) -> WorkerProcess:
+        worker = WorkerProcess(celery_env, tmp_path / f"worker-{len(started)}.log", concurrency, queues)
         started.append(worker)
         worker.wait_ready()
         return worker

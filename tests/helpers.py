@@ -97,12 +97,14 @@ TEST_TASK_TIME_LIMIT = 12
 class WorkerProcess:
     """One ``celery worker`` subprocess in its own process group (so SIGKILL reaches its pool children too)."""
 
-    def __init__(self, env: CeleryEnv, log_path: Path, concurrency: int = 1):
+    def __init__(self, env: CeleryEnv, log_path: Path, concurrency: int = 1, queues: str | None = None):
+        """``queues``: the ``-Q`` value (comma-separated queue names); default every queue of ``env.queue``."""
         self.log_path = log_path
         self._log = open(log_path, "wb")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "celery", "-A", "workers.celery_app", "worker", "--pool", "prefork",
-             "-c", str(concurrency), "-Q", faultkit.all_queues(env.queue), "--loglevel", "INFO", "--without-gossip",
+             "-c", str(concurrency), "-Q", queues or faultkit.all_queues(env.queue), "--loglevel", "INFO",
+             "--without-gossip",
              "--without-mingle", "--without-heartbeat", "-n", f"w{uuid.uuid4().hex[:6]}@%h"],
             cwd=REPO, env=env.env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True,
         )

@@ -56,6 +56,23 @@ def test_blocks_on_workers_equal_the_in_process_suite(celery_env, start_worker):
     assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(0.9) and len(set(fractions)) > 3
 
 
+@pytest.mark.timeout(120)  # a misrouted block would leave the round waiting
+def test_a_worker_on_the_blocks_queue_alone_computes_the_blocks(celery_env, start_worker):
+    """Block tasks travel on ``<base>.blocks``: a worker dedicated to that queue (``--queues blocks``) completes a
+    round that nobody else helps with."""
+    from workers.blocks import CeleryRunner, worker_counts
+    from workers.celery_app import queue_names
+
+    coll = make_collection(n_classes=4, per_class=6, T=6, seed=3)
+    problem = Problem({"WKS": coll.get("WKS", T=6)}, {"WKS": pooled_scale_map(12)}, coll.codes)
+    tasks = [{"descriptor": "WKS", "rows": list(range(s, s + 6)), "variants": [{"name": "full", "full": 1}]}
+             for s in range(0, 24, 6)]
+    start_worker(concurrency=1, queues=queue_names(celery_env.queue)["blocks"])
+    runner = CeleryRunner(celery_env.settings, help=False, stall_seconds=600)
+    blocks = runner.run(problem, tasks, "test")
+    assert len(list(blocks)) == 4 and sum(worker_counts(celery_env.settings, runner.run_id).values()) == 4
+
+
 def test_a_block_delivered_twice_is_stored_and_counted_once(celery_env, start_worker):
     from workers.blocks import CeleryRunner, analysis_block_task, run_block
 
