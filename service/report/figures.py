@@ -389,7 +389,7 @@ def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, c
     rgba = cmap(values[faces].mean(axis=1))
     rgba[:, :3] *= (0.6 + 0.4 * facing)[:, None]  # mild shading for depth cues; hue still encodes the value
     polys = PolyCollection(tri[order][:, :, :2], facecolors=rgba[order], edgecolors=rgba[order], linewidths=0.2)
-    ax.add_collection(polys)
+    ax.add_collection(polys, autolim=False)  # the limits are set below: no extents pass over the faces
     lo, hi = p[:, :2].min(axis=0), p[:, :2].max(axis=0)
     pad = 0.03 * float((hi - lo).max())
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
