@@ -35,6 +35,7 @@ x-app-env: &app-env
   SCALESCOPE_TASK_TIME_LIMIT: ${SCALESCOPE_TASK_TIME_LIMIT:-3600}
   SCALESCOPE_DISTRIBUTED_MIN_SHAPES: ${SCALESCOPE_DISTRIBUTED_MIN_SHAPES:-5000}
   SCALESCOPE_MAX_ATTEMPTS: ${SCALESCOPE_MAX_ATTEMPTS:-3}
+  SCALESCOPE_FAMILIES: ${SCALESCOPE_FAMILIES:-true}
   # One BLAS thread per process: parallelism comes from worker processes, and threaded BLAS makes the
   # small eigenproblems of this workload much slower.
   OPENBLAS_NUM_THREADS: "1"

@@ -48,7 +48,8 @@ def search(args, form):
                       code="parameters_not_computed")
     # The same path as the workers (same K_max solve, then truncation), so a stored copy is at distance ~0.
     computation = compute_mesh(data, fmt, k_max=k_max, hks_c=params.hks_c, name=name, grid=[(params.K, params.T)],
-                               settings=dataclasses.replace(cfg, max_vertices=limit))
+                               settings=dataclasses.replace(cfg, max_vertices=limit),
+                               families=params.kind in ("SIHKS", "ShapeDNA"))  # the one descriptor asked for
     q = next((v for p, v in computation.descriptors.items() if p.key == params.key), None)
     if q is None:
         raise Problem(409, f"{params.key} is not a descriptor the service computes", code="parameters_not_computed")

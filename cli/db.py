@@ -65,7 +65,8 @@ def register(group: click.Group) -> None:
     @click.option("--seed", type=int, default=0, show_default=True)
     @click.option("--n-random", type=int, default=50, show_default=True, help="Random weight vectors (Table 5).")
     @click.option("--descriptor", "descriptors", multiple=True,
-                  help="Descriptor NAME to audit (repeatable): HKS, WKS or an imported set. Default: HKS and WKS.")
+                  help="Descriptor NAME to audit (repeatable): HKS, WKS, SIHKS, ShapeDNA, a full key "
+                       "(SIHKS/K100/T16) or an imported set. Default: HKS and WKS.")
     @click.option("--primary", default=None,
                   help="The descriptor that gets fingerprints, overlap, robustness, interactions, Shapley "
                        "(default: WKS when listed, else the last --descriptor).")

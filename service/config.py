@@ -113,6 +113,8 @@ class Settings:
     read_rate_per_minute: int = setting("SCALESCOPE_READ_RATE_PER_MINUTE", 6000, parse_positive_int)
     # deliveries of a mesh job that died (worker lost) before the mesh is failed as a poison mesh
     max_attempts: int = setting("SCALESCOPE_MAX_ATTEMPTS", 3, parse_positive_int)
+    # the SI-HKS and ShapeDNA families of every mesh (beyond the paper; about a quarter of a mesh's CPU)
+    families: bool = setting("SCALESCOPE_FAMILIES", True, parse_bool)
 
 
 def default_neighbors_dir() -> str:

@@ -56,14 +56,17 @@ def required_k_max(grid: Sequence[tuple[int, int]], settings: Settings | None = 
     return max([settings.k_max] + [int(K) for K, _ in grid])
 
 
-def descriptors_from_spectrum(spectrum, *, hks_c: str, grid: Sequence[tuple[int, int]] | None = None) -> dict:
+def descriptors_from_spectrum(spectrum, *, hks_c: str, grid: Sequence[tuple[int, int]] | None = None,
+                              families: bool = True) -> dict:
     """Every descriptor of ``grid`` from an existing spectrum (used when the spectrum is already stored):
-    HKS and WKS per (K, T) and SIHKS and ShapeDNA per K (:func:`descriptor_keys` lists their keys)."""
+    HKS and WKS per (K, T) and (``families``) SIHKS and ShapeDNA per K (:func:`descriptor_keys` lists their
+    keys, with the same ``families``)."""
     from service.descriptors import descriptor_sets, family_sets
 
     grid = descriptor_grid() if grid is None else list(grid)
     out = descriptor_sets(spectrum, hks_c=hks_c, grid=grid)
-    out.update(family_sets(spectrum, [K for K, _ in grid]))
+    if families:
+        out.update(family_sets(spectrum, [K for K, _ in grid]))
     return out
 
 
@@ -77,12 +80,13 @@ def compute_mesh(
     settings: Settings | None = None,
     grid: Sequence[tuple[int, int]] | None = None,
     name: str | None = None,
+    families: bool = True,
 ) -> MeshComputation:
     """Parse ``data`` (a file in format ``fmt``), solve for ``k_max`` eigenpairs and build the descriptor sets.
 
     Raises ``service.errors.MeshError`` subclasses for unusable input (including fewer than k_max + 1 vertices)
     and ``SolverError`` when the eigensolver fails. ``grid`` defaults to the sensitivity grid; every K in it
-    must be <= ``k_max``.
+    must be <= ``k_max``. ``families``: SIHKS and ShapeDNA too (see :func:`descriptors_from_spectrum`).
     """
     from service.mesh import load_mesh
     from service.spectrum import compute_spectrum
@@ -102,7 +106,7 @@ def compute_mesh(
         min_vertices=k_max + 1,  # K positive eigenpairs plus the constant mode
     )
     spectrum = compute_spectrum(mesh, k_max)
-    descriptors = descriptors_from_spectrum(spectrum, hks_c=hks_c, grid=grid)
+    descriptors = descriptors_from_spectrum(spectrum, hks_c=hks_c, grid=grid, families=families)
     for params, vector in descriptors.items():
         if not np.all(np.isfinite(vector)):  # never store a NaN descriptor silently
             from service.errors import SolverError

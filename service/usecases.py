@@ -132,7 +132,7 @@ def compute_dataset(dispatcher: Dispatcher, dataset: str | None = None, *, K: in
     settings = settings or get_settings()
     started = time.perf_counter()
     ensure_schema(settings)
-    keys = descriptor_keys(descriptor_grid(K or settings.k, T or settings.t), hks_c)
+    keys = descriptor_keys(descriptor_grid(K or settings.k, T or settings.t), hks_c, families=settings.families)
     # Locally nothing else can be computing: a 'computing' mesh is a leftover of an interrupted run.
     # On Celery a 'computing' mesh belongs to a worker (or is redelivered after the visibility timeout).
     # A 'computing' mesh untouched for longer than the visibility timeout lost its message with the broker

@@ -26,6 +26,7 @@ def test_every_variable_is_read_and_parsed():
     assert (s.k, s.read_requires_key, s.api_keys, s.broker_url, s.log_level, s.celery_queue) == (
         50, True, ("a", "b"), "redis://h/0", "WARNING", "q2")
     assert get_settings({"SCALESCOPE_READ_REQUIRES_KEY": "off"}).read_requires_key is False
+    assert get_settings({}).families is True and get_settings({"SCALESCOPE_FAMILIES": "off"}).families is False
 
 
 @pytest.mark.parametrize("name, raw", [
@@ -33,6 +34,7 @@ def test_every_variable_is_read_and_parsed():
     ("SCALESCOPE_T", "0"),
     ("SCALESCOPE_WORKERS", "-2"),
     ("SCALESCOPE_READ_REQUIRES_KEY", "ture"),  # a typo must not read as false
+    ("SCALESCOPE_FAMILIES", "of"),
     ("SCALESCOPE_LOG_LEVEL", "loud"),
 ])
 def test_a_bad_value_is_an_error_naming_the_variable(name, raw):

@@ -174,3 +174,50 @@ def test_pipeline_stores_sihks_and_shapedna_and_the_loader_reads_them(db_session
         assert m.names == ["e0.off", "e1.off", "e2.off"]
         np.testing.assert_array_equal(m.scales, D.scale_map(params))
         np.testing.assert_array_equal(m.X, np.stack([computed[i][params] for i in m.mesh_ids.tolist()]))
+
+
+def test_families_off_stores_the_paper_sets_and_turning_them_on_derives_them_from_the_stored_spectra(tmp_path):
+    """SCALESCOPE_FAMILIES=off: a mesh is done with the 18 HKS/WKS sets only, and an analysis naming SIHKS says
+    how to get it. Computing again with it on adds SIHKS and ShapeDNA from the stored spectrum (no second solve),
+    equal to a mesh computed with families from the start."""
+    from dataclasses import replace
+
+    from sqlalchemy import select
+
+    from service.config import Settings
+    from service.errors import AnalysisError
+    from service.pipeline import compute_mesh, descriptor_grid, descriptor_keys
+    from service.storage import repository as repo
+    from service.storage.db import session_scope, upgrade
+    from service.storage.models import Spectrum
+    from service.usecases import analysis_parameters
+    from workers.tasks import _load_inputs, compute_mesh_job
+
+    on = Settings(database_url=f"sqlite:///{tmp_path / 'f.db'}", workers=1)
+    off = replace(on, families=False)
+    upgrade(on)
+    grid = descriptor_grid(on.k, on.t)
+    files = {f"e{i}.off": ellipsoid_off((1, 1 + 0.2 * i, 1), subdivisions=3, seed=i) for i in range(3)}
+    with session_scope(on) as session:
+        ds = repo.get_or_create_dataset(session, "fam-off")
+        ids = {n: repo.add_mesh(session, ds, data, name=n, fmt="off", label="a").id for n, data in files.items()}
+    assert [compute_mesh_job(i, settings=off) for i in ids.values()] == ["done"] * 3
+    sihks = analysis_parameters(descriptors=["SIHKS"])
+    with session_scope(on) as session:
+        assert all(repo.descriptor_keys(session, i) == set(descriptor_keys(grid, "4pi2", families=False))
+                   for i in ids.values())
+        assert repo.meshes_to_compute(session, ds.id, descriptor_keys(grid, "4pi2", families=False)) == []
+        assert sorted(repo.meshes_to_compute(session, ds.id, descriptor_keys(grid, "4pi2"))) == sorted(ids.values())
+        with pytest.raises(AnalysisError, match="SCALESCOPE_FAMILIES"):
+            _load_inputs(session, ds.id, "fam-off", sihks)
+        solved = {r.mesh_id: r.created_at for r in session.scalars(select(Spectrum))}
+
+    assert [compute_mesh_job(i, settings=on) for i in ids.values()] == ["done"] * 3
+    with session_scope(on) as session:
+        assert {r.mesh_id: r.created_at for r in session.scalars(select(Spectrum))} == solved  # not solved again
+        assert all(repo.descriptor_keys(session, i) == set(descriptor_keys(grid, "4pi2")) for i in ids.values())
+        matrices, _ = _load_inputs(session, ds.id, "fam-off", sihks)
+        stored = matrices.matrices["SIHKS"]
+    fresh = np.stack([compute_mesh(files[n], "off", k_max=on.k_max, hks_c="4pi2", grid=grid).descriptors[
+        DescriptorParams("SIHKS", on.k, D.SIHKS_T)] for n in matrices.names])
+    np.testing.assert_allclose(stored, fresh, rtol=1e-9, atol=1e-12)

@@ -103,7 +103,7 @@ def claim_meshes(mesh_ids: Sequence[int], *, hks_c: str = "4pi2", K: int | None 
     """:func:`claim_mesh` for several meshes in ONE transaction (one commit, not one per mesh); same order."""
     settings = settings or get_settings()
     grid = descriptor_grid(K or settings.k, T or settings.t)
-    keys = set(descriptor_keys(grid, hks_c))
+    keys = set(descriptor_keys(grid, hks_c, families=settings.families))
     k_max = required_k_max(grid, settings)
     works: list[MeshWork | None] = []
     with session_scope(settings) as session:
@@ -146,10 +146,12 @@ def compute_work(work: MeshWork) -> MeshOutcome:
     outcome = MeshOutcome(work.mesh_id, work.k_max)
     try:
         if work.spectrum is not None:
-            outcome.descriptors = descriptors_from_spectrum(work.spectrum, hks_c=work.hks_c, grid=work.grid)
+            outcome.descriptors = descriptors_from_spectrum(work.spectrum, hks_c=work.hks_c, grid=work.grid,
+                                                            families=work.settings.families)
         else:
             outcome.computation = compute_mesh(work.data, work.fmt, k_max=work.k_max, hks_c=work.hks_c,
-                                               settings=work.settings, grid=work.grid, name=work.name)
+                                               settings=work.settings, grid=work.grid, name=work.name,
+                                               families=work.settings.families)
             outcome.descriptors = outcome.computation.descriptors
     except (MeshError, SolverError) as exc:  # the mesh itself is the problem: no retry, keep its reason
         outcome.error, outcome.error_code = exc.detail, exc.code
@@ -364,8 +366,10 @@ def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, 
     bulk = repo.load_descriptor_matrices(session, dataset_id, keys) if keys else None
     sets = {}
     for name in others:
+        # a bare SIHKS / ShapeDNA is stored with the family's own number of scales, not the analysis' T
+        T = None if name.upper() in ("SIHKS", "SHAPEDNA") else params["T"]
         try:
-            sets[name] = repo.load_descriptor_set_matrix(session, dataset_id, name, K=params["K"], T=params["T"],
+            sets[name] = repo.load_descriptor_set_matrix(session, dataset_id, name, K=params["K"], T=T,
                                                          hks_c=params["hks_c"])
         except repo.NotFoundError as exc:
             raise AnalysisError(f"dataset {dataset_name!r}: {exc.detail}") from exc
@@ -378,8 +382,11 @@ def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, 
     for m in sets.values():
         keep = keep[np.isin(keep, m.mesh_ids)]
     if keep.size == 0:
+        families = [n for n in others if n.split("/")[0] in ("SIHKS", "ShapeDNA") and len(sets[n].mesh_ids) == 0]
+        hint = (f" ({', '.join(families)}: computed only with SCALESCOPE_FAMILIES on, the default; `scalescope "
+                f"compute --dataset {dataset_name}` with it on derives them from the stored spectra)") if families else ""
         raise AnalysisError(f"dataset {dataset_name!r} has no finished shape with descriptors "
-                            f"{', '.join(keys[:1] + others)}...")
+                            f"{', '.join(keys[:1] + others)}...{hint}")
     rows = np.flatnonzero(np.isin(np.asarray(bulk.mesh_ids, dtype=np.int64), keep))
     matrices = {k: v[rows] for k, v in bulk.matrices.items()}
     for name, m in sets.items():
