@@ -36,7 +36,8 @@ def queue_name() -> str:
 
 
 QUEUE_KINDS = ("mesh", "analysis", "blocks")
-TASK_KIND = {"scalescope.compute_mesh": "mesh", "scalescope.run_analysis": "analysis", "scalescope.analysis_block": "blocks"}
+TASK_KIND = {"scalescope.compute_mesh": "mesh", "scalescope.run_analysis": "analysis",
+             "scalescope.analysis_block": "blocks"}
 
 
 def queue_names(base: str | None = None) -> dict[str, str]:

@@ -384,7 +384,8 @@ def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, 
     if keep.size == 0:
         families = [n for n in others if n.split("/")[0] in ("SIHKS", "ShapeDNA") and len(sets[n].mesh_ids) == 0]
         hint = (f" ({', '.join(families)}: computed only with SCALESCOPE_FAMILIES on, the default; `scalescope "
-                f"compute --dataset {dataset_name}` with it on derives them from the stored spectra)") if families else ""
+                f"compute --dataset {dataset_name}` with it on derives them from the stored spectra)"
+                if families else "")
         raise AnalysisError(f"dataset {dataset_name!r} has no finished shape with descriptors "
                             f"{', '.join(keys[:1] + others)}...{hint}")
     rows = np.flatnonzero(np.isin(np.asarray(bulk.mesh_ids, dtype=np.int64), keep))
