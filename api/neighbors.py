@@ -121,13 +121,18 @@ def descriptor_params(args: dict, K_default: int, T_default: int) -> DescriptorP
 def builtin_choice(args: dict) -> Choice | None:
     """The built-in family of the request (None: ``descriptor`` names an imported set); its length and scale
     map are the family's (``service.descriptors.scale_map``; T defaults to what the workers store)."""
-    kind = args["descriptor"]
-    if kind not in _descriptors.FAMILIES:
+    if args["descriptor"] not in _descriptors.FAMILIES:
         return None
-    cfg = settings()
-    stored_T = {"SIHKS": _descriptors.SIHKS_T, "ShapeDNA": _descriptors.SHAPEDNA_T}.get(kind, cfg.t)
-    params = descriptor_params({**args, "T": args.get("T") or stored_T}, cfg.k, cfg.t)
+    params = builtin_params(args)
     return Choice(params.kind, params.key, params.n_dims, _descriptors.scale_map(params), params.T)
+
+
+def builtin_params(args: dict) -> DescriptorParams:
+    """The parameters of a request's built-in family; T defaults to what the workers store (the server's T for
+    HKS and WKS, the family's own for SIHKS and ShapeDNA). 400 for an impossible set."""
+    cfg = settings()
+    stored_T = {"SIHKS": _descriptors.SIHKS_T, "ShapeDNA": _descriptors.SHAPEDNA_T}.get(args["descriptor"], cfg.t)
+    return descriptor_params({**args, "T": args.get("T") or stored_T}, cfg.k, cfg.t)
 
 
 def imported_choice(dataset_id: int, name: str, meta: tuple[int, int, list[int]] | None) -> Choice:

@@ -35,7 +35,7 @@ def search(args, form):
     """
     cfg = settings()
     rate_limit_uploads(1)
-    params = neighbors.descriptor_params(args, cfg.k, cfg.t)
+    params = neighbors.builtin_params(args)
     k_max = upload_k_max()
     limit = min(cfg.search_max_vertices, cfg.max_vertices)
     name, fmt, data, _ = read_and_validate(form["file"], max_vertices=limit, min_vertices=k_max + 1)

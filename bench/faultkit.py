@@ -461,9 +461,8 @@ def producer(broker_url: str, queue: str, task_time_limit: int):
     from service.config import Settings
     from workers.celery_app import configure
 
-    app = configure(Celery(f"faultkit-{queue}"), Settings(broker_url=broker_url, task_time_limit=task_time_limit))
-    app.conf.task_default_queue = queue
-    return app
+    return configure(Celery(f"faultkit-{queue}"), Settings(broker_url=broker_url, task_time_limit=task_time_limit,
+                                                           celery_queue=queue))
 
 
 def send_meshes(app, queue: str, mesh_ids: list[int]) -> None:

@@ -20,6 +20,9 @@ Install variants (issue 17), each repetition runs all of them: ``scalescope`` is
 install .``: scikit-sparse hidden by bench/no_cholmod, so the eigen stage uses QDLDL) and
 ``scalescope_fast`` the image's install (the fast extra: CHOLMOD), when scikit-sparse is installed here. The
 ratios against the baseline of the same run are reported for both; ``goal_met`` is the default install's.
+``scalescope_paper_sets``: the default install with ``SCALESCOPE_FAMILIES=off`` (the paper's HKS/WKS sets only, no
+SI-HKS or ShapeDNA). ``spectrum_share_of_baseline_cpu``: the default install's eigen solves summed over the meshes
+against the script's whole CPU time, the part of the ratio that the certified spectrum alone takes.
 """
 
 from __future__ import annotations
@@ -147,7 +150,8 @@ def main() -> None:
 
     from service.spectrum import cholmod_available
 
-    programs = ["scalescope", "baseline"] + (["scalescope_fast"] if cholmod_available() else [])
+    programs = ["scalescope", "baseline", "scalescope_paper_sets"] + (["scalescope_fast"] if cholmod_available()
+                                                                      else [])
     walls = {name: [] for name in programs}
     cpus = {name: [] for name in programs}
     runs = []  # every run with the 1-minute load average before it: the machine is shared
@@ -167,6 +171,9 @@ def main() -> None:
                           "--out", str(tmp / f"baseline{rep}.json"), "--processes", "2"], env),
             "scalescope_fast": ([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"fast{rep}"), "--quiet"],
                                 {**env, "DATABASE_URL": f"sqlite:///{tmp / f'fast{rep}.db'}"}),
+            "scalescope_paper_sets": (
+                [scalescope, "reproduce", str(dataset), "--out", str(tmp / f"paper{rep}"), "--quiet"],
+                {**default_env, "DATABASE_URL": f"sqlite:///{tmp / f'paper{rep}.db'}", "SCALESCOPE_FAMILIES": "off"}),
         }
         order = programs if rep % 2 == 0 else programs[::-1]  # alternate: load drifts
         for name in order:
@@ -180,6 +187,7 @@ def main() -> None:
                   flush=True)
         results = json.loads((tmp / f"out{rep}" / "results.json").read_text())
         baseline = json.loads((tmp / f"baseline{rep}.json").read_text())
+        paper = json.loads((tmp / f"paper{rep}" / "results.json").read_text())
         solvers = set(results["config"]["solver"])
         if any("cholmod" in s for s in solvers):
             raise SystemExit(f"the default-install variant used CHOLMOD ({solvers}): bench/no_cholmod not effective")
@@ -194,7 +202,8 @@ def main() -> None:
     figures = {}
     for kind in ("HKS", "WKS", "HKS+WKS"):
         ours, theirs = results["retrieval"][kind]["mAP"], baseline["mAP"][kind]
-        figures[kind] = {"scalescope_mAP": ours, "baseline_mAP": theirs, "abs_diff": abs(ours - theirs)}
+        figures[kind] = {"scalescope_mAP": ours, "baseline_mAP": theirs, "abs_diff": abs(ours - theirs),
+                         "paper_sets_abs_diff": abs(paper["retrieval"][kind]["mAP"] - ours)}
     ratio = med["scalescope"] / med["baseline"]
     summary = {
         "dataset": str(dataset), "n_shapes": results.get("n_shapes"), "repeats": args.repeats,
@@ -204,18 +213,24 @@ def main() -> None:
                               for k in walls},
         "goal_met": ratio <= GOAL_RATIO,
         "variants": {"scalescope": "default install (pip install .): QDLDL",
+                     "scalescope_paper_sets": "default install, SCALESCOPE_FAMILIES=off (no SI-HKS / ShapeDNA)",
                      "scalescope_fast": "image / fast extra: CHOLMOD"},
+        "ratio_wall_paper_sets": med["scalescope_paper_sets"] / med["baseline"],
+        "ratio_cpu_paper_sets": med_cpu["scalescope_paper_sets"] / med_cpu["baseline"],
         "solvers": {"scalescope": results["config"]["solver"],
                     **({"scalescope_fast": fast["config"]["solver"]} if "scalescope_fast" in programs else {})},
         **({"ratio_wall_fast": med["scalescope_fast"] / med["baseline"],
             "ratio_cpu_fast": med_cpu["scalescope_fast"] / med_cpu["baseline"]} if "scalescope_fast" in programs
            else {}),
-        "same_retrieval_figures": all(f["abs_diff"] < 1e-6 for f in figures.values()),
+        "same_retrieval_figures": all(f["abs_diff"] < 1e-6 and f["paper_sets_abs_diff"] < 1e-12
+                                      for f in figures.values()),
         "ranking_kernel_cache_untimed_s": {"wall": warm_wall, "cpu": warm_cpu},
     }
+    profile = stage_profile(results, db_url)
+    summary["spectrum_share_of_baseline_cpu"] = profile["eigen_solver_s_sum_over_meshes"] / med_cpu["baseline"]
     doc = {"benchmark": "whole_job", "summary": summary, "retrieval": figures,
            "all_wall_s": walls, "all_cpu_s": cpus, "runs": runs,
-           "stage_profile_scalescope": stage_profile(results, db_url),
+           "stage_profile_scalescope": profile,
            "stage_profile_baseline": baseline["timings"]}
     print(json.dumps(summary, indent=2))
     print(json.dumps(doc["stage_profile_scalescope"], indent=2))

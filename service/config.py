@@ -55,6 +55,13 @@ def parse_str(name: str, raw: str) -> str:
     return raw
 
 
+def parse_queue(name: str, raw: str) -> str:
+    """A Celery queue name: non-blank, no whitespace (a stray space would name a queue no worker consumes)."""
+    if not raw.strip() or raw != raw.strip() or any(c.isspace() for c in raw):
+        raise ConfigError(f"environment variable {name}={raw!r} is not a queue name (non-empty, no whitespace)")
+    return raw
+
+
 def parse_keys(name: str, raw: str) -> tuple[str, ...]:
     return tuple(k.strip() for k in raw.split(",") if k.strip())
 
@@ -62,7 +69,8 @@ def parse_keys(name: str, raw: str) -> tuple[str, ...]:
 def parse_log_level(name: str, raw: str) -> str:
     level = raw.strip().upper()
     if level not in {"DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"}:
-        raise ConfigError(f"environment variable {name}={raw!r} is not a log level (DEBUG, INFO, WARNING, ERROR)")
+        raise ConfigError(f"environment variable {name}={raw!r} is not a log level (DEBUG, INFO, WARNING, ERROR, "
+                          f"CRITICAL)")
     return level
 
 
@@ -82,7 +90,8 @@ class Settings:
     database_url: str = setting("DATABASE_URL", "sqlite:///scalescope.db")
     broker_url: str | None = setting("CELERY_BROKER_URL")  # None: the embedded local process pool, no servers
     result_backend: str | None = setting("CELERY_RESULT_BACKEND")
-    celery_queue: str = setting("SCALESCOPE_CELERY_QUEUE", "scalescope")  # lets deployments share one Redis
+    # lets deployments share one Redis
+    celery_queue: str = setting("SCALESCOPE_CELERY_QUEUE", "scalescope", parse_queue)
     k_max: int = setting("SCALESCOPE_K_MAX", 150, parse_positive_int)
     k: int = setting("SCALESCOPE_K", 100, parse_positive_int)
     t: int = setting("SCALESCOPE_T", 32, parse_positive_int)

@@ -114,7 +114,8 @@ def celery_env(pg_url, tmp_path_factory) -> CeleryEnv:
         "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
     }
     env.pop("CELERY_RESULT_BACKEND", None)
-    settings = Settings(database_url=pg_url, broker_url=broker, workers=1, task_time_limit=TEST_TASK_TIME_LIMIT)
+    settings = Settings(database_url=pg_url, broker_url=broker, workers=1, task_time_limit=TEST_TASK_TIME_LIMIT,
+                        celery_queue=queue)
 
     # The producer side (this process) must publish to the same broker and queue as the workers.
     os.environ["SCALESCOPE_CELERY_QUEUE"] = queue

@@ -165,7 +165,7 @@ def private_servers(tmp_path: Path, name: str, task_time_limit: int, **env: str)
         url = pg.create_database(name)
         queue = f"{name}-{uuid.uuid4().hex[:8]}"
         settings = Settings(database_url=url, broker_url=redis_server.url(), workers=1,
-                            task_time_limit=task_time_limit)
+                            task_time_limit=task_time_limit, celery_queue=queue)
         child_env = faultkit.service_env(url, redis_server.url(), queue,
                                          SCALESCOPE_TASK_TIME_LIMIT=str(task_time_limit), **env)
         logs = tmp_path / "logs"

@@ -189,13 +189,12 @@ def test_the_analysis_task_delivered_twice_runs_once(celery_env, tmp_path):
     first's live heartbeat and waits; the analysis ends done, with the numbers of the in-process suite."""
     from dataclasses import replace
 
-    from celery import current_app
-
     from bench.faultkit import wait_until
     from service.analysis import Collection
     from service.storage import repository as repo
     from service.storage.models import Analysis
     from tests.helpers import WorkerProcess, unique_name
+    from workers.celery_app import app
     from workers.tasks import analysis_parameters
 
     coll = make_collection(n_classes=6, per_class=10, T=6, seed=4, noise=0.8)
@@ -210,7 +209,7 @@ def test_the_analysis_task_delivered_twice_runs_once(celery_env, tmp_path):
     try:
         worker.wait_ready()
         for _ in range(2):
-            current_app.send_task("scalescope.run_analysis", args=(aid,), queue=celery_env.queue)
+            app.send_task("scalescope.run_analysis", args=(aid,), queue=celery_env.queue)
 
         def ended():
             with session_scope(settings) as session:

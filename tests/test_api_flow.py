@@ -135,6 +135,12 @@ def test_upload_compute_analyse_and_neighbours(client, auth, computed_dataset, a
     assert found.status_code == 200, found.get_data(as_text=True)
     top = found.get_json()["neighbors"][0]
     assert top["id"] == ids[5] and top["distance"] < 1e-8
+    for family, key in (("SIHKS", "SIHKS/K100/T16"), ("ShapeDNA", "ShapeDNA/K100/T20")):  # the stored T by default
+        found = client.post(f"/api/v1/search?dataset={dataset_id}&k=3&descriptor={family}",
+                            data={"file": (path.open("rb"), path.name)}, content_type="multipart/form-data",
+                            headers=auth)
+        assert found.status_code == 200, found.get_data(as_text=True)
+        assert found.get_json()["parameters"] == key and found.get_json()["neighbors"][0]["id"] == ids[5]
     assert client.get(f"/api/v1/datasets/{dataset_id}").get_json()["counts"]["total"] == len(files)
 
     # ---- the shared index: a repeat reads nothing new; a deleted mesh disappears without a rebuild

@@ -14,8 +14,8 @@ from workers.celery_app import configure
 
 def test_results_are_ignored_with_or_without_a_backend():
     for backend in (None, "redis://127.0.0.1:6379/1"):
-        app = configure(Celery("scalescope-config-test"), Settings(broker_url="redis://127.0.0.1:6379/0",
-                                                                   result_backend=backend))
+        app = configure(Celery("scalescope-config-test", set_as_current=False),
+                        Settings(broker_url="redis://127.0.0.1:6379/0", result_backend=backend))
         assert app.conf.task_ignore_result is True
         assert app.conf.task_acks_late is True and app.conf.task_reject_on_worker_lost is True
         assert app.conf.worker_prefetch_multiplier == 1
@@ -29,12 +29,15 @@ def test_mesh_analysis_and_block_tasks_have_their_own_queues(monkeypatch):
     from workers.celery_app import parse_queue_kinds, queue_names
 
     monkeypatch.setenv("SCALESCOPE_CELERY_QUEUE", "team-a")
-    app = configure(Celery("scalescope-routes-test"), Settings(broker_url="redis://127.0.0.1:6379/0"))
+    app = configure(Celery("scalescope-routes-test", set_as_current=False),
+                    Settings(broker_url="redis://127.0.0.1:6379/0", celery_queue="team-a"))
     routes = app.conf.task_routes
     assert routes["scalescope.compute_mesh"] == {"queue": "team-a"}  # meshes keep the base name
     assert routes["scalescope.run_analysis"] == {"queue": "team-a.analysis"}
     assert routes["scalescope.analysis_block"] == {"queue": "team-a.blocks"}
     assert sorted(q.name for q in app.conf.task_queues) == ["team-a", "team-a.analysis", "team-a.blocks"]
+    # each queue on its own exchange and key: a message for one kind never lands in the other two
+    assert all(q.exchange.name == q.name == q.routing_key for q in app.conf.task_queues)
     assert parse_queue_kinds("all") == list(queue_names().values())
     assert parse_queue_kinds("analysis, blocks") == ["team-a.analysis", "team-a.blocks"]
     for bad in ("analyses", "", "mesh,,blocks"):

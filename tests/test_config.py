@@ -35,6 +35,8 @@ def test_every_variable_is_read_and_parsed():
     ("SCALESCOPE_WORKERS", "-2"),
     ("SCALESCOPE_READ_REQUIRES_KEY", "ture"),  # a typo must not read as false
     ("SCALESCOPE_FAMILIES", "of"),
+    ("SCALESCOPE_CELERY_QUEUE", " "),
+    ("SCALESCOPE_CELERY_QUEUE", "team a"),
     ("SCALESCOPE_LOG_LEVEL", "loud"),
 ])
 def test_a_bad_value_is_an_error_naming_the_variable(name, raw):

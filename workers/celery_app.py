@@ -20,7 +20,7 @@ import os
 
 from celery import Celery
 from celery.signals import worker_init, worker_process_init
-from kombu import Queue
+from kombu import Exchange, Queue
 
 from service.config import Settings, get_settings
 
@@ -62,7 +62,9 @@ def parse_queue_kinds(spec: str, base: str | None = None) -> list[str]:
 
 
 def configure(app: Celery, settings: Settings) -> Celery:
+    """Apply ``settings`` (broker, time limits, the queues of ``settings.celery_queue``) to ``app``; returns it."""
     timeout = visibility_timeout(settings)
+    queues = queue_names(settings.celery_queue)
     app.conf.update(
         broker_url=settings.broker_url or "memory://",
         result_backend=settings.result_backend,
@@ -95,10 +97,11 @@ def configure(app: Celery, settings: Settings) -> Celery:
         task_publish_retry=True,
         task_publish_retry_policy={"max_retries": 10, "interval_start": 0.5, "interval_step": 0.5,
                                    "interval_max": 2.0},
-        task_default_queue=queue_name(),
-        # one queue per kind of task; `celery worker` without -Q consumes all of them
-        task_queues=[Queue(name) for name in queue_names().values()],
-        task_routes={task: {"queue": queue_names()[kind]} for task, kind in TASK_KIND.items()},
+        task_default_queue=queues["mesh"],
+        # one queue per kind of task, each bound to its own exchange and key (a bare Queue(name) takes the default
+        # queue's exchange and key, binding all three to one key); `celery worker` without -Q consumes all of them
+        task_queues=[Queue(name, Exchange(name, type="direct"), routing_key=name) for name in queues.values()],
+        task_routes={task: {"queue": queues[kind]} for task, kind in TASK_KIND.items()},
         worker_hijack_root_logger=False,
         worker_send_task_events=False,
         timezone="UTC",
