@@ -280,12 +280,13 @@ def _n_boot_valid(value: int) -> None:
 
 class AnalysisCreate(ma.Schema):
     descriptor = fields.String(load_default="WKS", validate=validate.OneOf(DESCRIPTOR_KINDS),
-                               metadata={"description": "informative: every analysis covers both HKS and WKS"})
+                               metadata={"description": "ignored (kept for older clients): the descriptors are "
+                                                        "`descriptors` and `primary`"})
     K = fields.Integer(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
     T = fields.Integer(validate=validate.Range(min=3, max=1024), metadata={"description": "default: settings.t"})
     hks_c = fields.String(load_default="4pi2", validate=validate.OneOf(HKS_CONSTANTS))
     seed = fields.Integer(load_default=0, validate=validate.Range(min=0, max=2**31 - 1))
-    n_random = fields.Integer(load_default=50, validate=validate.Range(min=0, max=10_000))
+    n_random = fields.Integer(load_default=50, validate=validate.Range(min=1, max=10_000))  # the suite needs >= 1
     n_boot = fields.Integer(
         load_default=1000,
         validate=[validate.Range(min=0, max=100_000), _n_boot_valid],
@@ -344,7 +345,7 @@ class Readiness(ma.Schema):
 # ---------------------------------------------------------------- per-vertex signatures, geometry, thumbnails
 class SignatureQuery(ma.Schema):
     descriptor = fields.String(load_default="WKS", validate=validate.OneOf(DESCRIPTOR_KINDS),
-                               metadata={"description": "any per-vertex descriptor kind of service.descriptors"})
+                               metadata={"description": "the per-vertex descriptor: HKS or WKS"})
     scale = fields.Integer(required=True, validate=validate.Range(min=0, max=1023),
                            metadata={"description": "scale index i, 0 <= i < T"})
     K = fields.Integer(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})

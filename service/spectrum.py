@@ -466,8 +466,9 @@ def _full_lanczos(
     Measured on FAUST-5k (interior shift, local orthogonalisation only): max |V^T v_j| grows ~8x per step, from
     1e-13 to 2e-8 in 9 steps, so partial reorthogonalisation would run this pass on about a quarter of the steps;
     but its Ritz vectors are only semi-orthogonal (~1e-8, the certificate's bound) and would need a Rayleigh-Ritz
-    clean-up (~25 ms of the ~60 ms it saves per mesh): not done (bench/README.md, section 5). Against ARPACK this drops the implicit restarts (BLAS-2 V Q updates of
-    n x ncv x k each) and the Ritz vector computation becomes one GEMM. Converged when every wanted Ritz pair has
+    clean-up (~25 ms of the ~60 ms it saves per mesh): not done (bench/README.md, section 5). Against ARPACK
+    this drops the implicit restarts (BLAS-2 V Q updates of n x ncv x k each) and the Ritz vector computation
+    becomes one GEMM. Converged when every wanted Ritz pair has
     residual |beta_m s_mi| <= LANCZOS_TOL |theta_i| (ARPACK's criterion) and, when ``residual`` = (s, x -> (A - s) x)
     is given (apply = (A - s)^-1), the eigenpair lambda_i = s + 1 / theta_i of A has ||A psi_i - lambda_i psi_i|| <=
     LANCZOS_RESIDUAL max_i |lambda_i|: from apply(psi_i) = theta_i psi_i + beta_m s_mi v_{m+1}, that norm is exactly

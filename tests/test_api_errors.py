@@ -62,6 +62,9 @@ def test_400_malformed_requests(client, auth):
     body = assert_problem(client.post(f"/api/v1/datasets/{dataset_id}/analyses", json={"n_boot": 5}, headers=auth),
                           400, "invalid_request")
     assert "n_boot" in body["detail"]
+    body = assert_problem(client.post(f"/api/v1/datasets/{dataset_id}/analyses", json={"n_random": 0},
+                                      headers=auth), 400, "invalid_request")  # refused here, not by the job later
+    assert "n_random" in body["detail"]
     accepted = client.post(f"/api/v1/datasets/{dataset_id}/analyses", json={"n_boot": 200}, headers=auth)
     assert accepted.status_code == 202 and accepted.get_json()["parameters"]["n_boot"] == 200
 

@@ -444,3 +444,25 @@ def test_a_large_collection_report_has_bounded_figures_and_exact_pair_ranks(tmp_
     pair = next(line for line in text.splitlines() if "| dinosaur | dino ske |" in line)  # the paper's rows
     rank = sum(p["confusion"] > 0.6 for p in listed) + 1
     assert pair.rstrip().endswith(f"| {rank} of {total} |")
+
+
+def test_a_primary_other_than_wks_gets_its_own_weighted_column_and_curve(tmp_path):
+    """Table 6 and Figure 2 follow the analysis' primary descriptor: with primary HKS the weighted column is
+    HKS-weighted (measured values, not n/a) and Figure 2 draws the HKS saliency-weighted curve."""
+    import json
+
+    from service.analysis.suite import run_suite
+    from tests.test_analysis_data import make_collection
+
+    coll = make_collection(n_classes=6, per_class=8, T=8, seed=5, noise=0.8)
+    doc = json.loads(json.dumps(run_suite(coll, T=8, n_random=3, n_shapley=4, primary="HKS").doc))
+    assert doc["descriptors"]["primary"] == "HKS" and "HKS saliency-weighted" in doc["pr_curves"]
+    text = (tmp_path / "report.md").read_text() if write_report(doc, tmp_path) else ""
+    table6 = text.split("## Table 6")[1].split("\n## ")[0]
+    assert "under HKS" in table6 and "| HKS-weighted | paper |" in table6 and "WKS-weighted" not in table6
+    hardest = next(line for line in table6.splitlines() if line.startswith("| Hard"))
+    cells = [c.strip() for c in hardest.split("|")[1:-1]]
+    assert cells[6] not in ("n/a", "—") and float(cells[6]) == pytest.approx(
+        doc["per_class"][cells[1]]["HKS-weighted"], abs=5e-4)
+    assert "This analysis' curves: HKS, WKS, HKS+WKS, HKS saliency-weighted." in text
+    assert "without a curve" not in text

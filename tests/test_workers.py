@@ -195,3 +195,22 @@ def test_local_pool_processes_are_not_forked_from_the_calling_process(tmp_path):
     runner.join(180)
     release.set()
     assert not runner.is_alive() and set(result.values()) == {"done"}, result
+
+
+def test_the_report_mesh_provider_draws_the_analysis_k_and_t(tmp_path):
+    """Figure 6's per-vertex WKS is computed at the analysis' own K and T (not the server's defaults)."""
+    from service.descriptors import DescriptorParams, per_vertex
+    from service.storage.db import upgrade
+    from workers.tasks import make_mesh_provider
+
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'p.db'}", workers=1)
+    upgrade(settings)
+    name, ids = _ingest(settings, {"a.off": ellipsoid_off(seed=3)}, label="c")
+    assert compute_mesh_job(ids["a.off"], settings=settings) == "done"
+    with session_scope(settings) as session:
+        dataset_id = repo.require_dataset(session, name).id
+        spectrum = repo.load_spectrum(session, ids["a.off"])
+    mesh, wks = make_mesh_provider(settings, dataset_id, K=50, T=16)("c")
+    assert wks.shape == (mesh.n_vertices, 16)
+    np.testing.assert_allclose(wks, per_vertex(spectrum, DescriptorParams("WKS", 50, 16)), rtol=1e-12)
+    assert make_mesh_provider(settings, dataset_id)("c")[1].shape[1] == settings.t  # default: the server's T

@@ -452,18 +452,24 @@ def _render_report(results: dict, settings: Settings, dataset_id: int) -> tuple[
     from service.report import write_report
 
     with tempfile.TemporaryDirectory(prefix="scalescope-report-") as tmp:
-        path = Path(write_report(results, tmp, mesh_provider=make_mesh_provider(settings, dataset_id)))
+        config = results.get("config") or {}
+        provider = make_mesh_provider(settings, dataset_id, K=config.get("K"), T=config.get("T"))
+        path = Path(write_report(results, tmp, mesh_provider=provider))
         report_file = path if path.is_file() else Path(tmp) / "report.md"
         report_md = report_file.read_text(encoding="utf-8")
         figures = {p.name: p.read_bytes() for p in sorted((Path(tmp) / "figures").glob("*.png"))}
     return report_md, figures
 
 
-def make_mesh_provider(settings: Settings, dataset_id: int) -> Callable[[str], Any]:
+def make_mesh_provider(settings: Settings, dataset_id: int, *, K: int | None = None,
+                       T: int | None = None) -> Callable[[str], Any]:
     """``mesh_provider(class_name) -> (mesh, per-vertex WKS (n, T))`` for the report's saliency figures.
 
     Loads the first finished mesh of that class (by position) with its stored spectrum; None if there is none.
+    ``K``, ``T``: the analysis' own (default the server's ``SCALESCOPE_K`` / ``SCALESCOPE_T``), so that Figure 6
+    draws the scales the analysis measured.
     """
+    K, T = int(K or settings.k), int(T or settings.t)
 
     def provider(class_name: str):
         from service.descriptors import DescriptorParams, per_vertex
@@ -478,7 +484,7 @@ def make_mesh_provider(settings: Settings, dataset_id: int) -> Callable[[str], A
             data, fmt, name = repo.mesh_bytes(session, mesh_id)
             spectrum = repo.load_spectrum(session, mesh_id)
         mesh = load_mesh(data, fmt=fmt, name=name)
-        params = DescriptorParams("WKS", K=min(settings.k, len(spectrum.eigenvalues)), T=settings.t)
+        params = DescriptorParams("WKS", K=min(K, len(spectrum.eigenvalues)), T=T)
         return mesh, per_vertex(spectrum, params)
 
     return provider

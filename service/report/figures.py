@@ -113,6 +113,18 @@ def most_confused_with(results: Mapping[str, Any], cls: str) -> tuple[str, float
 
 
 # ---- Figure 2 ---------------------------------------------------------------------------------------------------
+def pr_methods(results: Mapping[str, Any]) -> tuple[str, ...]:
+    """The curves of Figure 2: the paper's four (``PR_METHODS``) for its analysis; otherwise every analysed
+    descriptor, HKS+WKS when both were analysed, and the primary's saliency-weighted retrieval."""
+    descriptors = results.get("descriptors") or {}
+    analysed = [str(d) for d in descriptors.get("analysed") or ("HKS", "WKS")]
+    primary = primary_descriptor(results)
+    if analysed == ["HKS", "WKS"] and primary == "WKS":
+        return PR_METHODS
+    both = ["HKS+WKS"] if {"HKS", "WKS"} <= set(analysed) else []
+    return (*analysed, *both, f"{primary} saliency-weighted")
+
+
 def fig2_pr(results: Mapping[str, Any], path: Path) -> str:
     curves = lookup(results, "pr_curves")
     if not isinstance(curves, Mapping):
@@ -121,7 +133,8 @@ def fig2_pr(results: Mapping[str, Any], path: Path) -> str:
     fig = Figure(figsize=(6.4, 4.8), layout="constrained")
     ax = fig.add_subplot()
     drawn = []
-    for method in PR_METHODS:
+    methods = pr_methods(results)
+    for k, method in enumerate(methods):
         if _canonical(method) not in by_canon:
             continue
         key, curve = by_canon[_canonical(method)]
@@ -136,7 +149,8 @@ def fig2_pr(results: Mapping[str, Any], path: Path) -> str:
             label = f"{method} (mAP {retrieval_number(results, method, 'mAP'):.3f})"
         except MissingResult:
             label = method
-        ax.plot(recall, precision, lw=2, color=METHOD_COLOURS[method], label=label)
+        ax.plot(recall, precision, lw=2, color=METHOD_COLOURS.get(method) or _EXTRA_COLOURS[k % len(_EXTRA_COLOURS)],
+                label=label)
         drawn.append(method)
     if not drawn:
         raise MissingResult("pr_curves.<method>.{recall, precision}")
@@ -145,8 +159,9 @@ def fig2_pr(results: Mapping[str, Any], path: Path) -> str:
     ax.grid(alpha=0.3)
     ax.legend(loc="lower left")
     _save(fig, path)
-    missing = [m for m in PR_METHODS if m not in drawn]
-    return f" Methods without a curve in the results: {', '.join(missing)}." if missing else ""
+    missing = [m for m in methods if m not in drawn]
+    shown = "" if methods == PR_METHODS else f" This analysis' curves: {', '.join(drawn)}."
+    return shown + (f" Methods without a curve in the results: {', '.join(missing)}." if missing else "")
 
 
 # ---- Figure 3 ---------------------------------------------------------------------------------------------------

@@ -480,12 +480,16 @@ def table6_per_class(results: Mapping[str, Any]) -> list[str]:
     k_hard = max(1, min(5, n // 2))
     k_easy = min(5, n - k_hard)
     groups = [("Hard", ranked[:k_hard])] + ([("Easy", ranked[n - k_easy:])] if k_easy else [])
+    primary = _primary(results)
+    # the measured columns: HKS and WKS as in the paper, then the primary (when it is neither) and its weighting
+    columns = [d for d in ("HKS", "WKS") if d in _analysed(results)] or ["HKS", "WKS"]
+    columns += ([primary] if primary not in columns else []) + [f"{primary}-weighted"]
     rows = []
     for group, names in groups:
         for j, c in enumerate(names):
             m, ref = per_class.get(c) or {}, paper.per_class(c) or {}
             row: list[Any] = [group if j == 0 else "", c]
-            for key in ("HKS", "WKS", "WKS-weighted"):
+            for key in columns:
                 row += [_opt(m, key), _paper(ref.get(key))]
             rows.append(row)
     # The paper's own ten classes, whatever their rank here, so that every Table 6 number has its measured twin.
@@ -497,19 +501,19 @@ def table6_per_class(results: Mapping[str, Any]) -> list[str]:
             c = stored.get(name)
             m, ref = (per_class.get(c) or {}) if c else {}, paper.PER_CLASS[name]
             row = [group if j == 0 else "", c or name]
-            for key in ("HKS", "WKS", "WKS-weighted"):
-                row += [_opt(m, key), fmt(ref[key])]
+            for key in columns:
+                row += [_opt(m, key), fmt(ref[key]) if key in ref else "n/a"]
             row.append(f"{rank[c]} of {n}" if c in rank else "n/a")
             ref_rows.append(row)
+    headers = [h for key in columns for h in (key, "paper")]
     return [
-        f"## Table 6: per-class mAP, the {k_hard} hardest and {k_easy} easiest classes under WKS",
+        f"## Table 6: per-class mAP, the {k_hard} hardest and {k_easy} easiest classes under {primary}",
         "",
-        *table(("Group", "Class", "HKS", "paper", "WKS", "paper", "WKS-weighted", "paper"), rows, "llrrrrrr"),
+        *table(("Group", "Class", *headers), rows, "ll" + "r" * len(headers)),
         "",
-        f"{n} classes measured. The paper's ten classes on this data (rank 1 = hardest by measured WKS mAP):",
+        f"{n} classes measured. The paper's ten classes on this data (rank 1 = hardest by measured {primary} mAP):",
         "",
-        *table(("Paper group", "Class", "HKS", "paper", "WKS", "paper", "WKS-weighted", "paper", "WKS rank"),
-               ref_rows, "llrrrrrrr"),
+        *table(("Paper group", "Class", *headers, f"{primary} rank"), ref_rows, "ll" + "r" * (len(headers) + 1)),
         "",
     ]
 
