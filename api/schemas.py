@@ -105,7 +105,10 @@ class Mesh(ma.Schema):
                            metadata={"description": "null for a descriptor-only shape (imported, no file)"})
     status = fields.String(required=True, validate=validate.OneOf(("queued", "computing", "done", "failed")))
     error = fields.String(allow_none=True, required=True)
-    error_code = fields.String(allow_none=True, required=True)
+    error_code = fields.String(allow_none=True, required=True, metadata={"description": (
+        "why a mesh is failed: a mesh error code (parse_error, too_few_vertices, non_finite_coordinates, ...), "
+        "solver_failed, worker_lost (a poison mesh), time_limit (SCALESCOPE_TASK_TIME_LIMIT), transient_error "
+        "(the database or broker stayed unreachable through the retries) or internal_error (a bug: see `error`)")})
     n_vertices = fields.Integer(allow_none=True, required=True)
     n_faces = fields.Integer(allow_none=True, required=True)
     area = fields.Float(allow_none=True, required=True)
