@@ -464,9 +464,9 @@ def _full_lanczos(
     One classical Gram-Schmidt pass against all previous vectors per step (a second only on heavy cancellation,
     never seen) keeps the basis orthonormal to ~1e-15, so the Ritz vectors need no further orthogonalisation.
     Measured on FAUST-5k (interior shift, local orthogonalisation only): max |V^T v_j| grows ~8x per step, from
-    1e-13 to 2e-8 in 9 steps, so partial reorthogonalisation would run this pass on about a quarter of the steps;
-    but its Ritz vectors are only semi-orthogonal (~1e-8, the certificate's bound) and would need a Rayleigh-Ritz
-    clean-up (~25 ms of the ~60 ms it saves per mesh): not done (bench/README.md, section 5). Against ARPACK
+    1e-13 to 2e-8 in 9 steps. A prototype of partial reorthogonalisation (Simon's omega recurrence) still ran
+    the pass on ~45 % of the steps, and on 3 of 9 meshes its interior attempt did not converge within the step
+    budget (620 steps, then the SPD shift): not kept (bench/README.md, section 5). Against ARPACK
     this drops the implicit restarts (BLAS-2 V Q updates of n x ncv x k each) and the Ritz vector computation
     becomes one GEMM. Converged when every wanted Ritz pair has
     residual |beta_m s_mi| <= LANCZOS_TOL |theta_i| (ARPACK's criterion) and, when ``residual`` = (s, x -> (A - s) x)
