@@ -106,6 +106,12 @@ def kappa(D: int) -> float:
     return (4 * D + 32) * U32
 
 
+def _upper(low: np.ndarray, A, Blow: np.ndarray, kap: float) -> np.ndarray:
+    """a + E from a - E (float64): E = kappa (A + B(x)), with ``Blow`` = (1 - kappa) B(x) as the float32 pass
+    computes it, so a + E = (a - E) + 2 kappa (A + Blow / (1 - kappa))."""
+    return low + 2 * kap * (A + Blow.astype(np.float64) / (1 - kap))
+
+
 def dimension_weights(weights: np.ndarray | None, scales: np.ndarray) -> np.ndarray:
     """Per-scale weights (S,) (None: uniform) -> per-dimension weights wd (D,) = w[scales], float64."""
     scales = np.asarray(scales, dtype=np.int64)
@@ -1060,7 +1066,7 @@ class NeighborIndex:
         low32 *= np.float32(-2.0)
         low32 += Blow
         low = low32.astype(np.float64) + A * (1 - kap)
-        return low, low + 2 * kap * (A + Blow.astype(np.float64) / (1 - kap))
+        return low, _upper(low, A, Blow, kap)
 
     def _candidates(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, A: np.ndarray, kk: int,
                     alive: np.ndarray | None, split_rows: bool = False) -> list[np.ndarray]:
@@ -1103,7 +1109,7 @@ class NeighborIndex:
         r, c, low, b = (np.concatenate(x) for x in zip(*found, strict=True))
         low = low.astype(np.float64) + A[c] * (1 - kap)  # a - E per candidate
         # tau1: the k-th smallest upper bound among each query's candidates; keep those with a - E <= tau1
-        upper = low + 2 * kap * (A[c] + b.astype(np.float64) / (1 - kap))
+        upper = _upper(low, A[c], b, kap)
         out = []
         order = np.argsort(c, kind="stable")
         bounds = np.searchsorted(c[order], np.arange(B + 1))
