@@ -581,6 +581,16 @@ class NeighborIndex:
         (a recreated or restored database), or ahead of the database."""
         return (m.superseded or m.D != D or int(m.header[H_CREATED]) != created or m.version > version)
 
+    def _stale_now(self, session: Session, m: SharedMatrix, dataset_id: int, D: int, version: int,
+                   created: int) -> tuple[bool, int, int]:
+        """:meth:`_stale`, with a file ahead of ``version`` checked against the dataset's state read again:
+        ``version`` was read when the request began, and another process may have appended an upload committed
+        since (the file is then current, not ahead of the database). Returns (stale, version, created)."""
+        if self._stale(m, D, version, created) and m.version > version and not (
+                m.superseded or m.D != D or int(m.header[H_CREATED]) != created):
+            version, created = repo.neighbor_dataset_state(session, dataset_id) or (0, 0)
+        return self._stale(m, D, version, created), version, created
+
     def _open(self, session: Session, dataset_id: int, key: str, D: int, version: int, created: int) -> Attached:
         path = self.path_of(dataset_id, key)
         for _ in range(3):
@@ -595,12 +605,13 @@ class NeighborIndex:
                 m = SharedMatrix(path)
             except FileNotFoundError:  # replaced between exists() and open(): look again
                 continue
-            if self._stale(m, D, version, created):
+            stale, version, created = self._stale_now(session, m, dataset_id, D, version, created)
+            if stale:
                 m.close()
                 fd = self._exclusive(path)
                 try:  # another process may already have put a fresh file in place
                     probe = SharedMatrix(path)
-                    stale = self._stale(probe, D, version, created)
+                    stale, version, created = self._stale_now(session, probe, dataset_id, D, version, created)
                     probe.close()
                     if stale:
                         self._build(session, dataset_id, key, D, path)
@@ -625,9 +636,11 @@ class NeighborIndex:
             entry = self._entries.get((dataset_id, key))
             if entry is not None:
                 self._entries.move_to_end((dataset_id, key))
-        if entry is not None and self._stale(entry.matrix, D, version, created):
-            self._drop((dataset_id, key))
-            entry = None
+        if entry is not None:
+            stale, version, created = self._stale_now(session, entry.matrix, dataset_id, D, version, created)
+            if stale:
+                self._drop((dataset_id, key))
+                entry = None
         if entry is None:
             entry = self._open(session, dataset_id, key, D, version, created)
             with self._lock:

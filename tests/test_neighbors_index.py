@@ -264,3 +264,30 @@ def test_answer_rows_are_looked_up_alike_on_both_databases(backend, pg_settings,
     assert all(live[desc[m]] == (m, f"s{i}", None) for i, m in enumerate(ids) if m not in gone)
     assert sorted(stored) == ids[:8]  # neither the other dataset's meshes nor the deleted one
     assert stored[ids[0]][0] == X[0].tobytes() and stored[ids[5]][3] == "computing"
+
+
+def test_a_file_ahead_of_the_request_because_of_a_concurrent_upload_is_current(pg_settings, dataset, tmp_path):
+    """Process b appends an upload committed after process a's request read the dataset's version: for a the
+    shared file is now "ahead" of what it read, but it is the database's current state, not a restored older
+    one; a must answer (with the new shape) instead of rebuilding in a loop and failing with neighbors_failed."""
+    rng = np.random.default_rng(8)
+    D = 8
+    X = collection(rng, 200, D)
+    ids = add_shapes(pg_settings, dataset, X)
+    a = nn.NeighborIndex(tmp_path, 1 << 30)
+    b = nn.NeighborIndex(tmp_path, 1 << 30)
+    wd = weight_kinds(rng, D)["explicit"]
+    live = np.ones(len(ids), bool)
+    check(a, pg_settings, dataset, ids, X, live, X[0], wd, 5)
+    with session_scope(pg_settings) as session:
+        before = repo.neighbor_dataset_state(session, dataset)  # a's next request reads this, then b commits
+    near = X[0] + 1e-5
+    ids += add_shapes(pg_settings, dataset, near[None], prefix="late-")
+    X, live = np.vstack([X, near[None]]), np.append(live, True)
+    check(b, pg_settings, dataset, ids, X, live, X[0], wd, 5)  # b appends: the file is at the new version
+    (_, key), = a._entries
+    a._drop((dataset, key))  # a maps the file afresh, as a process that evicted it would
+    with session_scope(pg_settings) as session:
+        entry = a.attached(session, dataset, key, D, state=before)
+    assert entry.matrix.n == len(ids) and a.builds + b.builds == 1
+    check(a, pg_settings, dataset, ids, X, live, X[0], wd, 5)
