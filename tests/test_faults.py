@@ -356,7 +356,6 @@ def test_short_soak_holds_with_no_errors(stack):
     import json
     import subprocess
     import sys
-    import warnings
 
     from tests.helpers import create_key
 
@@ -377,11 +376,8 @@ def test_short_soak_holds_with_no_errors(stack):
             return json.loads(out.stdout)
 
         report = soak()
-        if report["errors"]:
-            # Seen once in several runs right after heavy load, not reproduced alone: the errors are reported as a
-            # warning (so they are not lost) and a second soak on the same stack must be clean.
-            warnings.warn(f"first soak had {report['errors']} errors: {report.get('first_errors')}", stacklevel=1)
-            report = soak()
+        # (an occasional "neighbors: 500" here was a shared index file rebuilt in a loop under uploads: fixed, and
+        # covered by tests/test_neighbors_index.py; the soak no longer gets a second try)
         assert report["errors"] == 0 and report["error_rate"] == 0.0, report
         assert report["uploads"]["accepted"] > 0 and report["queries"]["ok"] > 0
         assert report["memory"]["api"]["samples"] >= 3 and report["memory"]["api"]["start_kib"] > 0
