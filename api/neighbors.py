@@ -131,8 +131,8 @@ def builtin_params(args: dict) -> DescriptorParams:
     """The parameters of a request's built-in family; T defaults to what the workers store (the server's T for
     HKS and WKS, the family's own for SIHKS and ShapeDNA). 400 for an impossible set."""
     cfg = settings()
-    stored_T = {"SIHKS": _descriptors.SIHKS_T, "ShapeDNA": _descriptors.SHAPEDNA_T}.get(args["descriptor"], cfg.t)
-    return descriptor_params({**args, "T": args.get("T") or stored_T}, cfg.k, cfg.t)
+    T = args.get("T") or _descriptors.stored_T(args["descriptor"], args.get("K") or cfg.k) or cfg.t
+    return descriptor_params({**args, "T": T}, cfg.k, cfg.t)
 
 
 def imported_choice(dataset_id: int, name: str, meta: tuple[int, int, list[int]] | None) -> Choice:

@@ -12,6 +12,7 @@ from api.meshes import read_and_validate, upload_k_max
 from api.openapi import BEARER, Blueprint, error_responses
 from api.problems import Problem
 from api.state import db, key_required, rate_limit_uploads, settings
+from service.descriptors import KINDS
 from service.pipeline import compute_mesh
 
 blp = Blueprint("search", __name__, description="Query by an uploaded mesh (not stored)")
@@ -49,7 +50,7 @@ def search(args, form):
     # The same path as the workers (same K_max solve, then truncation), so a stored copy is at distance ~0.
     computation = compute_mesh(data, fmt, k_max=k_max, hks_c=params.hks_c, name=name, grid=[(params.K, params.T)],
                                settings=dataclasses.replace(cfg, max_vertices=limit),
-                               families=params.kind in ("SIHKS", "ShapeDNA"))  # the one descriptor asked for
+                               families=params.kind not in KINDS)  # only the one descriptor asked for
     q = next((v for p, v in computation.descriptors.items() if p.key == params.key), None)
     if q is None:
         raise Problem(409, f"{params.key} is not a descriptor the service computes", code="parameters_not_computed")

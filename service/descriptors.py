@@ -71,6 +71,14 @@ SIHKS_ANCHOR = "lambda1"
 SIHKS_LOG_FLOOR = -700.0  # log h - log h(first sample) is floored here (float64 exp underflows near -745)
 SIHKS_T = 16  # frequencies kept (scales) of the stored SI-HKS
 SHAPEDNA_T = 20  # eigenvalue bands (scales) of the stored ShapeDNA
+
+
+def stored_T(kind: str, K: int) -> int | None:
+    """The number of scales the workers store a beyond-the-paper family with, whatever an analysis' or request's
+    T: SIHKS ``SIHKS_T``, ShapeDNA ``min(SHAPEDNA_T, K)``; None for HKS and WKS (their T is a parameter) and any
+    other name. ``kind`` is case-insensitive."""
+    kind = kind.upper()
+    return SIHKS_T if kind == "SIHKS" else min(SHAPEDNA_T, K) if kind == "SHAPEDNA" else None
 # Names of the HKS time-range constant c in t in [c / lambda_K, c / lambda_1].
 HKS_CONSTANTS: dict[str, float] = {"4pi2": 4.0 * math.pi**2, "4ln10": 4.0 * math.log(10.0)}
 WKS_SIGMA_RULES = ("paper", "pyfm")

@@ -586,8 +586,7 @@ class NeighborIndex:
         """:meth:`_stale`, with a file ahead of ``version`` checked against the dataset's state read again:
         ``version`` was read when the request began, and another process may have appended an upload committed
         since (the file is then current, not ahead of the database). Returns (stale, version, created)."""
-        if self._stale(m, D, version, created) and m.version > version and not (
-                m.superseded or m.D != D or int(m.header[H_CREATED]) != created):
+        if m.version > version and not self._stale(m, D, m.version, created):  # stale only by being ahead
             version, created = repo.neighbor_dataset_state(session, dataset_id) or (0, 0)
         return self._stale(m, D, version, created), version, created
 

@@ -39,14 +39,14 @@ def descriptor_keys(grid: Sequence[tuple[int, int]], hks_c: str, wks_sigma: str 
     """The storage keys (``DescriptorParams.key``) that :func:`descriptors_from_spectrum` produces for ``grid``:
     HKS and WKS for every (K, T), then (``families=True``) SIHKS (T = ``SIHKS_T``) and ShapeDNA
     (T = ``SHAPEDNA_T``) for every K. ``families=False``: the paper's HKS and WKS keys only."""
-    from service.descriptors import KINDS, SHAPEDNA_T, SIHKS_T, DescriptorParams
+    from service.descriptors import KINDS, DescriptorParams, stored_T
 
     keys = [DescriptorParams(kind, K, T, hks_c=hks_c, wks_sigma=wks_sigma).key
             for K, T in grid for kind in KINDS]
     if not families:
         return keys
     for K in sorted({int(K) for K, _ in grid}):
-        keys += [DescriptorParams("SIHKS", K, SIHKS_T).key, DescriptorParams("ShapeDNA", K, min(SHAPEDNA_T, K)).key]
+        keys += [DescriptorParams(kind, K, stored_T(kind, K)).key for kind in ("SIHKS", "ShapeDNA")]
     return keys
 
 

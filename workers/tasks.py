@@ -357,6 +357,8 @@ def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, 
     have every requested descriptor."""
     import numpy as np
 
+    from service.descriptors import stored_T
+
     names = params.get("descriptors") or ["HKS", "WKS"]
     builtin = [n for n in names if n in ("HKS", "WKS")]
     others = [n for n in names if n not in ("HKS", "WKS")]
@@ -367,7 +369,7 @@ def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, 
     sets = {}
     for name in others:
         # a bare SIHKS / ShapeDNA is stored with the family's own number of scales, not the analysis' T
-        T = None if name.upper() in ("SIHKS", "SHAPEDNA") else params["T"]
+        T = stored_T(name, params["K"]) or params["T"]
         try:
             sets[name] = repo.load_descriptor_set_matrix(session, dataset_id, name, K=params["K"], T=T,
                                                          hks_c=params["hks_c"])
@@ -382,7 +384,7 @@ def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, 
     for m in sets.values():
         keep = keep[np.isin(keep, m.mesh_ids)]
     if keep.size == 0:
-        families = [n for n in others if n.split("/")[0] in ("SIHKS", "ShapeDNA") and len(sets[n].mesh_ids) == 0]
+        families = [n for n in others if stored_T(n.split("/")[0], 1) is not None and len(sets[n].mesh_ids) == 0]
         hint = (f" ({', '.join(families)}: computed only with SCALESCOPE_FAMILIES on, the default; `scalescope "
                 f"compute --dataset {dataset_name}` with it on derives them from the stored spectra)"
                 if families else "")

@@ -1010,11 +1010,10 @@ def _builtin_params(name: str, *, K: int | None, T: int | None, hks_c: str | Non
 
     if "/" in name:
         return DescriptorParams.from_key(name)
-    from service.descriptors import SHAPEDNA_T, SIHKS_T
+    from service.descriptors import stored_T
 
-    family = name.upper()
-    if T is None and family in ("SIHKS", "SHAPEDNA"):  # the stored families' own number of scales
-        T = SIHKS_T if family == "SIHKS" else min(SHAPEDNA_T, K or DescriptorParams("ShapeDNA").K)
+    if T is None:  # SIHKS and ShapeDNA: the stored families' own number of scales
+        T = stored_T(name, K or DescriptorParams("ShapeDNA").K)
     options = {k: v for k, v in (("K", K), ("T", T), ("hks_c", hks_c), ("wks_sigma", wks_sigma)) if v is not None}
     return DescriptorParams(name, **options)
 
