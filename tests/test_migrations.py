@@ -16,7 +16,7 @@ from service.storage.models import Base
 from tests.helpers import create_database, drop_database, pg_unavailable
 
 TABLES = {"datasets", "meshes", "spectra", "descriptors", "descriptor_sets", "analyses", "figures", "api_keys",
-          "analysis_blocks"}
+          "analysis_blocks", "dataset_grants"}
 
 
 def _diff(engine) -> list:

@@ -43,6 +43,9 @@ NAMING_CONVENTION = {
 }
 
 MESH_STATUSES = ("queued", "computing", "done", "failed")
+LAPLACIANS = ("cotan", "robust")  # cotan = the paper's; robust = Sharp & Crane 2020 (non-manifold, point clouds)
+ROLES = ("reader", "writer", "admin")
+VISIBILITIES = ("team", "private")
 ANALYSIS_STATUSES = ("queued", "running", "done", "failed")
 
 # JSONB on PostgreSQL (indexable, compact), plain JSON text on SQLite.
@@ -72,12 +75,22 @@ class Dataset(Base):
     """A named collection of meshes (e.g. ``shrec11-simplified``)."""
 
     __tablename__ = "datasets"
+    __table_args__ = (
+        CheckConstraint("visibility IN ('team', 'private')", name="visibility"),
+        CheckConstraint("laplacian IN ('cotan', 'robust')", name="laplacian"),
+    )
 
     id: Mapped[IntPk]
     name: Mapped[str] = mapped_column(String(200), unique=True)
     created_at: Mapped[CreatedAt]
     # bumped by every change to the dataset's shapes or descriptors: caches compare it instead of counting rows
     version: Mapped[int] = mapped_column(BigInteger, default=0, server_default="0")
+    # defaults for new uploads: the repair policy (null = the paper's path, no processing) and the Laplacian
+    repair: Mapped[dict[str, Any] | None] = mapped_column(JSONDocument)
+    laplacian: Mapped[str] = mapped_column(String(16), default="cotan", server_default="cotan")
+    # null owner = the operator (work done through the CLI with direct database access); migration 0005
+    owner_key_id: Mapped[int | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"), index=True)
+    visibility: Mapped[str] = mapped_column(String(16), default="team", server_default="team")
 
     meshes: Mapped[list[Mesh]] = relationship(
         back_populates="dataset", cascade="all, delete-orphan", passive_deletes=True, order_by="Mesh.position"
@@ -92,6 +105,7 @@ class Mesh(Base):
         UniqueConstraint("dataset_id", "sha256", name="uq_meshes_dataset_sha256"),
         UniqueConstraint("dataset_id", "position", name="uq_meshes_dataset_position"),
         CheckConstraint("status IN ('queued', 'computing', 'done', 'failed')", name="status"),
+        CheckConstraint("laplacian IN ('cotan', 'robust')", name="laplacian"),
         Index("ix_meshes_dataset_status", "dataset_id", "status"),
     )
 
@@ -110,6 +124,13 @@ class Mesh(Base):
     error_code: Mapped[str | None] = mapped_column(String(64))
     position: Mapped[int] = mapped_column(Integer)  # upload order within the dataset: the collection order
     attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")  # deliveries of the mesh job
+    quality: Mapped[dict[str, Any] | None] = mapped_column(JSONDocument)  # defects measured at ingest
+    repair: Mapped[dict[str, Any] | None] = mapped_column(JSONDocument)  # requested policy; null = no processing
+    repair_log: Mapped[dict[str, Any] | None] = mapped_column(JSONDocument)  # what repair changed, step by step
+    laplacian: Mapped[str] = mapped_column(String(16), default="cotan", server_default="cotan")
+    worker: Mapped[str | None] = mapped_column(String(128))  # who holds the mesh job (lease)
+    lease_expires_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    enqueued_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))  # last sent to the broker
     created_at: Mapped[CreatedAt]
     updated_at: Mapped[UpdatedAt]
 
@@ -126,7 +147,7 @@ class Spectrum(Base):
     """The K_max smallest positive eigenpairs of one mesh (any K <= k_max is a truncation)."""
 
     __tablename__ = "spectra"
-    __table_args__ = (UniqueConstraint("mesh_id", "k_max", name="uq_spectra_mesh_kmax"),)
+    __table_args__ = (UniqueConstraint("mesh_id", "k_max", "laplacian", name="uq_spectra_mesh_kmax_laplacian"),)
 
     id: Mapped[IntPk]
     mesh_id: Mapped[int] = owner("meshes", index=True)
@@ -143,6 +164,7 @@ class Spectrum(Base):
     # eigenpair certificate: max_i ||L phi_i - lambda_i M phi_i|| / lambda_K and max |Phi^T M Phi - I|
     residual: Mapped[float | None] = mapped_column(Float)
     orthonormality: Mapped[float | None] = mapped_column(Float)
+    laplacian: Mapped[str] = mapped_column(String(16), default="cotan", server_default="cotan")  # identity
     created_at: Mapped[CreatedAt]
 
     mesh: Mapped[Mesh] = relationship(back_populates="spectra")
@@ -215,6 +237,11 @@ class Analysis(Base):
     created_at: Mapped[CreatedAt]
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    owner_key_id: Mapped[int | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"))
+    attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")  # deliveries of the job
+    worker: Mapped[str | None] = mapped_column(String(128))  # who holds the analysis job (lease)
+    lease_expires_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    enqueued_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))  # last sent to the broker
 
     dataset: Mapped[Dataset] = relationship()
     figures: Mapped[list[Figure]] = relationship(
@@ -240,13 +267,26 @@ class ApiKey(Base):
     """An API key: only its sha256 is stored; ``prefix`` (first 8 characters) identifies it in listings."""
 
     __tablename__ = "api_keys"
+    __table_args__ = (CheckConstraint("role IN ('reader', 'writer', 'admin')", name="role"),)
 
     id: Mapped[IntPk]
     name: Mapped[str] = mapped_column(String(200), unique=True)
     key_hash: Mapped[str] = mapped_column(String(64), unique=True)  # sha256 hex of the plaintext key
     prefix: Mapped[str] = mapped_column(String(8))
+    role: Mapped[str] = mapped_column(String(16), default="writer", server_default="writer")
     created_at: Mapped[CreatedAt]
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class DatasetGrant(Base):
+    """A dataset shared by its owner with another key: the grantee reads it (even when private) and, with the
+    writer role, writes into it."""
+
+    __tablename__ = "dataset_grants"
+
+    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"), primary_key=True)
+    key_id: Mapped[int] = mapped_column(ForeignKey("api_keys.id", ondelete="CASCADE"), primary_key=True)
+    created_at: Mapped[CreatedAt]
 
 
 class AnalysisBlock(Base):
