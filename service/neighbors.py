@@ -90,6 +90,7 @@ FLOAT32_SAFE_ABS = 1e18  # beyond this the float32 squares (and the bound) could
 SAMPLE_STRIDE = 64  # tau0 from every 64th row: ~ the (64 k)-th distance, so step 2 keeps ~64 k rows
 FUSED_BLOCK_ROWS = 8_192  # rows per block of the full pass: 2 MB at D = 64, still cached for the second product
 # (measured at 1M x 64: 12 % faster than 16,384 rows, 4,096 no better, 1,024 20 % slower)
+NORMS_BLOCK_ROWS = 65_536  # rows per block when the norms are known: one GEMV per block, ~1.05 x a whole GEMV
 
 
 class _Overflow(Exception):
@@ -297,6 +298,9 @@ PROJ_PROBE = 256  # rows of smallest projected distance whose float32 bounds giv
 PROJ_FULL_ELEMENTS = 1 << 20  # queries x rows up to which every g of a request is formed at once (4 MB)
 PROJ_SAMPLE_GROUP = 16  # queries per product over the sample (16 x 65,536 float32 = 4 MB)
 PROJ_BLOCK_ELEMENTS = 1 << 20  # queries x rows of projected values per GEMM block (4 MB of float32)
+PROJ_MIN_LIMIT = 4096  # the filter gives up on a query when it would keep more than max(this, n / 8) rows
+PROJ_SKIP_RATE = 0.5  # a weight vector whose recent queries fell back more often than this skips the filter ...
+PROJ_RETRY_EVERY = 16  # ... except every 16th request, which tries it again (the data may have changed)
 BATCH_SPLIT_QUERIES = 16  # a batch is divided over threads only into parts of at least this many queries
 ROW_SPLIT_MIN_ROWS = 262_144  # an undivided request's full float32 pass is divided over threads from this many rows
 # (p_h slots)
@@ -354,6 +358,11 @@ class Projection:
         self.sw = view("sw", "<f8", (self.D,))
         self.basis = view("basis", "<f8", (self.m, self.D))
         self.PT = view("P", "<f4", (self.m + 1, self.cap))  # coordinate-major: a GEMV streams m + 1 rows
+        # process-local: the rows' (1 - kappa) B(x) for this weight vector (float32 (n,), 4 MB per million rows),
+        # so a full pass is one GEMV per block; and the filter's recent fall-back rate (see NeighborIndex._rank)
+        self.norms = np.empty(0, dtype=np.float32)
+        self.fallback_rate = 0.0
+        self.asked = 0
 
     @property
     def n(self) -> int:
@@ -522,6 +531,7 @@ class NeighborIndex:
         self.rebuilds = 0
         self.projected = 0  # queries answered through a projection file
         self.full_passes = 0  # queries answered by the full float32 pass
+        self.filter_skipped = 0  # requests of a reused weight vector that went straight to the full pass
 
     # ---- files and locks
     def path_of(self, dataset_id: int, key: str) -> Path:
@@ -885,16 +895,22 @@ class NeighborIndex:
         if not safe:
             candidates = [np.flatnonzero(alive == 1)] * B
         else:
-            candidates = [None] * B
-            if reuse and n >= self.projection_min_rows:
-                candidates = self._projected_candidates(entry, self._projection(entry, wd, n), n, Q, wd, A, kk,
-                                                        alive if has_dead else None)
+            candidates: list[np.ndarray | None] = [None] * B
+            p = self._projection(entry, wd, n) if reuse and n >= self.projection_min_rows else None
+            filtered = p is not None and self._worth_filtering(p)
+            if filtered:
+                candidates = self._projected_candidates(entry, p, n, Q, wd, A, kk, alive if has_dead else None)
             rest = [j for j in range(B) if candidates[j] is None]
+            if filtered:  # the weight vector's measured fall-back rate decides whether the next ones try it
+                p.fallback_rate = 0.75 * p.fallback_rate + 0.25 * (len(rest) / B)
             with self._lock:  # batch parts count from several threads
-                self.projected += B - len(rest) if reuse and n >= self.projection_min_rows else 0
+                self.filter_skipped += p is not None and not filtered
+                self.projected += B - len(rest)
                 self.full_passes += len(rest)
             if rest:
-                full = self._candidates(entry, n, Q[rest], wd, A[rest], kk, alive if has_dead else None, split_rows)
+                norms = self._norms(entry, p, wd, n) if p is not None else None
+                full = self._candidates(entry, n, Q[rest], wd, A[rest], kk, alive if has_dead else None, split_rows,
+                                        norms)
                 for j, c in zip(rest, full, strict=True):
                     candidates[j] = c
         union = np.unique(np.concatenate(candidates)) if B > 1 else candidates[0]
@@ -910,6 +926,33 @@ class NeighborIndex:
         return out_rows, out_d
 
     # ---- the projection filter of a reused weight vector
+    @staticmethod
+    def _worth_filtering(p: Projection) -> bool:
+        """Try the projection filter for this request? Not when most of the weight vector's recent queries fell
+        back to the full pass (structureless data: the filter's pass would only add to it), except every
+        PROJ_RETRY_EVERY-th request, which measures it again."""
+        p.asked += 1
+        return p.fallback_rate <= PROJ_SKIP_RATE or p.asked % PROJ_RETRY_EVERY == 0
+
+    def _norms(self, entry: Attached, p: Projection, wd: np.ndarray, n: int) -> np.ndarray:
+        """(1 - kappa) B(x) of rows [0, n) for the projection's weight vector, float32 (n,), as :meth:`_scan`
+        computes them; kept beside the projection (rows are append-only, so only new rows are computed)."""
+        have = p.norms
+        if have.shape[0] >= n:
+            return have[:n]
+        w32 = (wd * (1 - kappa(entry.matrix.D))).astype(np.float32)
+        X32 = entry.matrix.X32
+        out = np.empty(n, dtype=np.float32)
+        out[:have.shape[0]] = have
+        squares = np.empty((FUSED_BLOCK_ROWS, X32.shape[1]), dtype=np.float32)
+        for s0 in range(have.shape[0], n, FUSED_BLOCK_ROWS):
+            e = min(n, s0 + FUSED_BLOCK_ROWS)
+            np.matmul(np.square(X32[s0:e], out=squares[:e - s0]), w32, out=out[s0:e])
+        with entry.lock:
+            if p.norms.shape[0] < n:
+                p.norms = out
+        return out
+
     def _projection(self, entry: Attached, wd: np.ndarray, n: int) -> Projection:
         """The shared projection file of (this index file, wd), built or extended to cover rows [0, n)."""
         wkey = wd.tobytes()
@@ -974,6 +1017,7 @@ class NeighborIndex:
            g; tau0 = the kk-th smallest of their float32 upper bounds a + E (any kk live rows' upper bounds bound
            the kk-th distance d_kk from above);
         2. one pass: rows with g <= thr(tau0), i.e. every row with d <= tau0;
+           A query whose sample has more than n / 8 of its rows within thr(tau0) stops here (the full pass answers);
         3. tau1 = min(tau0, kk-th smallest upper bound of the 4 kk hits of smallest g); hits with g <= thr(tau1);
         4. their float32 bounds: tau2 = min(tau1, kk-th smallest upper bound), keep rows with a - E <= tau2.
         Every row with d <= d_kk (the top kk and every row tied with the kk-th) survives all four steps.
@@ -997,6 +1041,8 @@ class NeighborIndex:
             else:
                 np.matmul(operand.T, PT, out=G)
         tau0 = np.full(B, np.inf)
+        limit = max(PROJ_MIN_LIMIT, n // 8)
+        hopeless = np.zeros(B, dtype=bool)
         c = max(6 * kk, PROJ_PROBE * srows.size // n)
         if srows.size >= c:
             Ps = PT[:, srows] if G is None else None  # (m + 1, s)
@@ -1011,10 +1057,13 @@ class NeighborIndex:
                 probe = srows[gs <= t]
                 _, up = self._bounds32(X32[probe], qw32[j], wd, A[j])
                 tau0[j] = np.partition(up, kk - 1)[kk - 1]
+                # the sample's share of rows within thr(tau0) predicts the pass's hits: too many, stop here
+                share = np.count_nonzero(gs <= _projected_threshold(s, tau0[j], delta[j], E[j], qn[j])) / gs.size
+                hopeless[j] = share * n > limit
         thr = _projected_threshold(s, tau0, delta, E, qn)[:, None]
-        limit = max(4096, n // 8)
+        thr[hopeless] = -np.inf
         block = max(4096, PROJ_BLOCK_ELEMENTS // B)
-        counts = np.zeros(B, dtype=np.int64)
+        counts = np.where(hopeless, limit + 1, 0)
         found_r, found_c, found_g = [], [], []
         if G is not None:
             block = n
@@ -1081,12 +1130,15 @@ class NeighborIndex:
         return low, _upper(low, A, Blow, kap)
 
     def _candidates(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, A: np.ndarray, kk: int,
-                    alive: np.ndarray | None, split_rows: bool = False) -> list[np.ndarray]:
+                    alive: np.ndarray | None, split_rows: bool = False, norms: np.ndarray | None = None
+                    ) -> list[np.ndarray]:
         """Rows whose lower bound a - E is within the k-th upper bound (steps 1-2 of the module docstring): one
         pass over the float32 matrix, the weighted norms B(x) computed block by block in the same pass (a block
         is still in cache for its product), so a new weight vector costs no second pass and no stored norms.
         ``split_rows``: the pass over at least ROW_SPLIT_MIN_ROWS rows is divided into ``batch_threads``
-        contiguous row ranges scanned at once (only from a request's own thread, never from a batch part)."""
+        contiguous row ranges scanned at once (only from a request's own thread, never from a batch part).
+        ``norms``: the rows' (1 - kappa) B(x) already known (:meth:`_norms`): the pass is then one GEMV (GEMM) per
+        block and nothing else over the matrix."""
         m = entry.matrix
         kap = kappa(m.D)
         B = Q.shape[0]
@@ -1099,22 +1151,26 @@ class NeighborIndex:
         srows = np.arange(0, n, stride)
         if alive is not None:
             srows = srows[alive[srows] == 1]
-        Xs = X32[srows]
+        # a strided view (BLAS reads it with a leading dimension; no 4 MB gather) unless dead rows are left out
+        Xs = X32[0:n:stride] if alive is None else X32[srows]
         G = (Xs @ Qw.T).astype(np.float64)  # (s, B)
-        up = (np.square(Xs) @ w32)[:, None].astype(np.float64) * up_scale + A[None, :] * (1 + kap) - 2.0 * G
+        Bs = np.square(Xs) @ w32 if norms is None else norms[srows]
+        up = Bs[:, None].astype(np.float64) * up_scale + A[None, :] * (1 + kap) - 2.0 * G
         if srows.shape[0] >= kk:
             tau0 = np.partition(up, kk - 1, axis=0)[kk - 1]
         else:
             tau0 = np.full(B, np.inf)
         # 2. one pass: rows with a - E <= tau0 (in float32: threshold rounded up, kappa covers the rest)
         thr = np.nextafter((tau0 - A * (1 - kap)).astype(np.float32), np.float32(np.inf))
-        block = min(FUSED_BLOCK_ROWS, max(1024, PROJ_BLOCK_ELEMENTS // max(B, 1)))  # lows: <= 4 MB
+        # lows: <= 4 MB; with known norms no block is read twice, so larger blocks (fewer NumPy calls per row)
+        block = min(FUSED_BLOCK_ROWS if norms is None else NORMS_BLOCK_ROWS,
+                    max(1024, PROJ_BLOCK_ELEMENTS // max(B, 1)))
         parts = self.batch_threads if split_rows and n >= ROW_SPLIT_MIN_ROWS else 1
         edges = [n * i // parts // block * block for i in range(parts)] + [n]  # whole blocks per part
-        scans = [self._executor().submit(self._pooled, self._scan, X32, a, b, block, w32, Qw, thr, alive)
+        scans = [self._executor().submit(self._pooled, self._scan, X32, a, b, block, w32, Qw, thr, alive, norms)
                  for a, b in zip(edges[1:-1], edges[2:], strict=True)]
         try:
-            found = [self._scan(X32, 0, edges[1], block, w32, Qw, thr, alive)]
+            found = [self._scan(X32, 0, edges[1], block, w32, Qw, thr, alive, norms)]
         finally:
             wait(scans)
         found += [f.result() for f in scans]  # in row order: each query's rows stay ascending
@@ -1134,23 +1190,37 @@ class NeighborIndex:
         return out
 
     def _scan(self, X32: np.ndarray, start: int, stop: int, block: int, w32: np.ndarray, Qw: np.ndarray,
-              thr: np.ndarray, alive: np.ndarray | None) -> tuple[np.ndarray, ...]:
+              thr: np.ndarray, alive: np.ndarray | None, norms: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
         """Step 2 of :meth:`_candidates` over rows [start, stop): (rows, query indices, float32 a - E - A (1 -
         kappa), float32 (1 - kappa) B(x)) of every (row, query) with a - E <= tau0, by row then query."""
-        squares = self._scratch("squares", (block, X32.shape[1]))
+        if norms is None:
+            squares = self._scratch("squares", (block, X32.shape[1]))
         lows = self._scratch("lows", (block, Qw.shape[0]))
+        Qm2 = Qw.T * np.float32(-2.0)  # exact (a power of two): fl(x . -2q) = -2 fl(x . q)
+        if Qm2.shape[1] == 1:
+            Qm2 = Qm2[:, 0]  # a GEMV proper for one query
+            mask = np.empty(block, dtype=bool)
         found_r, found_c, found_low, found_b = [], [], [], []
         for s in range(start, stop, block):
             e = min(stop, s + block)
             Xb = X32[s:e]
-            Bb = np.square(Xb, out=squares[:e - s]) @ w32  # (bm,)
-            low = np.matmul(Xb, Qw.T, out=lows[:e - s])  # (bm, B)
-            low *= np.float32(-2.0)
-            low += Bb[:, None]
-            if alive is not None:
-                low[alive[s:e] == 0] = np.nan  # never <= any threshold, even an infinite one
-            r, c = np.nonzero(low <= thr[None, :])
-            found_r.append(r + s), found_c.append(c), found_low.append(low[r, c]), found_b.append(Bb[r])
+            Bb = np.square(Xb, out=squares[:e - s]) @ w32 if norms is None else norms[s:e]  # (bm,)
+            low = lows[:e - s]
+            if Qm2.ndim == 1:  # one query: 1-D operations throughout (2-D ones over (bm, 1) cost per element)
+                low1 = np.matmul(Xb, Qm2, out=low[:, 0])
+                np.add(low1, Bb, out=low1)
+                if alive is not None:
+                    low1[alive[s:e] == 0] = np.nan  # never <= any threshold, even an infinite one
+                r = np.flatnonzero(np.less_equal(low1, thr[0], out=mask[:e - s]))
+                c = np.zeros(r.shape[0], dtype=np.int64)
+            else:
+                np.matmul(Xb, Qm2, out=low)  # (bm, B)
+                low += Bb[:, None]
+                if alive is not None:
+                    low[alive[s:e] == 0] = np.nan
+                r, c = np.nonzero(low <= thr[None, :])
+            if r.size:
+                found_r.append(r + s), found_c.append(c), found_low.append(low[r, c]), found_b.append(Bb[r])
         if not found_r:
             return (np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.float32), np.empty(0, np.float32))
         return tuple(np.concatenate(x) for x in (found_r, found_c, found_low, found_b))

@@ -231,3 +231,50 @@ def test_projection_margin_holds_row_by_row_on_adversarial_norms(tmp_path):
             assert np.all(g[j] <= np.nextafter(thr.astype(np.float32), np.float32(np.inf)))
         p.close()
     m.close()
+
+
+def test_a_weight_vector_that_keeps_falling_back_skips_the_filter_and_stays_exact(pg_settings, tmp_path,
+                                                                                   monkeypatch):
+    """Structureless rows (i.i.d. Gaussian in 64 dimensions): after a few
+    queries fall back, the weight vector goes straight to the full pass with its stored norms (every 16th
+    request tries the filter again); answers stay exact across appended and deleted rows, in batches and split
+    row ranges too."""
+    monkeypatch.setattr(nn, "ROW_SPLIT_MIN_ROWS", 1000)
+    monkeypatch.setattr(nn, "NORMS_BLOCK_ROWS", 512)
+    monkeypatch.setattr(nn, "PROJ_MIN_LIMIT", 0)  # give up beyond n / 8 rows, as at 1M
+    dataset = new_dataset(pg_settings)
+    rng = np.random.default_rng(27)
+    D = 64
+
+    def rows(n):
+        return rng.standard_normal((n, D))
+
+    X = rows(6000)
+    X[3000:3030] = X[2999]  # ties across the split edge, ranked by position
+    ids = add_shapes(pg_settings, dataset, X)
+    live = np.ones(len(ids), bool)
+    index = projected_index(tmp_path, batch_threads=2)
+    for name, wd in weight_kinds(rng, D).items():
+        if name == "explicit":
+            continue
+        for step in range(40):
+            if step in (20, 30):  # new rows (their norms are computed on the next full pass), then deletions
+                new = rows(100)
+                ids += add_shapes(pg_settings, dataset, new, prefix=f"{name}{step}-")
+                X = np.vstack([X, new])
+                live = np.append(live, np.ones(len(new), bool))
+                gone = list(rng.choice(np.flatnonzero(live), 50, replace=False))
+                gone += [3005] if live[3005] and 3005 not in gone else []
+                delete_shapes(pg_settings, [ids[g] for g in gone])
+                live[gone] = False
+            qrow = 2999 if step % 10 == 0 else int(rng.integers(len(X)))
+            (ans,) = search(index, pg_settings, dataset, X, X[qrow][None], wd, 10)
+            ref, d = reference(X, live, X[qrow], wd, 10)
+            assert ans.mesh_ids == [ids[r] for r in ref], (name, step)
+            np.testing.assert_allclose(ans.distances, d, rtol=1e-12, atol=1e-15)
+        Q = X[rng.integers(len(X), size=40)] + 0.01
+        for j, ans in enumerate(search(index, pg_settings, dataset, X, Q, wd, 10)):
+            ref, _ = reference(X, live, Q[j], wd, 10)
+            assert ans.mesh_ids == [ids[r] for r in ref], (name, j)
+    assert index.projected <= 10 and 2 * 30 <= index.filter_skipped < 2 * 41, (index.projected, index.filter_skipped)
+    index.close()
