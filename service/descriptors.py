@@ -10,30 +10,27 @@ Defaults follow the paper to the letter (see ``/work/shared/paper``):
   by 2 sigma at each end.
 - Global descriptor: [vertex mean over scales 0..T-1, vertex max over scales 0..T-1] / L2 norm, shape (2T,):
   scale i owns dimensions i and T + i.
-- SI-HKS (Bronstein and Kokkinos, CVPR 2010): the HKS sampled at t = alpha^tau / lambda_1, alpha = 2, tau on
-  the grid ``SIHKS_TAU_MIN + j / 16`` up to ``SIHKS_TAU_MAX`` (-24 to 16: 641 samples, lambda_1 t from 6e-8 to
-  65536), log, forward difference in tau, magnitude of the DFT along tau, the T lowest frequencies kept (default
-  ``SIHKS_T`` = 16) as the scales; pooled and unit-normalised like HKS, shape (2T,). Scaling a shape by beta
-  divides its eigenvalues by beta^2 (a shift of tau by 2 log_alpha beta) and its phi^2 by beta^2 (a constant in
-  log): the difference removes the constant, the DFT magnitude the shift. Named deviation (``anchor="lambda1"``,
-  the default): the grid starts at a fixed multiple of 1 / lambda_1, like this module's HKS times start from the
-  spectrum, so the whole signal stays inside the window for meshes in any unit (a shape scaled by 10^-6 or 10^6
-  gives the same descriptor, as every stored descriptor must); the DFT magnitude still absorbs local changes of
-  scale that move only part of the signal. ``anchor="absolute"`` is the paper's fixed grid t = alpha^tau, valid
-  while the signal fits in it: lambda_1 > 745 / 2^16 ~ 0.011 (mesh area below ~10^3 square units); scaling by 0.5
-  or 2 then changes the descriptor by < 1e-3 (tests/test_families.py). At large t the log-HKS falls like
-  log phi_1^2 - lambda_1 t: its difference follows the shape-wide ramp -lambda_1 t (alpha^(1/16) - 1) until the
-  log, taken relative to its value at the first sample (a per-vertex constant, which the difference removes),
-  reaches ``SIHKS_LOG_FLOOR`` = -700 (just above float64 exp underflow at ~ -745), where the signal ends inside
-  the grid (lambda_1 t ~ 700); the floor is explicit so that it sits at the same place for a shape in any unit.
-  Named option
-  ``decay="lambda1"``: the HKS times exp(lambda_1 t) before the log, which tends to the constant log phi_1^2 at
-  large t without relying on underflow; as scale invariant, but it retrieves far worse once pooled (the vertex
-  maximum is then dominated by vertices near the nodal set of phi_1, where log phi_1^2 is very negative;
-  bench/README.md item 8).
+- SI-HKS (Bronstein and Kokkinos, CVPR 2010): the heat kernel diagonal WITH its constant mode, h(x, t) =
+  phi_0(x)^2 + sum_k exp(-lambda_k t) phi_k(x)^2 (phi_0^2 = 1 / area of x's component, :func:`zero_mode`), sampled
+  at t = alpha^tau / lambda_1, alpha = 2, tau on the grid ``SIHKS_TAU_MIN + j / 16`` up to ``SIHKS_TAU_MAX``
+  (-24 to 16: 641 samples, lambda_1 t from 6e-8 to 65536), log, forward difference in tau, magnitude of the DFT
+  along tau, the T lowest frequencies kept (default ``SIHKS_T`` = 16) as the scales; pooled and unit-normalised
+  like HKS, shape (2T,). Scaling a shape by beta divides its eigenvalues by beta^2 (a shift of tau by
+  2 log_alpha beta) and every phi^2 by beta^2 (a constant in log): the difference removes the constant, the DFT
+  magnitude the shift. The log-heat tends to log phi_0^2 at large t, so the signal ends inside the grid by
+  itself (lambda_1 t ~ 45) and frequency 0 is log(phi_0^2 / h(x, 0)), a finite per-vertex quantity. Named
+  deviation (``anchor="lambda1"``, the default): the grid starts at a fixed multiple of 1 / lambda_1, like this
+  module's HKS times start from the spectrum, so the whole signal stays inside the window for meshes in any unit
+  (a shape scaled by 10^-6 or 10^6 gives the same descriptor, as every stored descriptor must); the DFT magnitude
+  still absorbs local changes of scale that move only part of the signal. ``anchor="absolute"`` is the paper's
+  fixed grid t = alpha^tau, valid while the signal fits in it (lambda_1 > ~45 / 2^16). The numerics (a direct
+  reference and the fast path of :func:`family_sets`, equal to ~1e-12) are in :mod:`service.sihks`.
 - ShapeDNA (Reuter et al. 2006): the K positive eigenvalues times the surface area (sum of the lumped mass),
-  each divided by its 1-based index (LaPy's ``normalize_ev`` + ``reweight_ev``), shape (K,), not normalised;
+  lambda_k divided by k + 1, k = 1..K: LaPy's ``normalize_ev`` + ``reweight_ev`` on LaPy's eigenvalue sequence,
+  which starts with the zero eigenvalue (weight 1), with that constant 0 left out; shape (K,), not normalised;
   global only. Its T scales (default ``SHAPEDNA_T`` = 20) are bands of consecutive eigenvalues.
+- ``laplacian`` (``DescriptorParams.laplacian``): the Laplacian of the spectrum, "cotan" (the paper's, no key
+  suffix) or "robust" (keys end in ``/L=robust``).
 
 Every family's dimension-to-scale map is :func:`scale_map`.
 
@@ -47,7 +44,6 @@ Spectrum objects are duck-typed: anything with ``eigenvalues`` (K,) ascending po
 
 from __future__ import annotations
 
-import functools
 import math
 import re
 from collections.abc import Iterable, Sequence
@@ -55,7 +51,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.linalg.blas import dgemm
+
+from service.laplacian import LAPLACIANS
+from service.sihks import SihksAccumulator, sihks_direct, tau_grid
 
 KINDS = ("HKS", "WKS")  # the paper's families: the sensitivity grid and HKS+WKS are computed for these
 FAMILIES = ("HKS", "WKS", "SIHKS", "ShapeDNA")  # every built-in family (stored by the workers)
@@ -64,11 +62,8 @@ _FAMILY_BY_UPPER = {f.upper(): f for f in FAMILIES}
 SIHKS_ALPHA = 2.0
 SIHKS_TAU_STEP = 1.0 / 16.0
 SIHKS_TAU_MIN, SIHKS_TAU_MAX = -24.0, 16.0
-SIHKS_DECAY_RULES = ("none", "lambda1")  # "none": the paper's log-HKS; "lambda1": times exp(lambda_1 t)
-SIHKS_DECAY = "none"
 SIHKS_ANCHORS = ("lambda1", "absolute")  # "lambda1": t = alpha^tau / lambda_1; "absolute": the paper's t = alpha^tau
 SIHKS_ANCHOR = "lambda1"
-SIHKS_LOG_FLOOR = -700.0  # log h - log h(first sample) is floored here (float64 exp underflows near -745)
 SIHKS_T = 16  # frequencies kept (scales) of the stored SI-HKS
 SHAPEDNA_T = 20  # eigenvalue bands (scales) of the stored ShapeDNA
 
@@ -85,8 +80,10 @@ WKS_SIGMA_RULES = ("paper", "pyfm")
 # The paper's sensitivity study (Table 1): every (K, T) pair, computed from one spectrum at K = 150.
 SENSITIVITY_GRID: list[tuple[int, int]] = [(K, T) for K in (50, 100, 150) for T in (16, 32, 64)]
 
-_KEY_RE = re.compile(r"^(HKS|WKS)/K(\d+)/T(\d+)/(c|sigma)=([A-Za-z0-9_]+)$")
-_PLAIN_KEY_RE = re.compile(r"^(SIHKS|ShapeDNA)/K(\d+)/T(\d+)$")
+# the cotangent Laplacian (the paper's) has no suffix, so every key stored before the robust one existed is unchanged
+_LAPLACIAN_SUFFIX = "/L="
+_KEY_RE = re.compile(r"^(HKS|WKS)/K(\d+)/T(\d+)/(c|sigma)=([A-Za-z0-9_]+)(?:/L=(robust))?$")
+_PLAIN_KEY_RE = re.compile(r"^(SIHKS|ShapeDNA)/K(\d+)/T(\d+)(?:/L=(robust))?$")
 
 
 def _check_int(name: str, value: Any, minimum: int) -> int:
@@ -105,7 +102,8 @@ class DescriptorParams:
     ``kind`` is one of :data:`FAMILIES` (case-insensitive). For SIHKS, T is the number of DFT frequencies kept;
     for ShapeDNA the number of eigenvalue bands (T <= K). The option that does not apply to ``kind`` is reset
     to its default (a WKS does not depend on ``hks_c``; SIHKS and ShapeDNA on neither), so equal descriptors
-    compare and hash equal and :attr:`key` round-trips through :meth:`from_key`.
+    compare and hash equal and :attr:`key` round-trips through :meth:`from_key`. ``laplacian``: the Laplacian
+    of the spectrum the descriptor comes from (:data:`service.laplacian.LAPLACIANS`).
     """
 
     kind: str
@@ -113,6 +111,7 @@ class DescriptorParams:
     T: int = 32
     hks_c: str = "4pi2"
     wks_sigma: str = "paper"
+    laplacian: str = "cotan"
 
     def __post_init__(self) -> None:
         kind = _FAMILY_BY_UPPER.get(self.kind.upper()) if isinstance(self.kind, str) else None
@@ -125,6 +124,8 @@ class DescriptorParams:
             raise ValueError(f"hks_c must be one of {', '.join(HKS_CONSTANTS)}, got {self.hks_c!r}")
         if self.wks_sigma not in WKS_SIGMA_RULES:
             raise ValueError(f"wks_sigma must be one of {', '.join(WKS_SIGMA_RULES)}, got {self.wks_sigma!r}")
+        if self.laplacian not in LAPLACIANS:
+            raise ValueError(f"laplacian must be one of {', '.join(LAPLACIANS)}, got {self.laplacian!r}")
         if kind == "ShapeDNA" and T > K:
             raise ValueError(f"ShapeDNA has K = {K} eigenvalues: at most {K} bands (T), got T = {T}")
         if kind == "SIHKS" and T > _sihks_n_freq():
@@ -140,11 +141,12 @@ class DescriptorParams:
     @property
     def key(self) -> str:
         """Stable string: ``HKS/K100/T32/c=4pi2``, ``WKS/K100/T32/sigma=paper``, ``SIHKS/K100/T16``,
-        ``ShapeDNA/K100/T20``."""
+        ``ShapeDNA/K100/T20``; ``/L=robust`` appended for the robust Laplacian (nothing for the cotangent)."""
+        suffix = "" if self.laplacian == "cotan" else f"{_LAPLACIAN_SUFFIX}{self.laplacian}"
         if self.kind in ("SIHKS", "ShapeDNA"):
-            return f"{self.kind}/K{self.K}/T{self.T}"
+            return f"{self.kind}/K{self.K}/T{self.T}{suffix}"
         option = f"c={self.hks_c}" if self.kind == "HKS" else f"sigma={self.wks_sigma}"
-        return f"{self.kind}/K{self.K}/T{self.T}/{option}"
+        return f"{self.kind}/K{self.K}/T{self.T}/{option}{suffix}"
 
     @property
     def n_dims(self) -> int:
@@ -156,19 +158,19 @@ class DescriptorParams:
         """Inverse of :attr:`key`; ValueError for anything else."""
         plain = _PLAIN_KEY_RE.match(key) if isinstance(key, str) else None
         if plain is not None:
-            kind, K, T = plain.groups()
-            return cls(kind, int(K), int(T))
+            kind, K, T, laplacian = plain.groups()
+            return cls(kind, int(K), int(T), laplacian=laplacian or "cotan")
         match = _KEY_RE.match(key) if isinstance(key, str) else None
         if match is None:
             raise ValueError(
                 f"not a descriptor key: {key!r} (expected e.g. 'HKS/K100/T32/c=4pi2', 'WKS/K100/T32/sigma=paper', "
-                "'SIHKS/K100/T16' or 'ShapeDNA/K100/T20')"
+                "'SIHKS/K100/T16' or 'ShapeDNA/K100/T20', optionally followed by '/L=robust')"
             )
-        kind, K, T, option, value = match.groups()
+        kind, K, T, option, value, laplacian = match.groups()
         if (kind == "HKS") != (option == "c"):
             raise ValueError(f"descriptor key {key!r}: HKS takes 'c=', WKS takes 'sigma='")
         extra = {"hks_c": value} if kind == "HKS" else {"wks_sigma": value}
-        return cls(kind, int(K), int(T), **extra)
+        return cls(kind, int(K), int(T), laplacian=laplacian or "cotan", **extra)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -277,10 +279,7 @@ def wks(evals: Any, evecs: Any, T: int, sigma_rule: str = "paper") -> np.ndarray
 def sihks_taus(tau_min: float = SIHKS_TAU_MIN, tau_max: float = SIHKS_TAU_MAX,
                step: float = SIHKS_TAU_STEP) -> np.ndarray:
     """The SI-HKS grid of log-times tau (L,): ``tau_min + j * step`` up to ``tau_max`` (641 samples by default)."""
-    n = int(round((tau_max - tau_min) / step)) + 1
-    if n < 3:
-        raise ValueError("the SI-HKS tau grid needs at least 3 samples")
-    return tau_min + step * np.arange(n)
+    return tau_grid(tau_min, tau_max, step)
 
 
 def _sihks_n_freq() -> int:
@@ -288,92 +287,50 @@ def _sihks_n_freq() -> int:
     return (sihks_taus().size - 1) // 2 + 1
 
 
-def sihks(evals: Any, evecs: Any, T: int = SIHKS_T, *, alpha: float = SIHKS_ALPHA,
+def sihks(evals: Any, evecs: Any, T: int = SIHKS_T, *, zero_mode: Any, alpha: float = SIHKS_ALPHA,
           tau_min: float = SIHKS_TAU_MIN, tau_max: float = SIHKS_TAU_MAX, step: float = SIHKS_TAU_STEP,
-          decay: str = SIHKS_DECAY, anchor: str = SIHKS_ANCHOR) -> np.ndarray:
-    """Scale-invariant HKS (n, T): |DFT_tau(d/dtau log HKS(x, alpha^tau))| at the T lowest frequencies.
+          anchor: str = SIHKS_ANCHOR) -> np.ndarray:
+    """Scale-invariant HKS (n, T): |DFT_tau(d/dtau log h(x, alpha^tau))| at the T lowest frequencies, computed
+    directly at every sample (the reference of :func:`family_sets`' fast path; :mod:`service.sihks`).
 
-    ``evals`` (K,) positive ascending, ``evecs`` (n, K) M-orthonormal. The grid and the ``decay`` option are in
-    the module docstring. h (n, L) = phi^2 @ exp(-lambda t) (``decay="lambda1"``: exp(-(lambda - lambda_1) t),
-    floored at the smallest normal float64 where it underflows); the forward difference of log h (n, L - 1) goes through
-    the DFT along tau (numpy.fft's convention, only the T kept frequencies formed) and the magnitudes of frequencies
-    0..T-1 are kept (frequency 0 = log h(end) - log h(start)). Dimensionless.
+    ``evals`` (K,) positive ascending, ``evecs`` (n, K) M-orthonormal, ``zero_mode`` phi_0(x)^2 (n,) or a scalar:
+    the constant mode's term of the heat kernel, 1 / area of the vertex's component (:func:`zero_mode`). h (n, L)
+    = phi_0^2 + phi^2 @ exp(-lambda t); the forward difference of log h goes through the DFT along tau (numpy.fft's
+    convention, only the T kept frequencies formed). Dimensionless.
     """
     lam, phi = _check_pairs(evals, evecs)
     T = _check_T(T)
-    if decay not in SIHKS_DECAY_RULES:
-        raise ValueError(f"decay must be one of {', '.join(SIHKS_DECAY_RULES)}, got {decay!r}")
     if anchor not in SIHKS_ANCHORS:
         raise ValueError(f"anchor must be one of {', '.join(SIHKS_ANCHORS)}, got {anchor!r}")
     if not (alpha > 1.0 and math.isfinite(alpha)):
         raise ValueError(f"alpha must be a finite number > 1, got {alpha!r}")
+    zero = np.broadcast_to(np.asarray(zero_mode, dtype=np.float64), (phi.shape[0],))
+    if not np.all(np.isfinite(zero)) or np.any(zero <= 0):
+        raise ValueError("the constant mode's phi_0^2 must be finite and positive (1 / component area)")
     t = alpha ** sihks_taus(tau_min, tau_max, step) / (lam[0] if anchor == "lambda1" else 1.0)
     n_freq = (t.size - 1) // 2 + 1
     if T > n_freq:
         raise ValueError(f"the tau grid has {t.size} samples: at most {n_freq} frequencies, got T = {T}")
-    phi2 = np.square(phi)
-    start = phi2.sum(axis=1)  # (n,) h at t -> 0: the per-vertex level the log is taken relative to
-    active = _sihks_unfloored(lam, t, decay)
-    heat = (phi2 / start[:, None]) @ _sihks_kernel(lam, t[:active], decay)
-    return _sihks_from_heat(heat, T, np.ones_like(start), t.size, out=heat)
+    return sihks_direct(lam, np.square(phi), np.ascontiguousarray(zero), t, T)
 
 
-def _sihks_kernel(lam: np.ndarray, t: np.ndarray, decay: str) -> np.ndarray:
-    """(K, L) exp(-(lambda_k - lambda_1) t_j) (``decay="lambda1"``) or exp(-lambda_k t_j) (``"none"``)."""
-    shifted = lam - lam[0] if decay == "lambda1" else lam
-    return np.exp(-np.outer(shifted, t))
+def zero_mode(spectrum: Any, components: Any = None) -> np.ndarray:
+    """(n,) phi_0(x)^2 = 1 / area of x's connected component: the constant mode's term of the heat kernel that
+    the spectrum's positive pairs leave out (one zero mode per component was dropped).
 
-
-@functools.lru_cache(maxsize=16)
-def _difference_dft(L: int, T: int) -> np.ndarray:
-    """(L, 2T) real matrix M with x @ M = [Re, Im] of DFT_N(diff(x))[:T], N = L - 1 (numpy.fft's convention).
-
-    The DFT of the forward difference is linear in x: only the T kept frequencies are formed (one product)
-    instead of a full FFT of every vertex's N samples.
-    """
-    N = L - 1
-    W = np.exp(-2j * np.pi * np.outer(np.arange(N), np.arange(T)) / N)  # (N, T)
-    M = np.zeros((L, T), dtype=np.complex128)
-    M[1:] += W  # sum_n x_{n+1} W_n
-    M[:-1] -= W  # - sum_n x_n W_n
-    out = np.concatenate([M.real, M.imag], axis=1)
-    out.setflags(write=False)
-    return out
-
-
-def _sihks_unfloored(lam: np.ndarray, t: np.ndarray, decay: str) -> int:
-    """How many leading samples of the ascending times ``t`` (L,) can have a log-HKS above the floor.
-
-    With ``decay="none"`` every kernel entry exp(-lambda_k t) is <= exp(-lambda_1 t), so log(h / h(t -> 0)) <=
-    -lambda_1 t: once lambda_1 t exceeds -SIHKS_LOG_FLOOR + 1 (a margin far above rounding) the signal is exactly
-    the floor, and those samples need neither the product nor the log (105 of the 641 default samples when the
-    grid is anchored at lambda_1). ``decay="lambda1"`` has no such bound: every sample is computed.
-    """
-    if decay != "none":
-        return int(t.size)
-    return max(1, int(np.searchsorted(lam[0] * t, 1.0 - SIHKS_LOG_FLOOR, side="right")))
-
-
-def _sihks_from_heat(h: np.ndarray, T: int, start: np.ndarray, n_samples: int | None = None, *,
-                     out: np.ndarray | None = None) -> np.ndarray:
-    """(n, T) |DFT(diff(log h))| at frequencies 0..T-1 from the heat signal h, whose value at t -> 0 is
-    ``start`` (n,): log(h / start) is floored at ``SIHKS_LOG_FLOOR`` (the end of the signal; see the module).
-
-    ``h`` (n, A) holds the first A of the grid's ``n_samples`` (default A) samples; the others are at the floor
-    (:func:`_sihks_unfloored`) and enter the DFT as one constant row sum. ``out`` (n, A): a buffer for log h
-    (``h`` itself when the caller no longer needs it).
-    """
-    n_samples = h.shape[1] if n_samples is None else n_samples
-    dft = _difference_dft(n_samples, T)
-    active = h.shape[1]
-    with np.errstate(divide="ignore"):  # h underflowing to 0 takes the floor
-        log_h = np.log(h, out=out)
-    log_h -= np.log(start)[:, None]
-    np.maximum(log_h, SIHKS_LOG_FLOOR, out=log_h)
-    parts = log_h @ dft[:active]
-    if active < n_samples:
-        parts += SIHKS_LOG_FLOOR * dft[active:].sum(axis=0)
-    return np.hypot(parts[:, :T], parts[:, T:])
+    ``components`` (n,) int labels (``Mesh.component_labels``). Without them the whole surface counts as one
+    component: exact for a connected mesh; for a stored spectrum of several components without its mesh's labels
+    every vertex gets 1 / total area (the heat then tends to a slightly wrong constant on each component)."""
+    mass = np.asarray(spectrum.mass, dtype=np.float64)
+    if components is None:
+        return np.full(mass.shape, 1.0 / surface_area(spectrum))
+    labels = np.asarray(components, dtype=np.int64)
+    if labels.shape != mass.shape:
+        raise ValueError(f"component labels must have shape {mass.shape}, got {labels.shape}")
+    areas = np.bincount(labels, weights=mass)
+    if np.any(areas[labels] <= 0):
+        raise ValueError("a component has no area: its constant mode is undefined")
+    return 1.0 / areas[labels]
 
 
 def surface_area(spectrum: Any) -> float:
@@ -386,12 +343,14 @@ def surface_area(spectrum: Any) -> float:
 
 
 def shapedna(evals: Any, area: float) -> np.ndarray:
-    """ShapeDNA (K,): lambda_k * area / k for the K positive eigenvalues, k = 1..K (LaPy's ``normalize_ev``
-    with method "geometry" on a surface, then ``reweight_ev``). Dimensionless (eigenvalues are 1 / area)."""
+    """ShapeDNA (K,): lambda_k * area / (k + 1) for the K positive eigenvalues, k = 1..K. This is LaPy's
+    ``reweight_ev(normalize_ev(mesh, evals, method="geometry"))`` on LaPy's own eigenvalue sequence, whose
+    first entry is the zero eigenvalue (index 0, weight 1), with that constant 0 left out: entry k of LaPy's
+    output divides lambda_k by k + 1. Dimensionless (eigenvalues are 1 / area)."""
     lam = _check_evals(evals)
     if not (math.isfinite(area) and area > 0):
         raise ValueError(f"the surface area must be positive, got {area!r}")
-    return lam * float(area) / np.arange(1, lam.size + 1)
+    return lam * float(area) / np.arange(2, lam.size + 2)
 
 
 def _leading_pairs(spectrum: Any, K: int) -> tuple[np.ndarray, np.ndarray]:
@@ -409,16 +368,16 @@ def _filters(lam: np.ndarray, params: DescriptorParams) -> np.ndarray:
     return wks_filters(lam, params.T, params.wks_sigma)
 
 
-def per_vertex(spectrum: Any, params: DescriptorParams) -> np.ndarray:
+def per_vertex(spectrum: Any, params: DescriptorParams, *, components: Any = None) -> np.ndarray:
     """Per-vertex descriptor (n, T) of ``params.kind`` from the first ``params.K`` eigenpairs of ``spectrum``.
 
-    ShapeDNA is a global descriptor only (ValueError).
+    ShapeDNA is a global descriptor only (ValueError). ``components``: SI-HKS's, see :func:`zero_mode`.
     """
     if params.kind == "ShapeDNA":
         raise ValueError("ShapeDNA is global only: it has no per-vertex descriptor")
     lam, phi = _leading_pairs(spectrum, params.K)
     if params.kind == "SIHKS":
-        return sihks(lam, phi, params.T)
+        return sihks(lam, phi, params.T, zero_mode=zero_mode(spectrum, components))
     return np.square(phi) @ _filters(lam, params)
 
 
@@ -446,14 +405,15 @@ def _pooled(mean: np.ndarray, peak: np.ndarray) -> np.ndarray:
     return g / norm
 
 
-def global_descriptor(spectrum: Any, params: DescriptorParams) -> np.ndarray:
-    """Global descriptor of one shape: unit (2T,) for HKS/WKS/SIHKS, (K,) ShapeDNA (from eigenvalues + mass)."""
+def global_descriptor(spectrum: Any, params: DescriptorParams, *, components: Any = None) -> np.ndarray:
+    """Global descriptor of one shape: unit (2T,) for HKS/WKS/SIHKS, (K,) ShapeDNA (from eigenvalues + mass).
+    ``components``: SI-HKS's, see :func:`zero_mode`."""
     if params.kind == "ShapeDNA":
         lam = np.asarray(spectrum.eigenvalues, dtype=np.float64)
         if lam.ndim != 1 or params.K > lam.size:
             raise ValueError(f"the spectrum has {lam.size} eigenpairs, fewer than the K = {params.K} requested")
         return shapedna(lam[:params.K], surface_area(spectrum))
-    return pool(per_vertex(spectrum, params))
+    return pool(per_vertex(spectrum, params, components=components))
 
 
 def _unit_rows(X: np.ndarray, name: str) -> np.ndarray:
@@ -483,12 +443,15 @@ def descriptor_sets(
     hks_c: str = "4pi2",
     grid: Sequence[tuple[int, int]] | Iterable[tuple[int, int]] = SENSITIVITY_GRID,
     wks_sigma: str = "paper",
+    laplacian: str | None = None,
 ) -> dict[DescriptorParams, np.ndarray]:
     """Global HKS and WKS descriptors (2T,) for every (K, T) of ``grid`` from ONE spectrum (truncated per K).
 
     One matrix product per kind and K: the filters of all T of that K are stacked side by side (K, sum T) and
     applied to ``phi**2`` at once. ``grid`` defaults to the paper's 3 x 3 sensitivity grid (18 descriptors).
+    ``laplacian``: the keys' (default: the spectrum's ``laplacian``, "cotan" when it has none).
     """
+    laplacian = getattr(spectrum, "laplacian", "cotan") if laplacian is None else laplacian
     by_K: dict[int, list[int]] = {}
     for K, T in grid:
         K = _check_int("K (number of eigenpairs)", K, 2)
@@ -505,7 +468,8 @@ def descriptor_sets(
     for K, Ts in by_K.items():
         lam = lam_max[:K]
         for kind in KINDS:
-            params = [DescriptorParams(kind, K, T, hks_c=hks_c, wks_sigma=wks_sigma) for T in Ts]
+            params = [DescriptorParams(kind, K, T, hks_c=hks_c, wks_sigma=wks_sigma, laplacian=laplacian)
+                      for T in Ts]
             filters = np.concatenate([_filters(lam, p) for p in params], axis=1)  # (K, sum T)
             responses = phi2[:, :K] @ filters  # (n, sum T)
             # one reduction over the vertices for every T of this K, then pooled per T (= pool of each slice)
@@ -533,36 +497,28 @@ def scale_map(params: DescriptorParams) -> np.ndarray:
     return np.arange(2 * params.T, dtype=np.int64) % params.T
 
 
-def family_sets(spectrum: Any, Ks: Iterable[int], *, sihks_T: int = SIHKS_T,
-                shapedna_T: int = SHAPEDNA_T) -> dict[DescriptorParams, np.ndarray]:
+def family_sets(spectrum: Any, Ks: Iterable[int], *, sihks_T: int = SIHKS_T, shapedna_T: int = SHAPEDNA_T,
+                components: Any = None, laplacian: str | None = None) -> dict[DescriptorParams, np.ndarray]:
     """The SIHKS (2 sihks_T,) and ShapeDNA (K,) global descriptors for every K of ``Ks`` from one spectrum.
 
     The SI-HKS kernel exp(-lambda_k t) does not depend on K (a truncation is a prefix of the same eigenvalues,
-    lambda_1 included),
-    so the heat signals of increasing K are running sums of one product: the cost is that of the largest K
-    alone. Same values as :func:`global_descriptor` per K.
+    lambda_1 included), so the signals of increasing K are running sums of one product: the cost is that of the
+    largest K alone, and the fast path of :mod:`service.sihks` (cumulant series at small t, nothing at large t)
+    computes the log at ~280 of the 641 samples. Same values as :func:`global_descriptor` per K (~1e-12).
+    ``components``: see :func:`zero_mode`. ``laplacian``: the keys' (default: the spectrum's).
     """
     Ks = sorted({_check_int("K (number of eigenpairs)", K, 2) for K in Ks})
     if not Ks:
         return {}
+    laplacian = getattr(spectrum, "laplacian", "cotan") if laplacian is None else laplacian
     lam_max, phi_max = _leading_pairs(spectrum, Ks[-1])
     area = surface_area(spectrum)
     t = SIHKS_ALPHA ** sihks_taus() / (lam_max[0] if SIHKS_ANCHOR == "lambda1" else 1.0)
-    active = _sihks_unfloored(lam_max, t, SIHKS_DECAY)
-    kernel = _sihks_kernel(lam_max, t[:active], SIHKS_DECAY)  # (K_max, A): the samples above the floor
     phi2 = np.square(phi_max, order="F")  # Fortran order: its column blocks go to BLAS without a copy
-    phi2 /= phi2.sum(axis=1, keepdims=True)  # rows sum to 1 at K_max: h stays far above float64 underflow
-    # heat (n, A) is accumulated in place by BLAS (C = A B + C on its transpose, which is Fortran-ordered)
-    heat = np.zeros((phi2.shape[0], active))
-    log_h = np.empty_like(heat)
-    start = np.zeros(phi2.shape[0])
+    accumulator = SihksAccumulator(lam_max, phi2, zero_mode(spectrum, components), t, _check_T(sihks_T))
     out: dict[DescriptorParams, np.ndarray] = {}
-    done = 0
     for K in Ks:
-        heat = dgemm(1.0, kernel[done:K].T, phi2[:, done:K], trans_b=1, beta=1.0, c=heat.T, overwrite_c=1).T
-        start += phi2[:, done:K].sum(axis=1)
-        done = K
-        sihks_K = _sihks_from_heat(heat, _check_T(sihks_T), start, t.size, out=log_h)
-        out[DescriptorParams("SIHKS", K, sihks_T)] = pool(sihks_K)
-        out[DescriptorParams("ShapeDNA", K, min(shapedna_T, K))] = shapedna(lam_max[:K], area)
+        accumulator.add(K)
+        out[DescriptorParams("SIHKS", K, sihks_T, laplacian=laplacian)] = pool(accumulator.value())
+        out[DescriptorParams("ShapeDNA", K, min(shapedna_T, K), laplacian=laplacian)] = shapedna(lam_max[:K], area)
     return out

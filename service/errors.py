@@ -78,6 +78,12 @@ class NotFoundError(_KindError, code="not_found", http_status=404):
     kind_code = "{kind}_not_found"
 
 
+class ForbiddenError(ScaleScopeError, code="forbidden", http_status=403):
+    """The caller may see the thing but not do this to it (a reader writing, a writer outside its datasets).
+
+    Someone else's private dataset is a :class:`NotFoundError` instead: a 403 would say that it exists."""
+
+
 class DuplicateNameError(_KindError, code="duplicate_name", http_status=409):
     """A name that must be unique (a dataset, an API key) is taken; ``code`` is ``duplicate_<kind>``
     (``duplicate_dataset``) or ``duplicate_name`` without a kind."""
@@ -144,6 +150,26 @@ class DisconnectedMeshError(MeshError, code="disconnected_mesh"):
     """Not raised (they are accepted)."""
 
 
+class PointCloudError(MeshError, code="mesh_point_cloud"):
+    """Vertices only, no faces, under the cotangent Laplacian."""
+
+
+class TriangleSoupError(MeshError, code="mesh_soup"):
+    """Unwelded faces that share no vertex."""
+
+
+class RepairEmptiedMeshError(MeshError, code="repair_left_nothing"):
+    """Repair dropped every face."""
+
+
+class RepairPolicyError(ScaleScopeError, code="repair_invalid", http_status=422):
+    """A repair policy with an unknown key or an out-of-range value."""
+
+
+class LaplacianError(ScaleScopeError, code="laplacian_invalid", http_status=422):
+    """A Laplacian name other than cotan or robust."""
+
+
 class DescriptorFileNotNpzError(DescriptorImportError, code="descriptor_not_npz"):
     """No file, or not an .npz."""
 
@@ -186,3 +212,7 @@ class DescriptorReservedNameError(DescriptorNameError, code="descriptor_reserved
 
 class DescriptorFileTooLargeError(DescriptorImportError, code="file_too_large", http_status=413):
     """More bytes than the limit."""
+
+
+class DescriptorNpzTooLargeError(DescriptorImportError, code="npz_too_large", http_status=413):
+    """An .npz whose members decompress to more than the uncompressed limit (a decompression bomb)."""

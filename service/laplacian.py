@@ -7,6 +7,17 @@ The generalized problem L phi = lambda M phi approximates -Delta phi = lambda ph
     M_ii = sum of area(t) / 3 over the triangles t incident to vertex i.
 
 Units: L is dimensionless, M is in file units squared, so eigenvalues are in 1 / units squared.
+
+Two Laplacians (:data:`LAPLACIANS`, chosen by ``--laplacian`` / ``laplacian=``; part of a spectrum's identity):
+
+- ``"cotan"`` (the paper's, the default): the cotangent stiffness and barycentric lumped mass above.
+- ``"robust"``: Sharp and Crane, "A Laplacian for Nonmanifold Triangle Meshes" (SGP 2020), from the
+  ``robust-laplacian`` package: the intrinsic Delaunay cotangent Laplacian of the mesh's tufted cover (defined
+  on non-manifold edges and vertices, with mollification ``ROBUST_MOLLIFY`` of near-degenerate triangles), and
+  for a point cloud (no faces) the same on the union of local Delaunay triangulations of each point's
+  ``ROBUST_NEIGHBORS`` nearest neighbours. Its mass is lumped (diagonal) too; on a clean manifold mesh with
+  Delaunay triangles it equals the cotangent Laplacian, elsewhere its spectrum is close
+  (tests/test_robust_laplacian.py).
 """
 
 from __future__ import annotations
@@ -14,7 +25,59 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from service.mesh import triangle_areas
+from service.errors import LaplacianError
+from service.geometry import triangle_areas, vertex_components
+
+LAPLACIANS: tuple[str, ...] = ("cotan", "robust")
+ROBUST_MOLLIFY = 1e-5  # robust_laplacian's default mollify_factor (relative to the mean edge length)
+ROBUST_NEIGHBORS = 30  # robust_laplacian.point_cloud_laplacian's default n_neighbors
+
+
+def check_laplacian(laplacian: object) -> str:
+    """``laplacian`` if it is one of :data:`LAPLACIANS`, else :class:`service.errors.LaplacianError`
+    (``laplacian_invalid``, 422)."""
+    if not isinstance(laplacian, str) or laplacian not in LAPLACIANS:
+        raise LaplacianError(f"unknown Laplacian {laplacian!r}: expected cotan (the paper's) or robust "
+                             "(--laplacian robust on the CLI, laplacian=robust on the API)")
+    return laplacian
+
+
+def laplacian_matrices(mesh, laplacian: str = "cotan") -> tuple[sp.csc_matrix, np.ndarray, int]:
+    """(stiffness L (n, n) CSC symmetric PSD, lumped mass (n,), number of connected components) of ``mesh``
+    (anything with ``vertices`` (n, 3) and ``faces`` (m, 3); m = 0, a point cloud, only for ``"robust"``).
+
+    Components: of the faces for ``"cotan"`` (``Mesh.n_components``: cotangent weights can cancel to exactly
+    zero), of L's graph for ``"robust"`` (a point cloud's neighbourhoods decide its connectivity).
+    """
+    check_laplacian(laplacian)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if laplacian == "cotan":
+        n_components = getattr(mesh, "n_components", None)
+        if n_components is None:
+            n_components = vertex_components(faces, len(vertices))[0]
+        return cotangent_stiffness(vertices, faces), lumped_mass(vertices, faces), int(n_components)
+    stiffness, mass = robust_matrices(vertices, faces)
+    from scipy.sparse.csgraph import connected_components
+
+    return stiffness, mass, int(connected_components(stiffness, directed=False)[0])
+
+
+def robust_matrices(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
+    """Sharp and Crane's robust Laplacian (stiffness (n, n) CSC, lumped mass (n,)); a point cloud when faces is
+    (0, 3). Same sign convention and units as :func:`cotangent_stiffness` / :func:`lumped_mass`."""
+    import robust_laplacian  # compiled extension, imported only where it is used
+
+    if len(faces):
+        stiffness, mass = robust_laplacian.mesh_laplacian(vertices, faces, mollify_factor=ROBUST_MOLLIFY)
+    else:
+        stiffness, mass = robust_laplacian.point_cloud_laplacian(vertices, mollify_factor=ROBUST_MOLLIFY,
+                                                                 n_neighbors=ROBUST_NEIGHBORS)
+    stiffness = sp.csc_matrix(stiffness, dtype=np.float64)
+    stiffness = (0.5 * (stiffness + stiffness.T)).tocsc()  # symmetric to the last bit, as the solvers assume
+    stiffness.sum_duplicates()
+    stiffness.sort_indices()
+    return stiffness, np.asarray(mass.diagonal(), dtype=np.float64)
 
 
 def _corner_cotangents(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

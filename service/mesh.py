@@ -25,8 +25,6 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
 from service.errors import (
     DegenerateFacesError,
@@ -36,18 +34,33 @@ from service.errors import (
     MeshParseError,
     NonFiniteCoordinatesError,
     NonTriangularFacesError,
+    PointCloudError,
+    RepairEmptiedMeshError,
     TooFewVerticesError,
     TooManyVerticesError,
+    TriangleSoupError,
     UnreferencedVerticesError,
     UnsupportedFormatError,
 )
+from service.geometry import (  # noqa: F401  (triangle_areas, vertex_components: public names of this module)
+    DEGENERATE_RELATIVE_AREA,
+    check_face_indices,
+    merge_identical_vertices,
+    repeated_corners,
+    triangle_areas,
+    vertex_components,
+    zero_area,
+)
+from service.laplacian import check_laplacian
+from service.quality import SOUP_SHARED_SHARE
+from service.repair import DEFAULT_REPAIR, RepairPolicy, repair_mesh_arrays, resolve_policy
 
-SUPPORTED_FORMATS: tuple[str, ...] = ("off", "obj", "ply", "stl", "glb")
+SUPPORTED_FORMATS: tuple[str, ...] = ("off", "obj", "ply", "stl", "glb", "xyz")
+# Formats that can hold a point cloud (vertices only); XYZ holds nothing else.
+POINT_CLOUD_FORMATS: tuple[str, ...] = ("ply", "off", "xyz")
 
-# A triangle counts as zero-area when twice its area is below this fraction of its longest edge squared, i.e.
-# its smallest angle is below ~1e-12 rad. Real meshes go far lower than a degree (SHREC'11 simplified: 0.2 deg)
-# and stay valid; only collinear or coincident corners, where the cotangent blows up, are caught.
-DEGENERATE_RELATIVE_AREA = 1e-12
+# The remedy every refusal that repair can lift names (the CLI flag and the API form field).
+REPAIR_REMEDY = "repair it with --repair (CLI) or the form field repair=true (API)"
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,138 +111,97 @@ class Mesh:
         return int(self.component_labels.max()) + 1 if self.n_vertices else 0
 
 
-def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m,) areas of the triangles ``faces`` (m, 3) over ``vertices`` (n, 3)."""
-    v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
-    return 0.5 * np.linalg.norm(np.cross(v1 - v0, v2 - v0), axis=1)
-
-
-def vertex_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
-    """Connected components of the vertex graph: (count, labels (n,)).
-
-    Built from the faces rather than from the Laplacian, whose cotangent weights can cancel to exactly zero.
-    """
-    rows = faces[:, [0, 1, 2]].ravel()
-    cols = faces[:, [1, 2, 0]].ravel()
-    graph = sp.coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n_vertices, n_vertices))
-    count, labels = connected_components(graph, directed=False)
-    return int(count), labels.astype(np.int64)
-
-
-def validate_mesh(vertices: np.ndarray, faces: np.ndarray, *, min_vertices: int | None = None) -> None:
-    """Raise the matching :class:`service.errors.MeshError` if the mesh cannot carry a cotangent Laplacian.
+def validate_mesh(vertices: np.ndarray, faces: np.ndarray, *, min_vertices: int | None = None,
+                  laplacian: str = "cotan") -> None:
+    """Raise the matching :class:`service.errors.MeshError` if the mesh cannot carry the ``laplacian``.
 
     ``vertices`` (n, 3) float, ``faces`` (m, 3) int. ``min_vertices`` is usually K + 1 (K eigenpairs plus the
-    constant mode). Disconnected meshes pass (see the module docstring).
+    constant mode). Disconnected meshes pass (see the module docstring). No faces at all (a point cloud) passes
+    only with ``laplacian="robust"``; a triangle soup never does (its faces share no vertex: weld it first).
     """
     vertices = np.asarray(vertices)
     faces = np.asarray(faces)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise MeshParseError(f"vertices must have shape (n, 3), got {vertices.shape}")
     if faces.ndim != 2 or faces.shape[0] == 0:
-        raise MeshParseError(f"the mesh has no faces (faces array of shape {faces.shape})")
+        _validate_point_cloud(vertices, laplacian, min_vertices)
+        return
     if faces.shape[1] != 3:
-        raise NonTriangularFacesError(f"faces have {faces.shape[1]} vertices each; only triangles are supported")
+        raise NonTriangularFacesError(f"faces have {faces.shape[1]} vertices each; only triangles are supported: "
+                                      "triangulate the mesh before uploading it")
     n = vertices.shape[0]
     if not np.issubdtype(faces.dtype, np.integer):
         raise MeshParseError(f"face indices must be integers, got dtype {faces.dtype}")
-    _check_face_indices(faces, n)
+    check_face_indices(faces, n)
     if min_vertices is not None and n < min_vertices:
-        raise TooFewVerticesError(f"the mesh has {n} vertices; at least {min_vertices} are needed (K + 1)")
-
-    finite = np.isfinite(vertices).all(axis=1)
-    if not finite.all():
-        bad = np.flatnonzero(~finite)
-        raise NonFiniteCoordinatesError(
-            f"{bad.size} vertices have NaN or infinite coordinates (first: vertex {int(bad[0])})"
-        )
-
-    repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
+        raise TooFewVerticesError(f"the mesh has {n} vertices; at least {min_vertices} are needed (K + 1): use a "
+                                  "finer mesh or a smaller K (--K)")
+    _check_finite(vertices)
+    repeated = repeated_corners(faces)
     if repeated.any():
         bad = np.flatnonzero(repeated)
         raise DegenerateFacesError(
             f"{bad.size} faces repeat a vertex index (first: face {int(bad[0])} = {faces[bad[0]].tolist()}); "
-            "their cotangent weights are undefined (load with repair=True to drop them)"
+            f"their cotangent weights are undefined: {REPAIR_REMEDY}, which drops them"
         )
-    degenerate = _zero_area(vertices, faces)
+    degenerate = zero_area(vertices, faces)
     if degenerate.any():
         bad = np.flatnonzero(degenerate)
         raise DegenerateFacesError(
             f"{bad.size} faces have zero area (first: face {int(bad[0])} = {faces[bad[0]].tolist()}); "
-            "their cotangent weights are undefined (load with repair=True to drop them)"
+            f"their cotangent weights are undefined: {REPAIR_REMEDY}, which drops them"
         )
-
-    used = np.bincount(faces.ravel(), minlength=n) > 0
-    if not used.all():
-        bad = np.flatnonzero(~used)
+    uses = np.bincount(faces.ravel(), minlength=n)
+    if not uses.all():
+        bad = np.flatnonzero(uses == 0)
         raise UnreferencedVerticesError(
             f"{bad.size} vertices belong to no face (first: vertex {int(bad[0])}); they would add spurious zero "
-            "modes (load with repair=True to drop them)"
+            f"modes: {REPAIR_REMEDY}, which drops them"
+        )
+    if len(faces) >= 2 and np.count_nonzero(uses >= 2) <= SOUP_SHARED_SHARE * n:
+        raise TriangleSoupError(
+            f"the {len(faces)} faces share almost no vertex ({np.count_nonzero(uses >= 2)} of {n} vertices belong "
+            f"to two faces or more): a triangle soup, whose Laplacian knows no neighbours; {REPAIR_REMEDY}, which "
+            "welds coincident vertices first"
         )
 
 
-def _check_face_indices(faces: np.ndarray, n: int) -> None:
-    """MeshParseError naming the first face whose indices are outside 0..n-1."""
-    if faces.size and (faces.min() < 0 or faces.max() >= n):
-        bad = int(np.flatnonzero((faces < 0).any(axis=1) | (faces >= n).any(axis=1))[0])
-        raise MeshParseError(
-            f"face {bad} references vertex {faces[bad].tolist()} but the mesh has {n} vertices (0..{n - 1})"
+def _check_finite(vertices: np.ndarray) -> None:
+    finite = np.isfinite(vertices).all(axis=1)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        raise NonFiniteCoordinatesError(
+            f"{bad.size} vertices have NaN or infinite coordinates (first: vertex {int(bad[0])}): {REPAIR_REMEDY}, "
+            "which drops the faces that use them (a point cloud: remove those points)"
         )
 
 
-def _zero_area(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m,) bool: triangles whose area is zero relative to their size (see ``DEGENERATE_RELATIVE_AREA``)."""
-    v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
-    twice_area = np.linalg.norm(np.cross(v1 - v0, v2 - v0), axis=1)
-    longest_sq = np.maximum.reduce([((v1 - v0) ** 2).sum(1), ((v2 - v1) ** 2).sum(1), ((v0 - v2) ** 2).sum(1)])
-    return twice_area <= DEGENERATE_RELATIVE_AREA * longest_sq
+def _validate_point_cloud(vertices: np.ndarray, laplacian: str, min_vertices: int | None) -> None:
+    """A file of vertices only: accepted for the robust Laplacian, refused with the remedy for the cotangent."""
+    n = vertices.shape[0]
+    if laplacian != "robust":
+        raise PointCloudError(
+            f"the file holds {n} points and no faces (a point cloud): the cotangent Laplacian needs triangles; "
+            "compute it with the robust Laplacian, --laplacian robust (CLI) or the form field laplacian=robust (API)"
+        )
+    if min_vertices is not None and n < min_vertices:
+        raise TooFewVerticesError(f"the point cloud has {n} points; at least {min_vertices} are needed (K + 1): "
+                                  "use a denser cloud or a smaller K (--K)")
+    _check_finite(vertices)
 
 
-def repair_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Opt-in clean-up: merge exactly duplicate vertices, drop degenerate faces, then unreferenced vertices.
-
-    Returns new (vertices (n', 3), faces (m', 3)); surviving vertices keep their relative order.
-    """
-    vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
-    _check_face_indices(faces, len(vertices))  # indexing with an out-of-range face would be an IndexError
-    vertices, faces = _merge_identical_vertices(vertices, faces)
-    finite_faces = np.isfinite(vertices[faces]).all(axis=(1, 2))
-    faces = faces[finite_faces]
-    repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
-    faces = faces[~repeated]
-    faces = faces[~_zero_area(vertices, faces)]
-    used = np.bincount(faces.ravel(), minlength=len(vertices)) > 0
-    new_index = np.cumsum(used) - 1
-    return vertices[used], new_index[faces]
+def repair_mesh(vertices: np.ndarray, faces: np.ndarray,
+                policy: RepairPolicy = DEFAULT_REPAIR) -> tuple[np.ndarray, np.ndarray]:
+    """Opt-in clean-up, :func:`service.repair.repair_mesh_arrays` without its log: (vertices (n', 3), faces (m', 3))."""
+    vertices, faces, _ = repair_mesh_arrays(vertices, faces, policy)
+    return vertices, faces
 
 
-def _merge_identical_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge vertices with bitwise-equal coordinates, keeping first-occurrence order."""
-    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.ravel()
-    order = np.argsort(first, kind="stable")  # unique rows sorted by where they first appear
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    return vertices[first[order]], rank[inverse][faces]
-
-
-def load_mesh(
-    source: str | os.PathLike | bytes,
-    *,
-    fmt: str | None = None,
-    name: str | None = None,
-    repair: bool = False,
-    max_bytes: int | None = None,
-    max_vertices: int | None = None,
-    min_vertices: int | None = None,
-) -> Mesh:
-    """Load a triangle mesh from a path or from bytes and validate it.
-
-    ``source``: a path (format from its extension unless ``fmt`` is given) or the file's bytes (``fmt`` required,
-    one of :data:`SUPPORTED_FORMATS`). ``repair=True`` merges duplicate vertices and drops degenerate faces and
-    unreferenced vertices before validation. ``max_bytes`` / ``max_vertices`` / ``min_vertices`` bound the input.
-    Raises a :class:`service.errors.MeshError` subclass naming the exact problem.
-    """
+def read_mesh_file(source: str | os.PathLike | bytes, *, fmt: str | None = None, name: str | None = None,
+                   max_bytes: int | None = None) -> tuple[np.ndarray, np.ndarray, str]:
+    """The arrays of a mesh file exactly as stored, unvalidated: (vertices (n, 3) float64, faces (m, 3) int64, the
+    mesh's name). m is 0 for a point cloud (PLY/OFF with vertices only, XYZ). Raises the file-level
+    :class:`service.errors.MeshError` subclasses (empty, too large, unsupported format, unparsable)."""
     if isinstance(source, (bytes, bytearray, memoryview)):
         if fmt is None:
             raise UnsupportedFormatError(f"fmt is required for bytes input: one of {', '.join(SUPPORTED_FORMATS)}")
@@ -251,18 +223,59 @@ def load_mesh(
         raise FileTooLargeError(f"{len(data)} bytes exceeds the limit of {max_bytes}")
     if not data.strip():
         raise EmptyFileError("the file is empty" if not data else "the file contains only whitespace")
-
     vertices, faces = _parse(data, fmt)
-    if repair:
-        vertices, faces = repair_mesh(vertices, faces)
+    return vertices, faces, label
+
+
+def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, *, name: str = "",
+                 repair: RepairPolicy | bool | None = None, laplacian: str = "cotan",
+                 max_vertices: int | None = None, min_vertices: int | None = None) -> tuple[Mesh, dict | None]:
+    """Repair (when asked: a :class:`service.repair.RepairPolicy`, ``True`` for the default one) and validate
+    stored arrays for ``laplacian``: (Mesh, the repair log or None)."""
+    check_laplacian(laplacian)
+    policy = resolve_policy(repair)
+    log = None
+    if policy is not None:
+        before = len(faces)
+        vertices, faces, log = repair_mesh_arrays(vertices, faces, policy)
+        if before and not len(faces):
+            raise RepairEmptiedMeshError(
+                f"repair dropped all {before} faces (every one degenerate, duplicated or in a dropped component); "
+                "nothing is left to compute: check the file, or repair with a smaller min_component_share")
     if max_vertices is not None and len(vertices) > max_vertices:
-        raise TooManyVerticesError(f"the mesh has {len(vertices)} vertices; the limit is {max_vertices}")
-    validate_mesh(vertices, faces, min_vertices=min_vertices)
-    return Mesh(vertices, faces, name=label)
+        raise TooManyVerticesError(f"the mesh has {len(vertices)} vertices; the limit is {max_vertices}: "
+                                   "simplify it before uploading")
+    validate_mesh(vertices, faces, min_vertices=min_vertices, laplacian=laplacian)
+    return Mesh(vertices, faces, name=name), log
+
+
+def load_mesh(
+    source: str | os.PathLike | bytes,
+    *,
+    fmt: str | None = None,
+    name: str | None = None,
+    repair: RepairPolicy | bool | None = False,
+    laplacian: str = "cotan",
+    max_bytes: int | None = None,
+    max_vertices: int | None = None,
+    min_vertices: int | None = None,
+) -> Mesh:
+    """Load a triangle mesh (or, with ``laplacian="robust"``, a point cloud) from a path or bytes and validate it.
+
+    ``source``: a path (format from its extension unless ``fmt`` is given) or the file's bytes (``fmt`` required,
+    one of :data:`SUPPORTED_FORMATS`). ``repair``: a :class:`service.repair.RepairPolicy` (``True``: the default
+    one) applied before validation (:mod:`service.repair`). ``max_bytes`` / ``max_vertices`` / ``min_vertices``
+    bound the input. Raises a :class:`service.errors.MeshError` subclass naming the exact problem and its remedy.
+    """
+    vertices, faces, label = read_mesh_file(source, fmt=fmt, name=name, max_bytes=max_bytes)
+    return prepare_mesh(vertices, faces, name=label, repair=repair, laplacian=laplacian, max_vertices=max_vertices,
+                        min_vertices=min_vertices)[0]
 
 
 def _parse(data: bytes, fmt: str) -> tuple[np.ndarray, np.ndarray]:
     """trimesh parse with no processing; returns raw (vertices, faces) after the format-specific checks."""
+    if fmt == "xyz":
+        return _parse_xyz(data), np.empty((0, 3), dtype=np.int64)
     if fmt == "off":
         plain = _parse_plain_off(data)
         if plain is not None:
@@ -282,10 +295,14 @@ def _parse(data: bytes, fmt: str) -> tuple[np.ndarray, np.ndarray]:
         if not meshes:
             raise MeshParseError(f"no triangle geometry found in the {fmt.upper()} data")
         loaded = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
+    if isinstance(loaded, trimesh.PointCloud) and fmt in POINT_CLOUD_FORMATS:
+        loaded = trimesh.Trimesh(vertices=loaded.vertices, faces=np.empty((0, 3), dtype=np.int64), process=False)
     if not isinstance(loaded, trimesh.Trimesh):
         raise MeshParseError(f"the {fmt.upper()} data holds a {type(loaded).__name__}, not a triangle mesh")
     vertices = np.asarray(loaded.vertices, dtype=np.float64)
     faces = np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3)
+    if len(vertices) and len(faces) == 0 and fmt in POINT_CLOUD_FORMATS:
+        return vertices, faces  # a point cloud: validate_mesh decides (robust Laplacian only)
     if len(vertices) == 0 or len(faces) == 0:
         raise MeshParseError(
             f"no {'vertices' if len(vertices) == 0 else 'faces'} could be read from the {fmt.upper()} data"
@@ -304,8 +321,24 @@ def _parse(data: bytes, fmt: str) -> tuple[np.ndarray, np.ndarray]:
                 f"the file stores {stored_vertices} vertices but only {len(vertices)} belong to a face"
             )
     if fmt == "stl":
-        vertices, faces = _merge_identical_vertices(vertices, faces)
+        vertices, faces = merge_identical_vertices(vertices, faces)
     return vertices, faces
+
+
+def _parse_xyz(data: bytes) -> np.ndarray:
+    """(n, 3) points of an XYZ file: one point per line, at least 3 numbers (further columns, e.g. normals or
+    colours, are ignored), the same count on every line; ``#`` starts a comment, blank lines are skipped."""
+    rows = [line.split(b"#", 1)[0].split() for line in data.splitlines()]
+    rows = [row for row in rows if row]
+    widths = {len(row) for row in rows}
+    if not rows or min(widths) < 3 or len(widths) != 1:
+        raise MeshParseError("cannot parse the file as XYZ: every line must hold the same number (>= 3) of values "
+                             f"(found {sorted(widths)[:5]})")
+    try:
+        points = np.array([[float(x) for x in row[:3]] for row in rows], dtype=np.float64)
+    except ValueError as exc:
+        raise MeshParseError(f"cannot parse the file as XYZ: {exc}") from exc
+    return points
 
 
 def _parse_plain_off(data: bytes) -> tuple[np.ndarray, np.ndarray] | None:

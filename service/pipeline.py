@@ -1,26 +1,36 @@
 """The ONE code path from mesh bytes to a spectrum and its descriptor sets (CLI, workers and API all call it).
 
-bytes --load_mesh--> Mesh --compute_spectrum(k_max)--> Spectrum --descriptor_sets(grid)--> {params: (2T,)}
-                                                                  --family_sets(K of grid)--> SIHKS (2T,), ShapeDNA (K,)
+bytes --read_mesh_file--> arrays as stored --measure_quality--> quality (stored even when the mesh is refused)
+      --prepare_mesh(repair, laplacian)--> Mesh (+ repair log) --compute_spectrum(k_max, laplacian)--> Spectrum
+      --descriptor_sets(grid)--> {params: (2T,)}  --family_sets(K of grid)--> SIHKS (2T,), ShapeDNA (K,)
+
+The paper's path is the default: no repair, the cotangent Laplacian.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from service.config import Settings, get_settings
 
+if TYPE_CHECKING:
+    from service.repair import RepairPolicy
+
 
 @dataclass(frozen=True)
 class MeshComputation:
-    """What one mesh yields: the parsed mesh, its K_max spectrum and every descriptor of the grid."""
+    """What one mesh yields: the mesh computed on (repaired when asked), its K_max spectrum, every descriptor of
+    the grid, the quality of the file as stored (before any repair) and the repair log (None: not repaired)."""
 
     mesh: object  # service.mesh.Mesh
     spectrum: object  # service.spectrum.Spectrum, eigenvalues (k_max,), eigenvectors (n, k_max) float64
     descriptors: dict  # service.descriptors.DescriptorParams -> (2T,) float64, unit norm
+    quality: dict = field(default_factory=dict)  # service.quality.measure_quality of the stored arrays
+    repair_log: dict | None = None  # service.repair.repair_mesh_arrays' log
 
 
 def descriptor_grid(K: int | None = None, T: int | None = None,
@@ -57,17 +67,30 @@ def required_k_max(grid: Sequence[tuple[int, int]], settings: Settings | None = 
 
 
 def descriptors_from_spectrum(spectrum, *, hks_c: str, grid: Sequence[tuple[int, int]] | None = None,
-                              families: bool = True) -> dict:
+                              families: bool = True, components: np.ndarray | None = None) -> dict:
     """Every descriptor of ``grid`` from an existing spectrum (used when the spectrum is already stored):
     HKS and WKS per (K, T) and (``families``) SIHKS and ShapeDNA per K (:func:`descriptor_keys` lists their
-    keys, with the same ``families``)."""
+    keys, with the same ``families``), all of the spectrum's Laplacian (``spectrum.laplacian``, "cotan" when
+    absent). ``components``: (n,) connected-component label of every vertex (``Mesh.component_labels``), needed
+    by SI-HKS for a spectrum of several components (:func:`service.descriptors.family_sets`)."""
     from service.descriptors import descriptor_sets, family_sets
 
     grid = descriptor_grid() if grid is None else list(grid)
-    out = descriptor_sets(spectrum, hks_c=hks_c, grid=grid)
+    laplacian = getattr(spectrum, "laplacian", "cotan")
+    out = descriptor_sets(spectrum, hks_c=hks_c, grid=grid, laplacian=laplacian)
     if families:
-        out.update(family_sets(spectrum, [K for K, _ in grid]))
+        out.update(family_sets(spectrum, [K for K, _ in grid], components=components, laplacian=laplacian))
     return out
+
+
+def measure_file_quality(data: bytes, fmt: str, *, max_bytes: int | None = None) -> dict:
+    """:func:`service.quality.measure_quality` of a file's arrays as stored (no repair, no validation), so that
+    a refused mesh has its quality too. Raises the parse errors of :func:`service.mesh.load_mesh`."""
+    from service.mesh import read_mesh_file
+    from service.quality import measure_quality
+
+    vertices, faces, _ = read_mesh_file(data, fmt=fmt, max_bytes=max_bytes)
+    return measure_quality(vertices, faces)
 
 
 def compute_mesh(
@@ -76,7 +99,8 @@ def compute_mesh(
     *,
     k_max: int,
     hks_c: str,
-    repair: bool = False,
+    repair: RepairPolicy | bool | None = None,
+    laplacian: str = "cotan",
     settings: Settings | None = None,
     grid: Sequence[tuple[int, int]] | None = None,
     name: str | None = None,
@@ -87,8 +111,13 @@ def compute_mesh(
     Raises ``service.errors.MeshError`` subclasses for unusable input (including fewer than k_max + 1 vertices)
     and ``SolverError`` when the eigensolver fails. ``grid`` defaults to the sensitivity grid; every K in it
     must be <= ``k_max``. ``families``: SIHKS and ShapeDNA too (see :func:`descriptors_from_spectrum`).
+    ``repair``: a :class:`service.repair.RepairPolicy`, ``True`` (:data:`service.repair.DEFAULT_REPAIR`) or
+    None / False (the paper's path: the file as stored). ``laplacian``: "cotan" (the paper's) or "robust"
+    (:mod:`service.laplacian`; point clouds need it). The quality is measured on the stored arrays before repair.
     """
-    from service.mesh import load_mesh
+    from service.laplacian import check_laplacian
+    from service.mesh import prepare_mesh, read_mesh_file
+    from service.quality import measure_quality
     from service.spectrum import compute_spectrum
 
     settings = settings or get_settings()
@@ -96,20 +125,20 @@ def compute_mesh(
     too_big = [K for K, _ in grid if K > k_max]
     if too_big:
         raise ValueError(f"grid asks for K={max(too_big)} but the spectrum has only k_max={k_max} eigenpairs")
-    mesh = load_mesh(
-        data,
-        fmt=fmt,
-        name=name,
-        repair=repair,
-        max_bytes=settings.max_upload_bytes,
-        max_vertices=settings.max_vertices,
+    check_laplacian(laplacian)
+    vertices, faces, label = read_mesh_file(data, fmt=fmt, name=name, max_bytes=settings.max_upload_bytes)
+    quality = measure_quality(vertices, faces)
+    mesh, repair_log = prepare_mesh(
+        vertices, faces, name=label, repair=repair, laplacian=laplacian, max_vertices=settings.max_vertices,
         min_vertices=k_max + 1,  # K positive eigenpairs plus the constant mode
     )
-    spectrum = compute_spectrum(mesh, k_max)
-    descriptors = descriptors_from_spectrum(spectrum, hks_c=hks_c, grid=grid, families=families)
+    spectrum = compute_spectrum(mesh, k_max, laplacian=laplacian)
+    descriptors = descriptors_from_spectrum(spectrum, hks_c=hks_c, grid=grid, families=families,
+                                            components=mesh.component_labels if mesh.n_faces else None)
     for params, vector in descriptors.items():
         if not np.all(np.isfinite(vector)):  # never store a NaN descriptor silently
             from service.errors import SolverError
 
             raise SolverError(f"descriptor {params.key} of {name or 'mesh'} is not finite")
-    return MeshComputation(mesh=mesh, spectrum=spectrum, descriptors=descriptors)
+    return MeshComputation(mesh=mesh, spectrum=spectrum, descriptors=descriptors, quality=quality,
+                           repair_log=repair_log)

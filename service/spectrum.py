@@ -61,7 +61,7 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sla
 
 from service.errors import SolverError, TooFewVerticesError
-from service.laplacian import cotangent_stiffness, lumped_mass
+from service.laplacian import check_laplacian, cotangent_stiffness, laplacian_matrices, lumped_mass  # noqa: F401
 from service.mesh import Mesh
 
 # solver="auto" solves densely while n_vertices <= DENSE_VERTICES_PER_MODE * n_modes: below that a dense eigh is
@@ -108,7 +108,8 @@ class Spectrum:
     ``mass`` (n,) lumped vertex areas (units^2), the ``solver`` used, its wall ``seconds`` (assembly + solve)
     and the number of connected components whose zero modes were dropped. ``residual`` and ``orthonormality`` are
     the solve's certificate (dimensionless, see the module docstring; None for a spectrum stored before it existed);
-    a truncated spectrum keeps the certificate of the solve it was cut from."""
+    a truncated spectrum keeps the certificate of the solve it was cut from. ``laplacian``: which Laplacian
+    (:data:`service.laplacian.LAPLACIANS`) the pairs are of, part of the spectrum's identity."""
 
     eigenvalues: np.ndarray
     eigenvectors: np.ndarray
@@ -118,6 +119,7 @@ class Spectrum:
     n_components: int = 1
     residual: float | None = None
     orthonormality: float | None = None
+    laplacian: str = "cotan"
 
     def __post_init__(self) -> None:
         evals = np.asarray(self.eigenvalues, dtype=np.float64)
@@ -147,12 +149,13 @@ class Spectrum:
             raise ValueError(f"cannot truncate a spectrum of {self.k} eigenpairs to k={k}")
         return Spectrum(
             self.eigenvalues[:k], self.eigenvectors[:, :k], self.mass, self.solver, self.seconds, self.n_components,
-            self.residual, self.orthonormality,
+            self.residual, self.orthonormality, self.laplacian,
         )
 
 
-def compute_spectrum(mesh: Mesh, k: int, *, solver: str = "auto") -> Spectrum:
-    """The ``k`` smallest positive eigenpairs of the mesh's cotangent Laplacian (see the module docstring).
+def compute_spectrum(mesh: Mesh, k: int, *, solver: str = "auto", laplacian: str = "cotan") -> Spectrum:
+    """The ``k`` smallest positive eigenpairs of the mesh's ``laplacian`` (``"cotan"``, the paper's, or
+    ``"robust"``: :mod:`service.laplacian`; a point cloud, zero faces, needs ``"robust"``) (see the module docstring).
 
     Raises :class:`TooFewVerticesError` if the mesh has fewer than k + n_components vertices, ``ValueError`` for
     an unknown solver or k < 1, and :class:`SolverError` when every retry of the eigensolver failed.
@@ -162,15 +165,14 @@ def compute_spectrum(mesh: Mesh, k: int, *, solver: str = "auto") -> Spectrum:
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
     start = time.perf_counter()
-    n_components = mesh.n_components
+    check_laplacian(laplacian)
+    stiffness, mass, n_components = laplacian_matrices(mesh, laplacian)
     n_modes = k + n_components
     if mesh.n_vertices < n_modes:
         raise TooFewVerticesError(
             f"the mesh has {mesh.n_vertices} vertices; {n_modes} are needed for K={k} "
             f"({n_components} zero mode{'s' if n_components > 1 else ''} dropped)"
         )
-    stiffness = cotangent_stiffness(mesh.vertices, mesh.faces)
-    mass = lumped_mass(mesh.vertices, mesh.faces)
     shift = _UNIT_SPHERE_SHIFT * 4.0 * np.pi / float(mass.sum())
     evals, evecs, used, (residual, orthonormality) = _solve_certified(stiffness, mass, n_modes, solver=solver,
                                                                       shift=shift)
@@ -182,7 +184,8 @@ def compute_spectrum(mesh: Mesh, k: int, *, solver: str = "auto") -> Spectrum:
             f"{evals[: n_components + 1].tolist()}"
         )
     evecs = _fix_signs(evecs[:, n_components:])
-    return Spectrum(kept, evecs, mass, used, time.perf_counter() - start, n_components, residual, orthonormality)
+    return Spectrum(kept, evecs, mass, used, time.perf_counter() - start, n_components, residual, orthonormality,
+                    laplacian)
 
 
 def solve_eigenproblem(
