@@ -46,6 +46,8 @@ WORKDIR /app
 # `alembic upgrade head` runs from here: alembic.ini points at ./migrations.
 COPY alembic.ini ./
 COPY migrations ./migrations
+# gunicorn reads ./gunicorn.conf.py: the API's worker class (gthread, slow clients bounded) and timeouts
+COPY gunicorn.conf.py ./
 RUN chown -R scalescope:scalescope /app
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \

@@ -36,6 +36,12 @@ x-app-env: &app-env
   SCALESCOPE_DISTRIBUTED_MIN_SHAPES: ${SCALESCOPE_DISTRIBUTED_MIN_SHAPES:-1000}
   SCALESCOPE_MAX_ATTEMPTS: ${SCALESCOPE_MAX_ATTEMPTS:-3}
   SCALESCOPE_FAMILIES: ${SCALESCOPE_FAMILIES:-true}
+  SCALESCOPE_READ_TIMEOUT: ${SCALESCOPE_READ_TIMEOUT:-10}
+  SCALESCOPE_MIN_BODY_RATE: ${SCALESCOPE_MIN_BODY_RATE:-65536}
+  SCALESCOPE_MAX_JSON_BYTES: ${SCALESCOPE_MAX_JSON_BYTES:-65536}
+  SCALESCOPE_MAX_JSON_DEPTH: ${SCALESCOPE_MAX_JSON_DEPTH:-32}
+  SCALESCOPE_MAX_NPZ_UNCOMPRESSED_BYTES: ${SCALESCOPE_MAX_NPZ_UNCOMPRESSED_BYTES:-1073741824}
+  SCALESCOPE_VIEW_CACHE_BYTES: ${SCALESCOPE_VIEW_CACHE_BYTES:-268435456}
   # One BLAS thread per process: parallelism comes from worker processes, and threaded BLAS makes the
   # small eigenproblems of this workload much slower.
   OPENBLAS_NUM_THREADS: "1"
@@ -96,7 +102,8 @@ services:
     restart: unless-stopped
     environment:
       <<: *app-env
-      # gunicorn reads its options from here (the test runs the same command with a loopback bind).
+      # gunicorn reads gunicorn.conf.py (in the image's /app: the worker class and slow-client bounds), then these
+      # options (the test runs the same command with a loopback bind).
       GUNICORN_CMD_ARGS: --bind=0.0.0.0:8000 --workers=${SCALESCOPE_API_WORKERS:-2} --timeout=120 --access-logfile=-
     ports:
       - "${SCALESCOPE_API_PORT:-8000}:8000"

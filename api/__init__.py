@@ -32,9 +32,12 @@ def create_app(settings: Settings | None = None) -> Flask:
     """The app for ``settings`` (default: from the environment). Does not touch the database until a request."""
     from api import analyses, datasets, descriptors, health, meshes, neighbors, search, signature
     from api.auth import make_rate_limiter
+    from api.limits import install_limits
     from api.openapi import IdConverter, ScaleScopeApi, id_param_schema
     from api.problems import register_error_handlers
     from api.request_log import configure_logging, install_request_logging
+    from api.security_headers import install_security_headers
+    from api.serialize import StrictJSONProvider
     from api.state import EXTENSION, ApiState, current_caller, rate_headers, rate_limit_reads
     from api.web import bp as web_pages
     from service.neighbors import NeighborIndex
@@ -42,6 +45,7 @@ def create_app(settings: Settings | None = None) -> Flask:
 
     settings = settings or get_settings()
     app = Flask("scalescope.api")
+    app.json = StrictJSONProvider(app)  # no NaN/Infinity in any body (api/serialize.py)
     app.config.update(
         API_TITLE="ScaleScope",
         API_VERSION=API_VERSION,
@@ -68,6 +72,8 @@ def create_app(settings: Settings | None = None) -> Flask:
         read_limiter=make_rate_limiter(settings, "read"),
     )
     install_request_logging(app)
+    install_limits(app)  # bodies, JSON nesting, control characters: before anything reads or authenticates
+    install_security_headers(app)
 
     if settings.read_requires_key:
         @app.before_request

@@ -41,7 +41,8 @@ def import_descriptors(form, dataset_id: int):
         require_dataset(session, dataset_id)
     name = check_set_name(form["name"])
     rate_limit_uploads(1)
-    checked = read_descriptor_file(form["file"].stream, max_bytes=cfg.max_upload_bytes)
+    checked = read_descriptor_file(form["file"].stream, max_bytes=cfg.max_upload_bytes,
+                                   max_uncompressed_bytes=cfg.max_npz_uncompressed_bytes)
     stats: dict = {}
     with db() as session:
         dataset = require_dataset(session, dataset_id)

@@ -25,6 +25,16 @@ class FileField(Upload):
         return value
 
 
+class Int(fields.Integer):
+    """An integer of a request: a JSON integer or (query string) its digits; 2.5, 2.0 and true are refused
+    (marshmallow's Integer would take 2.5 as 2 and true as 1)."""
+
+    def _validated(self, value):
+        if isinstance(value, (bool, float)):
+            raise self.make_error("invalid", input=value)
+        return super()._validated(value)
+
+
 def _printable(value: str) -> None:
     # Names and labels end up in reports and logs: no control characters, no surrounding blanks.
     if not value.isprintable() or value != value.strip() or not value:
@@ -72,9 +82,9 @@ class DatasetList(ma.Schema):
 
 class DatasetListQuery(ma.Schema):
     name = fields.String(validate=validate.Length(1, 200), metadata={"description": "only the dataset of this name"})
-    after = fields.Integer(validate=validate.Range(min=0, max=2**31 - 1),
+    after = Int(validate=validate.Range(min=0, max=2**31 - 1),
                            metadata={"description": "keyset: datasets with id > after"})
-    limit = fields.Integer(validate=validate.Range(min=1, max=500),
+    limit = Int(validate=validate.Range(min=1, max=500),
                            metadata={"description": "keyset page size (datasets by id); without it every dataset"})
 
 
@@ -130,12 +140,12 @@ class MeshPage(ma.Schema):
 
 
 class MeshListQuery(ma.Schema):
-    page = fields.Integer(load_default=1, validate=validate.Range(min=1, max=1_000_000))
-    per_page = fields.Integer(load_default=50, validate=validate.Range(min=1, max=500))
-    after = fields.Integer(validate=validate.Range(min=-1, max=2**31 - 1), metadata={
+    page = Int(load_default=1, validate=validate.Range(min=1, max=1_000_000))
+    per_page = Int(load_default=50, validate=validate.Range(min=1, max=500))
+    after = Int(validate=validate.Range(min=-1, max=2**31 - 1), metadata={
         "description": "keyset pagination: meshes with upload position > after (-1 or absent: from the start); "
                        "with `after` or `limit` the page costs no COUNT and no OFFSET"})
-    limit = fields.Integer(validate=validate.Range(min=1, max=500), metadata={"description": "keyset page size"})
+    limit = Int(validate=validate.Range(min=1, max=500), metadata={"description": "keyset page size"})
     name = fields.String(validate=validate.Length(1, 500), metadata={"description": "only meshes of this name"})
     sha256 = fields.String(validate=validate.Regexp(r"^[0-9a-f]{64}$"),
                            metadata={"description": "only the mesh with this content hash (lowercase hex)"})
@@ -190,7 +200,7 @@ class DescriptorSetList(ma.Schema):
 
 # ---------------------------------------------------------------- neighbours and search
 class NeighborParameters(ma.Schema):
-    k = fields.Integer(load_default=10, validate=validate.Range(min=1, max=MAX_K_NEIGHBORS))
+    k = Int(load_default=10, validate=validate.Range(min=1, max=MAX_K_NEIGHBORS))
     descriptor = fields.String(
         load_default="WKS", validate=validate.Length(1, 128),
         metadata={"description": f"a built-in family ({', '.join(_descriptors.FAMILIES)}; with K, T, hks_c, "
@@ -201,8 +211,8 @@ class NeighborParameters(ma.Schema):
         metadata={"description": "`uniform`, `saliency:<analysis id>` or one comma-separated non-negative number "
                                  "per scale"},
     )
-    K = fields.Integer(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
-    T = fields.Integer(validate=validate.Range(min=2, max=1024), metadata={"description": "default: settings.t"})
+    K = Int(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
+    T = Int(validate=validate.Range(min=2, max=1024), metadata={"description": "default: settings.t"})
     hks_c = fields.String(load_default="4pi2", validate=validate.OneOf(HKS_CONSTANTS))
     wks_sigma = fields.String(load_default="paper", validate=validate.OneOf(WKS_SIGMA_RULES))
 
@@ -212,7 +222,7 @@ class NeighborsQuery(NeighborParameters):
 
 
 class BatchQuery(ma.Schema):
-    id = fields.Integer(validate=validate.Range(min=1, max=2**31 - 1),
+    id = Int(validate=validate.Range(min=1, max=2**31 - 1),
                         metadata={"description": "a stored shape of the dataset (never its own neighbour)"})
     vector = fields.List(fields.Float(allow_nan=True), validate=validate.Length(min=1, max=100_000),
                          metadata={"description": "a raw descriptor of the descriptor's length D"})
@@ -229,7 +239,7 @@ class NeighborsBatch(NeighborParameters):
 
 
 class SearchQuery(NeighborsQuery):
-    dataset = fields.Integer(required=True, validate=validate.Range(min=1, max=2**31 - 1),
+    dataset = Int(required=True, validate=validate.Range(min=1, max=2**31 - 1),
                              metadata={"description": "the dataset whose shapes are searched"})
 
 
@@ -285,12 +295,12 @@ class AnalysisCreate(ma.Schema):
     descriptor = fields.String(load_default="WKS", validate=validate.OneOf(DESCRIPTOR_KINDS),
                                metadata={"description": "ignored (kept for older clients): the descriptors are "
                                                         "`descriptors` and `primary`"})
-    K = fields.Integer(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
-    T = fields.Integer(validate=validate.Range(min=3, max=1024), metadata={"description": "default: settings.t"})
+    K = Int(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
+    T = Int(validate=validate.Range(min=3, max=1024), metadata={"description": "default: settings.t"})
     hks_c = fields.String(load_default="4pi2", validate=validate.OneOf(HKS_CONSTANTS))
-    seed = fields.Integer(load_default=0, validate=validate.Range(min=0, max=2**31 - 1))
-    n_random = fields.Integer(load_default=50, validate=validate.Range(min=1, max=10_000))  # the suite needs >= 1
-    n_boot = fields.Integer(
+    seed = Int(load_default=0, validate=validate.Range(min=0, max=2**31 - 1))
+    n_random = Int(load_default=50, validate=validate.Range(min=1, max=10_000))  # the suite needs >= 1
+    n_boot = Int(
         load_default=1000,
         validate=[validate.Range(min=0, max=100_000), _n_boot_valid],
         metadata={"description": "bootstrap resamples for intervals and three-way claim verdicts (0: none); "
@@ -349,10 +359,10 @@ class Readiness(ma.Schema):
 class SignatureQuery(ma.Schema):
     descriptor = fields.String(load_default="WKS", validate=validate.OneOf(DESCRIPTOR_KINDS),
                                metadata={"description": "the per-vertex descriptor: HKS or WKS"})
-    scale = fields.Integer(required=True, validate=validate.Range(min=0, max=1023),
+    scale = Int(required=True, validate=validate.Range(min=0, max=1023),
                            metadata={"description": "scale index i, 0 <= i < T"})
-    K = fields.Integer(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
-    T = fields.Integer(validate=validate.Range(min=2, max=1024), metadata={"description": "default: settings.t"})
+    K = Int(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
+    T = Int(validate=validate.Range(min=2, max=1024), metadata={"description": "default: settings.t"})
     hks_c = fields.String(load_default="4pi2", validate=validate.OneOf(HKS_CONSTANTS))
     wks_sigma = fields.String(load_default="paper", validate=validate.OneOf(WKS_SIGMA_RULES))
     format = fields.String(validate=validate.OneOf(("json", "binary")),

@@ -1,8 +1,48 @@
-"""ORM rows -> response dictionaries (the shapes documented in :mod:`api.schemas`)."""
+"""ORM rows -> response dictionaries (the shapes documented in :mod:`api.schemas`), and the app's JSON encoder.
+
+:class:`StrictJSONProvider` is the one serialisation point of every JSON body (``jsonify``, flask-smorest's
+responses, ``flask.json.dumps`` in views and problem documents, ``tojson`` in templates): it never writes
+``NaN``, ``Infinity`` or ``-Infinity``, which are not JSON (a browser's ``response.json()`` throws). A
+non-finite float becomes ``null`` and the event is logged (a value that overflowed is a bug or an input that
+should have been refused; the answer stays parseable either way).
+"""
 
 from __future__ import annotations
 
+import logging
+import math
+from typing import Any
+
+from flask.json.provider import DefaultJSONProvider
+
 from service.storage.models import Analysis, Dataset, Mesh
+
+log = logging.getLogger("api.serialize")
+
+
+def finite_or_none(doc: Any) -> Any:
+    """``doc`` with every non-finite float (also inside dicts, lists and tuples) replaced by None."""
+    if isinstance(doc, float):
+        return doc if math.isfinite(doc) else None
+    if isinstance(doc, dict):
+        return {key: finite_or_none(value) for key, value in doc.items()}
+    if isinstance(doc, (list, tuple)):
+        return [finite_or_none(value) for value in doc]
+    return doc
+
+
+class StrictJSONProvider(DefaultJSONProvider):
+    """Flask's JSON provider with ``allow_nan=False``: non-finite floats are written as ``null``."""
+
+    def dumps(self, obj: Any, **kwargs: Any) -> str:
+        kwargs["allow_nan"] = False
+        try:
+            return super().dumps(obj, **kwargs)
+        except ValueError as exc:
+            if "JSON compliant" not in str(exc):
+                raise
+            log.warning("a response held a non-finite number; written as null")
+            return super().dumps(finite_or_none(obj), **kwargs)
 
 
 def dataset_doc(dataset: Dataset, counts: dict[str, int]) -> dict:

@@ -7,7 +7,8 @@
 - ``GET /api/v1/meshes/{id}/thumbnail.png``: an orthographic render (the report's ``draw_mesh``) made once.
 
 Everything here is a function of the stored bytes (mesh sha256, spectrum), so each response carries a strong
-ETag; per-vertex matrices and thumbnails are kept in small per-process LRU caches.
+ETag; per-vertex matrices and thumbnails are kept in per-process LRU caches bounded in bytes
+(``SCALESCOPE_VIEW_CACHE_BYTES``).
 """
 
 from __future__ import annotations
@@ -39,35 +40,58 @@ _EXTENSION = "scalescope.mesh_views"
 
 
 class LRU:
-    """A thread-safe LRU of at most ``max_entries`` values."""
+    """A thread-safe LRU bounded in bytes: at most ``max_bytes`` of values (``size(value)`` each) in all.
 
-    def __init__(self, max_entries: int):
-        self.max_entries = max_entries
-        self._items: OrderedDict = OrderedDict()
+    A value larger than the bound on its own is not kept (the request still gets it). One 41k-vertex mesh's
+    signature at T=1024 is 41k x 1024 x 4 = 168 MB: an entry count alone bounded nothing.
+    """
+
+    def __init__(self, max_bytes: int, size):
+        self.max_bytes = int(max_bytes)
+        self.size = size
+        self.nbytes = 0
+        self._items: OrderedDict = OrderedDict()  # key -> (value, bytes)
         self._lock = threading.Lock()
 
     def get(self, key):
         with self._lock:
             if key in self._items:
                 self._items.move_to_end(key)
-                return self._items[key]
+                return self._items[key][0]
         return None
 
     def put(self, key, value) -> None:
+        nbytes = int(self.size(value))
         with self._lock:
-            self._items[key] = value
-            self._items.move_to_end(key)
-            while len(self._items) > self.max_entries:
-                self._items.popitem(last=False)
+            old = self._items.pop(key, None)
+            if old is not None:
+                self.nbytes -= old[1]
+            if nbytes > self.max_bytes:
+                return
+            self._items[key] = (value, nbytes)
+            self.nbytes += nbytes
+            while self.nbytes > self.max_bytes:
+                _, (_, dropped) = self._items.popitem(last=False)
+                self.nbytes -= dropped
 
     def __len__(self) -> int:
         return len(self._items)
 
 
+def _signature_bytes(entry) -> int:
+    matrix, values = entry  # (T, n) float32, T scale values
+    return matrix.nbytes + 64 * len(values) + 256
+
+
 def _caches() -> dict[str, LRU]:
+    """This app's caches: per-vertex signatures (7/8 of ``SCALESCOPE_VIEW_CACHE_BYTES``) and thumbnails (1/8)."""
     caches = current_app.extensions.get(_EXTENSION)
     if caches is None:
-        caches = current_app.extensions.setdefault(_EXTENSION, {"signature": LRU(16), "thumbnail": LRU(512)})
+        total = settings().view_cache_bytes
+        caches = current_app.extensions.setdefault(_EXTENSION, {
+            "signature": LRU(total - total // 8, _signature_bytes),
+            "thumbnail": LRU(total // 8, lambda png: len(png) + 256),
+        })
     return caches
 
 

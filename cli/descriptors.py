@@ -48,12 +48,14 @@ class ImportSummary:
 
 
 def import_descriptor_file(dataset: str, path: str | Path, name: str, *, settings: Settings | None = None,
-                           progress: bool = True, max_bytes: int | None = None) -> ImportSummary:
+                           progress: bool = True, max_bytes: int | None = None,
+                           max_uncompressed_bytes: int | None = -1) -> ImportSummary:
     """Read, check and store ``path`` as descriptor set ``name`` of ``dataset`` (created when missing).
 
     One transaction: any error (a :class:`service.errors.DescriptorImportError` from the checks, a database
     error) stores nothing and leaves an earlier set ``name`` as it was. ``max_bytes`` limits the file size (the
-    API passes its upload limit; local files have none by default).
+    API passes its upload limit; local files have none by default). ``max_uncompressed_bytes`` limits the
+    decompressed members (-1: ``settings.max_npz_uncompressed_bytes``; None: no limit, the operator's choice).
     """
     from tqdm import tqdm
 
@@ -62,7 +64,10 @@ def import_descriptor_file(dataset: str, path: str | Path, name: str, *, setting
     settings = settings or get_settings()
     check_set_name(name)  # before reading a large file
     started = time.perf_counter()
-    checked = read_descriptor_file(Path(path).expanduser(), max_bytes=max_bytes)
+    if max_uncompressed_bytes == -1:
+        max_uncompressed_bytes = settings.max_npz_uncompressed_bytes
+    checked = read_descriptor_file(Path(path).expanduser(), max_bytes=max_bytes,
+                                   max_uncompressed_bytes=max_uncompressed_bytes)
     read_seconds = time.perf_counter() - started
     ensure_schema(settings)
     stats: dict = {}
@@ -100,13 +105,18 @@ def descriptors() -> None:
 @click.argument("file", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option("--name", required=True, help="The descriptor's NAME (replaces an earlier import of that NAME).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def import_command(dataset: str, file: Path, name: str, no_progress: bool) -> None:
+@click.option("--max-uncompressed-bytes", type=click.IntRange(min=0), default=None,
+              help="Largest decompressed size of the .npz (default SCALESCOPE_MAX_NPZ_UNCOMPRESSED_BYTES; 0: no "
+                   "limit, for a file you trust).")
+def import_command(dataset: str, file: Path, name: str, no_progress: bool,
+                   max_uncompressed_bytes: int | None) -> None:
     """Import FILE.npz as descriptor NAME of DATASET (created when missing); names match stored meshes.
 
     FILE holds `names` (N,) str, `labels` (N,) str ('' = unlabelled), `X` (N, D) float32/float64 and optionally
     `scales` (D,) int (default: dimension d belongs to scale d mod D/2).
     """
-    summary = import_descriptor_file(dataset, file, name, progress=not no_progress)
+    limit = -1 if max_uncompressed_bytes is None else (max_uncompressed_bytes or None)
+    summary = import_descriptor_file(dataset, file, name, progress=not no_progress, max_uncompressed_bytes=limit)
     click.echo(summary.line())
 
 

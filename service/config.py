@@ -124,6 +124,13 @@ class Settings:
     max_attempts: int = setting("SCALESCOPE_MAX_ATTEMPTS", 3, parse_positive_int)
     # the SI-HKS and ShapeDNA families of every mesh (beyond the paper; about a quarter of a mesh's CPU)
     families: bool = setting("SCALESCOPE_FAMILIES", True, parse_bool)
+    # abuse limits of the API (README, Security model: Limits): slow clients, bodies, JSON, .npz, caches
+    read_timeout: int = setting("SCALESCOPE_READ_TIMEOUT", 10, parse_positive_int)
+    min_body_rate: int = setting("SCALESCOPE_MIN_BODY_RATE", 64 * 1024, parse_positive_int)
+    max_json_bytes: int = setting("SCALESCOPE_MAX_JSON_BYTES", 64 * 1024, parse_positive_int)
+    max_json_depth: int = setting("SCALESCOPE_MAX_JSON_DEPTH", 32, parse_positive_int)
+    max_npz_uncompressed_bytes: int = setting("SCALESCOPE_MAX_NPZ_UNCOMPRESSED_BYTES", 1024**3, parse_positive_int)
+    view_cache_bytes: int = setting("SCALESCOPE_VIEW_CACHE_BYTES", 256 * 1024**2, parse_positive_int)
 
 
 def default_neighbors_dir() -> str:

@@ -38,6 +38,7 @@ from service.errors import (
     DescriptorMissingArrayError,
     DescriptorNameError,
     DescriptorNonFiniteError,
+    DescriptorNpzTooLargeError,
     DescriptorOddDimensionError,
     DescriptorReservedNameError,
     DescriptorScalesError,
@@ -227,18 +228,82 @@ def _open_source(source: str | os.PathLike | bytes | BinaryIO, max_bytes: int | 
     return source
 
 
-def read_descriptor_file(source: str | os.PathLike | bytes | BinaryIO, *,
-                         max_bytes: int | None = None) -> DescriptorFile:
+MAX_MEMBERS = 64  # an .npz of this format has at most 5 members: the central directory is read only below this
+DEFAULT_MAX_UNCOMPRESSED = 1024**3  # bytes, all members decompressed (SCALESCOPE_MAX_NPZ_UNCOMPRESSED_BYTES)
+
+
+def _npy_header(member, name: str) -> tuple[tuple[int, ...], np.dtype, int]:
+    """(shape, dtype, header bytes) of a member's .npy header, read from the first bytes of its stream only."""
+    try:
+        version = np.lib.format.read_magic(member)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(member)
+        else:
+            shape, _, dtype = np.lib.format.read_array_header_2_0(member)
+    except Exception as exc:  # noqa: BLE001 - not an npy header: a corrupt or foreign member
+        raise DescriptorFileNotNpzError(f"member {name!r} of the .npz is not a NumPy array: {exc}") from exc
+    return shape, dtype, member.tell()
+
+
+def check_npz_members(handle: BinaryIO, max_uncompressed: int) -> None:
+    """Refuse an archive that would decompress to more than ``max_uncompressed`` bytes, before decompressing.
+
+    Checked from the headers only: the member count (end of central directory), each member's declared size
+    (``file_size``) and their sum, and for every ``.npy`` member its header's ``shape`` x ``itemsize`` against
+    both (a member whose header promises more data than its declared size is corrupt). Reading then cannot
+    exceed the declared sizes: ``zipfile`` stops a member's stream at its ``file_size`` and NumPy reads exactly
+    ``shape`` x ``itemsize`` bytes. Object (pickled) arrays are refused here, before any of their bytes is read.
+    """
+    handle.seek(0)
+    end = zipfile._EndRecData(handle)  # noqa: SLF001 - the record's entry count, before ZipFile reads them all
+    if end is None:
+        raise DescriptorFileNotNpzError("not an .npz file (no zip directory)")
+    if end[zipfile._ECD_ENTRIES_TOTAL] > MAX_MEMBERS:  # noqa: SLF001
+        raise DescriptorFileNotNpzError(f"the .npz has {end[zipfile._ECD_ENTRIES_TOTAL]} members; this format has "  # noqa: SLF001
+                                        f"at most {MAX_MEMBERS}")
+    handle.seek(0)
+    with zipfile.ZipFile(handle) as archive:
+        infos = archive.infolist()
+        total = sum(info.file_size for info in infos)
+        if total > max_uncompressed:
+            raise DescriptorNpzTooLargeError(
+                f"the .npz decompresses to {total} bytes, more than the limit of {max_uncompressed} bytes")
+        for info in infos:
+            with archive.open(info) as member:
+                shape, dtype, header = _npy_header(member, info.filename)
+            if dtype.hasobject:
+                raise DescriptorArrayError(f"array {info.filename.removesuffix('.npy')!r} holds Python objects, "
+                                           "which cannot be read without pickle; save strings with dtype=str and "
+                                           "numbers as numeric arrays")
+            data = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if data > max_uncompressed:
+                raise DescriptorNpzTooLargeError(
+                    f"array {info.filename!r} of the .npz holds {data} bytes, more than the limit of "
+                    f"{max_uncompressed} bytes")
+            if header + data != info.file_size:
+                raise DescriptorFileNotNpzError(
+                    f"member {info.filename!r} of the .npz is corrupt: its header promises {header + data} bytes, "
+                    f"the archive declares {info.file_size}")
+
+
+def read_descriptor_file(source: str | os.PathLike | bytes | BinaryIO, *, max_bytes: int | None = None,
+                         max_uncompressed_bytes: int | None = DEFAULT_MAX_UNCOMPRESSED) -> DescriptorFile:
     """Read and check an ``.npz`` descriptor file (path, bytes or binary file object).
 
-    ``max_bytes``: the size limit of the file itself (the API's upload limit). Pickled (object) arrays are never
-    loaded.
+    ``max_bytes``: the size limit of the file itself (the API's upload limit). ``max_uncompressed_bytes``: the
+    limit of its decompressed members, checked before anything is decompressed (:func:`check_npz_members`;
+    None: no limit, for an operator's own files). Pickled (object) arrays are never loaded; a corrupt or
+    truncated member is ``descriptor_not_npz``.
     """
     handle = _open_source(source, max_bytes)
     try:
         if not zipfile.is_zipfile(handle):
             raise DescriptorFileNotNpzError("not an .npz file (a NumPy zip archive from np.savez); got something "
                                             "else")
+        try:
+            check_npz_members(handle, max_uncompressed_bytes if max_uncompressed_bytes is not None else 2**63)
+        except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError) as exc:
+            raise DescriptorFileNotNpzError(f"not a readable .npz file: {exc}") from exc
         handle.seek(0)
         try:
             archive = np.load(handle, allow_pickle=False)
@@ -247,24 +312,27 @@ def read_descriptor_file(source: str | os.PathLike | bytes | BinaryIO, *,
         if not isinstance(archive, np.lib.npyio.NpzFile):
             raise DescriptorFileNotNpzError("not an .npz file")
         with archive:
-            missing = [key for key in REQUIRED_ARRAYS if key not in archive.files]
-            if missing:
-                raise DescriptorMissingArrayError(
-                    f"the .npz has no {', '.join(repr(m) for m in missing)} array (it has "
-                    f"{', '.join(repr(f) for f in archive.files) or 'none'}); required: names, labels, X")
-            arrays = {}
-            for key in (*REQUIRED_ARRAYS, "scales", "n_scales"):
-                if key not in archive.files:
-                    continue
-                try:
-                    arrays[key] = archive[key]
-                except ValueError as exc:  # object arrays need pickle, which is refused
-                    raise DescriptorArrayError(f"array {key!r} cannot be read without pickle ({exc}); save "
-                                               "strings with dtype=str and numbers as numeric arrays") from exc
-                except Exception as exc:  # noqa: BLE001 - a corrupt member
-                    raise DescriptorFileNotNpzError(f"array {key!r} of the .npz is unreadable: {exc}") from exc
+            arrays = _load_arrays(archive)
     finally:
         if handle is not source:
             handle.close()
     return validate_descriptor_arrays(arrays["names"], arrays["labels"], arrays["X"], arrays.get("scales"),
                                       n_scales=arrays.get("n_scales"))
+
+
+def _load_arrays(archive) -> dict[str, np.ndarray]:
+    missing = [key for key in REQUIRED_ARRAYS if key not in archive.files]
+    if missing:
+        raise DescriptorMissingArrayError(
+            f"the .npz has no {', '.join(repr(m) for m in missing)} array (it has "
+            f"{', '.join(repr(f) for f in archive.files) or 'none'}); required: names, labels, X")
+    arrays = {}
+    for key in (*REQUIRED_ARRAYS, "scales", "n_scales"):
+        if key not in archive.files:
+            continue
+        try:
+            arrays[key] = archive[key]
+        except Exception as exc:  # noqa: BLE001 - object arrays were refused from the header: a corrupt member
+            raise DescriptorFileNotNpzError(f"array {key!r} of the .npz is unreadable (corrupt or truncated): "
+                                            f"{exc}") from exc
+    return arrays
