@@ -56,7 +56,8 @@ from service.quality import SOUP_SHARED_SHARE
 from service.repair import DEFAULT_REPAIR, RepairPolicy, repair_mesh_arrays, resolve_policy
 
 SUPPORTED_FORMATS: tuple[str, ...] = ("off", "obj", "ply", "stl", "glb", "xyz")
-# Formats that can hold a point cloud (vertices only); XYZ holds nothing else.
+# Formats that can hold triangles, and those that can hold a point cloud (vertices only; XYZ holds nothing else).
+MESH_FORMATS: tuple[str, ...] = ("off", "obj", "ply", "stl", "glb")
 POINT_CLOUD_FORMATS: tuple[str, ...] = ("ply", "off", "xyz")
 
 # The remedy every refusal that repair can lift names (the CLI flag and the API form field).

@@ -45,43 +45,32 @@ def test_the_papers_absolute_grid_is_scale_invariant_through_the_dft(scaled_spec
     """anchor="absolute" (t = 2^tau, no reference to the spectrum): the shift in tau is absorbed by |DFT| alone."""
     def g(s):
         spectrum = scaled_spectra[s]
-        return D.pool(D.sihks(spectrum.eigenvalues, spectrum.eigenvectors, 16, anchor="absolute"))
+        return D.pool(D.sihks(spectrum.eigenvalues, spectrum.eigenvectors, 16, anchor="absolute",
+                              zero_mode=D.zero_mode(spectrum)))
 
     reference = g(1.0)
     assert _relative(g(0.5), reference) < 1e-3 and _relative(g(2.0), reference) < 1e-3
 
 
-def test_both_decay_rules_are_scale_invariant_and_differ_as_documented(scaled_spectra):
-    """The paper's log-HKS ("none") ends where exp underflows (its difference follows the shape-wide ramp
-    -lambda_1 t (2^(1/16) - 1) up to there); "lambda1" tends to a constant instead. Both are scale invariant."""
-    def signal(spectrum, decay):
-        lam, phi = spectrum.eigenvalues, spectrum.eigenvectors
-        w = phi**2 / (phi**2).sum(axis=1, keepdims=True)
-        heat = w @ D._sihks_kernel(lam, 2.0 ** D.sihks_taus() / lam[0], decay)
-        with np.errstate(divide="ignore"):
-            return np.diff(np.maximum(np.log(heat), D.SIHKS_LOG_FLOOR), axis=1)
-
-    for decay in ("none", "lambda1"):
-        def g(s, decay=decay):
-            return D.pool(D.sihks(scaled_spectra[s].eigenvalues, scaled_spectra[s].eigenvectors, 16, decay=decay,
-                                  anchor="absolute"))
-        for s in (0.5, 2.0):
-            assert _relative(g(s), g(1.0)) < 1e-3, decay
-    plain, decayed = signal(scaled_spectra[1.0], "none"), signal(scaled_spectra[1.0], "lambda1")
-    step = 2.0 ** (1 / 16) - 1
-    assert np.abs(plain).max() > 0.9 * 700 * step  # the ramp reaches lambda_1 t ~ 700 ...
-    assert np.all(plain[:, -16:] == 0)  # ... then the signal has ended (the floor) inside the grid
-    assert np.abs(decayed).max() < 1.0
+def test_the_log_heat_ends_at_the_constant_mode_inside_the_grid(scaled_spectra):
+    """With the constant mode in the heat sum (Bronstein and Kokkinos), log h tends to log(1 / area): the
+    difference in tau vanishes well inside the grid instead of following the ramp -lambda_1 t to a floor."""
+    spectrum = scaled_spectra[1.0]
+    lam, phi = spectrum.eigenvalues, spectrum.eigenvectors
+    heat = 1.0 / spectrum.mass.sum() + phi**2 @ np.exp(-np.outer(lam, 2.0 ** D.sihks_taus() / lam[0]))
+    signal = np.diff(np.log(heat), axis=1)
+    assert np.abs(signal[:, -100:]).max() < 1e-12  # lambda_1 t > 2^9.8: the signal has ended
+    assert np.abs(signal).max() < 1.0  # no ramp (the old definition reached 700 (2^(1/16) - 1) = 31)
 
 
 def test_sihks_matches_an_independent_fft_computation(scaled_spectra):
     spectrum = scaled_spectra[1.0]
     lam, phi = spectrum.eigenvalues, spectrum.eigenvectors
     tau = np.arange(-24 * 16, 16 * 16 + 1) / 16.0  # the documented grid: lambda_1 t = 2^tau, tau -24..16 by 1/16
-    heat = np.stack([(phi**2 * np.exp(-lam * 2.0**x / lam[0])).sum(axis=1) for x in tau], axis=1)
-    with np.errstate(divide="ignore"):  # log relative to t -> 0, floored at -700 (documented)
-        log_heat = np.maximum(np.log(heat) - np.log((phi**2).sum(axis=1))[:, None], -700.0)
-    expected = np.abs(np.fft.fft(np.diff(log_heat, axis=1), axis=1))[:, :16]
+    # the published heat kernel: the constant mode 1 / area plus every positive pair
+    heat = np.stack([1.0 / spectrum.mass.sum() + (phi**2 * np.exp(-lam * 2.0**x / lam[0])).sum(axis=1)
+                     for x in tau], axis=1)
+    expected = np.abs(np.fft.fft(np.diff(np.log(heat), axis=1), axis=1))[:, :16]
     got = D.per_vertex(spectrum, DescriptorParams("SIHKS", 100, 16))
     assert got.shape == (phi.shape[0], 16)
     np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-9 * expected.max())
@@ -93,10 +82,13 @@ def test_shapedna_equals_lapy(faust_mesh, scaled_spectra):
 
     spectrum = scaled_spectra[1.0]
     tria = TriaMesh(faust_mesh.vertices, faust_mesh.faces)
-    expected = reweight_ev(normalize_ev(tria, spectrum.eigenvalues, method="geometry"))
+    # LaPy's eigenvalues start with the zero one (weight 1/1): lambda_k is divided by k + 1; its constant 0 is
+    # left out of ScaleScope's (K,) vector
+    lapy_evals = np.concatenate([[0.0], spectrum.eigenvalues])
+    expected = reweight_ev(normalize_ev(tria, lapy_evals, method="geometry"))
     got = D.global_descriptor(spectrum, DescriptorParams("ShapeDNA", 100, 20))
-    assert got.shape == (100,)
-    np.testing.assert_allclose(got, expected, rtol=1e-10)
+    assert got.shape == (100,) and expected[0] == 0.0
+    np.testing.assert_allclose(got, expected[1:], rtol=1e-10)
     # lambda * area is scale-free: the scaled meshes give the same ShapeDNA
     for s in (0.5, 2.0):
         scaled = D.global_descriptor(scaled_spectra[s], DescriptorParams("ShapeDNA", 100, 20))
@@ -220,4 +212,5 @@ def test_families_off_stores_the_paper_sets_and_turning_them_on_derives_them_fro
         stored = matrices.matrices["SIHKS"]
     fresh = np.stack([compute_mesh(files[n], "off", k_max=on.k_max, hks_c="4pi2", grid=grid).descriptors[
         DescriptorParams("SIHKS", on.k, D.SIHKS_T)] for n in matrices.names])
-    np.testing.assert_allclose(stored, fresh, rtol=1e-9, atol=1e-12)
+    # stored eigenvectors are float32 (relative rounding 6e-8 per entry): the derived SI-HKS agrees to ~1e-8
+    np.testing.assert_allclose(stored, fresh, rtol=1e-7, atol=1e-9)

@@ -18,7 +18,7 @@ from bench.meshgen import (
     write_ply_polygons,
 )
 from service import errors
-from service.mesh import SUPPORTED_FORMATS, Mesh, load_mesh, repair_mesh, validate_mesh
+from service.mesh import MESH_FORMATS, Mesh, load_mesh, repair_mesh, validate_mesh
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,7 @@ def sphere():
     return icosphere(1)  # 42 vertices, 80 faces
 
 
-@pytest.mark.parametrize("fmt", SUPPORTED_FORMATS)
+@pytest.mark.parametrize("fmt", MESH_FORMATS)
 def test_every_format_loads_the_same_mesh(tmp_path, sphere, fmt):
     vertices, faces = sphere
     path = write_mesh(tmp_path / f"s.{fmt}", vertices, faces)
@@ -71,8 +71,8 @@ def test_no_merging_unless_repair(tmp_path):
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
     f = np.array([[0, 1, 2], [3, 4, 5]])
     path = write_obj_polygons(tmp_path / "soup.obj", v, f.tolist())
-    assert load_mesh(path).n_vertices == 6  # as stored
-    assert load_mesh(path).n_components == 2
+    with pytest.raises(errors.TriangleSoupError, match="--repair"):  # faces sharing no vertex: refused as stored
+        load_mesh(path)
     repaired = load_mesh(path, repair=True)
     assert repaired.n_vertices == 4 and repaired.n_components == 1
     assert np.array_equal(repaired.vertices, v[[0, 1, 2, 4]])  # first-occurrence order kept
@@ -109,7 +109,7 @@ def test_empty_file(tmp_path):
         load_mesh(b"  \n\n", fmt="obj")
 
 
-@pytest.mark.parametrize("fmt", SUPPORTED_FORMATS)
+@pytest.mark.parametrize("fmt", MESH_FORMATS)
 def test_garbage_bytes(fmt):
     garbage = bytes(np.random.default_rng(0).integers(0, 256, 300, dtype=np.uint8))
     with pytest.raises(errors.MeshParseError):
@@ -124,9 +124,9 @@ def test_text_without_geometry_is_a_parse_error_not_an_empty_mesh():
 
 
 def test_unsupported_extension(tmp_path):
-    (tmp_path / "m.xyz").write_text("1 2 3\n")
-    with pytest.raises(errors.UnsupportedFormatError, match="'xyz'"):
-        load_mesh(tmp_path / "m.xyz")
+    (tmp_path / "m.pts").write_text("1 2 3\n")
+    with pytest.raises(errors.UnsupportedFormatError, match="'pts'"):
+        load_mesh(tmp_path / "m.pts")
 
 
 @pytest.mark.parametrize("writer", [write_off_polygons, write_obj_polygons, write_ply_polygons])
