@@ -1,25 +1,25 @@
-"""The paper's Figures 2-6 drawn from a results document, as PNG files (matplotlib, no display needed).
+"""The paper's Figures 2-6 drawn from a results document, each as PNG, PDF and SVG (matplotlib, no display).
 
 Figures are built on :class:`matplotlib.figure.Figure` directly (never pyplot), so rendering uses the Agg canvas
 whatever backend is configured and leaves no global figure state behind. A figure whose inputs are missing is
-skipped and the reason returned, never raised.
+skipped and the reason returned, never raised. Titles live in the captions (the report's text), not in the image,
+so a figure goes into a paper under the paper's own caption; panels carry only their letter and axis labels.
+Dense artists (heatmap, scatter of many pairs, shaded meshes) are rasterised inside the PDF and SVG, so those files
+stay small and open fast; text, axes and curves stay vector.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from matplotlib import rc_context
-from matplotlib.collections import PolyCollection
-from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
-from service.errors import ScaleScopeError
 from service.report import paper
 from service.report.claims import (
     MissingResult,
@@ -30,6 +30,9 @@ from service.report.claims import (
     retrieval_number,
     vector,
 )
+from service.report.meshfig import MeshProvider, Skip, draw_mesh, fig6_draw, fig6_meshes, percentile_normalise
+
+__all__ = ["FORMATS", "FigureOutcome", "MeshProvider", "draw_mesh", "percentile_normalise", "render_figures"]
 
 DPI = 130
 STYLE = {
@@ -40,14 +43,16 @@ STYLE = {
     "ytick.labelsize": 9,
     "legend.fontsize": 9,
     "figure.titlesize": 12,
+    "pdf.fonttype": 42,  # TrueType in the PDF: text a journal's production can edit and search
+    "svg.fonttype": "none",  # text as text in the SVG (smaller, selectable), not glyph paths
+    "svg.hashsalt": "scalescope",  # stable element ids: the same results give the same SVG bytes
 }
+FORMATS = ("png", "pdf", "svg")  # every figure in each; the PNG is the one report.md and the dashboard show
+_NO_DATE = {"pdf": {"CreationDate": None}, "svg": {"Date": None}, "png": {}}
 PR_METHODS = ("HKS", "WKS", "HKS+WKS", "WKS saliency-weighted")
 METHOD_COLOURS = {"HKS": "#d95f02", "WKS": "#1b9e77", "HKS+WKS": "#7570b3", "WKS saliency-weighted": "#e7298a"}
 DESC_COLOURS = {"HKS": "#d95f02", "WKS": "#1b9e77"}
 GROUP_SHADES = {"short": "#e8f1fa", "mid": "#f5f5f5", "long": "#fbeaea"}
-
-MeshProvider = Callable[[str], "tuple[np.ndarray, np.ndarray, np.ndarray] | None"]
-
 
 @dataclass(frozen=True)
 class FigureOutcome:
@@ -58,10 +63,10 @@ class FigureOutcome:
     caption: str
     file: str | None = None  # e.g. "figures/fig2_pr.png"
     skipped: str | None = None
+    not_applicable: bool = False  # skipped because the analysed descriptors have no such figure, not for a gap
 
 
-class _Skip(Exception):
-    """A figure that cannot be drawn from these results (the message says why)."""
+_Skip = Skip
 
 
 def _canonical(name: str) -> str:
@@ -72,7 +77,29 @@ FIG4_MAX_ROWS = 100  # class rows of Figure 4's heatmap (the hardest and easiest
 
 
 def _save(fig: Figure, path: Path) -> None:
-    fig.savefig(path, dpi=DPI, bbox_inches="tight", facecolor="white")
+    """``path`` (``….png``) and its PDF and SVG twins; no creation date inside, so equal results give equal files.
+
+    One layout: the figure is drawn once on Agg (the constrained layout solved then frozen), the PNG is that
+    raster cropped to the tight box, and PDF and SVG are drawn once each into the same box.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from PIL import Image
+
+    fig.set_dpi(DPI)
+    fig.set_facecolor("white")
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    bbox = fig.get_tightbbox(renderer).padded(0.1)  # inches, as savefig(bbox_inches="tight") would use
+    fig.set_layout_engine("none")  # keep the positions just solved: the vector formats draw the same picture
+    height = fig.bbox.height
+    x0, x1 = max(0, int(bbox.x0 * DPI)), min(int(fig.bbox.width), int(np.ceil(bbox.x1 * DPI)))
+    y0, y1 = max(0, int(height - bbox.y1 * DPI)), min(int(height), int(np.ceil(height - bbox.y0 * DPI)))
+    rgba = np.asarray(canvas.buffer_rgba())[y0:y1, x0:x1]
+    Image.fromarray(rgba[:, :, :3].copy()).save(path.with_suffix(".png"), dpi=(DPI, DPI), compress_level=6)
+    for ext in FORMATS[1:]:
+        fig.savefig(path.with_suffix(f".{ext}"), format=ext, dpi=DPI, bbox_inches=bbox, facecolor="white",
+                    metadata=_NO_DATE[ext])
 
 
 def class_order(results: Mapping[str, Any]) -> list[str]:
@@ -154,8 +181,7 @@ def fig2_pr(results: Mapping[str, Any], path: Path) -> str:
         drawn.append(method)
     if not drawn:
         raise MissingResult("pr_curves.<method>.{recall, precision}")
-    ax.set(xlim=(0, 1), ylim=(0, 1.02), xlabel="Recall", ylabel="Precision",
-           title="Fig. 2: precision-recall (leave-one-out)")
+    ax.set(xlim=(0, 1), ylim=(0, 1.02), xlabel="Recall", ylabel="Precision")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower left")
     _save(fig, path)
@@ -207,7 +233,7 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
                   color=colour, label=f"{desc} (primary)" if desc == primary and len(saliency) > 1 else desc)
     ax_a.axhline(0, color="0.2", lw=0.8)
     ax_a.set(xlim=(-0.5, T - 0.5), xlabel="Scale index i", ylabel="Saliency s_i = mAP_full - mAP_mask_i")
-    ax_a.set_title("(a) Scale saliency", pad=16)
+    ax_a.set_title("(a)", loc="left", pad=16)
     ax_a.legend(loc="best")
     ax_a.grid(alpha=0.3, axis="y")
 
@@ -230,16 +256,15 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
         drew_bars = True
     ax_b.set_xticks(x, [f"{g} only" if g != "full" else "full" for g in paper.GROUPS])
     ax_b.set(ylim=(0, 1.05), ylabel="mAP")
-    ax_b.set_title("(b) Coarse ablation: only one scale group kept", pad=16)
+    ax_b.set_title("(b)", loc="left", pad=16)
     if drew_bars:
         ax_b.legend(loc="upper right", fontsize=8.5)
     else:
         ax_b.text(0.5, 0.5, "no scale_groups in results", ha="center", va="center", transform=ax_b.transAxes)
     ax_b.grid(alpha=0.3, axis="y")
-    fig.suptitle("Fig. 3: frequency-scale saliency" + (f" (primary: {primary})" if len(saliency) > 1
-                                                         and primary != "WKS" else ""))
     _save(fig, path)
-    return "" if drew_bars else " Panel (b) is empty: the results have no `scale_groups`."
+    shown = f" Curves: {', '.join(saliency)} (primary: {primary})." if list(saliency) != ["HKS", "WKS"] else ""
+    return shown + ("" if drew_bars else " Panel (b) is empty: the results have no `scale_groups`.")
 
 
 # ---- Figure 4 ---------------------------------------------------------------------------------------------------
@@ -269,15 +294,17 @@ def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
     shown = np.arange(n) if n <= FIG4_MAX_ROWS else np.r_[0:FIG4_MAX_ROWS // 2, n - FIG4_MAX_ROWS // 2:n]
     fig = Figure(figsize=(13, max(4.5, 0.27 * shown.size + 1.8)), layout="constrained")
     ax_a, ax_b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.25, 1]})
-    vmax = float(np.abs(F).max()) or 1.0  # symmetric limits keep 0 at the colormap's centre
-    im = ax_a.imshow(F[shown], aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest")
+    vmax, clipped = robust_limit(F[shown])
+    im = ax_a.imshow(F[shown], aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest",
+                     rasterized=True)
     ax_a.set_yticks(np.arange(shown.size), [label(order[i]) for i in shown])
-    what = "" if shown.size == n else f": the {shown.size // 2} hardest and {shown.size // 2} easiest of {n} classes"
-    ax_a.set(xlabel="Scale index i", ylabel=f"Class ({P} mAP), hardest at top",
-             title=f"(a) {P} class fingerprints F_c(i){what}")
+    half = shown.size // 2
+    what = "" if shown.size == n else f" Rows: the {half} hardest and {half} easiest of {n} classes."
+    ax_a.set(xlabel="Scale index i", ylabel=f"Class ({P} mAP), hardest at top")
+    ax_a.set_title("(a)", loc="left")
     if shown.size < n:
         ax_a.axhline(shown.size // 2 - 0.5, color="black", lw=1.5)
-    cbar = fig.colorbar(im, ax=ax_a, fraction=0.05, pad=0.02)
+    cbar = fig.colorbar(im, ax=ax_a, fraction=0.05, pad=0.02, extend="both" if clipped else "neither")
     cbar.set_label("mean per-query AP drop")
 
     k = min(3, n // 2) or 1
@@ -288,13 +315,27 @@ def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
     for j, c in enumerate(easiest):
         ax_b.plot(np.arange(T), F[order.index(c)], lw=1.8, ls="--", color=cool[j], label=f"easy: {label(c)}")
     ax_b.axhline(0, color="0.2", lw=0.8)
-    ax_b.set(xlim=(-0.5, T - 0.5), xlabel="Scale index i", ylabel="F_c(i)",
-             title=f"(b) The {k} hardest and {k} easiest classes")
+    ax_b.set(xlim=(-0.5, T - 0.5), xlabel="Scale index i", ylabel="F_c(i)")
+    ax_b.set_title("(b)", loc="left")
     ax_b.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     ax_b.grid(alpha=0.3)
-    fig.suptitle(f"Fig. 4: {P} class spectral fingerprints")
     _save(fig, path)
-    return ""
+    return (f" Colour limits ±{vmax:.3g}: the {ROBUST_PERCENTILE:g}th percentile of |F_c(i)|"
+            + (f"; {clipped} of {F[shown].size} cells lie beyond and show at the end colours." if clipped else
+               " (no cell beyond).") + f" Panel (b) shows the {k} hardest and {k} easiest classes." + what)
+
+
+ROBUST_PERCENTILE = 98.0  # Figure 4's colour limit: a few extreme cells no longer wash out the rest
+
+
+def robust_limit(F: np.ndarray) -> tuple[float, int]:
+    """Symmetric colour limit of a heatmap ``F`` (rows, T): the ROBUST_PERCENTILE-th percentile of ``|F|`` (the
+    maximum when that is 0), so one extreme cell cannot set the range; and how many cells lie beyond it."""
+    a = np.abs(F[np.isfinite(F)])
+    if a.size == 0:
+        return 1.0, 0
+    vmax = float(np.percentile(a, ROBUST_PERCENTILE)) or float(a.max()) or 1.0
+    return vmax, int(np.sum(a > vmax))
 
 
 # ---- Figure 5 ---------------------------------------------------------------------------------------------------
@@ -347,8 +388,8 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
             stats.append(f"{key.capitalize()} {sym} = {number(overlap, f'{key}.{sym}'):.3f}")
         except MissingResult:
             pass
-    ax_a.set(xlabel="Distance between unit-norm class-mean descriptors", ylabel="Confusion rate",
-             title=f"(a) {what}" + (f": {', '.join(stats)}" if stats else ""))
+    ax_a.set(xlabel="Distance between unit-norm class-mean descriptors", ylabel="Confusion rate")
+    ax_a.set_title("(a)", loc="left")
     ax_a.scatter([], [], c="#d7301f", s=18, label="25% closest")
     ax_a.scatter([], [], c="#2b8cbe", s=18, label="25% farthest")
     ax_a.legend(loc="upper right")
@@ -365,180 +406,122 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
             ax_b.text(bar.get_x() + bar.get_width() / 2, bar.get_height(), f"{v:.4f}", ha="center", va="bottom",
                       fontsize=9)
     ax_b.set_xticks(x, ["25% most similar", "25% least similar"])
-    ax_b.set(ylabel="Mean confusion rate", title="(b) Confusion by descriptor similarity",
-             ylim=(0, max(max(measured), max(ref)) * 1.2 or 1.0))
+    ax_b.set(ylabel="Mean confusion rate", ylim=(0, max(max(measured), max(ref)) * 1.2 or 1.0))
+    ax_b.set_title("(b)", loc="left")
     ax_b.legend(loc="upper right")
     ax_b.grid(alpha=0.3, axis="y")
-    fig.suptitle("Fig. 5: descriptor similarity and cross-class confusion")
     _save(fig, path)
-    return ""
-
-
-# ---- Figure 6 ---------------------------------------------------------------------------------------------------
-def _project(vertices: np.ndarray) -> np.ndarray:
-    """Vertices (n, 3) in their principal axes: columns x, y on screen (widest first), z towards the viewer."""
-    centred = vertices - vertices.mean(axis=0)
-    _, _, vt = np.linalg.svd(centred, full_matrices=False)
-    coords = centred @ vt.T
-    # SVD signs are arbitrary: fix them so that the same shape is always drawn the same way up.
-    skew = np.sign(np.sum(coords**3, axis=0))
-    return coords * np.where(skew == 0, 1.0, skew)
-
-
-def percentile_normalise(values: np.ndarray) -> np.ndarray:
-    """Values (n,) mapped to [0, 1] between their 5th and 95th percentiles (clipped)."""
-    lo, hi = np.percentile(values, [5, 95])
-    if hi <= lo:
-        return np.full(values.shape, 0.5)
-    return np.clip((values - lo) / (hi - lo), 0.0, 1.0)
-
-
-def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, cmap) -> None:
-    """Painter's-algorithm orthographic render of a mesh, faces (m, 3) coloured by per-vertex ``values`` (n,)."""
-    p = _project(vertices)
-    tri = p[faces]  # (m, 3, 3)
-    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    lengths = np.linalg.norm(normals, axis=1)
-    facing = np.abs(normals[:, 2]) / np.where(lengths > 0, lengths, 1.0)
-    order = np.argsort(tri[:, :, 2].mean(axis=1), kind="stable")  # farthest first, nearest painted last
-    rgba = cmap(values[faces].mean(axis=1))
-    rgba[:, :3] *= (0.6 + 0.4 * facing)[:, None]  # mild shading for depth cues; hue still encodes the value
-    polys = PolyCollection(tri[order][:, :, :2], facecolors=rgba[order], edgecolors=rgba[order], linewidths=0.2)
-    ax.add_collection(polys, autolim=False)  # the limits are set below: no extents pass over the faces
-    lo, hi = p[:, :2].min(axis=0), p[:, :2].max(axis=0)
-    pad = 0.03 * float((hi - lo).max())
-    ax.set_xlim(lo[0] - pad, hi[0] + pad)
-    ax.set_ylim(lo[1] - pad, hi[1] + pad)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
-    for spine in ax.spines.values():
-        spine.set_visible(False)
-
-
-def _checked_mesh(provided: Any, cls: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(vertices (n, 3), faces (m, 3), wks (n, T)) from the provider's answer, checked.
-
-    The contract is a 3-tuple; a 2-tuple (object with ``.vertices`` and ``.faces`` such as ``service.mesh.Mesh``,
-    wks) is accepted too, since the workers' provider returns that.
-    """
-    try:
-        if len(provided) == 2 and hasattr(provided[0], "vertices") and hasattr(provided[0], "faces"):
-            provided = (provided[0].vertices, provided[0].faces, provided[1])
-        vertices, faces, wks = (np.asarray(a) for a in provided)
-    except (TypeError, ValueError):
-        raise _Skip(f"mesh_provider({cls!r}) did not return (vertices, faces, wks)") from None
-    vertices, wks = vertices.astype(float), wks.astype(float)
-    n = vertices.shape[0] if vertices.ndim == 2 else -1
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
-        raise _Skip(f"mesh_provider({cls!r}): vertices must be (n, 3) and faces (m, 3)")
-    if wks.ndim != 2 or wks.shape[0] != n:
-        raise _Skip(f"mesh_provider({cls!r}): wks must be (n, T) with n = {n} vertices, got {wks.shape}")
-    if faces.size == 0 or faces.min() < 0 or faces.max() >= n:
-        raise _Skip(f"mesh_provider({cls!r}): faces index outside the {n} vertices")
-    return vertices, faces.astype(np.int64), wks
-
-
-def fig6_wks_vertices(results: Mapping[str, Any], path: Path, mesh_provider: MeshProvider | None) -> str:
-    if mesh_provider is None:
-        raise _Skip("no mesh_provider was given, so there are no meshes to draw")
-    order = class_order(results)
-    hard, easy = order[0], order[-1]
-    confused = most_confused_with(results, hard)
-    per_class = results.get("per_class") or {}
-
-    def wks_map(c: str) -> str:
-        v = (per_class.get(c) or {}).get("WKS")
-        return f"mAP {float(v):.2f}" if v is not None else "mAP n/a"
-
-    rows = [("easy", easy, wks_map(easy)), ("hard", hard, wks_map(hard))]
-    if confused is not None:
-        rows.append(("most confused with hard", confused[0], f"confusion {confused[1]:.3f}"))
-    meshes, notes = [], []
-    for role, cls, info in rows:
-        try:
-            provided = mesh_provider(cls)
-            if provided is None:
-                raise _Skip(f"no mesh for class {cls!r}")
-            meshes.append((role, cls, info, *_checked_mesh(provided, cls)))
-        except (_Skip, ScaleScopeError) as exc:
-            notes.append(f"row '{role}' skipped: {exc}")
-    if not meshes:
-        raise _Skip("; ".join(notes) or "no meshes")
-    T_conf = (results.get("config") or {}).get("T")
-    T = int(T_conf) if T_conf else meshes[0][5].shape[1]
-    scales = scale_indices(T)
-    if any(m[5].shape[1] <= max(scales) for m in meshes):
-        raise _Skip(f"per-vertex WKS has fewer than {max(scales) + 1} scales")
-
-    import matplotlib  # the colormap registry; no backend is touched
-
-    cmap = matplotlib.colormaps["viridis"]
-    fig = Figure(figsize=(3.4 * len(scales) + 1.2, 3.2 * len(meshes) + 0.6), layout="constrained")
-    axes = np.atleast_2d(fig.subplots(len(meshes), len(scales), squeeze=False))
-    for r, (role, cls, info, vertices, faces, wks) in enumerate(meshes):
-        for c, (i, group) in enumerate(zip(scales, ("short", "mid", "long"), strict=False)):
-            ax = axes[r, c]
-            draw_mesh(ax, vertices, faces, percentile_normalise(wks[:, i]), cmap)
-            if r == 0:
-                ax.set_title(f"{group} scale (i = {i})")
-            if c == 0:
-                ax.set_ylabel(f"{role}:\n{cls} ({info})", fontsize=10)
-    sm = matplotlib.cm.ScalarMappable(norm=Normalize(0, 1), cmap=cmap)
-    cbar = fig.colorbar(sm, ax=axes, fraction=0.03, pad=0.02, shrink=0.45)
-    cbar.set_ticks([0, 1], labels=["≤ 5th pct", "≥ 95th pct"])
-    cbar.set_label("WKS, normalised per mesh and scale")
-    fig.suptitle("Fig. 6: per-vertex WKS at short, mid and long scales")
-    _save(fig, path)
-    shown = "; ".join(f"{role}: {cls} ({info})" for role, cls, info, *_ in meshes)
-    return f" Rows: {shown}." + ((" " + "; ".join(notes) + ".") if notes else "")
+    return f" Panel (a): {what}" + (f"; {', '.join(stats)}." if stats else ".")
 
 
 # ---- all figures ------------------------------------------------------------------------------------------------
-_CAPTIONS = {
-    2: ("fig2_pr.png", "Precision-recall curves",
-        "Precision-recall curves (leave-one-out retrieval, interpolated) for HKS, WKS, HKS+WKS and "
-        "saliency-weighted WKS."),
-    3: ("fig3_saliency.png", "Scale saliency and coarse ablation",
-        "(a) Saliency s_i of every scale for HKS and WKS (shaded: short, mid, long groups; bands, when the results "
-        "have them: 95% bootstrap intervals, queries resampled within their class). (b) mAP when only one "
-        "scale group is kept; white diamonds are the paper's Table 3."),
-    4: ("fig4_fingerprints.png", "WKS class fingerprints",
-        "(a) WKS class fingerprints F_c(i) of every class, hardest (lowest WKS mAP) at the top, diverging colours "
-        "centred at 0. (b) Fingerprints of the hardest and easiest classes."),
-    5: ("fig5_overlap.png", "Descriptor similarity vs confusion",
-        "(a) Distance between class-mean descriptors against the confusion rate of every class pair. (b) Mean "
-        "confusion of the 25% most similar (closest) and the 25% least similar pairs, beside the paper's."),
-    6: ("fig6_wks_vertices.png", "Per-vertex WKS",
-        "Per-vertex WKS on one mesh of the easiest class, of the hardest class and of the class most confused with "
-        "it, at a short, a mid and a long scale; colours span the 5th-95th percentile of each mesh at each scale, "
-        "so they show spatial patterns, not magnitudes."),
-}
+FILES = {2: "fig2_pr.png", 3: "fig3_saliency.png", 4: "fig4_fingerprints.png", 5: "fig5_overlap.png",
+         6: "fig6_wks_vertices.png"}
 
 
-def render_figures(results: Mapping[str, Any], fig_dir: Path, *,
-                   mesh_provider: MeshProvider | None = None) -> list[FigureOutcome]:
-    """Draw Figures 2-6 into ``fig_dir``; each outcome has the file (relative to the report) or the skip reason."""
+def caption(num: int, results: Mapping[str, Any]) -> tuple[str, str]:
+    """(title, caption) of figure ``num`` naming the descriptors this analysis shows (the title goes in the text,
+    never into the image)."""
+    P = primary_descriptor(results)
+    analysed = [str(d) for d in (results.get("descriptors") or {}).get("analysed") or ("HKS", "WKS")]
+    named = " and ".join(analysed) if len(analysed) <= 2 else ", ".join(analysed)
+    paper_pr = pr_methods(results) == PR_METHODS
+    return {
+        2: ("Precision-recall curves",
+            "Precision-recall curves (leave-one-out retrieval, interpolated) for "
+            + ("HKS, WKS, HKS+WKS and saliency-weighted WKS." if paper_pr else ", ".join(pr_methods(results)) + ".")),
+        3: (f"Scale saliency and coarse ablation ({named})",
+            f"(a) Saliency s_i of every scale for {named} (shaded: short, mid, long groups; bands, when the results "
+            "have them: 95% bootstrap intervals, queries resampled within their class). (b) mAP when only one "
+            "scale group is kept" + ("; white diamonds are the paper's Table 3." if {"HKS", "WKS"} & set(analysed)
+                                     else ".")),
+        4: (f"{P} class fingerprints",
+            f"(a) {P} class fingerprints F_c(i) of every class, hardest (lowest {P} mAP) at the top, diverging "
+            "colours centred at 0. (b) Fingerprints of the hardest and easiest classes."),
+        5: (f"{P} similarity vs confusion",
+            f"(a) Distance between class-mean {P} descriptors against the confusion rate of every class pair. "
+            "(b) Mean confusion of the 25% most similar (closest) and the 25% least similar pairs, beside the "
+            "paper's (WKS on SHREC'11)."),
+        6: ("Per-vertex WKS",
+            "Per-vertex WKS on one mesh of the easiest class, of the hardest class and of the class most confused "
+            "with it, at a short, a mid and a long scale; each mesh in its principal axes, longest axis upright, "
+            "smoothly shaded; colours span the 5th-95th percentile of each mesh at each scale, so they show "
+            "spatial patterns, not magnitudes."),
+    }[num]
+
+
+def _draw(num: int, results: Mapping[str, Any], fig_dir: Path, fig6: Any = None) -> FigureOutcome:
+    """Draw one figure (all its formats) and say what happened; ``fig6``: (meshes, notes, scales) or a Skip."""
+    title, text = caption(num, results)
+    target = fig_dir / FILES[num]
+    try:
+        with rc_context(STYLE):
+            if num == 6:
+                if isinstance(fig6, Exception):
+                    raise fig6
+                extra = fig6_draw(*fig6, target, _save)
+            else:
+                extra = {2: fig2_pr, 3: fig3_saliency, 4: fig4_fingerprints, 5: fig5_overlap}[num](results, target)
+    except MissingResult as exc:
+        return FigureOutcome(num, title, text, skipped=f"the results have no usable `{exc.key}`")
+    except _Skip as exc:
+        return FigureOutcome(num, title, text, skipped=str(exc), not_applicable=str(exc).startswith("not appl"))
+    return FigureOutcome(num, title, text + extra, file=f"{fig_dir.name}/{FILES[num]}")
+
+
+def _fig6_inputs(results: Mapping[str, Any], mesh_provider: MeshProvider | None) -> Any:
+    """(meshes, notes, scales) for Figure 6, fetched here (never in a forked child), or the Skip that says why not."""
+    analysed = (results.get("descriptors") or {}).get("analysed") or ("HKS", "WKS")
+    if "WKS" not in analysed:
+        return _Skip("not applicable: per-vertex WKS, and WKS was not analysed")
+    try:
+        order = class_order(results)
+        meshes, notes = fig6_meshes(results, mesh_provider, order, most_confused_with(results, order[0]))
+    except MissingResult as exc:
+        return _Skip(f"the results have no usable `{exc.key}`")
+    except _Skip as exc:
+        return exc
+    T_conf = (results.get("config") or {}).get("T")
+    return meshes, notes, scale_indices(int(T_conf) if T_conf else meshes[0][5].shape[1])
+
+
+_FORKED: tuple[Mapping[str, Any], Path] | None = None  # what a forked renderer draws from (never pickled)
+
+
+def _draw_forked(num: int, fig6: Any = None) -> FigureOutcome:
+    results, fig_dir = _FORKED
+    return _draw(num, results, fig_dir, fig6)
+
+
+def render_figures(results: Mapping[str, Any], fig_dir: Path, *, mesh_provider: MeshProvider | None = None,
+                   processes: int = 2) -> list[FigureOutcome]:
+    """Draw Figures 2-6 into ``fig_dir`` (each as PNG, PDF and SVG); each outcome has the PNG (relative to the
+    report) or the skip reason.
+
+    ``processes`` > 1: figures 2-5 are drawn in a forked pool of that many processes while this one fetches the
+    meshes of Figure 6 (the provider may hold a database session, so it never runs in a child); where a pool
+    cannot start (no fork, a daemonic process) the figures are drawn here, one after the other, with equal files.
+    """
+    global _FORKED
     fig_dir.mkdir(parents=True, exist_ok=True)
-    drawers: dict[int, Callable[[Path], str]] = {
-        2: lambda p: fig2_pr(results, p),
-        3: lambda p: fig3_saliency(results, p),
-        4: lambda p: fig4_fingerprints(results, p),
-        5: lambda p: fig5_overlap(results, p),
-        6: lambda p: fig6_wks_vertices(results, p, mesh_provider),
-    }
-    outcomes = []
-    with rc_context(STYLE):
-        for num, draw in drawers.items():
-            filename, title, caption = _CAPTIONS[num]
-            target = fig_dir / filename
-            try:
-                extra = draw(target)
-            except MissingResult as exc:
-                outcomes.append(FigureOutcome(num, title, caption, skipped=f"the results have no usable `{exc.key}`"))
-                continue
-            except _Skip as exc:
-                outcomes.append(FigureOutcome(num, title, caption, skipped=str(exc)))
-                continue
-            outcomes.append(FigureOutcome(num, title, caption + extra, file=f"{fig_dir.name}/{filename}"))
-    return outcomes
+    pool = None
+    if processes > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        try:
+            _FORKED = (results, fig_dir)
+            pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("fork"))
+            futures = {n: pool.submit(_draw_forked, n) for n in (4, 3, 5, 2)}  # the slowest first
+        except (OSError, ValueError, AssertionError, RuntimeError):
+            pool = None
+    try:
+        fig6 = _fig6_inputs(results, mesh_provider)
+        if pool is None:
+            return [_draw(n, results, fig_dir, fig6 if n == 6 else None) for n in FILES]
+        futures[6] = pool.submit(_draw_forked, 6, fig6)
+        return [futures[n].result() for n in FILES]
+    finally:
+        if pool is not None:
+            pool.shutdown()
+        _FORKED = None

@@ -34,8 +34,12 @@ def figure_name(src: str) -> str | None:
     return match.group(1) if match else None
 
 
-def report_body_html(markdown_text: str, resolve_figure: FigureResolver) -> str:
-    """The report's HTML body fragment (safe to embed: no raw HTML from the Markdown passes through)."""
+def report_body_html(markdown_text: str, resolve_figure: FigureResolver,
+                     resolve_link: FigureResolver | None = None) -> str:
+    """The report's HTML body fragment (safe to embed: no raw HTML from the Markdown passes through).
+
+    ``resolve_link``: rewrites links to the report's own files (``figures/x.pdf``, ``tables/x.tex``); a None
+    answer keeps the relative link (right for a report folder on disk)."""
     md = _converter()
     tokens = md.parse(markdown_text)
     for token in tokens:
@@ -50,6 +54,12 @@ def report_body_html(markdown_text: str, resolve_figure: FigureResolver) -> str:
             continue
         children = token.children
         for i, child in enumerate(children):
+            if child.type == "link_open" and resolve_link is not None:
+                href = str(child.attrGet("href") or "")
+                if href.startswith(("figures/", "tables/")):
+                    url = resolve_link(href)
+                    if url is not None:
+                        child.attrSet("href", url)
             if child.type == "image":
                 url = resolve_figure(str(child.attrGet("src") or ""))
                 if url is None:  # a figure that is not there: its alt text, not a broken image

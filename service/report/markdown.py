@@ -14,6 +14,8 @@ import numpy as np
 
 from service.report import claims as claims_mod
 from service.report import paper
+from service.report import summary as summary_mod
+from service.report import tables as tables_mod
 from service.report.claims import (
     MissingResult,
     Verdict,
@@ -36,9 +38,20 @@ def table_cell(value: Any) -> str:
     return " ".join(text.splitlines()) if text else text
 
 
-def table(headers: Sequence[str], rows: Iterable[Sequence[Any]], align: str | None = None) -> list[str]:
-    """A GitHub markdown table; ``align`` is one character per column ("l" or "r"), numbers right by default."""
+def table(headers: Sequence[str], rows: Iterable[Sequence[Any]], align: str | None = None, *,
+          name: str | None = None) -> list[str]:
+    """A GitHub markdown table; ``align`` is one character per column ("l" or "r"), numbers right by default.
+
+    ``name``: the table is also written as ``tables/<name>.tex`` and ``.csv`` (:mod:`service.report.tables`).
+    """
     align = align or "l" + "r" * (len(headers) - 1)
+    rows = [list(r) for r in rows]
+    if summary_mod.own_descriptors():  # the paper has numbers for HKS and WKS only: no columns beside others
+        keep = [i for i, h in enumerate(headers) if not (str(h) == "paper" or str(h).endswith(" paper"))]
+        headers, align = [headers[i] for i in keep], "".join(align[i] for i in keep if i < len(align))
+        rows = [[r[i] for i in keep if i < len(r)] for r in rows]
+    if name:
+        tables_mod.record(name, headers, rows, align)
     marks = {"l": ":---", "r": "---:", "c": ":---:"}
     lines = ["| " + " | ".join(table_cell(h) for h in headers) + " |",
              "| " + " | ".join(marks[a] for a in align) + " |"]
@@ -60,14 +73,23 @@ def _paper(value: float | None, digits: int = 3, *, signed: bool = False) -> str
 # ---- header, notes, claims --------------------------------------------------------------------------------------
 def header(results: Mapping[str, Any], verdicts: Sequence[Verdict] = ()) -> list[str]:
     config = results.get("config") or {}
+    own = summary_mod.own_descriptors()
+    intro = ("Reproduction of J. Shen, *Frequency-Scale Saliency for Spectral Descriptor Analysis in 3D Shape "
+             "Retrieval*. Every table puts the measured value (**measured**) beside the paper's (*paper*); "
+             f"\"{NO_PAPER}\" marks a cell the paper has no number for, \"n/a\" a value missing from the results. "
+             "Bracketed ranges are 95% bootstrap intervals.")
+    if own:
+        intro = (f"Audit of {', '.join(summary_mod.analysed(results))} with the protocol of J. Shen, *Frequency-"
+                 "Scale Saliency for Spectral Descriptor Analysis in 3D Shape Retrieval*. The paper's numbers are "
+                 "for HKS and WKS, so no table puts them beside these; what applies only to HKS and WKS is named "
+                 "once under \"Not applicable\". Bracketed ranges are 95% bootstrap intervals.")
     lines = [
-        "# ScaleScope report",
+        "# ScaleScope report" + (f": {', '.join(summary_mod.analysed(results))}" if own else ""),
         "",
-        *summary_paragraph(verdicts),
-        "Reproduction of J. Shen, *Frequency-Scale Saliency for Spectral Descriptor Analysis in 3D Shape "
-        "Retrieval*. Every table puts the measured value (**measured**) beside the paper's (*paper*); "
-        f"\"{NO_PAPER}\" marks a cell the paper has no number for, \"n/a\" a value missing from the results. "
-        "Bracketed ranges are 95% bootstrap intervals.",
+        *summary_mod.small_sample_warning(results),
+        *summary_mod.summary_paragraph(results, verdicts),
+        *summary_mod.quality_paragraph(results),
+        intro,
         "",
     ]
     if config:
@@ -93,11 +115,11 @@ def header(results: Mapping[str, Any], verdicts: Sequence[Verdict] = ()) -> list
             total = sum(float(v) for v in timings.values() if isinstance(v, (int, float)))
             rows.append(("analysis time", f"{total:.1f} s (" + ", ".join(
                 f"{k} {float(v):.1f} s" for k, v in timings.items() if isinstance(v, (int, float))) + ")"))
-        lines += ["## Setup", "", *table(("setting", "value"), rows, "ll"), ""]
-        lines += [
+        lines += ["## Setup", "", *table(("setting", "value"), rows, "ll", name="setup"), ""]
+        lines += ([] if own else [
             "Paper setup: SHREC'11, 600 shapes, 30 classes, K = 100, T = 32, leave-one-out retrieval.",
             "",
-        ]
+        ])
     desc = results.get("descriptors")
     if isinstance(desc, Mapping) and desc.get("analysed"):
         scales = desc.get("n_scales") or {}
@@ -108,24 +130,6 @@ def header(results: Mapping[str, Any], verdicts: Sequence[Verdict] = ()) -> list
     if notes:
         lines += ["## Notes from the analysis", "", *[f"- {n}" for n in notes], ""]
     return lines
-
-
-def summary_paragraph(verdicts: Sequence[Verdict]) -> list[str]:
-    """The report's opening paragraph: how many of the paper's claims hold, which fail, which cannot be decided."""
-    if not verdicts:
-        return []
-    by = {label: [v.key for v in verdicts if v.verdict == label] for label in claims_mod.VERDICTS}
-    n = len(verdicts)
-    text = (f"**Summary.** Of the paper's {n} claims checked on this data, {len(by[claims_mod.REPRODUCED])} hold "
-            f"(REPRODUCED: the 95% interval of the deciding quantity lies on the paper's side)")
-    text += (f", {len(by[claims_mod.CONTRADICTED])} fail (CONTRADICTED: "
-             f"{', '.join(f'`{k}`' for k in by[claims_mod.CONTRADICTED]) or 'none'})")
-    text += (f" and {len(by[claims_mod.INCONCLUSIVE])} cannot be decided at this sample size (INCONCLUSIVE: "
-             f"{', '.join(f'`{k}`' for k in by[claims_mod.INCONCLUSIVE]) or 'none'})")
-    if by[claims_mod.NOT_EVALUATED]:
-        text += (f"; {len(by[claims_mod.NOT_EVALUATED])} are not evaluated (their numbers are missing: "
-                 f"{', '.join(f'`{k}`' for k in by[claims_mod.NOT_EVALUATED])})")
-    return [text + ". Every claim, with its rule, is listed under \"The paper's claims on this data\".", ""]
 
 
 def _ci(lo: Any, hi: Any, digits: int = 3, *, signed: bool = False) -> str:
@@ -149,7 +153,8 @@ def estimate_note(results: Mapping[str, Any], key: str, se: Any = None) -> str:
     return text + (f", ± {fmt(se, 4)}" if se is not None else "")
 
 
-def claims_section(verdicts: Sequence[Verdict]) -> list[str]:
+def claims_section(verdicts: Sequence[Verdict], results: Mapping[str, Any] | None = None) -> list[str]:
+    verdicts, not_applicable = summary_mod.split_verdicts(results or {}, verdicts)
     counts = {label: sum(v.verdict == label for v in verdicts) for label in claims_mod.VERDICTS}
     lines = [
         "## The paper's claims on this data",
@@ -174,6 +179,10 @@ def claims_section(verdicts: Sequence[Verdict]) -> list[str]:
         lines.append(f"  - rule: {v.rule}")
         if v.note:
             lines.append(f"  - note: {v.note}")
+    if not_applicable:
+        lines += ["", f"**Not applicable** to {', '.join(summary_mod.analysed(results or {}))} (these "
+                  f"{len(not_applicable)} claims are about HKS and WKS): "
+                  + ", ".join(f"`{v.key}`" for v in not_applicable) + "."]
     return lines + [""]
 
 
@@ -204,7 +213,7 @@ def confidence_section_lines(results: Mapping[str, Any]) -> list[str]:
         rows = [(name, fmt(d.get("estimate"), 4, signed=True), _ci(d.get("lo"), d.get("hi"), 4, signed=True),
                  fmt_p(d.get("p"))) for name, d in diffs.items()]
         lines += ["**Paired differences** (same queries, mAP units):", "",
-                  *table(("difference", "estimate", "95% interval", "p"), rows), ""]
+                  *table(("difference", "estimate", "95% interval", "p"), rows, name="confidence_differences"), ""]
     ov = conf.get("overlap") or {}
     if ov:
         rows = []
@@ -217,12 +226,14 @@ def confidence_section_lines(results: Mapping[str, Any]) -> list[str]:
                   "*classes* with replacement (all pairs of the drawn classes), not class pairs, because pairs "
                   "sharing a class are not independent; the p-values of Table 4's statistics treat pairs as "
                   "independent and overstate the evidence.", "",
-                  *table(("statistic", "estimate", "95% interval"), rows), ""]
+                  *table(("statistic", "estimate", "95% interval"), rows, name="confidence_overlap"), ""]
     return lines
 
 
 # ---- Table 1: sensitivity ---------------------------------------------------------------------------------------
 def table1_sensitivity(results: Mapping[str, Any]) -> list[str]:
+    if summary_mod.own_descriptors() and not results.get("sensitivity"):
+        raise summary_mod.NotApplicable("Table 1 (sensitivity to K and T): measured for HKS and WKS only")
     entries = lookup(results, "sensitivity")
     if not isinstance(entries, Sequence) or isinstance(entries, str):
         raise MissingResult("sensitivity")
@@ -244,7 +255,8 @@ def table1_sensitivity(results: Mapping[str, Any]) -> list[str]:
     return [
         "## Table 1: sensitivity (mAP change against K = 100, T = 32)",
         "",
-        *table(("K", "T", "HKS Δ mAP", "HKS paper", "WKS Δ mAP", "WKS paper"), rows, "rrrrrr"),
+        *table(("K", "T", "HKS Δ mAP", "HKS paper", "WKS Δ mAP", "WKS paper"), rows, "rrrrrr",
+               name="table1_sensitivity"),
         "",
     ]
 
@@ -263,7 +275,7 @@ def table2_retrieval(results: Mapping[str, Any]) -> list[str]:
     table_in = lookup(results, "retrieval")
     if not isinstance(table_in, Mapping) or not table_in:
         raise MissingResult("retrieval")
-    methods = list(paper.RETRIEVAL)
+    methods = [] if summary_mod.own_descriptors() else list(paper.RETRIEVAL)  # the paper's rows: HKS/WKS only
     canon = {"".join(m.split()).lower() for m in methods}
     methods += [k for k in table_in if "".join(str(k).split()).lower() not in canon]  # extra measured methods
     rows = []
@@ -284,7 +296,7 @@ def table2_retrieval(results: Mapping[str, Any]) -> list[str]:
     return [
         "## Table 2: retrieval (leave-one-out)",
         "",
-        *table(("Method", "mAP", "paper", "P@5", "paper", "Top-1", "paper"), rows),
+        *table(("Method", "mAP", "paper", "P@5", "paper", "Top-1", "paper"), rows, name="table2_retrieval"),
         "",
     ]
 
@@ -323,7 +335,7 @@ def table3_scale_groups(results: Mapping[str, Any]) -> list[str]:
         "## Table 3: scale-group ablation (only the named scales kept)",
         "",
         *table(("Descriptor", "Scale group", "Scales", "mAP", "paper", "P@5", "paper", "Top-1", "paper"), rows,
-               "lllrrrrrr"),
+               "lllrrrrrr", name="table3_scale_groups"),
         "",
         "Groups are thirds of the T scales (0–10, 11–21, 22–31 at T = 32, as in the paper).",
         "",
@@ -342,11 +354,12 @@ def table4_pairs(results: Mapping[str, Any]) -> list[str]:
     lines = [
         "## Table 4: most confused class pairs",
         "",
-        *table(("#", "Class A", "Class B", "Confusion", "paper", "Distance", "paper"), rows, "rllrrrr"),
+        *table(("#", "Class A", "Class B", "Confusion", "paper", "Distance", "paper"), rows, "rllrrrr",
+               name="table4_pairs"),
         "",
     ]
     pairs = overlap.get("pairs")
-    if pairs:
+    if pairs and not summary_mod.own_descriptors():
         by_key = {frozenset((paper.paper_class_name(p["a"]), paper.paper_class_name(p["b"]))): p for p in pairs}
         confusions = np.array([float(p["confusion"]) for p in pairs])
         # a bounded list holds every pair with confusion > 0 (service.analysis.overlap), so ranks stay exact
@@ -369,7 +382,7 @@ def table4_pairs(results: Mapping[str, Any]) -> list[str]:
             "The paper's four pairs on this data:",
             "",
             *table(("Class A", "Class B", "Confusion", "paper", "Distance", "paper", "Confusion rank"), ref_rows,
-                   "llrrrrr"),
+                   "llrrrrr", name="table4_paper_pairs"),
             "",
         ]
     return lines + overlap_statistics(results)
@@ -400,7 +413,7 @@ def overlap_statistics(results: Mapping[str, Any]) -> list[str]:
         "Descriptor similarity and confusion (text of Section 5.5; quartile confusions with 4 decimals since the "
         "paper's 0.0004 would round to 0.000):",
         "",
-        *table(("Statistic", "measured", "paper"), rows),
+        *table(("Statistic", "measured", "paper"), rows, name="table4_overlap"),
         "",
     ]
 
@@ -436,7 +449,7 @@ def table5_robustness(results: Mapping[str, Any]) -> list[str]:
     lines = [
         f"## Table 5: robustness of saliency-weighted {P}",
         "",
-        *table(("Method", "Overall mAP", "paper", "Hard-5 mAP", "paper"), rows),
+        *table(("Method", "Overall mAP", "paper", "Hard-5 mAP", "paper"), rows, name="table5_robustness"),
         "",
     ]
     try:
@@ -447,12 +460,14 @@ def table5_robustness(results: Mapping[str, Any]) -> list[str]:
     sp = rob.get("gain_vs_baseline_spearman") or {}
     extra = [
         ("hard-5 gain (saliency-weighted - unweighted)", gain_text, fmt(paper.HARD5_GAIN, signed=True)),
-        ("Spearman rho, per-class gain vs baseline WKS mAP", _opt(sp, "rho"), fmt(paper.GAIN_VS_BASELINE_SPEARMAN)),
+        (f"Spearman rho, per-class gain vs baseline {P} mAP", _opt(sp, "rho"), fmt(paper.GAIN_VS_BASELINE_SPEARMAN)),
         ("its p", fmt_p(sp.get("p")), f"< {paper.GAIN_VS_BASELINE_P_BOUND}"),
     ]
-    lines += [*table(("Statistic", "measured", "paper"), extra), ""]
+    lines += [*table(("Statistic", "measured", "paper"), extra, name="table5_statistics"), ""]
     hard5 = rob.get("hard5")
-    if hard5:
+    if hard5 and summary_mod.own_descriptors():
+        lines += [f"Hard-5 classes (lowest unweighted {P} mAP): {', '.join(map(str, hard5))}.", ""]
+    elif hard5:
         common = sorted({paper.paper_class_name(c) for c in hard5} & set(paper.PER_CLASS_HARD))
         lines += [
             f"Hard-5 classes (lowest unweighted WKS mAP): measured {', '.join(map(str, hard5))}; paper "
@@ -482,7 +497,8 @@ def table6_per_class(results: Mapping[str, Any]) -> list[str]:
     groups = [("Hard", ranked[:k_hard])] + ([("Easy", ranked[n - k_easy:])] if k_easy else [])
     primary = _primary(results)
     # the measured columns: HKS and WKS as in the paper, then the primary (when it is neither) and its weighting
-    columns = [d for d in ("HKS", "WKS") if d in _analysed(results)] or ["HKS", "WKS"]
+    columns = [d for d in ("HKS", "WKS") if d in _analysed(results)]
+    columns = columns or ([] if summary_mod.own_descriptors() else ["HKS", "WKS"])
     columns += ([primary] if primary not in columns else []) + [f"{primary}-weighted"]
     rows = []
     for group, names in groups:
@@ -506,14 +522,19 @@ def table6_per_class(results: Mapping[str, Any]) -> list[str]:
             row.append(f"{rank[c]} of {n}" if c in rank else "n/a")
             ref_rows.append(row)
     headers = [h for key in columns for h in (key, "paper")]
+    if summary_mod.own_descriptors():
+        return [f"## Table 6: per-class mAP, the {k_hard} hardest and {k_easy} easiest classes under {primary}", "",
+                *table(("Group", "Class", *headers), rows, "ll" + "r" * len(headers), name="table6_per_class"), "",
+                f"{n} classes measured.", ""]
     return [
         f"## Table 6: per-class mAP, the {k_hard} hardest and {k_easy} easiest classes under {primary}",
         "",
-        *table(("Group", "Class", *headers), rows, "ll" + "r" * len(headers)),
+        *table(("Group", "Class", *headers), rows, "ll" + "r" * len(headers), name="table6_per_class"),
         "",
         f"{n} classes measured. The paper's ten classes on this data (rank 1 = hardest by measured {primary} mAP):",
         "",
-        *table(("Paper group", "Class", *headers, f"{primary} rank"), ref_rows, "ll" + "r" * (len(headers) + 1)),
+        *table(("Paper group", "Class", *headers, f"{primary} rank"), ref_rows, "ll" + "r" * (len(headers) + 1),
+               name="table6_paper_classes"),
         "",
     ]
 
@@ -571,7 +592,7 @@ def _shapley_lines(results: Mapping[str, Any], desc: str, doc: Mapping[str, Any]
     lines = [f"**Shapley values of the {desc} scales for mAP** ({doc.get('n_permutations', '?')} sampled "
              f"permutations{'; ' + note + ', ± the s.e. shown' if note else ''}):", "",
              *table(("Scale group", "Scales", "sum of Shapley values", "its s.e.", "sum of saliency s_i"), rows,
-                    "llrrr"), "",
+                    "llrrr", name=f"shapley_{desc}"), "",
              f"Largest: scales {top}. Smallest: scales {low}."]
     if "mAP_full" in doc and "mAP_none" in doc:
         target = float(doc["mAP_full"]) - float(doc["mAP_none"])
@@ -590,7 +611,7 @@ def _interaction_lines(desc: str, doc: Mapping[str, Any], results: Mapping[str, 
     note = estimate_note(results or {}, f"interactions.{desc}")
     lines = [f"**Pairwise masking interactions of the {desc} scales** (I_ij = drop(i, j) - drop(i) - drop(j); "
              f"{doc.get('n_pairs', '?')} pairs{'; ' + note + ', ± SE' if note else ''}), strongest first:", "",
-             *table(("scale i", "scale j", "I_ij"), rows, "rrr"), ""]
+             *table(("scale i", "scale j", "I_ij"), rows, "rrr", name=f"interactions_{desc}"), ""]
     matrix = doc.get("matrix")
     if matrix is not None:
         M = np.asarray(matrix, dtype=float)
@@ -629,12 +650,18 @@ def beyond_the_paper(results: Mapping[str, Any]) -> list[str]:
 
 # ---- figures and assembly ---------------------------------------------------------------------------------------
 def figures_section(outcomes: Sequence[FigureOutcome]) -> list[str]:
+    """Each figure under its title and caption (the titles are here, not in the images), with its PDF and SVG."""
     lines = ["## Figures", ""]
     for f in outcomes:
+        if f.not_applicable:
+            continue  # named once under "Not applicable"
         lines.append(f"### Figure {f.number}: {f.title}")
         lines.append("")
         if f.file:
-            lines += [f"![Figure {f.number}: {f.title}]({f.file})", "", f.caption, ""]
+            stem = f.file.rsplit(".", 1)[0]
+            lines += [f"![Figure {f.number}: {f.title}]({f.file})", "",
+                      f"**Figure {f.number}.** {f.caption}", "",
+                      f"Also as [PDF]({stem}.pdf) and [SVG]({stem}.svg).", ""]
         else:
             lines += [f"*Skipped: {f.skipped}.*", ""]
     return lines
@@ -653,16 +680,27 @@ SECTIONS: Sequence[tuple[str, Callable[[Mapping[str, Any]], list[str]]]] = (
 
 def render_markdown(results: Mapping[str, Any], verdicts: Sequence[Verdict],
                     figures: Sequence[FigureOutcome]) -> str:
-    """The whole report.md text."""
-    lines = header(results, verdicts) + claims_section(verdicts)
+    """The whole report.md text (an analysis without HKS and WKS gets its own descriptors' report)."""
+    token = summary_mod.set_own(not summary_mod.compares_paper(results))
+    try:
+        return _render(results, verdicts, figures)
+    finally:
+        summary_mod.reset_own(token)
+
+
+def _render(results: Mapping[str, Any], verdicts: Sequence[Verdict], figures: Sequence[FigureOutcome]) -> str:
+    lines = header(results, verdicts) + claims_section(verdicts, results)
     try:
         lines += confidence_section_lines(results)
     except MissingResult:
         pass  # results without a bootstrap: the claims above say so
     skipped: list[str] = []
+    not_applicable: list[str] = []
     for name, build in SECTIONS:
         try:
             lines += build(results)
+        except summary_mod.NotApplicable as exc:
+            not_applicable.append(str(exc))
         except MissingResult as exc:
             skipped.append(f"{name}: the results have no usable `{exc.key}`")
             if not name.startswith("Beyond"):
@@ -673,7 +711,12 @@ def render_markdown(results: Mapping[str, Any], verdicts: Sequence[Verdict],
             lines += [f"## {name.split(' (')[0]}: skipped", "", f"*Skipped: malformed results "
                       f"({type(exc).__name__}: {exc}).*", ""]
     lines += figures_section(figures)
-    skipped += [f"Figure {f.number}: {f.skipped}" for f in figures if f.skipped]
+    not_applicable += [f"Figure {f.number} ({f.title}): {f.skipped.removeprefix('not applicable: ')}"
+                       for f in figures if f.not_applicable and f.skipped]
+    skipped += [f"Figure {f.number}: {f.skipped}" for f in figures if f.skipped and not f.not_applicable]
+    if not_applicable:
+        lines += ["## Not applicable", "", f"To the descriptors analysed ({', '.join(_analysed(results))}):", "",
+                  *[f"- {s}" for s in not_applicable], ""]
     if skipped:
         lines += ["## Skipped", "", *[f"- {s}" for s in skipped], ""]
     return "\n".join(lines).rstrip() + "\n"

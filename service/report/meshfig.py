@@ -1,0 +1,197 @@
+"""Figure 6 (per-vertex WKS on three meshes at three scales) and the mesh renderer it shares with the API.
+
+Meshes are drawn orthographically in their principal axes. For the report (``upright=True, smooth=True``) the
+longest axis is vertical, so shapes stand rather than lie across the panel, and faces are Gouraud-shaded: colours
+interpolated between vertices (per-vertex values and per-vertex Lambert lighting), painted farthest first, and
+rasterised inside the PDF/SVG. The flat (one colour per face) renderer stays for the API's small signature images.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.artist import Artist, allow_rasterization
+from matplotlib.collections import PolyCollection
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+
+from service.errors import ScaleScopeError
+
+MeshProvider = Callable[[str], "tuple[np.ndarray, np.ndarray, np.ndarray] | None"]
+Fig6Mesh = tuple[str, str, str, np.ndarray, np.ndarray, np.ndarray]  # role, class, info, V (n,3), F (m,3), wks (n,T)
+
+
+class Skip(Exception):
+    """A figure that cannot be drawn from these results (the message says why)."""
+
+
+def project(vertices: np.ndarray, *, upright: bool = False) -> np.ndarray:
+    """Vertices (n, 3) in their principal axes: columns x, y on screen, z towards the viewer.
+
+    ``upright=False``: the widest axis horizontal (x); ``upright=True``: the widest axis vertical (y).
+    """
+    centred = vertices - vertices.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    coords = centred @ vt.T
+    # SVD signs are arbitrary: fix them so that the same shape is always drawn the same way up.
+    skew = np.sign(np.sum(coords**3, axis=0))
+    coords = coords * np.where(skew == 0, 1.0, skew)
+    if upright and coords.shape[1] == 3:
+        coords = coords[:, [1, 0, 2]] * np.array([1.0, 1.0, -1.0])  # swap x/y; flip z to keep a right-handed view
+    return coords
+
+
+def percentile_normalise(values: np.ndarray) -> np.ndarray:
+    """Values (n,) mapped to [0, 1] between their 5th and 95th percentiles (clipped)."""
+    lo, hi = np.percentile(values, [5, 95])
+    if hi <= lo:
+        return np.full(values.shape, 0.5)
+    return np.clip((values - lo) / (hi - lo), 0.0, 1.0)
+
+
+class GouraudMesh(Artist):
+    """Triangles (m, 3, 2) in data coordinates with one RGBA (m, 3, 4) per corner, drawn in the given order."""
+
+    def __init__(self, triangles: np.ndarray, colours: np.ndarray) -> None:
+        super().__init__()
+        self._triangles, self._colours = triangles, colours
+        self.set_rasterized(True)  # thousands of gradients: one image inside the PDF/SVG
+
+    @allow_rasterization
+    def draw(self, renderer) -> None:
+        if not self.get_visible():
+            return
+        renderer.open_group("gouraud_mesh", gid=self.get_gid())
+        gc = renderer.new_gc()
+        self._set_gc_clip(gc)
+        renderer.draw_gouraud_triangles(gc, self._triangles, self._colours, self.axes.transData.frozen())
+        gc.restore()
+        renderer.close_group("gouraud_mesh")
+
+
+def _vertex_light(p: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Two-sided Lambert factor (n,) in [0, 1] per vertex: |z| of the area-weighted vertex normal (view along z)."""
+    tri = p[faces]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (m, 3), length = 2 x area
+    # Faces of one vertex may disagree in orientation (non-oriented input): align each to +z before summing.
+    face_n *= np.where(face_n[:, 2:3] < 0, -1.0, 1.0)
+    vn = np.zeros_like(p)
+    np.add.at(vn, faces.ravel(), np.repeat(face_n, 3, axis=0))
+    length = np.linalg.norm(vn, axis=1)
+    return np.abs(vn[:, 2]) / np.where(length > 0, length, 1.0)
+
+
+def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, cmap, *,
+              upright: bool = False, smooth: bool = False) -> None:
+    """Painter's-algorithm orthographic render of a mesh, coloured by per-vertex ``values`` (n,) in [0, 1].
+
+    ``smooth``: Gouraud shading (colours and light interpolated across faces); else one colour per face.
+    """
+    p = project(vertices, upright=upright)
+    tri = p[faces]  # (m, 3, 3)
+    order = np.argsort(tri[:, :, 2].mean(axis=1), kind="stable")  # farthest first, nearest painted last
+    if smooth:
+        rgba = cmap(values)  # (n, 4)
+        rgba[:, :3] *= (0.55 + 0.45 * _vertex_light(p, faces))[:, None]  # depth cue; hue still encodes the value
+        ax.add_artist(GouraudMesh(tri[order][:, :, :2], rgba[faces[order]]))
+    else:
+        normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        lengths = np.linalg.norm(normals, axis=1)
+        facing = np.abs(normals[:, 2]) / np.where(lengths > 0, lengths, 1.0)
+        rgba = cmap(values[faces].mean(axis=1))
+        rgba[:, :3] *= (0.6 + 0.4 * facing)[:, None]
+        polys = PolyCollection(tri[order][:, :, :2], facecolors=rgba[order], edgecolors=rgba[order],
+                               linewidths=0.2)
+        ax.add_collection(polys, autolim=False)  # the limits are set below: no extents pass over the faces
+    lo, hi = p[:, :2].min(axis=0), p[:, :2].max(axis=0)
+    pad = 0.03 * float((hi - lo).max())
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    for spine in ax.spines.values():
+        spine.set_visible(False)
+
+
+def checked_mesh(provided: Any, cls: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices (n, 3), faces (m, 3), wks (n, T)) from the provider's answer, checked.
+
+    The contract is a 3-tuple; a 2-tuple (object with ``.vertices`` and ``.faces`` such as ``service.mesh.Mesh``,
+    wks) is accepted too, since the workers' provider returns that.
+    """
+    try:
+        if len(provided) == 2 and hasattr(provided[0], "vertices") and hasattr(provided[0], "faces"):
+            provided = (provided[0].vertices, provided[0].faces, provided[1])
+        vertices, faces, wks = (np.asarray(a) for a in provided)
+    except (TypeError, ValueError):
+        raise Skip(f"mesh_provider({cls!r}) did not return (vertices, faces, wks)") from None
+    vertices, wks = vertices.astype(float), wks.astype(float)
+    n = vertices.shape[0] if vertices.ndim == 2 else -1
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
+        raise Skip(f"mesh_provider({cls!r}): vertices must be (n, 3) and faces (m, 3)")
+    if wks.ndim != 2 or wks.shape[0] != n:
+        raise Skip(f"mesh_provider({cls!r}): wks must be (n, T) with n = {n} vertices, got {wks.shape}")
+    if faces.size == 0 or faces.min() < 0 or faces.max() >= n:
+        raise Skip(f"mesh_provider({cls!r}): faces index outside the {n} vertices")
+    return vertices, faces.astype(np.int64), wks
+
+
+def fig6_meshes(results: Mapping[str, Any], mesh_provider: MeshProvider | None, order: list[str],
+                confused: tuple[str, float] | None) -> tuple[list[Fig6Mesh], list[str]]:
+    """The rows of Figure 6 (easy, hard, most confused with hard) fetched through ``mesh_provider``, and notes on
+    rows that could not be had. Runs in the calling process (the provider may hold a database session)."""
+    if mesh_provider is None:
+        raise Skip("no mesh_provider was given, so there are no meshes to draw")
+    hard, easy = order[0], order[-1]
+    per_class = results.get("per_class") or {}
+
+    def wks_map(c: str) -> str:
+        v = (per_class.get(c) or {}).get("WKS")
+        return f"mAP {float(v):.2f}" if v is not None else "mAP n/a"
+
+    rows = [("easy", easy, wks_map(easy)), ("hard", hard, wks_map(hard))]
+    if confused is not None:
+        rows.append(("most confused with hard", confused[0], f"confusion {confused[1]:.3f}"))
+    meshes, notes = [], []
+    for role, cls, info in rows:
+        try:
+            provided = mesh_provider(cls)
+            if provided is None:
+                raise Skip(f"no mesh for class {cls!r}")
+            meshes.append((role, cls, info, *checked_mesh(provided, cls)))
+        except (Skip, ScaleScopeError) as exc:
+            notes.append(f"row '{role}' skipped: {exc}")
+    if not meshes:
+        raise Skip("; ".join(notes) or "no meshes")
+    return meshes, notes
+
+
+def fig6_draw(meshes: list[Fig6Mesh], notes: list[str], scales: tuple[int, ...], path: Path,
+              save: Callable[[Figure, Path], None]) -> str:
+    """Draw Figure 6: one row per mesh, one column per scale index in ``scales``; returns the caption's tail."""
+    if any(m[5].shape[1] <= max(scales) for m in meshes):
+        raise Skip(f"per-vertex WKS has fewer than {max(scales) + 1} scales")
+    import matplotlib  # the colormap registry; no backend is touched
+
+    cmap = matplotlib.colormaps["viridis"]
+    fig = Figure(figsize=(2.5 * len(scales) + 1.0, 3.3 * len(meshes) + 0.4), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(len(meshes), len(scales), squeeze=False))
+    for r, (role, cls, info, vertices, faces, wks) in enumerate(meshes):
+        for c, (i, group) in enumerate(zip(scales, ("short", "mid", "long"), strict=False)):
+            ax = axes[r, c]
+            draw_mesh(ax, vertices, faces, percentile_normalise(wks[:, i]), cmap, upright=True, smooth=True)
+            if r == 0:
+                ax.set_title(f"{group} (i = {i})", fontsize=10)
+            if c == 0:
+                ax.set_ylabel(f"{role}:\n{cls} ({info})", fontsize=9)
+    sm = matplotlib.cm.ScalarMappable(norm=Normalize(0, 1), cmap=cmap)
+    cbar = fig.colorbar(sm, ax=axes, fraction=0.05, pad=0.02, shrink=0.45)
+    cbar.set_ticks([0, 1], labels=["≤ 5th pct", "≥ 95th pct"])
+    cbar.set_label("WKS, normalised per mesh and scale")
+    save(fig, path)
+    shown = "; ".join(f"{role}: {cls} ({info})" for role, cls, info, *_ in meshes)
+    return f" Rows: {shown}." + ((" " + "; ".join(notes) + ".") if notes else "")
