@@ -216,3 +216,8 @@ class DescriptorFileTooLargeError(DescriptorImportError, code="file_too_large", 
 
 class DescriptorNpzTooLargeError(DescriptorImportError, code="npz_too_large", http_status=413):
     """An .npz whose members decompress to more than the uncompressed limit (a decompression bomb)."""
+
+
+class DistanceRangeError(ScaleScopeError, code="distance_out_of_range", http_status=422):
+    """A neighbours answer whose distances exceed the float64 range (~1.8e308): the ranking is defined, the
+    distances are not representable in JSON; scale the descriptors or the weights down."""

@@ -25,6 +25,13 @@ kappa = (4 D + 32) u, so a(x) - E(x) <= d(x) <= a(x) + E(x) for every row. Then:
 No fallback is ever needed for correctness (the bound always holds); when float32 cannot represent the data
 (|x| > 1e18, where squares would overflow) the index scans the float64 rows instead (``float32_safe`` = 0).
 
+Any weight scale: rankings do not change when all weights are multiplied by one number, so the index ranks with
+the weights divided by a power of two that brings the largest into (2^-16, 1] (:func:`normalised_weights`) and
+multiplies the distances back (exact: the same bits as in the original scale). E carries an absolute term
+(ABS_MARGIN) for float32 products that underflow; a weight vector spanning more than 2^100 takes the float64 path.
+A distance beyond float64's range (~1.8e308: values near 1e308, a query of 1e200) is +inf, ranked after every finite
+one; an answer that would contain one is refused (``distance_out_of_range``, 422), never sent as Infinity.
+
 Sharing and freshness
 ---------------------
 One file per (database, dataset, descriptor key) under ``cache_dir``: the first process builds it under an
@@ -74,7 +81,7 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy.orm import Session
 
-from service.errors import ScaleScopeError
+from service.errors import DistanceRangeError, ScaleScopeError
 from service.storage import repository as repo
 
 log = logging.getLogger("service.neighbors")
@@ -87,6 +94,11 @@ HEADER_BYTES = HEADER_INTS * 8
  H_CREATED) = range(12)
 U32 = 2.0**-24
 FLOAT32_SAFE_ABS = 1e18  # beyond this the float32 squares (and the bound) could overflow
+# absolute part of the float32 bound: products and conversions that underflow err by <= 2^-150 each, which relative
+# margins do not cover; with |x|, |q| < 1e18 and weights in [2^-100, 1] (see normalised_weights) the sum over D <= 2^10
+# dimensions stays far below this
+ABS_MARGIN = 2.0**-80
+TINY_WEIGHT = 2.0**-100  # a positive weight below this (relative to the largest) is not trusted to float32
 SAMPLE_STRIDE = 64  # tau0 from every 64th row: ~ the (64 k)-th distance, so step 2 keeps ~64 k rows
 FUSED_BLOCK_ROWS = 8_192  # rows per block of the full pass: 2 MB at D = 64, still cached for the second product
 # (measured at 1M x 64: 12 % faster than 16,384 rows, 4,096 no better, 1,024 20 % slower)
@@ -108,9 +120,22 @@ def kappa(D: int) -> float:
 
 
 def _upper(low: np.ndarray, A, Blow: np.ndarray, kap: float) -> np.ndarray:
-    """a + E from a - E (float64): E = kappa (A + B(x)), with ``Blow`` = (1 - kappa) B(x) as the float32 pass
-    computes it, so a + E = (a - E) + 2 kappa (A + Blow / (1 - kappa))."""
-    return low + 2 * kap * (A + Blow.astype(np.float64) / (1 - kap))
+    """a + E from a - E (float64): E = kappa (A + B(x)) + ABS_MARGIN, with ``Blow`` = (1 - kappa) B(x) as the
+    float32 pass computes it, so a + E = (a - E) + 2 kappa (A + Blow / (1 - kappa)) + 2 ABS_MARGIN."""
+    return low + 2 * kap * (A + Blow.astype(np.float64) / (1 - kap)) + 2 * ABS_MARGIN
+
+
+def normalised_weights(wd: np.ndarray) -> tuple[np.ndarray, int]:
+    """(wd 2^-e, e): rankings do not change when every weight is multiplied by one number, so the index ranks with
+    weights whose largest is in (2^-16, 1] (1e39 overflows float32, 1e-45 underflows it) and multiplies the
+    distances back by 2^e. A power of two keeps every product exact: the distances are the same bits as in the
+    original scale. Weights already in that range (uniform, saliency) are kept as they are (e = 0)."""
+    top = float(wd.max(initial=0.0))
+    if top == 0.0 or 2.0**-16 < top <= 1.0:
+        return wd, 0
+    mant, e = np.frexp(top)
+    e = int(e) - 1 if mant == 0.5 else int(e)  # top 2^-e in (0.5, 1]
+    return np.ldexp(wd, -e), e
 
 
 def dimension_weights(weights: np.ndarray | None, scales: np.ndarray) -> np.ndarray:
@@ -136,12 +161,16 @@ def exact_distances(Q: np.ndarray, X: np.ndarray, wd: np.ndarray) -> np.ndarray:
     Q = np.atleast_2d(np.asarray(Q, dtype=np.float64))
     X = np.asarray(X, dtype=np.float64)
     out = np.empty((Q.shape[0], X.shape[0]), dtype=np.float64)
+    used = np.flatnonzero(wd)  # a zero weight times an overflowed square would be NaN, not the 0 it is
+    if used.size < wd.shape[0]:
+        Q, X, wd = Q[:, used], X[:, used], wd[used]
     step = max(1, (1 << 21) // max(X.shape[1], 1))  # 16 MB temporaries
-    for j in range(Q.shape[0]):
-        for s in range(0, X.shape[0], step):
-            diff = X[s:s + step] - Q[j]
-            np.square(diff, out=diff)
-            out[j, s:s + step] = (diff * wd).sum(axis=1)
+    with np.errstate(over="ignore"):  # beyond ~1.8e308 a distance is +inf: ranked last, refused if answered
+        for j in range(Q.shape[0]):
+            for s in range(0, X.shape[0], step):
+                diff = X[s:s + step] - Q[j]
+                np.square(diff, out=diff)
+                out[j, s:s + step] = (diff * wd).sum(axis=1)
     return out
 
 
@@ -251,7 +280,8 @@ class SharedMatrix:
         self.mesh_ids[start:start + m] = mesh_ids
         self.positions[start:start + m] = positions
         self.alive[start:start + m] = 1
-        self.X32[start:start + m] = X64.astype(np.float32)
+        with np.errstate(over="ignore"):  # |x| > 3.4e38 is inf in float32: such a file is not float32_safe
+            self.X32[start:start + m] = X64.astype(np.float32)
         os.pwrite(self.fd, np.ascontiguousarray(X64, dtype="<f8").tobytes(), self.x64_offset + 8 * self.D * start)
 
     def tombstone(self, rows: np.ndarray) -> int:
@@ -397,8 +427,8 @@ class Projection:
         operand[self.m] = 1
         qn = np.square(pq.astype(np.float64)).sum(axis=1)
         s, b_unc, b_c = (float(x) for x in self.meta[[P_S, P_BUNC, P_BC]])
-        delta = 1.01 * U32 * s * (np.sqrt(b_unc) + np.sqrt(b_c) + np.sqrt(Ac))
-        E = 2 * kappa(self.m + 1) * s * s * (1 + 4 * U32) * (Ac + b_c)
+        delta = 1.01 * U32 * s * (np.sqrt(b_unc) + np.sqrt(b_c) + np.sqrt(Ac)) + ABS_MARGIN
+        E = 2 * kappa(self.m + 1) * s * s * (1 + 4 * U32) * (Ac + b_c) + ABS_MARGIN
         return operand, qn, delta, E
 
     def close(self) -> None:
@@ -802,7 +832,7 @@ class NeighborIndex:
         compared.
         """
         Q = np.ascontiguousarray(Q, dtype=np.float64)
-        wd = np.ascontiguousarray(wd, dtype=np.float64)
+        wd, e_w = normalised_weights(np.ascontiguousarray(wd, dtype=np.float64))
         B = Q.shape[0]
         exclude = list(exclude_mesh_ids) if exclude_mesh_ids is not None else [None] * B
         entry = self.attached(session, dataset_id, key, D, state)
@@ -814,6 +844,7 @@ class NeighborIndex:
             n = m.n
             kk = [min(k + (exclude[j] is not None), n) for j in pending]
             rows, dists = self._rank(entry, n, Q[pending], wd, max(kk) if kk else 0, reuse)
+            dists = [np.ldexp(d, e_w) for d in dists]  # back to the weights' own scale (exact: a power of 2)
             flat = {int(r) for j in range(len(pending)) for r in rows[j]}
             desc = m.desc_ids[sorted(flat)] if flat else np.empty(0, dtype=np.int64)
             live = repo.neighbor_live_rows(session, desc.tolist())
@@ -823,6 +854,10 @@ class NeighborIndex:
                 if any(int(r) in dead for r in rows[j][:kk[j]]):
                     still.append(qi)
                     continue
+                if not np.all(np.isfinite(dists[j][:kk[j]])):
+                    raise DistanceRangeError(
+                        "the distances of this query exceed the float64 range (~1.8e308; the ranking is defined, "
+                        "its distances are not): scale the descriptor values or the weights down")
                 ids, ds, names, labels = [], [], [], []
                 for r, d in zip(rows[j][:kk[j]], dists[j][:kk[j]], strict=False):
                     mesh_id, name, label = live[int(m.desc_ids[r])]
@@ -890,8 +925,10 @@ class NeighborIndex:
             return [np.empty(0, np.int64)] * B, [np.empty(0)] * B
         alive = m.alive[:n]
         has_dead = bool(m.header[H_DEAD])
-        A = (np.square(Q) * wd).sum(axis=1)  # (B,) float64
-        safe = bool(m.header[H_F32SAFE]) and bool(np.all(np.abs(Q) < FLOAT32_SAFE_ABS))
+        with np.errstate(over="ignore"):  # only the float32 path uses A, and only for |q| < 1e18
+            A = (np.square(Q) * wd).sum(axis=1)  # (B,) float64
+        safe = (bool(m.header[H_F32SAFE]) and bool(np.all(np.abs(Q) < FLOAT32_SAFE_ABS))
+                and not np.any((wd > 0) & (wd < TINY_WEIGHT)))  # wd as normalised by search
         if not safe:
             candidates = [np.flatnonzero(alive == 1)] * B
         else:
@@ -1126,7 +1163,7 @@ class NeighborIndex:
         low32 = X @ qw32
         low32 *= np.float32(-2.0)
         low32 += Blow
-        low = low32.astype(np.float64) + A * (1 - kap)
+        low = low32.astype(np.float64) + A * (1 - kap) - ABS_MARGIN
         return low, _upper(low, A, Blow, kap)
 
     def _candidates(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, A: np.ndarray, kk: int,
@@ -1155,13 +1192,13 @@ class NeighborIndex:
         Xs = X32[0:n:stride] if alive is None else X32[srows]
         G = (Xs @ Qw.T).astype(np.float64)  # (s, B)
         Bs = np.square(Xs) @ w32 if norms is None else norms[srows]
-        up = Bs[:, None].astype(np.float64) * up_scale + A[None, :] * (1 + kap) - 2.0 * G
+        up = Bs[:, None].astype(np.float64) * up_scale + A[None, :] * (1 + kap) - 2.0 * G + ABS_MARGIN
         if srows.shape[0] >= kk:
             tau0 = np.partition(up, kk - 1, axis=0)[kk - 1]
         else:
             tau0 = np.full(B, np.inf)
         # 2. one pass: rows with a - E <= tau0 (in float32: threshold rounded up, kappa covers the rest)
-        thr = np.nextafter((tau0 - A * (1 - kap)).astype(np.float32), np.float32(np.inf))
+        thr = np.nextafter((tau0 - A * (1 - kap) + ABS_MARGIN).astype(np.float32), np.float32(np.inf))
         # lows: <= 4 MB; with known norms no block is read twice, so larger blocks (fewer NumPy calls per row)
         block = min(FUSED_BLOCK_ROWS if norms is None else NORMS_BLOCK_ROWS,
                     max(1024, PROJ_BLOCK_ELEMENTS // max(B, 1)))
@@ -1175,7 +1212,7 @@ class NeighborIndex:
             wait(scans)
         found += [f.result() for f in scans]  # in row order: each query's rows stay ascending
         r, c, low, b = (np.concatenate(x) for x in zip(*found, strict=True))
-        low = low.astype(np.float64) + A[c] * (1 - kap)  # a - E per candidate
+        low = low.astype(np.float64) + A[c] * (1 - kap) - ABS_MARGIN  # a - E per candidate
         # tau1: the k-th smallest upper bound among each query's candidates; keep those with a - E <= tau1
         upper = _upper(low, A[c], b, kap)
         out = []
