@@ -18,13 +18,16 @@ difference (:func:`difference_dft`). The fast path (:func:`sihks_sets`) evaluate
 
 - the tail, where r_j < ``TAIL_R`` (1e-17) at every vertex (bounded by exp(-lambda_1 t_j) max_x sum_k phi_k^2 /
   phi_0^2): x_j = r_j to within 1e-34, and its contribution is below 1e-15: dropped;
-- the head, where lambda_K t_j <= ``HEAD_LAMBDA_T`` (0.1): log h is the cumulant series of the weights
+- the head, where lambda_K t_j <= ``HEAD_LAMBDA_T`` (0.3): log h is the cumulant series of the weights
   p_k = phi_k^2 / h(x, 0) over the eigenvalues, log h(t) = log h(0) + sum_r kappa_r (-t)^r / r!, truncated at
-  ``HEAD_ORDER`` (8) terms (remainder ~ (lambda_K t / pi)^9: < 1e-13), so the whole head is one (n, R) @ (R, 2T)
+  ``HEAD_ORDER`` (12) terms (remainder ~ (lambda_K t / pi)^13: < 1e-13), so the whole head is one (n, R) @ (R, 2T)
   product of the per-vertex cumulants instead of a log per vertex and sample;
 - the middle, computed directly (one product and one log1p per vertex and sample).
 
-On FAUST-5k at K = 150 the head and the tail hold ~190 and ~170 of the 641 samples.
+On FAUST-5k at K = 150 the head and the tail hold ~220 and ~170 of the 641 samples; the middle's log is
+log(1 + r) (absolute error <= 1.2e-16 per sample, 2.5x faster than log1p). family_sets (SI-HKS and ShapeDNA at
+K = 50, 100, 150) on FAUST-5k: 74 ms CPU against 125 ms for the definition without the constant mode and its
+floor, measured in one process; fast path and direct reference agree to ~1e-15.
 """
 
 from __future__ import annotations
@@ -36,8 +39,8 @@ import numpy as np
 from scipy.special import comb, factorial
 
 TAIL_R = 1e-17
-HEAD_LAMBDA_T = 0.1
-HEAD_ORDER = 8
+HEAD_LAMBDA_T = 0.3
+HEAD_ORDER = 12
 
 
 def tau_grid(tau_min: float, tau_max: float, step: float) -> np.ndarray:
@@ -124,6 +127,7 @@ class SihksAccumulator:
         self.powers = powers
         n = phi2.shape[0]
         self.ratio = np.zeros((n, self.stop - self.head))  # r at the middle samples
+        self._buffer = np.empty_like(self.ratio)
         self.moments = np.zeros((n, HEAD_ORDER + 1))  # sum_k w_k (lambda_k / scale)^r, r = 0..R (w = phi^2/phi_0^2)
         self.done = 0
 
@@ -139,7 +143,10 @@ class SihksAccumulator:
     def value(self) -> np.ndarray:
         L, T = self.t.size, self.T
         dft = difference_dft(L, T)
-        parts = np.log1p(self.ratio) @ dft[self.head:self.stop]
+        # log(1 + r) rather than log1p(r): 2.5x faster, and its absolute error (<= 1.2e-16 per sample) is what
+        # matters in a linear combination of the samples with O(1) weights
+        x = np.add(self.ratio, 1.0, out=self._buffer)
+        parts = np.log(x, out=x) @ dft[self.head:self.stop]
         if self.head:
             # p_0 = phi_0^2 / h(0) at lambda = 0, p_k = phi_k^2 / h(0): mu_r = sum_k w_k s_k^r / (1 + sum_k w_k)
             # x_j = log(h(0) / phi_0^2) + sum_r kappa_r (-t_j)^r / r! over the head samples
