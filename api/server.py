@@ -11,9 +11,10 @@ every worker (slowloris). :class:`GuardedThreadWorker` wraps each connection's s
   largest body the API accepts for a chunked one), so a body trickled a byte at a time is dropped as well;
 - every write waits at most ``send_timeout`` seconds (a client that stops reading its answer is dropped).
 
-A read past its bound raises :class:`TimeoutError` inside the app (``api.limits`` answers 408) or in gunicorn's
-parser (the connection is closed). ``gunicorn.conf.py`` at the repository root selects this worker; the bounds
-come from :class:`service.config.Settings` (``SCALESCOPE_READ_TIMEOUT``, ``SCALESCOPE_MIN_BODY_RATE``).
+A read of a body past its bound raises :class:`TimeoutError` inside the app (``api.limits`` answers 408); a request
+line or headers past theirs read as the end of the stream, so gunicorn closes the connection as it does for a
+client that left (one INFO line, no traceback). ``gunicorn.conf.py`` at the repository root selects this worker;
+the bounds come from :class:`service.config.Settings` (``SCALESCOPE_READ_TIMEOUT``, ``SCALESCOPE_MIN_BODY_RATE``).
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ class GuardedSocket:
         self.send_timeout = send_timeout
         self.deadline = time.monotonic() + read_timeout
         self.close_after_response = False  # set by the app when it answered without reading the body
+        self.in_body = False  # False: reading a request line and headers (a timeout ends the connection quietly)
+        self.dropped = False
 
     def __getattr__(self, name: str):
         return getattr(self._sock, name)
@@ -45,18 +48,24 @@ class GuardedSocket:
     def set_deadline(self, seconds: float) -> None:
         self.deadline = time.monotonic() + seconds
 
-    def recv(self, n: int, *args) -> bytes:
+    def _bound(self) -> None:
         remaining = self.deadline - time.monotonic()
         if remaining <= 0:
             raise TimeoutError("the client did not send the request within its time bound")
         self._sock.settimeout(min(self.read_timeout, remaining))
-        return self._sock.recv(n, *args)
+
+    def recv(self, n: int, *args) -> bytes:
+        try:
+            self._bound()
+            return self._sock.recv(n, *args)
+        except TimeoutError:
+            if self.in_body:
+                raise  # inside the app: api.limits answers 408
+            self.dropped = True
+            return b""  # the request line or headers: gunicorn closes the connection as a client that left
 
     def recv_into(self, buffer, *args) -> int:
-        remaining = self.deadline - time.monotonic()
-        if remaining <= 0:
-            raise TimeoutError("the client did not send the request within its time bound")
-        self._sock.settimeout(min(self.read_timeout, remaining))
+        self._bound()
         return self._sock.recv_into(buffer, *args)
 
     def send(self, data, *args) -> int:
@@ -100,13 +109,25 @@ class GuardedThreadWorker(ThreadWorker):
             conn.sock = GuardedSocket(conn.sock, self.read_timeout, self.send_timeout)
         # the request line and headers of this request (a new connection's first, or a kept-alive one's next)
         conn.sock.set_deadline(self.read_timeout)
+        conn.sock.in_body = False
         super().enqueue_req(conn)
+
+    def handle(self, conn):
+        keepalive, conn = super().handle(conn)
+        if conn.sock.dropped:
+            conn.sock.dropped = False
+            self.log.info("dropped a client that did not send its request line and headers within %s s",
+                          self.read_timeout)
+            return False, conn
+        return keepalive, conn
 
     def handle_request(self, req, conn) -> bool:
         length = _content_length(req)
         if length is None:  # chunked (or no body): as long as the largest body may take
             length = self.max_body if _chunked(req) else 0
         conn.sock.set_deadline(self.read_timeout + length / self.min_body_rate)
+        conn.sock.in_body = True
         conn.sock.close_after_response = False
         keepalive = super().handle_request(req, conn)
+        conn.sock.in_body = False
         return keepalive and not conn.sock.close_after_response

@@ -34,6 +34,7 @@ from service.errors import (
     DescriptorEmptyScaleError,
     DescriptorFileNotNpzError,
     DescriptorFileTooLargeError,
+    DescriptorImportError,
     DescriptorLengthMismatchError,
     DescriptorMissingArrayError,
     DescriptorNameError,
@@ -302,7 +303,9 @@ def read_descriptor_file(source: str | os.PathLike | bytes | BinaryIO, *, max_by
                                             "else")
         try:
             check_npz_members(handle, max_uncompressed_bytes if max_uncompressed_bytes is not None else 2**63)
-        except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError) as exc:
+        except DescriptorImportError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a damaged directory or header (zipfile raises many kinds)
             raise DescriptorFileNotNpzError(f"not a readable .npz file: {exc}") from exc
         handle.seek(0)
         try:
