@@ -124,7 +124,64 @@ def make_smooth(n: int, seed: int) -> np.ndarray:
     return X
 
 
-def pruning(X32: np.ndarray, sal: np.ndarray, work: Path, queries: int = 30) -> dict:
+def make_isotropic(n: int, seed: int) -> np.ndarray:
+    """Rows the projection filter cannot prune (issue 27): classes of 20 rows, class means N(0, 1) on 8 of the 64
+    dimensions, unit isotropic noise on all 64 (1,000,000 rows: 50,000 classes), float32."""
+    rng = np.random.default_rng(seed)
+    classes = max(n // 20, 1)
+    means = np.zeros((classes, D), dtype=np.float32)
+    means[:, :8] = rng.standard_normal((classes, 8))
+    X = rng.standard_normal((n, D), dtype=np.float32)
+    X += means[np.arange(n) // 20 % classes]
+    return X[rng.permutation(n)]
+
+
+SHREC = "shrec11-simplified"
+
+
+def shrec_descriptors(cache: Path) -> np.ndarray:
+    """The HKS and WKS vectors (K = 100, T = 32, pooled: 64 values) of the 600 shared SHREC'11 meshes, as the
+    pipeline computes them: (1,200, 64) float64, cached in ``cache``."""
+    if cache.exists():
+        return np.load(cache)
+    from service.descriptors import descriptor_sets
+    from service.mesh import prepare_mesh, read_mesh_file
+    from service.spectrum import compute_spectrum
+
+    folder = Path(os.environ.get("SCALESCOPE_SHARED", ROOT.parent / "shared")) / "datasets" / SHREC / "meshes"
+    rows = []
+    for f in sorted(folder.glob("*.obj")):
+        vertices, faces, _ = read_mesh_file(f.read_bytes(), fmt="obj", name=f.name)
+        sets = descriptor_sets(compute_spectrum(prepare_mesh(vertices, faces)[0], 100), grid=[(100, 32)])
+        rows += [v for _, v in sorted(sets.items(), key=lambda kv: kv[0].key)]
+    X = np.asarray(rows, dtype=np.float64)
+    np.save(cache, X)
+    return X
+
+
+def make_real(n: int, seed: int, cache: Path) -> np.ndarray:
+    """The SHREC'11 HKS/WKS vectors replicated to n rows, each copy jittered by 1 % of its dimension's spread
+    (every row distinct; neighbours are mostly the same shape's copies), float32."""
+    base = shrec_descriptors(cache)
+    rng = np.random.default_rng(seed)
+    X = base[np.arange(n) % base.shape[0]].astype(np.float32)
+    X += (0.01 * base.std(axis=0)).astype(np.float32) * rng.standard_normal((n, D), dtype=np.float32)
+    return X[rng.permutation(n)]
+
+
+def make_shape(shape: str, n: int, work: Path) -> np.ndarray:
+    if shape == "clustered":
+        return make_matrix(n, seed=n)
+    if shape == "smooth":
+        return make_smooth(n, seed=n)
+    if shape == "isotropic":
+        return make_isotropic(n, seed=n)
+    if shape == "real":
+        return make_real(n, seed=n, cache=Path(tempfile.gettempdir()) / "scalescope-bench-shrec-hks-wks.npy")
+    raise SystemExit(f"unknown data shape {shape!r}")
+
+
+def pruning(X32: np.ndarray, sal: np.ndarray, work: Path, queries: int = 30, threads: int = 1) -> dict:
     """In this process, without HTTP or database: how many rows the projection filter keeps for a stored query
     (k + 1), and the core's time with the filter and with the full float32 pass, per weights kind."""
     from service import neighbors as nn
@@ -140,7 +197,7 @@ def pruning(X32: np.ndarray, sal: np.ndarray, work: Path, queries: int = 30) -> 
         e = min(n, s + step)
         m.write_rows(s, np.arange(s + 1, e + 1), np.arange(s + 1, e + 1), np.arange(s, e), X32[s:e].astype(np.float64))
     m.header[nn.H_N] = n
-    index = nn.NeighborIndex(folder, 1 << 40)
+    index = nn.NeighborIndex(folder, 1 << 40, batch_threads=threads)
     entry = nn.Attached(m, (0, NAME))
     w = np.maximum(sal, 0) / np.maximum(sal, 0).sum()
     rng = np.random.default_rng(5)
@@ -149,24 +206,27 @@ def pruning(X32: np.ndarray, sal: np.ndarray, work: Path, queries: int = 30) -> 
         t = time.perf_counter()
         p = index._projection(entry, wd, n)  # noqa: SLF001 - the bench measures the core's stages
         build = time.perf_counter() - t
-        kept, fast, full = [], [], []
+        kept, fast, full, fast_cpu, full_cpu = [], [], [], [], []
+        skipped0 = index.filter_skipped
         for qi in rng.integers(0, n, queries):
             q = X32[qi:qi + 1].astype(np.float64)
             A = (np.square(q) * wd).sum(axis=1)
             (rows,) = index._projected_candidates(entry, p, n, q, wd, A, K + 1, None)  # noqa: SLF001
             kept.append(-1 if rows is None else int(rows.size))
-            t = time.perf_counter()
-            index._rank(entry, n, q, wd, K + 1, True)  # noqa: SLF001
-            fast.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            index._rank(entry, n, q, wd, K + 1, False)  # noqa: SLF001
-            full.append(time.perf_counter() - t)
+            t, c = time.perf_counter(), time.process_time()
+            index._rank(entry, n, q, wd, K + 1, True)  # noqa: SLF001 - as a reused weight vector is ranked
+            fast.append(time.perf_counter() - t), fast_cpu.append(time.process_time() - c)
+            t, c = time.perf_counter(), time.process_time()
+            index._rank(entry, n, q, wd, K + 1, False)  # noqa: SLF001 - the explicit path's fused pass
+            full.append(time.perf_counter() - t), full_cpu.append(time.process_time() - c)
         out[kind] = {"projection_build_s": round(build, 2), "rows_kept_median": int(np.median(kept)),
                      "rows_kept_max": int(max(kept)), "fell_back": int(sum(k < 0 for k in kept)),
-                     "core_projected": summary(fast), "core_full_pass": summary(full)}
+                     "filter_skipped": index.filter_skipped - skipped0,
+                     "core_reused_weights": {**summary(fast), "cpu_p50_ms": pct(fast_cpu, 50)},
+                     "core_fused_full_pass": {**summary(full), "cpu_p50_ms": pct(full_cpu, 50)}}
     entry.close()
     shutil.rmtree(folder, ignore_errors=True)
-    return {**out, "load_1m": load()}
+    return {**out, "threads": threads, "load_1m": load()}
 
 
 def add_one_shape(settings, dataset_id: int, x: np.ndarray, tag: str) -> None:
@@ -210,18 +270,18 @@ def baselines(X32: np.ndarray, queries: int = 15) -> dict:
         d = retrieval.squared_distances(q[None], X, weights=w)[0]  # copies the whole matrix per request
         np.partition(d, K)
         old_w.append(time.perf_counter() - t)
-    gemv = []
+    gemv, gemv_cpu = [], []
     for _ in range(queries):
         q = X32[rng.integers(X.shape[0])]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         X32 @ q
-        gemv.append(time.perf_counter() - t)
+        gemv.append(time.perf_counter() - t), gemv_cpu.append(time.process_time() - c)
     del X
     return {"previous_uniform": summary(old), "previous_weighted": summary(old_w),
-            "float32_gemv_floor": summary(gemv), "load_1m": load()}
+            "float32_gemv_floor": {**summary(gemv), "cpu_p50_ms": pct(gemv_cpu, 50)}, "load_1m": load()}
 
 
-def run_size(n: int, args, work: Path) -> dict:
+def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:
     import requests
     from sqlalchemy import select
 
@@ -230,7 +290,8 @@ def run_size(n: int, args, work: Path) -> dict:
     from service.storage.db import session_scope, upgrade
     from service.storage.models import Dataset, Mesh
 
-    out: dict = {"n_shapes": n, "D": D, "k": K, "matrix_bytes_float64": n * D * 8, "matrix_bytes_float32": n * D * 4}
+    out: dict = {"n_shapes": n, "shape": shape, "D": D, "k": K, "matrix_bytes_float64": n * D * 8,
+                 "matrix_bytes_float32": n * D * 4}
     db = f"scalescope_bench_nn_{uuid.uuid4().hex[:8]}"
     admin(f"CREATE DATABASE {db}")
     url = PG_ADMIN.rsplit("/", 1)[0] + "/" + db
@@ -239,7 +300,7 @@ def run_size(n: int, args, work: Path) -> dict:
     try:
         upgrade(settings)
         # ---- import through the CLI
-        X32 = make_matrix(n, seed=n)
+        X32 = make_shape(shape, n, work)
         npz = work / f"bench-{n}.npz"
         np.savez(npz, names=np.array([f"s{i}" for i in range(n)]), labels=np.array([""] * n), X=X32)
         env = {**os.environ, "DATABASE_URL": url, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
@@ -351,11 +412,16 @@ def run_size(n: int, args, work: Path) -> dict:
         shutil.rmtree(cache, ignore_errors=True)
         out["baseline_in_process"] = baselines(X32)
         b = out["baseline_in_process"]
-        out["pruning_in_process"] = {"clustered_bench_rows": pruning(X32, sal, work),
-                                     "smooth_hks_like_rows": pruning(make_smooth(n, seed=n), sal, work)}
+        out["pruning_in_process"] = {f"{shape}_rows": pruning(X32, sal, work),
+                                     f"{shape}_rows_2_threads": pruning(X32, sal, work, threads=2)}
         print(f"[{n}] pruning {out['pruning_in_process']}", flush=True)
         out["ratio_p50_uniform_vs_previous"] = round(out["latency"]["uniform"]["p50_ms"]
                                                      / b["previous_uniform"]["p50_ms"], 3)
+        floor, floor_cpu = b["float32_gemv_floor"]["p50_ms"], b["float32_gemv_floor"]["cpu_p50_ms"]
+        out["ratio_p50_vs_float32_pass"] = {kind: round(out["latency"][kind]["p50_ms"] / floor, 3)
+                                            for kind in out["latency"]}
+        out["ratio_server_cpu_vs_float32_pass_cpu"] = {
+            kind: round(out["latency"][kind]["server_cpu_ms_per_request"] / floor_cpu, 3) for kind in out["latency"]}
         print(f"[{n}] baselines {b}", flush=True)
         return out
     finally:
@@ -375,6 +441,10 @@ def main() -> None:
     parser.add_argument("--batch-threads", type=int, default=2,
                         help="SCALESCOPE_NEIGHBORS_BATCH_THREADS of the server (its default: 2)")
     parser.add_argument("--uploads", type=int, default=15)
+    parser.add_argument("--shapes", default="clustered",
+                        help="data shapes, comma-separated: clustered (the default), smooth (HKS-like low rank), "
+                             "isotropic (50,000 classes of 20 at 1M, means on 8 of 64 dimensions), real (the "
+                             "SHREC'11 HKS/WKS vectors replicated with 1 %% jitter)")
     parser.add_argument("--out", default=str(ROOT / "bench/results/neighbors.json"))
     parser.add_argument("--quick", action="store_true", help="600 shapes, 30 requests")
     args = parser.parse_args()
@@ -385,9 +455,11 @@ def main() -> None:
     results = {"command": " ".join(sys.argv), "uptime": subprocess.run(["uptime"], capture_output=True,
                                                                          text=True).stdout.strip(), "sizes": {}}
     try:
-        for n in sizes:
-            results["sizes"][str(n)] = run_size(n, args, work)
-            write_result(args.out, results)
+        for shape in args.shapes.split(","):
+            for n in sizes:
+                tag = str(n) if shape == "clustered" else f"{n}-{shape}"
+                results["sizes"][tag] = run_size(n, args, work, shape)
+                write_result(args.out, results)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     results["uptime_end"] = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
