@@ -20,10 +20,12 @@ $(BIN)/activate:
 install: $(BIN)/activate
 	$(BIN)/pip install -q -r requirements/base.lock
 	$(BIN)/pip install -q --no-deps -e .
+	$(BIN)/python -m scalescope.pth
 
 dev: $(BIN)/activate
 	$(BIN)/pip install -q -r $(DEV_LOCK)
 	$(BIN)/pip install -q --no-deps -e .
+	$(BIN)/python -m scalescope.pth
 
 # Refresh requirements/*.lock from pyproject.toml (newest versions its ranges allow): base = the runtime
 # dependencies (make install), dev = runtime + the dev extra (make dev / make test), dev-fast = dev + the fast

@@ -1,239 +1,83 @@
-"""``scalescope upload`` and ``scalescope remote ...``: a command-line client of a ScaleScope server's REST API.
+"""``scalescope upload``: a command-line client of a ScaleScope server's REST API, built on
+:class:`scalescope.Client` (HTTP only: no database, no broker; the ``remote`` commands are in cli/remote.py).
 
-It talks HTTP only (``requests``), so it runs on any machine that can reach the API: no database, no broker.
 Uploads are resumable: files whose sha256 the dataset already holds are skipped without sending them, and a
 ``409`` duplicate answer counts as done, so re-running the same command after an interruption sends only what
-is missing. Paths used: ``/api/v1/datasets``, ``/api/v1/datasets/{id}/meshes``,
-``/api/v1/datasets/{id}/analyses``, ``/api/v1/analyses/{id}[/report]``.
+is missing. ``--jobs`` requests are in flight (default 4), each carrying up to ``--batch`` files of one class; the
+positions within each class follow the file order (``--jobs 1``: the whole dataset in file order).
 """
 
 from __future__ import annotations
 
-import csv
-import hashlib
+import json
 import time
 from collections import Counter
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import click
-import requests
-from requests.adapters import HTTPAdapter
 from tqdm import tqdm
-from urllib3.util.retry import Retry
 
-# The formats the server loads (service.mesh.SUPPORTED_FORMATS); anything else would only earn a 415.
-MESH_SUFFIXES = (".off", ".obj", ".ply", ".stl", ".glb")
-ANALYSIS_FINAL = ("done", "failed")
-PAGE_SIZE = 500  # the largest page the API serves: 600 meshes in two requests
+from scalescope.client import (
+    DEFAULT_BATCH,
+    DEFAULT_JOBS,
+    MESH_SUFFIXES,
+    Client,
+    ClientError,
+    LocalMesh,
+    UploadSummary,
+    upload_all,
+)
+from scalescope.client import local_meshes as _local_meshes
+
+__all__ = ["MESH_SUFFIXES", "LocalMesh", "RemoteError", "UploadSummary", "client_for", "local_meshes",
+           "upload_command", "wait_for_meshes"]
 
 
 class RemoteError(click.ClickException):
     """The server refused a request or could not be reached: one line with the method, path and reason."""
 
 
-@dataclass(frozen=True)
-class LocalMesh:
-    """One file to upload: its path, the class label (or None) and the sha256 hex of its bytes."""
-
-    path: Path
-    label: str | None
-    sha256: str
-
-
-@dataclass
-class UploadSummary:
-    uploaded: int = 0
-    already_present: int = 0  # skipped (sha256 listed by the server) or answered 409 duplicate
-    failed: list[tuple[str, str]] | None = None  # (file, reason)
-
-    def __post_init__(self) -> None:
-        self.failed = self.failed or []
-
-
-def _problem_detail(response: requests.Response) -> str:
-    """The ``detail`` of an RFC 9457 problem document, else the start of the body."""
+def client_for(url: str, key: str | None, **kwargs: Any) -> Client:
     try:
-        body = response.json()
-    except ValueError:
-        return response.text.strip()[:300] or response.reason
-    if isinstance(body, dict):
-        code = body.get("code")
-        detail = body.get("detail") or body.get("title") or str(body)[:300]
-        return f"{detail} [{code}]" if code else str(detail)
-    return str(body)[:300]
+        return Client(url, key, user_agent="scalescope-cli", **kwargs)
+    except ClientError as exc:
+        raise click.BadParameter(exc.message, param_hint="--url") from None
 
 
-class ApiClient:
-    """A ``requests.Session`` bound to one server and key, retrying transient failures.
-
-    Connection errors, 429 (honouring ``Retry-After``) and 502/503/504 are retried with backoff for every
-    method: POSTs are safe to repeat because the server deduplicates meshes by sha256 (a repeat earns a 409).
-    """
-
-    def __init__(self, url: str, key: str | None = None, *, timeout: float = 60.0, retries: int = 5):
-        self.base = url.rstrip("/")
-        self.timeout = timeout
-        self.session = requests.Session()
-        retry = Retry(
-            total=retries,
-            connect=2,  # a refused connection is rarely transient: fail within seconds with a clear message
-            backoff_factor=0.5,
-            status_forcelist=(429, 502, 503, 504),
-            allowed_methods=None,
-            respect_retry_after_header=True,
-            raise_on_status=False,
-        )
-        self.session.mount("http://", HTTPAdapter(max_retries=retry))
-        self.session.mount("https://", HTTPAdapter(max_retries=retry))
-        self.session.headers["User-Agent"] = "scalescope-upload"
-        if key:
-            self.session.headers["Authorization"] = f"Bearer {key}"
-
-    def request(self, method: str, path: str, *, ok: tuple[int, ...] = (200,), **kwargs: Any) -> requests.Response:
-        """Send and return the response when its status is in ``ok``; otherwise raise :class:`RemoteError`."""
-        url = path if path.startswith(("http://", "https://")) else self.base + path
-        try:
-            response = self.session.request(method, url, timeout=self.timeout, **kwargs)
-        except requests.RequestException as exc:
-            raise RemoteError(f"{method} {url}: cannot reach the server ({exc.__class__.__name__}: {exc})") from exc
-        if response.status_code not in ok:
-            hint = " (check --key / SCALESCOPE_API_KEY)" if response.status_code in (401, 403) else ""
-            raise RemoteError(f"{method} {url}: HTTP {response.status_code}: {_problem_detail(response)}{hint}")
-        return response
-
-    def iter_items(self, path: str, params: dict[str, Any] | None = None) -> Iterator[dict[str, Any]]:
-        """Every item of a listing, following its keyset pages (``limit``, then ``after`` = ``next_after``)."""
-        query = {**(params or {}), "limit": PAGE_SIZE}
-        while True:
-            body = self.request("GET", path, params=query).json()
-            yield from body.get("items", [])
-            next_after = body.get("next_after")
-            if next_after is None:
-                return
-            query["after"] = next_after
-
-
-# ---- datasets and the local folder -------------------------------------------------------------------------
-
-
-def find_dataset(client: ApiClient, name: str) -> dict[str, Any] | None:
-    """The server's dataset called ``name``, or None (one filtered request, whatever the number of datasets)."""
-    return next(client.iter_items("/api/v1/datasets", {"name": name}), None)
-
-
-def ensure_dataset(client: ApiClient, name: str) -> dict[str, Any]:
-    """The dataset ``name``, created when missing (a concurrent creation's 409 is resolved by looking again)."""
-    found = find_dataset(client, name)
-    if found is not None:
-        return found
-    response = client.request("POST", "/api/v1/datasets", json={"name": name}, ok=(200, 201, 409))
-    if response.status_code != 409:
-        return response.json()
-    found = find_dataset(client, name)
-    if found is None:
-        raise RemoteError(f"dataset {name!r}: the server says it exists but does not list it")
-    return found
-
-
-def require_dataset(client: ApiClient, name: str) -> dict[str, Any]:
-    found = find_dataset(client, name)
-    if found is None:
-        raise RemoteError(f"no dataset named {name!r} on {client.base} (upload into it first)")
-    return found
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+def call(function, *args: Any, **kwargs: Any) -> Any:
+    """``function(*args, **kwargs)`` with a :class:`ClientError` shown as one line (exit code 1)."""
+    try:
+        return function(*args, **kwargs)
+    except ClientError as exc:
+        raise RemoteError(exc.message) from None
 
 
 def local_meshes(folder: Path, labels_file: Path | None) -> list[LocalMesh]:
-    """The files to upload, in upload order (the order defines the collection order and the analysis folds).
-
-    With a labels file (``file,class``, paths relative to the folder): exactly its rows, in its order.
-    Without: every mesh file under ``folder`` (recursively), sorted by path, unlabelled.
-    """
+    """The files to upload, in upload order (see :func:`scalescope.client.local_meshes`)."""
     if not folder.is_dir():
         raise click.BadParameter(f"{folder} is not a directory", param_hint="DIR")
-    if labels_file is None:
-        paths = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
-        if not paths:
-            raise click.ClickException(f"no mesh files ({', '.join(MESH_SUFFIXES)}) under {folder}")
-        return [LocalMesh(p, None, sha256_file(p)) for p in paths]
-    rows = _read_labels(labels_file)
-    missing = [name for name, _ in rows if not (folder / name).is_file()]
-    if missing:
-        raise click.ClickException(
-            f"{labels_file}: {len(missing)} listed file(s) not found under {folder}, e.g. {missing[0]!r}"
-        )
-    return [LocalMesh(folder / name, label, sha256_file(folder / name)) for name, label in rows]
+    return call(_local_meshes, folder, labels_file)
 
 
-def _read_labels(labels_file: Path) -> list[tuple[str, str]]:
+def upload_with_progress(client: Client, dataset_id: Any, files: list[LocalMesh], *, jobs: int, batch: int,
+                         fields: dict[str, str], progress: bool) -> UploadSummary:
+    bar = tqdm(total=len(files), desc="upload", unit="mesh", disable=not progress)
+    counts: Counter = Counter()
+
+    def on_file(item: LocalMesh, outcome: str) -> None:
+        counts[outcome] += 1
+        bar.update(1)
+        bar.set_postfix(new=counts["uploaded"], present=counts["present"], failed=counts["failed"], refresh=False)
+
     try:
-        with labels_file.open(newline="", encoding="utf-8") as handle:
-            reader = csv.DictReader(handle)
-            if not reader.fieldnames or not {"file", "class"} <= set(reader.fieldnames):
-                raise click.ClickException(f"{labels_file}: the header must name the columns 'file,class'")
-            rows = [(row["file"].strip(), row["class"].strip()) for row in reader]
-    except OSError as exc:
-        raise click.ClickException(f"cannot read {labels_file}: {exc}") from exc
-    bad = [i + 2 for i, (name, label) in enumerate(rows) if not name or not label]
-    if bad:
-        raise click.ClickException(f"{labels_file}: empty file or class on line(s) {bad[:5]}")
-    if not rows:
-        raise click.ClickException(f"{labels_file} lists no file")
-    return rows
+        return call(upload_all, client, dataset_id, files, jobs=jobs, batch=batch, extra=fields, on_file=on_file)
+    finally:
+        bar.close()
 
 
-# ---- upload ------------------------------------------------------------------------------------------------
-
-
-def server_hashes(client: ApiClient, dataset_id: Any) -> dict[str, dict[str, Any]]:
-    """sha256 -> mesh item for every mesh the dataset already holds."""
-    return {m["sha256"]: m for m in client.iter_items(f"/api/v1/datasets/{dataset_id}/meshes") if m.get("sha256")}
-
-
-def upload_all(client: ApiClient, dataset_id: Any, files: list[LocalMesh], *, progress: bool = True) -> UploadSummary:
-    """Upload every file the dataset does not hold yet, one at a time in order; failures do not stop the rest."""
-    present = server_hashes(client, dataset_id)
-    summary = UploadSummary()
-    bar = tqdm(files, desc="upload", unit="mesh", disable=not progress)
-    for item in bar:
-        if item.sha256 in present:
-            summary.already_present += 1
-            continue
-        data = {"label": item.label} if item.label is not None else {}
-        try:
-            with item.path.open("rb") as handle:
-                response = client.request(
-                    "POST",
-                    f"/api/v1/datasets/{dataset_id}/meshes",
-                    files={"file": (item.path.name, handle, "application/octet-stream")},
-                    data=data,
-                    ok=(200, 201, 202, 409),
-                )
-        except RemoteError as exc:  # this file only: report it at the end, go on with the others
-            summary.failed.append((str(item.path), exc.message))
-            continue
-        if response.status_code == 409:
-            summary.already_present += 1
-        else:
-            summary.uploaded += 1
-        bar.set_postfix(new=summary.uploaded, present=summary.already_present, failed=len(summary.failed))
-    bar.close()
-    return summary
-
-
-def wait_for_meshes(
-    client: ApiClient, dataset_id: Any, hashes: set[str], *, timeout: float, progress: bool = True
-) -> Counter:
+def wait_for_meshes(client: Client, dataset_id: Any, hashes: set[str], *, timeout: float,
+                    progress: bool = True) -> Counter:
     """Poll until every mesh in ``hashes`` is done or failed; return the status counts.
 
     Each poll lists only the dataset's unfinished meshes (``status=queued`` and ``status=computing``), so it gets
@@ -241,15 +85,13 @@ def wait_for_meshes(
     """
     deadline = time.monotonic() + timeout
     bar = tqdm(total=len(hashes), desc="compute", unit="mesh", disable=not progress)
-    path = f"/api/v1/datasets/{dataset_id}/meshes"
     try:
         while True:
             pending = Counter(m["status"] for status in ("queued", "computing")
-                              for m in client.iter_items(path, {"status": status}) if m.get("sha256") in hashes)
-            failed = sum(1 for m in client.iter_items(path, {"status": "failed"}) if m.get("sha256") in hashes)
+                              for m in call(client.meshes, dataset_id, status) if m.get("sha256") in hashes)
+            failed = sum(1 for m in call(client.meshes, dataset_id, "failed") if m.get("sha256") in hashes)
             finished = len(hashes) - sum(pending.values())
-            statuses = Counter({**pending, "failed": failed, "done": finished - failed})
-            statuses = +statuses  # drop zero counts
+            statuses = +Counter({**pending, "failed": failed, "done": finished - failed})  # drop zero counts
             bar.n = finished
             bar.set_postfix(done=statuses["done"], failed=statuses["failed"])
             bar.refresh()
@@ -267,19 +109,60 @@ def wait_for_meshes(
 
 # ---- click commands ----------------------------------------------------------------------------------------
 
-_url_option = click.option(
+
+def upload_fields(repair: bool | None, weld_tolerance: float | None, min_component_share: float | None,
+                  laplacian: str | None) -> dict[str, str]:
+    """The upload form's ``repair`` (absent = the dataset's default; "false"; "true"; or the changed policy
+    fields as a JSON object, the server fills in the rest) and ``laplacian``."""
+    overrides = {k: v for k, v in (("weld_tolerance", weld_tolerance), ("min_component_share", min_component_share))
+                 if v is not None}
+    if overrides and not repair:
+        raise click.UsageError("--weld-tolerance and --min-component-share change the repair policy: add --repair")
+    fields: dict[str, str] = {}
+    if repair is not None:
+        fields["repair"] = json.dumps(overrides) if overrides else ("true" if repair else "false")
+    if laplacian is not None:
+        fields["laplacian"] = laplacian
+    return fields
+
+
+def repair_options(f):
+    """``--repair/--no-repair``, ``--weld-tolerance``, ``--min-component-share``, ``--laplacian`` (as on
+    ``scalescope ingest``; here sent as form fields of every upload)."""
+    options = [
+        click.option("--repair/--no-repair", "repair", default=None,
+                     help="Ask the server to repair each mesh before its spectrum (the stored file stays as it is); "
+                          "--no-repair: the paper's path. Default: the dataset's default."),
+        click.option("--weld-tolerance", type=float, default=None,
+                     help="With --repair: weld distance as a fraction of the bounding-box diagonal (default 1e-6)."),
+        click.option("--min-component-share", type=float, default=None,
+                     help="With --repair: drop components below this share of the area (default 0.01)."),
+        click.option("--laplacian", type=click.Choice(("cotan", "robust")), default=None,
+                     help="cotan (the paper's) or robust (non-manifold meshes, point clouds). Default: the "
+                          "dataset's."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+url_option = click.option(
     "--url", envvar="SCALESCOPE_URL", show_envvar=True, required=True,
     help="Base URL of the API, e.g. http://host:8000."
 )
-_key_option = click.option(
+key_option = click.option(
     "--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, default=None, help="API key (Bearer)."
 )
+write_key_option = click.option("--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, required=True,
+                                help="API key with write access.")
+jobs_option = click.option("--jobs", type=click.IntRange(min=1, max=32), default=DEFAULT_JOBS, show_default=True,
+                           help="Requests in flight (1: one after the other, the dataset in exact file order).")
 
 
 @click.command("upload")
 @click.argument("folder", metavar="DIR", type=click.Path(path_type=Path, file_okay=False))
-@_url_option
-@click.option("--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, required=True, help="API key with write access.")
+@url_option
+@write_key_option
 @click.option("--dataset", "dataset_name", default=None, help="Dataset name (default: the folder's name).")
 @click.option(
     "--labels",
@@ -288,21 +171,30 @@ _key_option = click.option(
     default=None,
     help="file,class CSV (paths relative to DIR); default DIR/labels.csv when present.",
 )
+@jobs_option
+@click.option("--batch", type=click.IntRange(min=1, max=100), default=DEFAULT_BATCH, show_default=True,
+              help="Files of one class per request (a refused request is sent again file by file).")
 @click.option("--wait/--no-wait", default=False, help="Wait until every mesh is computed (done or failed).")
 @click.option("--timeout", type=float, default=3600.0, show_default=True, help="Seconds to wait with --wait.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
+@repair_options
 def upload_command(
-    folder: Path, url: str, key: str, dataset_name: str | None, labels_file: Path | None, wait: bool,
-    timeout: float, quiet: bool,
+    folder: Path, url: str, key: str, dataset_name: str | None, labels_file: Path | None, jobs: int, batch: int,
+    wait: bool, timeout: float, quiet: bool, repair: bool | None = None, weld_tolerance: float | None = None,
+    min_component_share: float | None = None, laplacian: str | None = None,
 ) -> None:
-    """Upload every mesh of DIR into a dataset of a ScaleScope server (resumable: re-run to finish)."""
+    """Upload every mesh of DIR into a dataset of a ScaleScope server (resumable: re-run to finish).
+
+    --repair / --laplacian go with every upload (default: the dataset's defaults on the server)."""
     folder = folder.resolve() if folder.exists() else folder
     if labels_file is None and (folder / "labels.csv").is_file():
         labels_file = folder / "labels.csv"
     files = local_meshes(folder, labels_file)
-    client = ApiClient(url, key)
-    dataset = ensure_dataset(client, dataset_name or folder.name)
-    summary = upload_all(client, dataset["id"], files, progress=not quiet)
+    fields = upload_fields(repair, weld_tolerance, min_component_share, laplacian)
+    client = client_for(url, key)
+    dataset = call(client.ensure_dataset, dataset_name or folder.name)
+    summary = upload_with_progress(client, dataset["id"], files, jobs=jobs, batch=batch, fields=fields,
+                                   progress=not quiet)
     click.echo(
         f"dataset {dataset['name']!r} (id {dataset['id']}): {summary.uploaded} uploaded, "
         f"{summary.already_present} already on the server, {len(summary.failed)} failed"
@@ -318,80 +210,14 @@ def upload_command(
         )
         click.echo(f"computed: {statuses['done']} done, {statuses['failed']} failed")
         if statuses["failed"]:
-            for mesh in client.iter_items(f"/api/v1/datasets/{dataset['id']}/meshes", {"status": "failed"}):
+            for mesh in call(client.meshes, dataset["id"], "failed"):
                 click.echo(f"  failed: {mesh.get('name')}: {mesh.get('error')}", err=True)
     if summary.failed or statuses["failed"]:
         raise SystemExit(1)
 
 
-@click.group("remote")
-def remote_group() -> None:
-    """Start analyses and read reports on a ScaleScope server over its REST API."""
-
-
-@remote_group.command("analyze")
-@click.argument("name")
-@_url_option
-@click.option("--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, required=True, help="API key with write access.")
-@click.option("--descriptor", type=click.Choice(["HKS", "WKS"]), default="WKS", show_default=True,
-              help="The descriptor whose saliency drives the weighting.")
-@click.option("--K", "k", type=int, default=None, help="Eigenpairs (server default when omitted).")
-@click.option("--T", "t", type=int, default=None, help="Scales (server default when omitted).")
-@click.option("--use-finished", is_flag=True, help="Run on the finished meshes while others still compute.")
-@click.option("--wait/--no-wait", default=True, show_default=True, help="Follow the analysis until it ends.")
-@click.option("--timeout", type=float, default=3600.0, show_default=True)
-def remote_analyze(
-    name: str, url: str, key: str, descriptor: str, k: int | None, t: int | None, use_finished: bool, wait: bool,
-    timeout: float,
-) -> None:
-    """Start an analysis of dataset NAME; print its id (and, with --wait, follow it to the end)."""
-    client = ApiClient(url, key)
-    dataset = require_dataset(client, name)
-    params: dict[str, Any] = {"descriptor": descriptor, "use_finished": use_finished}
-    params.update({field: value for field, value in (("K", k), ("T", t)) if value is not None})
-    response = client.request("POST", f"/api/v1/datasets/{dataset['id']}/analyses", json=params, ok=(200, 201, 202))
-    analysis = response.json()
-    click.echo(f"analysis {analysis['id']} started on dataset {name!r}")
-    if not wait:
-        return
-    location = response.headers.get("Location") or f"/api/v1/analyses/{analysis['id']}"
-    final = _follow_analysis(client, location, timeout)
-    if final.get("status") != "done":
-        raise RemoteError(f"analysis {analysis['id']} {final.get('status')}: {final.get('error')}")
-    click.echo(f"analysis {analysis['id']} done: scalescope remote report {analysis['id']} --url {client.base}")
-
-
-def _follow_analysis(client: ApiClient, location: str, timeout: float) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    with tqdm(total=100, desc="analysis", unit="%") as bar:
-        while True:
-            state = client.request("GET", location).json()
-            progress = float(state.get("progress") or 0.0)
-            bar.n = round(100 * progress if progress <= 1.0 else progress)
-            bar.set_postfix(stage=state.get("stage") or state.get("status"))
-            bar.refresh()
-            if state.get("status") in ANALYSIS_FINAL:
-                return state
-            if time.monotonic() > deadline:
-                raise RemoteError(f"timed out after {timeout:.0f} s; the analysis goes on: {state}")
-            time.sleep(1.0)
-
-
-@remote_group.command("report")
-@click.argument("analysis_id")
-@_url_option
-@_key_option
-@click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=None, help="Write here, not stdout.")
-def remote_report(analysis_id: str, url: str, key: str | None, out: Path | None) -> None:
-    """Print the Markdown report of analysis ANALYSIS_ID (or write it to --out)."""
-    text = ApiClient(url, key).request("GET", f"/api/v1/analyses/{analysis_id}/report").text
-    if out is None:
-        click.echo(text)
-    else:
-        out.write_text(text, encoding="utf-8")
-        click.echo(f"wrote {out}")
-
-
 def register(group: click.Group) -> None:
+    from cli.remote import remote_group
+
     group.add_command(upload_command)
     group.add_command(remote_group)

@@ -1,7 +1,8 @@
 """Imports flow one way: the core (``service``) imports no shell; shells do not import each other's internals.
 
 Layers, inner to outer: ``service`` (the domain core: numerics, analysis, reports, storage, use cases) <-
-``workers`` (Celery tasks, the embedded pool) <- ``api`` (Flask) and ``cli`` (click) <- ``bench`` and ``tests``.
+``workers`` (Celery tasks, the embedded pool) <- ``api`` (Flask), ``cli`` (click) and ``scalescope`` (the library
+face: numpy in, numpy out, and the REST client the CLI's remote commands use) <- ``bench`` and ``tests``.
 A module may import its own layer and inner ones only. The rule is read from the source with :mod:`ast`
 (every ``import`` and ``from ... import``, at any depth, including imports inside functions).
 """
@@ -14,15 +15,18 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("service", "workers", "api", "cli", "bench", "tests", "migrations")
+PACKAGES = ("service", "workers", "api", "cli", "bench", "tests", "migrations", "scalescope")
 FORBIDDEN = {
-    "service": {"workers", "api", "cli", "bench", "tests"},
-    "workers": {"api", "cli", "bench", "tests"},
-    "api": {"cli", "bench", "tests"},
-    "cli": {"bench", "tests"},
-    "migrations": {"workers", "api", "cli", "bench", "tests"},
+    "service": {"workers", "api", "cli", "bench", "tests", "scalescope"},
+    "workers": {"api", "cli", "bench", "tests", "scalescope"},
+    "api": {"cli", "bench", "tests", "scalescope"},
+    "cli": {"bench", "tests"},  # the remote commands are built on scalescope.Client
+    "migrations": {"workers", "api", "cli", "bench", "tests", "scalescope"},
+    "scalescope": {"workers", "api", "cli", "bench", "tests"},
     "bench": {"tests"},
 }
+# The installed wheel's entry points: they start a shell after scalescope made the core names importable.
+ENTRY_POINTS = {"scalescope/__main__.py": {"cli"}, "scalescope/wsgi.py": {"api"}}
 
 
 def imported_packages(path: Path) -> set[tuple[str, int]]:
@@ -45,8 +49,9 @@ def imported_packages(path: Path) -> set[tuple[str, int]]:
 def violations(package: str) -> list[str]:
     out = []
     for path in sorted((REPO / package).rglob("*.py")):
+        allowed = ENTRY_POINTS.get(path.relative_to(REPO).as_posix(), set())
         for top, line in sorted(imported_packages(path)):
-            if top in FORBIDDEN[package]:
+            if top in FORBIDDEN[package] - allowed:
                 out.append(f"{path.relative_to(REPO)}:{line} imports {top}")
     return out
 
@@ -64,7 +69,7 @@ def test_the_rule_sees_a_forbidden_import(tmp_path):
 
 # The repository (service/storage/repository.py) is the only database code: the shells hold sessions (the unit of
 # work of a request or a command) but build no statements and query through no session method of their own.
-SHELLS = ("api", "cli", "workers")
+SHELLS = ("api", "cli", "workers", "scalescope")
 ALLOWED_SQLALCHEMY = {"sqlalchemy.orm": {"Session", "sessionmaker"}, "sqlalchemy.exc": None}  # None: any name
 SESSION_QUERIES = {"execute", "scalar", "scalars", "get", "add", "add_all", "delete", "merge", "query"}
 # Files allowed to keep queries of their own while they move into the repository (none now; the test below fails

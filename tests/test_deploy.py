@@ -271,7 +271,7 @@ def test_dockerfile_installs_from_the_lock_like_make():
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
     copied = {part.rstrip("/").removeprefix("./") for line in dockerfile_stages()[0] if line.startswith("COPY ")
               for part in line.split()[1:-1]}
-    packages = {p.rstrip("*") for p in pyproject["tool"]["setuptools"]["packages"]["find"]["include"]}
+    packages = set(pyproject["tool"]["setuptools"]["package-dir"].values())  # the folders the wheel maps
     assert {"pyproject.toml", pyproject["project"]["readme"]} | packages <= copied
     final_copies = " ".join(line for line in dockerfile_stages()[-1] if line.startswith("COPY "))
     assert "alembic.ini" in final_copies and "migrations" in final_copies  # `alembic upgrade head` in /app
@@ -284,7 +284,7 @@ def test_non_editable_install_holds_what_compose_runs(tmp_path):
     src.mkdir()
     for name in ("pyproject.toml", pyproject["project"]["readme"]):
         shutil.copy(REPO / name, src / name)
-    for package in ("service", "workers", "api", "cli", "migrations"):
+    for package in ("service", "workers", "api", "cli", "migrations", "scalescope"):
         shutil.copytree(REPO / package, src / package, ignore=shutil.ignore_patterns("__pycache__"))
     done = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), "."],
@@ -294,13 +294,14 @@ def test_non_editable_install_holds_what_compose_runs(tmp_path):
     (wheel,) = tmp_path.glob("scalescope-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     versions = [p.relative_to(REPO).as_posix() for p in (REPO / "migrations" / "versions").glob("*.py")]
+    # one top-level package: the core folders under scalescope/_core/ (README "Packaging: one top-level name")
     expected = {"service/config.py", "cli/__init__.py", "cli/upload.py", "migrations/env.py",
-                "migrations/script.py.mako", "workers/celery_app.py", *versions}
-    if (REPO / "api" / "wsgi.py").exists():
-        expected.add("api/wsgi.py")
+                "migrations/script.py.mako", "workers/celery_app.py", "api/wsgi.py", *versions}
+    expected = {f"scalescope/_core/{name}" for name in expected} | {"scalescope/__init__.py", "scalescope/pth.py"}
     assert expected <= names, sorted(expected - names)
+    assert {n.split("/")[0] for n in names if not n.startswith("scalescope-")} == {"scalescope"}
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
-    assert "scalescope = cli:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
+    assert "scalescope = scalescope.__main__:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
 
 
 # ---------------------------------------------------------------- every command the compose file runs
@@ -315,7 +316,7 @@ def test_every_command_resolves_here(compose):
     assert re.search(r"^script_location = %\(here\)s/migrations$", alembic_ini, re.M)
     assert (REPO / "migrations" / "env.py").is_file()
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
-    assert pyproject["project"]["scripts"]["scalescope"] == "cli:main"  # `compose exec api scalescope`
+    assert pyproject["project"]["scripts"]["scalescope"] == "scalescope.__main__:main"  # `compose exec api scalescope`
     celery_app = compose["services"]["worker"]["command"][2]
     assert (REPO / Path(*celery_app.split("."))).with_suffix(".py").is_file()
     module, _, attr = compose["services"]["api"]["command"][1].partition(":")

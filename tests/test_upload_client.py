@@ -115,7 +115,8 @@ def upload_posts(access_log: Path) -> int:
 def test_upload_then_rerun_uploads_nothing(server, mesh_files, tmp_path):
     url, name = server["url"], f"twice-{uuid.uuid4().hex[:6]}"
     folder = make_folder(tmp_path, mesh_files[:3], ["a", "b", "a"])
-    first = invoke("upload", str(folder), "--url", url, "--key", KEY, "--dataset", name, "--quiet")
+    # --jobs 1: the whole dataset in file order (with more jobs only each class's order is kept: tests/test_client.py)
+    first = invoke("upload", str(folder), "--url", url, "--key", KEY, "--dataset", name, "--quiet", "--jobs", "1")
     assert first.exit_code == 0, first.output
     assert "3 uploaded, 0 already on the server, 0 failed" in first.output
     stored = server_meshes(url, name)

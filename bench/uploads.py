@@ -1,0 +1,184 @@
+"""Upload throughput of the CLI client: today's one-at-a-time client against ``--jobs N``, in one run, against a
+real gunicorn API on 127.0.0.1 (a throwaway PostgreSQL database, a Redis database number, no worker: meshes stay
+queued, only the upload is measured).
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/uploads.py --meshes 60 --jobs 4 --workers 2 \
+        [--out bench/results/uploads.json]
+
+The baseline is the client of commit ``--baseline-rev`` (default 2429059, before concurrent uploads), loaded
+from git into a module of its own, run through click exactly as ``scalescope upload`` ran it. Each run uploads the
+same files into a new dataset; runs alternate (baseline, new, baseline, new, ...) ``--rounds`` times. Prints one
+JSON document: wall and client CPU seconds of every run, the medians and the ratio baseline / new.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import json
+import os
+import platform
+import resource
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+PG_ADMIN_URL = "postgresql://postgres@127.0.0.1:5432/postgres"
+
+
+def make_meshes(folder: Path, n: int, classes: int = 6) -> Path:
+    """``n`` distinct 642-vertex OFF files (~17 KB each) in ``classes`` classes, with labels.csv (class-major)."""
+    import numpy as np
+    import trimesh
+
+    rng = np.random.default_rng(0)
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    (folder / "meshes").mkdir(parents=True)
+    rows = []
+    for i in range(n):
+        c = i * classes // n
+        vertices = sphere.vertices * (1.0, 1.0 + 0.1 * c, 1.0) + rng.normal(scale=1e-3, size=sphere.vertices.shape)
+        name = f"meshes/c{c}_{i:03d}.off"
+        lines = [f"OFF\n{len(vertices)} {len(sphere.faces)} 0"]
+        lines += [f"{x:.5f} {y:.5f} {z:.5f}" for x, y, z in vertices]
+        lines += [f"3 {a} {b} {c}" for a, b, c in sphere.faces]
+        (folder / name).write_text("\n".join(lines) + "\n")
+        rows.append(f"{name},class{c}")
+    (folder / "labels.csv").write_text("file,class\n" + "\n".join(rows) + "\n")
+    return folder
+
+
+@contextlib.contextmanager
+def throwaway_database() -> Iterator[str]:
+    import psycopg
+
+    name = f"scalescope_bench_uploads_{uuid.uuid4().hex[:8]}"
+    with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+    finally:
+        with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _redis_db() -> int:
+    import redis
+
+    for number in range(1, 8):
+        client = redis.Redis(host="127.0.0.1", port=6379, db=number)
+        if client.dbsize() == 0 and client.set("scalescope:bench-claim", "1", nx=True, ex=900):
+            return number
+    raise SystemExit("no empty Redis database 1-7")
+
+
+@contextlib.contextmanager
+def server(workers: int, key: str, log: Path) -> Iterator[str]:
+    """gunicorn api.wsgi:app on a free loopback port with ``workers`` processes; yields its URL."""
+    import redis
+    import requests
+
+    port, redis_db = _free_port(), _redis_db()
+    with throwaway_database() as database_url:
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("SCALESCOPE_", "CELERY_", "DATABASE_"))}
+        env.update(DATABASE_URL=database_url, CELERY_BROKER_URL=f"redis://127.0.0.1:6379/{redis_db}",
+                   SCALESCOPE_CELERY_QUEUE=f"bench-uploads-{uuid.uuid4().hex[:8]}", SCALESCOPE_API_KEYS=key,
+                   OPENBLAS_NUM_THREADS="1", PATH=f"{BIN}{os.pathsep}{env.get('PATH', '')}",
+                   GUNICORN_CMD_ARGS=f"--bind=127.0.0.1:{port} --workers={workers}")
+        subprocess.run([str(BIN / "alembic"), "upgrade", "head"], cwd=REPO, env=env, check=True,
+                       capture_output=True, timeout=120)
+        with log.open("wb") as out:
+            proc = subprocess.Popen([str(BIN / "gunicorn"), "api.wsgi:app"], cwd=REPO, env=env, stdout=out,
+                                    stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            url, deadline = f"http://127.0.0.1:{port}", time.monotonic() + 60
+            while True:
+                with contextlib.suppress(requests.RequestException):
+                    if requests.get(url + "/healthz", timeout=2).status_code == 200:
+                        break
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise SystemExit(f"the API did not start: {log.read_text()[-2000:]}")
+                time.sleep(0.3)
+            yield url
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(timeout=30)
+            redis.Redis(host="127.0.0.1", port=6379, db=redis_db).flushdb()
+
+
+def baseline_command(rev: str):
+    """The ``upload`` click command of ``rev``'s cli/upload.py (today's sequential client)."""
+    source = subprocess.run(["git", "show", f"{rev}:cli/upload.py"], cwd=REPO, check=True, capture_output=True,
+                            text=True).stdout
+    path = Path(tempfile.mkdtemp(prefix="bench-uploads-")) / "baseline_upload.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location("baseline_upload", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.upload_command
+
+
+def timed(command, args: list[str]) -> dict:
+    from click.testing import CliRunner
+
+    cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    result = CliRunner().invoke(command, args, catch_exceptions=False)
+    wall, cpu1 = time.perf_counter() - wall0, resource.getrusage(resource.RUSAGE_SELF)
+    if result.exit_code != 0:
+        raise SystemExit(f"upload failed: {result.output}")
+    return {"wall_s": round(wall, 3), "client_cpu_s": round(cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime -
+                                                            cpu0.ru_stime, 3), "output": result.output.strip()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--meshes", type=int, default=60)
+    parser.add_argument("--jobs", type=int, default=4)
+    parser.add_argument("--workers", type=int, default=2, help="gunicorn worker processes")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--baseline-rev", default="2429059")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args()
+    sys.path.insert(0, str(REPO))
+    from cli.upload import upload_command
+
+    baseline = baseline_command(args.baseline_rev)
+    key = "ss_bench-uploads-" + uuid.uuid4().hex
+    runs: dict[str, list[dict]] = {"baseline": [], "new": []}
+    with tempfile.TemporaryDirectory(prefix="bench-uploads-") as tmp:
+        folder = make_meshes(Path(tmp) / "pool", args.meshes)
+        with server(args.workers, key, Path(tmp) / "api.log") as url:
+            common = [str(folder), "--url", url, "--key", key, "--quiet"]
+            for r in range(args.rounds):
+                runs["baseline"].append(timed(baseline, common + ["--dataset", f"base-{r}"]))
+                runs["new"].append(timed(upload_command, common + ["--dataset", f"new-{r}", "--jobs",
+                                                                   str(args.jobs)]))
+    med = {k: statistics.median(run["wall_s"] for run in v) for k, v in runs.items()}
+    doc = {"machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}",
+           "meshes": args.meshes, "jobs": args.jobs, "gunicorn_workers": args.workers, "runs": runs,
+           "median_wall_s": med, "ratio_baseline_over_new": round(med["baseline"] / med["new"], 2)}
+    text = json.dumps(doc, indent=2)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,106 @@
+"""``scalescope remote ...``: analyses on a ScaleScope server over its REST API (:class:`scalescope.Client`).
+
+``remote analyze`` takes exactly the options of the local ``analyze`` (cli/options.py: the same names, meanings
+and defaults), ``remote report`` downloads report.md with every figure and table it links to.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import click
+from tqdm import tqdm
+
+from cli.analyses import headline
+from cli.options import CONTEXT_SETTINGS, analysis_options, analysis_request
+from cli.upload import RemoteError, call, client_for, jobs_option, key_option, url_option, write_key_option
+
+
+@click.group("remote", context_settings=CONTEXT_SETTINGS)
+def remote_group() -> None:
+    """Start analyses and read results and reports on a ScaleScope server over its REST API."""
+
+
+@remote_group.command("analyze")
+@click.argument("name")
+@url_option
+@write_key_option
+@analysis_options
+@click.option("--wait/--no-wait", default=True, show_default=True, help="Follow the analysis until it ends.")
+@click.option("--timeout", type=float, default=3600.0, show_default=True)
+def remote_analyze(name: str, url: str, key: str, wait: bool, timeout: float, quiet: bool, **options: Any) -> None:
+    """Start an analysis of dataset NAME; print its id (and, with --wait, follow it to the end)."""
+    client = client_for(url, key)
+    analysis = call(client.analyze, name, **analysis_request(options))
+    click.echo(f"analysis {analysis['id']} started on dataset {name!r}")
+    if not wait:
+        return
+    final = _follow(client, analysis["id"], timeout, progress=not quiet)
+    if final.get("status") != "done":
+        raise RemoteError(f"analysis {analysis['id']} {final.get('status')}: {final.get('error')}")
+    click.echo(f"analysis {analysis['id']} done: scalescope remote report {analysis['id']} --url {client.base} "
+               "--out DIR")
+
+
+def _follow(client, analysis_id: Any, timeout: float, *, progress: bool) -> dict[str, Any]:
+    with tqdm(total=100, desc="analysis", unit="%", disable=not progress) as bar:
+        def show(state: dict[str, Any]) -> None:
+            fraction = float(state.get("progress") or 0.0)
+            bar.n = round(100 * fraction if fraction <= 1.0 else fraction)
+            bar.set_postfix_str(str(state.get("stage") or state.get("status")))
+            bar.refresh()
+
+        return call(client.wait, analysis_id, timeout=timeout, on_progress=show)
+
+
+@remote_group.command("report")
+@click.argument("analysis_id")
+@url_option
+@key_option
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Write report.md, figures/ and tables/ into this folder (default: print report.md).")
+@jobs_option
+def remote_report(analysis_id: str, url: str, key: str | None, out: Path | None, jobs: int) -> None:
+    """Print the Markdown report of analysis ANALYSIS_ID, or download it with every file it links to (--out)."""
+    client = client_for(url, key)
+    if out is None:
+        click.echo(call(client.report, analysis_id))
+        return
+    path = call(client.download_report, analysis_id, out, jobs=jobs)
+    n_files = sum(1 for p in out.rglob("*") if p.is_file()) - 1
+    click.echo(f"wrote {path} and {n_files} linked file(s)")
+
+
+@remote_group.command("results")
+@click.argument("analysis_id")
+@url_option
+@key_option
+@click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Write results.json here (default: print it).")
+def remote_results(analysis_id: str, url: str, key: str | None, out: Path | None) -> None:
+    """The results document (results.json) of analysis ANALYSIS_ID."""
+    text = json.dumps(call(client_for(url, key).results, analysis_id), indent=2)
+    if out is None:
+        click.echo(text)
+    else:
+        out.write_text(text + "\n", encoding="utf-8")
+        click.echo(f"wrote {out}")
+
+
+@remote_group.command("analyses")
+@click.option("--dataset", default=None, help="Only this dataset (default: every readable dataset).")
+@url_option
+@key_option
+def remote_analyses(dataset: str | None, url: str, key: str | None) -> None:
+    """Every analysis on the server: id, dataset, status, stage and parameters."""
+    items = call(client_for(url, key).analyses, dataset)
+    if not items:
+        click.echo("no analysis")
+    for item in sorted(items, key=lambda a: a["id"]):
+        params = item.get("parameters") or {}
+        maps, _ = headline(item.get("results"))
+        click.echo(f"{item['id']:>5}  {item['dataset']}  {item.get('status'):<7} "
+                   f"{'+'.join(params.get('descriptors') or ['HKS', 'WKS'])} K={params.get('K')} "
+                   f"T={params.get('T')} seed={params.get('seed')}" + (f"  {maps}" if maps else ""))
