@@ -1,8 +1,11 @@
-"""Triangle meshes: loading OFF/OBJ/PLY/STL/GLB exactly as stored, and validation for the cotangent Laplacian.
+"""Triangle meshes and point clouds: loading OFF/OBJ/PLY/STL/GLB/XYZ exactly as stored, validation for the Laplacian.
 
 The paper loads meshes "without additional processing", so :func:`load_mesh` keeps vertices and faces in file
-order and never merges, splits or drops anything unless ``repair=True`` is asked for. Every defect that would make
-the Laplacian undefined or the spectrum meaningless is rejected with its own :mod:`service.errors` class.
+order and never merges, splits or drops anything unless a repair is asked for (``repair=True`` or a
+:class:`service.repair.RepairPolicy`; ``--repair`` on the CLI, ``repair=true`` on the API). Every defect that would
+make the Laplacian undefined or the spectrum meaningless is rejected with its own :mod:`service.errors` class,
+whose message names the remedy. :func:`read_mesh_file` (the arrays as stored) + :func:`prepare_mesh` (repair and
+validation) are the two halves of :func:`load_mesh`; the pipeline measures the quality between them.
 
 Decisions worth knowing:
 
@@ -10,6 +13,10 @@ Decisions worth knowing:
   coordinates (first-occurrence order). That is reading the format, not repair: no tolerance is involved.
 - Disconnected meshes are allowed. Each connected component contributes one zero eigenvalue, and
   :func:`service.spectrum.compute_spectrum` drops one zero mode per component (``Spectrum.n_components``).
+- A triangle soup (faces that share almost no vertex, an unwelded export) is refused (``mesh_soup``): its
+  Laplacian knows no neighbours. Repair welds it.
+- A point cloud (PLY/OFF with vertices only, XYZ) loads as a Mesh with zero faces for ``laplacian="robust"`` only;
+  with the cotangent Laplacian it is refused (``mesh_point_cloud``) with that remedy.
 - trimesh silently triangulates quads and polygons in OFF/OBJ/PLY; :func:`load_mesh` compares the face count
   stored in the file with the triangle count trimesh returns and rejects any difference.
 """
