@@ -83,7 +83,7 @@ def path_stored_name(path: str) -> str | None:
     """The stored name of a report path (``figures/fig2_pr.pdf`` -> ``fig2_pr.pdf``); None unless ``path`` is
     exactly ``figures/<name>.png|pdf|svg`` or ``tables/<name>.tex|csv`` (no other folder, no ``..``, no slash in
     the name)."""
-    match = _PATH.match(path or "")
+    match = _PATH.fullmatch(path or "")
     if match is None or ".." in path:
         return None
     return path.removeprefix(f"{FIGURE_DIR}/")

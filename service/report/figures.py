@@ -79,8 +79,9 @@ FIG4_MAX_ROWS = 100  # class rows of Figure 4's heatmap (the hardest and easiest
 def _save(fig: Figure, path: Path) -> None:
     """``path`` (``….png``) and its PDF and SVG twins; no creation date inside, so equal results give equal files.
 
-    One layout: the figure is drawn once on Agg (the constrained layout solved then frozen), the PNG is that
-    raster cropped to the tight box, and PDF and SVG are drawn once each into the same box.
+    One layout: the figure is drawn once on Agg (the constrained layout, which keeps every label inside the
+    figure, solved then frozen); that raster is the PNG, and PDF and SVG are drawn once each with the same
+    positions.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from PIL import Image
@@ -89,17 +90,12 @@ def _save(fig: Figure, path: Path) -> None:
     fig.set_facecolor("white")
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
-    renderer = canvas.get_renderer()
-    bbox = fig.get_tightbbox(renderer).padded(0.1)  # inches, as savefig(bbox_inches="tight") would use
     fig.set_layout_engine("none")  # keep the positions just solved: the vector formats draw the same picture
-    height = fig.bbox.height
-    x0, x1 = max(0, int(bbox.x0 * DPI)), min(int(fig.bbox.width), int(np.ceil(bbox.x1 * DPI)))
-    y0, y1 = max(0, int(height - bbox.y1 * DPI)), min(int(height), int(np.ceil(height - bbox.y0 * DPI)))
-    rgba = np.asarray(canvas.buffer_rgba())[y0:y1, x0:x1]
-    Image.fromarray(rgba[:, :, :3].copy()).save(path.with_suffix(".png"), dpi=(DPI, DPI), compress_level=6)
+    rgb = np.asarray(canvas.buffer_rgba())[:, :, :3]
+    # zlib level 1: a third of the default's encoding time for PNGs a few percent larger
+    Image.fromarray(np.ascontiguousarray(rgb)).save(path.with_suffix(".png"), dpi=(DPI, DPI), compress_level=1)
     for ext in FORMATS[1:]:
-        fig.savefig(path.with_suffix(f".{ext}"), format=ext, dpi=DPI, bbox_inches=bbox, facecolor="white",
-                    metadata=_NO_DATE[ext])
+        fig.savefig(path.with_suffix(f".{ext}"), format=ext, dpi=DPI, facecolor="white", metadata=_NO_DATE[ext])
 
 
 def class_order(results: Mapping[str, Any]) -> list[str]:

@@ -406,7 +406,8 @@ def overlap_statistics(results: Mapping[str, Any]) -> list[str]:
         ("Spearman p", fmt_p(spearman.get("p")), f"< {paper.SPEARMAN_P_BOUND:.0e}"),
         ("mean confusion, 25% closest pairs", fmt(top, 4), fmt(paper.TOP_QUARTILE_CONFUSION, 4)),
         ("mean confusion, 25% farthest pairs", fmt(bottom, 4), fmt(paper.BOTTOM_QUARTILE_CONFUSION, 4)),
-        ("ratio closest / farthest", fmt(ratio, 1) if ratio is not None else "n/a",
+        ("ratio closest / farthest", fmt(ratio, 1) if ratio is not None else
+         "∞ (no confusion among the farthest)" if bottom == 0 and top else "n/a",
          fmt(paper.TOP_QUARTILE_CONFUSION / paper.BOTTOM_QUARTILE_CONFUSION, 1)),
     ]
     return [

@@ -31,7 +31,8 @@ class Skip(Exception):
 def project(vertices: np.ndarray, *, upright: bool = False) -> np.ndarray:
     """Vertices (n, 3) in their principal axes: columns x, y on screen, z towards the viewer.
 
-    ``upright=False``: the widest axis horizontal (x); ``upright=True``: the widest axis vertical (y).
+    ``upright=False``: the widest axis horizontal (x); ``upright=True``: the widest axis vertical (y), its long
+    thin end down.
     """
     centred = vertices - vertices.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
@@ -40,7 +41,9 @@ def project(vertices: np.ndarray, *, upright: bool = False) -> np.ndarray:
     skew = np.sign(np.sum(coords**3, axis=0))
     coords = coords * np.where(skew == 0, 1.0, skew)
     if upright and coords.shape[1] == 3:
-        coords = coords[:, [1, 0, 2]] * np.array([1.0, 1.0, -1.0])  # swap x/y; flip z to keep a right-handed view
+        # The longest axis vertical, its long thin tail (legs, a tail, a stem: the positive skew) pointing down,
+        # so that a standing figure stands; x keeps its sign and z turns to keep the view right-handed.
+        coords = coords[:, [1, 0, 2]] * np.array([1.0, -1.0, 1.0])
     return coords
 
 
@@ -72,6 +75,30 @@ class GouraudMesh(Artist):
         renderer.close_group("gouraud_mesh")
 
 
+MESH_PIXELS = 420  # longest side of a shaded mesh image (a Figure 6 panel is ~2.4 in wide at 130 dpi: ~310 px)
+
+
+def raster_mesh(triangles: np.ndarray, colours: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                pixels: int = MESH_PIXELS) -> np.ndarray:
+    """Gouraud-shaded triangles (m, 3, 2) with corner colours (m, 3, 4), painted in order, as an RGBA image
+    (h, w, 4) uint8 covering the box ``lo``..``hi`` (transparent outside the mesh)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    span = np.maximum(hi - lo, 1e-12)
+    scale = pixels / float(span.max())
+    w, h = (max(2, int(np.ceil(float(x) * scale))) for x in span)
+    fig = Figure(figsize=(w / 100.0, h / 100.0), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    fig.patch.set_alpha(0.0)
+    ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
+    ax.set_axis_off()
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.add_artist(GouraudMesh(triangles, colours))
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba()).copy()
+
+
 def _vertex_light(p: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Two-sided Lambert factor (n,) in [0, 1] per vertex: |z| of the area-weighted vertex normal (view along z)."""
     tri = p[faces]
@@ -93,10 +120,14 @@ def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, c
     p = project(vertices, upright=upright)
     tri = p[faces]  # (m, 3, 3)
     order = np.argsort(tri[:, :, 2].mean(axis=1), kind="stable")  # farthest first, nearest painted last
+    lo, hi = p[:, :2].min(axis=0), p[:, :2].max(axis=0)
     if smooth:
         rgba = cmap(values)  # (n, 4)
         rgba[:, :3] *= (0.55 + 0.45 * _vertex_light(p, faces))[:, None]  # depth cue; hue still encodes the value
-        ax.add_artist(GouraudMesh(tri[order][:, :, :2], rgba[faces[order]]))
+        # Shaded once into an image shown by imshow: PNG, PDF and SVG then embed the same pixels instead of
+        # rasterising thousands of gradient triangles once per format.
+        image = raster_mesh(tri[order][:, :, :2], rgba[faces[order]], lo, hi)
+        ax.imshow(image, extent=(lo[0], hi[0], lo[1], hi[1]), origin="upper", interpolation="antialiased")
     else:
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         lengths = np.linalg.norm(normals, axis=1)
@@ -106,7 +137,6 @@ def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, c
         polys = PolyCollection(tri[order][:, :, :2], facecolors=rgba[order], edgecolors=rgba[order],
                                linewidths=0.2)
         ax.add_collection(polys, autolim=False)  # the limits are set below: no extents pass over the faces
-    lo, hi = p[:, :2].min(axis=0), p[:, :2].max(axis=0)
     pad = 0.03 * float((hi - lo).max())
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
