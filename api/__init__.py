@@ -17,6 +17,10 @@ def _description(settings: Settings) -> str:
         "Errors are RFC 9457 `application/problem+json` documents (`type`, `title`, `status`, `detail`, `code`).\n"
         "Write operations need `Authorization: Bearer <key>` (keys from `scalescope apikey create NAME`); reads are "
         + ("keyed too on this server.\n" if settings.read_requires_key else "open on this server.\n")
+        + "\nKeys have a role: a reader reads; a writer creates datasets (their owner) and writes into its own and the "
+        "ones shared with it; an admin does everything. A `private` dataset is its owner's, its grantees' and the "
+        "admins': for anyone else it and everything in it answer 404, as for an id that does not exist; a refused "
+        "write to a dataset the caller may read answers 403 (`forbidden`).\n"
         + f"\nLimits: a request body of at most {settings.max_upload_bytes} bytes per file "
         f"(+{MULTIPART_OVERHEAD} bytes of multipart envelope per request, 413 beyond); at most "
         f"{settings.max_vertices} vertices per stored mesh; `POST /api/v1/search` computes the query's spectrum on "
@@ -75,11 +79,12 @@ def create_app(settings: Settings | None = None) -> Flask:
     install_limits(app)  # bodies, JSON nesting, control characters: before anything reads or authenticates
     install_security_headers(app)
 
-    if settings.read_requires_key:
-        @app.before_request
-        def _keyed_reads() -> None:
-            if request.path.startswith("/api/"):
-                current_caller()
+    @app.before_request
+    def _authenticate() -> None:
+        # keyed reads need a key; with open reads a request that sends one is still that key's (its private
+        # datasets), so it is checked here, before any view opens its unit of work
+        if request.path.startswith("/api/") and (settings.read_requires_key or request.headers.get("Authorization")):
+            current_caller()
 
     @app.before_request
     def _read_rate() -> None:

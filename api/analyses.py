@@ -13,7 +13,8 @@ from api.datasets import require_dataset
 from api.openapi import BEARER, Blueprint, error_responses, get
 from api.problems import Problem
 from api.serialize import analysis_doc
-from api.state import db, key_required, settings
+from api.state import current_caller, current_principal, db, key_required, settings
+from service import access
 from service.pipeline import descriptor_grid
 from service.storage import repository as repo
 from service.storage.models import Analysis
@@ -24,7 +25,11 @@ log = logging.getLogger("api.analyses")
 _FIGURE_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,200}$")
 
 
-require_analysis = repo.require_analysis  # 404 analysis_not_found through the core error handler
+def require_analysis(session, analysis_id: int, need: str = "read") -> Analysis:
+    """The analysis if the caller may ``need`` its dataset: 404 ``analysis_not_found`` when it does not exist or
+    belongs to someone else's private dataset, 403 when the caller may read but not write it."""
+    principal = current_caller() if need != "read" else current_principal()
+    return access.require_analysis(session, principal, analysis_id, need)
 
 
 def require_done(analysis: Analysis, what: str) -> None:
@@ -40,7 +45,7 @@ def require_done(analysis: Analysis, what: str) -> None:
 @blp.doc(security=BEARER)
 @blp.arguments(schemas.AnalysisCreate)
 @blp.response(202, schemas.Analysis, headers={"Location": {"schema": {"type": "string"}}})
-@error_responses(blp, 401, 404, 409, 422)
+@error_responses(blp, 401, 403, 404, 409, 422)
 def start_analysis(body, dataset_id: int):
     """Queue an analysis of the dataset's finished descriptors (K, T default to the server's settings).
 
@@ -62,9 +67,9 @@ def start_analysis(body, dataset_id: int):
                                      n_boot=body["n_boot"], use_finished=body["use_finished"], descriptors=names,
                                      primary=primary, exact_budget=body.get("exact_budget"))
     with db() as session:
-        dataset = require_dataset(session, dataset_id)
+        dataset = require_dataset(session, dataset_id, "write")
         _require_descriptors(session, dataset_id, names or [])
-        analysis = repo.create_analysis(session, dataset, parameters)
+        analysis = repo.create_analysis(session, dataset, parameters, owner_key_id=current_caller().key_id)
         doc = analysis_doc(analysis, [])
     try:
         jobs.submit_analysis(cfg, doc["id"])
@@ -74,18 +79,17 @@ def start_analysis(body, dataset_id: int):
 
 
 def _require_descriptors(session, dataset_id: int, names: list[str]) -> None:
-    """422 naming the descriptors the dataset does not have, with a "did you mean" (built-in families and their
-    full keys are always there), before any analysis row is stored."""
-    from service.descriptor_names import check_descriptor_names, unknown_names
-    from service.errors import NotFoundError
+    """422 naming the imported descriptors the dataset does not have (built-in families are always there)."""
+    from service.descriptor_files import RESERVED_NAMES
 
-    if not unknown_names(names, ()):
+    imported = [n for n in names if n not in RESERVED_NAMES]
+    if not imported:
         return
-    try:
-        check_descriptor_names(names, [s.name for s in repo.list_descriptor_sets(session, dataset_id)],
-                               dataset=dataset_id)
-    except NotFoundError as exc:
-        raise Problem(422, exc.detail, code="descriptor_not_found") from exc
+    have = repo.descriptor_set_names(session, dataset_id, imported)
+    missing = [n for n in imported if n not in have]
+    if missing:
+        raise Problem(422, f"dataset {dataset_id} has no descriptor {', '.join(map(repr, missing))}; it has HKS, "
+                           f"WKS{''.join(', ' + n for n in sorted(have))}", code="descriptor_not_found")
 
 
 @get(blp, "/api/v1/analyses/<id:analysis_id>", schemas.Analysis, errors=(404,))
@@ -94,6 +98,23 @@ def show_analysis(analysis_id: int):
     with db() as session:
         analysis = require_analysis(session, analysis_id)
         return analysis_doc(analysis, repo.figure_names(session, analysis_id))
+
+
+@blp.route("/api/v1/analyses/<id:analysis_id>", methods=["DELETE"])
+@key_required
+@blp.doc(security=BEARER)
+@blp.response(204)
+@error_responses(blp, 401, 403, 404, 409)
+def delete_analysis(analysis_id: int):
+    """Delete an analysis with its report and figures: the writers of its dataset (as for starting one). 409
+    while it is queued or running."""
+    with db() as session:
+        analysis = require_analysis(session, analysis_id, "write")
+        if analysis.status in ("queued", "running"):
+            raise Problem(409, f"analysis {analysis_id} is {analysis.status}: delete it once it is done or failed",
+                          code="analysis_running")
+        repo.delete_analysis(session, analysis_id)
+    return ""
 
 
 @get(blp, "/api/v1/analyses/<id:analysis_id>/results", schemas.AnalysisResults, errors=(404, 409),

@@ -2,7 +2,9 @@
 
 Keys are created by ``scalescope apikey create`` (``service.storage.repository.create_api_key``: ``ss_`` + 256
 random bits, shown once); the ``api_keys`` table keeps only their sha256 hex and an 8-character ``prefix``.
-Keys from ``SCALESCOPE_API_KEYS`` (settings.api_keys) are accepted too, hashed on use and never stored.
+Keys from ``SCALESCOPE_API_KEYS`` (settings.api_keys) are accepted too, hashed on use and never stored; they act
+as ``admin`` without a stored identity (the operator's keys: datasets they create belong to the operator).
+The caller is a :class:`service.access.Principal` (name, role, key id); ``service.access`` holds the rules.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 from sqlalchemy.orm import Session
 
 from api.problems import Problem
+from service.access import Principal
 from service.config import Settings
 from service.storage import repository as repo
 
@@ -27,11 +30,7 @@ log = logging.getLogger("api.auth")
 hash_key = repo.hash_api_key  # sha256 hex of the plaintext key: the only form that is stored
 
 
-@dataclass(frozen=True)
-class Caller:
-    """Who made an authenticated request: a key name (``env:<prefix>`` for environment keys)."""
-
-    name: str
+Caller = Principal  # who made an authenticated request: key name (``env:<prefix>`` for environment keys), role, id
 
 
 def authenticate(session: Session, settings: Settings, header: str | None) -> Caller:
@@ -48,14 +47,14 @@ def authenticate(session: Session, settings: Settings, header: str | None) -> Ca
     digest = hash_key(token)
     for env_key in settings.api_keys:
         if hmac.compare_digest(hash_key(env_key), digest):
-            return Caller(f"env:{env_key[:8]}")
+            return Caller(f"env:{env_key[:8]}", "admin", None)
     row = repo.get_api_key_by_hash(session, digest)
     # The lookup is by hash (a preimage is needed to exploit its timing); confirm in constant time anyway.
     if row is None or not hmac.compare_digest(row.key_hash, digest):
         raise Problem(401, "invalid API key", code="invalid_api_key", headers=challenge)
     if row.revoked_at is not None:
         raise Problem(401, "this API key has been revoked", code="revoked_api_key", headers=challenge)
-    return Caller(row.name)
+    return Caller(row.name, row.role, row.id)
 
 
 @dataclass(frozen=True)

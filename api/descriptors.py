@@ -26,7 +26,7 @@ def descriptor_set_doc(row, stats: dict | None = None) -> dict:
 @blp.doc(security=BEARER)
 @blp.arguments(schemas.DescriptorUpload, location="multipart")
 @blp.response(201, schemas.DescriptorImported, headers={"Location": {"schema": {"type": "string"}}})
-@error_responses(blp, 400, 401, 404, 413, 422, 429)
+@error_responses(blp, 400, 401, 403, 404, 413, 422, 429)
 def import_descriptors(form, dataset_id: int):
     """Import a descriptor matrix (multipart `file` = .npz, `name` = NAME) into the dataset.
 
@@ -38,14 +38,14 @@ def import_descriptors(form, dataset_id: int):
     """
     cfg = settings()
     with db() as session:
-        require_dataset(session, dataset_id)
+        require_dataset(session, dataset_id, "write")
     name = check_set_name(form["name"])
     rate_limit_uploads(1)
     checked = read_descriptor_file(form["file"].stream, max_bytes=cfg.max_upload_bytes,
                                    max_uncompressed_bytes=cfg.max_npz_uncompressed_bytes)
     stats: dict = {}
     with db() as session:
-        dataset = require_dataset(session, dataset_id)
+        dataset = require_dataset(session, dataset_id, "write")
         row = repo.import_descriptor_set(session, dataset, name, checked.names, checked.labels, checked.X,
                                          checked.scales, n_scales=checked.n_scales, stats=stats)
         doc = descriptor_set_doc(row, stats)

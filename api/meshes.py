@@ -16,7 +16,8 @@ from api.openapi import BEARER, Blueprint, error_responses, get
 from api.paging import fetch_limit, keyset_links, keyset_page, page_links
 from api.problems import Problem
 from api.serialize import mesh_doc
-from api.state import db, key_required, rate_limit_uploads, settings
+from api.state import current_caller, current_principal, db, key_required, rate_limit_uploads, settings
+from service import access
 from service.errors import MeshError
 from service.mesh import SUPPORTED_FORMATS, load_mesh
 from service.pipeline import descriptor_grid, required_k_max
@@ -30,7 +31,11 @@ MEDIA_TYPES = {"obj": "model/obj", "stl": "model/stl", "glb": "model/gltf-binary
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 
 
-require_mesh = repo.require_mesh  # 404 mesh_not_found through the core error handler
+def require_mesh(session, mesh_id: int, need: str = "read"):
+    """The mesh if the caller may ``need`` its dataset: 404 ``mesh_not_found`` when it does not exist or is in
+    someone else's private dataset, 403 when the caller may read but not write it (``service.access``)."""
+    principal = current_caller() if need != "read" else current_principal()
+    return access.require_mesh(session, principal, mesh_id, need)
 
 
 def safe_name(filename: str | None) -> str:
@@ -78,7 +83,7 @@ def read_and_validate(upload, *, max_vertices: int, min_vertices: int) -> tuple[
 @blp.arguments(schemas.MeshUpload, location="multipart")
 @blp.response(202, schemas.UploadAccepted, headers={"Location": {"schema": {"type": "string"}}},
               description="stored and queued: follow Location until status is done or failed")
-@error_responses(blp, 401, 404, 409, 413, 415, 422, 429)
+@error_responses(blp, 401, 403, 404, 409, 413, 415, 422, 429)
 def upload_meshes(form, dataset_id: int):
     """Upload one or more mesh files (multipart `file`, repeated for several) with an optional class `label`.
 
@@ -89,7 +94,7 @@ def upload_meshes(form, dataset_id: int):
     cfg = settings()
     files = form["file"]
     with db() as session:
-        dataset = require_dataset(session, dataset_id)
+        dataset = require_dataset(session, dataset_id, "write")
     rate_limit_uploads(len(files))
     min_vertices = upload_k_max() + 1  # K positive eigenpairs plus the constant mode
     parsed = [read_and_validate(f, max_vertices=cfg.max_vertices, min_vertices=min_vertices) for f in files]
@@ -103,7 +108,7 @@ def upload_meshes(form, dataset_id: int):
         seen[digest] = name
 
     with db() as session:
-        dataset = require_dataset(session, dataset_id)
+        dataset = require_dataset(session, dataset_id, "write")
         stored = []
         for name, fmt, data, mesh in parsed:
             try:
@@ -167,13 +172,29 @@ def show_mesh(mesh_id: int):
 @key_required
 @blp.doc(security=BEARER)
 @blp.response(204)
-@error_responses(blp, 401, 404)
+@error_responses(blp, 401, 403, 404)
 def delete_mesh(mesh_id: int):
     """Delete a mesh with its spectrum and descriptors (its dataset's neighbour cache is invalidated)."""
     with db() as session:
-        require_mesh(session, mesh_id)
+        require_mesh(session, mesh_id, "write")
         repo.delete_mesh(session, mesh_id)
     return ""
+
+
+@blp.route("/api/v1/meshes/<id:mesh_id>", methods=["PATCH"])
+@key_required
+@blp.doc(security=BEARER)
+@blp.arguments(schemas.MeshPatch)
+@blp.response(200, schemas.Mesh)
+@error_responses(blp, 400, 401, 403, 404)
+def update_mesh(body, mesh_id: int):
+    """Change the mesh's class `label` (null: unlabelled); later analyses and neighbour answers use it (its
+    dataset's version is bumped, so caches refresh). Same rule as an upload: the dataset's writers."""
+    with db() as session:
+        require_mesh(session, mesh_id, "write")
+        mesh = repo.set_mesh_label(session, mesh_id, body["label"])
+        return mesh_doc(mesh, eigenvalues=repo.eigen_summaries(session, [mesh_id]).get(mesh_id),
+                        descriptors=repo.descriptor_keys_of(session, [mesh_id])[mesh_id])
 
 
 @get(blp, "/api/v1/meshes/<id:mesh_id>/file", errors=(404,),
@@ -181,6 +202,7 @@ def delete_mesh(mesh_id: int):
 def download_mesh(mesh_id: int):
     """The uploaded file exactly as stored (404 `no_mesh_file` for a descriptor-only shape)."""
     with db() as session:
+        require_mesh(session, mesh_id)
         row = repo.mesh_file(session, mesh_id)  # 404 mesh_not_found through the core error handler
         if row.data is None:
             raise Problem(404, f"shape {mesh_id} ({row.name!r}) is descriptor-only: it was imported with a "

@@ -19,7 +19,8 @@ from api import schemas
 from api.datasets import require_dataset
 from api.openapi import Blueprint, error_responses
 from api.problems import Problem
-from api.state import db, rate_limit_reads, settings, state
+from api.state import current_principal, db, rate_limit_reads, settings, state
+from service import access
 from service import descriptors as _descriptors
 from service import neighbors as nn
 from service.descriptors import DescriptorParams
@@ -75,9 +76,8 @@ def parse_weights(spec: str, *, T: int, kind: str, session: Session) -> Weights:
         if not raw_id.isdigit() or not 0 < int(raw_id) < 2**31:
             raise Problem(400, f"weights={spec!r}: expected saliency:<analysis id>, e.g. saliency:3",
                           code="invalid_weights")
-        analysis = repo.get_analysis(session, int(raw_id))
-        if analysis is None:
-            raise Problem(404, f"analysis {raw_id} does not exist", code="analysis_not_found")
+        # 404 analysis_not_found also for an analysis of someone else's private dataset
+        analysis = access.require_analysis(session, current_principal(), int(raw_id))
         if analysis.status != "done" or not analysis.results:
             raise Problem(409, f"analysis {raw_id} has no results yet (status {analysis.status})",
                           code="analysis_not_done")
@@ -225,8 +225,7 @@ def mesh_neighbors(args, mesh_id: int):
         reads_only(session)
         # one query for the mesh, its vector, the dataset's version and the imported set's scale map
         row = repo.neighbor_request(session, mesh_id, key, None if builtin is not None else key)
-        if row is None:
-            raise Problem(404, f"mesh {mesh_id} does not exist", code="mesh_not_found")
+        access.require_mesh_dataset(session, current_principal(), mesh_id, None if row is None else row["dataset_id"])
         dataset_id = row["dataset_id"]
         choice = builtin or imported_choice(dataset_id, key, row["set"])
         weights = parse_weights(args["weights"], T=choice.n_scales, kind=choice.name, session=session)

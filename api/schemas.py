@@ -72,6 +72,25 @@ class Dataset(ma.Schema):
     name = fields.String(required=True)
     created_at = fields.DateTime(required=True)
     counts = fields.Nested(StatusCounts, required=True, metadata={"description": "meshes by status"})
+    owner = fields.String(allow_none=True, metadata={
+        "description": "name of the key that owns it (null: the operator, created through the CLI)"})
+    visibility = fields.String(validate=validate.OneOf(("team", "private")), metadata={
+        "description": "team: every key (and anonymous readers when reads are open) may read it; private: its "
+                       "owner, the keys it is shared with and admins only (others get 404)"})
+
+
+class DatasetPatch(ma.Schema):
+    visibility = fields.String(required=True, validate=validate.OneOf(("team", "private")))
+
+
+class Grant(ma.Schema):
+    key = fields.String(required=True, metadata={"description": "the key's name"})
+    role = fields.String(required=True, metadata={"description": "reader (reads only), writer or admin"})
+    created_at = fields.DateTime(required=True)
+
+
+class GrantList(ma.Schema):
+    items = fields.List(fields.Nested(Grant), required=True)
 
 
 class DatasetList(ma.Schema):
@@ -158,6 +177,11 @@ class MeshUpload(ma.Schema):
                        metadata={"description": "one or more mesh files (OFF, OBJ, PLY, STL, GLB)"})
     label = fields.String(validate=[validate.Length(1, 200), _printable],
                           metadata={"description": "class label applied to every file of the request"})
+
+
+class MeshPatch(ma.Schema):
+    label = fields.String(required=True, allow_none=True, validate=[validate.Length(1, 200), _printable],
+                          metadata={"description": "the new class label (null: unlabelled)"})
 
 
 class UploadAccepted(ma.Schema):

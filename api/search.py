@@ -39,7 +39,7 @@ def search(args, form):
     params = neighbors.builtin_params(args)
     k_max = upload_k_max()
     limit = min(cfg.search_max_vertices, cfg.max_vertices)
-    name, fmt, data, _ = read_and_validate(form["file"], max_vertices=limit, min_vertices=k_max + 1)
+    name, fmt, data, *_ = read_and_validate(form["file"], max_vertices=limit, min_vertices=k_max + 1)
     with db() as session:
         require_dataset(session, args["dataset"])
         choice = neighbors.resolve_descriptor(session, args["dataset"], args)

@@ -45,8 +45,10 @@ class StrictJSONProvider(DefaultJSONProvider):
             return super().dumps(finite_or_none(obj), **kwargs)
 
 
-def dataset_doc(dataset: Dataset, counts: dict[str, int]) -> dict:
-    return {"id": dataset.id, "name": dataset.name, "created_at": dataset.created_at, "counts": counts}
+def dataset_doc(dataset: Dataset, counts: dict[str, int], owner: str | None = None) -> dict:
+    """``owner``: the owning key's name (None: the operator's dataset)."""
+    return {"id": dataset.id, "name": dataset.name, "created_at": dataset.created_at, "counts": counts,
+            "owner": owner, "visibility": dataset.visibility}
 
 
 def mesh_doc(mesh: Mesh, *, eigenvalues: dict | None = None, descriptors: list[str] | None = None) -> dict:

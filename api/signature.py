@@ -23,6 +23,7 @@ from flask import Response, current_app, json, request
 
 from api import schemas
 from api.caching import etag_of, immutable
+from api.meshes import require_mesh
 from api.openapi import Blueprint, error_responses, get
 from api.problems import Problem
 from api.state import db, settings
@@ -156,6 +157,7 @@ def mesh_signature(args, mesh_id: int):
         raise Problem(400, f"scale={scale}: the descriptor has T={params.T} scales (0 to {params.T - 1})",
                       code="invalid_scale")
     with db() as session:
+        require_mesh(session, mesh_id)  # 404 for someone else's private dataset, as for no mesh
         mesh = repo.mesh_header(session, mesh_id)
         cache = _caches()["signature"]
         cache_key = (mesh_id, mesh.sha256, params.key)
@@ -193,6 +195,7 @@ def mesh_signature(args, mesh_id: int):
 def mesh_geometry(mesh_id: int):
     """Vertices and faces of the stored file as parsed for its spectrum (the signature's vertex order)."""
     with db() as session:
+        require_mesh(session, mesh_id)
         row = repo.mesh_header(session, mesh_id)
         mesh = _parsed_mesh(session, mesh_id)
     body = (struct.pack("<II", mesh.n_vertices, mesh.n_faces)
@@ -222,6 +225,7 @@ def render_thumbnail(vertices: np.ndarray, faces: np.ndarray, pixels: int = THUM
 def mesh_thumbnail(mesh_id: int):
     """A thumbnail of the mesh, rendered on the server the first time it is asked for and kept."""
     with db() as session:
+        require_mesh(session, mesh_id)
         row = repo.mesh_header(session, mesh_id)
         cache = _caches()["thumbnail"]
         key = (mesh_id, row.sha256)

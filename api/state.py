@@ -1,4 +1,6 @@
-"""Per-app state (settings, sessions, caches, limiter) and the helpers views use to reach it."""
+"""Per-app state (settings, sessions, caches, limiter) and the helpers views use to reach it: the caller of a
+write (:func:`current_caller`, a key is required) and of a read (:func:`current_principal`, None when anonymous),
+both :class:`service.access.Principal` values that ``service.access`` checks against a dataset."""
 
 from __future__ import annotations
 
@@ -48,6 +50,14 @@ def current_caller() -> Caller:
             caller = authenticate(session, settings(), request.headers.get("Authorization"))
         g.caller = caller
     return caller
+
+
+def current_principal() -> Caller | None:
+    """Who a read is for: the request's key when it sends one (a wrong key is a 401, as for a write), else None:
+    an anonymous reader (``service.access``: team datasets only), which only gets here when reads are open."""
+    if g.get("caller") is not None or request.headers.get("Authorization") or settings().read_requires_key:
+        return current_caller()
+    return None
 
 
 def key_required(func: Callable) -> Callable:

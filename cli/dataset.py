@@ -15,7 +15,8 @@ def _summary(items, where: Path) -> str:
 
 @click.group("dataset")
 def dataset() -> None:
-    """Create a dataset folder with a labels.csv that `scalescope reproduce` reads."""
+    """Create a dataset folder with a labels.csv that `scalescope reproduce` reads; share a stored dataset
+    (share, unshare, visibility, owner, access)."""
 
 
 @dataset.command("synthetic")

@@ -1,4 +1,4 @@
-"""``scalescope serve`` (the API for local use) and ``scalescope apikey create|revoke|list``."""
+"""``scalescope serve`` (the API for local use) and ``scalescope apikey create|revoke|list|role``."""
 
 from __future__ import annotations
 
@@ -28,9 +28,15 @@ def serve(host: str, port: int, debug: bool) -> None:
     app.run(host=host, port=port, debug=debug, threaded=True, use_reloader=debug)
 
 
+ROLES = ("reader", "writer", "admin")  # service.storage.models.ROLES (not imported here: --help stays fast)
+
+
 @click.group()
 def apikey() -> None:
-    """Manage API keys (stored as sha256; the key itself is printed once, at creation)."""
+    """Manage API keys (stored as sha256; the key itself is printed once, at creation).
+
+    Roles: a reader reads; a writer also creates datasets (it owns them) and writes into its own datasets and
+    those shared with it; an admin does everything (README "Security model")."""
 
 
 def _session():
@@ -44,7 +50,10 @@ def _session():
 
 @apikey.command("create")
 @click.argument("name")
-def apikey_create(name: str) -> None:
+@click.option("--role", type=click.Choice(ROLES), default="writer", show_default=True,
+              help="reader: reads only; writer: creates datasets and writes into its own and shared ones; "
+                   "admin: everything.")
+def apikey_create(name: str, role: str) -> None:
     """Create a key called NAME and print it (only now: it cannot be shown again)."""
     from service.storage import repository as repo
 
@@ -52,9 +61,22 @@ def apikey_create(name: str) -> None:
     if not name or len(name) > 200 or not name.isprintable():
         raise click.BadParameter("a key name is 1 to 200 printable characters", param_hint="NAME")
     with _session() as session:
-        _, plaintext = repo.create_api_key(session, name)
-    click.echo(plaintext)
-    click.echo(f"key {name!r} created; store it now, it is not shown again", err=True)
+        _, plaintext = repo.create_api_key(session, name, role)
+    click.echo(plaintext)  # alone on standard output: KEY=$(scalescope apikey create NAME)
+    click.echo(f"key {name!r} ({role}) created; store it now, it is not shown again", err=True)
+
+
+@apikey.command("role")
+@click.argument("name")
+@click.argument("role", type=click.Choice(ROLES))
+def apikey_role(name: str, role: str) -> None:
+    """Give the key NAME the role ROLE (from its next request on; the datasets it owns stay its own)."""
+    from service.storage import repository as repo
+
+    with _session() as session:
+        before = repo.require_api_key(session, name).role
+        repo.set_api_key_role(session, name, role)
+    click.echo(f"key {name!r}: {before} -> {role}")
 
 
 @apikey.command("revoke")
@@ -71,14 +93,14 @@ def apikey_revoke(name: str) -> None:
 
 @apikey.command("list")
 def apikey_list() -> None:
-    """Name, prefix, creation time and state of every key (never the key itself)."""
+    """Name, prefix, role, creation time and state of every key (never the key itself)."""
     from service.storage import repository as repo
 
     with _session() as session:
-        rows = [(k.name, k.prefix, k.created_at, k.revoked_at) for k in repo.list_api_keys(session)]
+        rows = [(k.name, k.prefix, k.role, k.created_at, k.revoked_at) for k in repo.list_api_keys(session)]
     if not rows:
         click.echo("no API keys")
         return
-    for name, prefix, created, revoked in rows:
+    for name, prefix, role, created, revoked in rows:
         state = f"revoked {revoked:%Y-%m-%d %H:%M}" if revoked else "active"
-        click.echo(f"{name}\t{prefix}...\tcreated {created:%Y-%m-%d %H:%M}\t{state}")
+        click.echo(f"{name}\t{prefix}...\t{role}\tcreated {created:%Y-%m-%d %H:%M}\t{state}")

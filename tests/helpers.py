@@ -203,14 +203,15 @@ def ellipsoid_off(axes=(1.0, 1.0, 1.0), *, subdivisions: int = 2, seed: int = 0,
     return off_bytes(vertices, sphere.faces)
 
 
-def create_key(settings, name: str | None = None) -> tuple[str, str]:
-    """A committed API key: ``(name, plaintext)``."""
+def create_key(settings, name: str | None = None, role: str = "writer") -> tuple[str, str]:
+    """A committed API key: ``(name, plaintext)``. A writer by default (as ``scalescope apikey create``): it owns
+    the datasets it creates; ``role="admin"`` for a test that writes into datasets it did not create."""
     from service.storage import repository as repo
     from service.storage.db import session_scope
 
     name = name or f"test-{uuid.uuid4().hex[:10]}"
     with session_scope(settings) as session:
-        _, plaintext = repo.create_api_key(session, name)
+        _, plaintext = repo.create_api_key(session, name, role)
     return name, plaintext
 
 

@@ -31,7 +31,17 @@ EXPECTED_WRITES = {
     ("POST", "/api/v1/datasets/<id:dataset_id>/analyses"),
     ("POST", "/api/v1/search"),
     ("POST", "/api/v1/datasets/<id:dataset_id>/descriptors"),  # issue 11: import a descriptor matrix
+    # issue 28: delete a dataset or an analysis, relabel a mesh, visibility and sharing
+    ("DELETE", "/api/v1/datasets/<id:dataset_id>"),
+    ("PATCH", "/api/v1/datasets/<id:dataset_id>"),
+    ("PUT", "/api/v1/datasets/<id:dataset_id>/grants/<string:key_name>"),
+    ("DELETE", "/api/v1/datasets/<id:dataset_id>/grants/<string:key_name>"),
+    ("DELETE", "/api/v1/analyses/<id:analysis_id>"),
+    ("PATCH", "/api/v1/meshes/<id:mesh_id>"),
+    ("PATCH", "/api/v1/datasets/<id:dataset_id>/defaults"),  # issue 24: repair and Laplacian of new uploads
 }
+# reads that need a key all the same: who a dataset is shared with is its owner's business
+KEYED_READS = {("GET", "/api/v1/datasets/<id:dataset_id>/grants")}
 
 
 def _descriptor_npz() -> bytes:
@@ -76,34 +86,51 @@ def test_every_write_endpoint_refuses_bad_keys_and_changes_nothing(app, client, 
         "revoked_api_key": {"Authorization": f"Bearer {revoked}"},
     }
     requests = {
-        "/api/v1/datasets": lambda h: client.post("/api/v1/datasets", json={"name": unique_name("x")}, headers=h),
-        "/api/v1/datasets/<id:dataset_id>/meshes": lambda h: upload(
+        ("POST", "/api/v1/datasets"): lambda h: client.post("/api/v1/datasets", json={"name": unique_name("x")},
+                                                            headers=h),
+        ("POST", "/api/v1/datasets/<id:dataset_id>/meshes"): lambda h: upload(
             client, h, dataset_id, [("b.off", ellipsoid_off(seed=12))]),
-        "/api/v1/meshes/<id:mesh_id>": lambda h: client.delete(f"/api/v1/meshes/{mesh_id}", headers=h),
-        "/api/v1/datasets/<id:dataset_id>/analyses": lambda h: client.post(
+        ("DELETE", "/api/v1/meshes/<id:mesh_id>"): lambda h: client.delete(f"/api/v1/meshes/{mesh_id}", headers=h),
+        ("PATCH", "/api/v1/meshes/<id:mesh_id>"): lambda h: client.patch(f"/api/v1/meshes/{mesh_id}",
+                                                                         json={"label": "x"}, headers=h),
+        ("POST", "/api/v1/datasets/<id:dataset_id>/analyses"): lambda h: client.post(
             f"/api/v1/datasets/{dataset_id}/analyses", json={}, headers=h),
-        "/api/v1/datasets/<id:dataset_id>/descriptors": lambda h: client.post(
+        ("POST", "/api/v1/datasets/<id:dataset_id>/descriptors"): lambda h: client.post(
             f"/api/v1/datasets/{dataset_id}/descriptors", headers=h, content_type="multipart/form-data",
             data={"name": "MINE", "file": (io.BytesIO(_descriptor_npz()), "d.npz")}),
-        "/api/v1/search": lambda h: client.post(
+        ("POST", "/api/v1/search"): lambda h: client.post(
             f"/api/v1/search?dataset={dataset_id}", data={"file": (io.BytesIO(ellipsoid_off(seed=13)), "q.off")},
             content_type="multipart/form-data", headers=h),
+        ("DELETE", "/api/v1/datasets/<id:dataset_id>"): lambda h: client.delete(f"/api/v1/datasets/{dataset_id}",
+                                                                                headers=h),
+        ("PATCH", "/api/v1/datasets/<id:dataset_id>"): lambda h: client.patch(
+            f"/api/v1/datasets/{dataset_id}", json={"visibility": "private"}, headers=h),
+        ("PUT", "/api/v1/datasets/<id:dataset_id>/grants/<string:key_name>"): lambda h: client.put(
+            f"/api/v1/datasets/{dataset_id}/grants/somebody", headers=h),
+        ("DELETE", "/api/v1/datasets/<id:dataset_id>/grants/<string:key_name>"): lambda h: client.delete(
+            f"/api/v1/datasets/{dataset_id}/grants/somebody", headers=h),
+        ("PATCH", "/api/v1/datasets/<id:dataset_id>/defaults"): lambda h: client.patch(
+            f"/api/v1/datasets/{dataset_id}/defaults", json={"laplacian": "robust"}, headers=h),
+        ("DELETE", "/api/v1/analyses/<id:analysis_id>"): lambda h: client.delete("/api/v1/analyses/1", headers=h),
+        ("GET", "/api/v1/datasets/<id:dataset_id>/grants"): lambda h: client.get(
+            f"/api/v1/datasets/{dataset_id}/grants", headers=h),
     }
     n_datasets = len(client.get("/api/v1/datasets").get_json()["items"])
     tried = 0
-    for (_, rule) in sorted(EXPECTED_WRITES):
+    for endpoint in sorted(EXPECTED_WRITES | KEYED_READS):
         for code, headers in bad_headers.items():
-            response = requests[rule](headers)
-            assert response.status_code == 401, (rule, code, response.get_data(as_text=True))
+            response = requests[endpoint](headers)
+            assert response.status_code == 401, (endpoint, code, response.get_data(as_text=True))
             assert response.mimetype == "application/problem+json"
-            assert response.get_json()["code"] == code.strip(), (rule, code)
+            assert response.get_json()["code"] == code.strip(), (endpoint, code)
             assert response.headers["WWW-Authenticate"].startswith("Bearer")
             tried += 1
-    assert tried == 36
+    assert tried == 6 * len(requests) == 84
     # nothing changed: no dataset, mesh or analysis was created or deleted
     assert len(client.get("/api/v1/datasets").get_json()["items"]) == n_datasets
     shown = client.get(f"/api/v1/datasets/{dataset_id}").get_json()
-    assert shown["counts"]["total"] == 1
+    assert shown["counts"]["total"] == 1 and shown["visibility"] == "team"
+    assert client.get(f"/api/v1/meshes/{mesh_id}").get_json()["label"] is None
     assert client.get(f"/api/v1/meshes/{mesh_id}").status_code == 200
     from service.storage import repository as repo
     from service.storage.db import session_scope
@@ -115,7 +142,7 @@ def test_every_write_endpoint_refuses_bad_keys_and_changes_nothing(app, client, 
     assert client.delete(f"/api/v1/meshes/{mesh_id}", headers=auth).status_code == 204
 
 
-def test_openapi_marks_exactly_the_write_endpoints_as_keyed(client):
+def test_openapi_marks_exactly_the_keyed_endpoints(client):
     spec = client.get("/openapi.json").get_json()
     keyed = set()
     for path, operations in spec["paths"].items():
@@ -124,8 +151,9 @@ def test_openapi_marks_exactly_the_write_endpoints_as_keyed(client):
                 continue
             if operation.get("security"):
                 keyed.add((method.upper(), path))
-    converted = {(m, r.replace("<id:dataset_id>", "{dataset_id}").replace("<id:mesh_id>", "{mesh_id}"))
-                 for m, r in EXPECTED_WRITES}
+    converted = {(m, r.replace("<id:dataset_id>", "{dataset_id}").replace("<id:mesh_id>", "{mesh_id}")
+                  .replace("<id:analysis_id>", "{analysis_id}").replace("<string:key_name>", "{key_name}"))
+                 for m, r in EXPECTED_WRITES | KEYED_READS}
     assert keyed == converted
 
 
@@ -191,7 +219,7 @@ def test_key_comparison_is_constant_time():
 def test_upload_rate_limit_is_per_key_and_shared_by_api_processes(make_app, api_settings):
     first_process, second_process = (make_app(upload_rate_per_minute=3).test_client() for _ in range(2))
     _, key_a = create_key(api_settings)
-    _, key_b = create_key(api_settings)
+    _, key_b = create_key(api_settings, role="admin")  # b uploads into a's dataset: an admin may
     a, b = ({"Authorization": f"Bearer {k}"} for k in (key_a, key_b))
     dataset_id = new_dataset(first_process, a, "rate")
     assert upload(first_process, a, dataset_id, [("a1.off", ellipsoid_off(seed=21))]).status_code == 202

@@ -227,7 +227,7 @@ def test_path_traversal_name_is_reduced_to_its_base_name(client, auth):
 def test_429_upload_rate_limit_per_key(make_app, api_settings):
     limited = make_app(upload_rate_per_minute=2).test_client()  # Redis-backed: the broker is Redis
     _, key_a = create_key(api_settings)
-    _, key_b = create_key(api_settings)
+    _, key_b = create_key(api_settings, role="admin")  # b uploads into a's dataset: an admin may
     a, b = ({"Authorization": f"Bearer {k}"} for k in (key_a, key_b))
     dataset_id = new_dataset(limited, a)
     assert upload(limited, a, dataset_id, [("s2.obj", sphere_obj(2)), ("s3.obj", sphere_obj(3))]).status_code == 202

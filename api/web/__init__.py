@@ -10,6 +10,11 @@ forbids inline script and any other origin.
 
 Reads follow ``SCALESCOPE_READ_REQUIRES_KEY``: when set, a page requested without ``Authorization`` is a small
 "key needed" page whose script fetches the same URL with the key from sessionStorage and shows the result.
+
+Access follows ``service.access`` as in the API: a page shows only what its viewer may read. With open reads a
+page opened without a key is anonymous (team datasets only): a page it may not see (no such id, or someone
+else's private dataset: the same answer) is a 404 with the "key needed" shell, so a tab holding a key loads it
+with that key; lists and menus leave out the datasets and analyses the viewer may not read.
 """
 
 from __future__ import annotations
@@ -19,10 +24,12 @@ import math
 
 import numpy as np
 from flask import Blueprint, Response, abort, render_template, request, url_for
+from jinja2.exceptions import UndefinedError
 
 from api.caching import etag_of, immutable
-from api.state import current_caller, db, settings
-from service import descriptors
+from api.state import current_caller, current_principal, db, settings
+from service import access, descriptors
+from service.errors import NotFoundError
 from service.report.html import figure_name, report_body_html, standalone_html
 from service.storage import repository as repo
 from service.storage.models import MESH_STATUSES
@@ -63,28 +70,46 @@ def _pct(value) -> str:
 def _num(value, digits: int = 3) -> str:
     try:
         x = float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, UndefinedError):  # a metric only one of two compared analyses has
         return "n/a"
     return "n/a" if not math.isfinite(x) else f"{x:.{digits}f}"
 
 
-def _page_of(session, get, row_id: int):
+def _not_found():
+    """404: the "key needed" shell for an anonymous viewer (the tab's key may see more), else the plain 404."""
+    if not request.headers.get("Authorization"):
+        return render_template("locked.html", missing=True), 404
+    abort(404)
+
+
+def _readable(session, principal, dataset_id: int) -> bool:
+    try:
+        access.require_dataset_access(session, principal, dataset_id)
+    except NotFoundError:
+        return False
+    return True
+
+
+def _page_of(session, get, row_id: int, principal):
     """``(row, its dataset, {dataset id: name}, finished analyses)`` for the page of one analysis or mesh (``get``:
-    the repository's getter; 404 when there is no such row)."""
+    the repository's getter; None when there is no such row or the viewer may not read it); names and
+    analyses of the datasets the viewer may read only."""
     row = get(session, row_id)
-    if row is None:
-        abort(404)
-    return (row, repo.get_dataset_by_id(session, row.dataset_id), repo.dataset_names(session),
-            repo.analysis_summaries(session, status="done"))
+    if row is None or not _readable(session, principal, row.dataset_id):
+        return None
+    where = access.readable_clause(principal)
+    return (row, repo.get_dataset_by_id(session, row.dataset_id), repo.dataset_names(session, where),
+            repo.analysis_summaries(session, status="done", where=where))
 
 
 @bp.route("/")
 def index():
+    where = access.readable_clause(current_principal())
     with db() as session:
-        datasets = repo.list_datasets(session, by_id=True)
+        datasets = repo.list_datasets(session, by_id=True, where=where)
         counts = repo.status_counts(session, [d.id for d in datasets])
         analyses: dict[int, list] = {d.id: [] for d in datasets}
-        for row in repo.analysis_summaries(session):
+        for row in repo.analysis_summaries(session, where=where):
             analyses.setdefault(row.dataset_id, []).append(row)
         items = [{"id": d.id, "name": d.name, "created_at": d.created_at, "counts": counts[d.id],
                   "analyses": analyses.get(d.id, [])} for d in datasets]
@@ -98,10 +123,11 @@ def dataset_page(dataset_id: int):
     if status is not None and status not in MESH_STATUSES:
         status = None
     page = max(1, min(request.args.get("page", 1, type=int) or 1, 1_000_000))
+    principal = current_principal()
     with db() as session:
         dataset = repo.get_dataset_by_id(session, dataset_id)
-        if dataset is None:
-            abort(404)
+        if dataset is None or not _readable(session, principal, dataset_id):
+            return _not_found()
         counts = repo.status_counts(session, [dataset_id])[dataset_id]
         meshes, total = repo.list_meshes(session, dataset_id=dataset_id, status=status, label=label,
                                          offset=(page - 1) * PER_PAGE, limit=PER_PAGE)
@@ -124,8 +150,12 @@ def _retrieval_rows(results: dict) -> list[tuple[str, dict]]:
 @bp.route("/analyses/<id:analysis_id>")
 def analysis_page(analysis_id: int):
     compare_id = request.args.get("compare", type=int)
+    principal = current_principal()
     with db() as session:
-        analysis, dataset, names, done = _page_of(session, repo.get_analysis, analysis_id)
+        found = _page_of(session, repo.get_analysis, analysis_id, principal)
+        if found is None:
+            return _not_found()
+        analysis, dataset, names, done = found
         done = [r for r in done if r.id != analysis_id]
         figures = repo.figure_names(session, analysis_id)
         body = None
@@ -140,7 +170,8 @@ def analysis_page(analysis_id: int):
         other = None
         if compare_id is not None and analysis.status == "done":
             row = repo.get_analysis(session, compare_id)
-            if row is not None and row.status == "done" and row.id != analysis_id:
+            if (row is not None and row.status == "done" and row.id != analysis_id
+                    and _readable(session, principal, row.dataset_id)):
                 other = {"id": row.id, "dataset": names.get(row.dataset_id), "parameters": row.parameters,
                          "retrieval": dict(_retrieval_rows(row.results))}
         doc = {"id": analysis.id, "dataset_id": analysis.dataset_id, "dataset": dataset.name if dataset else "",
@@ -187,9 +218,11 @@ def compare_saliency_png(a: tuple[str, dict], b: tuple[str, dict]) -> bytes:
 
 @bp.route("/analyses/<id:analysis_id>/compare/<id:other_id>/saliency.png")
 def compare_png(analysis_id: int, other_id: int):
+    principal = current_principal()
     with db() as session:
         rows = repo.analyses_by_id(session, [analysis_id, other_id])
-        if len(rows) != 2 or any(r.status != "done" for r in rows.values()):
+        if len(rows) != 2 or any(r.status != "done" or not _readable(session, principal, r.dataset_id)
+                                 for r in rows.values()):
             abort(404)
         a, b = rows[analysis_id], rows[other_id]
         png = compare_saliency_png((f"analysis {a.id}", _saliency(a.results)),
@@ -201,9 +234,10 @@ def compare_png(analysis_id: int, other_id: int):
 @bp.route("/analyses/<id:analysis_id>/report.html")
 def analysis_report_html(analysis_id: int):
     """The self-contained report (figures embedded), the same file ``scalescope analyze --out`` writes."""
+    principal = current_principal()
     with db() as session:
         analysis = repo.get_analysis(session, analysis_id)
-        if analysis is None or analysis.status != "done":
+        if analysis is None or analysis.status != "done" or not _readable(session, principal, analysis.dataset_id):
             abort(404)
         figures = {name: repo.figure_png(session, analysis_id, name)
                    for name in repo.figure_names(session, analysis_id)}
@@ -216,8 +250,12 @@ def analysis_report_html(analysis_id: int):
 @bp.route("/meshes/<id:mesh_id>")
 def mesh_page(mesh_id: int):
     cfg = settings()
+    principal = current_principal()
     with db() as session:
-        mesh, dataset, names, analyses = _page_of(session, repo.get_mesh, mesh_id)
+        found = _page_of(session, repo.get_mesh, mesh_id, principal)
+        if found is None:
+            return _not_found()
+        mesh, dataset, names, analyses = found
         analyses = [r for r in analyses if (r.parameters or {}).get("T", cfg.t) == cfg.t]
         n_spectra = repo.spectrum_count(session, mesh_id)
         info = {"id": mesh.id, "name": mesh.name, "label": mesh.label, "status": mesh.status, "error": mesh.error,
@@ -230,4 +268,6 @@ def mesh_page(mesh_id: int):
 
 @bp.app_context_processor
 def _template_globals() -> dict:
-    return {"config_read_requires_key": settings().read_requires_key}
+    # a page fetched with a key (keyed reads, or a private dataset's page loaded by the "key needed" shell) loads
+    # its images with the key too
+    return {"config_read_requires_key": settings().read_requires_key or bool(request.headers.get("Authorization"))}
