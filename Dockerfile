@@ -53,7 +53,8 @@ COPY alembic.ini ./
 COPY migrations ./migrations
 # gunicorn reads ./gunicorn.conf.py: the API's worker class (gthread, slow clients bounded) and timeouts
 COPY gunicorn.conf.py ./
-RUN chown -R scalescope:scalescope /app
+# the neighbour index folder of the compose file's `neighbors` volume (a new named volume copies this ownership)
+RUN mkdir -p /var/lib/scalescope/neighbors && chown -R scalescope:scalescope /app /var/lib/scalescope
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \

@@ -28,13 +28,17 @@ x-app-env: &app-env
   SCALESCOPE_UPLOAD_RATE_PER_MINUTE: ${SCALESCOPE_UPLOAD_RATE_PER_MINUTE:-600}
   SCALESCOPE_READ_RATE_PER_MINUTE: ${SCALESCOPE_READ_RATE_PER_MINUTE:-6000}
   SCALESCOPE_NEIGHBORS_CACHE_BYTES: ${SCALESCOPE_NEIGHBORS_CACHE_BYTES:-2147483648}
-  SCALESCOPE_NEIGHBORS_CACHE_DIR: ${SCALESCOPE_NEIGHBORS_CACHE_DIR:-}
+  # on the `neighbors` volume (api): a restart or an upgrade keeps the index files instead of rebuilding them
+  SCALESCOPE_NEIGHBORS_CACHE_DIR: ${SCALESCOPE_NEIGHBORS_CACHE_DIR:-/var/lib/scalescope/neighbors}
   SCALESCOPE_NEIGHBORS_RECONCILE_SECONDS: ${SCALESCOPE_NEIGHBORS_RECONCILE_SECONDS:-60}
   SCALESCOPE_NEIGHBORS_BATCH_THREADS: ${SCALESCOPE_NEIGHBORS_BATCH_THREADS:-2}
   SCALESCOPE_LOG_LEVEL: ${SCALESCOPE_LOG_LEVEL:-INFO}
   SCALESCOPE_TASK_TIME_LIMIT: ${SCALESCOPE_TASK_TIME_LIMIT:-3600}
   SCALESCOPE_DISTRIBUTED_MIN_SHAPES: ${SCALESCOPE_DISTRIBUTED_MIN_SHAPES:-1000}
   SCALESCOPE_MAX_ATTEMPTS: ${SCALESCOPE_MAX_ATTEMPTS:-3}
+  # recovery: every worker runs the reconciler (README, Operations: recovery); nothing else to deploy
+  SCALESCOPE_LEASE_SECONDS: ${SCALESCOPE_LEASE_SECONDS:-60}
+  SCALESCOPE_RECONCILE_SECONDS: ${SCALESCOPE_RECONCILE_SECONDS:-10}
   SCALESCOPE_FAMILIES: ${SCALESCOPE_FAMILIES:-true}
   SCALESCOPE_READ_TIMEOUT: ${SCALESCOPE_READ_TIMEOUT:-10}
   SCALESCOPE_MIN_BODY_RATE: ${SCALESCOPE_MIN_BODY_RATE:-65536}
@@ -105,6 +109,8 @@ services:
       # gunicorn reads gunicorn.conf.py (in the image's /app: the worker class and slow-client bounds), then these
       # options (the test runs the same command with a loopback bind).
       GUNICORN_CMD_ARGS: --bind=0.0.0.0:8000 --workers=${SCALESCOPE_API_WORKERS:-2} --timeout=120 --access-logfile=-
+    volumes:
+      - neighbors:/var/lib/scalescope/neighbors
     ports:
       - "${SCALESCOPE_API_PORT:-8000}:8000"
     healthcheck:
@@ -164,3 +170,4 @@ services:
 volumes:
   pgdata:
   redisdata:
+  neighbors:

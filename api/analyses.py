@@ -79,17 +79,18 @@ def start_analysis(body, dataset_id: int):
 
 
 def _require_descriptors(session, dataset_id: int, names: list[str]) -> None:
-    """422 naming the imported descriptors the dataset does not have (built-in families are always there)."""
-    from service.descriptor_files import RESERVED_NAMES
+    """422 naming the descriptors the dataset does not have, with a "did you mean" (built-in families and their
+    full keys are always there), before any analysis row is stored."""
+    from service.descriptor_names import check_descriptor_names, unknown_names
+    from service.errors import NotFoundError
 
-    imported = [n for n in names if n not in RESERVED_NAMES]
-    if not imported:
+    if not unknown_names(names, ()):
         return
-    have = repo.descriptor_set_names(session, dataset_id, imported)
-    missing = [n for n in imported if n not in have]
-    if missing:
-        raise Problem(422, f"dataset {dataset_id} has no descriptor {', '.join(map(repr, missing))}; it has HKS, "
-                           f"WKS{''.join(', ' + n for n in sorted(have))}", code="descriptor_not_found")
+    try:
+        check_descriptor_names(names, [s.name for s in repo.list_descriptor_sets(session, dataset_id)],
+                               dataset=dataset_id)
+    except NotFoundError as exc:
+        raise Problem(422, exc.detail, code="descriptor_not_found") from exc
 
 
 @get(blp, "/api/v1/analyses/<id:analysis_id>", schemas.Analysis, errors=(404,))

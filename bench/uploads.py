@@ -131,6 +131,7 @@ def baseline_command(rev: str):
     path.write_text(source)
     spec = importlib.util.spec_from_file_location("baseline_upload", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules["baseline_upload"] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module.upload_command
 

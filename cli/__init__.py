@@ -8,10 +8,11 @@ import sys
 
 import click
 
+from cli.options import CONTEXT_SETTINGS
 from service.errors import ScaleScopeError
 
 
-@click.group()
+@click.group(context_settings=CONTEXT_SETTINGS)
 @click.version_option(package_name="scalescope")
 def cli() -> None:
     """ScaleScope: frequency-scale saliency audits of HKS/WKS shape retrieval."""
@@ -19,9 +20,9 @@ def cli() -> None:
 
 def _register_commands(group: click.Group) -> None:
     """Every family of subcommands, each from its own module, in the order ``scalescope --help`` lists them."""
-    from cli import access, bench, dataset, db, descriptors, reproduce, server, upload
+    from cli import access, analyses, bench, dataset, db, descriptors, recover, reproduce, server, upload
 
-    for module in (reproduce, dataset, access, db, descriptors, server, upload, bench):
+    for module in (reproduce, dataset, access, db, analyses, descriptors, server, upload, recover, bench):
         module.register(group)
 
 

@@ -124,6 +124,11 @@ class Settings:
     max_attempts: int = setting("SCALESCOPE_MAX_ATTEMPTS", 3, parse_positive_int)
     # the SI-HKS and ShapeDNA families of every mesh (beyond the paper; about a quarter of a mesh's CPU)
     families: bool = setting("SCALESCOPE_FAMILIES", True, parse_bool)
+    # recovery (workers/leases.py, workers/reconcile.py): a worker holds a mesh or analysis job for this long and
+    # renews it while the job runs; the reconciler in every `scalescope worker` looks this often (0: never) for
+    # work whose lease expired or whose message the broker lost
+    lease_seconds: int = setting("SCALESCOPE_LEASE_SECONDS", 60, parse_positive_int)
+    reconcile_seconds: int = setting("SCALESCOPE_RECONCILE_SECONDS", 10, parse_non_negative_int)
     # abuse limits of the API (README, Security model: Limits): slow clients, bodies, JSON, .npz, caches
     read_timeout: int = setting("SCALESCOPE_READ_TIMEOUT", 10, parse_positive_int)
     min_body_rate: int = setting("SCALESCOPE_MIN_BODY_RATE", 64 * 1024, parse_positive_int)

@@ -162,6 +162,14 @@ class RepairEmptiedMeshError(MeshError, code="repair_left_nothing"):
     """Repair dropped every face."""
 
 
+class DegeneratePointCloudError(MeshError, code="degenerate_point_cloud"):
+    """Points on one line or one point."""
+
+
+class RobustLaplacianError(MeshError, code="robust_laplacian_failed"):
+    """The robust Laplacian library refused the input."""
+
+
 class RepairPolicyError(ScaleScopeError, code="repair_invalid", http_status=422):
     """A repair policy with an unknown key or an out-of-range value."""
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from service.errors import LaplacianError
+from service.errors import LaplacianError, RobustLaplacianError
 from service.geometry import triangle_areas, vertex_components
 
 LAPLACIANS: tuple[str, ...] = ("cotan", "robust")
@@ -68,16 +68,27 @@ def robust_matrices(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csc_mat
     (0, 3). Same sign convention and units as :func:`cotangent_stiffness` / :func:`lumped_mass`."""
     import robust_laplacian  # compiled extension, imported only where it is used
 
-    if len(faces):
-        stiffness, mass = robust_laplacian.mesh_laplacian(vertices, faces, mollify_factor=ROBUST_MOLLIFY)
-    else:
-        stiffness, mass = robust_laplacian.point_cloud_laplacian(vertices, mollify_factor=ROBUST_MOLLIFY,
-                                                                 n_neighbors=ROBUST_NEIGHBORS)
+    try:
+        if len(faces):
+            stiffness, mass = robust_laplacian.mesh_laplacian(vertices, faces, mollify_factor=ROBUST_MOLLIFY)
+        else:
+            stiffness, mass = robust_laplacian.point_cloud_laplacian(vertices, mollify_factor=ROBUST_MOLLIFY,
+                                                                     n_neighbors=ROBUST_NEIGHBORS)
+    except (RuntimeError, ValueError) as exc:  # geometry-central's assertions arrive as RuntimeError
+        raise RobustLaplacianError(
+            f"the robust Laplacian cannot be built on this {'mesh' if len(faces) else 'point cloud'} "
+            f"({str(exc)[:200]}): repair it with --repair (CLI) or repair=true (API), which welds coincident "
+            "points, and check that the points sample a surface") from exc
+    mass = np.asarray(mass.diagonal(), dtype=np.float64)
+    if not (np.all(np.isfinite(mass)) and np.all(mass > 0)):
+        raise RobustLaplacianError(
+            f"the robust Laplacian gives {int(np.count_nonzero(~(mass > 0)))} points no area (coincident or "
+            "isolated points): repair it with --repair (CLI) or repair=true (API), which welds coincident points")
     stiffness = sp.csc_matrix(stiffness, dtype=np.float64)
     stiffness = (0.5 * (stiffness + stiffness.T)).tocsc()  # symmetric to the last bit, as the solvers assume
     stiffness.sum_duplicates()
     stiffness.sort_indices()
-    return stiffness, np.asarray(mass.diagonal(), dtype=np.float64)
+    return stiffness, mass
 
 
 def _corner_cotangents(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

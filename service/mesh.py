@@ -35,6 +35,7 @@ import numpy as np
 
 from service.errors import (
     DegenerateFacesError,
+    DegeneratePointCloudError,
     EmptyFileError,
     FileTooLargeError,
     MeshError,
@@ -196,6 +197,12 @@ def _validate_point_cloud(vertices: np.ndarray, laplacian: str, min_vertices: in
         raise TooFewVerticesError(f"the point cloud has {n} points; at least {min_vertices} are needed (K + 1): "
                                   "use a denser cloud or a smaller K (--K)")
     _check_finite(vertices)
+    centred = vertices - vertices.mean(axis=0)
+    spread = np.linalg.svd(centred, compute_uv=False) if n >= 3 else np.zeros(3)
+    if not spread[1] > 1e-9 * spread[0]:
+        raise DegeneratePointCloudError(
+            f"the {n} points lie on {'one point' if not spread[0] > 0 else 'one line'}: they sample no surface, and "
+            "no Laplacian of a surface exists for them; check the file")
 
 
 def repair_mesh(vertices: np.ndarray, faces: np.ndarray,

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from service.config import Settings, get_settings
+from service.laplacian import LAPLACIANS
 from service.storage import repository as repo
 from service.storage.db import ensure_schema, session_scope
 
@@ -39,12 +40,14 @@ class Dispatcher(Protocol):
 
 def analysis_parameters(*, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed: int = 0, n_random: int = 50,
                         use_finished: bool = False, n_boot: int = 1000, descriptors: Sequence[str] | None = None,
-                        primary: str | None = None, exact_budget: float | None = None) -> dict[str, Any]:
+                        primary: str | None = None, exact_budget: float | None = None,
+                        laplacian: str = "cotan") -> dict[str, Any]:
     """The parameters document stored on an analysis row (and compared to find an equal earlier run).
 
     ``n_boot``: bootstrap resamples of the confidence section (0: no intervals, claims not evaluated).
-    ``descriptors`` / ``primary`` / ``exact_budget`` are stored only when given (a default run's document is the
-    one it always was)."""
+    ``descriptors`` / ``primary`` / ``exact_budget`` are stored only when given, ``laplacian`` only when not the
+    paper's cotan (a default run's document is the one it always was): the analysis reads the descriptors of
+    that Laplacian only."""
     doc: dict[str, Any] = {"K": int(K), "T": int(T), "hks_c": str(hks_c), "seed": int(seed),
                            "n_random": int(n_random), "n_boot": int(n_boot), "use_finished": bool(use_finished)}
     if descriptors:
@@ -53,7 +56,73 @@ def analysis_parameters(*, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed:
         doc["primary"] = str(primary)
     if exact_budget is not None:
         doc["exact_budget"] = float(exact_budget)
+    if check_laplacian(laplacian) != "cotan":
+        doc["laplacian"] = laplacian
     return doc
+
+
+# ---------------------------------------------------------------- repair and the Laplacian (issue 24)
+
+ROBUST_SUFFIX = "/L=robust"  # the descriptor keys of the robust Laplacian end with it (cotan keys: unchanged)
+
+
+def check_laplacian(laplacian: str) -> str:
+    """``laplacian`` if it names one of :data:`LAPLACIANS` (``cotan`` | ``robust``), else ``laplacian_invalid``."""
+    from service.laplacian import check_laplacian as check
+
+    return check(laplacian)
+
+
+def repair_document(repair: Any, *, weld_tolerance: float | None = None,
+                    min_component_share: float | None = None) -> dict | None:
+    """The stored repair policy: None (or False) = the paper's path, no processing; True = the default policy
+    (``service.repair.DEFAULT_REPAIR``) with the given overrides; a dict or ``RepairPolicy`` = that policy
+    (a bad one raises ``repair_invalid``). Overrides without repair are refused (they would do nothing)."""
+    from service.repair import DEFAULT_REPAIR, RepairPolicy
+
+    overrides = {k: v for k, v in (("weld_tolerance", weld_tolerance), ("min_component_share", min_component_share))
+                 if v is not None}
+    if repair is None or repair is False:
+        if overrides:
+            from service.errors import DatasetError
+
+            raise DatasetError(f"{', '.join('--' + k.replace('_', '-') for k in overrides)} change the repair "
+                               "policy: add --repair (repair=true)")
+        return None
+    if isinstance(repair, RepairPolicy):
+        base = repair.to_dict()
+    elif repair is True:
+        base = DEFAULT_REPAIR.to_dict()
+    elif isinstance(repair, dict):  # the fields it names over the default policy
+        base = RepairPolicy.from_dict({**DEFAULT_REPAIR.to_dict(), **repair}).to_dict()
+    else:
+        from service.errors import DatasetError
+
+        raise DatasetError(f"repair must be true, false or a policy object, got {type(repair).__name__}")
+    return RepairPolicy.from_dict({**base, **overrides}).to_dict()
+
+
+def repair_policy(document: dict | None):
+    """The ``RepairPolicy`` of a stored document (None: no repair)."""
+    from service.repair import RepairPolicy
+
+    return None if document is None else RepairPolicy.from_dict(document)
+
+
+def laplacian_keys(keys: Sequence[str], laplacian: str) -> list[str]:
+    """The storage keys of ``keys`` (cotan keys, ``pipeline.descriptor_keys``) under ``laplacian``."""
+    return list(keys) if laplacian == "cotan" else [k + ROBUST_SUFFIX for k in keys]
+
+
+def file_quality(data: bytes, fmt: str) -> dict | None:
+    """The defect measurement of a stored file, None when it cannot even be parsed (its job says why)."""
+    from service.errors import MeshError
+    from service.pipeline import measure_file_quality
+
+    try:
+        return measure_file_quality(data, fmt)
+    except MeshError:
+        return None
 
 
 
@@ -66,11 +135,13 @@ class IngestSummary:
 
 
 def ingest_dataset(dataset_dir: str | Path, *, dataset: str | None = None,
-                   settings: Settings | None = None) -> IngestSummary:
+                   settings: Settings | None = None, repair: Any = ..., laplacian: str | None = None) -> IngestSummary:
     """Store every file of ``DATASET_DIR/labels.csv`` (label, bytes, upload order) as a queued mesh.
 
     Files whose bytes are already in the dataset are skipped (re-running ingest adds nothing). A file over
-    ``max_upload_bytes`` raises ``FileTooLargeError`` and nothing is stored (one transaction).
+    ``max_upload_bytes`` raises ``FileTooLargeError`` and nothing is stored (one transaction). Each file's
+    quality is measured (``meshes.quality``). ``repair`` (see :func:`repair_document`; ``...`` = the dataset's
+    default) and ``laplacian`` (None = the dataset's default) are what its mesh job will use.
     """
     from service.datasets.labels import read_labels
 
@@ -82,6 +153,8 @@ def ingest_dataset(dataset_dir: str | Path, *, dataset: str | None = None,
     ensure_schema(settings)
     with session_scope(settings) as session:
         ds = repo.get_or_create_dataset(session, summary.dataset)
+        policy = ds.repair if repair is ... else repair_document(repair)
+        lap = check_laplacian(laplacian or ds.laplacian or "cotan")
         for entry in entries:
             name = _mesh_name(Path(entry.path), root)
             size = Path(entry.path).stat().st_size
@@ -92,7 +165,9 @@ def ingest_dataset(dataset_dir: str | Path, *, dataset: str | None = None,
                                         "(SCALESCOPE_MAX_UPLOAD_BYTES); nothing was ingested")
             data = Path(entry.path).read_bytes()
             try:
-                mesh = repo.add_mesh(session, ds, data, name=name, fmt=Path(entry.path).suffix, label=entry.label)
+                mesh = repo.add_mesh(session, ds, data, name=name, fmt=Path(entry.path).suffix, label=entry.label,
+                                     quality=file_quality(data, Path(entry.path).suffix.lower().lstrip(".")),
+                                     repair=policy, laplacian=lap)
             except repo.DuplicateMeshError:
                 summary.duplicates.append(name)
                 continue
@@ -115,6 +190,7 @@ class ComputeSummary:
     statuses: dict[int, str]
     seconds: float
     broker: str
+    dataset_failures: dict[str, tuple[int, str]] = field(default_factory=dict)  # code -> (n, example message)
 
     @property
     def failed(self) -> int:
@@ -124,8 +200,13 @@ class ComputeSummary:
 def compute_dataset(dispatcher: Dispatcher, dataset: str | None = None, *, K: int | None = None,
                     T: int | None = None,
                     hks_c: str = "4pi2", retry_failed: bool = False, settings: Settings | None = None,
-                    progress: bool = True, timeout: float | None = None) -> ComputeSummary:
-    """Compute every mesh that still needs work (all datasets when ``dataset`` is None); nothing twice."""
+                    progress: bool = True, timeout: float | None = None, repair: Any = ...,
+                    laplacian: str | None = None) -> ComputeSummary:
+    """Compute every mesh that still needs work (all datasets when ``dataset`` is None); nothing twice.
+
+    ``repair`` (:func:`repair_document`; ``...`` = as stored per mesh) and ``laplacian`` (None = as stored):
+    meshes stored with other options are set to these and computed again (a changed repair policy replaces
+    their spectra; the other Laplacian's descriptors stay beside the new ones)."""
     from service.pipeline import descriptor_grid, descriptor_keys
     from service.storage.models import utcnow
 
@@ -142,25 +223,35 @@ def compute_dataset(dispatcher: Dispatcher, dataset: str | None = None, *, K: in
     stale = None if local else utcnow() - timedelta(seconds=dispatcher.redelivery_seconds())
     if retry_failed:
         statuses.append("failed")
+    policy = repair if repair is ... else repair_document(repair)
+    if laplacian is not None:
+        check_laplacian(laplacian)
     with session_scope(settings) as session:
         datasets = [repo.require_dataset(session, dataset)] if dataset else repo.list_datasets(session)
-        ids = [i for ds in datasets
-               for i in repo.meshes_to_compute(session, ds.id, keys, statuses=statuses, stale_computing_before=stale)]
+        for ds in datasets if policy is not ... or laplacian is not None else ():
+            repo.set_compute_options(session, repo.mesh_ids(session, ds.id), repair=policy, laplacian=laplacian)
+        ids = sorted({i for ds in datasets for lap in LAPLACIANS
+                      for i in repo.meshes_to_compute(session, ds.id, laplacian_keys(keys, lap), statuses=statuses,
+                                                      stale_computing_before=stale, laplacian=lap)})
+        dataset_ids = [ds.id for ds in datasets]
     result = dispatcher.submit_meshes(ids, progress=progress, timeout=timeout, hks_c=hks_c, K=K, T=T)
-    return ComputeSummary(len(ids), result, time.perf_counter() - started, dispatcher.kind)
+    with session_scope(settings) as session:
+        failures = repo.failures_by_code(session, dataset_ids)
+    return ComputeSummary(len(ids), result, time.perf_counter() - started, dispatcher.kind, failures)
 
 
 def analyze_dataset(dispatcher: Dispatcher, dataset: str, *, K: int | None = None, T: int | None = None,
                     hks_c: str = "4pi2", seed: int = 0, n_random: int = 50, use_finished: bool = False,
                     n_boot: int = 1000,
                     descriptors: list[str] | tuple[str, ...] | None = None, primary: str | None = None,
-                    exact_budget: float | None = None,
+                    exact_budget: float | None = None, laplacian: str = "cotan",
                     settings: Settings | None = None, progress: bool = True, timeout: float | None = None) -> int:
     """Create and run one analysis of ``dataset``; returns its id (AnalysisError if it cannot run).
 
     ``descriptors``: the descriptor NAMEs to audit (default HKS and WKS, WKS primary); ``primary`` the one that
     gets fingerprints, overlap, robustness, per-class, interactions and Shapley (default WKS if listed, else the
-    last one); ``exact_budget``: query x gallery x variant units up to which interactions and Shapley are exact.
+    last one); ``exact_budget``: query x gallery x variant units up to which interactions and Shapley are exact;
+    ``laplacian``: the descriptors of which Laplacian to analyse (``cotan``, the paper's, or ``robust``).
     """
     settings = settings or get_settings()
     ensure_schema(settings)
@@ -172,7 +263,8 @@ def analyze_dataset(dispatcher: Dispatcher, dataset: str, *, K: int | None = Non
         raise AnalysisError(f"--primary {primary!r} is not among the --descriptor names ({', '.join(descriptors)})")
     params = analysis_parameters(K=K or settings.k, T=T or settings.t, hks_c=hks_c, seed=seed,
                                  n_random=n_random, use_finished=use_finished, n_boot=n_boot,
-                                 descriptors=descriptors or None, primary=primary, exact_budget=exact_budget)
+                                 descriptors=descriptors or None, primary=primary, exact_budget=exact_budget,
+                                 laplacian=laplacian)
     with session_scope(settings) as session:
         analysis_id = repo.create_analysis(session, repo.require_dataset(session, dataset), params).id
     dispatcher.submit_analysis(analysis_id, progress=progress, timeout=timeout)

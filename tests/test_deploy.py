@@ -141,7 +141,11 @@ def test_named_volumes(compose):
     services, volumes = compose["services"], compose["volumes"]
     assert "pgdata:/var/lib/postgresql/data" in services["postgres"]["volumes"]
     assert "redisdata:/data" in services["redis"]["volumes"]
-    assert set(volumes) == {"pgdata", "redisdata"}
+    # the neighbour index files survive a restart or an upgrade of the api (the image creates the folder)
+    assert "neighbors:/var/lib/scalescope/neighbors" in services["api"]["volumes"]
+    assert services["api"]["environment"]["SCALESCOPE_NEIGHBORS_CACHE_DIR"] == "/var/lib/scalescope/neighbors"
+    assert "mkdir -p /var/lib/scalescope/neighbors" in (REPO / "Dockerfile").read_text()
+    assert set(volumes) == {"pgdata", "redisdata", "neighbors"}
 
 
 def test_worker_scales_and_api_is_published(compose):

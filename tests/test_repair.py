@@ -18,7 +18,7 @@ from tests.helpers import shared_dataset
 MODES = {"default": {}, "repair": {"repair": True}, "repair+robust": {"repair": True, "laplacian": "robust"},
          "robust": {"laplacian": "robust"}}
 REMEDIES = ("--repair", "--laplacian robust", "--K", "triangulate", "simplify", "remove those points",
-            "min_component_share")
+            "min_component_share", "check the file")
 
 
 def test_policy_round_trips_and_refuses_bad_input():

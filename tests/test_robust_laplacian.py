@@ -90,3 +90,23 @@ def test_keys_are_unchanged_for_cotan_and_suffixed_for_robust(key):
     with pytest.raises(ValueError, match="laplacian"):
         DescriptorParams(params.kind, params.K, params.T, laplacian="Robust")
     assert LAPLACIANS == ("cotan", "robust")
+
+
+def test_hostile_point_clouds_are_refused_with_their_own_code(tmp_path):
+    from service.pipeline import compute_mesh
+
+    V, _ = icosphere(4)
+    line = np.c_[np.linspace(0, 1, 400), np.zeros(400), np.zeros(400)]
+    for points, code in ((np.zeros((300, 3)), "degenerate_point_cloud"), (line, "degenerate_point_cloud")):
+        data = write_mesh(tmp_path / "c.xyz", points, np.empty((0, 3), int)).read_bytes()
+        with pytest.raises(errors.MeshError) as info:
+            compute_mesh(data, "xyz", k_max=50, hks_c="4pi2", grid=[(50, 16)], laplacian="robust")
+        assert info.value.code == code
+    # every point given twice: computed as stored; repair welds the copies and gives the cloud's own spectrum
+    data = write_mesh(tmp_path / "d.xyz", np.vstack([V, V]), np.empty((0, 3), int)).read_bytes()
+    doubled = compute_mesh(data, "xyz", k_max=20, hks_c="4pi2", grid=[(20, 16)], laplacian="robust")
+    welded = compute_mesh(data, "xyz", k_max=20, hks_c="4pi2", grid=[(20, 16)], laplacian="robust", repair=True)
+    single = compute_spectrum(Mesh(V, np.empty((0, 3), int)), 20, laplacian="robust")
+    assert doubled.quality["coincident_vertices"] == 2 * len(V)
+    assert welded.repair_log["steps"][0] == {"step": "weld_exact", "changed": len(V)}
+    np.testing.assert_allclose(welded.spectrum.eigenvalues, single.eigenvalues, rtol=1e-10)

@@ -114,17 +114,19 @@ def delete_run(settings: Settings, run: str) -> None:
         repository.delete_block_run(session, run)
 
 
-def claim_run(settings: Settings, analysis_id: int | None, run: str, payload: bytes) -> bool:
+def claim_run(settings: Settings, analysis_id: int | None, run: str, payload: bytes, *, leased: bool = False) -> bool:
     """Make ``run`` the analysis' one live run and store its input; False when another caller is alive.
 
     In one transaction holding the analysis row's lock (two deliveries arriving together serialise here): if no
     earlier run beat its heartbeat within LEASE_SECONDS, its rows are deleted (a dead caller's leftovers) and this
-    run's input row is written with a fresh heartbeat."""
+    run's input row is written with a fresh heartbeat. ``leased``: the caller holds the analysis' lease
+    (workers/leases.py), so any earlier run is dead by the database's account and its rows go at once (a worker
+    SIGKILLed and restarted within LEASE_SECONDS must not wait for its predecessor's heartbeat to age)."""
     with session_scope(settings) as session:
         if analysis_id is not None:
             repository.lock_analysis(session, analysis_id)
             last = repository.last_block_heartbeat(session, analysis_id, _INPUT_ROUND)
-            if last is not None and utcnow() - last < timedelta(seconds=LEASE_SECONDS):
+            if not leased and last is not None and utcnow() - last < timedelta(seconds=LEASE_SECONDS):
                 return False
             repository.delete_analysis_blocks(session, analysis_id)
         repository.add_block(session, analysis_id=analysis_id, run=run, round=_INPUT_ROUND, block=0,
@@ -212,8 +214,9 @@ class CeleryRunner:
     """
 
     def __init__(self, settings: Settings, analysis_id: int | None = None, *, help: bool = True,
-                 local_below: int = 0, stall_seconds: float | None = None):
+                 local_below: int = 0, stall_seconds: float | None = None, leased: bool = False):
         self.settings, self.analysis_id, self.help, self.local_below = settings, analysis_id, help, local_below
+        self.leased = leased  # the caller holds the analysis' lease: see claim_run
         self.stall_seconds = resend_after(settings) if stall_seconds is None else float(stall_seconds)
         self.resent: list[tuple[int, int]] = []  # (round, block) of every re-sent block
         self.run_id = uuid.uuid4().hex
@@ -244,7 +247,7 @@ class CeleryRunner:
 
             return LocalRunner(1).run(problem, tasks, stage, progress)
         if not self._input_written:
-            if not claim_run(self.settings, self.analysis_id, self.run_id, problem.to_bytes()):
+            if not claim_run(self.settings, self.analysis_id, self.run_id, problem.to_bytes(), leased=self.leased):
                 raise AnalysisBusy(f"analysis {self.analysis_id} is being computed by a live caller")
             _PROBLEMS.clear()
             _PROBLEMS[self.run_id] = problem  # this process helps with the same object

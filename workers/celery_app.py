@@ -12,6 +12,10 @@ analysis``). Their names derive from ``SCALESCOPE_CELERY_QUEUE`` (default ``scal
 or test sessions share one Redis): meshes on ``<base>`` itself (messages queued before the split are still
 consumed), analyses on ``<base>.analysis``, query blocks on ``<base>.blocks``. A worker started without ``-Q``
 consumes all three. Every worker registers every task, so a message on any of them runs wherever it lands.
+
+Recovery does not rest on the visibility timeout alone (72 minutes by default): each mesh and analysis job holds a
+lease in the database (workers/leases.py), and the main process of every worker runs the reconciler
+(workers/reconcile.py), which re-sends work whose lease expired or whose message the broker lost.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from __future__ import annotations
 import os
 
 from celery import Celery
-from celery.signals import worker_init, worker_process_init
+from celery.signals import worker_init, worker_process_init, worker_ready, worker_shutdown
 from kombu import Exchange, Queue
 
 from service.config import Settings, get_settings
@@ -133,3 +137,27 @@ def _one_blas_thread_per_process(**_kwargs) -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
     threadpool_limits(1)
     dispose_engines()
+
+
+_RECONCILER: list = []  # the one reconciler thread of this worker's main process
+
+
+@worker_ready.connect
+def _start_reconciler(**_kwargs) -> None:
+    """The reconciler runs wherever a worker runs (``scalescope worker``, ``celery -A workers.celery_app worker``),
+    in the main process, once the pool is up; ``SCALESCOPE_RECONCILE_SECONDS=0`` turns it off."""
+    import logging
+
+    from workers.reconcile import Reconciler
+
+    settings = get_settings()
+    if settings.reconcile_seconds > 0 and settings.broker_url and not _RECONCILER:
+        _RECONCILER.append(Reconciler(settings, app).start())
+        logging.getLogger(__name__).info("reconciler started: a look every %s s, leases of %s s",
+                                         settings.reconcile_seconds, settings.lease_seconds)
+
+
+@worker_shutdown.connect
+def _stop_reconciler(**_kwargs) -> None:
+    while _RECONCILER:
+        _RECONCILER.pop().stop()

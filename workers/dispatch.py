@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from tqdm import tqdm
 
 from service.config import Settings, get_settings
+from service.storage import leases
 from service.storage import repository as repo
 from service.storage.db import session_scope
 
@@ -78,8 +79,9 @@ def submit_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, 
 
 
 def _mark_queued(ids: list[int], settings: Settings, *, attempts: int = 6) -> None:
-    """Mark the meshes ``queued`` (visible before any worker picks them up; ``computing`` ones are left alone) and
-    start a fresh count of deliveries (e.g. ``--retry-failed`` after a poison mesh was failed), in one transaction.
+    """Mark the meshes ``queued`` (visible before any worker picks them up; ``computing`` ones are left alone),
+    start a fresh count of deliveries (e.g. ``--retry-failed`` after a poison mesh was failed) and record when they
+    were sent (``enqueued_at``), in one transaction.
 
     A database restart must not leave a stored mesh without its message: the transaction is retried (0.5, 1, 2,
     4, 4 s) on a transient error before it is given up."""
@@ -94,6 +96,9 @@ def _mark_queued(ids: list[int], settings: Settings, *, attempts: int = 6) -> No
                         repo.set_mesh_status(session, mesh_id, "queued")
                         sent_again.append(mesh_id)
                 repo.reset_attempts(session, sent_again)
+                # the reconciler's clock: a queued mesh whose message is in no broker queue this long after it
+                # was sent is sent again (workers/reconcile.py)
+                leases.mark_enqueued(session, "mesh", ids)
             return
         except TRANSIENT_ERRORS:
             if attempt == attempts - 1:
@@ -126,11 +131,26 @@ def submit_analysis(analysis_id: int, *, settings: Settings | None = None, wait:
     settings = settings or get_settings()
     if broker_kind(settings) == "local":
         from workers.local import run_analysis
+        from workers.tasks import PROGRESS_LISTENERS
 
-        return run_analysis(analysis_id, settings=settings)
+        with tqdm(total=100, desc="analysis", unit="%", disable=not progress) as bar:
+            def show(stage: str | None, fraction: float | None) -> None:
+                if stage:
+                    bar.set_description(f"analysis: {stage}", refresh=False)
+                if fraction is not None:
+                    bar.update(int(round(100 * fraction)) - bar.n)
+                bar.refresh()
+
+            PROGRESS_LISTENERS.append(show)
+            try:
+                return run_analysis(analysis_id, settings=settings)
+            finally:
+                PROGRESS_LISTENERS.remove(show)
 
     from workers.tasks import run_analysis_task
 
+    with session_scope(settings) as session:
+        leases.mark_enqueued(session, "analysis", [analysis_id])
     run_analysis_task.apply_async(args=(analysis_id,))
     if not wait:
         return "queued"

@@ -8,6 +8,7 @@ The embedded local pool (workers/local.py) calls the plain functions; Celery cal
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import tempfile
 import time
@@ -32,7 +33,8 @@ from service.pipeline import (
 from service.storage import repository as repo
 from service.storage.db import session_scope
 from service.storage.models import utcnow
-from service.usecases import analysis_parameters
+from service.usecases import analysis_parameters, file_quality, laplacian_keys, repair_policy
+from workers import leases
 from workers.celery_app import app
 
 log = logging.getLogger(__name__)
@@ -71,6 +73,9 @@ class MeshWork:
     fmt: str = ""
     name: str = ""
     spectrum: Any = None  # the stored spectrum, when only descriptors are missing
+    repair: dict | None = None  # the mesh's requested repair policy (None: the paper's path, no processing)
+    laplacian: str = "cotan"  # cotan | robust
+    measure: bool = False  # the file's quality was never measured: measure it (also when it is refused)
 
 
 @dataclass
@@ -84,10 +89,13 @@ class MeshOutcome:
     error: str | None = None
     error_code: str | None = None
     seconds: float = 0.0
+    laplacian: str = "cotan"
+    quality: dict | None = None  # measured now (None: stored already, or the file cannot be parsed)
 
 
 def claim_mesh(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None, T: int | None = None,
-               settings: Settings | None = None, max_attempts: int | None = None) -> MeshWork | None:
+               settings: Settings | None = None, max_attempts: int | None = None,
+               lease_holder: str | None = None) -> MeshWork | None:
     """Mark a mesh ``computing`` and read what its computation needs; None when there is nothing to compute.
 
     Nothing stored is recomputed: with a stored spectrum only the missing descriptors are derived from it.
@@ -95,15 +103,20 @@ def claim_mesh(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None, T: in
     already died ``max_attempts`` times without finishing (a poison mesh: out of memory, a native crash) is
     marked ``failed`` ("worker lost N times", code ``worker_lost``) instead, and None is returned.
     """
-    return claim_meshes([mesh_id], hks_c=hks_c, K=K, T=T, settings=settings, max_attempts=max_attempts)[0]
+    return claim_meshes([mesh_id], hks_c=hks_c, K=K, T=T, settings=settings, max_attempts=max_attempts,
+                        lease_holder=lease_holder)[0]
 
 
 def claim_meshes(mesh_ids: Sequence[int], *, hks_c: str = "4pi2", K: int | None = None, T: int | None = None,
-                 settings: Settings | None = None, max_attempts: int | None = None) -> list[MeshWork | None]:
-    """:func:`claim_mesh` for several meshes in ONE transaction (one commit, not one per mesh); same order."""
+                 settings: Settings | None = None, max_attempts: int | None = None,
+                 lease_holder: str | None = None) -> list[MeshWork | None]:
+    """:func:`claim_mesh` for several meshes in ONE transaction (one commit, not one per mesh); same order.
+
+    With ``lease_holder`` (the Celery path) the claim is a lease (workers/leases.py): a mesh a live worker holds
+    is not claimed (None: this delivery backs off), and its delivery is not counted."""
     settings = settings or get_settings()
     grid = descriptor_grid(K or settings.k, T or settings.t)
-    keys = set(descriptor_keys(grid, hks_c, families=settings.families))
+    cotan_keys = descriptor_keys(grid, hks_c, families=settings.families)
     k_max = required_k_max(grid, settings)
     works: list[MeshWork | None] = []
     with session_scope(settings) as session:
@@ -112,8 +125,18 @@ def claim_meshes(mesh_ids: Sequence[int], *, hks_c: str = "4pi2", K: int | None 
             if mesh.sha256 is None:  # a descriptor-only shape (imported): no file, nothing to compute
                 works.append(None)
                 continue
-            stored_spectrum = repo.has_spectrum(session, mesh_id, k_max)
+            keys = set(laplacian_keys(cotan_keys, mesh.laplacian))  # the mesh's own Laplacian's descriptors
+            stored_spectrum = repo.has_spectrum(session, mesh_id, k_max, mesh.laplacian)
+            if not stored_spectrum:  # the same bytes computed with the same parameters in any dataset: copy
+                stored_spectrum = _reuse(session, mesh, k_max, keys)
+                if stored_spectrum is None:  # complete now: nothing to compute
+                    works.append(None)
+                    continue
             if mesh.status == "done" and stored_spectrum and keys <= repo.descriptor_keys(session, mesh_id):
+                works.append(None)
+                continue
+            if lease_holder is not None and not leases.claim(session, "mesh", mesh_id, lease_holder, settings):
+                log.info("mesh %s is held by a live worker: this delivery backs off", mesh_id)
                 works.append(None)
                 continue
             if max_attempts is not None:
@@ -130,9 +153,10 @@ def claim_meshes(mesh_ids: Sequence[int], *, hks_c: str = "4pi2", K: int | None 
                     log.error("mesh %s failed: worker lost %s times", mesh_id, lost)
                     works.append(None)
                     continue
-            work = MeshWork(mesh_id, hks_c, grid, k_max, settings)
+            work = MeshWork(mesh_id, hks_c, grid, k_max, settings, repair=mesh.repair, laplacian=mesh.laplacian,
+                            measure=mesh.quality is None)
             if stored_spectrum:
-                work.spectrum = repo.load_spectrum(session, mesh_id, k_max)
+                work.spectrum = repo.load_spectrum(session, mesh_id, k_max, mesh.laplacian)
             else:
                 work.data, work.fmt, work.name = repo.mesh_bytes(session, mesh_id)
             repo.set_mesh_status(session, mesh_id, "computing")
@@ -140,10 +164,25 @@ def claim_meshes(mesh_ids: Sequence[int], *, hks_c: str = "4pi2", K: int | None 
     return works
 
 
+def _reuse(session, mesh, k_max: int, keys: set[str]) -> bool | None:
+    """Copy the spectrum and descriptors of a finished mesh with the same sha256, Laplacian and repair policy
+    (``repository.reusable_source``) instead of solving again: None when that completes the mesh (marked done),
+    True when only some descriptors are still to derive from the copied spectrum, False when there is no source."""
+    source = repo.reusable_source(session, mesh, k_max, mesh.laplacian)
+    if source is None:
+        return False
+    have = repo.copy_computation(session, source, mesh.id, k_max=k_max, laplacian=mesh.laplacian)
+    log.info("mesh %s: spectrum and descriptors copied from mesh %s (same sha256)", mesh.id, source)
+    if keys <= have:
+        repo.set_mesh_status(session, mesh.id, "done")
+        return None
+    return True
+
+
 def compute_work(work: MeshWork) -> MeshOutcome:
     """The numerical part, no database: a bad mesh becomes an outcome with its reason, never an exception."""
     started = time.perf_counter()
-    outcome = MeshOutcome(work.mesh_id, work.k_max)
+    outcome = MeshOutcome(work.mesh_id, work.k_max, laplacian=work.laplacian)
     try:
         if work.spectrum is not None:
             outcome.descriptors = descriptors_from_spectrum(work.spectrum, hks_c=work.hks_c, grid=work.grid,
@@ -151,10 +190,15 @@ def compute_work(work: MeshWork) -> MeshOutcome:
         else:
             outcome.computation = compute_mesh(work.data, work.fmt, k_max=work.k_max, hks_c=work.hks_c,
                                                settings=work.settings, grid=work.grid, name=work.name,
-                                               families=work.settings.families)
+                                               families=work.settings.families,
+                                               repair=repair_policy(work.repair), laplacian=work.laplacian)
             outcome.descriptors = outcome.computation.descriptors
+            if work.measure:
+                outcome.quality = outcome.computation.quality
     except (MeshError, SolverError) as exc:  # the mesh itself is the problem: no retry, keep its reason
         outcome.error, outcome.error_code = exc.detail, exc.code
+        if work.measure and work.data is not None:  # a refused file keeps its measurement too
+            outcome.quality = file_quality(work.data, work.fmt)
     except SoftTimeLimitExceeded:
         outcome.error = f"time limit of {work.settings.task_time_limit} s exceeded (SCALESCOPE_TASK_TIME_LIMIT)"
         outcome.error_code = "time_limit"
@@ -201,12 +245,15 @@ def _write_outcome(session, outcome: MeshOutcome) -> str:
     """The rows of one outcome in the caller's transaction: ``failed`` + reason, or every row + ``done``."""
     mesh_id, computation = outcome.mesh_id, outcome.computation
     repo.reset_attempts(session, [mesh_id])  # the job finished: only deliveries that died count
+    if outcome.quality is not None:
+        repo.set_mesh_quality(session, mesh_id, outcome.quality)
     if outcome.error is not None:
         repo.set_mesh_status(session, mesh_id, "failed", error=outcome.error,
                              error_code=outcome.error_code or "mesh_invalid")
         return "failed"
     if computation is not None:
-        repo.save_spectrum(session, mesh_id, computation.spectrum, k_max=outcome.k_max)
+        repo.save_spectrum(session, mesh_id, computation.spectrum, k_max=outcome.k_max, laplacian=outcome.laplacian)
+        repo.set_mesh_repair_log(session, mesh_id, computation.repair_log)
         repo.set_mesh_geometry(session, mesh_id, n_vertices=computation.mesh.n_vertices,
                                n_faces=computation.mesh.n_faces, area=computation.mesh.area)
     repo.save_descriptors(session, mesh_id, outcome.descriptors)
@@ -215,18 +262,30 @@ def _write_outcome(session, outcome: MeshOutcome) -> str:
 
 
 def compute_mesh_job(mesh_id: int, *, hks_c: str = "4pi2", K: int | None = None, T: int | None = None,
-                     settings: Settings | None = None) -> str:
-    """Compute (or complete) one stored mesh; returns its final status (``done`` or ``failed``).
+                     settings: Settings | None = None, leased: bool = False) -> str:
+    """Compute (or complete) one stored mesh; returns its final status (``done`` or ``failed``; ``computing`` when
+    a live worker holds it).
 
     claim (read + mark computing) -> compute (no database) -> store (one transaction). A crash anywhere
-    before the final commit leaves no rows; running it again leaves the rows of one run.
+    before the final commit leaves no rows; running it again leaves the rows of one run. ``leased`` (the Celery
+    task): the claim takes a lease, renewed while the mesh computes, and a job that stops without storing (a
+    transient error, to be retried) puts the mesh back to ``queued``.
     """
     settings = settings or get_settings()
-    work = claim_mesh(mesh_id, hks_c=hks_c, K=K, T=T, settings=settings, max_attempts=settings.max_attempts)
-    if work is None:  # complete already, or failed as a poison mesh just now
+    holder = leases.identity() if leased else None
+    work = claim_mesh(mesh_id, hks_c=hks_c, K=K, T=T, settings=settings, max_attempts=settings.max_attempts,
+                      lease_holder=holder)
+    if work is None:  # complete already, failed as a poison mesh just now, or held by a live worker
         with session_scope(settings) as session:
             return repo.require_mesh(session, mesh_id).status
-    return store_outcome(compute_work(work), settings)
+    try:
+        with leases.renewing(settings, "mesh", mesh_id, holder):
+            outcome = compute_work(work)
+        return store_outcome(outcome, settings)
+    except BaseException:
+        if holder is not None:
+            leases.release(settings, "mesh", mesh_id, holder, requeue=True)
+        raise
 
 
 def _mark_failed(settings: Settings, mesh_id: int, reason: str, code: str) -> None:
@@ -258,19 +317,27 @@ class _ProgressWriter:
         self._last = (stage, now)
         with session_scope(self.settings) as session:
             repo.set_analysis_progress(session, self.analysis_id, stage=stage, progress=overall)
+        for listener in PROGRESS_LISTENERS:  # this process's terminal (workers.dispatch, the local path)
+            listener(stage, overall)
 
 
-def run_analysis_job(analysis_id: int, *, settings: Settings | None = None) -> str:
+# ``listener(stage or None, overall fraction 0-1 or None)`` called after each progress write of an analysis run
+# in this process (the database stays the source of truth; a terminal bar listens here instead of polling it).
+PROGRESS_LISTENERS: list[Callable[[str | None, float | None], None]] = []
+
+
+def run_analysis_job(analysis_id: int, *, settings: Settings | None = None, leased: bool = False) -> str:
     """Run one stored analysis: bulk-load descriptors, ``run_analysis``, store results, report and figures.
 
     Refuses (``AnalysisError``, analysis marked ``failed``) while meshes of its dataset are queued or computing,
-    unless its parameters say ``use_finished``.
+    unless its parameters say ``use_finished``. ``leased``: the caller holds the analysis' lease (the Celery
+    task), which supersedes the block rows' heartbeat as the guard against a second live run.
     """
     settings = settings or get_settings()
     from workers.blocks import AnalysisBusy
 
     try:
-        return _run_analysis(analysis_id, settings)
+        return _run_analysis(analysis_id, settings, leased)
     except (AnalysisBusy, *TRANSIENT_ERRORS):
         raise
     except Exception as exc:
@@ -283,10 +350,10 @@ def run_analysis_job(analysis_id: int, *, settings: Settings | None = None) -> s
         raise
 
 
-def _run_analysis(analysis_id: int, settings: Settings) -> str:
+def _run_analysis(analysis_id: int, settings: Settings, leased: bool = False) -> str:
     from service.analysis import Collection, run_analysis
 
-    if broker_kind(settings) == "celery":
+    if broker_kind(settings) == "celery" and not leased:
         from workers.blocks import AnalysisBusy, live_caller
 
         if live_caller(settings, analysis_id):  # a second delivery while the first run is alive: leave it
@@ -317,7 +384,7 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
     collection = Collection(names=bulk.names, labels=bulk.labels, descriptors=bulk.matrices, order=bulk.positions,
                             scales=scales)
     t1 = time.perf_counter()
-    runner = _analysis_runner(settings, analysis_id)
+    runner = _analysis_runner(settings, analysis_id, leased)
     options = {"descriptors": params.get("descriptors"), "primary": params.get("primary")}
     if params.get("exact_budget") is not None:
         options["exact_budget"] = params["exact_budget"]
@@ -332,6 +399,7 @@ def _run_analysis(analysis_id: int, settings: Settings) -> str:
             runner.close()  # block rows are scratch: reduced into the results above
     timings["run_analysis_seconds"] = time.perf_counter() - t1
     results = dict(results)
+    results["quality"] = _quality_document(settings, collection, bulk, params)
     results["config"] = _config_document(settings, dataset_name, params, bulk, counts)
 
     t2 = time.perf_counter()
@@ -365,7 +433,13 @@ def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, 
     # the paper's suite reads HKS and WKS only: meshes stored before SIHKS/ShapeDNA existed still count
     keys = list(descriptor_keys(descriptor_grid(params["K"], params["T"]), params["hks_c"], families=False)) \
         if builtin else []
-    bulk = repo.load_descriptor_matrices(session, dataset_id, keys) if keys else None
+    laplacian = params.get("laplacian", "cotan")  # one Laplacian's descriptors, never a mix
+    if laplacian != "cotan" and any(stored_T(n.split("/")[0], 1) is not None for n in others):
+        raise AnalysisError(f"--laplacian {laplacian} analyses HKS and WKS (and imported sets) only")
+    bulk = repo.load_descriptor_matrices(session, dataset_id, laplacian_keys(keys, laplacian)) if keys else None
+    if bulk is not None and laplacian != "cotan":  # the suite names them by their cotan keys
+        bulk = dataclasses.replace(bulk, matrices=dict(zip(keys, (bulk.matrices[k] for k in
+                                                                  laplacian_keys(keys, laplacian)), strict=True)))
     sets = {}
     for name in others:
         # a bare SIHKS / ShapeDNA is stored with the family's own number of scales, not the analysis' T
@@ -401,7 +475,24 @@ def _load_inputs(session, dataset_id: int, dataset_name: str, params: dict[str, 
     return out, {name: np.asarray(m.scales, dtype=np.int64) for name, m in sets.items()}
 
 
-def _analysis_runner(settings: Settings, analysis_id: int):
+def _quality_document(settings: Settings, collection, bulk, params: dict[str, Any]) -> dict:
+    """results["quality"] of the analysed shapes (service.analysis.quality), for the primary descriptor."""
+    from service.analysis.quality import quality_section
+    from service.analysis.suite import resolve_descriptors
+    from service.retrieval import evaluate
+
+    _, primary, matrices, _ = resolve_descriptors(collection, params.get("descriptors"), params.get("primary"),
+                                                  K=params["K"], T=params["T"], hks_c=params["hks_c"])
+    with session_scope(settings) as session:
+        rows = repo.mesh_quality_rows(session, bulk.mesh_ids)
+    ordered = [rows.get(int(i), (None, None, "cotan")) for i in bulk.mesh_ids]
+    return quality_section(collection.names, [r[0] for r in ordered], [r[1] for r in ordered],
+                           [params.get("laplacian", "cotan")] * len(ordered), primary=primary,
+                           ap=evaluate(matrices[primary], collection.labels).ap, codes=collection.codes,
+                           seed=params["seed"], n_boot=int(params.get("n_boot", 1000)))
+
+
+def _analysis_runner(settings: Settings, analysis_id: int, leased: bool = False):
     """Where the blocks run: Celery workers when a broker is configured, else the embedded pool (in-process for
     one worker)."""
     from service.analysis.engine import LocalRunner
@@ -409,7 +500,7 @@ def _analysis_runner(settings: Settings, analysis_id: int):
     if broker_kind(settings) == "celery":
         from workers.blocks import CeleryRunner
 
-        return CeleryRunner(settings, analysis_id, local_below=settings.distributed_min_shapes)
+        return CeleryRunner(settings, analysis_id, local_below=settings.distributed_min_shapes, leased=leased)
     return LocalRunner(settings.workers)
 
 
@@ -441,6 +532,7 @@ def _config_document(settings: Settings, dataset_name: str, params: dict[str, An
         "solver": solvers,
         "versions": versions,
         "dataset": dataset_name,
+        "laplacian": params.get("laplacian", "cotan"),
         "n_shapes": len(bulk.mesh_ids),
         "n_classes": len(set(bulk.labels)),
         "n_failed": counts["failed"],
@@ -450,8 +542,9 @@ def _config_document(settings: Settings, dataset_name: str, params: dict[str, An
 
 
 def _render_report(results: dict, settings: Settings, dataset_id: int) -> tuple[str, dict[str, bytes]]:
-    """``write_report`` into a temp dir; returns (report.md text, {figure name: png bytes})."""
-    from service.report import write_report
+    """``write_report`` into a temp dir; returns (report.md text, {stored name: bytes}): the figures in every
+    format and the tables (names as ``service.report.report_files`` gives them)."""
+    from service.report import report_files, write_report
 
     with tempfile.TemporaryDirectory(prefix="scalescope-report-") as tmp:
         config = results.get("config") or {}
@@ -459,7 +552,7 @@ def _render_report(results: dict, settings: Settings, dataset_id: int) -> tuple[
         path = Path(write_report(results, tmp, mesh_provider=provider))
         report_file = path if path.is_file() else Path(tmp) / "report.md"
         report_md = report_file.read_text(encoding="utf-8")
-        figures = {p.name: p.read_bytes() for p in sorted((Path(tmp) / "figures").glob("*.png"))}
+        figures = report_files(Path(tmp))
     return report_md, figures
 
 
@@ -479,13 +572,15 @@ def make_mesh_provider(settings: Settings, dataset_id: int, *, K: int | None = N
 
         with session_scope(settings) as session:
             meshes, _ = repo.list_meshes(session, dataset_id=dataset_id, status="done", label=class_name, limit=None)
-            meshes = [m for m in meshes if m.sha256 is not None]  # descriptor-only shapes have no mesh to draw
+            # descriptor-only shapes have no mesh to draw, point clouds no surface
+            meshes = [m for m in meshes if m.sha256 is not None and m.n_faces != 0]
             if not meshes:
                 return None
-            mesh_id = meshes[0].id
+            mesh_id, repair, laplacian = meshes[0].id, meshes[0].repair, meshes[0].laplacian or "cotan"
             data, fmt, name = repo.mesh_bytes(session, mesh_id)
             spectrum = repo.load_spectrum(session, mesh_id)
-        mesh = load_mesh(data, fmt=fmt, name=name)
+        # the geometry its spectrum was computed on (repaired when it asked for repair)
+        mesh = load_mesh(data, fmt=fmt, name=name, repair=repair_policy(repair), laplacian=laplacian)
         params = DescriptorParams("WKS", K=min(K, len(spectrum.eigenvalues)), T=T)
         return mesh, per_vertex(spectrum, params)
 
@@ -519,27 +614,48 @@ class MeshTask(Task):
 # (compute_work turns MeshError/SolverError into a `failed` outcome), so it is never retried.
 @app.task(bind=True, base=MeshTask, name="scalescope.compute_mesh", acks_late=True, **MESH_RETRY_OPTIONS)
 def compute_mesh_task(self, mesh_id: int, hks_c: str = "4pi2", K: int | None = None, T: int | None = None):
-    return compute_mesh_job(mesh_id, hks_c=hks_c, K=K, T=T)
+    return compute_mesh_job(mesh_id, hks_c=hks_c, K=K, T=T, leased=True)
 
 
 # The analysis task waits for its blocks (and computes some): it may run far longer than one mesh or one
-# block, so it has its own time limit. Past the broker's visibility timeout Redis may deliver it again; the
-# second delivery finds the first one's heartbeat and waits (workers/blocks.py), so that costs nothing.
+# block, so it has its own time limit. It holds the analysis' lease (workers/leases.py) while it runs: a second
+# delivery (Redis redelivers past its visibility timeout; the reconciler re-sends abandoned work) finds the live
+# lease and backs off, so one analysis never runs twice at once.
 @app.task(bind=True, name="scalescope.run_analysis", max_retries=MAX_RETRIES, acks_late=True,
           time_limit=ANALYSIS_TIME_LIMIT, soft_time_limit=ANALYSIS_TIME_LIMIT - 60)
 def run_analysis_task(self, analysis_id: int, duplicate: bool = False):
-    from workers.blocks import LEASE_SECONDS, AnalysisBusy
+    from workers.blocks import AnalysisBusy
 
-    if duplicate:  # a second delivery that waited for the live run: nothing to do once it has ended
-        with session_scope(get_settings()) as session:
-            if repo.require_analysis(session, analysis_id).status in ("done", "failed"):
-                return "duplicate delivery: the analysis ended in its first run"
+    settings, holder = get_settings(), leases.identity()
+    refused = claim_analysis(settings, analysis_id, holder)
+    if refused is not None:
+        log.info("analysis %s not run by this delivery: %s", analysis_id, refused)
+        return f"not run: {refused}"
     try:
-        return run_analysis_job(analysis_id)
-    except AnalysisBusy as exc:  # come back once the live run is over or its lease has expired
-        raise self.retry(exc=exc, countdown=LEASE_SECONDS, max_retries=None,
-                         kwargs={"analysis_id": analysis_id, "duplicate": True}) from exc
+        with leases.renewing(settings, "analysis", analysis_id, holder):
+            return run_analysis_job(analysis_id, settings=settings, leased=True)
+    except AnalysisBusy:  # not with a lease held (kept for a run started by older code)
+        return "not run: a live caller computes it"
     except TRANSIENT_ERRORS as exc:
+        leases.release(settings, "analysis", analysis_id, holder, requeue=True)  # the retry claims it again
         raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries)) from exc
     except ScaleScopeError as exc:  # stored on the row already; no retry for a refused analysis
         return f"failed: {exc.detail}"
+    finally:
+        leases.release(settings, "analysis", analysis_id, holder)
+
+
+def claim_analysis(settings: Settings, analysis_id: int, holder: str) -> str | None:
+    """Take the analysis' lease for ``holder`` (it becomes ``running``, the delivery is counted); None when taken,
+    else why not: it is done or failed, a live worker holds it, or its job died ``SCALESCOPE_MAX_ATTEMPTS`` times
+    already (then it is failed here with "worker lost N times")."""
+    from service.storage import leases as lease_sql
+
+    with session_scope(settings) as session:
+        if not leases.claim(session, "analysis", analysis_id, holder, settings):
+            status, worker = lease_sql.holder_of(session, "analysis", analysis_id)
+            return f"it is {status}" + (f", held by the live worker {worker}" if status == "running" else "")
+        error = lease_sql.fail_if_lost_too_often(session, analysis_id, settings.max_attempts)
+    if error is not None:
+        log.error("analysis %s failed: %s", analysis_id, error)
+    return error

@@ -15,7 +15,7 @@ from datetime import datetime
 from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
-from sqlalchemy import any_, bindparam, delete, false, func, insert, select, text, update
+from sqlalchemy import any_, bindparam, delete, false, func, insert, select, text, true, update
 from sqlalchemy.dialects.postgresql import ARRAY, BIGINT
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -256,11 +256,16 @@ def add_mesh(
     n_vertices: int | None = None,
     n_faces: int | None = None,
     area: float | None = None,
+    quality: dict | None = None,
+    repair: dict | None = None,
+    laplacian: str = "cotan",
 ) -> Mesh:
     """Store a mesh file as ``queued``; raises :class:`DuplicateMeshError` if its bytes are already there.
 
     ``position`` is the next upload index in the dataset (collections are ordered by it). Counts may be given
-    when the caller already parsed the file; otherwise the compute task fills them in.
+    when the caller already parsed the file; otherwise the compute task fills them in. ``quality``: the defect
+    measurement of the file (``service.quality.measure_quality``); ``repair``: the requested repair policy
+    (``RepairPolicy.to_dict()``, None = the paper's path); ``laplacian``: ``cotan`` or ``robust``.
     """
     if not data:
         from service.errors import EmptyFileError
@@ -296,6 +301,9 @@ def add_mesh(
                     data=data,
                     status="queued",
                     position=position,
+                    quality=quality,
+                    repair=repair,
+                    laplacian=laplacian,
                 )
                 session.add(mesh)
             break
@@ -385,16 +393,28 @@ def list_meshes(
     sha256: str | None = None,
     offset: int = 0,
     limit: int | None = 100,
+    flag: str | None = None,
 ) -> tuple[list[Mesh], int]:
-    """Meshes ordered by (dataset, position) with optional filters; returns ``(page, total matching)``."""
+    """Meshes ordered by (dataset, position) with optional filters; returns ``(page, total matching)``.
+    ``flag``: only meshes whose quality carries that defect flag."""
     if offset < 0 or (limit is not None and limit < 0):
         raise ValueError("offset and limit must be non-negative")
     conditions = _mesh_filters(dataset_id, status, label, name, sha256)
+    if flag is not None:
+        conditions.append(_has_flag(session, flag))
     total = session.scalar(select(func.count()).select_from(Mesh).where(*conditions)) or 0
     query = select(Mesh).where(*conditions).order_by(Mesh.dataset_id, Mesh.position).offset(offset)
     if limit is not None:
         query = query.limit(limit)
     return list(session.scalars(query)), total
+
+
+def _has_flag(session: Session, flag: str):
+    """``flag`` is in ``meshes.quality -> flags`` (JSONB ``?`` on PostgreSQL, ``json_each`` on SQLite)."""
+    if _is_postgresql(session):
+        return Mesh.quality.op("->")("flags").op("?")(flag)
+    return text("EXISTS (SELECT 1 FROM json_each(meshes.quality, '$.flags') WHERE json_each.value = :flag)"
+                ).bindparams(flag=flag)
 
 
 def list_meshes_after(
@@ -407,6 +427,7 @@ def list_meshes_after(
     label: str | None = None,
     name: str | None = None,
     sha256: str | None = None,
+    flag: str | None = None,
 ) -> list[Mesh]:
     """Keyset page: up to ``limit`` meshes of the dataset with position > ``after``, in position order.
 
@@ -416,6 +437,8 @@ def list_meshes_after(
     if limit < 1:
         raise ValueError("limit must be positive")
     conditions = _mesh_filters(dataset_id, status, label, name, sha256)
+    if flag is not None:
+        conditions.append(_has_flag(session, flag))
     if after is not None:
         conditions.append(Mesh.position > after)
     return list(session.scalars(select(Mesh).where(*conditions).order_by(Mesh.position).limit(limit)))
@@ -453,10 +476,12 @@ def set_mesh_status(session: Session, mesh_id: int, status: str, *, error: str |
                     error_code: str | None = None) -> None:
     if status not in MESH_STATUSES:
         raise ValueError(f"unknown mesh status {status!r}")
+    # a lease (service/storage/leases.py) exists only while the mesh computes: any other status drops it
+    lease = {} if status == "computing" else {"worker": None, "lease_expires_at": None}
     session.execute(
         update(Mesh)
         .where(Mesh.id == mesh_id)
-        .values(status=status, error=error, error_code=error_code, updated_at=utcnow())
+        .values(status=status, error=error, error_code=error_code, updated_at=utcnow(), **lease)
     )
     _bump_version_of_mesh(session, mesh_id)
 
@@ -488,11 +513,125 @@ def mesh_bytes(session: Session, mesh_id: int) -> tuple[bytes, str, str]:
     return row.data, row.format, row.name
 
 
+# ---------------------------------------------------------------- mesh quality, repair and Laplacian (issue 24)
+
+
+def set_mesh_quality(session: Session, mesh_id: int, quality: dict | None) -> None:
+    """Store the defect measurement of a mesh's file (``service.quality.measure_quality``)."""
+    session.execute(update(Mesh).where(Mesh.id == mesh_id).values(quality=quality))
+
+
+def set_mesh_repair_log(session: Session, mesh_id: int, repair_log: dict | None) -> None:
+    """What repair changed on the geometry the spectrum was computed on (None: not repaired)."""
+    session.execute(update(Mesh).where(Mesh.id == mesh_id).values(repair_log=repair_log))
+
+
+def set_compute_options(session: Session, mesh_ids: Sequence[int], *, repair: Any = ...,
+                        laplacian: str | None = None) -> list[int]:
+    """Ask for another repair policy (``repair``: a policy dict or None = the paper's path; ``...`` = unchanged)
+    and/or Laplacian for these meshes; returns the ids whose options changed (they are ``queued`` again).
+
+    A changed policy changes the geometry: the mesh's spectra and computed descriptors are deleted (imported sets
+    stay). A changed Laplacian alone keeps them: both Laplacians' descriptors live side by side (different keys)."""
+    ids = list(mesh_ids)
+    if not ids or (repair is ... and laplacian is None):
+        return []
+    rows = session.execute(select(Mesh.id, Mesh.repair, Mesh.laplacian, Mesh.dataset_id)
+                           .where(Mesh.id.in_(ids), Mesh.sha256.is_not(None))).all()
+    changed, regeometry = [], []
+    for mesh_id, stored_repair, stored_laplacian, _ in rows:
+        new_repair = stored_repair if repair is ... else repair
+        if new_repair != stored_repair:
+            regeometry.append(mesh_id)
+        if new_repair != stored_repair or (laplacian is not None and laplacian != stored_laplacian):
+            changed.append(mesh_id)
+    if not changed:
+        return []
+    if regeometry:
+        session.execute(delete(Descriptor).where(Descriptor.mesh_id.in_(regeometry), Descriptor.kind != IMPORT_KIND))
+        session.execute(delete(Spectrum).where(Spectrum.mesh_id.in_(regeometry)))
+    values: dict[str, Any] = {"status": "queued", "error": None, "error_code": None, "attempts": 0,
+                              "updated_at": utcnow()}
+    if repair is not ...:
+        values.update(repair=repair, repair_log=None)
+    if laplacian is not None:
+        values["laplacian"] = laplacian
+    session.execute(update(Mesh).where(Mesh.id.in_(changed)).values(**values))
+    for dataset_id in {row[3] for row in rows if row[0] in set(changed)}:
+        bump_dataset_version(session, dataset_id)
+    return changed
+
+
+def set_dataset_defaults(session: Session, dataset: Dataset, *, repair: Any = ...,
+                         laplacian: str | None = None) -> Dataset:
+    """The repair policy (dict, None = the paper's path; ``...`` unchanged) and Laplacian new uploads take."""
+    if repair is not ...:
+        dataset.repair = repair
+    if laplacian is not None:
+        dataset.laplacian = laplacian
+    session.flush()
+    return dataset
+
+
+def mesh_quality_rows(session: Session, mesh_ids: Sequence[int]) -> dict[int, tuple[dict | None, dict | None, str]]:
+    """``{mesh id: (quality, repair_log, laplacian)}`` of the given meshes (one query)."""
+    ids = list(mesh_ids)
+    if not ids:
+        return {}
+    rows = session.execute(select(Mesh.id, Mesh.quality, Mesh.repair_log, Mesh.laplacian)
+                           .where(_id_in(session, Mesh.id, ids)))
+    return {int(i): (q, r, lap) for i, q, r, lap in rows}
+
+
+def failures_by_code(session: Session, dataset_ids: Sequence[int]) -> dict[str, tuple[int, str]]:
+    """``{error code: (failed meshes, the message of the first one)}`` over the given datasets."""
+    out: dict[str, tuple[int, str]] = {}
+    rows = session.execute(select(Mesh.error_code, Mesh.name, Mesh.error)
+                           .where(Mesh.dataset_id.in_(list(dataset_ids)), Mesh.status == "failed")
+                           .order_by(Mesh.dataset_id, Mesh.position))
+    for code, name, error in rows:
+        code = code or "mesh_invalid"
+        n, example = out.get(code, (0, error if name in (error or "") else f"{name}: {error}"))
+        out[code] = (n + 1, example)
+    return out
+
+
+def quality_summary(session: Session, dataset_id: int) -> dict[str, Any]:
+    """A dataset's defects at a glance: ``n_meshes`` (with a file), ``n_measured``, ``n_flagged``, ``counts``
+    {flag: meshes}, ``repair_requested``, ``repaired`` (meshes whose repair changed something), ``laplacian``
+    {cotan, robust} and ``failed`` {error code: meshes}."""
+    rows = session.execute(select(Mesh.quality, Mesh.repair, Mesh.repair_log, Mesh.laplacian, Mesh.status,
+                                  Mesh.error_code)
+                           .where(Mesh.dataset_id == dataset_id, Mesh.sha256.is_not(None)))
+    out: dict[str, Any] = {"n_meshes": 0, "n_measured": 0, "n_flagged": 0, "counts": {}, "repair_requested": 0,
+                           "repaired": 0, "laplacian": {"cotan": 0, "robust": 0}, "failed": {}}
+    for quality, repair, repair_log, laplacian, status, error_code in rows:
+        out["n_meshes"] += 1
+        out["laplacian"][laplacian] = out["laplacian"].get(laplacian, 0) + 1
+        out["repair_requested"] += repair is not None
+        out["repaired"] += bool(repair_log and any(step.get("changed") for step in repair_log.get("steps", [])))
+        if status == "failed":
+            out["failed"][error_code or "mesh_invalid"] = out["failed"].get(error_code or "mesh_invalid", 0) + 1
+        if quality is None:
+            continue
+        out["n_measured"] += 1
+        flags = quality.get("flags") or []
+        out["n_flagged"] += bool(flags)
+        for flag in flags:
+            out["counts"][flag] = out["counts"].get(flag, 0) + 1
+    out["counts"] = dict(sorted(out["counts"].items()))
+    out["failed"] = dict(sorted(out["failed"].items()))
+    return out
+
+
 # ---------------------------------------------------------------- spectra
 
 
-def save_spectrum(session: Session, mesh_id: int, spectrum: Any, *, k_max: int) -> Spectrum:
-    """Replace the (mesh, k_max) spectrum: delete-then-insert, so a rerun leaves one row.
+def save_spectrum(session: Session, mesh_id: int, spectrum: Any, *, k_max: int,
+                  laplacian: str | None = None) -> Spectrum:
+    """Replace the (mesh, k_max, laplacian) spectrum: delete-then-insert, so a rerun leaves one row.
+
+    ``laplacian`` (``cotan`` | ``robust``) defaults to the spectrum's own ``laplacian`` attribute (else cotan).
 
     ``spectrum`` is a ``service.spectrum.Spectrum`` (eigenvalues (k,), eigenvectors (n, k), mass (n,)).
     Eigenvectors are stored as float32 (half the bytes; descriptors are computed from the float64 originals).
@@ -504,10 +643,13 @@ def save_spectrum(session: Session, mesh_id: int, spectrum: Any, *, k_max: int) 
         raise ValueError(
             f"inconsistent spectrum shapes: eigenvalues {evals.shape}, eigenvectors {evecs.shape}, mass {mass.shape}"
         )
-    session.execute(delete(Spectrum).where(Spectrum.mesh_id == mesh_id, Spectrum.k_max == k_max))
+    laplacian = laplacian or str(getattr(spectrum, "laplacian", None) or "cotan")
+    session.execute(delete(Spectrum).where(Spectrum.mesh_id == mesh_id, Spectrum.k_max == k_max,
+                                           Spectrum.laplacian == laplacian))
     row = Spectrum(
         mesh_id=mesh_id,
         k_max=k_max,
+        laplacian=laplacian,
         n_vertices=evecs.shape[0],
         k=evecs.shape[1],
         eigenvalues=evals.tobytes(),
@@ -528,9 +670,10 @@ def _optional_float(value: Any) -> float | None:
     return None if value is None else float(value)
 
 
-def has_spectrum(session: Session, mesh_id: int, k_max: int) -> bool:
+def has_spectrum(session: Session, mesh_id: int, k_max: int, laplacian: str = "cotan") -> bool:
     return session.scalar(
-        select(func.count()).select_from(Spectrum).where(Spectrum.mesh_id == mesh_id, Spectrum.k_max == k_max)
+        select(func.count()).select_from(Spectrum).where(Spectrum.mesh_id == mesh_id, Spectrum.k_max == k_max,
+                                                         Spectrum.laplacian == laplacian)
     ) > 0
 
 
@@ -539,14 +682,19 @@ def spectrum_count(session: Session, mesh_id: int) -> int:
     return session.scalar(select(func.count()).select_from(Spectrum).where(Spectrum.mesh_id == mesh_id)) or 0
 
 
-def load_spectrum(session: Session, mesh_id: int, k_max: int | None = None):
+def load_spectrum(session: Session, mesh_id: int, k_max: int | None = None, laplacian: str | None = None):
     """The stored spectrum as a ``service.spectrum.Spectrum`` (eigenvectors back to float64).
 
-    With ``k_max=None`` the largest stored one. Raises :class:`NotFoundError` when there is none.
+    With ``k_max=None`` the largest stored one; ``laplacian=None``: of any Laplacian (cotan first). Raises
+    :class:`NotFoundError` when there is none.
     """
     from service.spectrum import Spectrum as SpectrumValue
 
     query = select(Spectrum).where(Spectrum.mesh_id == mesh_id)
+    if laplacian is not None:
+        query = query.where(Spectrum.laplacian == laplacian)
+    else:  # the paper's spectrum when there are both
+        query = query.order_by((Spectrum.laplacian == "cotan").desc())
     query = query.where(Spectrum.k_max == k_max) if k_max is not None else query.order_by(Spectrum.k_max.desc())
     row = session.scalars(query.limit(1)).first()
     if row is None:
@@ -555,7 +703,7 @@ def load_spectrum(session: Session, mesh_id: int, k_max: int | None = None):
     evecs = np.frombuffer(row.eigenvectors, dtype=_F32).reshape(row.n_vertices, row.k).astype(np.float64)
     mass = np.frombuffer(row.mass, dtype=_F64).copy()
     return SpectrumValue(evals, evecs, mass, row.solver, row.seconds, n_components=row.n_components,
-                         residual=row.residual, orthonormality=row.orthonormality)
+                         residual=row.residual, orthonormality=row.orthonormality, laplacian=row.laplacian)
 
 
 # ---------------------------------------------------------------- descriptors
@@ -758,6 +906,13 @@ def figure_names(session: Session, analysis_id: int) -> list[str]:
     return list(session.scalars(select(Figure.name).where(Figure.analysis_id == analysis_id).order_by(Figure.name)))
 
 
+def figure_sizes(session: Session, analysis_id: int) -> list[tuple[str, int]]:
+    """``(name, bytes)`` of every stored report file of an analysis, by name (sizes from the database: no bytes
+    are loaded)."""
+    query = select(Figure.name, func.length(Figure.png)).where(Figure.analysis_id == analysis_id)
+    return [(name, int(size or 0)) for name, size in session.execute(query.order_by(Figure.name))]
+
+
 # ---------------------------------------------------------------- API keys
 
 
@@ -838,9 +993,11 @@ def solvers_used(session: Session, mesh_ids: Sequence[int]) -> dict[str, int]:
 
 def meshes_to_compute(session: Session, dataset_id: int, keys: Sequence[str], *,
                       statuses: Iterable[str] = ("queued", "computing"),
-                      stale_computing_before: datetime | None = None) -> list[int]:
+                      stale_computing_before: datetime | None = None,
+                      laplacian: str | None = None) -> list[int]:
     """Ids (position order) of meshes in ``statuses`` plus ``done`` meshes lacking any of ``keys`` (one query);
-    never descriptor-only shapes (no file to compute from).
+    never descriptor-only shapes (no file to compute from). ``laplacian``: only meshes set to that Laplacian
+    (``keys`` are then that Laplacian's).
 
     ``stale_computing_before`` also selects ``computing`` meshes last touched before that time: their task can
     no longer be running (it would have hit its time limit), so its message was lost with the broker.
@@ -857,6 +1014,7 @@ def meshes_to_compute(session: Session, dataset_id: int, keys: Sequence[str], *,
         select(Mesh.id)
         .outerjoin(have, have.c.mesh_id == Mesh.id)
         .where(Mesh.dataset_id == dataset_id, Mesh.sha256.is_not(None))  # descriptor-only shapes: no file
+        .where(Mesh.laplacian == laplacian if laplacian is not None else true())
         .where(Mesh.status.in_(list(statuses)) | ((Mesh.status == "done") & (n_have < len(keys)))
                | ((Mesh.status == "computing") & (Mesh.updated_at < stale_computing_before)
                   if stale_computing_before is not None else false()))
@@ -1587,3 +1745,53 @@ def blocks_per_worker(session: Session, run: str, above_round: int) -> dict[str,
     return dict(session.execute(select(AnalysisBlock.worker, func.count())
                                 .where(AnalysisBlock.run == run, AnalysisBlock.round > above_round)
                                 .group_by(AnalysisBlock.worker)).all())
+
+
+# ---------------------------------------------------------------- reuse of a computation stored for the same bytes
+
+
+def reusable_source(session: Session, mesh: Mesh, k_max: int, laplacian: str) -> int | None:
+    """A finished mesh of ANY dataset with the same bytes (sha256), the same Laplacian and repair policy, holding
+    the (k_max, laplacian) spectrum: its id (the oldest), or None. Its spectrum and descriptors are those this
+    mesh's job would compute (the pipeline is deterministic in the bytes and these parameters)."""
+    if mesh.sha256 is None:
+        return None
+    rows = session.execute(
+        select(Mesh.id, Mesh.repair).join(Spectrum, Spectrum.mesh_id == Mesh.id)
+        .where(Mesh.sha256 == mesh.sha256, Mesh.id != mesh.id, Mesh.status == "done", Mesh.laplacian == laplacian,
+               Spectrum.k_max == k_max, Spectrum.laplacian == laplacian)
+        .order_by(Mesh.id))
+    return next((source for source, repair in rows if (repair or None) == (mesh.repair or None)), None)
+
+
+def copy_computation(session: Session, source_id: int, target_id: int, *, k_max: int, laplacian: str) -> set[str]:
+    """Copy the (k_max, laplacian) spectrum and every built-in descriptor of mesh ``source_id`` to ``target_id``
+    (database-side INSERT ... SELECT: no bytes through Python; the copy keeps the solve's solver, seconds and
+    certificate), with the geometry and, where the target has none, the quality and repair log. Rows the target
+    already has for those keys are replaced. Returns the descriptor keys the target holds now."""
+    from sqlalchemy import Integer, literal
+
+    session.execute(delete(Spectrum).where(Spectrum.mesh_id == target_id, Spectrum.k_max == k_max,
+                                           Spectrum.laplacian == laplacian))
+    columns = ["k_max", "laplacian", "n_vertices", "k", "eigenvalues", "eigenvectors", "mass", "solver", "seconds",
+               "n_components", "residual", "orthonormality"]
+    target_column = literal(int(target_id), Integer)  # typed: PostgreSQL cannot infer a bare parameter's type
+    source_spectrum = select(target_column, *(getattr(Spectrum, c) for c in columns)).where(
+        Spectrum.mesh_id == source_id, Spectrum.k_max == k_max, Spectrum.laplacian == laplacian)
+    session.execute(insert(Spectrum).from_select(["mesh_id", *columns], source_spectrum))
+    builtin = Descriptor.kind != "import"
+    keys = select(Descriptor.key).where(Descriptor.mesh_id == source_id, builtin)
+    session.execute(delete(Descriptor).where(Descriptor.mesh_id == target_id, Descriptor.key.in_(keys)))
+    dcols = ["kind", "K", "T", "hks_c", "wks_sigma", "key", "vector"]
+    source_descriptors = select(target_column, *(getattr(Descriptor, c) for c in dcols)).where(
+        Descriptor.mesh_id == source_id, builtin)
+    session.execute(insert(Descriptor).from_select(["mesh_id", *dcols], source_descriptors))
+    source = session.get(Mesh, source_id)
+    target = session.get(Mesh, target_id)
+    target.n_vertices, target.n_faces, target.area = source.n_vertices, source.n_faces, source.area
+    if target.quality is None:
+        target.quality = source.quality
+    if target.repair_log is None:
+        target.repair_log = source.repair_log
+    session.flush()
+    return descriptor_keys(session, target_id)
