@@ -170,6 +170,10 @@ class RobustLaplacianError(MeshError, code="robust_laplacian_failed"):
     """The robust Laplacian library refused the input."""
 
 
+class CoincidentPointsError(MeshError, code="coincident_points"):
+    """A point cloud repeating a point."""
+
+
 class RepairPolicyError(ScaleScopeError, code="repair_invalid", http_status=422):
     """A repair policy with an unknown key or an out-of-range value."""
 

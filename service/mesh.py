@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from service.errors import (
+    CoincidentPointsError,
     DegenerateFacesError,
     DegeneratePointCloudError,
     EmptyFileError,
@@ -54,6 +55,7 @@ from service.geometry import (  # noqa: F401  (triangle_areas, vertex_components
     DEGENERATE_RELATIVE_AREA,
     check_face_indices,
     merge_identical_vertices,
+    position_groups,
     repeated_corners,
     triangle_areas,
     vertex_components,
@@ -203,6 +205,16 @@ def _validate_point_cloud(vertices: np.ndarray, laplacian: str, min_vertices: in
         raise DegeneratePointCloudError(
             f"the {n} points lie on {'one point' if not spread[0] > 0 else 'one line'}: they sample no surface, and "
             "no Laplacian of a surface exists for them; check the file")
+    coincident = _coincident_points(vertices)
+    if coincident:
+        # zero distances between neighbours make the point cloud Laplacian's weights blow up (an ill-posed solve)
+        raise CoincidentPointsError(
+            f"{coincident} of the {n} points repeat another point exactly: {REPAIR_REMEDY}, which welds them")
+
+
+def _coincident_points(vertices: np.ndarray) -> int:
+    first, _ = position_groups(vertices)
+    return int(len(vertices) - first.size)
 
 
 def repair_mesh(vertices: np.ndarray, faces: np.ndarray,

@@ -102,11 +102,13 @@ def test_hostile_point_clouds_are_refused_with_their_own_code(tmp_path):
         with pytest.raises(errors.MeshError) as info:
             compute_mesh(data, "xyz", k_max=50, hks_c="4pi2", grid=[(50, 16)], laplacian="robust")
         assert info.value.code == code
-    # every point given twice: computed as stored; repair welds the copies and gives the cloud's own spectrum
+    # every point given twice: refused as stored (zero distances, an ill-posed Laplacian); repair welds the copies
+    # and gives the cloud's own spectrum
     data = write_mesh(tmp_path / "d.xyz", np.vstack([V, V]), np.empty((0, 3), int)).read_bytes()
-    doubled = compute_mesh(data, "xyz", k_max=20, hks_c="4pi2", grid=[(20, 16)], laplacian="robust")
+    with pytest.raises(errors.CoincidentPointsError, match="--repair"):
+        compute_mesh(data, "xyz", k_max=20, hks_c="4pi2", grid=[(20, 16)], laplacian="robust")
     welded = compute_mesh(data, "xyz", k_max=20, hks_c="4pi2", grid=[(20, 16)], laplacian="robust", repair=True)
     single = compute_spectrum(Mesh(V, np.empty((0, 3), int)), 20, laplacian="robust")
-    assert doubled.quality["coincident_vertices"] == 2 * len(V)
+    assert welded.quality["coincident_vertices"] == 2 * len(V)
     assert welded.repair_log["steps"][0] == {"step": "weld_exact", "changed": len(V)}
     np.testing.assert_allclose(welded.spectrum.eigenvalues, single.eigenvalues, rtol=1e-10)
