@@ -13,7 +13,6 @@ from typing import Any
 import click
 from tqdm import tqdm
 
-from cli.analyses import headline
 from cli.options import CONTEXT_SETTINGS, analysis_options, analysis_request
 from cli.upload import RemoteError, call, client_for, jobs_option, key_option, url_option, write_key_option
 
@@ -87,20 +86,3 @@ def remote_results(analysis_id: str, url: str, key: str | None, out: Path | None
     else:
         out.write_text(text + "\n", encoding="utf-8")
         click.echo(f"wrote {out}")
-
-
-@remote_group.command("analyses")
-@click.option("--dataset", default=None, help="Only this dataset (default: every readable dataset).")
-@url_option
-@key_option
-def remote_analyses(dataset: str | None, url: str, key: str | None) -> None:
-    """Every analysis on the server: id, dataset, status, stage and parameters."""
-    items = call(client_for(url, key).analyses, dataset)
-    if not items:
-        click.echo("no analysis")
-    for item in sorted(items, key=lambda a: a["id"]):
-        params = item.get("parameters") or {}
-        maps, _ = headline(item.get("results"))
-        click.echo(f"{item['id']:>5}  {item['dataset']}  {item.get('status'):<7} "
-                   f"{'+'.join(params.get('descriptors') or ['HKS', 'WKS'])} K={params.get('K')} "
-                   f"T={params.get('T')} seed={params.get('seed')}" + (f"  {maps}" if maps else ""))

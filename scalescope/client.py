@@ -292,15 +292,6 @@ class Client:
     def analysis(self, analysis_id: Any) -> dict[str, Any]:
         return self.request("GET", f"/api/v1/analyses/{analysis_id}").json()
 
-    def analyses(self, dataset: str | None = None) -> list[dict[str, Any]]:
-        """Analyses of one dataset (by name) or of every readable dataset, each with its ``dataset`` name."""
-        found = [self.require_dataset(dataset)] if dataset else self.datasets()
-        out = []
-        for ds in found:
-            for item in self.iter_items(f"/api/v1/datasets/{ds['id']}/analyses"):
-                out.append({**item, "dataset": ds["name"]})
-        return out
-
     def wait(self, analysis_id: Any, *, timeout: float = 3600.0, poll: float = 1.0,
              on_progress: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
         """Poll until the analysis is done or failed; returns its last document (ClientError on timeout)."""

@@ -149,11 +149,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("args", [["remote", "analyses"], ["remote", "report", "1"], ["remote", "results", "1"],
-                                  ["remote", "analyze", "x", "--key", "k"]])
-def test_a_server_that_is_down_is_one_readable_line(args):
+@pytest.mark.parametrize("args", [["remote", "report", "1"], ["remote", "results", "1"],
+                                  ["remote", "analyze", "x", "--key", "k"], ["upload", "{dir}", "--key", "k"]])
+def test_a_server_that_is_down_is_one_readable_line(args, tmp_path):
+    (tmp_path / "a.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
     url = f"http://127.0.0.1:{_free_port()}"
-    result = CliRunner().invoke(cli, [*args, "--url", url])
+    result = CliRunner().invoke(cli, [*(a.replace("{dir}", str(tmp_path)) for a in args), "--url", url])
     assert result.exit_code == 1
     assert f"cannot reach the server at {url} (connection refused" in result.output
     assert "Max retries" not in result.output and "HTTPConnectionPool" not in result.output
@@ -161,5 +162,5 @@ def test_a_server_that_is_down_is_one_readable_line(args):
 
 
 def test_a_url_without_scheme_is_refused():
-    result = CliRunner().invoke(cli, ["remote", "analyses", "--url", "localhost:8000"])
+    result = CliRunner().invoke(cli, ["remote", "results", "1", "--url", "localhost:8000"])
     assert result.exit_code == 2 and "must start with http://" in result.output
