@@ -148,10 +148,52 @@ def analysis_figure(analysis_id: int, name: str):
         analysis = require_analysis(session, analysis_id)
         require_done(analysis, "figures")
         names = repo.figure_names(session, analysis_id)
-        # Stored names may carry the .png suffix or not: accept the URL either way.
-        candidates = [n for n in (name, f"{name}.png") if n in names] if _FIGURE_NAME.match(name) else []
+        # Stored names may carry the .png suffix or not: accept the URL either way (a PDF/SVG twin is a file,
+        # not a PNG: GET .../files/figures/<name>.pdf).
+        ok = _FIGURE_NAME.match(name) and not name.endswith((".pdf", ".svg"))
+        candidates = [n for n in (name, f"{name}.png") if n in names] if ok else []
         png = repo.figure_png(session, analysis_id, candidates[0]) if candidates else None
         if png is None:
             raise Problem(404, f"analysis {analysis_id} has no figure {name!r}; it has {names}",
                           code="figure_not_found")
     return immutable(Response(png, mimetype="image/png"), etag_of("figure", png))
+
+
+@get(blp, "/api/v1/analyses/<id:analysis_id>/files", schemas.ReportFile(many=True), errors=(404, 409),
+     description="every stored file of the report")
+def analysis_files(analysis_id: int):
+    """The report's files: each figure as PNG, PDF and SVG (`figures/…`) and each table as LaTeX (booktabs) and
+    CSV (`tables/…`), with size and media type; fetch one with `GET /api/v1/analyses/<id>/files/<path>`."""
+    from service.report import media_type, stored_name_path
+
+    with db() as session:
+        analysis = require_analysis(session, analysis_id)
+        require_done(analysis, "report files")
+        rows = repo.figure_sizes(session, analysis_id)
+    out = [{"path": stored_name_path(n if "." in n else f"{n}.png"), "size": size} for n, size in rows]
+    return [{**f, "media_type": media_type(f["path"])} for f in sorted(out, key=lambda f: f["path"])]
+
+
+@get(blp, "/api/v1/analyses/<id:analysis_id>/files/<path:path>", errors=(404, 409),
+     description="one report file (figure PNG/PDF/SVG, table TeX/CSV)", content_type="application/octet-stream")
+def analysis_file(analysis_id: int, path: str):
+    """One file of the report by its path from `GET /api/v1/analyses/<id>/files`: `figures/<name>.png|pdf|svg` or
+    `tables/<name>.tex|csv` (any other path is a 404 `report_file_not_found`), with its media type."""
+    from service.report import media_type, path_stored_name
+
+    name = path_stored_name(path)
+    with db() as session:
+        analysis = require_analysis(session, analysis_id)
+        require_done(analysis, "report files")
+        data = repo.figure_png(session, analysis_id, name) if name else None
+        if data is None and name and name.endswith(".png") and "/" not in name:  # stored before the suffix
+            data = repo.figure_png(session, analysis_id, name.removesuffix(".png"))
+    if data is None:
+        raise Problem(404, f"analysis {analysis_id} has no report file {path[:200]!r}; GET /api/v1/analyses/"
+                           f"{analysis_id}/files lists them", code="report_file_not_found")
+    response = immutable(Response(data, mimetype=media_type(path)), etag_of("file", path, data))
+    if path.endswith(".svg"):  # an SVG opened from here is a document of this origin: no script, no fetch
+        response.headers["Content-Security-Policy"] = "default-src 'none'; style-src 'unsafe-inline'"
+    if path.endswith((".tex", ".csv", ".pdf")):
+        response.headers["Content-Disposition"] = f'attachment; filename="{path.rsplit("/", 1)[-1]}"'
+    return response

@@ -74,8 +74,10 @@ def mesh_doc(mesh: Mesh, *, eigenvalues: dict | None = None, descriptors: list[s
 
 
 def analysis_doc(analysis: Analysis, figures: list[str]) -> dict:
-    """``figures`` are stored names; the document lists them without ``.png`` (URL: figures/<name>.png)."""
-    figures = [name[:-4] if name.endswith(".png") else name for name in figures]
+    """``figures`` are stored names; the document lists the PNG figures without ``.png`` (URL:
+    figures/<name>.png); their PDF/SVG twins and the tables are listed by GET /api/v1/analyses/<id>/files."""
+    figures = [name[:-4] if name.endswith(".png") else name for name in figures
+               if "/" not in name and not name.endswith((".pdf", ".svg"))]
     return {
         "id": analysis.id,
         "dataset_id": analysis.dataset_id,

@@ -273,8 +273,10 @@ def analyze_dataset(dispatcher: Dispatcher, dataset: str, *, K: int | None = Non
 
 def export_analysis(analysis_id: int, out_dir: str | Path, *, settings: Settings | None = None,
                     extra_timings: dict | None = None) -> Path:
-    """Write ``results.json``, ``report.md``, ``figures/*.png`` and ``report.html`` (the same report with the
-    figures embedded, one file that opens offline) of a finished analysis from the database."""
+    """Write ``results.json``, ``report.md``, ``figures/*.png|pdf|svg``, ``tables/*.tex|csv`` and ``report.html``
+    (the same report with the figures embedded, one file that opens offline) of a finished analysis from the
+    database."""
+    from service.report import stored_name_path
     from service.report.html import write_html_report
 
     settings = settings or get_settings()
@@ -295,7 +297,9 @@ def export_analysis(analysis_id: int, out_dir: str | Path, *, settings: Settings
                    repo.figure_names(session, analysis_id)}
     (out / "results.json").write_text(json.dumps(results, indent=2, sort_keys=False, default=float) + "\n")
     (out / "report.md").write_text(report, encoding="utf-8")
-    for name, png in figures.items():
-        (out / "figures" / name).write_bytes(png)
+    for name, data in figures.items():  # figures/<name>.png|pdf|svg and tables/<name>.tex|csv
+        target = out / stored_name_path(name)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(data)
     write_html_report(out / "report.md")
     return out / "results.json"

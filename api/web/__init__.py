@@ -271,3 +271,6 @@ def _template_globals() -> dict:
     # a page fetched with a key (keyed reads, or a private dataset's page loaded by the "key needed" shell) loads
     # its images with the key too
     return {"config_read_requires_key": settings().read_requires_key or bool(request.headers.get("Authorization"))}
+
+
+from api.web import runs as _runs  # noqa: E402,F401  (the /analyses and /analyses/compare pages, on this blueprint)

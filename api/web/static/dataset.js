@@ -69,6 +69,8 @@ document.getElementById("upload-apply-label").addEventListener("click", () => {
   for (const input of listBody.querySelectorAll(".label-input")) input.value = value;
 });
 
+const UPLOADS_IN_FLIGHT = 4;
+
 function uploadOne(file, label, row) {
   // XMLHttpRequest: fetch() has no upload progress events.
   return new Promise((resolve) => {
@@ -107,14 +109,26 @@ document.getElementById("upload-form").addEventListener("submit", async (event) 
   const files = chosen.map((c) => c.file);
   if (!files.length) { say("upload-message", "choose one or more mesh files first", "error"); return; }
   if (!apiKey()) { say("upload-message", "enter your API key (top right) first", "error"); return; }
-  say("upload-message", `uploading ${files.length} file(s)…`);
-  let ok = 0;
+  // UPLOADS_IN_FLIGHT requests at a time (the form's data-in-flight, default 4); a file already queued by an
+  // earlier submit is skipped, so submitting again after an error resumes with the files that failed.
+  const inFlight = Math.max(1, Number(event.target.dataset.inFlight) || UPLOADS_IN_FLIGHT);
   const rows = fileRows();
-  for (let i = 0; i < files.length; i++) {
-    const label = rows[i].querySelector(".label-input").value.trim();
-    if (await uploadOne(files[i], label, rows[i])) ok++;
+  const todo = files.map((file, i) => i).filter((i) => !rows[i].dataset.meshId);
+  const done = files.length - todo.length;
+  say("upload-message", `uploading ${todo.length} file(s), ${inFlight} at a time…`);
+  let ok = 0;
+  let next = 0;
+  async function lane() {
+    while (next < todo.length) {
+      const i = todo[next++];
+      const label = rows[i].querySelector(".label-input").value.trim();
+      if (await uploadOne(files[i], label, rows[i])) ok++;
+    }
   }
-  say("upload-message", `${ok} of ${files.length} uploaded`, ok === files.length ? "ok" : "error");
+  await Promise.all(Array.from({ length: Math.min(inFlight, todo.length) }, lane));
+  const total = ok + done;
+  say("upload-message", `${total} of ${files.length} uploaded` + (total < files.length ? " (submit again to retry the rest)" : ""),
+      total === files.length ? "ok" : "error");
   refresh();
 });
 
