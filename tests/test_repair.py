@@ -124,7 +124,8 @@ def _assert_computed_or_refused(data, fmt, mode, **extra):
     from service.pipeline import compute_mesh
 
     try:
-        result = compute_mesh(data, fmt, k_max=extra.pop("k_max", 50), hks_c="4pi2", grid=[(50, 16)], **MODES[mode])
+        k_max = extra.pop("k_max", 50)
+        result = compute_mesh(data, fmt, k_max=k_max, hks_c="4pi2", grid=[(k_max, 16)], **MODES[mode])
     except errors.MeshError as exc:
         assert any(remedy in exc.detail for remedy in REMEDIES), (exc.code, exc.detail)
         return exc.code
@@ -179,3 +180,23 @@ def test_seeded_defects_over_many_shrec_meshes_never_fail_internally(tmp_path):
         data = write_mesh(tmp_path / f"m.{DEFECT_FORMATS[kind]}", V2, F2).read_bytes()
         for mode in ("default", "repair+robust"):
             _assert_computed_or_refused(data, DEFECT_FORMATS[kind], mode)
+
+
+def test_stacked_defects_on_small_meshes_never_fail_internally(tmp_path):
+    """A careless user's file: one to three defects on top of each other (a seeded fuzz), in every mode."""
+    from bench.meshgen import grid
+
+    rng = np.random.default_rng(7)
+    bases = [icosphere(2), torus(16, 8), grid(12, 12)]
+    single = [k for k in DEFECT_KINDS if k != "point_cloud"]
+    outcomes = set()
+    for it in range(24):
+        V, F = bases[it % 3]
+        kinds = list(rng.choice(single, size=int(rng.integers(1, 4)))) + (["point_cloud"] if it % 8 == 7 else [])
+        for kind in kinds:
+            V, F = apply_defect(V, F, kind, rng)
+        fmt = "xyz" if not len(F) else ("off", "ply", "obj")[it % 3]
+        data = write_mesh(tmp_path / f"m.{fmt}", V, F).read_bytes()
+        for mode in MODES:
+            outcomes.add(_assert_computed_or_refused(data, fmt, mode, k_max=20))
+    assert "computed" in outcomes and len(outcomes) > 2  # both paths were exercised
