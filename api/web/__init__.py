@@ -166,7 +166,10 @@ def analysis_page(analysis_id: int):
                     return None
                 return url_for("analyses.analysis_figure", analysis_id=analysis_id, name=name.removesuffix(".png"))
 
-            body = report_body_html(analysis.report or "", resolve)
+            def resolve_file(href: str) -> str | None:  # figures/x.pdf, tables/x.tex: the API's file URL
+                return url_for("analyses.analysis_file", analysis_id=analysis_id, path=href)
+
+            body = report_body_html(analysis.report or "", resolve, resolve_file)
         other = None
         if compare_id is not None and analysis.status == "done":
             row = repo.get_analysis(session, compare_id)
@@ -239,8 +242,9 @@ def analysis_report_html(analysis_id: int):
         analysis = repo.get_analysis(session, analysis_id)
         if analysis is None or analysis.status != "done" or not _readable(session, principal, analysis.dataset_id):
             abort(404)
-        figures = {name: repo.figure_png(session, analysis_id, name)
-                   for name in repo.figure_names(session, analysis_id)}
+        figures = {name: repo.figure_png(session, analysis_id, name)  # the PNGs: what report.md shows
+                   for name in repo.figure_names(session, analysis_id) if "/" not in name
+                   and not name.endswith((".pdf", ".svg"))}
         text = standalone_html(analysis.report or "", figures)  # byte for byte the file `analyze --out` writes
     response = Response(text, mimetype="text/html")
     response.headers["Content-Disposition"] = f'attachment; filename="report-{analysis_id}.html"'
