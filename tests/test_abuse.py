@@ -385,3 +385,28 @@ def test_the_view_caches_are_bounded_in_bytes():
     assert cache.get("huge") is None and len(cache) == 3
     cache.put(49, b"y" * 10)  # replacing a key counts its new size only
     assert cache.nbytes == 610
+
+
+# ---------------------------------------------------------------- labels in the report show as text
+def test_labels_in_report_tables_render_as_their_text():
+    """report.md (and the dashboard's HTML of it) show a label like ``[text](https://example.org/x)`` as that
+    text: no link, image, autolink, emphasis or code span from a label, whatever characters it mixes."""
+    import html as html_mod
+    import re
+
+    from service.report.html import report_body_html
+    from service.report.markdown import table_cell
+
+    rng = np.random.default_rng(28)
+    alphabet = list("[]()!<>*_`&|\\#:/.ab ~-=+") + ["https://e.org/x", "](", "![", "&amp;", "dino_ske"]
+    labels = ["[text](https://example.org/x)", "![x](https://example.org/i.png)", "<https://example.org>",
+              "<b>bold</b>", "*a*", "_a_", "`a`", "a|b", "dino_ske"]
+    labels += ["".join(rng.choice(alphabet, size=int(rng.integers(1, 12)))) for _ in range(300)]
+    for label in labels:
+        label = label.strip()  # a cell's surrounding blanks are not part of it
+        if not label:
+            continue
+        body = report_body_html(f"| class |\n|---|\n| {table_cell(label)} |\n", lambda name: None)
+        cell = re.search(r"<td[^>]*>(.*?)</td>", body, re.S).group(1)
+        assert "<a " not in cell and "<img" not in cell and "<em>" not in cell and "<code>" not in cell, (label, cell)
+        assert html_mod.unescape(cell) == label, (label, table_cell(label), cell)

@@ -26,16 +26,18 @@ from service.report.claims import (
     number,
     retrieval_metrics,
 )
+from service.report.escape import inline_text
 from service.report.figures import FigureOutcome, class_order, quartile_confusions
 
 NO_PAPER = "—"  # the paper has no number for this cell
 
 
 def table_cell(value: Any) -> str:
-    """``value`` as the text of one table cell: class names and labels are untrusted, so a ``|`` (which would end
-    the cell) is escaped, a backslash before it too, and a line break (which would end the table) becomes a space."""
-    text = str(value).replace("\\", "\\\\").replace("|", "\\|")
-    return " ".join(text.splitlines()) if text else text
+    """``value`` as the text of one table cell: class names and labels are untrusted, so links, emphasis and the
+    rest of Markdown's inline syntax are escaped (:func:`service.report.escape.inline_text`: a label
+    ``[text](https://example.org/x)`` shows as text), a ``|`` (which would end the cell) too, and a line break
+    (which would end the table) becomes a space."""
+    return inline_text(value).replace("|", "\\|")
 
 
 def table(headers: Sequence[str], rows: Iterable[Sequence[Any]], align: str | None = None, *,
@@ -467,11 +469,11 @@ def table5_robustness(results: Mapping[str, Any]) -> list[str]:
     lines += [*table(("Statistic", "measured", "paper"), extra, name="table5_statistics"), ""]
     hard5 = rob.get("hard5")
     if hard5 and summary_mod.own_descriptors():
-        lines += [f"Hard-5 classes (lowest unweighted {P} mAP): {', '.join(map(str, hard5))}.", ""]
+        lines += [f"Hard-5 classes (lowest unweighted {P} mAP): {', '.join(map(inline_text, hard5))}.", ""]
     elif hard5:
         common = sorted({paper.paper_class_name(c) for c in hard5} & set(paper.PER_CLASS_HARD))
         lines += [
-            f"Hard-5 classes (lowest unweighted WKS mAP): measured {', '.join(map(str, hard5))}; paper "
+            f"Hard-5 classes (lowest unweighted WKS mAP): measured {', '.join(map(inline_text, hard5))}; paper "
             f"{', '.join(paper.PER_CLASS_HARD)}; in common: {', '.join(common) if common else 'none'}.",
             "",
         ]
