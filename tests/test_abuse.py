@@ -410,3 +410,37 @@ def test_labels_in_report_tables_render_as_their_text():
         cell = re.search(r"<td[^>]*>(.*?)</td>", body, re.S).group(1)
         assert "<a " not in cell and "<img" not in cell and "<em>" not in cell and "<code>" not in cell, (label, cell)
         assert html_mod.unescape(cell) == label, (label, table_cell(label), cell)
+
+
+# ---------------------------------------------------------------- the dashboard's labels.csv parser
+def test_the_dashboard_reads_labels_csv_as_python_does(tmp_path):
+    """api/web/static/dataset.js's CSV reader (run by Node) against Python's csv module on seeded CSVs with
+    quoted commas, doubled quotes, line breaks inside quotes and CRLF rows."""
+    import csv
+    import re
+    import shutil
+
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node is not installed")
+    source = (REPO / "api" / "web" / "static" / "dataset.js").read_text()
+    function = re.search(r"^function csvRows\(text\) \{.*?^\}\n", source, re.S | re.M).group(0)
+    rng = np.random.default_rng(28)
+    pieces = ["a", "b", "x y", ",", '"', "\n", "é", "1.off", "sub/dir", "  "]
+    tables = [[["file", "class"], ["a.off", "a,b"], ["q.off", 'say "hi"']]]
+    for _ in range(60):
+        tables.append([["file", "class"]] + [["".join(rng.choice(pieces, size=int(rng.integers(1, 5))))
+                                              for _ in range(2)] for _ in range(int(rng.integers(1, 6)))])
+    texts = []
+    for i, table in enumerate(tables):
+        buffer = io.StringIO()
+        csv.writer(buffer, lineterminator="\r\n" if i % 2 else "\n").writerows(table)
+        texts.append(buffer.getvalue())
+    script = tmp_path / "csv.js"
+    script.write_text(function + "\nconst texts = JSON.parse(require('fs').readFileSync(0, 'utf8'));\n"
+                      "process.stdout.write(JSON.stringify(texts.map(csvRows)));\n")
+    out = subprocess.run([node, str(script)], input=json.dumps(texts), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    for text, rows in zip(texts, json.loads(out.stdout), strict=True):
+        expected = [r for r in csv.reader(io.StringIO(text, newline="")) if any(c.strip() for c in r)]
+        assert rows == expected, (text, rows, expected)

@@ -34,16 +34,37 @@ filesInput.addEventListener("change", () => {
   showChosen();
 });
 
+// CSV rows as Python's csv module reads them (RFC 4180): a quoted field may hold commas, line breaks and "" for
+// a quote, so "a,b" stays one field.
+function csvRows(text) {
+  const rows = [];
+  let row = [], field = "", quoted = false;
+  for (let i = 0; i < text.length; i++) {
+    const c = text[i];
+    if (quoted) {
+      if (c === '"' && text[i + 1] === '"') { field += '"'; i++; }
+      else if (c === '"') quoted = false;
+      else field += c;
+    } else if (c === '"') quoted = true;
+    else if (c === ",") { row.push(field); field = ""; }
+    else if (c === "\n" || c === "\r") {
+      if (c === "\r" && text[i + 1] === "\n") i++;
+      row.push(field); rows.push(row); row = []; field = "";
+    } else field += c;
+  }
+  if (field || row.length) { row.push(field); rows.push(row); }
+  return rows.filter((r) => r.some((cell) => cell.trim()));
+}
+
 // labels.csv of a folder: "file,class" rows, paths relative to the folder (as `scalescope upload` reads them).
 function parseLabels(text) {
   const labels = new Map();
-  const lines = text.split(/\r?\n/).filter((line) => line.trim());
-  const header = (lines.shift() || "").split(",").map((h) => h.trim().toLowerCase());
+  const rows = csvRows(text);
+  const header = (rows.shift() || []).map((h) => h.trim().toLowerCase());
   const fileAt = header.indexOf("file");
   const classAt = header.indexOf("class");
   if (fileAt < 0 || classAt < 0) return labels;
-  for (const line of lines) {
-    const cells = line.split(",");
+  for (const cells of rows) {
     if (cells.length > Math.max(fileAt, classAt)) labels.set(cells[fileAt].trim().replace(/^\.\//, ""), cells[classAt].trim());
   }
   return labels;
