@@ -501,3 +501,44 @@ def test_a_mesh_delivered_twice_at_once_is_computed_once(celery_env, start_worke
 def _status(settings: Settings, mesh_id: int) -> str:
     with session_scope(settings) as session:
         return repo.mesh_statuses(session, [mesh_id])[mesh_id]
+
+
+# ------------------------------------------------------------------------------------------------ kombu's window
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_message_lost_between_kombus_pop_and_its_unacked_record_is_sent_again(tmp_path):
+    """The root cause of the block-redelivery hang, made deterministic: a worker is SIGKILLed after kombu popped a mesh
+    message and before it recorded it as unacknowledged (tests/slow_ack_worker.py holds that window open). The
+    message is then in no queue and not in ``unacked``: no visibility timeout can bring it back, and before the
+    reconciler the mesh stayed ``queued`` until someone ran ``scalescope compute``. A worker started afterwards
+    finds the queued mesh missing from the broker one lease after it was sent, and sends it again."""
+    from tests.helpers import private_servers
+
+    with private_servers(tmp_path, "window", KILL_TIME_LIMIT, SCALESCOPE_LOG_LEVEL="INFO",
+                         SCALESCOPE_LEASE_SECONDS="5") as servers:
+        stack = _Stack(servers, servers.redis)
+        slow = faultkit.Service(
+            [sys.executable, "-m", "celery", "-A", "tests.slow_ack_worker", "worker", "--pool", "prefork", "-c", "1",
+             "-Q", faultkit.all_queues(stack.queue), "--loglevel", "INFO", "--without-gossip", "--without-mingle",
+             "--without-heartbeat", "-n", f"slow{time.time_ns()}@%h"],
+            stack.logs / "slow.log", {**stack.env, "SCALESCOPE_TEST_APPEND_DELAY": "60",
+                                      "SCALESCOPE_RECONCILE_SECONDS": "0"})
+        stack.workers.append(slow)
+        try:
+            slow.wait_for_log(" ready.", timeout=90)
+            _, (mesh_id,) = stack.add(_small_files(1, seed=3), "window")
+            stack.send_meshes([mesh_id])
+            slow.wait_for_log("popped, not yet recorded", timeout=60)
+            slow.kill()
+            assert broker_messages(stack.settings) == {"mesh": set(), "analysis": set()}  # in no queue, not unacked
+            assert _status(stack.settings, mesh_id) == "queued"
+            stack.worker("healthy")
+            took = stack.wait([mesh_id], [], 120, "the lost mesh")
+            print(f"\nthe lost message was sent again and computed {took:.1f} s after the new worker was ready")
+            stack.mesh_result(mesh_id)
+            assert f"mesh {mesh_id}: queued, its message is in no broker queue" in stack.workers[-1].log(100_000)
+        finally:
+            for w in stack.workers:
+                w.stop()
