@@ -57,6 +57,14 @@ def _set(settings: Settings, model, row_id: int, **values) -> None:
         session.execute(update(model).where(model.id == row_id).values(**values))
 
 
+def _retire(settings: Settings, mesh_ids=(), analysis_ids=()) -> None:
+    """Leave nothing behind for the reconcilers of later tests' workers in this database to send again."""
+    for model, ids in ((Mesh, mesh_ids), (Analysis, analysis_ids)):
+        with session_scope(settings) as session:
+            session.execute(update(model).where(model.id.in_(list(ids)))
+                            .values(status="failed", worker=None, lease_expires_at=None, enqueued_at=None))
+
+
 # ------------------------------------------------------------------------------------------------ holders
 
 
@@ -139,6 +147,7 @@ def test_a_lease_is_renewed_while_the_job_runs(pg_settings):
     time.sleep(3.5)  # renewals stopped with the job: the lease runs out
     with session_scope(settings) as session:
         assert leases.claim(session, "mesh", mesh_id, FOREIGN, settings)
+    _retire(settings, [mesh_id])
 
 
 def test_sending_work_records_when_it_was_sent(pg_settings):
@@ -239,6 +248,7 @@ def test_the_reconciler_resends_abandoned_and_lost_work_only(pg_settings, privat
     again = reconcile_once(settings, app=producer)
     assert {i for i, _ in again.resent["mesh"]} & mine == set()
     assert {i for i, _ in again.resent["analysis"]} & mine_a == set()
+    _retire(settings, ids, [stuck, finished])
 
 
 def test_the_broker_scan_sees_queued_and_unacknowledged_messages(private_redis):
@@ -277,6 +287,35 @@ def test_scalescope_recover_prints_what_it_sent(pg_settings, private_redis):
     assert f"sent again: mesh {mesh_id}: lease of {FOREIGN} expired" in out and "job(s) sent again" in out
     assert mesh_id in _queue_ids(private_redis, queue)["mesh"]
     assert f"mesh {mesh_id}:" not in recover()  # sent once: now queued with its message in the broker
+    _retire(pg_settings, [mesh_id])
+
+
+def test_scalescope_recover_without_a_broker_sends_nothing(pg_settings):
+    _, (mesh_id,) = _meshes(pg_settings, 1)
+    _set(pg_settings, Mesh, mesh_id, status="computing")  # what an interrupted local run leaves
+    env = {**faultkit.os.environ, "DATABASE_URL": pg_settings.database_url, "PYTHONPATH": str(REPO)}
+    env.pop("CELERY_BROKER_URL", None)
+    done = subprocess.run([sys.executable, "-c", "from cli import main; main()", "recover"], env=env,
+                          capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "nothing to send again" in done.stdout and str(mesh_id) in done.stdout
+    assert _status(pg_settings, mesh_id) == "computing"  # untouched
+    _retire(pg_settings, [mesh_id])
+
+
+def test_one_reconciler_looks_at_a_time(pg_settings):
+    """While another look holds the advisory lock, a look skips its round (and changes nothing)."""
+    settings = Settings(database_url=pg_settings.database_url, broker_url="redis://127.0.0.1:1/0")
+    _, (mesh_id,) = _meshes(settings, 1)
+    _set(settings, Mesh, mesh_id, status="computing", worker=FOREIGN,
+         lease_expires_at=utcnow() - timedelta(seconds=3))
+    with session_scope(settings) as holder:
+        assert sql.try_reconcile_lock(holder)
+        report = reconcile_once(settings, dry_run=True)
+        assert report.skipped and report.total == 0
+    report = reconcile_once(settings, dry_run=True)  # the lock went with the other look's transaction
+    assert not report.skipped and mesh_id in {i for i, _ in report.resent["mesh"]}
+    _retire(settings, [mesh_id])
 
 
 # ------------------------------------------------------------------------------------------------ whole worker killed
