@@ -207,7 +207,7 @@ def compute_dataset(dispatcher: Dispatcher, dataset: str | None = None, *, K: in
     ``repair`` (:func:`repair_document`; ``...`` = as stored per mesh) and ``laplacian`` (None = as stored):
     meshes stored with other options are set to these and computed again (a changed repair policy replaces
     their spectra; the other Laplacian's descriptors stay beside the new ones)."""
-    from service.pipeline import descriptor_grid, descriptor_keys
+    from service.pipeline import descriptor_grid, descriptor_keys, required_k_max
     from service.storage.models import utcnow
 
     settings = settings or get_settings()
@@ -234,7 +234,13 @@ def compute_dataset(dispatcher: Dispatcher, dataset: str | None = None, *, K: in
                       for i in repo.meshes_to_compute(session, ds.id, laplacian_keys(keys, lap), statuses=statuses,
                                                       stale_computing_before=stale, laplacian=lap)})
         dataset_ids = [ds.id for ds in datasets]
-    result = dispatcher.submit_meshes(ids, progress=progress, timeout=timeout, hks_c=hks_c, K=K, T=T)
+        # the same bytes already computed with these parameters in any dataset: copied, not solved again
+        reused = repo.reuse_computations(
+            session, ids, k_max=required_k_max(descriptor_grid(K or settings.k, T or settings.t), settings),
+            keys_by_laplacian={lap: set(laplacian_keys(keys, lap)) for lap in LAPLACIANS})
+    todo = sorted(set(ids) - set(reused))
+    result = {**{i: "done" for i in reused},
+              **dispatcher.submit_meshes(todo, progress=progress, timeout=timeout, hks_c=hks_c, K=K, T=T)}
     with session_scope(settings) as session:
         failures = repo.failures_by_code(session, dataset_ids)
     return ComputeSummary(len(ids), result, time.perf_counter() - started, dispatcher.kind, failures)
