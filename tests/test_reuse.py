@@ -20,10 +20,11 @@ SENTINEL = "sentinel-not-a-solver"
 
 @pytest.fixture()
 def folder(tmp_path):
-    """Three labelled 642-vertex meshes (more than K_max + 1 vertices) and labels.csv."""
+    """Three labelled 642-vertex meshes (more than K_max + 1 vertices) and labels.csv, with bytes no earlier run
+    stored (the test database persists, and a copy may come from any dataset): the seed is new each run."""
     import trimesh
 
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(uuid.uuid4().int % 2**63)
     sphere = trimesh.creation.icosphere(subdivisions=3)
     (tmp_path / "meshes").mkdir()
     rows = []
@@ -101,3 +102,19 @@ def test_other_parameters_are_solved_again(pg_settings, folder):
     ingest_dataset(folder, dataset=robust, settings=pg_settings, laplacian="robust")
     assert compute_dataset(work, robust, settings=pg_settings, progress=False).failed == 0
     assert all(m["spectrum"].solver != SENTINEL for m in _meshes(pg_settings, robust))
+
+
+def test_the_mesh_job_copies_too(pg_settings, folder):
+    """The Celery path: the mesh job's claim (workers/tasks.py) copies instead of handing out a solve."""
+    from service.usecases import compute_dataset, ingest_dataset
+    from workers.dispatch import dispatcher
+    from workers.tasks import claim_meshes
+
+    first, second = f"reuse-j-{uuid.uuid4().hex[:6]}", f"reuse-k-{uuid.uuid4().hex[:6]}"
+    ingest_dataset(folder, dataset=first, settings=pg_settings)
+    compute_dataset(dispatcher(pg_settings), first, settings=pg_settings, progress=False)
+    _mark_sources(pg_settings, _meshes(pg_settings, first))
+    ingest_dataset(folder, dataset=second, settings=pg_settings)
+    ids = [m["id"] for m in _meshes(pg_settings, second)]
+    assert claim_meshes(ids, settings=pg_settings) == [None, None, None]  # nothing left to compute
+    assert all(m["status"] == "done" and m["spectrum"].solver == SENTINEL for m in _meshes(pg_settings, second))
