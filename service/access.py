@@ -22,13 +22,13 @@ functions look the dataset up and raise. ``principal`` None is an anonymous read
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
-from sqlalchemy import ColumnElement, exists, false, or_, select, true
 from sqlalchemy.orm import Session
 
 from service.errors import ForbiddenError, NotFoundError
-from service.storage.models import ROLES, Analysis, ApiKey, Dataset, DatasetGrant, Mesh
+from service.storage import repository as repo
+from service.storage.models import ROLES, Analysis, Dataset, Mesh
 
 
 @dataclass(frozen=True)
@@ -91,30 +91,22 @@ def may_create(principal: Principal | None) -> bool:
 def standing(session: Session, principal: Principal | None, dataset_id: int) -> Standing | None:
     """The dataset's owner, visibility and whether the principal holds a grant on it (one query; None: no such
     dataset)."""
-    key_id = principal.key_id if principal is not None else None
-    granted = (exists().where(DatasetGrant.dataset_id == Dataset.id, DatasetGrant.key_id == key_id)
-               if key_id is not None else false())
-    row = session.execute(select(Dataset.owner_key_id, Dataset.visibility, granted)
-                          .where(Dataset.id == dataset_id)).one_or_none()
-    return None if row is None else Standing(row[0], row[1], bool(row[2]))
+    row = repo.dataset_standing(session, dataset_id, principal.key_id if principal is not None else None)
+    return None if row is None else Standing(*row)
 
 
-def readable_clause(principal: Principal | None) -> ColumnElement[bool]:
-    """A WHERE clause on :class:`Dataset`: the datasets the principal may read (for lists)."""
-    if is_admin(principal):
-        return true()
-    clause = Dataset.visibility == "team"
-    if principal is not None and principal.key_id is not None:
-        granted = exists().where(DatasetGrant.dataset_id == Dataset.id, DatasetGrant.key_id == principal.key_id)
-        clause = or_(clause, Dataset.owner_key_id == principal.key_id, granted)
-    return clause
+def readable_clause(principal: Principal | None) -> Any:
+    """A WHERE clause on :class:`Dataset`: the datasets the principal may read (for lists); the same rule as
+    :func:`may_read`."""
+    return repo.readable_datasets_clause(principal.key_id if principal is not None else None,
+                                         every=is_admin(principal))
 
 
 def readable_ids(session: Session, principal: Principal | None) -> set[int] | None:
     """Ids of the datasets the principal may read; None for an admin (every one)."""
     if is_admin(principal):
         return None
-    return set(session.scalars(select(Dataset.id).where(readable_clause(principal))))
+    return repo.dataset_ids_where(session, readable_clause(principal))
 
 
 def _refusal(session: Session, principal: Principal | None, dataset_id: int, standing_: Standing,
@@ -122,8 +114,7 @@ def _refusal(session: Session, principal: Principal | None, dataset_id: int, sta
     who = f"key {principal.name!r} ({principal.role})" if principal is not None else "an anonymous request"
     if principal is not None and principal.role == "reader":
         return ForbiddenError(f"{who} may only read: {what} needs a writer or admin key")
-    owner = (session.scalar(select(ApiKey.name).where(ApiKey.id == standing_.owner_key_id))
-             if standing_.owner_key_id is not None else None)
+    owner = repo.key_names(session, [standing_.owner_key_id]).get(standing_.owner_key_id)
     belongs = f"key {owner!r}" if owner else "the operator (created through the CLI)"
     return ForbiddenError(f"{who} may not {what} dataset {dataset_id}: it belongs to {belongs}; its owner or an "
                           "admin can share it (PUT /api/v1/datasets/<id>/grants/<key name>, or scalescope dataset "
@@ -148,7 +139,7 @@ def require_dataset_access(session: Session, principal: Principal | None, datase
 def require_dataset(session: Session, principal: Principal | None, dataset_id: int, need: str = "read") -> Dataset:
     """The dataset row after :func:`require_dataset_access`."""
     require_dataset_access(session, principal, dataset_id, need)
-    dataset = session.get(Dataset, dataset_id)
+    dataset = repo.get_dataset_by_id(session, dataset_id)
     if dataset is None:  # deleted between the two statements
         raise NotFoundError(f"dataset {dataset_id} does not exist", kind="dataset")
     return dataset
@@ -160,8 +151,8 @@ def require_create(principal: Principal | None) -> None:
         raise ForbiddenError(f"key {who!r} is a reader: creating a dataset needs a writer or admin key")
 
 
-def _require_row(session: Session, principal: Principal | None, model, row_id: int, kind: str, need: str):
-    row = session.get(model, row_id)
+def _require_row(session: Session, principal: Principal | None, get, row_id: int, kind: str, need: str):
+    row = get(session, row_id)
     missing = NotFoundError(f"{kind} {row_id} does not exist", kind=kind)  # the same words either way
     if row is None:
         raise missing
@@ -171,13 +162,13 @@ def _require_row(session: Session, principal: Principal | None, model, row_id: i
 
 def require_mesh(session: Session, principal: Principal | None, mesh_id: int, need: str = "read") -> Mesh:
     """The mesh, if the principal may ``need`` its dataset (``mesh_not_found`` when it may not read it)."""
-    return _require_row(session, principal, Mesh, mesh_id, "mesh", need)
+    return _require_row(session, principal, repo.get_mesh, mesh_id, "mesh", need)
 
 
 def require_analysis(session: Session, principal: Principal | None, analysis_id: int,
                      need: str = "read") -> Analysis:
     """The analysis, if the principal may ``need`` its dataset (``analysis_not_found`` when it may not read it)."""
-    return _require_row(session, principal, Analysis, analysis_id, "analysis", need)
+    return _require_row(session, principal, repo.get_analysis, analysis_id, "analysis", need)
 
 
 def require_mesh_dataset(session: Session, principal: Principal | None, mesh_id: int, dataset_id: int | None,

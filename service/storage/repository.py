@@ -15,7 +15,7 @@ from datetime import datetime
 from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
-from sqlalchemy import any_, bindparam, delete, false, func, insert, select, text, true, update
+from sqlalchemy import any_, bindparam, delete, exists, false, func, insert, or_, select, text, true, update
 from sqlalchemy.dialects.postgresql import ARRAY, BIGINT
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -204,6 +204,33 @@ def key_names(session: Session, key_ids: Iterable[int | None]) -> dict[int, str]
     if not ids:
         return {}
     return dict(session.execute(select(ApiKey.id, ApiKey.name).where(ApiKey.id.in_(ids))).all())
+
+
+def dataset_standing(session: Session, dataset_id: int, key_id: int | None) -> tuple[int | None, str, bool] | None:
+    """``(owner key id, visibility, whether key_id holds a grant)`` of a dataset in one query (None: no such
+    dataset); what ``service.access`` decides from."""
+    granted = (exists().where(DatasetGrant.dataset_id == Dataset.id, DatasetGrant.key_id == key_id)
+               if key_id is not None else false())
+    row = session.execute(select(Dataset.owner_key_id, Dataset.visibility, granted)
+                          .where(Dataset.id == dataset_id)).one_or_none()
+    return None if row is None else (row[0], row[1], bool(row[2]))
+
+
+def readable_datasets_clause(key_id: int | None, *, every: bool = False) -> Any:
+    """A WHERE clause on :class:`Dataset`: team datasets, and those ``key_id`` owns or holds a grant on (``every``:
+    all of them, an admin's view)."""
+    if every:
+        return true()
+    clause = Dataset.visibility == "team"
+    if key_id is not None:
+        granted = exists().where(DatasetGrant.dataset_id == Dataset.id, DatasetGrant.key_id == key_id)
+        clause = or_(clause, Dataset.owner_key_id == key_id, granted)
+    return clause
+
+
+def dataset_ids_where(session: Session, where: Any) -> set[int]:
+    """Ids of the datasets matching a clause on :class:`Dataset`."""
+    return set(session.scalars(select(Dataset.id).where(where)))
 
 
 def dataset_status_counts(session: Session, dataset_id: int) -> dict[str, int]:
