@@ -510,13 +510,20 @@ def render_figures(results: Mapping[str, Any], fig_dir: Path, *, mesh_provider: 
             pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("fork"))
             futures = {n: pool.submit(_draw_forked, n) for n in (4, 3, 5, 2)}  # the slowest first
         except (OSError, ValueError, AssertionError, RuntimeError):
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)
             pool = None
     try:
         fig6 = _fig6_inputs(results, mesh_provider)
         if pool is None:
             return [_draw(n, results, fig_dir, fig6 if n == 6 else None) for n in FILES]
-        futures[6] = pool.submit(_draw_forked, 6, fig6)
-        return [futures[n].result() for n in FILES]
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            futures[6] = pool.submit(_draw_forked, 6, fig6)
+            return [futures[n].result() for n in FILES]
+        except BrokenProcessPool:  # a child died (killed, out of memory): draw them here rather than fail
+            return [_draw(n, results, fig_dir, fig6 if n == 6 else None) for n in FILES]
     finally:
         if pool is not None:
             pool.shutdown()
