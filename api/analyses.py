@@ -65,7 +65,8 @@ def start_analysis(body, dataset_id: int):
         raise Problem(422, f"primary {primary!r} is not among the descriptors {names}", code="invalid_parameters")
     parameters = analysis_parameters(K=K, T=T, hks_c=body["hks_c"], seed=body["seed"], n_random=body["n_random"],
                                      n_boot=body["n_boot"], use_finished=body["use_finished"], descriptors=names,
-                                     primary=primary, exact_budget=body.get("exact_budget"))
+                                     primary=primary, exact_budget=body.get("exact_budget"),
+                                     laplacian=body.get("laplacian", "cotan"))
     with db() as session:
         dataset = require_dataset(session, dataset_id, "write")
         _require_descriptors(session, dataset_id, names or [])

@@ -41,6 +41,7 @@ def create_dataset(body):
     with db() as session:
         # 409 duplicate_dataset, also for a concurrent one
         dataset = repo.create_dataset(session, body["name"], owner_key_id=caller.key_id)
+        repo.set_dataset_defaults(session, dataset, repair=body.get("repair", ...), laplacian=body.get("laplacian"))
         session.flush()
         doc = _doc(session, dataset)
     return doc, 201, {"Location": f"/api/v1/datasets/{doc['id']}"}
@@ -150,3 +151,29 @@ def ungrant(dataset_id: int, key_name: str):
             raise Problem(404, f"dataset {dataset_id} is not shared with {key_name!r}", code="grant_not_found")
     return ""
 
+
+# ---------------------------------------------------------------- mesh quality and the defaults of new uploads
+
+
+@blp.route("/api/v1/datasets/<id:dataset_id>/defaults", methods=["PATCH"])
+@key_required
+@blp.doc(security=BEARER)
+@blp.arguments(schemas.DatasetUpdate)
+@blp.response(200, schemas.Dataset)
+@error_responses(blp, 400, 401, 403, 404)
+def update_defaults(body, dataset_id: int):
+    """Change the `repair` policy and/or `laplacian` that new uploads without those fields take (meshes stored
+    already keep theirs: `scalescope compute --repair/--laplacian` recomputes them). Its writers."""
+    with db() as session:
+        dataset = require_dataset(session, dataset_id, "write")
+        repo.set_dataset_defaults(session, dataset, repair=body.get("repair", ...), laplacian=body.get("laplacian"))
+        return _doc(session, dataset)
+
+
+@get(blp, "/api/v1/datasets/<id:dataset_id>/quality", schemas.DatasetQuality, errors=(404,))
+def dataset_quality(dataset_id: int):
+    """The dataset's mesh defects at a glance: meshes per defect flag, how many carry any, how many were
+    repaired (and asked to be), per Laplacian, and the refused (failed) ones per error code."""
+    with db() as session:
+        require_dataset(session, dataset_id)
+        return repo.quality_summary(session, dataset_id)

@@ -19,9 +19,11 @@ from api.serialize import mesh_doc
 from api.state import current_caller, current_principal, db, key_required, rate_limit_uploads, settings
 from service import access
 from service.errors import MeshError
-from service.mesh import SUPPORTED_FORMATS, load_mesh
+from service.mesh import SUPPORTED_FORMATS, prepare_mesh, read_mesh_file
 from service.pipeline import descriptor_grid, required_k_max
+from service.quality import measure_quality
 from service.storage import repository as repo
+from service.usecases import repair_policy
 
 blp = Blueprint("meshes", __name__, description="Upload meshes, follow their computation, nearest shapes")
 log = logging.getLogger("api.meshes")
@@ -61,7 +63,16 @@ def upload_k_max() -> int:
 
 
 def read_and_validate(upload, *, max_vertices: int, min_vertices: int) -> tuple[str, str, bytes, object]:
-    """``(name, format, bytes, Mesh)`` of one uploaded part, or the problem that rejects it (nothing stored)."""
+    """``(name, format, bytes, Mesh)`` of one uploaded part on the paper's path (no repair, cotan), or the problem
+    that rejects it (see :func:`read_upload`)."""
+    return read_upload(upload, max_vertices=max_vertices, min_vertices=min_vertices)[:4]
+
+
+def read_upload(upload, *, max_vertices: int, min_vertices: int, repair: dict | None = None,
+                laplacian: str = "cotan") -> tuple[str, str, bytes, object, dict]:
+    """``(name, format, bytes, Mesh, quality)`` of one uploaded part, or the problem that rejects it (nothing
+    stored). The file is validated as its mesh job will load it: repaired first with ``repair`` (a stored policy
+    document; None: the paper's path) and checked for ``laplacian``; ``quality`` is of the file as uploaded."""
     cfg = settings()
     name = safe_name(upload.filename)
     fmt = _format_of(name)
@@ -70,11 +81,13 @@ def read_and_validate(upload, *, max_vertices: int, min_vertices: int) -> tuple[
         raise Problem(413, f"{name}: larger than the upload limit of {cfg.max_upload_bytes} bytes",
                       code="file_too_large")
     try:
-        mesh = load_mesh(data, fmt=fmt, name=name, max_bytes=cfg.max_upload_bytes, max_vertices=max_vertices,
-                         min_vertices=min_vertices)
+        vertices, faces, label = read_mesh_file(data, fmt=fmt, name=name, max_bytes=cfg.max_upload_bytes)
+        quality = measure_quality(vertices, faces)
+        mesh, _ = prepare_mesh(vertices, faces, name=label, repair=repair_policy(repair), laplacian=laplacian,
+                               max_vertices=max_vertices, min_vertices=min_vertices)
     except MeshError as exc:
         raise Problem(exc.http_status, f"{name}: {exc.detail}", code=exc.code) from exc
-    return name, fmt, data, mesh
+    return name, fmt, data, mesh, quality
 
 
 @blp.route("/api/v1/datasets/<id:dataset_id>/meshes", methods=["POST"])
@@ -85,7 +98,8 @@ def read_and_validate(upload, *, max_vertices: int, min_vertices: int) -> tuple[
               description="stored and queued: follow Location until status is done or failed")
 @error_responses(blp, 401, 403, 404, 409, 413, 415, 422, 429)
 def upload_meshes(form, dataset_id: int):
-    """Upload one or more mesh files (multipart `file`, repeated for several) with an optional class `label`.
+    """Upload one or more mesh files (multipart `file`, repeated for several) with an optional class `label`,
+    `repair` policy and `laplacian` (both default to the dataset's; the stored file is never changed).
 
     Every file is parsed and validated (the core's mesh checks, the vertex limits, duplicates by sha256) before
     anything is stored: one bad file rejects the whole request and nothing is kept. Accepted meshes are queued
@@ -95,12 +109,16 @@ def upload_meshes(form, dataset_id: int):
     files = form["file"]
     with db() as session:
         dataset = require_dataset(session, dataset_id, "write")
+        defaults = (dataset.repair, dataset.laplacian or "cotan")
     rate_limit_uploads(len(files))
     min_vertices = upload_k_max() + 1  # K positive eigenpairs plus the constant mode
-    parsed = [read_and_validate(f, max_vertices=cfg.max_vertices, min_vertices=min_vertices) for f in files]
+    repair = form["repair"] if "repair" in form else defaults[0]  # absent: the dataset's defaults
+    laplacian = form.get("laplacian") or defaults[1]
+    parsed = [read_upload(f, max_vertices=cfg.max_vertices, min_vertices=min_vertices, repair=repair,
+                          laplacian=laplacian) for f in files]
 
     seen: dict[str, str] = {}
-    for name, _, data, _ in parsed:
+    for name, _, data, _, _ in parsed:
         digest = hashlib.sha256(data).hexdigest()
         if digest in seen:
             raise Problem(409, f"{name} has the same content as {seen[digest]} in this request",
@@ -110,11 +128,12 @@ def upload_meshes(form, dataset_id: int):
     with db() as session:
         dataset = require_dataset(session, dataset_id, "write")
         stored = []
-        for name, fmt, data, mesh in parsed:
+        for name, fmt, data, mesh, quality in parsed:
             try:
                 stored.append(repo.add_mesh(session, dataset, data, name=name, fmt=fmt, label=form.get("label"),
                                             n_vertices=mesh.n_vertices, n_faces=mesh.n_faces,
-                                            area=float(mesh.area)))
+                                            area=float(mesh.area), quality=quality, repair=repair,
+                                            laplacian=laplacian))
             except repo.DuplicateMeshError as exc:
                 raise Problem(409, exc.detail, code="duplicate_mesh", existing_id=exc.existing_id) from exc
         session.flush()
@@ -134,7 +153,7 @@ def list_meshes(args, dataset_id: int):
     Keyset pages (`after`, `limit`) are the scalable way through a large dataset; page-number pages (`page`,
     `per_page`) count the matches. Both answer with RFC 8288 `Link` headers to the next pages.
     """
-    filters = {k: args.get(k) for k in ("status", "label", "name", "sha256")}
+    filters = {k: args.get(k) for k in ("status", "label", "name", "sha256", "flag")}
     with db() as session:
         require_dataset(session, dataset_id)
         keyset = "after" in args or "limit" in args

@@ -55,8 +55,80 @@ class Problem(ma.Schema):
 
 
 # ---------------------------------------------------------------- datasets
+LAPLACIANS = ("cotan", "robust")
+_REPAIR_HELP = ("the repair policy: true (the default policy), false / null (the paper's path, no processing) or a "
+                "policy object {weld_tolerance (fraction of the bounding-box diagonal, default 1e-6), "
+                "min_component_share (drop components below this area share, default 0.01; 0 keeps all), "
+                "split_non_manifold (default true)}")
+_LAPLACIAN_HELP = ("cotan (the paper's cotangent Laplacian) or robust (Sharp & Crane 2020: non-manifold meshes and "
+                   "point clouds)")
+
+
+class RepairField(fields.Raw):
+    """true / false / null / a policy object (JSON), or in a multipart form the text "true", "false" or a JSON
+    object; deserialised to the stored policy document (None = no repair)."""
+
+    def _deserialize(self, value, attr, data, **kwargs):
+        import json
+
+        from service.errors import ScaleScopeError
+        from service.usecases import repair_document
+
+        if isinstance(value, str):
+            text = value.strip()
+            if text.lower() in ("true", "false", "null", ""):
+                value = {"true": True}.get(text.lower(), None)
+            else:
+                try:
+                    value = json.loads(text)
+                except ValueError as exc:
+                    raise ma.ValidationError('must be "true", "false" or a JSON policy object') from exc
+        if value is not None and not isinstance(value, (bool, dict)):
+            raise ma.ValidationError("must be true, false, null or a policy object")
+        try:
+            return repair_document(value)
+        except ScaleScopeError as exc:
+            raise ma.ValidationError(exc.detail) from exc
+
+
+class RepairPolicy(ma.Schema):
+    weld_tolerance = fields.Float(required=True, metadata={
+        "description": "weld vertices closer than this fraction of the bounding-box diagonal (after exact welding)"})
+    min_component_share = fields.Float(required=True, metadata={
+        "description": "drop connected components below this share of the total area (0: keep all)"})
+    split_non_manifold = fields.Boolean(required=True, metadata={"description": "split non-manifold edges and "
+                                                                                "vertices"})
+
+    class Meta:
+        unknown = ma.INCLUDE
+
+
 class DatasetCreate(ma.Schema):
     name = fields.String(required=True, validate=[validate.Length(1, 200), _printable])
+    repair = RepairField(allow_none=True, metadata={"description": "default for new uploads: " + _REPAIR_HELP})
+    laplacian = fields.String(validate=validate.OneOf(LAPLACIANS),
+                              metadata={"description": "default for new uploads: " + _LAPLACIAN_HELP})
+
+
+class DatasetUpdate(ma.Schema):
+    repair = RepairField(allow_none=True, metadata={"description": "default for new uploads: " + _REPAIR_HELP})
+    laplacian = fields.String(validate=validate.OneOf(LAPLACIANS),
+                              metadata={"description": "default for new uploads: " + _LAPLACIAN_HELP})
+
+
+class DatasetQuality(ma.Schema):
+    n_meshes = fields.Integer(required=True, metadata={"description": "meshes with a file"})
+    n_measured = fields.Integer(required=True, metadata={"description": "meshes whose file could be measured"})
+    n_flagged = fields.Integer(required=True, metadata={"description": "meshes with at least one defect flag"})
+    counts = fields.Dict(keys=fields.String(), values=fields.Integer(), required=True,
+                         metadata={"description": "meshes per defect flag (service.quality.QUALITY_FLAGS)"})
+    repair_requested = fields.Integer(required=True, metadata={"description": "meshes computed with a repair "
+                                                                              "policy"})
+    repaired = fields.Integer(required=True, metadata={"description": "meshes whose repair changed something"})
+    laplacian = fields.Dict(keys=fields.String(), values=fields.Integer(), required=True,
+                            metadata={"description": "meshes per Laplacian (cotan, robust)"})
+    failed = fields.Dict(keys=fields.String(), values=fields.Integer(), required=True,
+                         metadata={"description": "failed (refused) meshes per error code"})
 
 
 class StatusCounts(ma.Schema):
@@ -72,6 +144,10 @@ class Dataset(ma.Schema):
     name = fields.String(required=True)
     created_at = fields.DateTime(required=True)
     counts = fields.Nested(StatusCounts, required=True, metadata={"description": "meshes by status"})
+    repair = fields.Nested(RepairPolicy, allow_none=True, metadata={
+        "description": "the repair policy new uploads take (null: the paper's path, no processing)"})
+    laplacian = fields.String(validate=validate.OneOf(LAPLACIANS),
+                              metadata={"description": "the Laplacian new uploads take: " + _LAPLACIAN_HELP})
     owner = fields.String(allow_none=True, metadata={
         "description": "name of the key that owns it (null: the operator, created through the CLI)"})
     visibility = fields.String(validate=validate.OneOf(("team", "private")), metadata={
@@ -146,6 +222,17 @@ class Mesh(ma.Schema):
     updated_at = fields.DateTime(required=True)
     eigenvalues = fields.Nested(EigenSummary, allow_none=True, metadata={"description": "null until computed"})
     descriptors = fields.List(fields.String(), metadata={"description": "stored descriptor parameter keys"})
+    quality = fields.Dict(allow_none=True, metadata={"description": (
+        "the defects of the file as stored (service.quality.measure_quality): n_vertices, n_faces, components, "
+        "largest_component_area_share, boundary_edges, boundary_loops, non_manifold_edges, non_manifold_vertices, "
+        "duplicate_faces, zero_area_faces, unreferenced_vertices, coincident_vertices, soup, "
+        "inconsistent_orientation, point_cloud and flags (sorted defect names); null when it cannot be parsed")})
+    repair = fields.Nested(RepairPolicy, allow_none=True, metadata={
+        "description": "the requested repair policy (null: the paper's path, no processing)"})
+    repair_log = fields.Dict(allow_none=True, metadata={"description": (
+        "what repair changed on the geometry the spectrum was computed on: policy, tolerance (absolute weld "
+        "distance), steps [{step, changed}], n_vertices and n_faces [before, after]; null when not repaired")})
+    laplacian = fields.String(validate=validate.OneOf(LAPLACIANS), metadata={"description": _LAPLACIAN_HELP})
 
 
 class MeshPage(ma.Schema):
@@ -170,6 +257,8 @@ class MeshListQuery(ma.Schema):
                            metadata={"description": "only the mesh with this content hash (lowercase hex)"})
     label = fields.String(data_key="class", validate=validate.Length(1, 200), metadata={"description": "class"})
     status = fields.String(validate=validate.OneOf(("queued", "computing", "done", "failed")))
+    flag = fields.String(validate=validate.Length(1, 64), metadata={
+        "description": "only meshes whose quality carries this defect flag (e.g. boundary, soup, point_cloud)"})
 
 
 class MeshUpload(ma.Schema):
@@ -177,6 +266,10 @@ class MeshUpload(ma.Schema):
                        metadata={"description": "one or more mesh files (OFF, OBJ, PLY, STL, GLB)"})
     label = fields.String(validate=[validate.Length(1, 200), _printable],
                           metadata={"description": "class label applied to every file of the request"})
+    repair = RepairField(allow_none=True, metadata={"description": "for every file of the request (default: the "
+                                                                   "dataset's): " + _REPAIR_HELP})
+    laplacian = fields.String(validate=validate.OneOf(LAPLACIANS), metadata={
+        "description": "for every file of the request (default: the dataset's): " + _LAPLACIAN_HELP})
 
 
 class MeshPatch(ma.Schema):
@@ -342,6 +435,9 @@ class AnalysisCreate(ma.Schema):
     exact_budget = fields.Float(load_default=None, validate=validate.Range(min=1.0),
                                 metadata={"description": "query x gallery x variant units up to which interactions "
                                                          "and Shapley are exact (default 2e10)"})
+    laplacian = fields.String(load_default="cotan", validate=validate.OneOf(LAPLACIANS), metadata={
+        "description": "analyse the descriptors of this Laplacian: cotan (the paper's) or robust (the meshes "
+                       "computed with it; results.json's config records it)"})
 
 
 class Analysis(ma.Schema):

@@ -48,7 +48,8 @@ class StrictJSONProvider(DefaultJSONProvider):
 def dataset_doc(dataset: Dataset, counts: dict[str, int], owner: str | None = None) -> dict:
     """``owner``: the owning key's name (None: the operator's dataset)."""
     return {"id": dataset.id, "name": dataset.name, "created_at": dataset.created_at, "counts": counts,
-            "owner": owner, "visibility": dataset.visibility}
+            "owner": owner, "visibility": dataset.visibility, "repair": dataset.repair,
+            "laplacian": dataset.laplacian or "cotan"}
 
 
 def mesh_doc(mesh: Mesh, *, eigenvalues: dict | None = None, descriptors: list[str] | None = None) -> dict:
@@ -70,6 +71,10 @@ def mesh_doc(mesh: Mesh, *, eigenvalues: dict | None = None, descriptors: list[s
         "updated_at": mesh.updated_at,
         "eigenvalues": eigenvalues,
         "descriptors": descriptors or [],
+        "quality": mesh.quality,
+        "repair": mesh.repair,
+        "repair_log": mesh.repair_log,
+        "laplacian": mesh.laplacian or "cotan",
     }
 
 

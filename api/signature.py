@@ -32,6 +32,7 @@ from service.descriptors import DescriptorParams
 from service.errors import MeshError
 from service.mesh import load_mesh
 from service.storage import repository as repo
+from service.usecases import repair_policy
 
 blp = Blueprint("mesh views", __name__, description="Per-vertex signatures, geometry and thumbnails of meshes")
 
@@ -97,14 +98,17 @@ def _caches() -> dict[str, LRU]:
 
 
 def _parsed_mesh(session, mesh_id: int):
-    """The stored file parsed as the workers parse it (``compute_mesh``: no repair), or a problem."""
+    """The stored file parsed as the workers parse it (``compute_mesh``, with the mesh's repair policy and
+    Laplacian: the geometry its spectrum belongs to), or a problem."""
     row = repo.mesh_file(session, mesh_id)
     if row.data is None:
         raise Problem(404, f"mesh {mesh_id} is a descriptor-only shape: it has no geometry", code="no_mesh_file")
     cfg = settings()
+    options = repo.require_mesh(session, mesh_id)
     try:
         return load_mesh(row.data, fmt=row.format, name=row.name, max_bytes=cfg.max_upload_bytes,
-                         max_vertices=cfg.max_vertices)
+                         max_vertices=cfg.max_vertices, repair=repair_policy(options.repair),
+                         laplacian=options.laplacian or "cotan")
     except MeshError as exc:
         raise Problem(409, f"mesh {mesh_id} cannot be parsed: {exc.detail}", code=exc.code) from exc
 

@@ -1,4 +1,4 @@
-"""``scalescope ingest | compute | analyze | worker | db upgrade``: the database-backed batch path.
+"""``scalescope ingest | compute | worker | db upgrade``: the database-backed batch path.
 
 The commands are shells over :mod:`service.usecases` (which ``scalescope reproduce`` runs too), with the work
 dispatched by :func:`workers.dispatch.dispatcher` (Celery when a broker is configured, else the local pool).
@@ -8,37 +8,59 @@ from __future__ import annotations
 
 import click
 
+from cli.options import HKS_CONSTANTS, hks_option, n_boot_option  # noqa: F401  (re-exported)
 from service.config import get_settings
 from service.storage.db import backend_name, ensure_schema
-from service.usecases import analyze_dataset, compute_dataset, export_analysis, ingest_dataset
+from service.usecases import LAPLACIANS, compute_dataset, ingest_dataset, repair_document
 from workers.dispatch import dispatcher
 
-HKS_CONSTANTS = ("4pi2", "4ln10")
+_hks_option = hks_option  # the one declaration lives in cli/options.py (shared with the remote commands)
 
 
-def _check_n_boot(ctx, param, value: int) -> int:
-    if value != 0 and value < 10:
-        raise click.BadParameter("must be 0 (no intervals) or at least 10")
-    return value
+def repair_options(f):
+    """``--repair/--no-repair``, ``--weld-tolerance``, ``--min-component-share``, ``--laplacian``."""
+    options = [
+        click.option("--repair/--no-repair", "repair", default=None,
+                     help="Repair each mesh before its spectrum (the stored file stays as it is); --no-repair: the "
+                          "paper's path. Default: the dataset's default."),
+        click.option("--weld-tolerance", type=float, default=None,
+                     help="With --repair: weld distance as a fraction of the bounding-box diagonal (default 1e-6)."),
+        click.option("--min-component-share", type=float, default=None,
+                     help="With --repair: drop components below this share of the area (default 0.01)."),
+        click.option("--laplacian", type=click.Choice(LAPLACIANS), default=None,
+                     help="cotan (the paper's) or robust (non-manifold meshes, point clouds). Default: the "
+                          "dataset's."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
 
 
-n_boot_option = click.option(
-    "--n-boot", "n_boot", type=int, default=1000, show_default=True, callback=_check_n_boot,
-    help="Bootstrap resamples for the intervals and three-way claim verdicts (seeded from --seed; 0: none).")
+def repair_choice(repair, weld_tolerance, min_component_share):
+    """The repair policy the options ask for: ``...`` when none is given (each dataset's default), else
+    :func:`service.usecases.repair_document` of them (overrides without --repair are refused there)."""
+    if repair is None and weld_tolerance is None and min_component_share is None:
+        return ...
+    return repair_document(repair, weld_tolerance=weld_tolerance, min_component_share=min_component_share)
 
 
-def _hks_option(f):
-    return click.option("--hks-c", "hks_c", type=click.Choice(HKS_CONSTANTS), default="4pi2", show_default=True,
-                        help="HKS time-range constant: the paper's 4 pi^2 or Sun et al.'s 4 ln 10.")(f)
+def echo_refusals(failures) -> None:
+    """One line per failure code of the dataset(s): how many meshes, and an example reason."""
+    for code, (n, example) in sorted((failures or {}).items()):
+        click.echo(f"  {n} mesh(es) refused [{code}]: {example}", err=True)
 
 
 def register(group: click.Group) -> None:
     @group.command("ingest")
     @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
     @click.option("--dataset", help="Dataset name (default: the folder's name).")
-    def ingest(dataset_dir: str, dataset: str | None) -> None:
-        """Store the meshes listed in DATASET_DIR/labels.csv in the database (duplicates are skipped)."""
-        summary = ingest_dataset(dataset_dir, dataset=dataset)
+    @repair_options
+    def ingest(dataset_dir: str, dataset: str | None, repair, weld_tolerance, min_component_share,
+               laplacian) -> None:
+        """Store the meshes listed in DATASET_DIR/labels.csv in the database (duplicates are skipped) and measure
+        their quality; --repair / --laplacian say how their spectra will be computed."""
+        summary = ingest_dataset(dataset_dir, dataset=dataset, laplacian=laplacian,
+                                 repair=repair_choice(repair, weld_tolerance, min_component_share))
         click.echo(f"dataset {summary.dataset!r}: {len(summary.added)} mesh(es) added, "
                    f"{len(summary.duplicates)} already stored ({summary.seconds:.1f} s)")
 
@@ -48,44 +70,18 @@ def register(group: click.Group) -> None:
     @click.option("--T", "T", type=int, default=None, help="Also compute this T (default SCALESCOPE_T).")
     @_hks_option
     @click.option("--retry-failed", is_flag=True, help="Try failed meshes again.")
-    def compute(dataset: str | None, K: int | None, T: int | None, hks_c: str, retry_failed: bool) -> None:
-        """Compute spectra and descriptors of every mesh that needs them (Celery if a broker is set, else local)."""
-        summary = compute_dataset(dispatcher(), dataset, K=K, T=T, hks_c=hks_c, retry_failed=retry_failed)
+    @repair_options
+    def compute(dataset: str | None, K: int | None, T: int | None, hks_c: str, retry_failed: bool, repair,
+                weld_tolerance, min_component_share, laplacian) -> None:
+        """Compute spectra and descriptors of every mesh that needs them (Celery if a broker is set, else local).
+
+        With --repair / --no-repair / --laplacian, meshes stored with other options are computed again."""
+        summary = compute_dataset(dispatcher(), dataset, K=K, T=T, hks_c=hks_c, retry_failed=retry_failed,
+                                  repair=repair_choice(repair, weld_tolerance, min_component_share),
+                                  laplacian=laplacian)
         click.echo(f"{summary.submitted} mesh(es) computed via {summary.broker} in {summary.seconds:.1f} s, "
                    f"{summary.failed} failed")
-
-    @group.command("analyze")
-    @click.argument("name")
-    @click.option("--use-finished", is_flag=True, help="Analyse the finished meshes even if others still compute.")
-    @click.option("--out", "out_dir", type=click.Path(file_okay=False),
-                  help="Also write results.json, report.md, report.html and figures/ here.")
-    @click.option("--K", "K", type=int, default=None)
-    @click.option("--T", "T", type=int, default=None)
-    @_hks_option
-    @click.option("--seed", type=int, default=0, show_default=True)
-    @click.option("--n-random", type=int, default=50, show_default=True, help="Random weight vectors (Table 5).")
-    @click.option("--descriptor", "descriptors", multiple=True,
-                  help="Descriptor NAME to audit (repeatable): HKS, WKS, SIHKS, ShapeDNA, a full key "
-                       "(SIHKS/K100/T16) or an imported set. Default: HKS and WKS.")
-    @click.option("--primary", default=None,
-                  help="The descriptor that gets fingerprints, overlap, robustness, interactions, Shapley "
-                       "(default: WKS when listed, else the last --descriptor).")
-    @click.option("--exact-budget", type=float, default=None,
-                  help="Query x gallery x variant units up to which interactions and Shapley are exact "
-                       "(beyond: estimated on a seeded query sample, with standard errors). Default 2e10.")
-    @n_boot_option
-    def analyze(name: str, use_finished: bool, out_dir: str | None, K, T, hks_c: str, seed: int,
-                n_random: int, descriptors: tuple[str, ...], primary: str | None, exact_budget: float | None,
-                n_boot: int) -> None:
-        """Run the analysis of dataset NAME from the stored descriptors (progress: stage and fraction)."""
-        if exact_budget is not None and exact_budget <= 0:
-            raise click.BadParameter("must be a positive number of units", param_hint="--exact-budget")
-        analysis_id = analyze_dataset(dispatcher(), name, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random,
-                                      use_finished=use_finished, n_boot=n_boot, descriptors=list(descriptors) or None,
-                                      primary=primary, exact_budget=exact_budget)
-        click.echo(f"analysis {analysis_id} done")
-        if out_dir:
-            click.echo(f"wrote {export_analysis(analysis_id, out_dir)}")
+        echo_refusals(summary.dataset_failures)
 
     @group.command("worker")
     @click.option("--concurrency", "-c", type=int, default=None, help="Worker processes (default SCALESCOPE_WORKERS).")

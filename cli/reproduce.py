@@ -12,7 +12,7 @@ import time
 
 import click
 
-from cli.db import HKS_CONSTANTS, n_boot_option
+from cli.db import HKS_CONSTANTS, echo_refusals, n_boot_option, repair_choice, repair_options
 from service.config import get_settings
 from service.usecases import analyze_dataset, compute_dataset, export_analysis, ingest_dataset
 from workers.dispatch import dispatcher
@@ -31,23 +31,36 @@ def register(group: click.Group) -> None:
     @click.option("--seed", type=int, default=0, show_default=True)
     @click.option("--n-random", type=int, default=50, show_default=True, help="Random weight vectors (Table 5).")
     @n_boot_option
+    @repair_options
     @click.option("--quiet", is_flag=True, help="No progress bars.")
     def reproduce(dataset_dir: str, out_dir: str, K: int, T: int, hks_c: str, dataset: str | None, seed: int,
-                  n_random: int, n_boot: int, quiet: bool) -> None:
-        """Reproduce the paper's tables and figures on the labelled meshes of DATASET_DIR."""
+                  n_random: int, n_boot: int, quiet: bool, repair, weld_tolerance, min_component_share,
+                  laplacian) -> None:
+        """Reproduce the paper's tables and figures on the labelled meshes of DATASET_DIR.
+
+        Without --repair / --laplacian: the paper's path (no processing, the cotangent Laplacian), also for meshes
+        stored earlier with other options. Meshes that cannot be computed are refused (each code with its remedy
+        is printed) and the analysis runs on the rest."""
         settings = get_settings()
         work = dispatcher(settings)
         started = time.perf_counter()
-        ingested = ingest_dataset(dataset_dir, dataset=dataset, settings=settings)
+        policy = repair_choice(repair, weld_tolerance, min_component_share)
+        policy = None if policy is ... else policy  # reproduce states its options: default the paper's path
+        laplacian = laplacian or "cotan"
+        ingested = ingest_dataset(dataset_dir, dataset=dataset, settings=settings, repair=policy,
+                                  laplacian=laplacian)
         click.echo(f"ingest: {len(ingested.added)} new mesh(es), {len(ingested.duplicates)} already stored "
                    f"in dataset {ingested.dataset!r}", err=True)
         computed = compute_dataset(work, ingested.dataset, K=K, T=T, hks_c=hks_c, settings=settings,
-                                   progress=not quiet)
+                                   progress=not quiet, repair=policy, laplacian=laplacian)
+        refused = sum(n for n, _ in computed.dataset_failures.values())
         click.echo(f"compute: {computed.submitted} mesh(es) via {computed.broker} in {computed.seconds:.1f} s, "
-                   f"{computed.failed} failed", err=True)
+                   f"{computed.failed} failed; {refused} mesh(es) of the dataset refused"
+                   + (" (analysed without them):" if refused else ""), err=True)
+        echo_refusals(computed.dataset_failures)
         t_analysis = time.perf_counter()
         analysis_id = analyze_dataset(work, ingested.dataset, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random,
-                                      n_boot=n_boot,
+                                      n_boot=n_boot, laplacian=laplacian,
                                       settings=settings, progress=not quiet)
         timings = {
             "ingest_seconds": round(ingested.seconds, 3),

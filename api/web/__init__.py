@@ -120,6 +120,7 @@ def index():
 def dataset_page(dataset_id: int):
     status = request.args.get("status") or None
     label = request.args.get("class") or None
+    flag = request.args.get("flag") or None
     if status is not None and status not in MESH_STATUSES:
         status = None
     page = max(1, min(request.args.get("page", 1, type=int) or 1, 1_000_000))
@@ -129,17 +130,23 @@ def dataset_page(dataset_id: int):
         if dataset is None or not _readable(session, principal, dataset_id):
             return _not_found()
         counts = repo.status_counts(session, [dataset_id])[dataset_id]
-        meshes, total = repo.list_meshes(session, dataset_id=dataset_id, status=status, label=label,
+        quality = repo.quality_summary(session, dataset_id)
+        flag = flag if flag in quality["counts"] else None
+        meshes, total = repo.list_meshes(session, dataset_id=dataset_id, status=status, label=label, flag=flag,
                                          offset=(page - 1) * PER_PAGE, limit=PER_PAGE)
         classes = repo.class_labels(session, dataset_id)
         analyses = repo.analysis_summaries(session, dataset_id)
-        info = {"id": dataset.id, "name": dataset.name, "created_at": dataset.created_at}
+        info = {"id": dataset.id, "name": dataset.name, "created_at": dataset.created_at,
+                "repair": dataset.repair, "laplacian": dataset.laplacian or "cotan"}
         rows = [{"id": m.id, "name": m.name, "label": m.label, "status": m.status, "error": m.error,
-                 "n_vertices": m.n_vertices, "n_faces": m.n_faces, "position": m.position} for m in meshes]
+                 "n_vertices": m.n_vertices, "n_faces": m.n_faces, "position": m.position,
+                 "flags": (m.quality or {}).get("flags") or [], "laplacian": m.laplacian or "cotan",
+                 "repaired": m.repair is not None} for m in meshes]
     pages = max(1, math.ceil(total / PER_PAGE))
     return render_template("dataset.html", dataset=info, counts=counts, meshes=rows, total=total, page=page,
                            pages=pages, per_page=PER_PAGE, status=status, label=label, classes=classes,
-                           statuses=MESH_STATUSES, analyses=analyses, settings=settings())
+                           statuses=MESH_STATUSES, analyses=analyses, settings=settings(), quality=quality,
+                           flag=flag)
 
 
 def _retrieval_rows(results: dict) -> list[tuple[str, dict]]:
@@ -265,7 +272,9 @@ def mesh_page(mesh_id: int):
         info = {"id": mesh.id, "name": mesh.name, "label": mesh.label, "status": mesh.status, "error": mesh.error,
                 "n_vertices": mesh.n_vertices, "n_faces": mesh.n_faces, "area": mesh.area, "format": mesh.format,
                 "dataset_id": mesh.dataset_id, "dataset": dataset.name if dataset else "",
-                "has_file": mesh.format is not None, "has_spectrum": bool(n_spectra)}
+                "has_file": mesh.format is not None, "has_spectrum": bool(n_spectra),
+                "quality": mesh.quality, "repair": mesh.repair, "repair_log": mesh.repair_log,
+                "laplacian": mesh.laplacian or "cotan"}
     return render_template("mesh.html", mesh=info, kinds=descriptors.KINDS, T=cfg.t, K=cfg.k, analyses=analyses,
                            dataset_names=names)
 

@@ -14,7 +14,7 @@ function fileRows() {
   return [...listBody.querySelectorAll("tr")];
 }
 
-const MESH = /\.(off|obj|ply|stl|glb)$/i;
+const MESH = /\.(off|obj|ply|stl|glb|xyz)$/i;
 let chosen = [];  // [{file, label}] in upload order
 
 function showChosen() {
@@ -121,6 +121,8 @@ function uploadOne(file, label, row) {
     const data = new FormData();
     data.append("file", file, file.name);
     if (label) data.append("label", label);
+    data.append("repair", document.getElementById("upload-repair").checked ? "true" : "false");
+    data.append("laplacian", document.getElementById("upload-laplacian").value);
     xhr.send(data);
   });
 }
@@ -191,6 +193,8 @@ function meshRow(m) {
     el("td", {}, el("span", { class: `chip status-${m.status}`, text: m.status })),
     el("td", { class: "num", text: m.n_vertices ?? "" }),
     el("td", { class: "num", text: m.n_faces ?? "" }),
+    el("td", { class: "flags", text: [((m.quality || {}).flags || []).join(", "), m.repair ? "repair" : "",
+      m.laplacian && m.laplacian !== "cotan" ? m.laplacian : ""].filter(Boolean).join(" · ") }),
     el("td", { class: "reason", text: m.error || "" }));
 }
 
@@ -210,6 +214,7 @@ async function refresh() {
       const params = new URLSearchParams({ page: root.dataset.page, per_page: root.dataset.perPage });
       if (root.dataset.status) params.set("status", root.dataset.status);
       if (root.dataset.class) params.set("class", root.dataset.class);
+      if (root.dataset.flag) params.set("flag", root.dataset.flag);
       const page = await apiJson(`/api/v1/datasets/${datasetId}/meshes?${params}`);
       document.querySelector("#meshes tbody").replaceChildren(...page.items.map(meshRow));
       const status = new Map(page.items.map((m) => [String(m.id), m.status]));
