@@ -172,7 +172,8 @@ def main() -> None:
                 runs["new"].append(timed(upload_command, common + ["--dataset", f"new-{r}", "--jobs",
                                                                    str(args.jobs)]))
     med = {k: statistics.median(run["wall_s"] for run in v) for k, v in runs.items()}
-    doc = {"machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}",
+    doc = {"machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}, "
+                      f"load {os.getloadavg()[0]:.1f}",
            "meshes": args.meshes, "jobs": args.jobs, "gunicorn_workers": args.workers, "runs": runs,
            "median_wall_s": med, "ratio_baseline_over_new": round(med["baseline"] / med["new"], 2)}
     text = json.dumps(doc, indent=2)
