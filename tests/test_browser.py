@@ -364,7 +364,7 @@ def test_a_folder_with_labels_csv_is_uploaded_with_its_classes(browser, celery_e
     (folder / "labels.csv").write_text("\n".join(rows) + "\n")
     with session_scope(pg_settings) as session:
         dataset_id = repo.get_or_create_dataset(session, unique_name("folder")).id
-    _, key = create_key(pg_settings)
+    _, key = create_key(pg_settings, role="admin")  # the dataset is the operator's: an admin writes into it
     env = {**celery_env.env, "SCALESCOPE_LOG_LEVEL": "WARNING"}
     server, base = start_gunicorn(env, tmp_path / "gunicorn-folder.log")
     try:
