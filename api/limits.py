@@ -9,8 +9,11 @@
   sending answers 408 (``api.server.GuardedSocket`` bounds each read) and the views parse from the buffer.
 - **JSON**: nesting deeper than ``SCALESCOPE_MAX_JSON_DEPTH`` is a 400 (``json_too_deep``) found by a scan of
   the bytes, before any recursive parser sees them; invalid UTF-8 or JSON a 400 (``invalid_json``).
-- **Control characters** (Unicode category Cc: NUL, C0, DEL, C1) in the path, a query parameter, a form field, a
-  file name or any JSON string or key are a 400 (``control_character``): they are never meant in this API and
+- **Failed authentication**: after ``SCALESCOPE_AUTH_FAILURES_PER_MINUTE`` refused keys from one address in a
+  minute, every request with a key from it is a 429 (``auth_rate_limited``) before the key is looked at.
+- **Dashboard pages** count against the read rate of their client address, like API reads.
+- **Control characters** (Unicode category Cc: NUL, C0, DEL, C1) in the path, a query parameter, a form field
+  or any JSON string or key are a 400 (``control_character``): they are never meant in this API and
   PostgreSQL refuses NUL in text.
 """
 
@@ -23,11 +26,11 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
-from flask import Flask, request
+from flask import Flask, current_app, request
 
 from api import MULTIPART_OVERHEAD
-from api.problems import Problem
-from api.state import db, settings
+from api.problems import AUTH_FAILURES, Problem, is_page_request
+from api.state import db, settings, state
 from service.config import Settings
 
 CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")
@@ -40,7 +43,9 @@ _IN_MEMORY = 1024 * 1024
 
 
 def install_limits(app: Flask) -> None:
-    """Register the hook (after the request id is set, before authentication and rate limits)."""
+    """Register the hooks (after the request id is set, before authentication and rate limits)."""
+    cfg = app.extensions["scalescope"].settings
+    app.extensions[AUTH_FAILURES] = _failure_limiter(cfg)
 
     @app.before_request
     def _limits() -> None:
@@ -48,8 +53,42 @@ def install_limits(app: Flask) -> None:
         for key, values in request.args.lists():
             for value in (key, *values):
                 check_text(f"query parameter {key[:40]!r}", value)
+        check_auth_failures()
+        if is_page_request():
+            rate_limit_page()
         if _has_body():
             bound_body()
+
+
+def _failure_limiter(cfg: Settings):
+    from api.auth import MemoryRateLimiter, RedisRateLimiter
+
+    url = cfg.broker_url or ""
+    if url.startswith(("redis://", "rediss://", "unix://")):
+        return RedisRateLimiter(url, cfg.auth_failures_per_minute, name="authfail")
+    return MemoryRateLimiter(cfg.auth_failures_per_minute, name="authfail")
+
+
+def check_auth_failures() -> None:
+    """429 before any key is checked once this address had ``SCALESCOPE_AUTH_FAILURES_PER_MINUTE`` refused keys
+    in the last minute (the failures are counted by ``api.problems.note_failed_auth``)."""
+    if not request.headers.get("Authorization"):
+        return
+    limiter = current_app.extensions[AUTH_FAILURES]
+    rate = limiter.check("addr:" + (request.remote_addr or "unknown"), 0)
+    if rate.remaining <= 0:
+        raise Problem(429, f"{rate.limit} refused API keys from this address in the last minute; retry in "
+                           f"{rate.reset:.1f} s", code="auth_rate_limited",
+                      headers={"Retry-After": str(rate.retry_after)})
+
+
+def rate_limit_page() -> None:
+    """A dashboard page counts as one read of its client address (the page itself carries no key: its
+    scripts send the tab's key with their API reads, which count as usual)."""
+    rate = state().read_limiter.check("addr:" + (request.remote_addr or "unknown"), 1)
+    if not rate.allowed:
+        raise Problem(429, f"read rate limit of {rate.limit} per minute reached; retry in {rate.reset:.1f} s",
+                      code="rate_limited", headers={"Retry-After": str(rate.retry_after)})
 
 
 def check_text(where: str, value: str) -> None:
@@ -215,7 +254,5 @@ def _check_form() -> None:
     for key, values in request.form.lists():
         for value in (key, *values):
             check_text(f"form field {key[:40]!r}", value)
-    for key, files in request.files.lists():
+    for key in request.files:  # file names are cleaned by the upload (a base name without control characters)
         check_text("a form field name", key)
-        for part in files:
-            check_text("a file name", part.filename or "")

@@ -2,7 +2,9 @@
 
 One place maps errors to responses: :class:`Problem` (raised by the views), the core's
 :class:`service.errors.ScaleScopeError` hierarchy (``code`` -> ``type``, ``http_status`` -> ``status``) and
-werkzeug's HTTP exceptions (404 for an unknown route, 405, 413 from ``MAX_CONTENT_LENGTH``, webargs' 400).
+werkzeug's HTTP exceptions (404 for an unknown route, 405, 413 from ``MAX_CONTENT_LENGTH``, webargs' 400). A
+dashboard URL (``api/web``) that does not exist is an HTML 404 page (``error.html``) instead. A refused key (401) is
+counted against the client address for the failed-authentication limit (``api.limits``).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import logging
 from http import HTTPStatus
 from typing import Any
 
-from flask import Flask, Response, g, json
+from flask import Flask, Response, current_app, g, json, render_template, request
 from werkzeug.exceptions import HTTPException
 
 from service.errors import ScaleScopeError
@@ -75,6 +77,44 @@ def problem_response(problem: Problem) -> Response:
     return response
 
 
+PAGE_PREFIXES = ("/datasets/", "/analyses/", "/meshes/")
+
+
+def is_page_request() -> bool:
+    """A dashboard page (``api/web``), also one whose id did not parse: its errors are HTML pages, not JSON."""
+    if request.blueprint == "web":
+        return request.endpoint != "web.static"
+    return request.blueprint is None and request.path.startswith(PAGE_PREFIXES)
+
+
+def page_response(problem: Problem) -> Response:
+    """The HTML page of ``problem`` (same status and headers)."""
+    body = render_template("error.html", status=problem.status, title=problem.title, detail=problem.detail,
+                           code=problem.code, request_id=g.get("request_id"))
+    response = Response(body, status=problem.status, mimetype="text/html")
+    for name, value in problem.headers.items():
+        response.headers[name] = value
+    return response
+
+
+def respond(problem: Problem) -> Response:
+    """problem+json, except an HTML 404 page for a dashboard URL of nothing."""
+    note_failed_auth(problem)
+    return page_response(problem) if problem.status == 404 and is_page_request() else problem_response(problem)
+
+
+def note_failed_auth(problem: Problem) -> None:
+    """Count a refused key against the client address (``api.limits.check_auth_failures`` stops the next ones)."""
+    if problem.status == 401 and problem.code in FAILED_AUTH_CODES:
+        limiter = current_app.extensions.get(AUTH_FAILURES)
+        if limiter is not None:
+            limiter.check("addr:" + (request.remote_addr or "unknown"), 1)
+
+
+AUTH_FAILURES = "scalescope.auth_failures"  # app.extensions key of the failed-authentication limiter
+FAILED_AUTH_CODES = frozenset({"invalid_api_key", "revoked_api_key", "malformed_authorization"})
+
+
 def from_core_error(exc: ScaleScopeError) -> Problem:
     """Map a core error once: its ``code`` and ``http_status`` are the contract (e.g. 415, 413, 422)."""
     return Problem(exc.http_status, exc.detail, code=exc.code)
@@ -123,20 +163,20 @@ def register_error_handlers(app: Flask) -> None:
 
     @app.errorhandler(Problem)
     def _problem(exc: Problem):
-        return problem_response(exc)
+        return respond(exc)
 
     @app.errorhandler(ScaleScopeError)
     def _core(exc: ScaleScopeError):
         if exc.http_status >= 500:
             log.error("core error %s: %s", exc.code, exc.detail)
-        return problem_response(from_core_error(exc))
+        return respond(from_core_error(exc))
 
     @app.errorhandler(HTTPException)
     def _http(exc: HTTPException):
-        return problem_response(from_http_exception(exc))
+        return respond(from_http_exception(exc))
 
     @app.errorhandler(Exception)
     def _unexpected(exc: Exception):
         # The traceback goes to the log (with the request id), never to the client.
         log.exception("unhandled error")
-        return problem_response(Problem(500, "internal error; the request id identifies it in the server log"))
+        return respond(Problem(500, "internal error; the request id identifies it in the server log"))

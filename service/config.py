@@ -136,6 +136,7 @@ class Settings:
     max_json_depth: int = setting("SCALESCOPE_MAX_JSON_DEPTH", 32, parse_positive_int)
     max_npz_uncompressed_bytes: int = setting("SCALESCOPE_MAX_NPZ_UNCOMPRESSED_BYTES", 1024**3, parse_positive_int)
     view_cache_bytes: int = setting("SCALESCOPE_VIEW_CACHE_BYTES", 256 * 1024**2, parse_positive_int)
+    auth_failures_per_minute: int = setting("SCALESCOPE_AUTH_FAILURES_PER_MINUTE", 30, parse_positive_int)
 
 
 def default_neighbors_dir() -> str:

@@ -246,8 +246,6 @@ def test_control_characters_are_a_400_everywhere(client, auth, char):
                 "control_character")
     form = {"label": f"x{char}", "file": (io.BytesIO(b"OFF\n"), "a.off")}
     problem(client.post(f"/api/v1/datasets/{dataset_id}/meshes", data=form, headers=auth), 400, "control_character")
-    form = {"file": (io.BytesIO(b"OFF\n"), f"a{char}.off")}
-    problem(client.post(f"/api/v1/datasets/{dataset_id}/meshes", data=form, headers=auth), 400, "control_character")
 
 
 @pytest.mark.services
@@ -444,3 +442,44 @@ def test_the_dashboard_reads_labels_csv_as_python_does(tmp_path):
     for text, rows in zip(texts, json.loads(out.stdout), strict=True):
         expected = [r for r in csv.reader(io.StringIO(text, newline="")) if any(c.strip() for c in r)]
         assert rows == expected, (text, rows, expected)
+
+
+# ---------------------------------------------------------------- pages, headers, failed keys
+@pytest.mark.services
+def test_unknown_dashboard_ids_are_html_404_pages(client):
+    for url in ("/datasets/999999999", "/analyses/999999999", "/meshes/999999999", "/datasets/abc"):
+        response = client.get(url)
+        assert response.status_code == 404, url
+        assert response.mimetype == "text/html", (url, response.mimetype)
+        assert "<h1>" in response.get_data(as_text=True)
+    api = client.get("/api/v1/datasets/999999999")  # the API stays problem+json
+    assert api.status_code == 404 and api.headers["Content-Type"] == "application/problem+json"
+
+
+@pytest.mark.services
+def test_security_headers(client):
+    for url in ("/api/v1/datasets", "/api/v1/datasets/999999999", "/healthz", "/openapi.json", "/"):
+        response = client.get(url)
+        assert response.headers["X-Content-Type-Options"] == "nosniff", url
+        assert response.headers["X-Frame-Options"] == "DENY", url
+        assert "frame-ancestors 'none'" in response.headers["Content-Security-Policy"], url
+
+
+@pytest.mark.services
+def test_pages_count_against_the_read_limit(make_app):
+    client = make_app(read_rate_per_minute=5, broker_url=None).test_client()
+    statuses = [client.get("/").status_code for _ in range(8)]
+    assert statuses[:5] == [200] * 5 and set(statuses[5:]) == {429}, statuses
+
+
+@pytest.mark.services
+def test_refused_keys_are_rate_limited_per_address(make_app, api_settings):
+    _, key = create_key(api_settings)
+    client = make_app(auth_failures_per_minute=4, broker_url=None).test_client()
+    bad = {"Authorization": "Bearer ss_not-a-key"}
+    statuses = [client.get("/api/v1/datasets", headers=bad).status_code for _ in range(6)]
+    assert statuses == [401] * 4 + [429] * 2, statuses
+    refused = client.get("/api/v1/datasets", headers={"Authorization": f"Bearer {key}"})
+    assert refused.status_code == 429 and refused.get_json()["code"] == "auth_rate_limited"  # no lookup at all
+    assert int(refused.headers["Retry-After"]) >= 1
+    assert client.get("/api/v1/datasets").status_code == 200  # reads without a key are not affected
