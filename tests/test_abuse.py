@@ -483,3 +483,35 @@ def test_refused_keys_are_rate_limited_per_address(make_app, api_settings):
     assert refused.status_code == 429 and refused.get_json()["code"] == "auth_rate_limited"  # no lookup at all
     assert int(refused.headers["Retry-After"]) >= 1
     assert client.get("/api/v1/datasets").status_code == 200  # reads without a key are not affected
+
+
+# ---------------------------------------------------------------- a mesh deleted while it computes
+@pytest.mark.services
+def test_a_mesh_deleted_while_it_computes_ends_quietly(client, auth, api_settings, caplog):
+    """DELETE of a computing mesh: the worker's finished computation is dropped with one INFO line, no ERROR
+    and no traceback, and nothing of it is stored."""
+    import logging
+
+    from service.storage import repository as repo
+    from service.storage.db import session_scope
+    from workers.tasks import claim_mesh, compute_work, store_outcome
+
+    created = client.post("/api/v1/datasets", json={"name": f"gone-{time.time_ns()}"}, headers=auth)
+    dataset_id = created.get_json()["id"]
+    from tests.helpers import ellipsoid_off
+
+    unique = ellipsoid_off(seed=time.time_ns() % 2**31)  # never computed before: no stored result to reuse
+    upload = client.post(f"/api/v1/datasets/{dataset_id}/meshes", headers=auth,
+                         data={"file": (io.BytesIO(unique), "e.off")})
+    mesh_id = upload.get_json()["id"]
+    work = claim_mesh(mesh_id, settings=api_settings)
+    assert work is not None
+    outcome = compute_work(work)
+    assert client.delete(f"/api/v1/meshes/{mesh_id}", headers=auth).status_code in (204, 409)
+    with session_scope(api_settings) as session:
+        if repo.get_mesh(session, mesh_id) is not None:  # the API refused to delete a computing mesh
+            pytest.skip("this server refuses to delete a computing mesh")
+    with caplog.at_level(logging.INFO):
+        assert store_outcome(outcome, api_settings) == "deleted"
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR or r.exc_info], caplog.records
+    assert any("deleted while it computed" in r.getMessage() for r in caplog.records)

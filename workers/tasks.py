@@ -230,9 +230,14 @@ def store_outcomes(outcomes: Sequence[MeshOutcome], settings: Settings | None = 
     except IntegrityError:
         if len(outcomes) > 1:
             return [store_outcome(outcome, settings) for outcome in outcomes]
-        # Another worker committed the same rows between our delete and insert: its run is the one run.
+        # Another worker committed the same rows between our delete and insert: its run is the one run. Or the
+        # mesh was deleted meanwhile (its rows' foreign key): nothing to store, nothing wrong.
         with session_scope(settings) as session:
-            if repo.require_mesh(session, outcomes[0].mesh_id).status == "done":
+            mesh = repo.get_mesh(session, outcomes[0].mesh_id)
+            if mesh is None:
+                log.info("mesh %s was deleted while it computed; its result is dropped", outcomes[0].mesh_id)
+                return ["deleted"]
+            if mesh.status == "done":
                 return ["done"]
         raise
     for outcome, status in zip(outcomes, statuses, strict=False):
@@ -242,8 +247,12 @@ def store_outcomes(outcomes: Sequence[MeshOutcome], settings: Settings | None = 
 
 
 def _write_outcome(session, outcome: MeshOutcome) -> str:
-    """The rows of one outcome in the caller's transaction: ``failed`` + reason, or every row + ``done``."""
+    """The rows of one outcome in the caller's transaction: ``failed`` + reason, or every row + ``done``
+    (``deleted``, nothing written, when the mesh was deleted while it computed)."""
     mesh_id, computation = outcome.mesh_id, outcome.computation
+    if repo.get_mesh(session, mesh_id) is None:  # deleted while it computed (DELETE /api/v1/meshes/<id>)
+        log.info("mesh %s was deleted while it computed; its result is dropped", mesh_id)
+        return "deleted"
     repo.reset_attempts(session, [mesh_id])  # the job finished: only deliveries that died count
     if outcome.quality is not None:
         repo.set_mesh_quality(session, mesh_id, outcome.quality)
