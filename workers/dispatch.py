@@ -143,7 +143,9 @@ def submit_analysis(analysis_id: int, *, settings: Settings | None = None, wait:
 
             PROGRESS_LISTENERS.append(show)
             try:
-                return run_analysis(analysis_id, settings=settings)
+                status = run_analysis(analysis_id, settings=settings)
+                show("done", 1.0)  # the job marks its row done directly, not through the progress writer
+                return status
             finally:
                 PROGRESS_LISTENERS.remove(show)
 
