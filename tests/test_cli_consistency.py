@@ -164,3 +164,26 @@ def test_a_server_that_is_down_is_one_readable_line(args, tmp_path):
 def test_a_url_without_scheme_is_refused():
     result = CliRunner().invoke(cli, ["remote", "results", "1", "--url", "localhost:8000"])
     assert result.exit_code == 2 and "must start with http://" in result.output
+
+
+def test_the_analysis_progress_reaches_the_terminal(toy, sqlite_env):
+    """The job's progress writer (the database row, the source of truth) also tells this process's listeners:
+    the local analyze/reproduce bar (workers/dispatch.py) shows each stage and fraction."""
+    from service.storage import repository as repo
+    from service.storage.db import session_scope
+    from workers.tasks import PROGRESS_LISTENERS, _ProgressWriter
+
+    with session_scope(sqlite_env) as session:
+        analysis_id = repo.create_analysis(session, repo.require_dataset(session, toy), {"K": 100, "T": 32}).id
+    heard = []
+    PROGRESS_LISTENERS.append(lambda stage, fraction: heard.append((stage, fraction)))
+    try:
+        write = _ProgressWriter(sqlite_env, analysis_id, (0.0, 0.5))
+        write("blocks: saliency", 0.5)
+        write("reduce", 1.0)
+    finally:
+        PROGRESS_LISTENERS.clear()
+    assert heard == [("blocks: saliency", 0.25), ("reduce", 0.5)]
+    with session_scope(sqlite_env) as session:
+        row = repo.require_analysis(session, analysis_id)
+        assert (row.stage, row.progress) == ("reduce", 0.5)
