@@ -512,7 +512,7 @@ def test_stack_runs_as_compose_says(compose, tmp_path):
             client_env = {k: v for k, v in os.environ.items() if not k.startswith(("SCALESCOPE_", "CELERY_"))}
             uploaded = subprocess.run(
                 [str(BIN / "scalescope"), "upload", str(folder), "--url", url, "--key", key, "--dataset", "deploy",
-                 "--wait", "--timeout", "120", "--quiet"],
+                 "--wait", "--timeout", "120", "--quiet", "--jobs", "1"],  # --jobs 1: labels.csv order exactly
                 env=client_env, capture_output=True, text=True, timeout=180,
             )
             assert uploaded.returncode == 0, uploaded.stdout + uploaded.stderr + logs[1].read_text()[-3000:]
@@ -531,14 +531,19 @@ def test_stack_runs_as_compose_says(compose, tmp_path):
             )
             assert analyzed.returncode == 0, analyzed.stdout + analyzed.stderr + logs[1].read_text()[-3000:]
             analysis_id = re.search(r"analysis (\d+) done", analyzed.stdout).group(1)
-            report = tmp_path / "report.md"
+            report = tmp_path / "report" / "report.md"
             reported = subprocess.run(
-                [str(BIN / "scalescope"), "remote", "report", analysis_id, "--url", url, "--out", str(report)],
+                [str(BIN / "scalescope"), "remote", "report", analysis_id, "--url", url, "--out", str(report.parent)],
                 env=client_env, capture_output=True, text=True, timeout=60,
             )
             assert reported.returncode == 0, reported.stderr
             assert report.read_text() == requests.get(f"{url}/api/v1/analyses/{analysis_id}/report", timeout=10).text
             assert "WKS" in report.read_text()
+            # every file the report links to was downloaded beside it
+            listed = requests.get(f"{url}/api/v1/analyses/{analysis_id}/files", timeout=10).json()
+            assert listed and all((report.parent / f["path"]).stat().st_size == f["size"] for f in listed)
+            for link in re.findall(r"\]\(((?:figures|tables)/[^)\s]+)\)", report.read_text()):
+                assert (report.parent / link).is_file(), link
             assert api.poll() is None and worker.poll() is None
 
 
