@@ -16,13 +16,11 @@ from typing import Any
 
 import numpy as np
 from flask import abort, render_template, request
-from sqlalchemy import select
 
 from api.state import current_principal, db
 from api.web import bp
 from service import access
 from service.storage import repository as repo
-from service.storage.models import Analysis, Mesh, Spectrum
 
 MAX_COMPARE = 8
 VERDICTS = ("REPRODUCED", "CONTRADICTED", "INCONCLUSIVE", "NOT EVALUATED")
@@ -34,15 +32,8 @@ _PARTS = ("retrieval", "claims", "descriptors", "config")
 def _rows(session, ids: list[int] | None = None, parts: tuple[str, ...] = _PARTS) -> list[dict[str, Any]]:
     """One dict per analysis (newest first) of the datasets the viewer may read: its columns and the named results
     sub-documents (None if absent)."""
-    columns = [Analysis.id, Analysis.dataset_id, Analysis.status, Analysis.stage, Analysis.progress,
-               Analysis.parameters, Analysis.created_at, Analysis.finished_at, Analysis.timings]
-    query = select(*columns, *[Analysis.results[p].label(p) for p in parts]).order_by(Analysis.id.desc())
-    if ids is not None:
-        query = query.where(Analysis.id.in_(ids))
     readable = access.readable_ids(session, current_principal())  # None: every dataset
-    if readable is not None:
-        query = query.where(Analysis.dataset_id.in_(sorted(readable)))
-    return [dict(row._mapping) for row in session.execute(query)]
+    return repo.analysis_parts(session, parts, ids=ids, dataset_ids=readable)
 
 
 def _primary(row: dict[str, Any]) -> str:
@@ -106,11 +97,8 @@ def _ids() -> list[int]:
 def _log_ratio(session, dataset_id: int, K: int, limit: int = 200) -> float | None:
     """Median ln(lambda_K / lambda_1) over (up to ``limit``) stored spectra of the dataset: where HKS times and WKS
     energies of scale index i lie for a typical shape (both grids span exactly that range)."""
-    query = (select(Spectrum.eigenvalues).join(Mesh, Mesh.id == Spectrum.mesh_id)
-             .where(Mesh.dataset_id == dataset_id, Spectrum.k >= K).limit(limit))
     ratios = []
-    for (blob,) in session.execute(query):
-        lam = np.frombuffer(blob, dtype=np.float64)
+    for lam in repo.eigenvalue_samples(session, dataset_id, K, limit):
         if lam.size >= K and lam[0] > 0 and lam[K - 1] > lam[0]:
             ratios.append(math.log(lam[K - 1] / lam[0]))
     return float(np.median(ratios)) if ratios else None

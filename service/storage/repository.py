@@ -933,6 +933,28 @@ def figure_names(session: Session, analysis_id: int) -> list[str]:
     return list(session.scalars(select(Figure.name).where(Figure.analysis_id == analysis_id).order_by(Figure.name)))
 
 
+def analysis_parts(session: Session, parts: Sequence[str], ids: Sequence[int] | None = None,
+                   dataset_ids: Iterable[int] | None = None) -> list[dict[str, Any]]:
+    """One dict per analysis, newest first: its columns (no results document) and the named top-level parts of
+    its results (e.g. ``retrieval``, ``claims``; None when absent), selected in SQL so the document's curves and
+    per-query numbers are never loaded. ``ids`` / ``dataset_ids``: only those analyses / datasets."""
+    columns = [Analysis.id, Analysis.dataset_id, Analysis.status, Analysis.stage, Analysis.progress,
+               Analysis.parameters, Analysis.created_at, Analysis.finished_at, Analysis.timings]
+    query = select(*columns, *[Analysis.results[p].label(p) for p in parts]).order_by(Analysis.id.desc())
+    if ids is not None:
+        query = query.where(Analysis.id.in_(list(ids)))
+    if dataset_ids is not None:
+        query = query.where(Analysis.dataset_id.in_(sorted(dataset_ids)))
+    return [dict(row._mapping) for row in session.execute(query)]
+
+
+def eigenvalue_samples(session: Session, dataset_id: int, K: int, limit: int = 200) -> list[np.ndarray]:
+    """The stored eigenvalues (k,) of up to ``limit`` spectra of a dataset with at least K eigenpairs."""
+    query = (select(Spectrum.eigenvalues).join(Mesh, Mesh.id == Spectrum.mesh_id)
+             .where(Mesh.dataset_id == dataset_id, Spectrum.k >= K).limit(limit))
+    return [np.frombuffer(blob, dtype=_F64) for (blob,) in session.execute(query)]
+
+
 def figure_sizes(session: Session, analysis_id: int) -> list[tuple[str, int]]:
     """``(name, bytes)`` of every stored report file of an analysis, by name (sizes from the database: no bytes
     are loaded)."""
