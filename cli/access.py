@@ -8,14 +8,7 @@ from __future__ import annotations
 
 import click
 
-
-def _session():
-    from service.config import get_settings
-    from service.storage.db import ensure_schema, session_scope
-
-    settings = get_settings()
-    ensure_schema(settings)
-    return session_scope(settings)
+from cli.server import operator_session
 
 
 @click.command("share")
@@ -26,7 +19,7 @@ def share(name: str, key_name: str) -> None:
     into it."""
     from service.storage import repository as repo
 
-    with _session() as session:
+    with operator_session() as session:
         dataset = repo.require_dataset(session, name)
         key = repo.require_api_key(session, key_name)
         added = repo.grant_dataset(session, dataset.id, key.id)
@@ -40,7 +33,7 @@ def unshare(name: str, key_name: str) -> None:
     """Stop sharing the dataset NAME with the key KEY_NAME."""
     from service.storage import repository as repo
 
-    with _session() as session:
+    with operator_session() as session:
         dataset = repo.require_dataset(session, name)
         removed = repo.revoke_grant(session, dataset.id, repo.require_api_key(session, key_name).id)
     click.echo(f"dataset {name!r} {'no longer shared' if removed else 'was not shared'} with {key_name!r}")
@@ -53,7 +46,7 @@ def visibility(name: str, visibility: str) -> None:
     """Make the dataset NAME readable by every key (team) or by its owner, grantees and admins only (private)."""
     from service.storage import repository as repo
 
-    with _session() as session:
+    with operator_session() as session:
         repo.set_dataset_access(session, repo.require_dataset(session, name), visibility=visibility)
     click.echo(f"dataset {name!r} is {visibility}")
 
@@ -69,7 +62,7 @@ def owner(name: str, key_name: str | None, operator: bool) -> None:
 
     if operator == (key_name is not None):
         raise click.UsageError("give either KEY_NAME or --operator")
-    with _session() as session:
+    with operator_session() as session:
         dataset = repo.require_dataset(session, name)
         key_id = None if operator else repo.require_api_key(session, key_name).id
         repo.set_dataset_access(session, dataset, owner_key_id=key_id)
@@ -82,7 +75,7 @@ def show_access(name: str) -> None:
     """Owner, visibility and grants of the dataset NAME."""
     from service.storage import repository as repo
 
-    with _session() as session:
+    with operator_session() as session:
         dataset = repo.require_dataset(session, name)
         owner_name = repo.key_names(session, [dataset.owner_key_id]).get(dataset.owner_key_id)
         lines = [f"owner\t{owner_name or '(operator)'}", f"visibility\t{dataset.visibility}"]

@@ -39,7 +39,8 @@ def apikey() -> None:
     those shared with it; an admin does everything (README "Security model")."""
 
 
-def _session():
+def operator_session():
+    """One unit of work on the database of DATABASE_URL (schema brought up to date): the operator's access."""
     from service.config import get_settings
     from service.storage.db import ensure_schema, session_scope
 
@@ -60,7 +61,7 @@ def apikey_create(name: str, role: str) -> None:
     name = name.strip()
     if not name or len(name) > 200 or not name.isprintable():
         raise click.BadParameter("a key name is 1 to 200 printable characters", param_hint="NAME")
-    with _session() as session:
+    with operator_session() as session:
         _, plaintext = repo.create_api_key(session, name, role)
     click.echo(plaintext)  # alone on standard output: KEY=$(scalescope apikey create NAME)
     click.echo(f"key {name!r} ({role}) created; store it now, it is not shown again", err=True)
@@ -73,7 +74,7 @@ def apikey_role(name: str, role: str) -> None:
     """Give the key NAME the role ROLE (from its next request on; the datasets it owns stay its own)."""
     from service.storage import repository as repo
 
-    with _session() as session:
+    with operator_session() as session:
         before = repo.require_api_key(session, name).role
         repo.set_api_key_role(session, name, role)
     click.echo(f"key {name!r}: {before} -> {role}")
@@ -85,7 +86,7 @@ def apikey_revoke(name: str) -> None:
     """Revoke the key NAME (requests with it get 401 from now on)."""
     from service.storage import repository as repo
 
-    with _session() as session:
+    with operator_session() as session:
         row = repo.revoke_api_key(session, name)
         when = row.revoked_at
     click.echo(f"key {name!r} revoked at {when.isoformat()}")
@@ -96,7 +97,7 @@ def apikey_list() -> None:
     """Name, prefix, role, creation time and state of every key (never the key itself)."""
     from service.storage import repository as repo
 
-    with _session() as session:
+    with operator_session() as session:
         rows = [(k.name, k.prefix, k.role, k.created_at, k.revoked_at) for k in repo.list_api_keys(session)]
     if not rows:
         click.echo("no API keys")
