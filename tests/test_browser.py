@@ -387,4 +387,9 @@ def test_a_folder_with_labels_csv_is_uploaded_with_its_classes(browser, celery_e
         stop(server)
     with session_scope(pg_settings) as session:
         meshes, _ = repo.list_meshes(session, dataset_id=dataset_id, offset=0, limit=10)
-        assert [(m.name, m.label) for m in meshes] == [(p.name, c) for p, c in reversed(picked)]
+    # the classes are uploaded side by side (several requests in flight), each class in the CSV's order: the
+    # positions within a class, which define its folds, follow labels.csv
+    expected = [(p.name, c) for p, c in reversed(picked)]
+    assert sorted((m.name, m.label) for m in meshes) == sorted(expected)
+    for label in {c for _, c in picked}:
+        assert [m.name for m in meshes if m.label == label] == [n for n, c in expected if c == label]

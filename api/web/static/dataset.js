@@ -132,23 +132,32 @@ document.getElementById("upload-form").addEventListener("submit", async (event) 
   const files = chosen.map((c) => c.file);
   if (!files.length) { say("upload-message", "choose one or more mesh files first", "error"); return; }
   if (!apiKey()) { say("upload-message", "enter your API key (top right) first", "error"); return; }
-  // UPLOADS_IN_FLIGHT requests at a time (the form's data-in-flight, default 4); a file already queued by an
-  // earlier submit is skipped, so submitting again after an error resumes with the files that failed.
+  // Up to UPLOADS_IN_FLIGHT requests at a time (the form's data-in-flight, default 4), one class per lane: the
+  // files of a class go one after the other, so positions within each class (which define its folds) follow the
+  // file order, as `scalescope upload` keeps them. A file already queued by an earlier submit is skipped, so
+  // submitting again after an error resumes with the files that failed.
   const inFlight = Math.max(1, Number(event.target.dataset.inFlight) || UPLOADS_IN_FLIGHT);
   const rows = fileRows();
   const todo = files.map((file, i) => i).filter((i) => !rows[i].dataset.meshId);
   const done = files.length - todo.length;
-  say("upload-message", `uploading ${todo.length} file(s), ${inFlight} at a time…`);
+  const classes = new Map();  // label -> indices in file order
+  for (const i of todo) {
+    const label = rows[i].querySelector(".label-input").value.trim();
+    if (!classes.has(label)) classes.set(label, []);
+    classes.get(label).push(i);
+  }
+  const queue = [...classes.entries()];
+  const lanes = Math.min(inFlight, queue.length);
+  say("upload-message", `uploading ${todo.length} file(s), ${lanes} at a time…`);
   let ok = 0;
   let next = 0;
   async function lane() {
-    while (next < todo.length) {
-      const i = todo[next++];
-      const label = rows[i].querySelector(".label-input").value.trim();
-      if (await uploadOne(files[i], label, rows[i])) ok++;
+    while (next < queue.length) {
+      const [label, indices] = queue[next++];
+      for (const i of indices) if (await uploadOne(files[i], label, rows[i])) ok++;
     }
   }
-  await Promise.all(Array.from({ length: Math.min(inFlight, todo.length) }, lane));
+  await Promise.all(Array.from({ length: lanes }, lane));
   const total = ok + done;
   say("upload-message", `${total} of ${files.length} uploaded` + (total < files.length ? " (submit again to retry the rest)" : ""),
       total === files.length ? "ok" : "error");
