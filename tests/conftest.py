@@ -154,6 +154,7 @@ def api_settings(celery_settings, tmp_path_factory):
     """Settings of the app under test: PostgreSQL + Redis broker, generous rate limits, quiet logs, the
     neighbour index files of this test session in its own folder."""
     return replace(celery_settings, log_level="WARNING", upload_rate_per_minute=10_000, read_rate_per_minute=100_000,
+                   auth_failures_per_minute=100_000,  # many tests send refused keys on purpose
                    neighbors_cache_dir=str(tmp_path_factory.getbasetemp() / "neighbors"))
 
 
