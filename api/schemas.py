@@ -465,6 +465,17 @@ class AnalysisResults(ma.Schema):
     retrieval = fields.Dict()
 
 
+class ReportFile(ma.Schema):
+    """One stored file of a finished analysis' report: a figure in one format or a table in one format."""
+
+    path = fields.String(required=True, metadata={
+        "description": "path relative to the report folder, `figures/<name>.png|pdf|svg` or `tables/<name>.tex|csv`; "
+                       "its bytes: GET /api/v1/analyses/<id>/files/<path>"})
+    size = fields.Integer(required=True, metadata={"description": "bytes"})
+    media_type = fields.String(required=True, metadata={
+        "description": "image/png, application/pdf, image/svg+xml, application/x-tex or text/csv"})
+
+
 # ---------------------------------------------------------------- health
 class Liveness(ma.Schema):
     status = fields.String(required=True)
@@ -502,14 +513,3 @@ class Signature(ma.Schema):
     max = fields.Float(required=True)
     values = fields.List(fields.Float(), required=True,
                          metadata={"description": "one value per vertex, in the stored mesh's vertex order"})
-class ReportFile(ma.Schema):
-    """One stored file of a finished analysis' report: a figure in one format or a table in one format."""
-
-    path = fields.String(required=True, metadata={
-        "description": "path relative to the report folder, `figures/<name>.png|pdf|svg` or `tables/<name>.tex|csv`; "
-                       "its bytes: GET /api/v1/analyses/<id>/files/<path>"})
-    size = fields.Integer(required=True, metadata={"description": "bytes"})
-    media_type = fields.String(required=True, metadata={
-        "description": "image/png, application/pdf, image/svg+xml, application/x-tex or text/csv"})
-
-
