@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-OWN = {"service", "workers", "api", "cli", "migrations", "tests", "bench"}
+OWN = {"scalescope", "service", "workers", "api", "cli", "migrations", "tests", "bench"}
 # imported only when their optional extra is installed (the code checks for them): module -> distribution
 OPTIONAL_MODULES = {"sksparse": "scikit-sparse"}
 LOCKS = {"base": [], "dev": ["dev"], "dev-fast": ["dev", "fast"], "image": ["fast"]}  # lock file -> extras it covers
@@ -63,7 +63,7 @@ def test_every_imported_package_is_declared():
     project = _project()
     runtime = {_name(r) for r in project["dependencies"]}
     extras = {k: {_name(r) for r in v} for k, v in project["optional-dependencies"].items()}
-    core = _distributions(_imports(["service", "workers", "api", "cli", "migrations"]))
+    core = _distributions(_imports(["scalescope", "service", "workers", "api", "cli", "migrations"]))
     missing = {d: sorted(f) for d, f in core.items() if d not in runtime | extras["fast"]}
     assert not missing, f"imported by the service but not in [project] dependencies: {missing}"
     # tests may use the dev extra too; bench's optional baselines (pyFM) are documented in bench/README.md
