@@ -34,8 +34,9 @@ COPY scalescope ./scalescope
 # The wheel holds one top-level package (scalescope, the core under scalescope/_core); this environment is
 # ScaleScope's alone, so scalescope.pth makes the core names import everywhere (gunicorn api.wsgi:app, celery -A
 # workers.celery_app, alembic's migrations/env.py) without `import scalescope` first.
+# -P: the installed scalescope, not /src's copy (the .pth must name the venv's core, not the sources).
 RUN pip install --no-deps . \
-    && python -m scalescope.pth \
+    && python -P -m scalescope.pth \
     && python -c "from service.spectrum import cholmod_available; assert cholmod_available()"
 
 # ---- runtime stage: the virtual environment, CHOLMOD's shared libraries, the Alembic files, a non-root user ----
