@@ -150,6 +150,8 @@ def test_analyze_refuses_while_meshes_are_queued_unless_use_finished(shrec_subse
     with session_scope(settings) as session:
         done = repo.list_analyses(session, status="done")[-1]
         assert (done.stage, done.progress, done.results["config"]["n_shapes"]) == ("done", 1.0, 3 * N_CLASSES)
-        assert repo.figure_names(session, done.id) == sorted(p.name for p in (tmp_path / "o" / "figures").iterdir())
+        written = [p.name for p in (tmp_path / "o" / "figures").iterdir()]
+        written += [f"tables/{p.name}" for p in (tmp_path / "o" / "tables").iterdir()]
+        assert repo.figure_names(session, done.id) == sorted(written)  # every stored report file, as exported
         refused = repo.list_analyses(session, status="failed")
         assert len(refused) == 1 and "queued or computing" in refused[0].error
