@@ -2,8 +2,9 @@
 PostgreSQL test database, Redis, real Celery workers and the API app.
 
 - ``shared_datasets``: ``../shared/datasets`` beside the repo (or ``$SCALESCOPE_SHARED``), skipping when absent.
-- ``pg_url``: a dedicated database (``scalescope_test`` unless ``SCALESCOPE_TEST_DATABASE`` names another), created
-  through the ``postgres`` database if absent and migrated with ``alembic upgrade head`` once per session.
+- ``pg_url``: a dedicated database (``scalescope_test`` unless ``SCALESCOPE_TEST_DATABASE`` names another), dropped
+  and created anew through the ``postgres`` database and migrated with ``alembic upgrade head`` once per session
+  (two sessions at once need two names).
 - ``db_session``: a session joined to an outer transaction that is rolled back after the test (SQLAlchemy's
   "joining a session into an external transaction" recipe): tests may commit, nothing persists.
 - ``celery_env`` / ``start_worker``: real ``celery -A workers.celery_app worker --pool prefork`` subprocesses on a
@@ -53,7 +54,9 @@ def pg_url() -> str:
     from service.config import Settings
     from service.storage.db import upgrade
 
-    url = create_database(TEST_DATABASE)
+    # A new database every session: rows committed by an earlier run (Celery and API tests commit) would
+    # otherwise be found again, e.g. by the reuse of computed meshes (same sha256), and change what a test sees.
+    url = create_database(TEST_DATABASE, drop_first=True)
     upgrade(Settings(database_url=url))
     return url
 
