@@ -21,7 +21,6 @@ import os
 import platform
 import resource
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -33,7 +32,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-PG_ADMIN_URL = "postgresql://postgres@127.0.0.1:5432/postgres"
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from bench import faultkit  # noqa: E402 - throwaway databases and free ports, shared with the tests
 
 
 def make_meshes(folder: Path, n: int, classes: int = 6) -> Path:
@@ -60,22 +62,13 @@ def make_meshes(folder: Path, n: int, classes: int = 6) -> Path:
 
 @contextlib.contextmanager
 def throwaway_database() -> Iterator[str]:
-    import psycopg
-
+    """A fresh PostgreSQL database for one run (faultkit's create/drop), dropped afterwards; yields its URL."""
     name = f"scalescope_bench_uploads_{uuid.uuid4().hex[:8]}"
-    with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
-        conn.execute(f'CREATE DATABASE "{name}"')
+    url = faultkit.create_database(name)
     try:
-        yield f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+        yield url
     finally:
-        with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        faultkit.drop_database(name)
 
 
 def _redis_db() -> int:
@@ -94,7 +87,7 @@ def server(workers: int, key: str, log: Path) -> Iterator[str]:
     import redis
     import requests
 
-    port, redis_db = _free_port(), _redis_db()
+    port, redis_db = faultkit.free_port(), _redis_db()
     with throwaway_database() as database_url:
         env = {k: v for k, v in os.environ.items() if not k.startswith(("SCALESCOPE_", "CELERY_", "DATABASE_"))}
         env.update(DATABASE_URL=database_url, CELERY_BROKER_URL=f"redis://127.0.0.1:6379/{redis_db}",
