@@ -50,7 +50,8 @@ def search(args, form):
     # The same path as the workers (same K_max solve, then truncation), so a stored copy is at distance ~0.
     computation = compute_mesh(data, fmt, k_max=k_max, hks_c=params.hks_c, name=name, grid=[(params.K, params.T)],
                                settings=dataclasses.replace(cfg, max_vertices=limit),
-                               families=params.kind not in KINDS)  # only the one descriptor asked for
+                               families=params.kind not in KINDS,  # only the one descriptor asked for
+                               quality=False)  # a query mesh is not stored: its quality is never shown
     q = next((v for p, v in computation.descriptors.items() if p.key == params.key), None)
     if q is None:
         raise Problem(409, f"{params.key} is not a descriptor the service computes", code="parameters_not_computed")

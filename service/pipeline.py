@@ -105,6 +105,7 @@ def compute_mesh(
     grid: Sequence[tuple[int, int]] | None = None,
     name: str | None = None,
     families: bool = True,
+    quality: bool = True,
 ) -> MeshComputation:
     """Parse ``data`` (a file in format ``fmt``), solve for ``k_max`` eigenpairs and build the descriptor sets.
 
@@ -113,7 +114,8 @@ def compute_mesh(
     must be <= ``k_max``. ``families``: SIHKS and ShapeDNA too (see :func:`descriptors_from_spectrum`).
     ``repair``: a :class:`service.repair.RepairPolicy`, ``True`` (:data:`service.repair.DEFAULT_REPAIR`) or
     None / False (the paper's path: the file as stored). ``laplacian``: "cotan" (the paper's) or "robust"
-    (:mod:`service.laplacian`; point clouds need it). The quality is measured on the stored arrays before repair.
+    (:mod:`service.laplacian`; point clouds need it). ``quality``: measure the stored arrays before repair
+    (``MeshComputation.quality``; False leaves it empty, for callers that have it already or never show it).
     """
     from service.laplacian import check_laplacian
     from service.mesh import prepare_mesh, read_mesh_file
@@ -127,7 +129,7 @@ def compute_mesh(
         raise ValueError(f"grid asks for K={max(too_big)} but the spectrum has only k_max={k_max} eigenpairs")
     check_laplacian(laplacian)
     vertices, faces, label = read_mesh_file(data, fmt=fmt, name=name, max_bytes=settings.max_upload_bytes)
-    quality = measure_quality(vertices, faces)
+    measured = measure_quality(vertices, faces) if quality else {}
     mesh, repair_log = prepare_mesh(
         vertices, faces, name=label, repair=repair, laplacian=laplacian, max_vertices=settings.max_vertices,
         min_vertices=k_max + 1,  # K positive eigenpairs plus the constant mode
@@ -140,5 +142,5 @@ def compute_mesh(
             from service.errors import SolverError
 
             raise SolverError(f"descriptor {params.key} of {name or 'mesh'} is not finite")
-    return MeshComputation(mesh=mesh, spectrum=spectrum, descriptors=descriptors, quality=quality,
+    return MeshComputation(mesh=mesh, spectrum=spectrum, descriptors=descriptors, quality=measured,
                            repair_log=repair_log)

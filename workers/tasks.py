@@ -191,7 +191,8 @@ def compute_work(work: MeshWork) -> MeshOutcome:
             outcome.computation = compute_mesh(work.data, work.fmt, k_max=work.k_max, hks_c=work.hks_c,
                                                settings=work.settings, grid=work.grid, name=work.name,
                                                families=work.settings.families,
-                                               repair=repair_policy(work.repair), laplacian=work.laplacian)
+                                               repair=repair_policy(work.repair), laplacian=work.laplacian,
+                                               quality=work.measure)  # measured at ingest as a rule
             outcome.descriptors = outcome.computation.descriptors
             if work.measure:
                 outcome.quality = outcome.computation.quality
