@@ -15,6 +15,7 @@ from api.problems import Problem
 from api.serialize import analysis_doc
 from api.state import current_caller, current_principal, db, key_required, settings
 from service import access
+from service.descriptors import DEFAULT_DESCRIPTORS
 from service.pipeline import descriptor_grid
 from service.storage import repository as repo
 from service.storage.models import Analysis
@@ -60,7 +61,7 @@ def start_analysis(body, dataset_id: int):
                       code="parameters_not_computed")
     names, primary = body.get("descriptors"), body.get("primary")
     if primary and not names:
-        names = ["HKS", "WKS"]
+        names = list(DEFAULT_DESCRIPTORS)
     if primary and primary not in names:
         raise Problem(422, f"primary {primary!r} is not among the descriptors {names}", code="invalid_parameters")
     parameters = analysis_parameters(K=K, T=T, hks_c=body["hks_c"], seed=body["seed"], n_random=body["n_random"],

@@ -73,5 +73,7 @@ def analysis_request(options: dict[str, Any]) -> dict[str, Any]:
     if out.get("laplacian") is None:  # the default (cotan) is the callee's
         out.pop("laplacian", None)
     if out.get("primary") and not out["descriptors"]:
-        out["descriptors"] = ["HKS", "WKS"]
+        from service.descriptors import DEFAULT_DESCRIPTORS  # here, not at import: keeps `--help` fast
+
+        out["descriptors"] = list(DEFAULT_DESCRIPTORS)
     return out

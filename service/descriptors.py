@@ -56,6 +56,8 @@ from service.laplacian import LAPLACIANS
 from service.sihks import SihksAccumulator, sihks_direct, tau_grid
 
 KINDS = ("HKS", "WKS")  # the paper's families: the sensitivity grid and HKS+WKS are computed for these
+# what an analysis analyses when no descriptor is named (API, CLI, ``import scalescope``, jobs and suite alike)
+DEFAULT_DESCRIPTORS: tuple[str, ...] = KINDS
 FAMILIES = ("HKS", "WKS", "SIHKS", "ShapeDNA")  # every built-in family (stored by the workers)
 _FAMILY_BY_UPPER = {f.upper(): f for f in FAMILIES}
 # SI-HKS grid: t = alpha^tau, tau = SIHKS_TAU_MIN + j * SIHKS_TAU_STEP, j = 0 .. (max - min) / step

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from service.config import Settings, get_settings
+from service.descriptors import DEFAULT_DESCRIPTORS
 from service.laplacian import LAPLACIANS
 from service.storage import repository as repo
 from service.storage.db import ensure_schema, session_scope
@@ -262,7 +263,7 @@ def analyze_dataset(dispatcher: Dispatcher, dataset: str, *, K: int | None = Non
     settings = settings or get_settings()
     ensure_schema(settings)
     if primary and not descriptors:
-        descriptors = ["HKS", "WKS"]
+        descriptors = list(DEFAULT_DESCRIPTORS)
     if primary and primary not in descriptors:
         from service.errors import AnalysisError
 

@@ -20,6 +20,7 @@ from flask import abort, render_template, request
 from api.state import current_principal, db
 from api.web import bp
 from service import access
+from service.descriptors import DEFAULT_DESCRIPTORS
 from service.storage import repository as repo
 
 MAX_COMPARE = 8
@@ -53,7 +54,7 @@ def summary(row: dict[str, Any], dataset_names: dict[int, str]) -> dict[str, Any
     primary = _primary(row)
     claims = row.get("claims") or []
     counts = Counter(str(c.get("verdict")) for c in claims if isinstance(c, dict))
-    analysed = (row.get("descriptors") or {}).get("analysed") or params.get("descriptors") or ["HKS", "WKS"]
+    analysed = (row.get("descriptors") or {}).get("analysed") or params.get("descriptors") or list(DEFAULT_DESCRIPTORS)
     config = row.get("config") or {}
     timings = row.get("timings") or {}
     return {

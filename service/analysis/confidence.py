@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from service.descriptors import KINDS
 from service.errors import AnalysisError
 
 DEFAULT_N_BOOT = 1000
@@ -44,7 +45,7 @@ SHORT_CLOSE_TO_FULL = 0.05  # "short dominates": short-only mAP >= full mAP - th
 PRIMARY = "WKS"
 WEIGHTED = "WKS saliency-weighted"
 CONCAT = "HKS+WKS"
-DESCRIPTORS = ("HKS", "WKS")
+DESCRIPTORS = KINDS  # the paper's pair: the claims compare HKS with WKS
 METRICS = ("AP", "P@5", "Top-1")
 RESULT_METRIC = {"AP": "mAP", "P@5": "P@5", "Top-1": "Top-1"}
 

@@ -46,12 +46,11 @@ from service.analysis.overlap import PAIRS_LISTED_MAX, overlap, pair_arrays
 from service.analysis.saliency import saliency, saliency_weights
 from service.analysis.sensitivity import sensitivity_table
 from service.analysis.weighting import hardest_classes, subset_map
-from service.descriptors import KINDS, SENSITIVITY_GRID, combine
+from service.descriptors import DEFAULT_DESCRIPTORS, KINDS, SENSITIVITY_GRID, combine
 from service.errors import AnalysisError
 from service.retrieval import DEFAULT_RECALL_LEVELS, per_class_map, relevant_counts
 
 WEIGHTED = "WKS saliency-weighted"  # the default primary's weighted entry; "<primary> saliency-weighted" in general
-DEFAULT_DESCRIPTORS = ("HKS", "WKS")
 DEFAULT_PRIMARY = "WKS"
 # Interactions and Shapley are exact up to this many query x gallery x variant units each, estimated on a seeded
 # sample of queries above it. Measured (bench/analysis_scale.py): ~6e7 units per CPU second; the rest of the suite
