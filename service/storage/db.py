@@ -12,7 +12,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -140,3 +140,8 @@ def ensure_schema(settings: Settings | None = None) -> None:
         return
     upgrade(settings or get_settings())
     _UPGRADED.add(url)
+
+
+def ping(session: Session) -> None:
+    """One round trip to the database (readiness); raises whatever the driver raises when it is not there."""
+    session.execute(text("SELECT 1")).scalar_one()
