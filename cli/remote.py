@@ -14,7 +14,41 @@ import click
 from tqdm import tqdm
 
 from cli.options import CONTEXT_SETTINGS, analysis_options, analysis_request
-from cli.upload import RemoteError, call, client_for, jobs_option, key_option, url_option, write_key_option
+from scalescope.client import DEFAULT_JOBS, Client, ClientError
+
+# ---- what every command that talks to a server shares (cli/upload.py too) --------------------------------------
+
+
+class RemoteError(click.ClickException):
+    """The server refused a request or could not be reached: one line with the method, path and reason."""
+
+
+def client_for(url: str, key: str | None, **kwargs: Any) -> Client:
+    try:
+        return Client(url, key, user_agent="scalescope-cli", **kwargs)
+    except ClientError as exc:
+        raise click.BadParameter(exc.message, param_hint="--url") from None
+
+
+def call(function, *args: Any, **kwargs: Any) -> Any:
+    """``function(*args, **kwargs)`` with a :class:`ClientError` shown as one line (exit code 1)."""
+    try:
+        return function(*args, **kwargs)
+    except ClientError as exc:
+        raise RemoteError(exc.message) from None
+
+
+url_option = click.option(
+    "--url", envvar="SCALESCOPE_URL", show_envvar=True, required=True,
+    help="Base URL of the API, e.g. http://host:8000."
+)
+key_option = click.option(
+    "--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, default=None, help="API key (Bearer)."
+)
+write_key_option = click.option("--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, required=True,
+                                help="API key with write access.")
+jobs_option = click.option("--jobs", type=click.IntRange(min=1, max=32), default=DEFAULT_JOBS, show_default=True,
+                           help="Requests in flight (1: one after the other, the dataset in exact file order).")
 
 
 @click.group("remote", context_settings=CONTEXT_SETTINGS)

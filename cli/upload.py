@@ -18,39 +18,20 @@ from typing import Any
 import click
 from tqdm import tqdm
 
-from scalescope.client import (
-    DEFAULT_BATCH,
-    DEFAULT_JOBS,
-    MESH_SUFFIXES,
-    Client,
-    ClientError,
-    LocalMesh,
-    UploadSummary,
-    upload_all,
+from cli.remote import (
+    RemoteError,
+    call,
+    client_for,
+    jobs_option,
+    remote_group,
+    url_option,
+    write_key_option,
 )
+from scalescope.client import DEFAULT_BATCH, MESH_SUFFIXES, Client, LocalMesh, UploadSummary, upload_all
 from scalescope.client import local_meshes as _local_meshes
 
 __all__ = ["MESH_SUFFIXES", "LocalMesh", "RemoteError", "UploadSummary", "client_for", "local_meshes",
            "upload_command", "wait_for_meshes"]
-
-
-class RemoteError(click.ClickException):
-    """The server refused a request or could not be reached: one line with the method, path and reason."""
-
-
-def client_for(url: str, key: str | None, **kwargs: Any) -> Client:
-    try:
-        return Client(url, key, user_agent="scalescope-cli", **kwargs)
-    except ClientError as exc:
-        raise click.BadParameter(exc.message, param_hint="--url") from None
-
-
-def call(function, *args: Any, **kwargs: Any) -> Any:
-    """``function(*args, **kwargs)`` with a :class:`ClientError` shown as one line (exit code 1)."""
-    try:
-        return function(*args, **kwargs)
-    except ClientError as exc:
-        raise RemoteError(exc.message) from None
 
 
 def local_meshes(folder: Path, labels_file: Path | None) -> list[LocalMesh]:
@@ -146,19 +127,6 @@ def repair_options(f):
     return f
 
 
-url_option = click.option(
-    "--url", envvar="SCALESCOPE_URL", show_envvar=True, required=True,
-    help="Base URL of the API, e.g. http://host:8000."
-)
-key_option = click.option(
-    "--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, default=None, help="API key (Bearer)."
-)
-write_key_option = click.option("--key", envvar="SCALESCOPE_API_KEY", show_envvar=True, required=True,
-                                help="API key with write access.")
-jobs_option = click.option("--jobs", type=click.IntRange(min=1, max=32), default=DEFAULT_JOBS, show_default=True,
-                           help="Requests in flight (1: one after the other, the dataset in exact file order).")
-
-
 @click.command("upload")
 @click.argument("folder", metavar="DIR", type=click.Path(path_type=Path, file_okay=False))
 @url_option
@@ -217,7 +185,5 @@ def upload_command(
 
 
 def register(group: click.Group) -> None:
-    from cli.remote import remote_group
-
     group.add_command(upload_command)
     group.add_command(remote_group)
