@@ -11,6 +11,10 @@ PostgreSQL test database, Redis, real Celery workers and the API app.
   Redis database and queue unique to this session, with OPENBLAS_NUM_THREADS=1; every worker started is stopped.
 - ``api_settings`` / ``make_app`` / ``app`` / ``client`` / ``api_key`` / ``auth``: the real app against the test
   database with the Redis broker configured (uploads enqueue real Celery tasks).
+
+Every test lives in one tier, a folder that is also its marker (``-m unit``): ``tests/unit`` needs no service (pure
+functions and fakes; ``tests/unit/conftest.py`` refuses the fixtures above), ``tests/integration`` PostgreSQL
+and/or Redis, ``tests/system`` real Celery workers, gunicorn, a browser, compose, faults.
 """
 
 from __future__ import annotations
@@ -36,6 +40,26 @@ from tests.helpers import (
     redis_unavailable,
     shared_root,
 )
+
+
+TESTS = Path(__file__).resolve().parent
+TIERS = ("unit", "integration", "system")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark every test with its tier (the first folder under tests/); a test outside the tiers is an error."""
+    outside = []
+    for item in items:
+        try:
+            tier = item.path.resolve().relative_to(TESTS).parts[0]
+        except ValueError:  # a test collected from elsewhere (e.g. a path given on the command line)
+            continue
+        if tier in TIERS:
+            item.add_marker(getattr(pytest.mark, tier))
+        else:
+            outside.append(item.nodeid)
+    if outside:
+        raise pytest.UsageError(f"tests outside tests/{{{','.join(TIERS)}}}/ (put each in its tier): {outside[:5]}")
 
 
 @pytest.fixture(scope="session")
