@@ -41,7 +41,6 @@ from tests.helpers import (
     shared_root,
 )
 
-
 TESTS = Path(__file__).resolve().parent
 TIERS = ("unit", "integration", "system")
 
