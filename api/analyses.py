@@ -15,11 +15,11 @@ from api.problems import Problem
 from api.serialize import analysis_doc
 from api.state import current_caller, current_principal, db, key_required, settings
 from service import access
-from service.descriptors import DEFAULT_DESCRIPTORS
+from service.analysis.request import AnalysisRequest
+from service.errors import AnalysisError
 from service.pipeline import descriptor_grid
 from service.storage import repository as repo
 from service.storage.models import Analysis
-from service.usecases import analysis_parameters
 
 blp = Blueprint("analyses", __name__, description="Saliency analyses, their results, report and figures")
 log = logging.getLogger("api.analyses")
@@ -54,24 +54,18 @@ def start_analysis(body, dataset_id: int):
     shows as status `failed` with its reason.
     """
     cfg = settings()
-    K, T = body.get("K") or cfg.k, body.get("T") or cfg.t
+    try:
+        request = AnalysisRequest.create(cfg, **{k: v for k, v in body.items() if k != "descriptor"})
+    except AnalysisError as exc:
+        raise Problem(422, exc.detail, code="invalid_parameters") from exc
     grid = descriptor_grid(cfg.k, cfg.t)
-    if (K, T) not in grid:
-        raise Problem(409, f"(K={K}, T={T}) is not a computed parameter set; the workers compute (K, T) in {grid}",
-                      code="parameters_not_computed")
-    names, primary = body.get("descriptors"), body.get("primary")
-    if primary and not names:
-        names = list(DEFAULT_DESCRIPTORS)
-    if primary and primary not in names:
-        raise Problem(422, f"primary {primary!r} is not among the descriptors {names}", code="invalid_parameters")
-    parameters = analysis_parameters(K=K, T=T, hks_c=body["hks_c"], seed=body["seed"], n_random=body["n_random"],
-                                     n_boot=body["n_boot"], use_finished=body["use_finished"], descriptors=names,
-                                     primary=primary, exact_budget=body.get("exact_budget"),
-                                     laplacian=body.get("laplacian", "cotan"))
+    if (request.K, request.T) not in grid:
+        raise Problem(409, f"(K={request.K}, T={request.T}) is not a computed parameter set; the workers compute "
+                      f"(K, T) in {grid}", code="parameters_not_computed")
     with db() as session:
         dataset = require_dataset(session, dataset_id, "write")
-        _require_descriptors(session, dataset_id, names or [])
-        analysis = repo.create_analysis(session, dataset, parameters, owner_key_id=current_caller().key_id)
+        _require_descriptors(session, dataset_id, list(request.descriptors or ()))
+        analysis = repo.create_analysis(session, dataset, request.to_params(), owner_key_id=current_caller().key_id)
         doc = analysis_doc(analysis, [])
     try:
         jobs.submit_analysis(cfg, doc["id"])

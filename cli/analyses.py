@@ -57,13 +57,14 @@ def register(group: click.Group) -> None:
     @analysis_options
     def analyze(name: str, out_dir: str | None, quiet: bool, **options: Any) -> None:
         """Run the analysis of dataset NAME from the stored descriptors (progress: stage and fraction)."""
+        from service.analysis.request import AnalysisRequest
         from service.usecases import analyze_dataset, export_analysis
         from workers.dispatch import dispatcher
 
         settings = get_settings()
-        request = analysis_request(options)
-        check_names(name, request["descriptors"], settings)
-        analysis_id = analyze_dataset(dispatcher(settings), name, settings=settings, progress=not quiet, **request)
+        request = AnalysisRequest.create(settings, **analysis_request(options))
+        check_names(name, list(request.descriptors or ()), settings)
+        analysis_id = analyze_dataset(dispatcher(settings), name, request, settings=settings, progress=not quiet)
         click.echo(f"analysis {analysis_id} done")
         if out_dir:
             click.echo(f"wrote {export_analysis(analysis_id, out_dir, settings=settings)}")

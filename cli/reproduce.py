@@ -13,6 +13,7 @@ import time
 import click
 
 from cli.db import HKS_CONSTANTS, echo_refusals, n_boot_option, repair_choice, repair_options
+from service.analysis.request import AnalysisRequest
 from service.config import get_settings
 from service.usecases import analyze_dataset, compute_dataset, export_analysis, ingest_dataset
 from workers.dispatch import dispatcher
@@ -47,6 +48,8 @@ def register(group: click.Group) -> None:
         policy = repair_choice(repair, weld_tolerance, min_component_share)
         policy = None if policy is ... else policy  # reproduce states its options: default the paper's path
         laplacian = laplacian or "cotan"
+        request = AnalysisRequest(K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random, n_boot=n_boot,
+                                  laplacian=laplacian)  # checked before anything is stored
         ingested = ingest_dataset(dataset_dir, dataset=dataset, settings=settings, repair=policy,
                                   laplacian=laplacian)
         click.echo(f"ingest: {len(ingested.added)} new mesh(es), {len(ingested.duplicates)} already stored "
@@ -59,9 +62,7 @@ def register(group: click.Group) -> None:
                    + (" (analysed without them):" if refused else ""), err=True)
         echo_refusals(computed.dataset_failures)
         t_analysis = time.perf_counter()
-        analysis_id = analyze_dataset(work, ingested.dataset, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random,
-                                      n_boot=n_boot, laplacian=laplacian,
-                                      settings=settings, progress=not quiet)
+        analysis_id = analyze_dataset(work, ingested.dataset, request, settings=settings, progress=not quiet)
         timings = {
             "ingest_seconds": round(ingested.seconds, 3),
             "compute_seconds": round(computed.seconds, 3),

@@ -15,8 +15,8 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any, Protocol
 
+from service.analysis.request import AnalysisRequest
 from service.config import Settings, get_settings
-from service.descriptors import DEFAULT_DESCRIPTORS
 from service.laplacian import LAPLACIANS
 from service.storage import repository as repo
 from service.storage.db import ensure_schema, session_scope
@@ -39,27 +39,10 @@ class Dispatcher(Protocol):
         """Run the analysis job (waits until it ends)."""
 
 
-def analysis_parameters(*, K: int = 100, T: int = 32, hks_c: str = "4pi2", seed: int = 0, n_random: int = 50,
-                        use_finished: bool = False, n_boot: int = 1000, descriptors: Sequence[str] | None = None,
-                        primary: str | None = None, exact_budget: float | None = None,
-                        laplacian: str = "cotan") -> dict[str, Any]:
-    """The parameters document stored on an analysis row (and compared to find an equal earlier run).
-
-    ``n_boot``: bootstrap resamples of the confidence section (0: no intervals, claims not evaluated).
-    ``descriptors`` / ``primary`` / ``exact_budget`` are stored only when given, ``laplacian`` only when not the
-    paper's cotan (a default run's document is the one it always was): the analysis reads the descriptors of
-    that Laplacian only."""
-    doc: dict[str, Any] = {"K": int(K), "T": int(T), "hks_c": str(hks_c), "seed": int(seed),
-                           "n_random": int(n_random), "n_boot": int(n_boot), "use_finished": bool(use_finished)}
-    if descriptors:
-        doc["descriptors"] = [str(d) for d in descriptors]
-    if primary:
-        doc["primary"] = str(primary)
-    if exact_budget is not None:
-        doc["exact_budget"] = float(exact_budget)
-    if check_laplacian(laplacian) != "cotan":
-        doc["laplacian"] = laplacian
-    return doc
+def analysis_parameters(**options: Any) -> dict[str, Any]:
+    """The parameters document stored on an analysis row: :meth:`AnalysisRequest.to_params` of the request these
+    keyword arguments make (:meth:`AnalysisRequest.create`; None means the default)."""
+    return AnalysisRequest.create(**options).to_params()
 
 
 # ---------------------------------------------------------------- repair and the Laplacian (issue 24)
@@ -247,33 +230,15 @@ def compute_dataset(dispatcher: Dispatcher, dataset: str | None = None, *, K: in
     return ComputeSummary(len(ids), result, time.perf_counter() - started, dispatcher.kind, failures)
 
 
-def analyze_dataset(dispatcher: Dispatcher, dataset: str, *, K: int | None = None, T: int | None = None,
-                    hks_c: str = "4pi2", seed: int = 0, n_random: int = 50, use_finished: bool = False,
-                    n_boot: int = 1000,
-                    descriptors: list[str] | tuple[str, ...] | None = None, primary: str | None = None,
-                    exact_budget: float | None = None, laplacian: str = "cotan",
+def analyze_dataset(dispatcher: Dispatcher, dataset: str, request: AnalysisRequest | None = None, *,
                     settings: Settings | None = None, progress: bool = True, timeout: float | None = None) -> int:
-    """Create and run one analysis of ``dataset``; returns its id (AnalysisError if it cannot run).
-
-    ``descriptors``: the descriptor NAMEs to audit (default HKS and WKS, WKS primary); ``primary`` the one that
-    gets fingerprints, overlap, robustness, per-class, interactions and Shapley (default WKS if listed, else the
-    last one); ``exact_budget``: query x gallery x variant units up to which interactions and Shapley are exact;
-    ``laplacian``: the descriptors of which Laplacian to analyse (``cotan``, the paper's, or ``robust``).
-    """
+    """Create and run one analysis of ``dataset`` with ``request`` (None: every default at the settings' K and T);
+    returns its id (AnalysisError if it cannot run)."""
     settings = settings or get_settings()
     ensure_schema(settings)
-    if primary and not descriptors:
-        descriptors = list(DEFAULT_DESCRIPTORS)
-    if primary and primary not in descriptors:
-        from service.errors import AnalysisError
-
-        raise AnalysisError(f"--primary {primary!r} is not among the --descriptor names ({', '.join(descriptors)})")
-    params = analysis_parameters(K=K or settings.k, T=T or settings.t, hks_c=hks_c, seed=seed,
-                                 n_random=n_random, use_finished=use_finished, n_boot=n_boot,
-                                 descriptors=descriptors or None, primary=primary, exact_budget=exact_budget,
-                                 laplacian=laplacian)
+    request = request or AnalysisRequest.create(settings)
     with session_scope(settings) as session:
-        analysis_id = repo.create_analysis(session, repo.require_dataset(session, dataset), params).id
+        analysis_id = repo.create_analysis(session, repo.require_dataset(session, dataset), request.to_params()).id
     dispatcher.submit_analysis(analysis_id, progress=progress, timeout=timeout)
     return analysis_id
 
