@@ -12,7 +12,6 @@ a :class:`ClientError` with one readable line (method, URL, HTTP status and the 
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import threading
 import time
@@ -26,6 +25,9 @@ from typing import Any
 import requests
 from requests.adapters import HTTPAdapter
 from urllib3.util.retry import Retry
+
+from service.datasets.labels import parse_labels
+from service.errors import DatasetError
 
 MESH_SUFFIXES = (".off", ".obj", ".ply", ".stl", ".glb")  # service.mesh.SUPPORTED_FORMATS
 ANALYSIS_FINAL = ("done", "failed")
@@ -103,28 +105,11 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
-def read_labels(labels_file: Path) -> list[tuple[str, str]]:
-    """(file, class) rows of a ``file,class`` CSV, in order; :class:`ClientError` for a bad file."""
-    try:
-        with Path(labels_file).open(newline="", encoding="utf-8") as handle:
-            reader = csv.DictReader(handle)
-            if not reader.fieldnames or not {"file", "class"} <= set(reader.fieldnames):
-                raise ClientError(f"{labels_file}: the header must name the columns 'file,class'")
-            rows = [((row["file"] or "").strip(), (row["class"] or "").strip()) for row in reader]
-    except OSError as exc:
-        raise ClientError(f"cannot read {labels_file}: {exc}") from exc
-    bad = [i + 2 for i, (name, label) in enumerate(rows) if not name or not label]
-    if bad:
-        raise ClientError(f"{labels_file}: empty file or class on line(s) {bad[:5]}")
-    if not rows:
-        raise ClientError(f"{labels_file} lists no file")
-    return rows
-
-
 def local_meshes(folder: Path, labels_file: Path | None = None) -> list[LocalMesh]:
     """The files to upload, in upload order (the order defines the collection order and the analysis folds).
 
-    With a labels file (``file,class``, paths relative to the folder): exactly its rows, in its order.
+    With a labels file (``file,class``, paths relative to the folder, checked as ``ingest`` checks labels.csv:
+    :func:`service.datasets.labels.parse_labels`): exactly its rows, in its order.
     Without: every mesh file under ``folder`` (recursively), sorted by path, unlabelled.
     """
     folder = Path(folder)
@@ -135,12 +120,11 @@ def local_meshes(folder: Path, labels_file: Path | None = None) -> list[LocalMes
         if not paths:
             raise ClientError(f"no mesh files ({', '.join(MESH_SUFFIXES)}) under {folder}")
         return [LocalMesh(p, None, sha256_file(p)) for p in paths]
-    rows = read_labels(labels_file)
-    missing = [name for name, _ in rows if not (folder / name).is_file()]
-    if missing:
-        raise ClientError(f"{labels_file}: {len(missing)} listed file(s) not found under {folder}, e.g. "
-                          f"{missing[0]!r}")
-    return [LocalMesh(folder / name, label, sha256_file(folder / name)) for name, label in rows]
+    try:
+        rows = parse_labels(Path(labels_file), folder)
+    except DatasetError as exc:
+        raise ClientError(exc.detail) from None
+    return [LocalMesh(folder / row.file, row.label, sha256_file(folder / row.file)) for row in rows]
 
 
 class Client:
@@ -405,55 +389,68 @@ def upload_all(client: Client, dataset_id: Any, files: list[LocalMesh], *, jobs:
     """
     started = time.perf_counter()
     present = client.server_hashes(dataset_id)
-    summary = UploadSummary()
-    lock = threading.Lock()
-
-    def record(item: LocalMesh, outcome: str, reason: str = "") -> None:
-        with lock:
-            if outcome == "uploaded":
-                summary.uploaded += 1
-            elif outcome == "present":
-                summary.already_present += 1
-            else:
-                summary.failed.append((str(item.path), reason))
-        if on_file is not None:
-            on_file(item, outcome)
-
-    def send_one(item: LocalMesh) -> None:
-        try:
-            record(item, "uploaded" if client.upload_file(dataset_id, item.path, item.label, extra) else "present")
-        except ClientError as exc:  # this file only: reported at the end, the others go on
-            record(item, "failed", exc.message)
-
-    def send_lane(batches: list[list[LocalMesh]]) -> None:
-        for chunk in batches:
-            if len(chunk) == 1:
-                send_one(chunk[0])
-                continue
-            try:
-                client.upload_files(dataset_id, [item.path for item in chunk], chunk[0].label, extra)
-            except ClientError as exc:
-                if exc.status is None or exc.status >= 500 or exc.status in (401, 403, 404):
-                    for item in chunk:  # the server or the key is the problem, not a file: no retry per file
-                        record(item, "failed", exc.message)
-                    continue
-                for item in chunk:  # 409 / 413 / 415 / 422: find the file(s) refused, store the others
-                    send_one(item)
-                continue
-            for item in chunk:
-                record(item, "uploaded")
-
+    run = _Upload(client, dataset_id, extra, on_file)
     for item in files:
         if item.sha256 in present:
-            record(item, "present")
+            run.record(item, "present")
     todo = [item for item in files if item.sha256 not in present]
     lanes = plan_lanes(todo, jobs=jobs, batch=max(1, batch), max_bytes=max_batch_bytes)
     if jobs <= 1 or len(lanes) <= 1:
         for lane in lanes:
-            send_lane(lane)
+            run.send_lane(lane)
     else:
         with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="upload") as pool:
-            for future in as_completed([pool.submit(send_lane, lane) for lane in lanes]):
+            for future in as_completed([pool.submit(run.send_lane, lane) for lane in lanes]):
                 future.result()
-    summary.seconds = time.perf_counter() - started
-    return summary
+    run.summary.seconds = time.perf_counter() - started
+    return run.summary
+
+
+class _Upload:
+    """The requests of one :func:`upload_all` and the outcome of each file (recorded thread-safely)."""
+
+    def __init__(self, client: Client, dataset_id: Any, extra: dict[str, str] | None,
+                 on_file: Callable[[LocalMesh, str], None] | None):
+        self.client, self.dataset_id, self.extra, self.on_file = client, dataset_id, extra, on_file
+        self.summary = UploadSummary()
+        self.lock = threading.Lock()
+
+    def record(self, item: LocalMesh, outcome: str, reason: str = "") -> None:
+        with self.lock:
+            if outcome == "uploaded":
+                self.summary.uploaded += 1
+            elif outcome == "present":
+                self.summary.already_present += 1
+            else:
+                self.summary.failed.append((str(item.path), reason))
+        if self.on_file is not None:
+            self.on_file(item, outcome)
+
+    def send_one(self, item: LocalMesh) -> None:
+        try:
+            stored = self.client.upload_file(self.dataset_id, item.path, item.label, self.extra)
+        except ClientError as exc:  # this file only: reported at the end, the others go on
+            self.record(item, "failed", exc.message)
+            return
+        self.record(item, "uploaded" if stored else "present")
+
+    def send_lane(self, batches: list[list[LocalMesh]]) -> None:
+        for chunk in batches:
+            if len(chunk) == 1:
+                self.send_one(chunk[0])
+            else:
+                self.send_batch(chunk)
+
+    def send_batch(self, chunk: list[LocalMesh]) -> None:
+        try:
+            self.client.upload_files(self.dataset_id, [item.path for item in chunk], chunk[0].label, self.extra)
+        except ClientError as exc:
+            if exc.status is None or exc.status >= 500 or exc.status in (401, 403, 404):
+                for item in chunk:  # the server or the key is the problem, not a file: no retry per file
+                    self.record(item, "failed", exc.message)
+                return
+            for item in chunk:  # 409 / 413 / 415 / 422: find the file(s) refused, store the others
+                self.send_one(item)
+            return
+        for item in chunk:
+            self.record(item, "uploaded")

@@ -190,7 +190,7 @@ def test_labels_naming_a_missing_file_sends_nothing(server, mesh_files, tmp_path
         handle.write("meshes/nope.off,b\n")
     result = invoke("upload", str(folder), "--url", server["url"], "--key", KEY, "--dataset", name, "--quiet")
     assert result.exit_code == 1
-    assert "1 listed file(s) not found" in result.output and "meshes/nope.off" in result.output
+    assert "1 mesh file(s) not found" in result.output and "meshes/nope.off" in result.output
     names = [d["name"] for d in requests.get(server["url"] + "/api/v1/datasets", timeout=10).json()["items"]]
     assert name not in names  # checked before anything is created
 
