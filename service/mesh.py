@@ -307,6 +307,24 @@ def _parse(data: bytes, fmt: str) -> tuple[np.ndarray, np.ndarray]:
         plain = _parse_plain_off(data)
         if plain is not None:
             return plain
+    loaded = _load_trimesh(data, fmt)
+    vertices = np.asarray(loaded.vertices, dtype=np.float64)
+    faces = np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3)
+    if len(vertices) and len(faces) == 0 and fmt in POINT_CLOUD_FORMATS:
+        return vertices, faces  # a point cloud: validate_mesh decides (robust Laplacian only)
+    if len(vertices) == 0 or len(faces) == 0:
+        raise MeshParseError(
+            f"no {'vertices' if len(vertices) == 0 else 'faces'} could be read from the {fmt.upper()} data"
+        )
+    _check_stored_counts(data, fmt, loaded, len(vertices), len(faces))
+    if fmt == "stl":
+        vertices, faces = merge_identical_vertices(vertices, faces)
+    return vertices, faces
+
+
+def _load_trimesh(data: bytes, fmt: str):
+    """trimesh's parse of ``data`` (no processing) as one ``trimesh.Trimesh``: a scene's meshes placed and
+    stacked, a point cloud as a mesh without faces; MeshParseError when it holds no triangle geometry."""
     import trimesh  # heavy import, only where meshes are actually read
 
     try:
@@ -326,30 +344,24 @@ def _parse(data: bytes, fmt: str) -> tuple[np.ndarray, np.ndarray]:
         loaded = trimesh.Trimesh(vertices=loaded.vertices, faces=np.empty((0, 3), dtype=np.int64), process=False)
     if not isinstance(loaded, trimesh.Trimesh):
         raise MeshParseError(f"the {fmt.upper()} data holds a {type(loaded).__name__}, not a triangle mesh")
-    vertices = np.asarray(loaded.vertices, dtype=np.float64)
-    faces = np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3)
-    if len(vertices) and len(faces) == 0 and fmt in POINT_CLOUD_FORMATS:
-        return vertices, faces  # a point cloud: validate_mesh decides (robust Laplacian only)
-    if len(vertices) == 0 or len(faces) == 0:
-        raise MeshParseError(
-            f"no {'vertices' if len(vertices) == 0 else 'faces'} could be read from the {fmt.upper()} data"
-        )
+    return loaded
 
+
+def _check_stored_counts(data: bytes, fmt: str, loaded, n_vertices: int, n_faces: int) -> None:
+    """The counts the file states against what trimesh read: polygons split into triangles, or OBJ vertices
+    dropped, are errors (the mesh would not be the file's)."""
     stored = _stored_face_count(data, fmt, loaded)
-    if stored is not None and stored != len(faces):
+    if stored is not None and stored != n_faces:
         raise NonTriangularFacesError(
-            f"the file stores {stored} faces but they make {len(faces)} triangles: some faces are quads or "
+            f"the file stores {stored} faces but they make {n_faces} triangles: some faces are quads or "
             "polygons (or have fewer than 3 corners); only triangle meshes are supported"
         )
     if fmt == "obj":
         stored_vertices = len(_OBJ_VERTEX.findall(data))
-        if stored_vertices > len(vertices):  # trimesh drops unreferenced OBJ vertices when texture indices exist
+        if stored_vertices > n_vertices:  # trimesh drops unreferenced OBJ vertices when texture indices exist
             raise UnreferencedVerticesError(
-                f"the file stores {stored_vertices} vertices but only {len(vertices)} belong to a face"
+                f"the file stores {stored_vertices} vertices but only {n_vertices} belong to a face"
             )
-    if fmt == "stl":
-        vertices, faces = merge_identical_vertices(vertices, faces)
-    return vertices, faces
 
 
 def _parse_xyz(data: bytes) -> np.ndarray:
