@@ -115,6 +115,124 @@ def _statuses(session, base: str, dataset_id: int) -> dict[int, str]:
         page += 1
 
 
+class _Load:
+    """The load phase's shared state and its threads: one uploader, one refresher of the finished meshes and the
+    neighbour queriers, each until its stop time."""
+
+    def __init__(self, base: str, headers: dict, dataset_id: int, done_ids: list[int], *, seconds: float,
+                 hold_seconds: float, seed: int, seed_meshes: int, upload_interval: float, k: int):
+        self.base, self.headers, self.dataset_id, self.done_ids = base, headers, dataset_id, done_ids
+        self.seed, self.seed_meshes, self.upload_interval, self.k = seed, seed_meshes, upload_interval, k
+        self.lock = threading.Lock()
+        self.uploads = {"sent": 0, "accepted": 0, "refused": {}}
+        self.queries = {"sent": 0, "ok": 0, "latencies": []}
+        self.errors: list[str] = []
+        self.stop_at = time.monotonic() + seconds
+        self.queries_stop_at = self.stop_at + hold_seconds  # queries (and the list refresher) go on without uploads
+
+    def uploader(self) -> None:
+        import requests
+
+        counter = self.seed_meshes
+        with requests.Session() as session:
+            while time.monotonic() < self.stop_at:
+                t0 = time.monotonic()
+                try:
+                    status, _ = _upload(session, self.base, self.dataset_id, self.seed * 100_000 + counter,
+                                        self.headers)
+                except requests.RequestException as exc:
+                    status = f"{type(exc).__name__}"
+                counter += 1
+                self._count_upload(status)
+                time.sleep(max(0.0, self.upload_interval - (time.monotonic() - t0)))
+
+    def _count_upload(self, status: int | str) -> None:
+        with self.lock:
+            self.uploads["sent"] += 1
+            if status == 202:
+                self.uploads["accepted"] += 1
+            else:
+                self.uploads["refused"][str(status)] = self.uploads["refused"].get(str(status), 0) + 1
+                self.errors.append(f"upload: {status}")
+
+    def refresher(self) -> None:  # the neighbour queries pick among the meshes finished so far
+        import requests
+
+        with requests.Session() as session:
+            while time.monotonic() < self.queries_stop_at:
+                try:
+                    ids = [m for m, s in _statuses(session, self.base, self.dataset_id).items() if s == "done"]
+                    with self.lock:
+                        self.done_ids[:] = ids
+                except requests.RequestException:
+                    pass
+                time.sleep(1.0)
+
+    def querier(self, slot: int) -> None:
+        import requests
+
+        rng = random.Random(self.seed * 1000 + slot)
+        with requests.Session() as session:
+            while time.monotonic() < self.queries_stop_at:
+                with self.lock:
+                    mesh_id = rng.choice(self.done_ids)
+                t0 = time.perf_counter()
+                try:
+                    problem = self._query(session, mesh_id)
+                except requests.RequestException as exc:
+                    problem = f"neighbors: {type(exc).__name__}"
+                elapsed = time.perf_counter() - t0
+                with self.lock:
+                    self.queries["sent"] += 1
+                    self.queries["latencies"].append(elapsed)
+                    if problem:
+                        self.errors.append(problem)
+                    else:
+                        self.queries["ok"] += 1
+
+    def _query(self, session, mesh_id: int) -> str | None:
+        """One neighbour query; what is wrong with its answer, or None."""
+        response = session.get(f"{self.base}/api/v1/meshes/{mesh_id}/neighbors", params={"k": self.k}, timeout=30)
+        if response.status_code != 200:
+            return f"neighbors: {response.status_code}"
+        items = response.json()["neighbors"]
+        distances = [n["distance"] for n in items]
+        ids = [n["id"] for n in items]
+        if not items or mesh_id in ids or len(set(ids)) != len(ids) or distances != sorted(distances):
+            return "neighbors: malformed answer"
+        return None
+
+    def counts(self) -> dict:
+        with self.lock:
+            return {"queries": self.queries["sent"], "ok": self.queries["ok"], "errors": len(self.errors)}
+
+
+def _seed_dataset(http, base: str, headers: dict, seed: int, seed_meshes: int) -> int:
+    """A new dataset with ``seed_meshes`` finished meshes (so that neighbour queries have something to rank)."""
+    created = http.post(f"{base}/api/v1/datasets", json={"name": f"soak-{time.time_ns()}"}, headers=headers,
+                        timeout=30)
+    created.raise_for_status()
+    dataset_id = created.json()["id"]
+    for i in range(seed_meshes):
+        status, _ = _upload(http, base, dataset_id, seed * 100_000 + i, headers)
+        if status != 202:
+            raise SystemExit(f"seeding upload answered {status}")
+    faultkit.wait_until(lambda: list(_statuses(http, base, dataset_id).values()).count("done") >= seed_meshes,
+                        180, "the seed meshes to finish", interval=0.5)
+    return dataset_id
+
+
+def _settle(http, base: str, dataset_id: int, settle_seconds: float) -> tuple[dict[int, str], list[int]]:
+    """Every accepted mesh must finish: wait for the queue to drain (bounded); (final statuses, unfinished ids)."""
+    settle_deadline = time.monotonic() + settle_seconds
+    while True:
+        final = _statuses(http, base, dataset_id)
+        stuck = [m for m, s in final.items() if s not in FINAL]
+        if not stuck or time.monotonic() > settle_deadline:
+            return final, stuck
+        time.sleep(0.5)
+
+
 def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, worker_pid: int | None = None,
         seed_meshes: int = 6, upload_interval: float = 0.5, query_threads: int = 2, k: int = 5,
         settle_seconds: float = 90.0, seed: int = 0, hold_seconds: float = 0.0) -> dict:
@@ -124,98 +242,22 @@ def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, work
     base = base.rstrip("/")
     headers = {"Authorization": f"Bearer {key}"}
     http = requests.Session()
-    created = http.post(f"{base}/api/v1/datasets", json={"name": f"soak-{time.time_ns()}"}, headers=headers,
-                        timeout=30)
-    created.raise_for_status()
-    dataset_id = created.json()["id"]
-
-    # a few finished meshes first, so that neighbour queries have something to rank
-    for i in range(seed_meshes):
-        status, _ = _upload(http, base, dataset_id, seed * 100_000 + i, headers)
-        if status != 202:
-            raise SystemExit(f"seeding upload answered {status}")
-    faultkit.wait_until(lambda: list(_statuses(http, base, dataset_id).values()).count("done") >= seed_meshes,
-                        180, "the seed meshes to finish", interval=0.5)
-
-    lock = threading.Lock()
+    dataset_id = _seed_dataset(http, base, headers, seed, seed_meshes)
     done_ids = [m for m, s in _statuses(http, base, dataset_id).items() if s == "done"]
-    uploads = {"sent": 0, "accepted": 0, "refused": {}}
-    queries = {"sent": 0, "ok": 0, "latencies": []}
-    errors: list[str] = []
-    stop_at = time.monotonic() + seconds
-    queries_stop_at = stop_at + hold_seconds  # queries (and the list refresher) go on without uploads
-
-    def uploader() -> None:
-        counter = seed_meshes
-        with requests.Session() as session:
-            while time.monotonic() < stop_at:
-                t0 = time.monotonic()
-                try:
-                    status, _ = _upload(session, base, dataset_id, seed * 100_000 + counter, headers)
-                except requests.RequestException as exc:
-                    status = f"{type(exc).__name__}"
-                counter += 1
-                with lock:
-                    uploads["sent"] += 1
-                    if status == 202:
-                        uploads["accepted"] += 1
-                    else:
-                        uploads["refused"][str(status)] = uploads["refused"].get(str(status), 0) + 1
-                        errors.append(f"upload: {status}")
-                time.sleep(max(0.0, upload_interval - (time.monotonic() - t0)))
-
-    def refresher() -> None:  # the neighbour queries pick among the meshes finished so far
-        with requests.Session() as session:
-            while time.monotonic() < queries_stop_at:
-                try:
-                    ids = [m for m, s in _statuses(session, base, dataset_id).items() if s == "done"]
-                    with lock:
-                        done_ids[:] = ids
-                except requests.RequestException:
-                    pass
-                time.sleep(1.0)
-
-    def querier(slot: int) -> None:
-        rng = random.Random(seed * 1000 + slot)
-        with requests.Session() as session:
-            while time.monotonic() < queries_stop_at:
-                with lock:
-                    mesh_id = rng.choice(done_ids)
-                t0 = time.perf_counter()
-                problem = None
-                try:
-                    response = session.get(f"{base}/api/v1/meshes/{mesh_id}/neighbors", params={"k": k}, timeout=30)
-                    if response.status_code != 200:
-                        problem = f"neighbors: {response.status_code}"
-                    else:
-                        items = response.json()["neighbors"]
-                        distances = [n["distance"] for n in items]
-                        ids = [n["id"] for n in items]
-                        if not items or mesh_id in ids or len(set(ids)) != len(ids) or distances != sorted(distances):
-                            problem = "neighbors: malformed answer"
-                except requests.RequestException as exc:
-                    problem = f"neighbors: {type(exc).__name__}"
-                elapsed = time.perf_counter() - t0
-                with lock:
-                    queries["sent"] += 1
-                    queries["latencies"].append(elapsed)
-                    if problem:
-                        errors.append(problem)
-                    else:
-                        queries["ok"] += 1
+    load = _Load(base, headers, dataset_id, done_ids, seconds=seconds, hold_seconds=hold_seconds, seed=seed,
+                 seed_meshes=seed_meshes, upload_interval=upload_interval, k=k)
 
     sampler = MemorySampler({"api": api_pid, "worker": worker_pid})
     sampler.start()
     started = time.monotonic()
-    upload_thread = threading.Thread(target=uploader)
-    threads = [upload_thread, threading.Thread(target=refresher)]
-    threads += [threading.Thread(target=querier, args=(i,)) for i in range(query_threads)]
+    upload_thread = threading.Thread(target=load.uploader)
+    threads = [upload_thread, threading.Thread(target=load.refresher)]
+    threads += [threading.Thread(target=load.querier, args=(i,)) for i in range(query_threads)]
     for thread in threads:
         thread.start()
     upload_thread.join()
     elapsed = time.monotonic() - started
-    with lock:
-        load_counts = {"queries": queries["sent"], "ok": queries["ok"], "errors": len(errors)}
+    load_counts = load.counts()
     hold_meshes_start = len(done_ids)
     if hold_seconds > 0:
         sampler.split()
@@ -223,22 +265,30 @@ def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, work
         thread.join()
     hold_elapsed = time.monotonic() - started - elapsed
 
-    # every accepted mesh must finish: wait for the queue to drain (bounded)
-    settle_deadline = time.monotonic() + settle_seconds
-    while True:
-        final = _statuses(http, base, dataset_id)
-        stuck = [m for m, s in final.items() if s not in FINAL]
-        if not stuck or time.monotonic() > settle_deadline:
-            break
-        time.sleep(0.5)
+    final, stuck = _settle(http, base, dataset_id, settle_seconds)
     memory, memory_hold = sampler.stop()
     http.close()
+    report = _report(load, load_counts, elapsed, base=base, dataset_id=dataset_id, memory=memory, final=final,
+                     stuck=stuck)
+    if memory_hold is not None:
+        hold_queries = load.queries["sent"] - load_counts["queries"]
+        report["hold"] = {"seconds": round(hold_elapsed, 1), "queries": hold_queries,
+                          "ok": load.queries["ok"] - load_counts["ok"],
+                          "errors": len(load.errors) - load_counts["errors"],
+                          "per_second": round(hold_queries / hold_elapsed, 1) if hold_elapsed else 0.0,
+                          "done_meshes_at_start": hold_meshes_start}
+        report["memory_hold"] = memory_hold
+    return report
 
-    # the load phase's figures as before (uploads + queries over ``seconds``); the hold phase reported apart
+
+def _report(load: _Load, load_counts: dict, elapsed: float, *, base: str, dataset_id: int, memory: dict,
+            final: dict[int, str], stuck: list[int]) -> dict:
+    """The load phase's figures (uploads + queries over ``seconds``); the hold phase is reported apart."""
+    uploads, queries, errors = load.uploads, load.queries, load.errors
     latencies_ms = np.asarray(queries["latencies"][: load_counts["queries"]]) * 1000.0
     total = uploads["sent"] + queries["sent"]
     p50, p99 = (np.percentile(latencies_ms, [50, 99]) if latencies_ms.size else (float("nan"),) * 2)
-    report = {
+    return {
         "url": base, "dataset_id": dataset_id, "seconds": round(elapsed, 1),
         "uploads": {"sent": uploads["sent"], "accepted": uploads["accepted"], "refused": uploads["refused"],
                     "per_second": round(uploads["sent"] / elapsed, 2)},
@@ -251,15 +301,6 @@ def run(base: str, key: str, seconds: float, *, api_pid: int | None = None, work
         "meshes": {"total": len(final), "done": sum(s == "done" for s in final.values()),
                    "failed": sum(s == "failed" for s in final.values()), "stuck": len(stuck)},
     }
-    if memory_hold is not None:
-        hold_queries = queries["sent"] - load_counts["queries"]
-        report["hold"] = {"seconds": round(hold_elapsed, 1), "queries": hold_queries,
-                          "ok": queries["ok"] - load_counts["ok"],
-                          "errors": len(errors) - load_counts["errors"],
-                          "per_second": round(hold_queries / hold_elapsed, 1) if hold_elapsed else 0.0,
-                          "done_meshes_at_start": hold_meshes_start}
-        report["memory_hold"] = memory_hold
-    return report
 
 
 def stack(seconds: float, *, api_workers: int = 2, worker_concurrency: int = 2, **options) -> dict:
