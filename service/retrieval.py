@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from service.floats import finite_or_none
+
 # Exponent bits all ones: any key OR-ed with this sorts after every finite distance (excluded items).
 _EXCLUDED = np.int64(0x7FF0_0000_0000_0000)
 # Padding of compacted rows: after every survivor, flagged irrelevant, column 0 (so column lookups stay valid).
@@ -362,15 +364,11 @@ class RetrievalResult:
 
     def metrics(self) -> dict[str, float | None]:
         """The results.json triple {"mAP", "P@5", "Top-1"} (None when no query could be scored)."""
-        return {"mAP": _finite(self.mAP), "P@5": _finite(self.p_at_5), "Top-1": _finite(self.top1)}
+        return {"mAP": finite_or_none(self.mAP), "P@5": finite_or_none(self.p_at_5), "Top-1": finite_or_none(self.top1)}
 
     def per_class(self, labels: Any) -> dict[str, float | None]:
         """Mean AP of the scored queries of each class (None when none was scored)."""
         return per_class_map(self.ap, labels)
-
-
-def _finite(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
 
 
 def _nanmean(x: np.ndarray) -> float:

@@ -31,8 +31,10 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from service.analysis.groups import group_slices
 from service.descriptors import KINDS
 from service.errors import AnalysisError
+from service.floats import finite_or_none
 
 DEFAULT_N_BOOT = 1000
 LEVEL = 0.95
@@ -195,23 +197,13 @@ def sign_changes(F: np.ndarray, tol: float = 1e-12) -> np.ndarray:
 def _interval_doc(estimate: Any, boot: np.ndarray, *, with_p: bool = False, method: str = "linear"
                   ) -> dict[str, Any]:
     lo, hi = percentile_interval(boot, method=method)
-    out = {"estimate": _num(estimate), "lo": _num(lo), "hi": _num(hi)}
+    out = {"estimate": finite_or_none(estimate), "lo": finite_or_none(lo), "hi": finite_or_none(hi)}
     if with_p:
         out["p"] = bootstrap_p(float(estimate), boot)
     return out
 
 
-def _num(x: Any) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
 # ---- the section --------------------------------------------------------------------------------------------------
-def _group_slices(S: int) -> dict[str, slice]:
-    first, second = math.ceil(S / 3), math.ceil(2 * S / 3)  # as service.analysis.groups / report.claims
-    return {"short": slice(0, first), "mid": slice(first, second), "long": slice(second, S)}
-
-
 class _Table:
     """Named per-query vectors, their point means and resampled means, filled once."""
 
@@ -344,7 +336,7 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
             key = f"retrieval/{name}/{metric}"
             if key in tab:
                 lo, hi = percentile_interval(B[key])
-                retrieval[name][RESULT_METRIC[metric]] = {"lo": _num(lo), "hi": _num(hi)}
+                retrieval[name][RESULT_METRIC[metric]] = {"lo": finite_or_none(lo), "hi": finite_or_none(hi)}
     out["retrieval"] = retrieval
 
     # Saliency intervals and Holm significance.
@@ -360,7 +352,7 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
         lo, hi = percentile_interval(boot)
         p = np.array([bootstrap_p(float(est[i]), boot[:, i]) or 1.0 for i in range(S)])
         rejected, adjusted = holm(p)
-        saliency[d] = {"lo": [_num(x) for x in lo], "hi": [_num(x) for x in hi], "p": p.tolist()}
+        saliency[d] = {"lo": [finite_or_none(x) for x in lo], "hi": [finite_or_none(x) for x in hi], "p": p.tolist()}
         significance[d] = {"alpha": ALPHA, "correction": "holm", "n_scales": S,
                            "above": int(np.sum(rejected & (est > 0))), "below": int(np.sum(rejected & (est < 0))),
                            "p_holm": adjusted.tolist()}
@@ -394,7 +386,7 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
         diff(f"{d} short-long", lambda m, d=d: m[f"group/{d}/short"] - m[f"group/{d}/long"])
         diff(f"{d} mid-long", lambda m, d=d: m[f"group/{d}/mid"] - m[f"group/{d}/long"])
     for d in saliency_descs:
-        sl = _group_slices(S_of[d])
+        sl = group_slices(S_of[d])
         for g in ("short", "mid", "long"):
             idx = range(S_of[d])[sl[g]]
             diff(f"{d} mean saliency {g}",
@@ -439,7 +431,7 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
     quantity("short_scales_dominate", lambda m: np.minimum(group_ok("HKS")(m), group_ok("WKS")(m)))
 
     def long_ok(d: str) -> Callable[[Mapping[str, Any]], Any]:
-        idx = range(S_of[d])[_group_slices(S_of[d])["long"]]
+        idx = range(S_of[d])[group_slices(S_of[d])["long"]]
         return lambda m: np.minimum(
             np.minimum(m[f"group/{d}/short"], m[f"group/{d}/mid"]) - m[f"group/{d}/long"],
             -sum(m[f"sal/{d}/{i}"] for i in idx) / len(idx))
@@ -466,7 +458,7 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
     # Scale-curve shape claims (replicates of the whole saliency curves).
     if all(d in sal_est for d in DESCRIPTORS) and S_of["HKS"] == S_of["WKS"]:
         S = S_of["WKS"]
-        sl = _group_slices(S)
+        sl = group_slices(S)
         e_rho = float(row_spearman(sal_est["HKS"], sal_est["WKS"]))
         b_rho = row_spearman(sal_boot["HKS"], sal_boot["WKS"])
         argmax_group = lambda s: np.digitize(np.argmax(s, axis=-1), [sl["mid"].start, sl["long"].start])  # noqa
@@ -476,7 +468,7 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
         q["distinct_hks_wks_patterns"] = {**_interval_doc(e_rho, b_rho), "argmax_group": e_groups,
                                           "argmax_groups_differ_fraction": differ}
     if "WKS" in sal_est:
-        sl = _group_slices(S_of["WKS"])
+        sl = group_slices(S_of["WKS"])
 
         def share(s: np.ndarray) -> np.ndarray:
             pos = np.maximum(s, 0.0)
@@ -486,7 +478,7 @@ def confidence_section(per_query: Mapping[str, np.ndarray], codes: np.ndarray, r
 
         q["wks_low_energy"] = _interval_doc(float(share(sal_est["WKS"])), share(sal_boot["WKS"]))
     if "HKS" in sal_est:
-        sl = _group_slices(S_of["HKS"])
+        sl = group_slices(S_of["HKS"])
         f = lambda s: s[..., sl["short"]].mean(axis=-1) - s[..., sl["mid"]].mean(axis=-1)  # noqa: E731
         doc = _interval_doc(float(f(sal_est["HKS"])), f(sal_boot["HKS"]))
         q["hks_short_scales_strong"] = dict(doc)

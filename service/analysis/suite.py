@@ -48,6 +48,7 @@ from service.analysis.sensitivity import sensitivity_table
 from service.analysis.weighting import hardest_classes, subset_map
 from service.descriptors import DEFAULT_DESCRIPTORS, KINDS, SENSITIVITY_GRID, combine
 from service.errors import AnalysisError
+from service.floats import finite_or_none
 from service.retrieval import DEFAULT_RECALL_LEVELS, per_class_map, relevant_counts
 
 WEIGHTED = "WKS saliency-weighted"  # the default primary's weighted entry; "<primary> saliency-weighted" in general
@@ -374,8 +375,9 @@ def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w
     overlap_doc = overlap(tier, matrices[P], codes, classes, pairs=class_pairs, pairs_listed_max=pairs_listed_max)
     if with_both:
         pr_sum, n_pr = red1.pr_sum["HKS+WKS"]
-        retrieval["HKS+WKS"] = {"mAP": _none(_nanmean(red1.ap["HKS+WKS"])), "P@5": _none(_nanmean(red1.p5["HKS+WKS"])),
-                                "Top-1": _none(_nanmean(red1.top1["HKS+WKS"]))}
+        retrieval["HKS+WKS"] = {"mAP": finite_or_none(_nanmean(red1.ap["HKS+WKS"])),
+                                "P@5": finite_or_none(_nanmean(red1.p5["HKS+WKS"])),
+                                "Top-1": finite_or_none(_nanmean(red1.top1["HKS+WKS"]))}
         pr_curves["HKS+WKS"] = {"recall": DEFAULT_RECALL_LEVELS.tolist(),
                                 "precision": (pr_sum / n_pr if n_pr else np.full(pr_sum.shape, np.nan)).tolist()}
         for metric, store in (("AP", red1.ap), ("P@5", red1.p5), ("Top-1", red1.top1)):
@@ -498,7 +500,3 @@ def _assemble(collection, names, P, weighted_name, S, groups, red1, red2, sal, w
         "notes": notes,
     }
     return doc, per_query, class_pairs
-
-
-def _none(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None

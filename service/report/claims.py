@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from service.analysis.confidence import SHORT_CLOSE_TO_FULL
+from service.analysis.groups import group_slices  # noqa: F401  (the report's modules import it from here)
 from service.report import paper
 
 SALIENCY_ZERO_TOL = 1e-9  # |mean saliency| below this is float round-off (masking changed no ranking), i.e. 0
@@ -106,14 +107,6 @@ def retrieval_number(results: Mapping[str, Any], method: str, metric: str) -> fl
         return number({method: entry}, f"{method}.{metric}")
     except MissingResult:
         raise MissingResult(f"retrieval.{method}.{metric}") from None
-
-
-def group_slices(T: int) -> dict[str, slice]:
-    """Short / mid / long scale index ranges for T scales: thirds, 0-10 / 11-21 / 22-31 at T=32."""
-    if T < 3:
-        raise ValueError(f"T={T}: at least 3 scales are needed for three scale groups")
-    first, second = math.ceil(T / 3), math.ceil(2 * T / 3)
-    return {"short": slice(0, first), "mid": slice(first, second), "long": slice(second, T)}
 
 
 def fmt(value: Any, digits: int = 3, *, signed: bool = False) -> str:
