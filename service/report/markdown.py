@@ -7,7 +7,7 @@ one-line "skipped" note naming the key, so a partial results document still yiel
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -15,7 +15,15 @@ import numpy as np
 from service.report import claims as claims_mod
 from service.report import paper
 from service.report import summary as summary_mod
-from service.report import tables as tables_mod
+from service.report.beyond import beyond_the_paper
+from service.report.cells import (
+    NO_PAPER,
+    interval_cell,
+    opt,
+    paper_cell,
+    table,
+    table_cell,  # noqa: F401  (callers import it from here)
+)
 from service.report.claims import (
     MissingResult,
     Verdict,
@@ -28,48 +36,6 @@ from service.report.claims import (
 )
 from service.report.escape import inline_text
 from service.report.figures import FigureOutcome, class_order, quartile_confusions
-
-NO_PAPER = "—"  # the paper has no number for this cell
-
-
-def table_cell(value: Any) -> str:
-    """``value`` as the text of one table cell: class names and labels are untrusted, so links, emphasis and the
-    rest of Markdown's inline syntax are escaped (:func:`service.report.escape.inline_text`: a label
-    ``[text](https://example.org/x)`` shows as text), a ``|`` (which would end the cell) too, and a line break
-    (which would end the table) becomes a space."""
-    return inline_text(value).replace("|", "\\|")
-
-
-def table(headers: Sequence[str], rows: Iterable[Sequence[Any]], align: str | None = None, *,
-          name: str | None = None) -> list[str]:
-    """A GitHub markdown table; ``align`` is one character per column ("l" or "r"), numbers right by default.
-
-    ``name``: the table is also written as ``tables/<name>.tex`` and ``.csv`` (:mod:`service.report.tables`).
-    """
-    align = align or "l" + "r" * (len(headers) - 1)
-    rows = [list(r) for r in rows]
-    if summary_mod.own_descriptors():  # the paper has numbers for HKS and WKS only: no columns beside others
-        keep = [i for i, h in enumerate(headers) if not (str(h) == "paper" or str(h).endswith(" paper"))]
-        headers, align = [headers[i] for i in keep], "".join(align[i] for i in keep if i < len(align))
-        rows = [[r[i] for i in keep if i < len(r)] for r in rows]
-    if name:
-        tables_mod.record(name, headers, rows, align)
-    marks = {"l": ":---", "r": "---:", "c": ":---:"}
-    lines = ["| " + " | ".join(table_cell(h) for h in headers) + " |",
-             "| " + " | ".join(marks[a] for a in align) + " |"]
-    lines += ["| " + " | ".join(table_cell(c) for c in row) + " |" for row in rows]
-    return lines
-
-
-def _opt(mapping: Any, key: str, digits: int = 3, *, signed: bool = False) -> str:
-    """A measured cell: the number, or "n/a" when absent."""
-    if isinstance(mapping, Mapping) and key in mapping:
-        return fmt(mapping[key], digits, signed=signed)
-    return "n/a"
-
-
-def _paper(value: float | None, digits: int = 3, *, signed: bool = False) -> str:
-    return NO_PAPER if value is None else fmt(value, digits, signed=signed)
 
 
 # ---- header, notes, claims --------------------------------------------------------------------------------------
@@ -134,25 +100,12 @@ def header(results: Mapping[str, Any], verdicts: Sequence[Verdict] = ()) -> list
     return lines
 
 
-def _ci(lo: Any, hi: Any, digits: int = 3, *, signed: bool = False) -> str:
-    if lo is None or hi is None:
-        return "n/a"
-    return f"[{fmt(lo, digits, signed=signed)}, {fmt(hi, digits, signed=signed)}]"
 def _primary(results: Mapping[str, Any]) -> str:
     return str((results.get("descriptors") or {}).get("primary") or "WKS")
 
 
 def _analysed(results: Mapping[str, Any]) -> list[str]:
     return [str(d) for d in ((results.get("descriptors") or {}).get("analysed") or ("HKS", "WKS"))]
-
-
-def estimate_note(results: Mapping[str, Any], key: str, se: Any = None) -> str:
-    """"estimated from n of N queries, +- SE" when ``key`` (e.g. ``shapley.WKS``) was estimated, else ""."""
-    est = (results.get("estimates") or {}).get(key)
-    if not isinstance(est, Mapping):
-        return ""
-    text = f"estimated from {est.get('n_queries')} of {est.get('N')} queries"
-    return text + (f", ± {fmt(se, 4)}" if se is not None else "")
 
 
 def claims_section(verdicts: Sequence[Verdict], results: Mapping[str, Any] | None = None) -> list[str]:
@@ -175,7 +128,7 @@ def claims_section(verdicts: Sequence[Verdict], results: Mapping[str, Any] | Non
             lines.append(f"  - measured: not evaluated ({v.evidence})")
         else:
             lines.append(f"  - measured: {v.quantity} = {fmt(v.estimate, 4, signed=True)}, 95% interval "
-                         f"{_ci(v.lo, v.hi, 4, signed=True)}")
+                         f"{interval_cell(v.lo, v.hi, 4, signed=True)}")
             if v.evidence:
                 lines.append(f"  - also: {v.evidence}")
         lines.append(f"  - rule: {v.rule}")
@@ -212,7 +165,7 @@ def confidence_section_lines(results: Mapping[str, Any]) -> list[str]:
         lines.append("")
     diffs = conf.get("differences") or {}
     if diffs:
-        rows = [(name, fmt(d.get("estimate"), 4, signed=True), _ci(d.get("lo"), d.get("hi"), 4, signed=True),
+        rows = [(name, fmt(d.get("estimate"), 4, signed=True), interval_cell(d.get("lo"), d.get("hi"), 4, signed=True),
                  fmt_p(d.get("p"))) for name, d in diffs.items()]
         lines += ["**Paired differences** (same queries, mAP units):", "",
                   *table(("difference", "estimate", "95% interval", "p"), rows, name="confidence_differences"), ""]
@@ -223,7 +176,7 @@ def confidence_section_lines(results: Mapping[str, Any]) -> list[str]:
                            ("quartile_ratio", "closest / farthest quartile confusion")):
             d = ov.get(key) or {}
             if d:
-                rows.append((label, fmt(d.get("estimate"), 3), _ci(d.get("lo"), d.get("hi"))))
+                rows.append((label, fmt(d.get("estimate"), 3), interval_cell(d.get("lo"), d.get("hi"))))
         lines += [f"**Overlap** ({ov.get('n_classes', '?')} classes): these intervals come from resampling "
                   "*classes* with replacement (all pairs of the drawn classes), not class pairs, because pairs "
                   "sharing a class are not independent; the p-values of Table 4's statistics treat pairs as "
@@ -251,8 +204,8 @@ def table1_sensitivity(results: Mapping[str, Any]) -> list[str]:
     for K, T in sorted(set(measured) | set(paper.SENSITIVITY)):
         m, p = measured.get((K, T), {}), paper.SENSITIVITY.get((K, T), {})
         baseline = (K, T) == paper.SENSITIVITY_BASELINE  # the paper prints its reference row as "±0.000"
-        ref = {d: ("±0.000" if baseline else _paper(p.get(d), signed=True)) for d in ("HKS", "WKS")}
-        rows.append((K, T, _opt(m, "HKS_delta", signed=True), ref["HKS"], _opt(m, "WKS_delta", signed=True),
+        ref = {d: ("±0.000" if baseline else paper_cell(p.get(d), signed=True)) for d in ("HKS", "WKS")}
+        rows.append((K, T, opt(m, "HKS_delta", signed=True), ref["HKS"], opt(m, "WKS_delta", signed=True),
                      ref["WKS"]))
     return [
         "## Table 1: sensitivity (mAP change against K = 100, T = 32)",
@@ -290,10 +243,10 @@ def table2_retrieval(results: Mapping[str, Any]) -> list[str]:
         ci = _retrieval_ci(results, method)
         row: list[Any] = [method]
         for metric in paper.METRICS:
-            cell = _opt(m, metric)
+            cell = opt(m, metric)
             if metric in ci and cell != "n/a":
-                cell += " " + _ci(ci[metric].get("lo"), ci[metric].get("hi"))
-            row += [cell, _paper(p.get(metric))]
+                cell += " " + interval_cell(ci[metric].get("lo"), ci[metric].get("hi"))
+            row += [cell, paper_cell(p.get(metric))]
         rows.append(row)
     return [
         "## Table 2: retrieval (leave-one-out)",
@@ -331,7 +284,7 @@ def table3_scale_groups(results: Mapping[str, Any]) -> list[str]:
             row: list[Any] = [desc, g, span]
             ref = paper.SCALE_GROUPS.get(desc, {}).get(g, {})
             for metric in paper.METRICS:
-                row += [_opt(m, metric), _paper(ref.get(metric)) if ref else NO_PAPER]
+                row += [opt(m, metric), paper_cell(ref.get(metric)) if ref else NO_PAPER]
             rows.append(row)
     return [
         "## Table 3: scale-group ablation (only the named scales kept)",
@@ -351,8 +304,8 @@ def table4_pairs(results: Mapping[str, Any]) -> list[str]:
     rows = []
     for rank, p in enumerate(top, start=1):
         ref = paper.pair(p["a"], p["b"])
-        rows.append((rank, p["a"], p["b"], fmt(p.get("confusion")), _paper(ref and ref[0]),
-                     fmt(p.get("distance")), _paper(ref and ref[1])))
+        rows.append((rank, p["a"], p["b"], fmt(p.get("confusion")), paper_cell(ref and ref[0]),
+                     fmt(p.get("distance")), paper_cell(ref and ref[1])))
     lines = [
         "## Table 4: most confused class pairs",
         "",
@@ -402,9 +355,9 @@ def overlap_statistics(results: Mapping[str, Any]) -> list[str]:
     ratio = (float(top) / float(bottom)) if top is not None and bottom not in (None, 0) else None
     rows = [
         ("class pairs", n_pairs if n_pairs is not None else "n/a", paper.N_PAIRS),
-        ("Pearson r (-distance vs confusion)", _opt(pearson, "r"), fmt(paper.PEARSON_R)),
+        ("Pearson r (-distance vs confusion)", opt(pearson, "r"), fmt(paper.PEARSON_R)),
         ("Pearson p", fmt_p(pearson.get("p")), f"< {paper.PEARSON_P_BOUND:.0e}"),
-        ("Spearman rho", _opt(spearman, "rho"), fmt(paper.SPEARMAN_RHO)),
+        ("Spearman rho", opt(spearman, "rho"), fmt(paper.SPEARMAN_RHO)),
         ("Spearman p", fmt_p(spearman.get("p")), f"< {paper.SPEARMAN_P_BOUND:.0e}"),
         ("mean confusion, 25% closest pairs", fmt(top, 4), fmt(paper.TOP_QUARTILE_CONFUSION, 4)),
         ("mean confusion, 25% farthest pairs", fmt(bottom, 4), fmt(paper.BOTTOM_QUARTILE_CONFUSION, 4)),
@@ -436,19 +389,19 @@ def table5_robustness(results: Mapping[str, Any]) -> list[str]:
 
     P = _primary(results)
     rows = [
-        (f"{P} unweighted", _opt(rob.get("unweighted"), "mAP"), fmt(p["unweighted"]["mAP"]),
-         _opt(rob.get("unweighted"), "hard5_mAP"), fmt(p["unweighted"]["hard5_mAP"])),
+        (f"{P} unweighted", opt(rob.get("unweighted"), "mAP"), fmt(p["unweighted"]["mAP"]),
+         opt(rob.get("unweighted"), "hard5_mAP"), fmt(p["unweighted"]["hard5_mAP"])),
         (f"{P} random-weighted", pm("mAP_mean", "mAP_std"), f"{fmt(p['random']['mAP_mean'])} ± "
          f"{fmt(p['random']['mAP_std'])}", pm("hard5_mean", "hard5_std"),
          f"{fmt(p['random']['hard5_mean'])} ± {fmt(p['random']['hard5_std'])}"),
-        (f"{P} cross-fold weighted", _opt(rob.get("cross_fold"), "mAP"), fmt(p["cross_fold"]["mAP"]),
-         _opt(rob.get("cross_fold"), "hard5_mAP"), fmt(p["cross_fold"]["hard5_mAP"])),
-        (f"{P} saliency-weighted", _opt(rob.get("saliency_weighted"), "mAP"), fmt(p["saliency_weighted"]["mAP"]),
-         _opt(rob.get("saliency_weighted"), "hard5_mAP"), fmt(p["saliency_weighted"]["hard5_mAP"])),
+        (f"{P} cross-fold weighted", opt(rob.get("cross_fold"), "mAP"), fmt(p["cross_fold"]["mAP"]),
+         opt(rob.get("cross_fold"), "hard5_mAP"), fmt(p["cross_fold"]["hard5_mAP"])),
+        (f"{P} saliency-weighted", opt(rob.get("saliency_weighted"), "mAP"), fmt(p["saliency_weighted"]["mAP"]),
+         opt(rob.get("saliency_weighted"), "hard5_mAP"), fmt(p["saliency_weighted"]["hard5_mAP"])),
     ]
     if isinstance(rob.get("held_out"), Mapping):
-        rows.append((f"{P} held-out weighted (beyond the paper)", _opt(rob["held_out"], "mAP"), NO_PAPER,
-                     _opt(rob["held_out"], "hard5_mAP"), NO_PAPER))
+        rows.append((f"{P} held-out weighted (beyond the paper)", opt(rob["held_out"], "mAP"), NO_PAPER,
+                     opt(rob["held_out"], "hard5_mAP"), NO_PAPER))
     lines = [
         f"## Table 5: robustness of saliency-weighted {P}",
         "",
@@ -463,7 +416,7 @@ def table5_robustness(results: Mapping[str, Any]) -> list[str]:
     sp = rob.get("gain_vs_baseline_spearman") or {}
     extra = [
         ("hard-5 gain (saliency-weighted - unweighted)", gain_text, fmt(paper.HARD5_GAIN, signed=True)),
-        (f"Spearman rho, per-class gain vs baseline {P} mAP", _opt(sp, "rho"), fmt(paper.GAIN_VS_BASELINE_SPEARMAN)),
+        (f"Spearman rho, per-class gain vs baseline {P} mAP", opt(sp, "rho"), fmt(paper.GAIN_VS_BASELINE_SPEARMAN)),
         ("its p", fmt_p(sp.get("p")), f"< {paper.GAIN_VS_BASELINE_P_BOUND}"),
     ]
     lines += [*table(("Statistic", "measured", "paper"), extra, name="table5_statistics"), ""]
@@ -509,7 +462,7 @@ def table6_per_class(results: Mapping[str, Any]) -> list[str]:
             m, ref = per_class.get(c) or {}, paper.per_class(c) or {}
             row: list[Any] = [group if j == 0 else "", c]
             for key in columns:
-                row += [_opt(m, key), _paper(ref.get(key))]
+                row += [opt(m, key), paper_cell(ref.get(key))]
             rows.append(row)
     # The paper's own ten classes, whatever their rank here, so that every Table 6 number has its measured twin.
     stored = {paper.paper_class_name(c): c for c in per_class}
@@ -521,7 +474,7 @@ def table6_per_class(results: Mapping[str, Any]) -> list[str]:
             m, ref = (per_class.get(c) or {}) if c else {}, paper.PER_CLASS[name]
             row = [group if j == 0 else "", c or name]
             for key in columns:
-                row += [_opt(m, key), fmt(ref[key]) if key in ref else "n/a"]
+                row += [opt(m, key), fmt(ref[key]) if key in ref else "n/a"]
             row.append(f"{rank[c]} of {n}" if c in rank else "n/a")
             ref_rows.append(row)
     headers = [h for key in columns for h in (key, "paper")]
@@ -540,115 +493,6 @@ def table6_per_class(results: Mapping[str, Any]) -> list[str]:
                name="table6_paper_classes"),
         "",
     ]
-
-
-# ---- beyond the paper -------------------------------------------------------------------------------------------
-def _summary_items(node: Any, prefix: str, out: list[str], limit: int = 24) -> None:
-    """Flatten a results sub-tree into "path: value" lines: scalars as numbers, numeric lists summarised."""
-    if len(out) >= limit:
-        return
-    if isinstance(node, Mapping):
-        for key, value in node.items():
-            _summary_items(value, f"{prefix}.{key}" if prefix else str(key), out, limit)
-        return
-    if isinstance(node, (int, float)) and not isinstance(node, bool):
-        out.append(f"`{prefix}` = {fmt(node, 4) if isinstance(node, float) else node}")
-        return
-    if isinstance(node, Sequence) and not isinstance(node, str):
-        arr = np.asarray(node, dtype=object)
-        try:
-            values = np.asarray(node, dtype=float)
-        except (TypeError, ValueError):
-            out.append(f"`{prefix}`: {len(node)} entries")
-            return
-        if values.ndim == 1 and values.size and np.all(np.isfinite(values)):
-            out.append(f"`{prefix}`: {values.size} values, sum {fmt(values.sum(), 4)}, max {fmt(values.max(), 4)} "
-                       f"at index {int(values.argmax())}, min {fmt(values.min(), 4)} at index {int(values.argmin())}")
-        elif values.ndim == 2:
-            out.append(f"`{prefix}`: {values.shape[0]} x {values.shape[1]} matrix, max |value| "
-                       f"{fmt(np.nanmax(np.abs(values)), 4)}")
-        else:
-            out.append(f"`{prefix}`: {arr.size} entries")
-        return
-    if isinstance(node, str):
-        out.append(f"`{prefix}`: {node}")
-
-
-def _shapley_lines(results: Mapping[str, Any], desc: str, doc: Mapping[str, Any]) -> list[str]:
-    """Shapley values per scale group beside the single-scale saliency, the strongest scales, the sum check."""
-    phi = np.asarray(doc["values"], dtype=float)
-    se = np.asarray(doc.get("stderr") or np.full(phi.size, np.nan), dtype=float)
-    sal = (results.get("saliency") or {}).get(desc)
-    sal = np.asarray(sal, dtype=float) if sal is not None and len(sal) == phi.size else None
-    rows = []
-    for g, sl in group_slices(phi.size).items():
-        rows.append((g, f"{sl.start}–{sl.stop - 1}", fmt(phi[sl].sum(), 4, signed=True),
-                     fmt(float(np.sqrt(np.nansum(se[sl] ** 2))), 4),
-                     fmt(sal[sl].sum(), 4, signed=True) if sal is not None else "n/a"))
-    est = (results.get("estimates") or {}).get(f"shapley.{desc}")
-    if isinstance(est, Mapping) and est.get("values") is not None:
-        se = np.asarray(est["values"], dtype=float)  # permutation and query-sampling error together
-    order = np.argsort(-phi, kind="stable")
-    top = ", ".join(f"{i} ({fmt(phi[i], 4, signed=True)} ± {fmt(se[i], 4)})" for i in order[:3])
-    low = ", ".join(f"{i} ({fmt(phi[i], 4, signed=True)} ± {fmt(se[i], 4)})" for i in order[::-1][:3])
-    note = estimate_note(results, f"shapley.{desc}")
-    lines = [f"**Shapley values of the {desc} scales for mAP** ({doc.get('n_permutations', '?')} sampled "
-             f"permutations{'; ' + note + ', ± the s.e. shown' if note else ''}):", "",
-             *table(("Scale group", "Scales", "sum of Shapley values", "its s.e.", "sum of saliency s_i"), rows,
-                    "llrrr", name=f"shapley_{desc}"), "",
-             f"Largest: scales {top}. Smallest: scales {low}."]
-    if "mAP_full" in doc and "mAP_none" in doc:
-        target = float(doc["mAP_full"]) - float(doc["mAP_none"])
-        lines.append(f"Efficiency check: the values sum to {fmt(phi.sum(), 4)}; mAP_full - mAP_none = "
-                     f"{fmt(doc['mAP_full'], 4)} - {fmt(doc['mAP_none'], 4)} = {fmt(target, 4)} "
-                     f"({'equal' if abs(phi.sum() - target) < 1e-9 else 'NOT equal'}).")
-    return lines + [""]
-
-
-def _interaction_lines(desc: str, doc: Mapping[str, Any], results: Mapping[str, Any] | None = None) -> list[str]:
-    """The strongest pairwise-masking interactions of one descriptor (with their error bars when estimated)."""
-    est = ((results or {}).get("estimates") or {}).get(f"interactions.{desc}")
-    se = np.asarray(est["matrix"], dtype=float) if isinstance(est, Mapping) and est.get("matrix") else None
-    rows = [(e["i"], e["j"], fmt(e["interaction"], 4, signed=True)
-             + (f" ± {fmt(se[e['i'], e['j']], 4)}" if se is not None else "")) for e in doc["strongest"]]
-    note = estimate_note(results or {}, f"interactions.{desc}")
-    lines = [f"**Pairwise masking interactions of the {desc} scales** (I_ij = drop(i, j) - drop(i) - drop(j); "
-             f"{doc.get('n_pairs', '?')} pairs{'; ' + note + ', ± SE' if note else ''}), strongest first:", "",
-             *table(("scale i", "scale j", "I_ij"), rows, "rrr", name=f"interactions_{desc}"), ""]
-    matrix = doc.get("matrix")
-    if matrix is not None:
-        M = np.asarray(matrix, dtype=float)
-        off = M[~np.eye(M.shape[0], dtype=bool)] if M.ndim == 2 and M.shape[0] == M.shape[1] else M.ravel()
-        if off.size:
-            lines += [f"Over all pairs: mean I_ij {fmt(off.mean(), 4, signed=True)}, {int((off > 0).sum() // 2)} "
-                      f"pairs > 0 (masking both hurts more than the sum), {int((off < 0).sum() // 2)} pairs < 0 "
-                      "(each scale partly carries the other's information).", ""]
-    return lines
-
-
-def beyond_the_paper(results: Mapping[str, Any]) -> list[str]:
-    present = [k for k in ("shapley", "interactions") if results.get(k)]
-    if not present:
-        raise MissingResult("interactions / shapley")
-    lines = ["## Beyond the paper: Shapley values and scale interactions", "",
-             "The paper names single-scale masking's blindness to joint contributions as a limitation; these are "
-             "the analysis's answers (no paper column: the paper has no such numbers).", ""]
-    for key in present:
-        node = results[key]
-        for desc, doc in (node.items() if isinstance(node, Mapping) else []):
-            try:
-                if key == "shapley" and isinstance(doc, Mapping) and "values" in doc:
-                    lines += _shapley_lines(results, str(desc), doc)
-                    continue
-                if key == "interactions" and isinstance(doc, Mapping) and "strongest" in doc:
-                    lines += _interaction_lines(str(desc), doc, results)
-                    continue
-            except (KeyError, TypeError, ValueError):
-                pass  # an unexpected layout: fall back to the generic summary below
-            items: list[str] = []
-            _summary_items(doc, f"{key}.{desc}", items)
-            lines += [f"- {item}" for item in items] + [""]
-    return lines
 
 
 # ---- figures and assembly ---------------------------------------------------------------------------------------
