@@ -8,6 +8,8 @@ from marshmallow import fields, validate
 from werkzeug.datastructures import FileStorage
 
 from service import descriptors as _descriptors
+from service.analysis.request import DEFAULTS as _REQUEST
+from service.analysis.request import MIN_N_BOOT
 
 DESCRIPTOR_KINDS = tuple(_descriptors.KINDS)
 HKS_CONSTANTS = tuple(_descriptors.HKS_CONSTANTS)
@@ -404,8 +406,8 @@ class NeighborsBatchResult(_NeighborsContext):
 
 # ---------------------------------------------------------------- analyses
 def _n_boot_valid(value: int) -> None:
-    if 0 < value < 10:
-        raise ma.ValidationError("n_boot must be 0 (no intervals) or at least 10")
+    if 0 < value < MIN_N_BOOT:
+        raise ma.ValidationError(f"n_boot must be 0 (no intervals) or at least {MIN_N_BOOT}")
 
 
 class AnalysisCreate(ma.Schema):
@@ -414,15 +416,15 @@ class AnalysisCreate(ma.Schema):
                                                         "`descriptors` and `primary`"})
     K = Int(validate=validate.Range(min=2, max=10_000), metadata={"description": "default: settings.k"})
     T = Int(validate=validate.Range(min=3, max=1024), metadata={"description": "default: settings.t"})
-    hks_c = fields.String(load_default="4pi2", validate=validate.OneOf(HKS_CONSTANTS))
-    seed = Int(load_default=0, validate=validate.Range(min=0, max=2**31 - 1))
-    n_random = Int(load_default=50, validate=validate.Range(min=1, max=10_000))  # the suite needs >= 1
+    hks_c = fields.String(load_default=_REQUEST.hks_c, validate=validate.OneOf(HKS_CONSTANTS))
+    seed = Int(load_default=_REQUEST.seed, validate=validate.Range(min=0, max=2**31 - 1))
+    n_random = Int(load_default=_REQUEST.n_random, validate=validate.Range(min=1, max=10_000))  # the suite needs >= 1
     n_boot = Int(
-        load_default=1000,
+        load_default=_REQUEST.n_boot,
         validate=[validate.Range(min=0, max=100_000), _n_boot_valid],
         metadata={"description": "bootstrap resamples for intervals and three-way claim verdicts (0: none); "
                                  "seeded from `seed`"})
-    use_finished = fields.Boolean(load_default=False,
+    use_finished = fields.Boolean(load_default=_REQUEST.use_finished,
                                   metadata={"description": "run on the finished meshes while others compute"})
     descriptors = fields.List(fields.String(validate=validate.Length(min=1, max=128)), load_default=None,
                               validate=validate.Length(min=1, max=16),
@@ -435,7 +437,7 @@ class AnalysisCreate(ma.Schema):
     exact_budget = fields.Float(load_default=None, validate=validate.Range(min=1.0),
                                 metadata={"description": "query x gallery x variant units up to which interactions "
                                                          "and Shapley are exact (default 2e10)"})
-    laplacian = fields.String(load_default="cotan", validate=validate.OneOf(LAPLACIANS), metadata={
+    laplacian = fields.String(load_default=_REQUEST.laplacian, validate=validate.OneOf(LAPLACIANS), metadata={
         "description": "analyse the descriptors of this Laplacian: cotan (the paper's) or robust (the meshes "
                        "computed with it; results.json's config records it)"})
 

@@ -1,5 +1,6 @@
 """Options shared by the local and the remote commands, declared once so that they mean the same thing in both:
-``analyze`` and ``remote analyze`` take the same analysis options with the same defaults (the API's)."""
+``analyze`` and ``remote analyze`` take the same analysis options with the same defaults
+(:data:`service.analysis.request.DEFAULTS`, the API's too)."""
 
 from __future__ import annotations
 
@@ -8,14 +9,20 @@ from typing import Any
 
 import click
 
-HKS_CONSTANTS = ("4pi2", "4ln10")
+from service.analysis.request import DEFAULT_EXACT_BUDGET, DEFAULTS, MIN_N_BOOT
+from service.descriptors import DEFAULT_DESCRIPTORS
+from service.descriptors import HKS_CONSTANTS as _HKS_CONSTANTS
+from service.laplacian import LAPLACIANS
+
+HKS_CONSTANTS = tuple(_HKS_CONSTANTS)
+_BUDGET_TEXT = f"{DEFAULT_EXACT_BUDGET:.0e}".replace("e+", "e")  # 2e10
 # -h beside --help on every command (the group passes it down to every subcommand)
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
 
 
 def _check_n_boot(ctx, param, value: int) -> int:
-    if value != 0 and value < 10:
-        raise click.BadParameter("must be 0 (no intervals) or at least 10")
+    if value != 0 and value < MIN_N_BOOT:
+        raise click.BadParameter(f"must be 0 (no intervals) or at least {MIN_N_BOOT}")
     return value
 
 
@@ -26,34 +33,36 @@ def _check_budget(ctx, param, value: float | None) -> float | None:
 
 
 n_boot_option = click.option(
-    "--n-boot", "n_boot", type=int, default=1000, show_default=True, callback=_check_n_boot,
+    "--n-boot", "n_boot", type=int, default=DEFAULTS.n_boot, show_default=True, callback=_check_n_boot,
     help="Bootstrap resamples for the intervals and three-way claim verdicts (seeded from --seed; 0: none).")
 
 
 def hks_option(f: Callable) -> Callable:
-    return click.option("--hks-c", "hks_c", type=click.Choice(HKS_CONSTANTS), default="4pi2", show_default=True,
+    return click.option("--hks-c", "hks_c", type=click.Choice(HKS_CONSTANTS), default=DEFAULTS.hks_c,
+                        show_default=True,
                         help="HKS time-range constant: the paper's 4 pi^2 or Sun et al.'s 4 ln 10.")(f)
 
 
 _ANALYSIS_OPTIONS = [
     click.option("--descriptor", "descriptors", multiple=True, metavar="NAME",
                  help="Descriptor NAME to audit (repeatable): HKS, WKS, SIHKS, ShapeDNA, a full key "
-                      "(SIHKS/K100/T16) or an imported set. Default: HKS and WKS."),
+                      f"(SIHKS/K100/T16) or an imported set. Default: {' and '.join(DEFAULT_DESCRIPTORS)}."),
     click.option("--primary", default=None, metavar="NAME",
                  help="The descriptor that gets fingerprints, overlap, robustness, interactions, Shapley "
                       "(default: WKS when listed, else the last --descriptor)."),
     click.option("--K", "K", type=int, default=None, help="Eigenpairs (default SCALESCOPE_K, the server's)."),
     click.option("--T", "T", type=int, default=None, help="Scales (default SCALESCOPE_T, the server's)."),
     hks_option,
-    click.option("--seed", type=int, default=0, show_default=True),
-    click.option("--n-random", type=int, default=50, show_default=True, help="Random weight vectors (Table 5)."),
+    click.option("--seed", type=int, default=DEFAULTS.seed, show_default=True),
+    click.option("--n-random", type=int, default=DEFAULTS.n_random, show_default=True,
+                 help="Random weight vectors (Table 5)."),
     n_boot_option,
     click.option("--exact-budget", type=float, default=None, callback=_check_budget,
                  help="Query x gallery x variant units up to which interactions and Shapley are exact "
-                      "(beyond: estimated on a seeded query sample, with standard errors). Default 2e10."),
+                      f"(beyond: estimated on a seeded query sample, with standard errors). Default {_BUDGET_TEXT}."),
     click.option("--use-finished", is_flag=True, help="Analyse the finished meshes even if others still compute."),
-    click.option("--laplacian", type=click.Choice(("cotan", "robust")), default=None,
-                 help="Analyse the descriptors of this Laplacian (default cotan, the paper's)."),
+    click.option("--laplacian", type=click.Choice(LAPLACIANS), default=None,
+                 help=f"Analyse the descriptors of this Laplacian (default {DEFAULTS.laplacian}, the paper's)."),
     click.option("--quiet", is_flag=True, help="No progress bar."),
 ]
 
@@ -73,7 +82,5 @@ def analysis_request(options: dict[str, Any]) -> dict[str, Any]:
     if out.get("laplacian") is None:  # the default (cotan) is the callee's
         out.pop("laplacian", None)
     if out.get("primary") and not out["descriptors"]:
-        from service.descriptors import DEFAULT_DESCRIPTORS  # here, not at import: keeps `--help` fast
-
         out["descriptors"] = list(DEFAULT_DESCRIPTORS)
     return out

@@ -12,8 +12,9 @@ import time
 
 import click
 
-from cli.db import HKS_CONSTANTS, echo_refusals, n_boot_option, repair_choice, repair_options
-from service.analysis.request import AnalysisRequest
+from cli.db import echo_refusals, repair_choice, repair_options
+from cli.options import hks_option, n_boot_option
+from service.analysis.request import DEFAULTS, AnalysisRequest
 from service.config import get_settings
 from service.usecases import analyze_dataset, compute_dataset, export_analysis, ingest_dataset
 from workers.dispatch import dispatcher
@@ -24,13 +25,13 @@ def register(group: click.Group) -> None:
     @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
     @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
                   help="Where results.json, report.md, report.html and figures/ go.")
-    @click.option("--K", "K", type=int, default=100, show_default=True, help="Eigenpairs per descriptor.")
-    @click.option("--T", "T", type=int, default=32, show_default=True, help="Scales per descriptor.")
-    @click.option("--hks-c", "hks_c", type=click.Choice(HKS_CONSTANTS), default="4pi2", show_default=True,
-                  help="HKS time-range constant: the paper's 4 pi^2 or Sun et al.'s 4 ln 10.")
+    @click.option("--K", "K", type=int, default=DEFAULTS.K, show_default=True, help="Eigenpairs per descriptor.")
+    @click.option("--T", "T", type=int, default=DEFAULTS.T, show_default=True, help="Scales per descriptor.")
+    @hks_option
     @click.option("--dataset", help="Dataset name in the database (default: the folder's name).")
-    @click.option("--seed", type=int, default=0, show_default=True)
-    @click.option("--n-random", type=int, default=50, show_default=True, help="Random weight vectors (Table 5).")
+    @click.option("--seed", type=int, default=DEFAULTS.seed, show_default=True)
+    @click.option("--n-random", type=int, default=DEFAULTS.n_random, show_default=True,
+                  help="Random weight vectors (Table 5).")
     @n_boot_option
     @repair_options
     @click.option("--quiet", is_flag=True, help="No progress bars.")

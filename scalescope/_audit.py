@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from service.analysis.request import DEFAULTS, AnalysisRequest
+
 BUILTIN = ("HKS", "WKS")  # names the suite treats as the paper's pooled sets (sensitivity, HKS+WKS, Table 6)
 
 
@@ -70,9 +72,10 @@ class AuditResult:
 
 
 def audit(descriptors: Mapping[str, Any], labels: Sequence[Any], scales: Mapping[str, Any] | None = None, *,
-          names: Sequence[str] | None = None, primary: str | None = None, seed: int = 0, n_random: int = 50,
-          n_boot: int = 1000, n_folds: int = 3, n_shapley: int = 200, K: int = 100, hks_c: str = "4pi2",
-          exact_budget: float | None = None, workers: int = 1, progress: bool | Callable[[str, float], None] = False,
+          names: Sequence[str] | None = None, primary: str | None = None, seed: int = DEFAULTS.seed,
+          n_random: int = DEFAULTS.n_random, n_boot: int = DEFAULTS.n_boot, n_folds: int = 3, n_shapley: int = 200,
+          K: int = DEFAULTS.K, hks_c: str = DEFAULTS.hks_c, exact_budget: float | None = None, workers: int = 1,
+          progress: bool | Callable[[str, float], None] = False,
           dataset: str = "arrays") -> AuditResult:
     """Audit every descriptor of ``descriptors`` (name -> (N, D) matrix, one row per shape, rows in one order).
 
@@ -83,28 +86,26 @@ def audit(descriptors: Mapping[str, Any], labels: Sequence[Any], scales: Mapping
     row and the sensitivity entry at its (K, T). ``primary``: the descriptor that gets fingerprints, overlap,
     robustness, interactions and Shapley (default WKS when given, else the last). ``n_boot`` bootstrap resamples
     for intervals and claim verdicts (0: none); ``workers`` processes for the query blocks; ``progress``: True for
-    a tqdm bar, or a ``callback(stage, fraction)``.
+    a tqdm bar, or a ``callback(stage, fraction)``. The parameters are checked as an analysis request's
+    (:class:`service.analysis.request.AnalysisRequest`: ``AnalysisError`` before anything runs).
     """
-    from service.analysis import Collection
     from service.analysis.engine import LocalRunner
-    from service.analysis.suite import DEFAULT_EXACT_BUDGET, run_suite
+    from service.analysis.suite import run_suite
 
     collection, order, T = _collection(descriptors, labels, scales or {}, names, K=K, hks_c=hks_c)
+    request = AnalysisRequest(K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random, n_boot=n_boot,
+                              descriptors=tuple(order), primary=primary, exact_budget=exact_budget)
     callback, close = _progress(progress)
     runner = LocalRunner(max(1, int(workers)))
     try:
-        suite = run_suite(collection, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random, n_folds=n_folds,
-                          n_shapley=n_shapley, descriptors=order, primary=primary, runner=runner, n_boot=n_boot,
-                          exact_budget=DEFAULT_EXACT_BUDGET if exact_budget is None else exact_budget,
-                          progress=callback)
+        suite = run_suite(collection, **request.suite_options(), n_folds=n_folds, n_shapley=n_shapley,
+                          runner=runner, progress=callback)
     finally:
         close()
         if hasattr(runner, "close"):
             runner.close()
     doc = dict(suite.doc)
-    doc["config"] = _config(collection, order, K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random, n_boot=n_boot,
-                            dataset=dataset)
-    assert isinstance(collection, Collection)
+    doc["config"] = _config(collection, request, dataset=dataset)
     return AuditResult(doc, suite.per_query, suite.codes)
 
 
@@ -143,7 +144,7 @@ def _collection(descriptors, labels, scales, names, *, K: int, hks_c: str):
             raise AnalysisError(f"scales[{name!r}] must have one entry per column ({matrices[name].shape[1]}), "
                                 f"got shape {smap.shape}")
     collection = Collection(shape_names, labels, matrices, scales=scale_maps)
-    return collection, [str(name) for name in descriptors], next(iter(Ts.values()), 32)
+    return collection, [str(name) for name in descriptors], next(iter(Ts.values()), DEFAULTS.T)
 
 
 def _progress(progress):
@@ -164,7 +165,7 @@ def _progress(progress):
     return callback, bar.close
 
 
-def _config(collection, order, *, K, T, hks_c, seed, n_random, n_boot, dataset) -> dict[str, Any]:
+def _config(collection, request: AnalysisRequest, *, dataset: str) -> dict[str, Any]:
     from importlib.metadata import PackageNotFoundError, version
 
     versions = {}
@@ -173,7 +174,8 @@ def _config(collection, order, *, K, T, hks_c, seed, n_random, n_boot, dataset) 
             versions[package] = version(package)
         except PackageNotFoundError:
             versions[package] = None
-    return {"K": int(K), "T": int(T), "hks_c": hks_c, "wks_sigma": "paper", "seed": int(seed),
-            "n_random": int(n_random), "n_boot": int(n_boot), "versions": versions, "dataset": dataset,
-            "n_shapes": len(collection), "n_classes": int(collection.classes.size), "descriptors": list(order),
+    return {"K": request.K, "T": request.T, "hks_c": request.hks_c, "wks_sigma": "paper", "seed": request.seed,
+            "n_random": request.n_random, "n_boot": request.n_boot, "versions": versions, "dataset": dataset,
+            "n_shapes": len(collection), "n_classes": int(collection.classes.size),
+            "descriptors": list(request.descriptors),
             "source": "scalescope.audit (arrays)"}

@@ -13,7 +13,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
-from service.analysis.confidence import DEFAULT_N_BOOT
 from service.descriptors import DEFAULT_DESCRIPTORS, HKS_CONSTANTS
 from service.errors import AnalysisError
 from service.laplacian import check_laplacian
@@ -22,6 +21,7 @@ from service.laplacian import check_laplacian
 # sample of queries above it: at ~6e7 units per CPU second (bench/README.md) 2e10 per study keeps the whole suite
 # at N = 20,000 (~4e10 units besides) near 1,400 CPU seconds.
 DEFAULT_EXACT_BUDGET = 20_000_000_000
+DEFAULT_N_BOOT = 1000  # bootstrap resamples of the confidence section and the claims
 MIN_N_BOOT = 10  # fewer resamples than this give no usable interval: 0 (none) or at least this many
 
 
