@@ -1,7 +1,7 @@
 """Roles, ownership and sharing end to end: the CLI's key and sharing commands, the API's visibility and grants,
 deleting datasets and analyses, relabelling meshes (caches refresh), environment keys, the migration's defaults.
 
-``tests/test_permissions_table.py`` checks every endpoint against every caller; this file checks the flows.
+``tests/integration/test_permissions_table.py`` checks every endpoint against every caller; this file checks the flows.
 """
 
 from __future__ import annotations

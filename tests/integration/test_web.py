@@ -1,5 +1,5 @@
 """The dashboard's server side on the real PostgreSQL: pages, escaping, CSP, the signature/geometry/thumbnail
-endpoints, validators (ETag, 304) and report.html. The browser drives the same pages in tests/test_browser.py."""
+endpoints, validators (ETag, 304) and report.html. The browser drives the same pages in tests/system/test_browser.py."""
 
 from __future__ import annotations
 

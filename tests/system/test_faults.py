@@ -377,7 +377,7 @@ def test_short_soak_holds_with_no_errors(stack):
 
         report = soak()
         # (an occasional "neighbors: 500" here was a shared index file rebuilt in a loop under uploads: fixed, and
-        # covered by tests/test_neighbors_index.py; the soak no longer gets a second try)
+        # covered by tests/integration/test_neighbors_index.py; the soak no longer gets a second try)
         assert report["errors"] == 0 and report["error_rate"] == 0.0, report
         assert report["uploads"]["accepted"] > 0 and report["queries"]["ok"] > 0
         assert report["memory"]["api"]["samples"] >= 3 and report["memory"]["api"]["start_kib"] > 0

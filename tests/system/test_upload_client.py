@@ -1,6 +1,6 @@
 """``scalescope upload`` / ``scalescope remote`` against the real API (gunicorn on loopback, real PostgreSQL and
 Redis). No worker consumes this test's queue, so uploaded meshes stay ``queued``: the client is what is tested here
-(the full path to ``done`` is in tests/test_deploy.py)."""
+(the full path to ``done`` is in tests/system/test_deploy.py)."""
 
 from __future__ import annotations
 
@@ -115,7 +115,8 @@ def upload_posts(access_log: Path) -> int:
 def test_upload_then_rerun_uploads_nothing(server, mesh_files, tmp_path):
     url, name = server["url"], f"twice-{uuid.uuid4().hex[:6]}"
     folder = make_folder(tmp_path, mesh_files[:3], ["a", "b", "a"])
-    # --jobs 1: the whole dataset in file order (with more jobs only each class's order is kept: tests/test_client.py)
+    # --jobs 1: the whole dataset in file order (with more jobs only each class's order is kept:
+    # tests/system/test_client.py)
     first = invoke("upload", str(folder), "--url", url, "--key", KEY, "--dataset", name, "--quiet", "--jobs", "1")
     assert first.exit_code == 0, first.output
     assert "3 uploaded, 0 already on the server, 0 failed" in first.output
