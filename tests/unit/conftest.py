@@ -1,12 +1,13 @@
 """The unit tier runs without services: a test here that asks for one of them fails the collection, and an
-in-process connection to PostgreSQL's or Redis's port fails the test (move such a test to tests/integration or
-tests/system)."""
+in-process connection to PostgreSQL's or Redis's port (or any psycopg connection) fails the test (move such a test
+to tests/integration or tests/system)."""
 
 from __future__ import annotations
 
 import socket
 from pathlib import Path
 
+import psycopg
 import pytest
 
 UNIT = Path(__file__).resolve().parent
@@ -46,3 +47,12 @@ def _no_service_sockets(monkeypatch):
         return connect(self, address)
 
     monkeypatch.setattr(socket.socket, "connect", guarded)
+    # libpq opens its socket in C, past the guard above: refuse PostgreSQL connections where psycopg makes them.
+    for cls in (psycopg.Connection, psycopg.AsyncConnection):
+        monkeypatch.setattr(cls, "connect", classmethod(_refuse_postgresql))
+    monkeypatch.setattr(psycopg, "connect", psycopg.Connection.connect)  # the module's alias, bound at import
+
+
+def _refuse_postgresql(cls, *args, **kwargs):
+    raise AssertionError("a unit test connected to PostgreSQL (a service): move it to tests/integration or "
+                         "tests/system")
