@@ -7,6 +7,7 @@ and defaults), ``remote report`` downloads report.md with every figure and table
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -88,10 +89,18 @@ def _follow(client, analysis_id: Any, timeout: float, *, progress: bool) -> dict
         return call(client.wait, analysis_id, timeout=timeout, on_progress=show)
 
 
-@remote_group.command("report")
-@click.argument("analysis_id")
-@url_option
-@key_option
+def _reads_analysis(name: str) -> Callable[[Callable], click.Command]:
+    """``scalescope remote NAME ANALYSIS_ID --url --key``: a command that reads one analysis (its own options below)."""
+
+    def decorate(f: Callable) -> click.Command:
+        for declare in (key_option, url_option, click.argument("analysis_id")):
+            f = declare(f)
+        return remote_group.command(name)(f)
+
+    return decorate
+
+
+@_reads_analysis("report")
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="Write report.md, figures/ and tables/ into this folder (default: print report.md).")
 @jobs_option
@@ -106,10 +115,7 @@ def remote_report(analysis_id: str, url: str, key: str | None, out: Path | None,
     click.echo(f"wrote {path} and {n_files} linked file(s)")
 
 
-@remote_group.command("results")
-@click.argument("analysis_id")
-@url_option
-@key_option
+@_reads_analysis("results")
 @click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="Write results.json here (default: print it).")
 def remote_results(analysis_id: str, url: str, key: str | None, out: Path | None) -> None:
