@@ -185,6 +185,7 @@ def pruning(X32: np.ndarray, sal: np.ndarray, work: Path, queries: int = 30, thr
     """In this process, without HTTP or database: how many rows the projection filter keeps for a stored query
     (k + 1), and the core's time with the filter and with the full float32 pass, per weights kind."""
     from service import neighbors as nn
+    from service.neighbors.cache import projection_of
 
     n = X32.shape[0]
     folder = work / "pruning"
@@ -204,7 +205,7 @@ def pruning(X32: np.ndarray, sal: np.ndarray, work: Path, queries: int = 30, thr
     out = {}
     for kind, wd in (("uniform", np.ones(D)), ("saliency", np.concatenate([w, w]))):
         t = time.perf_counter()
-        p = index._projection(entry, wd, n)  # noqa: SLF001 - the bench measures the core's stages
+        p = projection_of(entry, wd, n)
         build = time.perf_counter() - t
         kept, fast, full, fast_cpu, full_cpu = [], [], [], [], []
         skipped0 = index.filter_skipped
