@@ -127,76 +127,66 @@ def stage_profile(results: dict, db_url: str) -> dict:
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("dataset_dir", nargs="?", type=Path)
-    parser.add_argument("--repeats", type=int, default=1, help="alternating repetitions of both (medians)")
-    parser.add_argument("--quick", action="store_true", help="30 SHREC'11 meshes")
-    parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "whole_job.json"))
-    args = parser.parse_args()
-    tmp = Path(tempfile.mkdtemp(prefix="scalescope-bench-whole-"))
-    root = shared_root()
+def _dataset(args: argparse.Namespace, tmp: Path) -> Path:
+    """DATASET_DIR, or the shared faust-5k (``--quick``: a 30-mesh SHREC'11 subset)."""
     if args.dataset_dir is None:
+        root = shared_root()
         if root is None:
             sys.exit("shared/datasets not found: pass DATASET_DIR or set SCALESCOPE_SHARED")
         args.dataset_dir = (subset(root / "shrec11-simplified", tmp / "shrec30", 5, 6) if args.quick
                             else root / "faust-5k")
-    dataset = args.dataset_dir.resolve()
+    return args.dataset_dir.resolve()
+
+
+def _environment() -> dict:
+    """One BLAS thread, the embedded local pool with 2 processes, this checkout on the path."""
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "SCALESCOPE_WORKERS": "2",
            "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     for var in ("CELERY_BROKER_URL", "CELERY_RESULT_BACKEND"):  # the embedded local pool, as a user would run it
         env.pop(var, None)
+    return env
+
+
+def _commands(rep: int, tmp: Path, dataset: Path, env: dict, db_url: str) -> dict[str, tuple[list[str], dict]]:
+    """Each program's command line and environment for repetition ``rep`` (fresh databases and output folders)."""
     scalescope = str(Path(sys.executable).with_name("scalescope"))
+    default_env = {**env, "DATABASE_URL": db_url,
+                   "PYTHONPATH": str(NO_CHOLMOD) + os.pathsep + env["PYTHONPATH"]}  # QDLDL: pip install .
+    return {
+        "scalescope": ([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"out{rep}"), "--quiet"],
+                       default_env),
+        "baseline": ([sys.executable, str(ROOT / "bench" / "baseline_script.py"), str(dataset),
+                      "--out", str(tmp / f"baseline{rep}.json"), "--processes", "2"], env),
+        "scalescope_fast": ([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"fast{rep}"), "--quiet"],
+                            {**env, "DATABASE_URL": f"sqlite:///{tmp / f'fast{rep}.db'}"}),
+        "scalescope_paper_sets": (
+            [scalescope, "reproduce", str(dataset), "--out", str(tmp / f"paper{rep}"), "--quiet"],
+            {**default_env, "DATABASE_URL": f"sqlite:///{tmp / f'paper{rep}.db'}", "SCALESCOPE_FAMILIES": "off"}),
+    }
 
-    from service.spectrum import cholmod_available
 
-    programs = ["scalescope", "baseline", "scalescope_paper_sets"] + (["scalescope_fast"] if cholmod_available()
-                                                                      else [])
-    walls = {name: [] for name in programs}
-    cpus = {name: [] for name in programs}
-    runs = []  # every run with the 1-minute load average before it: the machine is shared
-    # numba compiles the ranking kernel into its on-disk cache once per install (the first analysis of a fresh
-    # checkout pays it); made here, before any timed run, so that no repetition or variant pays it
-    warm_wall, warm_cpu = run([sys.executable, "-c", "from service.retrieval import warm_up; warm_up()"], env)
-    print(f"ranking kernel cache: {warm_wall:.1f} s wall, {warm_cpu:.1f} s CPU (once, not timed)", flush=True)
-    results = baseline = db_url = None
-    for rep in range(args.repeats):
-        db_url = f"sqlite:///{tmp / f'rep{rep}.db'}"  # fresh: nothing cached from an earlier repetition
-        default_env = {**env, "DATABASE_URL": db_url,
-                       "PYTHONPATH": str(NO_CHOLMOD) + os.pathsep + env["PYTHONPATH"]}  # QDLDL: pip install .
-        commands = {
-            "scalescope": ([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"out{rep}"), "--quiet"],
-                           default_env),
-            "baseline": ([sys.executable, str(ROOT / "bench" / "baseline_script.py"), str(dataset),
-                          "--out", str(tmp / f"baseline{rep}.json"), "--processes", "2"], env),
-            "scalescope_fast": ([scalescope, "reproduce", str(dataset), "--out", str(tmp / f"fast{rep}"), "--quiet"],
-                                {**env, "DATABASE_URL": f"sqlite:///{tmp / f'fast{rep}.db'}"}),
-            "scalescope_paper_sets": (
-                [scalescope, "reproduce", str(dataset), "--out", str(tmp / f"paper{rep}"), "--quiet"],
-                {**default_env, "DATABASE_URL": f"sqlite:///{tmp / f'paper{rep}.db'}", "SCALESCOPE_FAMILIES": "off"}),
-        }
-        order = programs if rep % 2 == 0 else programs[::-1]  # alternate: load drifts
-        for name in order:
-            load = os.getloadavg()[0]
-            w, c = run(*commands[name])
-            walls[name].append(w)
-            cpus[name].append(c)
-            runs.append({"rep": rep, "program": name, "wall_s": w, "cpu_s": c, "cores_used": c / w,
-                         "load_average_1m_before": round(load, 2)})
-            print(f"rep {rep}: {name} {w:.1f} s wall, {c:.1f} s CPU ({c / w:.2f} cores, load {load:.2f} before)",
-                  flush=True)
-        results = json.loads((tmp / f"out{rep}" / "results.json").read_text())
-        baseline = json.loads((tmp / f"baseline{rep}.json").read_text())
-        paper = json.loads((tmp / f"paper{rep}" / "results.json").read_text())
-        solvers = set(results["config"]["solver"])
-        if any("cholmod" in s for s in solvers):
-            raise SystemExit(f"the default-install variant used CHOLMOD ({solvers}): bench/no_cholmod not effective")
-        if "scalescope_fast" in programs:
-            fast = json.loads((tmp / f"fast{rep}" / "results.json").read_text())
-            sparse = any("lanczos" in s for s in solvers)  # small meshes (--quick) are solved densely by both
-            if sparse and not any("cholmod" in s for s in fast["config"]["solver"]):
-                raise SystemExit(f"the fast variant did not use CHOLMOD ({fast['config']['solver']})")
+def _outputs(tmp: Path, rep: int, programs: list[str]) -> tuple[dict, dict, dict, dict | None]:
+    """(results, baseline, paper-sets results, fast results or None) of repetition ``rep``, each variant checked to
+    have used its solver."""
+    results = json.loads((tmp / f"out{rep}" / "results.json").read_text())
+    baseline = json.loads((tmp / f"baseline{rep}.json").read_text())
+    paper = json.loads((tmp / f"paper{rep}" / "results.json").read_text())
+    solvers = set(results["config"]["solver"])
+    if any("cholmod" in s for s in solvers):
+        raise SystemExit(f"the default-install variant used CHOLMOD ({solvers}): bench/no_cholmod not effective")
+    fast = None
+    if "scalescope_fast" in programs:
+        fast = json.loads((tmp / f"fast{rep}" / "results.json").read_text())
+        sparse = any("lanczos" in s for s in solvers)  # small meshes (--quick) are solved densely by both
+        if sparse and not any("cholmod" in s for s in fast["config"]["solver"]):
+            raise SystemExit(f"the fast variant did not use CHOLMOD ({fast['config']['solver']})")
+    return results, baseline, paper, fast
 
+
+def _summary(dataset: Path, repeats: int, walls: dict, cpus: dict, runs: list[dict], outputs: tuple,
+             warm: tuple[float, float]) -> tuple[dict, dict]:
+    """(summary, retrieval figures) of the runs; ``outputs`` are the last repetition's (see :func:`_outputs`)."""
+    results, baseline, paper, fast = outputs
     med = {k: statistics.median(v) for k, v in walls.items()}
     med_cpu = {k: statistics.median(v) for k, v in cpus.items()}
     figures = {}
@@ -205,8 +195,9 @@ def main() -> None:
         figures[kind] = {"scalescope_mAP": ours, "baseline_mAP": theirs, "abs_diff": abs(ours - theirs),
                          "paper_sets_abs_diff": abs(paper["retrieval"][kind]["mAP"] - ours)}
     ratio = med["scalescope"] / med["baseline"]
+    has_fast = "scalescope_fast" in walls
     summary = {
-        "dataset": str(dataset), "n_shapes": results.get("n_shapes"), "repeats": args.repeats,
+        "dataset": str(dataset), "n_shapes": results.get("n_shapes"), "repeats": repeats,
         "median_wall_s": med, "median_cpu_s": med_cpu, "ratio_wall": ratio,
         "ratio_cpu": med_cpu["scalescope"] / med_cpu["baseline"], "goal_ratio": GOAL_RATIO,
         "median_cores_used": {k: statistics.median(r["cores_used"] for r in runs if r["program"] == k)
@@ -218,20 +209,62 @@ def main() -> None:
         "ratio_wall_paper_sets": med["scalescope_paper_sets"] / med["baseline"],
         "ratio_cpu_paper_sets": med_cpu["scalescope_paper_sets"] / med_cpu["baseline"],
         "solvers": {"scalescope": results["config"]["solver"],
-                    **({"scalescope_fast": fast["config"]["solver"]} if "scalescope_fast" in programs else {})},
+                    **({"scalescope_fast": fast["config"]["solver"]} if has_fast else {})},
         **({"ratio_wall_fast": med["scalescope_fast"] / med["baseline"],
-            "ratio_cpu_fast": med_cpu["scalescope_fast"] / med_cpu["baseline"]} if "scalescope_fast" in programs
-           else {}),
+            "ratio_cpu_fast": med_cpu["scalescope_fast"] / med_cpu["baseline"]} if has_fast else {}),
         "same_retrieval_figures": all(f["abs_diff"] < 1e-6 and f["paper_sets_abs_diff"] < 1e-12
                                       for f in figures.values()),
-        "ranking_kernel_cache_untimed_s": {"wall": warm_wall, "cpu": warm_cpu},
+        "ranking_kernel_cache_untimed_s": {"wall": warm[0], "cpu": warm[1]},
     }
-    profile = stage_profile(results, db_url)
-    summary["spectrum_share_of_baseline_cpu"] = profile["eigen_solver_s_sum_over_meshes"] / med_cpu["baseline"]
+    return summary, figures
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dataset_dir", nargs="?", type=Path)
+    parser.add_argument("--repeats", type=int, default=1, help="alternating repetitions of both (medians)")
+    parser.add_argument("--quick", action="store_true", help="30 SHREC'11 meshes")
+    parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "whole_job.json"))
+    args = parser.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="scalescope-bench-whole-"))
+    dataset = _dataset(args, tmp)
+    env = _environment()
+
+    from service.spectrum import cholmod_available
+
+    programs = ["scalescope", "baseline", "scalescope_paper_sets"] + (["scalescope_fast"] if cholmod_available()
+                                                                      else [])
+    walls = {name: [] for name in programs}
+    cpus = {name: [] for name in programs}
+    runs = []  # every run with the 1-minute load average before it: the machine is shared
+    # numba compiles the ranking kernel into its on-disk cache once per install (the first analysis of a fresh
+    # checkout pays it); made here, before any timed run, so that no repetition or variant pays it
+    warm = run([sys.executable, "-c", "from service.retrieval import warm_up; warm_up()"], env)
+    print(f"ranking kernel cache: {warm[0]:.1f} s wall, {warm[1]:.1f} s CPU (once, not timed)", flush=True)
+    outputs = db_url = None
+    for rep in range(args.repeats):
+        db_url = f"sqlite:///{tmp / f'rep{rep}.db'}"  # fresh: nothing cached from an earlier repetition
+        commands = _commands(rep, tmp, dataset, env, db_url)
+        order = programs if rep % 2 == 0 else programs[::-1]  # alternate: load drifts
+        for name in order:
+            load = os.getloadavg()[0]
+            w, c = run(*commands[name])
+            walls[name].append(w)
+            cpus[name].append(c)
+            runs.append({"rep": rep, "program": name, "wall_s": w, "cpu_s": c, "cores_used": c / w,
+                         "load_average_1m_before": round(load, 2)})
+            print(f"rep {rep}: {name} {w:.1f} s wall, {c:.1f} s CPU ({c / w:.2f} cores, load {load:.2f} before)",
+                  flush=True)
+        outputs = _outputs(tmp, rep, programs)
+
+    summary, figures = _summary(dataset, args.repeats, walls, cpus, runs, outputs, warm)
+    profile = stage_profile(outputs[0], db_url)
+    summary["spectrum_share_of_baseline_cpu"] = (profile["eigen_solver_s_sum_over_meshes"]
+                                                 / summary["median_cpu_s"]["baseline"])
     doc = {"benchmark": "whole_job", "summary": summary, "retrieval": figures,
            "all_wall_s": walls, "all_cpu_s": cpus, "runs": runs,
            "stage_profile_scalescope": profile,
-           "stage_profile_baseline": baseline["timings"]}
+           "stage_profile_baseline": outputs[1]["timings"]}
     print(json.dumps(summary, indent=2))
     print(json.dumps(doc["stage_profile_scalescope"], indent=2))
     print(f"wrote {write_result(args.out, doc)}")
