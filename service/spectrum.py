@@ -10,28 +10,18 @@ Solvers (``solver=``):
 - ``"cholmod"``: shift-invert Lanczos on S (L - sigma M)^-1 S, S = M^1/2, with a CHOLMOD simplicial LDL^T
   factor (scikit-sparse, the optional ``fast`` extra). ``"auto"`` above the threshold when it is installed.
 - ``"qdldl"``: the same Lanczos with QDLDL's LDL^T (AMD ordering, no pivoting; the ``qdldl`` wheel, a dependency
-  of the default install): ``"auto"`` without CHOLMOD. FAUST-5k: solve 0.19 ms against SuperLU's 0.40 and
-  CHOLMOD's 0.15, factorisation 8 ms against 11 and 6 (bench/README.md, section 5).
+  of the default install): ``"auto"`` without CHOLMOD (its solves are close to CHOLMOD's, faster than SuperLU's).
 - ``"superlu"``: the same Lanczos with SciPy's SuperLU factor (pure-SciPy fallback, when qdldl cannot be imported).
 - ``"scipy-default"``: ``eigsh(L, k, M, sigma=-0.01)`` exactly as pyFM and LaPy call it (the baseline).
 
-The Lanczos (see :func:`_full_lanczos`): the zero modes (constant per component) are projected out instead of
-computed, and the others come from one unrestarted Lanczos run with full reorthogonalisation; ARPACK's restarted
-Lanczos is only the fallback past a step budget (``LANCZOS_MAX_STEPS_PER_MODE``). Profiled on a 20k-vertex mesh
-(K=100), ARPACK spent 1.55 s in ``dsaupd`` (Gram-Schmidt plus the BLAS-2 basis updates of its implicit restarts),
-0.39 s in ``dseupd`` (Ritz vectors) and 1.0 s in 252 supernodal CHOLMOD solves; now ~195 steps of one
-Gram-Schmidt pass each, Ritz vectors by one GEMM, and simplicial solves 3x faster than supernodal ones for a
-single right-hand side. The first attempt shifts into the wanted band (:func:`_interior_attempt`: 195 steps
-instead of 240, accepted only when the inertia of its LDL^T confirms it found every eigenvalue below the shift);
-otherwise the shift is ``sigma`` < 0 below the whole spectrum, as before. Measured in bench/results/eigen.json against
-pyFM and LaPy. Lanczos stops when every wanted pair meets both ARPACK's criterion |r_i| <= ``LANCZOS_TOL`` theta_i
-(1e-8) and ``LANCZOS_RESIDUAL`` (1e-8) on the certificate's residual of L phi = lambda M phi, computed exactly from the
-Lanczos relation at each check (one sparse product): ARPACK's criterion alone lets that residual reach 2e-7 .. 3e-6
-on FAUST-5k (20x to 1000x tol, depending on the mesh) when it is tested as soon as it can be met, i.e. up to the
-certificate's bound. Eigenvalues agree with a tol=0 ARPACK reference to ~1e-14 (requirement 1e-8).
-
-Threshold and parameters were measured on this machine (2-core AMD EPYC, OPENBLAS_NUM_THREADS=1) with
-``bench/eigen_threshold.py``: see :data:`DENSE_MAX_VERTICES`.
+The Lanczos (:func:`_full_lanczos`): the zero modes (constant per component) are projected out instead of computed,
+and the others come from one unrestarted Lanczos run with full reorthogonalisation (one Gram-Schmidt pass per step,
+the Ritz vectors by one GEMM instead of ARPACK's implicit restarts), stopping on ARPACK's criterion and on the
+certificate's own residual (``LANCZOS_RESIDUAL``); ARPACK's restarted Lanczos is only the fallback past a step
+budget (``LANCZOS_MAX_STEPS_PER_MODE``). The first attempt shifts into the wanted band (:func:`_interior_attempt`:
+fewer steps, accepted only when the inertia of its LDL^T confirms it found every eigenvalue below the shift);
+otherwise the shift is ``sigma`` < 0 below the whole spectrum. Measurements against pyFM, LaPy and ARPACK:
+bench/README.md, section 1.
 
 BLAS threads are left to the caller (the CLI and workers pin ``OPENBLAS_NUM_THREADS=1``): a worker pool already
 uses every core, and multithreaded OpenBLAS makes these small eigenproblems much slower.
@@ -75,14 +65,12 @@ LANCZOS_TOL = 1e-8
 # Stopping test on the certificate's own quantity: every Ritz pair's ||A psi - lambda psi|| / lambda_K (exact from the
 # Lanczos relation, see _full_lanczos) at most this, 100x inside RESIDUAL_BOUND.
 LANCZOS_RESIDUAL = 1e-8
-# Step budget of the unrestarted Lanczos per wanted mode (it needs ~2.4); past it ARPACK's restarted one runs.
-# Memory: one basis row of n doubles per step taken (K_max = 150 at 200k vertices: ~360 steps, 0.6 GB, against
-# ARPACK's 236-vector basis, 0.4 GB); the array is allocated for the whole budget but only touched as it grows.
+# Step budget of the unrestarted Lanczos per wanted mode (it needs ~2.4); past it ARPACK's restarted one runs. Memory:
+# one basis row of n doubles per step taken (allocated for the whole budget, touched only as it grows).
 LANCZOS_MAX_STEPS_PER_MODE = 4
-# Interior shift of the first Lanczos attempt as a fraction of Weyl's lambda_K (measured in _interior_attempt: any
-# fraction of the true lambda_K below 0.5 is valid, Weyl overestimated it by 7-10% on FAUST), for K >= 20 modes
-# (below, Weyl's law is a poor guide and the saving small); residual bound |A psi - lambda psi| / lambda_K that
-# accepts the attempt (Lanczos stops at <= LANCZOS_RESIDUAL = 1e-8; a factorisation gone wrong gives O(1)).
+# Interior shift of the first Lanczos attempt as a fraction of Weyl's lambda_K (any fraction of the true lambda_K
+# below 0.5 is valid; Weyl's estimate errs by ~10%), for K >= 20 modes (below, Weyl's law is a poor guide and the
+# saving small); the residual bound |A psi - lambda psi| / lambda_K that accepts the attempt.
 _INTERIOR_SHIFT_OF_WEYL = 0.35
 _INTERIOR_MIN_MODES = 20
 _INTERIOR_MAX_RESIDUAL = 1e-6  # = RESIDUAL_BOUND: an attempt the certificate would refuse falls back at once
@@ -94,10 +82,8 @@ _UNIT_SPHERE_SHIFT = -0.01
 # Retries after a failure: shifts further from zero make (L - sigma M) better conditioned.
 _RETRY_SHIFT_FACTORS = (1.0, 10.0, 100.0)
 
-# Certificate bounds (see the module docstring). Lanczos stops at LANCZOS_RESIDUAL (1e-8), so FAUST-5k relative
-# residuals end at 1e-10 .. 1e-8 (CHOLMOD and SuperLU), SHREC'11 (dense eigh) at ~2e-15; orthonormality errors
-# 2e-15 .. 1e-14 everywhere (full reorthogonalisation). The bounds leave a factor >= 100 above the stopping value,
-# while a factorisation gone wrong gives O(1e-3 .. 1). Cost: ~11 ms per FAUST-5k solve of ~250 ms CPU (4%).
+# Certificate bounds (see the module docstring): a factor >= 100 above Lanczos's stopping value LANCZOS_RESIDUAL (1e-8)
+# and the orthonormality full reorthogonalisation keeps (~1e-14), while a factorisation gone wrong gives O(1e-3 .. 1).
 RESIDUAL_BOUND = 1e-6
 ORTHONORMALITY_BOUND = 1e-8
 
@@ -207,7 +193,7 @@ def certificate(stiffness: sp.spmatrix, mass: np.ndarray, evals: np.ndarray, eve
 
     ``stiffness`` L (n, n), ``mass`` (n,) lumped, ``evals`` (k,), ``evecs`` Phi (n, k). Residual: max_i
     ||L phi_i - lambda_i M phi_i||_{M^-1} / max_i |lambda_i|; orthonormality: max_ij |(Phi^T M Phi - I)_ij|.
-    Cost: one sparse product and one (k, n) x (n, k) GEMM (~10 ms at 5k vertices and k = 151).
+    Cost: one sparse product and one (k, n) x (n, k) GEMM.
     """
     evals = np.asarray(evals, dtype=np.float64)
     sqrt_mass = np.sqrt(mass)
@@ -390,8 +376,7 @@ def _interior_attempt(stiffness: sp.spmatrix, mass: np.ndarray, null: np.ndarray
 
     The wanted modes are the largest |theta| = 1 / |lambda - s| as long as s < (lambda_1 + lambda_{K+1}) / 2;
     Lanczos converges at both ends of the spectrum at once, and the band's two halves are each better separated
-    from the unwanted modes than the whole band is from a shift below zero: 195 instead of 240 steps for K=100
-    on FAUST at 5k and 20k vertices (s = 0.3 .. 0.45 lambda_K all give 1e-12 eigenvalues). s is a fraction of
+    from the unwanted modes than the whole band is from a shift below zero (fewer steps). s is a fraction of
     Weyl's estimate lambda_K ~ 4 pi K / area. L - s M is indefinite: its LDL^T without pivoting also gives the
     number of eigenvalues below s, and the attempt is accepted only if exactly those were found below s (a
     wrong s, e.g. for a mesh far from Weyl's law, cannot go unnoticed) and every residual is small (a no-pivot
@@ -465,13 +450,10 @@ def _full_lanczos(
     complement of ``null`` (n, c), by Lanczos without restarts and with full reorthogonalisation.
 
     One classical Gram-Schmidt pass against all previous vectors per step (a second only on heavy cancellation,
-    never seen) keeps the basis orthonormal to ~1e-15, so the Ritz vectors need no further orthogonalisation.
-    Measured on FAUST-5k (interior shift, local orthogonalisation only): max |V^T v_j| grows ~8x per step, from
-    1e-13 to 2e-8 in 9 steps. A prototype of partial reorthogonalisation (Simon's omega recurrence) still ran
-    the pass on ~45 % of the steps, and on 3 of 9 meshes its interior attempt did not converge within the step
-    budget (620 steps, then the SPD shift): not kept (bench/README.md, section 5). Against ARPACK
-    this drops the implicit restarts (BLAS-2 V Q updates of n x ncv x k each) and the Ritz vector computation
-    becomes one GEMM. Converged when every wanted Ritz pair has
+    never seen) keeps the basis orthonormal to ~1e-15, so the Ritz vectors need no further orthogonalisation
+    (without it the basis loses orthogonality within a few steps; partial reorthogonalisation was measured and not
+    kept: bench/README.md, section 5). Against ARPACK this drops the implicit restarts (BLAS-2 V Q updates of
+    n x ncv x k each) and the Ritz vector computation becomes one GEMM. Converged when every wanted Ritz pair has
     residual |beta_m s_mi| <= LANCZOS_TOL |theta_i| (ARPACK's criterion) and, when ``residual`` = (s, x -> (A - s) x)
     is given (apply = (A - s)^-1), the eigenpair lambda_i = s + 1 / theta_i of A has ||A psi_i - lambda_i psi_i|| <=
     LANCZOS_RESIDUAL max_i |lambda_i|: from apply(psi_i) = theta_i psi_i + beta_m s_mi v_{m+1}, that norm is exactly
@@ -486,10 +468,9 @@ def _full_lanczos(
     alpha, beta = np.empty(max_steps), np.empty(max_steps)
     v = v0 - null @ (v0 @ null)
     basis[0] = v / np.linalg.norm(v)
-    # Steps to convergence on FAUST-5k: 1.8 k (K = 150) .. 1.95 k (K = 100) with the interior shift, ~2.4 k below
-    # the spectrum; the last pairs converge at about one per 1.5 steps. A check (tridiagonal eigh) costs about two
-    # late steps, so the first comes at 1.75 k and the next after 1.5 steps per pair still unconverged (3 ..
-    # ``every`` steps).
+    # Convergence takes ~1.8-2 k steps with the interior shift (~2.4 k below the spectrum), the last pairs about one
+    # per 1.5 steps; a check (tridiagonal eigh) costs about two late steps, so the first comes at 1.75 k and the next
+    # after 1.5 steps per pair still unconverged (3 .. ``every`` steps).
     check, every = min(max_steps, -(-7 * k // 4)), max(5, k // 10)
     for j in range(max_steps):
         w = apply(basis[j])
@@ -572,8 +553,7 @@ def _factorize(matrix: sp.csc_matrix, backend: str):
     if backend == "cholmod":
         from sksparse.cholmod import cholesky
 
-        # simplicial LDL^T: its single-vector solves are 3x faster than the supernodal factor's at 5k-20k
-        # vertices (0.63 ms vs 2.1 ms at 20k), and it factorises faster too (26 ms vs 47 ms)
+        # simplicial LDL^T: its single-vector solves and its factorisation are faster than the supernodal factor's
         factor = cholesky(matrix, mode="simplicial")
         # CHOLMOD may pick an LDL^T that silently accepts indefinite matrices: L - sigma M must be SPD here
         if not np.all(factor.D() > 0):
