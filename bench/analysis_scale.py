@@ -284,7 +284,7 @@ def summarise(doc: dict, workers: list[int]) -> None:
 
 
 
-def main() -> None:
+def _arguments() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="*", default=[2000, 10000, 20000])
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2])
@@ -295,35 +295,32 @@ def main() -> None:
                         help="sizes of the in-process memory probe (none: skip it)")
     parser.add_argument("--probe-child", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--out", default=str(ROOT / "bench" / "results" / "analysis_scale.json"))
-    args = parser.parse_args()
-    if args.probe_child:
-        print(json.dumps(probe_child(args.probe_child)), flush=True)
-        return
+    return parser.parse_args()
 
-    from sqlalchemy import create_engine, text
 
-    # A private Redis: kombu's Redis transport restores EVERY unacknowledged message of a database once ANY
-    # consumer's visibility timeout has passed, so a shared database (other test sessions with a 19 s timeout)
-    # would redeliver this run's long tasks while they run.
-    redis_proc = None
+def _private_redis() -> subprocess.Popen | None:
+    """Start a private redis-server unless SCALESCOPE_BENCH_REDIS names one (sets REDIS_URL); its process or None.
+
+    Private because kombu's Redis transport restores EVERY unacknowledged message of a database once ANY
+    consumer's visibility timeout has passed, so a shared database (other test sessions with a 19 s timeout)
+    would redeliver this run's long tasks while they run."""
     global REDIS_URL
-    if not REDIS_URL:
-        import socket
+    if REDIS_URL:
+        return None
+    import socket
 
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
-        redis_proc = subprocess.Popen(["redis-server", "--port", str(port), "--save", "", "--appendonly", "no",
-                                       "--bind", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(1)
-        REDIS_URL = f"redis://127.0.0.1:{port}/0"
-    db_name = f"scalescope_bench_{uuid.uuid4().hex[:6]}"
-    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{db_name}"'))
-    db_url = PG_ADMIN.rsplit("/", 1)[0] + "/" + db_name
-    queue = f"scalescope-bench-{uuid.uuid4().hex[:8]}"
-    tmp = Path(tempfile.mkdtemp(prefix="scalescope-bench-scale-"))
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    redis_proc = subprocess.Popen(["redis-server", "--port", str(port), "--save", "", "--appendonly", "no",
+                                   "--bind", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(1)
+    REDIS_URL = f"redis://127.0.0.1:{port}/0"
+    return redis_proc
+
+
+def _environment(db_url: str, queue: str) -> dict:
+    """The workers' environment (also set in this process: the settings and the task dispatch read it)."""
     env = {**os.environ, "CELERY_BROKER_URL": REDIS_URL, "SCALESCOPE_CELERY_QUEUE": queue, "DATABASE_URL": db_url,
            "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "SCALESCOPE_TASK_TIME_LIMIT": "14400",
            "SCALESCOPE_DISTRIBUTED_MIN_SHAPES": "0",
@@ -331,11 +328,95 @@ def main() -> None:
     env.pop("CELERY_RESULT_BACKEND", None)
     os.environ.update({k: env[k] for k in ("CELERY_BROKER_URL", "SCALESCOPE_CELERY_QUEUE", "DATABASE_URL",
                                            "SCALESCOPE_TASK_TIME_LIMIT")})
-    from service.config import get_settings
+    return env
+
+
+def _import_set(n: int, tmp: Path, env: dict) -> float:
+    """Write the synthetic collection of ``n`` shapes and import it as dataset ``synth<n>``; seconds taken."""
+    path = tmp / f"synth-{n}.npz"
+    synthetic_npz(n, path)
+    t0 = time.perf_counter()
+    res = subprocess.run([str(Path(sys.executable).parent / "scalescope"), "descriptors", "import",
+                          f"synth{n}", str(path), "--name", "SYNTH"], env=env, cwd=ROOT,
+                         capture_output=True, text=True)
+    if res.returncode:
+        raise RuntimeError(res.stdout + res.stderr)
+    return time.perf_counter() - t0
+
+
+def _run_analysis(settings, n: int, worker: Worker, label: str) -> tuple[int, str, str | None, float, dict, list]:
+    """One analysis of ``synth<n>`` through the job, on ``worker`` (stopped at the end):
+    (id, status, error, wall seconds, worker stats, load average before)."""
     from service.storage import repository as repo
-    from service.storage.db import session_scope, upgrade
+    from service.storage.db import session_scope
     from service.storage.models import Analysis
-    from workers.tasks import analysis_parameters, run_analysis_task
+    from service.usecases import analysis_parameters
+    from workers.tasks import run_analysis_task
+
+    try:
+        with session_scope(settings) as session:
+            aid = repo.create_analysis(session, repo.require_dataset(session, f"synth{n}"),
+                                       analysis_parameters(descriptors=["SYNTH"])).id
+        load_before, started = load(), time.perf_counter()
+        print(f"{label}: analysis {aid}, load {load_before}", flush=True)
+        run_analysis_task.apply_async(args=(aid,))
+        while True:
+            with session_scope(settings) as session:
+                a = session.get(Analysis, aid)
+                status, error = a.status, a.error
+            if status in ("done", "failed"):
+                break
+            time.sleep(2)
+        wall = time.perf_counter() - started
+        stats = worker.stats()
+    finally:
+        worker.stop()
+    return aid, status, error, wall, stats, load_before
+
+
+def _row(settings, n: int, w: int, purpose: str, min_shapes: int, import_s: float, env: dict, queue: str,
+         tmp: Path) -> dict:
+    """The measured row of one analysis (N, workers, dispatch setting)."""
+    from service.storage.db import session_scope
+    from service.storage.models import Analysis
+
+    worker = Worker({**env, "SCALESCOPE_DISTRIBUTED_MIN_SHAPES": str(min_shapes)}, queue, w,
+                    tmp / f"worker-{n}-{w}-{min_shapes}.log")
+    aid, status, error, wall, stats, load_before = _run_analysis(settings, n, worker,
+                                                                 f"N={n} workers={w} min_shapes={min_shapes}")
+    with session_scope(settings) as session:
+        a = session.get(Analysis, aid)
+        results = a.results or {}
+        timings = a.timings or {}
+    return {"N": n, "workers": w, "purpose": purpose, "distributed_min_shapes": min_shapes,
+            "distributed": n >= min_shapes,
+            "status": status, "error": error, "wall_s": round(wall, 1),
+            "cpu_s_workers": stats["cpu_s_pool_processes"], **stats,
+            "run_analysis_s": round(timings.get("run_analysis_seconds", float("nan")), 1),
+            "import_s": round(import_s, 1), "estimated": sorted(results.get("estimates") or {}),
+            "estimates_n_queries": {k: v.get("n_queries") for k, v in (results.get("estimates") or {}).items()},
+            "mAP": ((results.get("retrieval") or {}).get("SYNTH") or {}).get("mAP"),
+            "load_before": load_before, "load_after": load()}
+
+
+def main() -> None:
+    args = _arguments()
+    if args.probe_child:
+        print(json.dumps(probe_child(args.probe_child)), flush=True)
+        return
+
+    from sqlalchemy import create_engine, text
+
+    redis_proc = _private_redis()
+    db_name = f"scalescope_bench_{uuid.uuid4().hex[:6]}"
+    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{db_name}"'))
+    queue = f"scalescope-bench-{uuid.uuid4().hex[:8]}"
+    tmp = Path(tempfile.mkdtemp(prefix="scalescope-bench-scale-"))
+    env = _environment(PG_ADMIN.rsplit("/", 1)[0] + "/" + db_name, queue)
+    from service.config import get_settings
+    from service.storage.db import upgrade
 
     settings = get_settings()
     upgrade(settings)
@@ -347,53 +428,11 @@ def main() -> None:
     try:
         plan = [(n, "table", [0]) for n in args.sizes] + [(n, "compare-local", [0, LOCAL]) for n in args.compare_local]
         for n, purpose, min_values in plan:
-            path = tmp / f"synth-{n}.npz"
-            synthetic_npz(n, path)
-            t0 = time.perf_counter()
-            res = subprocess.run([str(Path(sys.executable).parent / "scalescope"), "descriptors", "import",
-                                  f"synth{n}", str(path), "--name", "SYNTH"], env=env, cwd=ROOT,
-                                 capture_output=True, text=True)
-            if res.returncode:
-                raise RuntimeError(res.stdout + res.stderr)
-            import_s = time.perf_counter() - t0
+            import_s = _import_set(n, tmp, env)
             for w, min_shapes in [(w, m) for w in args.workers for m in min_values]:
                 if f"{n}:{w}" in args.skip:
                     continue
-                worker = Worker({**env, "SCALESCOPE_DISTRIBUTED_MIN_SHAPES": str(min_shapes)}, queue, w,
-                                tmp / f"worker-{n}-{w}-{min_shapes}.log")
-                try:
-                    with session_scope(settings) as session:
-                        aid = repo.create_analysis(session, repo.require_dataset(session, f"synth{n}"),
-                                                   analysis_parameters(descriptors=["SYNTH"])).id
-                    load_before, started = load(), time.perf_counter()
-                    print(f"N={n} workers={w} min_shapes={min_shapes}: analysis {aid}, load {load_before}",
-                          flush=True)
-                    run_analysis_task.apply_async(args=(aid,))
-                    while True:
-                        with session_scope(settings) as session:
-                            a = session.get(Analysis, aid)
-                            status, error = a.status, a.error
-                        if status in ("done", "failed"):
-                            break
-                        time.sleep(2)
-                    wall = time.perf_counter() - started
-                    stats = worker.stats()
-                finally:
-                    worker.stop()
-                with session_scope(settings) as session:
-                    a = session.get(Analysis, aid)
-                    results = a.results or {}
-                    timings = a.timings or {}
-                row = {"N": n, "workers": w, "purpose": purpose, "distributed_min_shapes": min_shapes,
-                       "distributed": n >= min_shapes,
-                       "status": status, "error": error, "wall_s": round(wall, 1),
-                       "cpu_s_workers": stats["cpu_s_pool_processes"], **stats,
-                       "run_analysis_s": round(timings.get("run_analysis_seconds", float("nan")), 1),
-                       "import_s": round(import_s, 1), "estimated": sorted(results.get("estimates") or {}),
-                       "estimates_n_queries": {k: v.get("n_queries") for k, v in
-                                               (results.get("estimates") or {}).items()},
-                       "mAP": ((results.get("retrieval") or {}).get("SYNTH") or {}).get("mAP"),
-                       "load_before": load_before, "load_after": load()}
+                row = _row(settings, n, w, purpose, min_shapes, import_s, env, queue, tmp)
                 doc["runs"].append(row)
                 print(json.dumps(row), flush=True)
                 out.write_text(json.dumps(doc, indent=2) + "\n")
