@@ -23,6 +23,7 @@ from api.state import current_principal, db, rate_limit_reads, settings, state
 from service import access
 from service import descriptors as _descriptors
 from service import neighbors as nn
+from service.analysis.saliency import saliency_weights
 from service.descriptors import DescriptorParams
 from service.pipeline import descriptor_grid
 from service.storage import repository as repo
@@ -53,18 +54,9 @@ class Choice:
     n_scales: int
 
 
-def saliency_weights(saliency: list[float] | np.ndarray) -> np.ndarray:
-    """w_i = max(s_i, 0) / sum_j max(s_j, 0): the paper's saliency weighting, (S,) -> (S,)."""
-    s = np.asarray(saliency, dtype=np.float64)
-    positive = np.where(np.isfinite(s), np.maximum(s, 0.0), 0.0)
-    total = positive.sum()
-    if not total > 0:
-        raise ValueError("no scale has a positive saliency")
-    return positive / total
-
-
 def parse_weights(spec: str, *, T: int, kind: str, session: Session) -> Weights:
     """``uniform`` | ``saliency:<analysis id>`` | ``w0,w1,...`` (exactly T = number of scales, finite, >= 0).
+    Saliency weights are :func:`service.analysis.saliency.saliency_weights` (uniform 1/S when no scale is positive).
 
     ``kind`` names the descriptor's saliency in the analysis' results (``HKS``, ``WKS`` or an imported NAME).
     """
@@ -87,12 +79,7 @@ def parse_weights(spec: str, *, T: int, kind: str, session: Session) -> Weights:
         if len(saliency) != T:
             raise Problem(409, f"analysis {raw_id} has a {kind} saliency over {len(saliency)} scales, "
                                f"the descriptor has T={T}: pass T={len(saliency)}", code="saliency_mismatch")
-        try:
-            values = saliency_weights(saliency)
-        except ValueError as exc:
-            raise Problem(409, f"analysis {raw_id}: {exc}, so its weights are undefined",
-                          code="saliency_not_positive") from exc
-        return Weights("saliency", values, int(raw_id))
+        return Weights("saliency", saliency_weights(saliency), int(raw_id))
     parts = spec.split(",")
     try:
         values = np.array([float(p) for p in parts], dtype=np.float64)
@@ -109,30 +96,30 @@ def parse_weights(spec: str, *, T: int, kind: str, session: Session) -> Weights:
     return Weights("explicit", values)
 
 
-def descriptor_params(args: dict, K_default: int, T_default: int) -> DescriptorParams:
-    """The built-in parameter set of a neighbours/search request (400 for an impossible one)."""
+def builtin_choice(args: dict) -> Choice | None:
+    """The built-in family of the request (None: ``descriptor`` names an imported set); its key, length and scale
+    map are :func:`service.descriptors.resolve`'s (K defaults to the server's, T to what the workers store)."""
+    if args["descriptor"] not in _descriptors.FAMILIES:
+        return None
+    found = builtin_resolved(args)
+    return Choice(found.params.kind, found.key, found.D, found.scales, found.n_scales)
+
+
+def builtin_resolved(args: dict) -> _descriptors.Resolved:
+    """A request's built-in family resolved: K the server's by default, T what the workers store (the server's T
+    for HKS and WKS, the family's own for SIHKS and ShapeDNA). 400 for an impossible set."""
+    cfg = settings()
     try:
-        return DescriptorParams(args["descriptor"], args.get("K") or K_default, args.get("T") or T_default,
-                                hks_c=args.get("hks_c", "4pi2"), wks_sigma=args.get("wks_sigma", "paper"))
+        return _descriptors.resolve(args["descriptor"], args.get("K") or cfg.k, args.get("T") or None,
+                                    hks_c=args.get("hks_c", "4pi2"), wks_sigma=args.get("wks_sigma", "paper"),
+                                    default_T=cfg.t)
     except ValueError as exc:
         raise Problem(400, str(exc), code="invalid_descriptor_parameters") from exc
 
 
-def builtin_choice(args: dict) -> Choice | None:
-    """The built-in family of the request (None: ``descriptor`` names an imported set); its length and scale
-    map are the family's (``service.descriptors.scale_map``; T defaults to what the workers store)."""
-    if args["descriptor"] not in _descriptors.FAMILIES:
-        return None
-    params = builtin_params(args)
-    return Choice(params.kind, params.key, params.n_dims, _descriptors.scale_map(params), params.T)
-
-
 def builtin_params(args: dict) -> DescriptorParams:
-    """The parameters of a request's built-in family; T defaults to what the workers store (the server's T for
-    HKS and WKS, the family's own for SIHKS and ShapeDNA). 400 for an impossible set."""
-    cfg = settings()
-    T = args.get("T") or _descriptors.stored_T(args["descriptor"], args.get("K") or cfg.k) or cfg.t
-    return descriptor_params({**args, "T": T}, cfg.k, cfg.t)
+    """The parameters of a request's built-in family (:func:`builtin_resolved`)."""
+    return builtin_resolved(args).params
 
 
 def imported_choice(dataset_id: int, name: str, meta: tuple[int, int, list[int]] | None) -> Choice:
@@ -214,7 +201,8 @@ def mesh_neighbors(args, mesh_id: int):
 
     `descriptor`: a built-in family (with `K`, `T`, `hks_c`, `wks_sigma`) or the NAME of a set imported into
     the dataset. `weights`: `uniform` (squared Euclidean distance), `saliency:<analysis id>` (w_i = max(s_i, 0) /
-    sum_j max(s_j, 0) from that analysis's saliency of this descriptor) or one non-negative number per scale;
+    sum_j max(s_j, 0) from that analysis's saliency of this descriptor; uniform 1/S when no scale is positive, as in
+    the analysis) or one non-negative number per scale;
     the weighted distance is sum_i w_i sum_{d in scale i} (x_d - y_d)^2 (for HKS/WKS scale i owns dims i and
     T + i). Exact: equal to a float64 brute-force ranking; ties go to the earlier upload. 409 when the mesh
     has no such descriptor yet (still computing, failed, or another K/T).

@@ -112,9 +112,8 @@ def global_descriptor(spec: Any, kind: str = "WKS", *, K: int | None = None, T: 
     """The global descriptor of one shape from its spectrum (a :class:`Spectrum` or the core's): (2T,) unit norm
     for ``HKS`` / ``WKS`` / ``SIHKS``, (K,) for ``ShapeDNA``. ``K`` defaults to every eigenpair held (at most
     100); ``T`` to 32 (HKS, WKS), 16 (SIHKS), 20 (ShapeDNA), as the server stores them."""
-    from service.descriptors import DescriptorParams, stored_T
     from service.descriptors import global_descriptor as _global
+    from service.descriptors import resolve
 
     K = int(K or min(100, len(spec.eigenvalues)))
-    T = int(T or stored_T(kind, K) or 32)
-    return _global(spec, DescriptorParams(kind, K, T, hks_c=hks_c, wks_sigma=wks_sigma))
+    return _global(spec, resolve(kind, K, int(T) if T else None, hks_c=hks_c, wks_sigma=wks_sigma).params)

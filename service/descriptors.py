@@ -32,7 +32,8 @@ Defaults follow the paper to the letter (see ``/work/shared/paper``):
 - ``laplacian`` (``DescriptorParams.laplacian``): the Laplacian of the spectrum, "cotan" (the paper's, no key
   suffix) or "robust" (keys end in ``/L=robust``).
 
-Every family's dimension-to-scale map is :func:`scale_map`.
+Every family's dimension-to-scale map is :func:`scale_map`; :func:`resolve` turns a name into its stored key,
+length, scales and scale map.
 
 Every descriptor of a shape is a linear map of ``phi**2`` (n, K): per-vertex descriptors are ``phi**2 @ F``
 with a filter matrix F (K, T) that depends only on the eigenvalues, which is what makes one spectrum at K_max
@@ -487,16 +488,59 @@ def descriptor_sets(
 # Scale maps: which scale each dimension of a global descriptor belongs to
 
 
+def pooled_scale_map(n_dims: int) -> np.ndarray:
+    """(D,) int64, the pooled layout [means over T scales, maxes over T scales] (D = 2T): dimension d belongs to
+    scale d mod T (scale i owns dims i and T + i). The layout of HKS, WKS and SIHKS, and the default of an
+    imported set without a scale map. ValueError for an odd or empty D."""
+    if n_dims % 2 or n_dims < 2:
+        raise ValueError(f"the pooled layout needs an even number of dimensions, got {n_dims}")
+    return np.arange(n_dims, dtype=np.int64) % (n_dims // 2)
+
+
 def scale_map(params: DescriptorParams) -> np.ndarray:
     """(D,) int: the scale of every dimension of ``params``' global descriptor.
 
-    HKS, WKS and SIHKS use the pooled layout [means over T scales, maxes over T scales]: dimension d -> d mod T.
+    HKS, WKS and SIHKS use the pooled layout (:func:`pooled_scale_map`): dimension d -> d mod T.
     ShapeDNA: T bands of consecutive eigenvalues, eigenvalue k (0-based) -> floor(k T / K) (bands of K / T,
     differing by at most one when T does not divide K).
     """
     if params.kind == "ShapeDNA":
         return (np.arange(params.K, dtype=np.int64) * params.T) // params.K
-    return np.arange(2 * params.T, dtype=np.int64) % params.T
+    return pooled_scale_map(2 * params.T)
+
+
+@dataclass(frozen=True)
+class Resolved:
+    """A built-in descriptor as stored: its parameters, key, length D, number of scales S and scale map (D,)."""
+
+    params: DescriptorParams
+    key: str
+    D: int
+    n_scales: int
+    scales: np.ndarray  # (D,) int64 in [0, S)
+
+
+def resolve(name: str, K: int | None = None, T: int | None = None, *, hks_c: str | None = None,
+            wks_sigma: str | None = None, laplacian: str | None = None, default_T: int | None = None) -> Resolved:
+    """The built-in descriptor a name means: a stored key (``HKS/K100/T32/c=4pi2``, the other arguments unused)
+    or a family of :data:`FAMILIES` (case-insensitive) with its options.
+
+    A family's T: ``T`` when given, else the number of scales the workers store it with (:func:`stored_T`: SIHKS
+    and ShapeDNA), else ``default_T`` (an analysis' or the server's T for HKS and WKS), else
+    ``DescriptorParams``' default; K, ``hks_c``, ``wks_sigma``, ``laplacian``: None is ``DescriptorParams``'
+    default. The API's neighbours, the repository's matrix loader, the analysis job and the suite read a name
+    through this one function. ValueError for anything else (an unknown family, an impossible set)."""
+    if "/" in name:
+        params = DescriptorParams.from_key(name)
+    else:
+        K = DescriptorParams.K if K is None else K
+        if T is None:
+            T = stored_T(name, K) if isinstance(K, (int, np.integer)) else None
+        T = T if T is not None else default_T if default_T is not None else DescriptorParams.T
+        options = {k: v for k, v in (("hks_c", hks_c), ("wks_sigma", wks_sigma), ("laplacian", laplacian))
+                   if v is not None}
+        params = DescriptorParams(name, K, T, **options)
+    return Resolved(params, params.key, params.n_dims, params.T, scale_map(params))
 
 
 def family_sets(spectrum: Any, Ks: Iterable[int], *, sihks_T: int = SIHKS_T, shapedna_T: int = SHAPEDNA_T,

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from service import descriptors
 from service.errors import AnalysisError
 from service.retrieval import DEFAULT_RECALL_LEVELS, block_metrics, evaluate, index_bits, pack_keys, sort_tags
 
@@ -112,10 +113,12 @@ def check_scale_map(scales: Any, n_dims: int, name: str = "descriptor") -> np.nd
 
 
 def pooled_scale_map(n_dims: int) -> np.ndarray:
-    """The paper's layout (D = 2T, [mean, max] pooling): dimension d belongs to scale d mod T."""
-    if n_dims % 2 or n_dims < 2:
-        raise AnalysisError(f"the pooled layout needs an even number of dimensions, got {n_dims}")
-    return np.arange(n_dims) % (n_dims // 2)
+    """:func:`service.descriptors.pooled_scale_map` (dimension d belongs to scale d mod D/2), AnalysisError for an
+    odd D."""
+    try:
+        return descriptors.pooled_scale_map(n_dims)
+    except ValueError as exc:
+        raise AnalysisError(str(exc)) from None
 
 
 # ------------------------------------------------------------------------------------------------ one block

@@ -7,6 +7,7 @@ from the squared distances: D_mask_i = D_full - D_i (the engine's ``drop`` varia
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -39,8 +40,15 @@ def saliency(ap_full: np.ndarray, ap_masked: np.ndarray, scored: np.ndarray) -> 
                     ap_masked=ap_masked, map_full=map_full, map_masked=map_masked, n_unscored=int((~scored).sum()))
 
 
-def saliency_weights(s: np.ndarray) -> np.ndarray:
-    """w_i = max(s_i, 0) / sum_j max(s_j, 0) (S,); uniform 1/S when no scale has positive saliency."""
-    pos = np.maximum(np.asarray(s, dtype=np.float64), 0.0)
+def saliency_weights(s: Any) -> np.ndarray:
+    """The paper's saliency weighting (S,) -> (S,): w_i = max(s_i, 0) / sum_j max(s_j, 0).
+
+    A non-finite s_i (null in results.json) counts as 0. When no scale has a positive saliency the weights are
+    uniform, 1/S: every scale helps equally little, and the weighted distance is the plain one (scaled by 1/S,
+    which changes no ranking). The one rule of both the analysis (its "P saliency-weighted" retrieval, with a note)
+    and the API's ``weights=saliency:<analysis id>``.
+    """
+    values = np.asarray(s, dtype=np.float64)
+    pos = np.where(np.isfinite(values), np.maximum(values, 0.0), 0.0)
     total = pos.sum()
     return pos / total if total > 0 else np.full(pos.shape, 1.0 / pos.shape[0])

@@ -31,20 +31,6 @@ class DescriptorSetMatrix(NamedTuple):
     scales: np.ndarray
 
 
-def _builtin_params(name: str, *, K: int | None, T: int | None, hks_c: str | None, wks_sigma: str | None):
-    """``DescriptorParams`` for a built-in key (``HKS/K100/T32/c=4pi2``) or bare family name (``HKS``)."""
-    from service.descriptors import DescriptorParams
-
-    if "/" in name:
-        return DescriptorParams.from_key(name)
-    from service.descriptors import stored_T
-
-    if T is None:  # SIHKS and ShapeDNA: the stored families' own number of scales
-        T = stored_T(name, K or DescriptorParams("ShapeDNA").K)
-    options = {k: v for k, v in (("K", K), ("T", T), ("hks_c", hks_c), ("wks_sigma", wks_sigma)) if v is not None}
-    return DescriptorParams(name, **options)
-
-
 LOAD_GROUP_ROWS = 65_536  # positions per aggregated row of the PostgreSQL loader (~32 MB of vectors at D = 64)
 _SEP = "\x1f"  # unit separator: never in a stored name or label (control characters are refused)
 
@@ -115,14 +101,15 @@ def _read_matrix_generic(session: Session, dataset_id: int, key: str, statuses, 
 
 
 def load_descriptor_set_matrix(session: Session, dataset_id: int, name: str, *, K: int | None = None,
-                               T: int | None = None, hks_c: str | None = None,
-                               wks_sigma: str | None = None) -> DescriptorSetMatrix:
+                               T: int | None = None, hks_c: str | None = None, wks_sigma: str | None = None,
+                               default_T: int | None = None) -> DescriptorSetMatrix:
     """The (N, D) matrix of descriptor ``name`` over a dataset with its scale map, rows in position order.
 
     ``name`` is an imported set's NAME (every shape carrying it, whatever the mesh status) or a built-in key
     (``HKS/K100/T32/c=4pi2``, ``SIHKS/...``, ``ShapeDNA/...``) or bare family name (``HKS``, ``WKS``, ``SIHKS``,
-    ``ShapeDNA``: ``K``/``T``/``hks_c``/``wks_sigma`` or the family's defaults), then only ``done`` meshes.
-    Scales: the imported set's map, or :func:`service.descriptors.scale_map` of the family.
+    ``ShapeDNA``: ``K``/``T``/``hks_c``/``wks_sigma``/``default_T`` as :func:`service.descriptors.resolve` reads
+    them), then only ``done`` meshes.
+    Scales: the imported set's map, or the family's (:func:`service.descriptors.resolve`).
     Raises :class:`NotFoundError` for a NAME that is neither imported nor built in.
     On PostgreSQL one statement aggregates the rows server-side into groups of consecutive positions (bytea of
     ids, positions and vectors, separated names and labels) parsed with ``np.frombuffer``: no per-row objects.
@@ -131,14 +118,14 @@ def load_descriptor_set_matrix(session: Session, dataset_id: int, name: str, *, 
     if imported is not None:
         key, statuses, scales = name, None, np.asarray(imported.scales, dtype=np.int64)
     else:
-        from service.descriptors import scale_map
+        from service.descriptors import resolve
 
         try:
-            params = _builtin_params(name, K=K, T=T, hks_c=hks_c, wks_sigma=wks_sigma)
+            found = resolve(name, K, T, hks_c=hks_c, wks_sigma=wks_sigma, default_T=default_T)
         except ValueError as exc:
             raise NotFoundError(f"dataset {dataset_id} has no descriptor {name!r} (neither an imported set nor a "
                                 f"built-in descriptor: {exc})") from exc
-        key, statuses, scales = params.key, ("done",), scale_map(params)
+        key, statuses, scales = found.key, ("done",), found.scales
 
     D = int(scales.size)
     loaded = _read_matrix_postgresql(session, dataset_id, key, statuses, D) if _is_postgresql(session) else None

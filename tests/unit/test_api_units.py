@@ -35,8 +35,9 @@ def test_rate_state_reports_remaining_and_reset():
 def test_saliency_weights_clip_negatives_and_normalise():
     w = saliency_weights([0.2, -0.1, 0.0, 0.6, float("nan")])
     np.testing.assert_allclose(w, [0.25, 0.0, 0.0, 0.75, 0.0])
-    with pytest.raises(ValueError):
-        saliency_weights([-1.0, 0.0])
+    # no positive scale: uniform 1/S, as the analysis weights its "saliency-weighted" retrieval (one rule, one
+    # function: the API answered 409 saliency_not_positive here before)
+    np.testing.assert_allclose(saliency_weights([-1.0, 0.0]), [0.5, 0.5])
 
 
 def test_memory_rate_limiter_is_a_sliding_window(monkeypatch):
