@@ -46,7 +46,7 @@ from service.analysis.overlap import PAIRS_LISTED_MAX, overlap, pair_arrays
 from service.analysis.saliency import saliency, saliency_weights
 from service.analysis.sensitivity import sensitivity_table
 from service.analysis.weighting import hardest_classes, subset_map
-from service.descriptors import DEFAULT_DESCRIPTORS, KINDS, SENSITIVITY_GRID, combine
+from service.descriptors import DEFAULT_DESCRIPTORS, KINDS, SENSITIVITY_GRID, combine, resolve
 from service.errors import AnalysisError
 from service.floats import finite_or_none
 from service.retrieval import DEFAULT_RECALL_LEVELS, per_class_map, relevant_counts
@@ -106,10 +106,10 @@ def resolve_descriptors(collection: Collection, descriptors: Sequence[str] | Non
     matrices, scale_maps = {}, {}
     for name in names:
         if name in KINDS:
-            X = collection.get(name, K, T, hks_c)
-            if X.shape[1] != 2 * T:
-                raise AnalysisError(f"{name} descriptors at T = {T} must have {2 * T} columns, got {X.shape[1]}")
-            scale_maps[name] = pooled_scale_map(X.shape[1])
+            X, found = collection.get(name, K, T, hks_c), resolve(name, K, T, hks_c=hks_c)
+            if X.shape[1] != found.D:
+                raise AnalysisError(f"{name} descriptors at T = {T} must have {found.D} columns, got {X.shape[1]}")
+            scale_maps[name] = found.scales
         elif name in collection.descriptors:
             X = collection.descriptors[name]
             given = collection.scales.get(name)
