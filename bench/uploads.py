@@ -151,6 +151,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
+    from cli.bench import write_result
     from cli.upload import upload_command
 
     baseline = baseline_command(args.baseline_rev)
@@ -169,10 +170,9 @@ def main() -> None:
                       f"load {os.getloadavg()[0]:.1f}",
            "meshes": args.meshes, "jobs": args.jobs, "gunicorn_workers": args.workers, "runs": runs,
            "median_wall_s": med, "ratio_baseline_over_new": round(med["baseline"] / med["new"], 2)}
-    text = json.dumps(doc, indent=2)
-    print(text)
+    print(json.dumps(doc, indent=2))
     if args.out:
-        args.out.write_text(text + "\n")
+        write_result(args.out, doc)
 
 
 if __name__ == "__main__":
