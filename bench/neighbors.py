@@ -282,14 +282,155 @@ def baselines(X32: np.ndarray, queries: int = 15) -> dict:
             "float32_gemv_floor": {**summary(gemv), "cpu_p50_ms": pct(gemv_cpu, 50)}, "load_1m": load()}
 
 
-def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:
-    import requests
+def import_through_cli(n: int, shape: str, work: Path, env: dict) -> tuple[np.ndarray, dict]:
+    """The rows (float32 (n, D)) of ``shape``, imported through ``scalescope descriptors import``; its timings."""
+    X32 = make_shape(shape, n, work)
+    npz = work / f"bench-{n}.npz"
+    np.savez(npz, names=np.array([f"s{i}" for i in range(n)]), labels=np.array([""] * n), X=X32)
+    t, c = time.perf_counter(), os.times()
+    subprocess.run([str(ROOT / ".venv/bin/scalescope"), "descriptors", "import", "bench", str(npz), "--name",
+                    NAME, "--no-progress"], env=env, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+    seconds = time.perf_counter() - t
+    cpu = (os.times().children_user + os.times().children_system) - (c.children_user + c.children_system)
+    npz.unlink()
+    print(f"[{n}] import {seconds:.1f} s ({n / seconds:,.0f} rows/s), load {load()}", flush=True)
+    return X32, {"seconds": round(seconds, 2), "rows_per_s": round(n / seconds), "cpu_s": round(cpu, 2),
+                 "load_1m": load()}
+
+
+def stored_state(settings) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """(dataset id, id of a done analysis holding a saliency, the mesh ids, that saliency (D / 2,))."""
     from sqlalchemy import select
 
-    from service.config import Settings
     from service.storage import repository as repo
-    from service.storage.db import session_scope, upgrade
+    from service.storage.db import session_scope
     from service.storage.models import Dataset, Mesh
+
+    with session_scope(settings) as session:
+        dataset = session.scalar(select(Dataset).where(Dataset.name == "bench"))
+        dataset_id = dataset.id
+        sal = np.random.default_rng(2).uniform(-0.01, 0.05, D // 2)
+        analysis = repo.create_analysis(session, dataset, {"descriptors": [NAME]})
+        analysis.status, analysis.results = "done", {"saliency": {NAME: [float(x) for x in sal]}}
+        analysis_id = analysis.id
+        mesh_ids = np.array(session.scalars(select(Mesh.id).where(Mesh.dataset_id == dataset_id)).all())
+    return dataset_id, analysis_id, mesh_ids, sal
+
+
+class Asker:
+    """GET /meshes/{id}/neighbors of a random stored shape (or ``mesh_id``): (seconds, body)."""
+
+    def __init__(self, base: str, rng: np.random.Generator, mesh_ids: np.ndarray, log: Path):
+        self.base, self.rng, self.mesh_ids, self.log = base, rng, mesh_ids, log
+
+    def __call__(self, params, mesh_id=None) -> tuple[float, dict]:
+        import requests
+
+        mesh_id = int(mesh_id if mesh_id is not None else self.rng.choice(self.mesh_ids))
+        t = time.perf_counter()
+        r = requests.get(f"{self.base}/api/v1/meshes/{mesh_id}/neighbors",
+                         params={"descriptor": NAME, "k": K, **params}, timeout=300)
+        dt = time.perf_counter() - t
+        if r.status_code != 200:
+            log_tail = self.log.read_text()[-4000:]
+            raise RuntimeError(f"{r.status_code}: {r.text[:500]}\n--- gunicorn log ---\n{log_tail}")
+        return dt, r.json()
+
+
+def cold_start(n: int, port: int, genv: dict, work: Path, ask: Asker, out: dict):
+    """gunicorn as deployed (docker-compose.yml: 2 workers, --timeout=120) up to its first answers; the server."""
+    started = time.perf_counter()
+    server = faultkit.started(faultkit.Service(
+        [str(ROOT / ".venv/bin/gunicorn"), "-w", "2", "--timeout", "120", "-b", f"127.0.0.1:{port}",
+         "api.wsgi:app"], work / f"gunicorn-{n}.log", genv, cwd=ROOT), faultkit.http_ok(ask.base, "/healthz"))
+    up = time.perf_counter() - started
+    first, body = ask({})
+    cold = time.perf_counter() - started
+    assert body["collection_size"] == n
+    firsts = [ask({})[0] for _ in range(6)]  # the other worker attaches to the file on its first request
+    out["cold_start"] = {"seconds_to_first_answer": round(cold, 2), "gunicorn_ready_s": round(up, 2),
+                         "first_answer_s": round(first, 2), "next_6_ms": [round(x * 1e3, 1) for x in firsts],
+                         "load_1m": load()}
+    print(f"[{n}] cold start {cold:.1f} s (first answer {first:.1f} s), load {load()}", flush=True)
+    return server
+
+
+def latency(n: int, ask: Asker, analysis_id: int, pids, args) -> dict:
+    """Per weights kind: the wall of ``args.requests`` requests and the servers' CPU per request."""
+    rng = ask.rng
+    kinds = {"uniform": lambda: {"weights": "uniform"},
+             "saliency": lambda: {"weights": f"saliency:{analysis_id}"},
+             "explicit": lambda: {"weights": ",".join(f"{x:.4f}" for x in rng.uniform(0.01, 1, D // 2))}}
+    out = {}
+    for name, params in kinds.items():
+        for _ in range(6):  # both workers: saliency norms cached after their first request
+            ask(params())
+        cpu0, t_all = cpu_seconds(pids), []
+        for _ in range(args.requests):
+            t_all.append(ask(params())[0])
+        cpu = cpu_seconds(pids) - cpu0
+        out[name] = {**summary(t_all), "server_cpu_ms_per_request": round(cpu / len(t_all) * 1e3, 2),
+                     "load_1m": load()}
+        print(f"[{n}] {name}: {out[name]}", flush=True)
+    return out
+
+
+def batches(n: int, ask: Asker, dataset_id: int, pids, args) -> dict:
+    """``args.batches`` batches of 100 stored ids (POST /datasets/{id}/neighbors)."""
+    import requests
+
+    batch = []
+    cpu0 = cpu_seconds(pids)
+    for _ in range(args.batches):
+        ids = [int(i) for i in ask.rng.choice(ask.mesh_ids, 100, replace=False)]
+        t = time.perf_counter()
+        r = requests.post(f"{ask.base}/api/v1/datasets/{dataset_id}/neighbors", timeout=600,
+                          json={"descriptor": NAME, "k": K, "queries": [{"id": i} for i in ids]})
+        batch.append(time.perf_counter() - t)
+        assert r.status_code == 200 and len(r.json()["results"]) == 100, r.text
+    out = {**summary(batch), "batch_threads": args.batch_threads, "server_cpu_ms_per_request":
+           round((cpu_seconds(pids) - cpu0) / len(batch) * 1e3, 2), "load_1m": load()}
+    print(f"[{n}] batch of 100: {out}", flush=True)
+    return out
+
+
+def new_uploads(n: int, ask: Asker, settings, dataset_id: int, args) -> dict:
+    """One new upload, then the next query; plain queries in between are the reference."""
+    after, plain = [], []
+    x_new = make_matrix(args.uploads, seed=99)
+    for i in range(args.uploads):
+        plain.append(ask({"weights": "uniform"})[0])
+        plain.append(ask({"weights": "uniform"})[0])  # both workers are up to date before the insert
+        add_one_shape(settings, dataset_id, x_new[i], f"{i}")
+        dt, body = ask({"weights": "uniform"})
+        after.append(dt)
+        assert body["collection_size"] == n + i + 1
+    out = {"next_query": summary(after), "plain_query": summary(plain),
+           "extra_ms_median": round((np.median(after) - np.median(plain)) * 1e3, 2), "load_1m": load()}
+    print(f"[{n}] one new upload: {out['extra_ms_median']} ms extra", flush=True)
+    return out
+
+
+def in_process(n: int, X32: np.ndarray, sal: np.ndarray, work: Path, shape: str, out: dict) -> None:
+    """The in-process baselines and pruning, and the served latencies' ratios to them (into ``out``)."""
+    out["baseline_in_process"] = baselines(X32)
+    b = out["baseline_in_process"]
+    out["pruning_in_process"] = {f"{shape}_rows": pruning(X32, sal, work),
+                                 f"{shape}_rows_2_threads": pruning(X32, sal, work, threads=2)}
+    print(f"[{n}] pruning {out['pruning_in_process']}", flush=True)
+    out["ratio_p50_uniform_vs_previous"] = round(out["latency"]["uniform"]["p50_ms"]
+                                                 / b["previous_uniform"]["p50_ms"], 3)
+    floor, floor_cpu = b["float32_gemv_floor"]["p50_ms"], b["float32_gemv_floor"]["cpu_p50_ms"]
+    out["ratio_p50_vs_float32_pass"] = {kind: round(out["latency"][kind]["p50_ms"] / floor, 3)
+                                        for kind in out["latency"]}
+    out["ratio_server_cpu_vs_float32_pass_cpu"] = {
+        kind: round(out["latency"][kind]["server_cpu_ms_per_request"] / floor_cpu, 3) for kind in out["latency"]}
+    print(f"[{n}] baselines {b}", flush=True)
+
+
+def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:
+    from service.config import Settings
+    from service.storage.db import upgrade
 
     out: dict = {"n_shapes": n, "shape": shape, "D": D, "k": K, "matrix_bytes_float64": n * D * 8,
                  "matrix_bytes_float32": n * D * 4}
@@ -300,107 +441,23 @@ def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:
     server = None
     try:
         upgrade(settings)
-        # ---- import through the CLI
-        X32 = make_shape(shape, n, work)
-        npz = work / f"bench-{n}.npz"
-        np.savez(npz, names=np.array([f"s{i}" for i in range(n)]), labels=np.array([""] * n), X=X32)
         env = {**os.environ, "DATABASE_URL": url, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-        t, c = time.perf_counter(), os.times()
-        subprocess.run([str(ROOT / ".venv/bin/scalescope"), "descriptors", "import", "bench", str(npz), "--name",
-                        NAME, "--no-progress"], env=env, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
-        seconds = time.perf_counter() - t
-        cpu = (os.times().children_user + os.times().children_system) - (c.children_user + c.children_system)
-        out["import"] = {"seconds": round(seconds, 2), "rows_per_s": round(n / seconds), "cpu_s": round(cpu, 2),
-                         "load_1m": load()}
-        npz.unlink()
-        print(f"[{n}] import {seconds:.1f} s ({n / seconds:,.0f} rows/s), load {load()}", flush=True)
-        with session_scope(settings) as session:
-            dataset = session.scalar(select(Dataset).where(Dataset.name == "bench"))
-            dataset_id = dataset.id
-            sal = np.random.default_rng(2).uniform(-0.01, 0.05, D // 2)
-            analysis = repo.create_analysis(session, dataset, {"descriptors": [NAME]})
-            analysis.status, analysis.results = "done", {"saliency": {NAME: [float(x) for x in sal]}}
-            analysis_id = analysis.id
-            mesh_ids = np.array(session.scalars(select(Mesh.id).where(Mesh.dataset_id == dataset_id)).all())
+        X32, out["import"] = import_through_cli(n, shape, work, env)
+        dataset_id, analysis_id, mesh_ids, sal = stored_state(settings)
         # ---- gunicorn, 2 workers, a fresh index folder
         cache = work / f"index-{n}"
         shutil.rmtree(cache, ignore_errors=True)
         port = faultkit.free_port()
-        base = f"http://127.0.0.1:{port}"
         genv = {**env, "CELERY_BROKER_URL": REDIS_URL, "SCALESCOPE_NEIGHBORS_CACHE_DIR": str(cache),
                 "SCALESCOPE_NEIGHBORS_BATCH_THREADS": str(args.batch_threads),
                 "SCALESCOPE_READ_RATE_PER_MINUTE": str(10**9), "SCALESCOPE_LOG_LEVEL": "WARNING"}
-        rng = np.random.default_rng(3)
-
-        def ask(params, mesh_id=None):
-            mesh_id = int(mesh_id if mesh_id is not None else rng.choice(mesh_ids))
-            t = time.perf_counter()
-            r = requests.get(f"{base}/api/v1/meshes/{mesh_id}/neighbors",
-                             params={"descriptor": NAME, "k": K, **params}, timeout=300)
-            dt = time.perf_counter() - t
-            if r.status_code != 200:
-                log_tail = (work / f"gunicorn-{n}.log").read_text()[-4000:]
-                raise RuntimeError(f"{r.status_code}: {r.text[:500]}\n--- gunicorn log ---\n{log_tail}")
-            return dt, r.json()
-
-        started = time.perf_counter()
-        # as deployed (docker-compose.yml): 2 workers, --timeout=120
-        server = faultkit.started(faultkit.Service(
-            [str(ROOT / ".venv/bin/gunicorn"), "-w", "2", "--timeout", "120", "-b", f"127.0.0.1:{port}",
-             "api.wsgi:app"], work / f"gunicorn-{n}.log", genv, cwd=ROOT), faultkit.http_ok(base, "/healthz"))
-        up = time.perf_counter() - started
-        first, body = ask({})
-        cold = time.perf_counter() - started
-        assert body["collection_size"] == n
+        ask = Asker(f"http://127.0.0.1:{port}", np.random.default_rng(3), mesh_ids, work / f"gunicorn-{n}.log")
+        server = cold_start(n, port, genv, work, ask, out)
         pids = gunicorn_pids(server.proc.pid)
-        firsts = [ask({})[0] for _ in range(6)]  # the other worker attaches to the file on its first request
-        out["cold_start"] = {"seconds_to_first_answer": round(cold, 2), "gunicorn_ready_s": round(up, 2),
-                             "first_answer_s": round(first, 2), "next_6_ms": [round(x * 1e3, 1) for x in firsts],
-                             "load_1m": load()}
         out["pss_after_cold_start"] = pss_bytes(pids)
-        print(f"[{n}] cold start {cold:.1f} s (first answer {first:.1f} s), load {load()}", flush=True)
-        # ---- latency per weights kind
-        kinds = {"uniform": lambda: {"weights": "uniform"},
-                 "saliency": lambda: {"weights": f"saliency:{analysis_id}"},
-                 "explicit": lambda: {"weights": ",".join(f"{x:.4f}" for x in rng.uniform(0.01, 1, D // 2))}}
-        out["latency"] = {}
-        for name, params in kinds.items():
-            for _ in range(6):  # both workers: saliency norms cached after their first request
-                ask(params())
-            cpu0, t_all = cpu_seconds(pids), []
-            for _ in range(args.requests):
-                t_all.append(ask(params())[0])
-            cpu = cpu_seconds(pids) - cpu0
-            out["latency"][name] = {**summary(t_all), "server_cpu_ms_per_request": round(cpu / len(t_all) * 1e3, 2),
-                                    "load_1m": load()}
-            print(f"[{n}] {name}: {out['latency'][name]}", flush=True)
-        # ---- batch of 100 stored ids
-        batch = []
-        cpu0 = cpu_seconds(pids)
-        for _ in range(args.batches):
-            ids = [int(i) for i in rng.choice(mesh_ids, 100, replace=False)]
-            t = time.perf_counter()
-            r = requests.post(f"{base}/api/v1/datasets/{dataset_id}/neighbors", timeout=600,
-                              json={"descriptor": NAME, "k": K, "queries": [{"id": i} for i in ids]})
-            batch.append(time.perf_counter() - t)
-            assert r.status_code == 200 and len(r.json()["results"]) == 100, r.text
-        out["batch_100"] = {**summary(batch), "batch_threads": args.batch_threads, "server_cpu_ms_per_request":
-                            round((cpu_seconds(pids) - cpu0) / len(batch) * 1e3, 2), "load_1m": load()}
-        print(f"[{n}] batch of 100: {out['batch_100']}", flush=True)
-        # ---- one new upload, then the next query; plain queries in between are the reference
-        after, plain = [], []
-        x_new = make_matrix(args.uploads, seed=99)
-        for i in range(args.uploads):
-            plain.append(ask({"weights": "uniform"})[0])
-            plain.append(ask({"weights": "uniform"})[0])  # both workers are up to date before the insert
-            add_one_shape(settings, dataset_id, x_new[i], f"{i}")
-            dt, body = ask({"weights": "uniform"})
-            after.append(dt)
-            assert body["collection_size"] == n + i + 1
-        out["one_new_upload"] = {"next_query": summary(after), "plain_query": summary(plain),
-                                 "extra_ms_median": round((np.median(after) - np.median(plain)) * 1e3, 2),
-                                 "load_1m": load()}
-        print(f"[{n}] one new upload: {out['one_new_upload']['extra_ms_median']} ms extra", flush=True)
+        out["latency"] = latency(n, ask, analysis_id, pids, args)
+        out["batch_100"] = batches(n, ask, dataset_id, pids, args)
+        out["one_new_upload"] = new_uploads(n, ask, settings, dataset_id, args)
         pss = pss_bytes(pids)
         out["pss_end"] = pss
         out["pss_ratio_vs_float64_matrix"] = round(pss["total"] / out["matrix_bytes_float64"], 3)
@@ -411,19 +468,7 @@ def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:
         server.stop()
         server = None
         shutil.rmtree(cache, ignore_errors=True)
-        out["baseline_in_process"] = baselines(X32)
-        b = out["baseline_in_process"]
-        out["pruning_in_process"] = {f"{shape}_rows": pruning(X32, sal, work),
-                                     f"{shape}_rows_2_threads": pruning(X32, sal, work, threads=2)}
-        print(f"[{n}] pruning {out['pruning_in_process']}", flush=True)
-        out["ratio_p50_uniform_vs_previous"] = round(out["latency"]["uniform"]["p50_ms"]
-                                                     / b["previous_uniform"]["p50_ms"], 3)
-        floor, floor_cpu = b["float32_gemv_floor"]["p50_ms"], b["float32_gemv_floor"]["cpu_p50_ms"]
-        out["ratio_p50_vs_float32_pass"] = {kind: round(out["latency"][kind]["p50_ms"] / floor, 3)
-                                            for kind in out["latency"]}
-        out["ratio_server_cpu_vs_float32_pass_cpu"] = {
-            kind: round(out["latency"][kind]["server_cpu_ms_per_request"] / floor_cpu, 3) for kind in out["latency"]}
-        print(f"[{n}] baselines {b}", flush=True)
+        in_process(n, X32, sal, work, shape, out)
         return out
     finally:
         if server is not None:
