@@ -1,11 +1,6 @@
-"""Every claim of the paper, each decided REPRODUCED / CONTRADICTED / INCONCLUSIVE from the 95% bootstrap interval
-of the quantity that decides it (the ``confidence`` section, :mod:`service.analysis.confidence`).
-
-Rules (one per claim, stated in the report): a directional claim "q > t" is REPRODUCED when the whole interval lies
-above t, CONTRADICTED when it lies at or below t, INCONCLUSIVE otherwise ("q < t" mirrored); an equivalence claim
-"|q| < m" is REPRODUCED when the interval lies inside (-m, m), CONTRADICTED when it lies entirely outside, else
-INCONCLUSIVE. A claim whose quantity the results lack is NOT EVALUATED. Claim ids are stable (other tools read
-``results["claims"]``).
+"""The claims of the paper rendered: each claim of :data:`service.analysis.claims_table.CLAIMS` with its verdict
+(decided there, REPRODUCED / CONTRADICTED / INCONCLUSIVE from the 95% bootstrap interval of its quantity) and the
+evidence the report quotes beside it (:func:`evaluate_claims`, the results' ``claims`` entries).
 
 Also the small readers of the results document that the tables and figures share (:func:`lookup`,
 :func:`retrieval_metrics`, :func:`group_slices`, :func:`fmt`): a missing key raises :class:`MissingResult`,
@@ -15,17 +10,28 @@ which the report turns into "skipped: ..." instead of a crash.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from service.analysis.confidence import SHORT_CLOSE_TO_FULL
+from service.analysis.claims_table import (  # noqa: F401  (the report's modules and tools read them from here)
+    CLAIM_IDS,
+    CLAIMS,
+    CONTRADICTED,
+    INCONCLUSIVE,
+    NOT_EVALUATED,
+    REPRODUCED,
+    VERDICTS,
+    Claim,
+    as_float,
+    decide,
+)
 from service.analysis.groups import group_slices  # noqa: F401  (the report's modules import it from here)
-from service.report import paper
 
 SALIENCY_ZERO_TOL = 1e-9  # |mean saliency| below this is float round-off (masking changed no ranking), i.e. 0
+
 
 class MissingResult(LookupError):
     """A key the report needs is absent from (or malformed in) the results document."""
@@ -146,20 +152,6 @@ def fmt_p(value: Any) -> str:
 
 
 # ---- verdicts ---------------------------------------------------------------------------------------------------
-REPRODUCED, CONTRADICTED, INCONCLUSIVE, NOT_EVALUATED = "REPRODUCED", "CONTRADICTED", "INCONCLUSIVE", "NOT EVALUATED"
-VERDICTS = (REPRODUCED, CONTRADICTED, INCONCLUSIVE, NOT_EVALUATED)
-
-CROSS_FOLD_MARGIN = 0.02  # |cross-fold mAP - saliency-weighted mAP| must lie within this ("closely matches")
-TWO_ORDERS = 100.0  # "two orders of magnitude"
-DISTINCT_RHO = 0.5  # HKS and WKS curves are "distinct" unless their rank correlation over scales reaches this
-CONCENTRATED_SHARE = 0.5  # "concentrates": more than half of the positive WKS saliency in the first third
-HKS_STABLE_MARGIN = 0.05  # "HKS remains stable": every |delta mAP| of Table 1 below this (the paper's max: 0.048)
-BOTH_STATEMENTS = ("The paper states both: Discussion, \"for HKS, short diffusion times provide strong retrieval "
-                   "signal\" and two sentences later \"HKS relies more on mid-range diffusion times\" (Section 5.3: "
-                   "\"HKS shows a broader mid-range dependence with notable negative contributions at short "
-                   "scales\"). Both are checked on the same quantity, so at most one can be reproduced.")
-
-
 @dataclass(frozen=True)
 class Verdict:
     """One claim of the paper decided on the interval of its quantity."""
@@ -196,58 +188,7 @@ class Verdict:
                 "evidence": self.evidence, "note": self.note}
 
 
-@dataclass(frozen=True)
-class _Claim:
-    key: str
-    claim: str
-    paper: str
-    quantity: str  # what is measured, in words
-    op: str  # ">", "<" or "equiv"
-    threshold: float  # t for ">"/"<", the margin m for "equiv"
-    source: str = ""  # path in the results document of the {estimate, lo, hi} (default confidence.quantities.<key>)
-    note: str = ""
-    evidence: Callable[[Mapping[str, Any]], str] | None = None
-
-    @property
-    def rule(self) -> str:
-        t = f"{self.threshold:g}"
-        if self.op == "equiv":
-            return (f"95% interval of [{self.quantity}] inside (-{t}, {t}): REPRODUCED; entirely outside: "
-                    "CONTRADICTED; else INCONCLUSIVE")
-        other = "<=" if self.op == ">" else ">="
-        return (f"95% interval of [{self.quantity}] entirely {self.op} {t}: REPRODUCED; entirely {other} {t}: "
-                "CONTRADICTED; else INCONCLUSIVE")
-
-
-def _as_float(x: Any) -> float | None:
-    if x is None:
-        return None
-    if isinstance(x, str) and x in ("inf", "-inf"):
-        return float(x)
-    try:
-        out = float(x)
-    except (TypeError, ValueError):
-        return None
-    return None if math.isnan(out) else out
-
-
-def decide(op: str, threshold: float, lo: float | None, hi: float | None) -> str:
-    """The three-way verdict of an interval [lo, hi] under the rule (op, threshold)."""
-    if lo is None or hi is None:
-        return INCONCLUSIVE
-    # A degenerate interval at the threshold (e.g. a saliency that is exactly 0 in every resample: masking changed
-    # no ranking) shows the claimed strict inequality is false: CONTRADICTED, not INCONCLUSIVE.
-    if op == ">":
-        return REPRODUCED if lo > threshold else CONTRADICTED if hi <= threshold else INCONCLUSIVE
-    if op == "<":
-        return REPRODUCED if hi < threshold else CONTRADICTED if lo >= threshold else INCONCLUSIVE
-    if op == "equiv":
-        if -threshold < lo and hi < threshold:
-            return REPRODUCED
-        return CONTRADICTED if (lo >= threshold or hi <= -threshold) else INCONCLUSIVE
-    raise ValueError(f"unknown rule {op!r}")
-
-
+# ---- evidence ---------------------------------------------------------------------------------------------------
 def _diff(results: Mapping[str, Any], name: str, label: str | None = None) -> str:
     """One paired difference of the confidence section as text: "label +0.012 [+0.003, +0.020], p = 0.004"."""
     d = confidence_part(results, "differences", name)
@@ -257,11 +198,7 @@ def _diff(results: Mapping[str, Any], name: str, label: str | None = None) -> st
             f"{fmt(d.get('hi'), signed=True)}], p = {fmt_p(d.get('p'))}")
 
 
-def _diffs(*names: str) -> Callable[[Mapping[str, Any]], str]:
-    return lambda r: "; ".join(t for t in (_diff(r, n) for n in names) if t)
-
-
-def _overlap_evidence(results: Mapping[str, Any]) -> str:
+def _overlap_evidence(results: Mapping[str, Any], claim: Claim) -> str:
     ov = results.get("overlap") or {}
     parts = []
     if (ov.get("spearman") or {}).get("p") is not None:
@@ -272,9 +209,9 @@ def _overlap_evidence(results: Mapping[str, Any]) -> str:
     return "; ".join(parts) + ("; interval from resampling classes (class pairs share classes)" if parts else "")
 
 
-def _quantity_evidence(name: str, text: Callable[[Mapping[str, Any]], str]) -> Callable[[Mapping[str, Any]], str]:
-    """Evidence from the bootstrap quantity ``name`` as ``text(quantity)``; "" when the results have none."""
-    return lambda r: text(q) if (q := confidence_part(r, "quantities", name)) else ""
+def _quantity_text(text: Callable[[Mapping[str, Any]], str]) -> Callable[[Mapping[str, Any], Claim], str]:
+    """Evidence from the claim's own bootstrap quantity as ``text(quantity)``; "" when the results have none."""
+    return lambda r, c: text(q) if (q := confidence_part(r, "quantities", c.key)) else ""
 
 
 def _oscillation_text(q: Mapping[str, Any]) -> str:
@@ -292,99 +229,19 @@ def _patterns_text(q: Mapping[str, Any]) -> str:
             f"(groups differ in {100 * float(q.get('argmax_groups_differ_fraction', 0)):.0f}% of resamples)")
 
 
-def _holm_evidence(results: Mapping[str, Any]) -> str:
-    sig = confidence_part(results, "saliency_significance")
-    return "; ".join(f"{d}: {v['above']} of {v['n_scales']} scales significantly > 0, {v['below']} < 0 (Holm)"
-                     for d, v in sig.items())
+# How each kind of evidence a claim declares (Claim.evidence) is rendered.
+EVIDENCE: Mapping[str, Callable[[Mapping[str, Any], Claim], str]] = {
+    "overlap": _overlap_evidence,
+    "oscillation": _quantity_text(_oscillation_text),
+    "patterns": _quantity_text(_patterns_text),
+}
 
 
-_P = paper
-CLAIMS: Sequence[_Claim] = (
-    # --- the nine of the first round (ids kept) ---
-    _Claim("short_scales_dominate", "Short scales dominate retrieval (for HKS and WKS).",
-           "HKS short 0.699 / mid 0.625 / long 0.348 / full 0.714; WKS short 0.836 / mid 0.683 / long 0.362 / "
-           "full 0.810 (smallest margin +0.035)",
-           f"smallest of short - mid, short - long, short - full + {SHORT_CLOSE_TO_FULL:g} over HKS and WKS (mAP)",
-           ">", 0.0,
-           evidence=_diffs("HKS short-mid", "HKS short-long", "HKS short-full", "WKS short-mid", "WKS short-long",
-                           "WKS short-full")),
-    _Claim("long_scales_harmful", "Long scales are harmful (for HKS and WKS).",
-           "HKS long 0.348, WKS long 0.362 (lowest groups); long-scale saliency negative in Fig. 3",
-           "smallest of min(short, mid) - long mAP and -(mean saliency over the long scales), over HKS and WKS",
-           ">", 0.0, evidence=_diffs("HKS mean saliency long", "WKS mean saliency long")),
-    _Claim("wks_beats_hks", "WKS outperforms HKS.", "WKS 0.810 vs HKS 0.714 (+0.096)",
-           "WKS mAP - HKS mAP", ">", 0.0),
-    _Claim("concatenation_does_not_help", "Concatenating HKS and WKS does not improve over WKS alone.",
-           "HKS+WKS 0.747 vs WKS 0.810 (-0.063)", "HKS+WKS mAP - WKS mAP", "<", 0.0),
-    _Claim("weighting_helps_hard_classes", "Saliency weighting improves the hard classes.",
-           f"hard-5 {_P.HARD5_UNWEIGHTED} -> {_P.HARD5_WEIGHTED} (gain +{_P.HARD5_GAIN})",
-           "hard-5 mAP, saliency-weighted - unweighted WKS (hard-5 fixed as measured)", ">", 0.0),
-    _Claim("random_weights_do_not_help", "Random non-negative scale weights fail to reproduce the saliency-weighted "
-           "gain.", "random 0.804 ± 0.017 vs saliency-weighted 0.867 (-0.063)",
-           "mean random-weight mAP - saliency-weighted mAP", "<", 0.0),
-    _Claim("cross_fold_matches", "Cross-fold weighted retrieval closely matches the full saliency result.",
-           "cross-fold 0.865 vs saliency-weighted 0.867 (-0.002)", "cross-fold mAP - saliency-weighted mAP",
-           "equiv", CROSS_FOLD_MARGIN, evidence=_diffs("crossfold-weighted hard5")),
-    _Claim("similarity_predicts_confusion", "Descriptor similarity of class pairs correlates with their confusion "
-           "(Spearman).", f"Spearman {_P.SPEARMAN_RHO} (p < 1e-25)",
-           "Spearman rho of (-distance, confusion) over class pairs, classes resampled", ">", 0.0,
-           evidence=_overlap_evidence),
-    _Claim("gain_concentrates_on_hard_classes", "The per-class gain is negatively correlated with the baseline "
-           "per-class mAP.", f"Spearman {_P.GAIN_VS_BASELINE_SPEARMAN} (p < 0.01)",
-           "Spearman rho of (per-class gain, per-class unweighted WKS mAP)", "<", 0.0),
-    # --- the claims of the paper's abstract, results and discussion beyond the first nine ---
-    _Claim("weighting_improves_overall", "Saliency-weighted WKS improves overall mAP (the headline).",
-           "0.810 -> 0.867 (+0.057)", "saliency-weighted WKS mAP - WKS mAP", ">", 0.0),
-    _Claim("weighted_beats_short_only", "Saliency-weighted WKS outperforms the short-only WKS baseline (Table 3).",
-           "0.867 vs 0.836 (+0.031)", "saliency-weighted WKS mAP - WKS short-only mAP", ">", 0.0),
-    _Claim("random_below_unweighted", "Random weighting performs below the unweighted baseline.",
-           "0.804 vs 0.810 (-0.006)", "mean random-weight mAP - unweighted WKS mAP", "<", 0.0),
-    _Claim("confusion_two_orders", "Similar class pairs confuse at rates two orders of magnitude higher than "
-           "dissimilar pairs.", "0.055 vs 0.0004 (about 137x)",
-           "mean confusion of the 25% closest pairs / of the 25% farthest, classes resampled", ">", TWO_ORDERS,
-           evidence=_overlap_evidence),
-    _Claim("hard_classes_oscillate", "Hard categories exhibit unstable, oscillating scale dependence (easy ones "
-           "flat).", "qualitative (Fig. 4: bird2, dino ske oscillate; flamingo, two balls flat)",
-           "mean sign changes along the WKS fingerprint, 5 hardest - 5 easiest classes", ">", 0.0,
-           evidence=_quantity_evidence("hard_classes_oscillate", _oscillation_text)),
-    _Claim("distinct_hks_wks_patterns", "HKS and WKS exhibit distinct scale dependence.",
-           "qualitative (Fig. 3)", "Spearman rho between the HKS and WKS saliency curves over scale position", "<",
-           DISTINCT_RHO, evidence=_quantity_evidence("distinct_hks_wks_patterns", _patterns_text)),
-    _Claim("wks_low_energy", "WKS concentrates its discriminative power at low energy scales.",
-           "qualitative (Fig. 3, Discussion)", "share of the positive WKS saliency in the first third of the scales",
-           ">", CONCENTRATED_SHARE, evidence=_diffs("WKS mean saliency short", "WKS mean saliency long")),
-    _Claim("wks_more_sensitive_to_T", "WKS is more sensitive to T than HKS (Table 1).",
-           "max |delta| over T at K = 100: WKS 0.272 vs HKS 0.001 (+0.271)",
-           "max over T of |delta mAP| at the analysis K, WKS - HKS", ">", 0.0),
-    # --- further claims found in the paper ---
-    _Claim("hks_short_scales_strong", "For HKS, short diffusion times provide strong retrieval signal "
-           "(Discussion).", "qualitative", "HKS mean saliency over short scales - over mid scales", ">", 0.0,
-           note=BOTH_STATEMENTS, evidence=_diffs("HKS mean saliency short", "HKS mean saliency mid")),
-    _Claim("hks_relies_on_mid_range", "HKS relies more on mid-range diffusion times (Discussion; Section 5.3).",
-           "qualitative", "HKS mean saliency over short scales - over mid scales", "<", 0.0, note=BOTH_STATEMENTS,
-           evidence=_diffs("HKS mean saliency short", "HKS mean saliency mid")),
-    _Claim("weighted_highest_map", "Saliency-weighted WKS achieves the highest overall mAP (Table 2).",
-           "0.867 vs WKS 0.810, HKS+WKS 0.747, HKS 0.714 (smallest margin +0.057)",
-           "smallest of weighted mAP - HKS, - WKS, - HKS+WKS mAP", ">", 0.0),
-    _Claim("gain_larger_on_hard", "The improvement is most pronounced on hard categories.",
-           "hard-5 gain 0.156 vs overall 0.057 (+0.099)", "hard-5 gain - overall gain (saliency-weighted WKS)", ">",
-           0.0),
-    _Claim("wks_short_beats_full", "For WKS, short scales alone beat the full descriptor (the remaining scales "
-           "introduce noise).", "0.836 vs 0.810 (+0.026)", "WKS short-only mAP - WKS mAP", ">", 0.0),
-    _Claim("long_below_full", "Long scales alone perform substantially worse than the full descriptors.",
-           "HKS 0.348 vs 0.714, WKS 0.362 vs 0.810 (smallest gap 0.366)",
-           "smallest of full - long-only mAP over HKS and WKS", ">", 0.0),
-    _Claim("similarity_pearson", "Descriptor similarity of class pairs correlates with their confusion (Pearson).",
-           f"Pearson {_P.PEARSON_R} (p < 1e-12)",
-           "Pearson r of (-distance, confusion) over class pairs, classes resampled", ">", 0.0),
-    _Claim("wks_degrades_low_T", "WKS degrades substantially at T = 16 (Table 1).", "-0.272 at K = 100",
-           "WKS mAP at the smallest T of the grid (analysis K) - WKS mAP", "<", 0.0),
-    _Claim("wks_improves_high_T", "Denser WKS sampling (T = 64) can further improve retrieval (Table 1).",
-           "+0.089 at K = 100", "WKS mAP at the largest T of the grid (analysis K) - WKS mAP", ">", 0.0),
-    _Claim("hks_stable_under_K_T", "HKS performance remains stable across the evaluated K and T (Table 1).",
-           "largest |delta| 0.048", "max over the Table 1 grid of |delta HKS mAP|", "<", HKS_STABLE_MARGIN),
-)
-CLAIM_IDS = tuple(c.key for c in CLAIMS)
+def evidence_text(results: Mapping[str, Any], claim: Claim) -> str:
+    """The further measured numbers quoted beside a claim: its paired differences, or its kind of evidence."""
+    if claim.differences:
+        return "; ".join(t for t in (_diff(results, n) for n in claim.differences) if t)
+    return EVIDENCE[claim.evidence](results, claim) if claim.evidence else ""
 
 
 def evaluate_claims(results: Mapping[str, Any]) -> list[Verdict]:
@@ -400,11 +257,11 @@ def evaluate_claims(results: Mapping[str, Any]) -> list[Verdict]:
             out.append(Verdict(c.key, c.claim, c.rule, c.paper, NOT_EVALUATED, None, None, None, c.quantity,
                                reason, c.note))
             continue
-        est, lo, hi = (_as_float(q.get(k)) for k in ("estimate", "lo", "hi"))
-        verdict = decide(c.op, c.threshold, lo, hi)
+        est, lo, hi = (as_float(q.get(k)) for k in ("estimate", "lo", "hi"))
         try:
-            evidence = c.evidence(results) if c.evidence else ""
+            evidence = evidence_text(results, c)
         except (KeyError, TypeError, ValueError):
             evidence = ""
-        out.append(Verdict(c.key, c.claim, c.rule, c.paper, verdict, est, lo, hi, c.quantity, evidence, c.note))
+        out.append(Verdict(c.key, c.claim, c.rule, c.paper, c.decide(lo, hi), est, lo, hi, c.quantity, evidence,
+                           c.note))
     return out

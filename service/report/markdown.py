@@ -118,7 +118,7 @@ def claims_section(verdicts: Sequence[Verdict], results: Mapping[str, Any] | Non
         f"{counts[claims_mod.INCONCLUSIVE]} inconclusive, {counts[claims_mod.NOT_EVALUATED]} not evaluated. Each "
         "verdict comes from the 95% bootstrap interval of the claim's deciding quantity (queries resampled within "
         "their class; class-pair statistics by resampling classes); the rule is given with each claim "
-        "(thresholds are defined in `service/report/claims.py`).",
+        "(thresholds are defined in `service/analysis/claims_table.py`).",
         "",
     ]
     for v in verdicts:
