@@ -51,6 +51,87 @@ def _direct(rows_x, cols_y, q, p):
     return s
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _sorted_relevant(values, mode, rows_x, cols_y, m, q, o, cols, retrievable, rel_list, rel_start, rel_len, rd, rg):
+    """Gather query q's relevant items' exact distances into rd[:n] with their column indices rg[:n], insertion-
+    sorted by (distance, column index); returns n (the query's own column and non-retrievable ones skipped)."""
+    n = 0
+    s0 = rel_start[q]
+    for t in range(rel_len[q]):
+        p = rel_list[s0 + t]
+        if p == o or not retrievable[p]:
+            continue
+        d = _direct(rows_x, cols_y, q, p) if mode == 1 else _clean(values[m, p])
+        g = cols[p]
+        i = n
+        while i > 0 and (rd[i - 1] > d or (rd[i - 1] == d and rg[i - 1] > g)):
+            rd[i] = rd[i - 1]
+            rg[i] = rg[i - 1]
+            i -= 1
+        rd[i] = d
+        rg[i] = g
+        n += 1
+    return n
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _survivors(values, mode, m, q, o, sa, sqb, cut, retrievable, keep, pbuf, dbuf):
+    """The one pass over the row, in branch-free loops (a branch per item would be mispredicted for every
+    survivor): flag every retrievable item that may not be farther than ``cut`` (about a fifth of a row; NaN is
+    flagged too and sorted out later), a vectorised loop; their positions into pbuf and values into dbuf.
+    Returns their count."""
+    C = keep.shape[0]
+    if mode == 1:  # separate loops rather than a test inside one: each vectorises
+        for p in range(C):
+            keep[p] = retrievable[p] and not ((-2.0 * values[q, p] + sa) + sqb[p] > cut)
+    else:
+        for p in range(C):
+            keep[p] = retrievable[p] and not (values[m, p] > cut)
+    if o >= 0:
+        keep[o] = False
+    cnt = 0
+    for p in range(C):
+        pbuf[cnt] = p
+        cnt += keep[p]
+    if mode == 1:
+        for s in range(cnt):
+            dbuf[s] = (-2.0 * values[q, pbuf[s]] + sa) + sqb[pbuf[s]]
+    else:
+        for s in range(cnt):
+            dbuf[s] = _clean(values[m, pbuf[s]])
+    return cnt
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _row_metrics(hist, prec, n, k5, levels, m, ap, p5, top1, pr):
+    """AP, P@k5, Top-1 and the interpolated PR of row m from hist[k], the number of retrievable items ordered
+    between relevant items k - 1 and k."""
+    # rank of relevant item k (0-based) = 1 + number of retrievable items ordered before it.
+    before = 0
+    total = 0.0
+    hits = 0
+    for k in range(n):
+        before += hist[k]
+        rank = before + 1
+        prec[k] = (k + 1) / rank
+        total += prec[k]
+        if rank <= k5:
+            hits += 1
+    ap[m] = total / n
+    p5[m] = hits / k5
+    top1[m] = 1.0 if hist[0] == 0 else 0.0
+    if levels.shape[0]:
+        # Interpolated precision: the max precision at any recall >= level (a suffix max over k).
+        for k in range(n - 2, -1, -1):
+            if prec[k + 1] > prec[k]:
+                prec[k] = prec[k + 1]
+        for j in range(levels.shape[0]):
+            need = math.ceil(levels[j] * n - 1e-9)
+            if need < 1:
+                need = 1
+            pr[m, j] = prec[need - 1]
+
+
 @njit(cache=True, nogil=True)
 def rank_block(values, mode, rows_x, cols_y, sqa, sqb, bound, q_rows, cols, retrievable, own, rel_list, rel_start,
                rel_len, k5, levels, ap, p5, top1, pr):
@@ -68,7 +149,6 @@ def rank_block(values, mode, rows_x, cols_y, sqa, sqb, bound, q_rows, cols, retr
     M, C = values.shape
     if mode == 1:
         M = q_rows
-    L = levels.shape[0]
     width = 1
     for q in range(q_rows):
         width = max(width, rel_len[q])
@@ -85,54 +165,18 @@ def rank_block(values, mode, rows_x, cols_y, sqa, sqb, bound, q_rows, cols, retr
         o = own[q]
         sa = sqa[q] if mode == 1 else 0.0
         eps = bound[q] if mode == 1 else 0.0
-        # Gather the relevant items' exact distances and insertion-sort them by (distance, column index).
-        n = 0
-        s0 = rel_start[q]
-        for t in range(rel_len[q]):
-            p = rel_list[s0 + t]
-            if p == o or not retrievable[p]:
-                continue
-            d = _direct(rows_x, cols_y, q, p) if mode == 1 else _clean(values[m, p])
-            g = cols[p]
-            i = n
-            while i > 0 and (rd[i - 1] > d or (rd[i - 1] == d and rg[i - 1] > g)):
-                rd[i] = rd[i - 1]
-                rg[i] = rg[i - 1]
-                i -= 1
-            rd[i] = d
-            rg[i] = g
-            n += 1
+        n = _sorted_relevant(values, mode, rows_x, cols_y, m, q, o, cols, retrievable, rel_list, rel_start, rel_len,
+                             rd, rg)
         if n == 0:
             ap[m] = np.nan
             p5[m] = np.nan
             top1[m] = np.nan
-            for j in range(L):
+            for j in range(levels.shape[0]):
                 pr[m, j] = np.nan
             continue
         for i in range(n + 1):
             hist[i] = 0
-        # The one pass over the row, in branch-free loops (a branch per item would be mispredicted for every
-        # survivor): flag every retrievable item that may not be farther than the last relevant one (about a
-        # fifth of a row; NaN is flagged too and sorted out below), a vectorised loop; collect their positions.
-        cut = rd[n - 1] + eps
-        if mode == 1:  # separate loops rather than a test inside one: each vectorises
-            for p in range(C):
-                keep[p] = retrievable[p] and not ((-2.0 * values[q, p] + sa) + sqb[p] > cut)
-        else:
-            for p in range(C):
-                keep[p] = retrievable[p] and not (values[m, p] > cut)
-        if o >= 0:
-            keep[o] = False
-        cnt = 0
-        for p in range(C):
-            pbuf[cnt] = p
-            cnt += keep[p]
-        if mode == 1:
-            for s in range(cnt):
-                dbuf[s] = (-2.0 * values[q, pbuf[s]] + sa) + sqb[pbuf[s]]
-        else:
-            for s in range(cnt):
-                dbuf[s] = _clean(values[m, pbuf[s]])
+        cnt = _survivors(values, mode, m, q, o, sa, sqb, rd[n - 1] + eps, retrievable, keep, pbuf, dbuf)
         # bins[s] = number of relevant distances below survivor s's value: relevant items outer, survivors inner,
         # so the inner loop is a vectorised compare-and-add over the survivors.
         for s in range(cnt):
@@ -155,27 +199,4 @@ def rank_block(values, mode, rows_x, cols_y, sqa, sqb, bound, q_rows, cols, retr
                     bk += 1
             if bk < n:
                 hist[bk] += 1
-        # rank of relevant item k (0-based) = 1 + number of retrievable items ordered before it.
-        before = 0
-        total = 0.0
-        hits = 0
-        for k in range(n):
-            before += hist[k]
-            rank = before + 1
-            prec[k] = (k + 1) / rank
-            total += prec[k]
-            if rank <= k5:
-                hits += 1
-        ap[m] = total / n
-        p5[m] = hits / k5
-        top1[m] = 1.0 if hist[0] == 0 else 0.0
-        if L:
-            # Interpolated precision: the max precision at any recall >= level (a suffix max over k).
-            for k in range(n - 2, -1, -1):
-                if prec[k + 1] > prec[k]:
-                    prec[k] = prec[k + 1]
-            for j in range(L):
-                need = math.ceil(levels[j] * n - 1e-9)
-                if need < 1:
-                    need = 1
-                pr[m, j] = prec[need - 1]
+        _row_metrics(hist, prec, n, k5, levels, m, ap, p5, top1, pr)
