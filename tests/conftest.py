@@ -12,9 +12,11 @@ PostgreSQL test database, Redis, real Celery workers and the API app.
 - ``api_settings`` / ``make_app`` / ``app`` / ``client`` / ``api_key`` / ``auth``: the real app against the test
   database with the Redis broker configured (uploads enqueue real Celery tasks).
 
-Every test lives in one tier, a folder that is also its marker (``-m unit``): ``tests/unit`` needs no service (pure
-functions and fakes; ``tests/unit/conftest.py`` refuses the fixtures above), ``tests/integration`` PostgreSQL
-and/or Redis, ``tests/system`` real Celery workers, gunicorn, a browser, compose, faults.
+Every test lives in one tier, a folder that is also its marker (``-m unit``): ``tests/unit`` needs no service and
+runs no whole pipeline (pure functions and fakes, about a minute in all; ``tests/unit/conftest.py`` refuses the
+fixtures above and connections to PostgreSQL and Redis), ``tests/integration`` PostgreSQL and/or Redis, or a whole
+in-process pipeline (the analysis suite, report rendering, many meshes computed), ``tests/system`` other processes:
+real Celery workers, local worker pools, the CLI or pip in a subprocess, gunicorn, a browser, compose, faults.
 """
 
 from __future__ import annotations

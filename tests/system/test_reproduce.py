@@ -155,3 +155,31 @@ def test_analyze_refuses_while_meshes_are_queued_unless_use_finished(shrec_subse
         assert repo.figure_names(session, done.id) == sorted(written)  # every stored report file, as exported
         refused = repo.list_analyses(session, status="failed")
         assert len(refused) == 1 and "queued or computing" in refused[0].error
+
+
+def test_reproduce_fails_only_when_nothing_can_be_analysed(tmp_path):
+    """A folder of point clouds on the paper's path: every mesh is refused (mesh_point_cloud, with its remedy) and
+    the analysis has nothing to run on, so reproduce fails, naming both."""
+    from click.testing import CliRunner
+
+    from bench.defectgen import apply_defect, write_mesh
+    from bench.meshgen import icosphere
+    from cli import cli
+
+    V, F = icosphere(3)
+    rng = np.random.default_rng(0)
+    (tmp_path / "d").mkdir()
+    rows = ["file,class"]
+    for i in range(4):
+        P, G = apply_defect(V * (1.0 + 0.1 * i), F, "point_cloud", rng)
+        write_mesh(tmp_path / "d" / f"c{i}.xyz", P, G, "xyz")
+        rows.append(f"c{i}.xyz,{'ab'[i % 2]}")
+    (tmp_path / "d" / "labels.csv").write_text("\n".join(rows) + "\n")
+    env = {"DATABASE_URL": f"sqlite:///{tmp_path / 'r.db'}", "CELERY_BROKER_URL": "", "SCALESCOPE_WORKERS": "1"}
+    result = CliRunner().invoke(cli, ["reproduce", str(tmp_path / "d"), "--out", str(tmp_path / "out"), "--quiet",
+                                      "--n-random", "2", "--n-boot", "0"], env=env)
+    assert result.exit_code != 0
+    assert "4 mesh(es) refused [mesh_point_cloud]" in result.output and "--laplacian robust" in result.output
+    assert "no finished shape" in str(result.exception) + result.output
+    assert not (tmp_path / "out" / "results.json").exists()
+

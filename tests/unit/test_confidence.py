@@ -18,7 +18,6 @@ from service.analysis.confidence import (
     holm,
     sign_changes,
 )
-from service.report import write_report
 from service.report.claims import CLAIM_IDS, decide
 
 WEIGHTED = "WKS saliency-weighted"
@@ -256,17 +255,6 @@ def test_results_claims_list_every_id_and_intervals_are_consistent(suites):
     # the help case: the 3 informative scales are significantly positive, the loud noise scales negative
     sig = suites["help"]["confidence"]["saliency_significance"]["WKS"]
     assert sig["above"] == 3 and sig["below"] >= 1
-
-
-def test_the_report_opens_with_the_summary_and_lists_every_claim(suites, tmp_path):
-    text = write_report(suites["hurt"], tmp_path).read_text()
-    head = text.split("## The paper's claims on this data")[0]
-    assert "**Summary.** Of the paper's" in head and "`weighting_improves_overall`" in head  # it fails: named
-    for key in CLAIM_IDS:
-        line = next(line for line in text.splitlines() if f"`{key}` —" in line)
-        assert line.startswith("- **")
-    assert "resampling *classes*" in text and "Holm" in text
-    assert (tmp_path / "figures" / "fig3_saliency.png").is_file()
 
 
 def test_n_boot_zero_skips_the_bootstrap():

@@ -12,7 +12,6 @@ from bench.defectgen import DEFECT_KINDS, apply_defect, write_mesh
 from bench.meshgen import grid, icosphere, two_spheres
 from service import errors
 from service.quality import QUALITY_FLAGS, measure_quality
-from tests.helpers import shared_dataset
 
 # the flags each kind must raise (others may come with it: a fin's edge also has a boundary)
 EXPECTED = {
@@ -115,19 +114,3 @@ def test_file_quality_is_measured_as_stored(tmp_path):
     assert measure_file_quality(cloud.read_bytes(), "xyz")["flags"] == ["point_cloud"]
     with pytest.raises(errors.EmptyFileError):
         measure_file_quality(b"", "off")
-
-
-@pytest.mark.shared
-def test_shrec11_and_faust_meshes_are_clean():
-    from service.mesh import read_mesh_file
-
-    for name, pattern in (("shrec11-simplified", "*.obj"), ("faust-5k", "*.off")):
-        paths = sorted((shared_dataset(name) / "meshes").glob(pattern))
-        assert len(paths) in (600, 100)
-        self_contact = 0
-        for path in paths:
-            record = measure_quality(*read_mesh_file(path)[:2])
-            assert record["flags"] == [], (path.name, record)
-            self_contact += record["self_contact_vertices"] > 0
-        if name == "faust-5k":  # the documented exception: 77 meshes touch themselves at one point (a sole)
-            assert self_contact == 77

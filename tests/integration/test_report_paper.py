@@ -1,6 +1,7 @@
-"""Paper-ready report output: every figure as PNG, PDF and SVG (titles in the captions, equal files whether drawn
-in the forked pool or here), tables as booktabs LaTeX and CSV, a report shaped by the descriptors analysed
-(an imported D2 gets no HKS/WKS rows), the small-sample warning and the mesh-quality summary."""
+"""Paper-ready report output: every figure as PNG, PDF and SVG (titles in the captions), tables as booktabs LaTeX
+and CSV, a report shaped by the descriptors analysed (an imported D2 gets no HKS/WKS rows), the small-sample warning
+and the mesh-quality summary. The pool draws the same files (tests/system/test_report_pool.py); LaTeX escaping and
+stored paths are tested without rendering in tests/unit/test_report.py."""
 
 from __future__ import annotations
 
@@ -14,9 +15,8 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from service.report import media_type, path_stored_name, report_files, stored_name_path, write_report
-from service.report.figures import FILES, robust_limit
-from service.report.tables import Table, latex_cell, to_latex
+from service.report import write_report
+from service.report.figures import FILES
 from tests.unit.test_report import make_results, sphere_provider
 
 FORMATS = ("png", "pdf", "svg")
@@ -64,27 +64,6 @@ def test_every_figure_in_three_formats_without_a_baked_in_title(paper_report):
     assert "Colour limits ±" in text and "98th percentile" in text  # the colour scale is stated in the caption
 
 
-def test_pool_and_serial_rendering_write_identical_files(tmp_path):
-    results = make_results(seed=4)
-    a, b = tmp_path / "pool", tmp_path / "serial"
-    write_report(results, a, mesh_provider=sphere_provider(), processes=2)
-    write_report(results, b, mesh_provider=sphere_provider(), processes=1)
-    fa, fb = report_files(a), report_files(b)
-    assert sorted(fa) == sorted(fb) and len(fa) == 5 * 3 + len([n for n in fa if n.startswith("tables/")])
-    assert all(fa[n] == fb[n] for n in fa), [n for n in fa if fa[n] != fb[n]]
-    assert (a / "report.md").read_text() == (b / "report.md").read_text()
-
-
-def test_robust_colour_limit_is_not_set_by_one_cell():
-    rng = np.random.default_rng(0)
-    F = rng.normal(0, 0.01, (30, 32))
-    F[3, 4] = 5.0  # one extreme cell, 500 x the others
-    vmax, clipped = robust_limit(F)
-    assert vmax < 0.05 and clipped >= 1
-    assert robust_limit(np.zeros((3, 4)))[0] == 1.0  # all-zero: a usable range, no division by zero
-    assert robust_limit(np.full((2, 2), np.nan)) == (1.0, 0)
-
-
 def test_fig6_is_upright_and_smoothly_shaded(paper_report):
     from service.report.meshfig import project, raster_mesh
 
@@ -118,15 +97,6 @@ def test_every_table_as_booktabs_latex_and_csv(paper_report):
     assert ["WKS", "0.800 [0.780, 0.820]", "0.810"] == rows[[r[0] for r in rows].index("WKS")][:3]
     sens = (out / "tables" / "table1_sensitivity.tex").read_text()
     assert "$\\Delta$" in sens and "Δ" not in sens  # pdflatex-safe
-
-
-def test_latex_cells_escape_what_latex_would_interpret():
-    assert latex_cell("dino_ske 50% & #1 {x} ~ ^ \\") == (
-        "dino\\_ske 50\\% \\& \\#1 \\{x\\} \\textasciitilde{} \\textasciicircum{} \\textbackslash{}")
-    assert latex_cell("0.80 ± 0.02 — `n/a`") == "0.80 $\\pm$ 0.02 --- n/a"
-    assert latex_cell("p < 1e-12") == "p $<$ 1e-12"
-    doc = to_latex(Table("t", ("a", "b"), (("x\ny", "1"),), "lr"))
-    assert "x y & 1 \\\\" in doc  # a line break inside a cell cannot end the row
 
 
 # ---- a report that fits the descriptors analysed ------------------------------------------------------------------
@@ -192,13 +162,3 @@ def test_quality_summary_in_the_opening(tmp_path):
 
 
 # ---- stored names and paths ---------------------------------------------------------------------------------------
-def test_report_paths_are_validated_strictly():
-    assert path_stored_name("figures/fig2_pr.pdf") == "fig2_pr.pdf"
-    assert path_stored_name("tables/table2_retrieval.tex") == "tables/table2_retrieval.tex"
-    for bad in ("figures/../secret.png", "figures/a/b.png", "tables/x.exe", "figures/x.tex", "/etc/passwd",
-                "figures/.png", "tables/..csv", "figures/fig2_pr.png/", "FIGURES/x.png", "", "tables/x.csv\n",
-                "figures/x%2e.png", "figures/" + "a" * 300 + ".png"):
-        assert path_stored_name(bad) is None, bad
-    assert stored_name_path("fig2_pr.png") == "figures/fig2_pr.png"
-    assert stored_name_path("tables/t.csv") == "tables/t.csv"
-    assert media_type("figures/a.svg") == "image/svg+xml" and media_type("tables/a.tex") == "application/x-tex"
