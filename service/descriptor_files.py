@@ -28,6 +28,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from service.descriptors import pooled_scale_map
 from service.errors import (
     DescriptorArrayError,
     DescriptorDuplicateNamesError,
@@ -125,8 +126,7 @@ def _scales(scales: Any, D: int, n_scales: Any) -> tuple[np.ndarray, int, bool]:
             raise DescriptorOddDimensionError(
                 f"X has an odd number of dimensions (D = {D}) and the file has no 'scales': the default pooled "
                 "layout (dimension d belongs to scale d mod D/2) needs an even D; add a (D,) 'scales' array")
-        S = D // 2
-        return np.arange(D, dtype=np.int64) % S, S, True
+        return pooled_scale_map(D), D // 2, True
     s = np.asarray(scales)
     if s.dtype.kind not in "iu":
         raise DescriptorScalesError(f"'scales' must hold integers, got dtype {s.dtype}")

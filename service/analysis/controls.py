@@ -19,6 +19,7 @@ import numpy as np
 
 from service.analysis.saliency import mean_ap
 from service.analysis.weighting import stack_subset_map, subset_map
+from service.floats import finite_or_none
 
 
 def random_weights(S: int, n: int, seed: int) -> np.ndarray:
@@ -57,15 +58,14 @@ def held_out(per_fold: list[tuple[np.ndarray, np.ndarray, np.ndarray]], labels: 
         maps = mean_ap(ap, scored)
         hard = stack_subset_map(ap, labels[outside], hard5)
         rows.append({"fold": f, "n_shapes": int(outside.size), "unweighted_mAP": float(maps[0]),
-                     "mAP": float(maps[1]), "unweighted_hard5_mAP": _f(hard[0]), "hard5_mAP": _f(hard[1])})
-    mean = lambda k: _f(np.nanmean([r[k] if r[k] is not None else np.nan for r in rows]))  # noqa: E731
+                     "mAP": float(maps[1]), "unweighted_hard5_mAP": finite_or_none(hard[0]),
+                     "hard5_mAP": finite_or_none(hard[1])})
+    mean = lambda k: finite_or_none(np.nanmean([r[k] if r[k] is not None else np.nan for r in rows]))  # noqa: E731
     return {"mAP": mean("mAP"), "hard5_mAP": mean("hard5_mAP"), "unweighted_mAP": mean("unweighted_mAP"),
             "unweighted_hard5_mAP": mean("unweighted_hard5_mAP"),
-            "gain": _f(np.mean([r["mAP"] - r["unweighted_mAP"] for r in rows])), "per_fold": rows}
+            "gain": finite_or_none(np.mean([r["mAP"] - r["unweighted_mAP"] for r in rows])), "per_fold": rows}
 
 
-def _f(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
 
 
 __all__ = ["cross_fold", "held_out", "random_control", "random_weights", "subset_map"]

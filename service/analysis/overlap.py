@@ -15,12 +15,13 @@ be ~250 MB of JSON and ~1 GB of Python objects in the analysis task).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy import stats
+
+from service.floats import finite_or_none
 
 # Pairs listed in ``overlap.pairs``: every pair up to this many (C <= 447 classes); beyond, the confused and
 # the closest ones (module doc). ~80 bytes of JSON per listed pair.
@@ -64,7 +65,7 @@ def _corr(fn: Any, x: np.ndarray, y: np.ndarray, name: str) -> dict[str, float |
         return {name: None, "p": None}
     res = fn(x, y)
     stat, p = float(res[0]), float(res[1])
-    return {name: stat if np.isfinite(stat) else None, "p": p if np.isfinite(p) else None}
+    return {name: finite_or_none(stat), "p": finite_or_none(p)}
 
 
 @dataclass
@@ -104,12 +105,6 @@ def listed_pairs(pairs: PairArrays, limit: int = PAIRS_LISTED_MAX) -> np.ndarray
     return np.flatnonzero(keep)
 
 
-def _safe(x: float) -> float | None:
-    """A JSON value: the float, None for NaN / inf (the results document's rule)."""
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
 def overlap(tier_counts: np.ndarray, X: np.ndarray, codes: np.ndarray, classes: np.ndarray, *, n_top: int = 10,
             pairs: PairArrays | None = None, pairs_listed_max: int = PAIRS_LISTED_MAX) -> dict[str, Any]:
     """The results.json ``overlap`` document: statistics over every class pair, ``top_pairs``, and ``pairs``
@@ -123,8 +118,8 @@ def overlap(tier_counts: np.ndarray, X: np.ndarray, codes: np.ndarray, classes: 
     by_distance = np.argsort(d, kind="stable")
     by_confusion = np.lexsort((np.arange(n_pairs), -conf))[: min(n_top, n_pairs)]
     names = [str(c) for c in classes]  # one str per class, shared by its pairs (not one per pair)
-    pair = lambda k: {"a": names[a[k]], "b": names[b[k]], "confusion": _safe(conf[k]),  # noqa: E731
-                      "distance": _safe(d[k])}
+    pair = lambda k: {"a": names[a[k]], "b": names[b[k]], "confusion": finite_or_none(conf[k]),  # noqa: E731
+                      "distance": finite_or_none(d[k])}
     listed = listed_pairs(pa, pairs_listed_max)
     doc = {
         "n_pairs": n_pairs,
