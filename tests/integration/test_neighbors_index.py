@@ -285,7 +285,7 @@ def test_a_file_ahead_of_the_request_because_of_a_concurrent_upload_is_current(p
     ids += add_shapes(pg_settings, dataset, near[None], prefix="late-")
     X, live = np.vstack([X, near[None]]), np.append(live, True)
     check(b, pg_settings, dataset, ids, X, live, X[0], wd, 5)  # b appends: the file is at the new version
-    (_, key), = a._entries
+    (_, key), = a.cached_keys()
     a._drop((dataset, key))  # a maps the file afresh, as a process that evicted it would
     with session_scope(pg_settings) as session:
         entry = a.attached(session, dataset, key, D, state=before)

@@ -110,8 +110,8 @@ def test_a_batch_divided_over_threads_answers_exactly_and_in_order(pg_settings, 
 def test_a_full_pass_divided_by_rows_answers_exactly(pg_settings, tmp_path, monkeypatch):
     """One query's full float32 pass over row ranges in 3 threads (the threshold lowered so that 6,000 rows
     split, small blocks so that each range holds several): exact with ties across range edges and deleted rows."""
-    monkeypatch.setattr(nn, "ROW_SPLIT_MIN_ROWS", 1000)
-    monkeypatch.setattr(nn, "FUSED_BLOCK_ROWS", 256)
+    monkeypatch.setattr(nn.passes, "ROW_SPLIT_MIN_ROWS", 1000)
+    monkeypatch.setattr(nn.passes, "FUSED_BLOCK_ROWS", 256)
     dataset = new_dataset(pg_settings)
     rng = np.random.default_rng(26)
     D = 16
@@ -239,9 +239,9 @@ def test_a_weight_vector_that_keeps_falling_back_skips_the_filter_and_stays_exac
     queries fall back, the weight vector goes straight to the full pass with its stored norms (every 16th
     request tries the filter again); answers stay exact across appended and deleted rows, in batches and split
     row ranges too."""
-    monkeypatch.setattr(nn, "ROW_SPLIT_MIN_ROWS", 1000)
-    monkeypatch.setattr(nn, "NORMS_BLOCK_ROWS", 512)
-    monkeypatch.setattr(nn, "PROJ_MIN_LIMIT", 0)  # give up beyond n / 8 rows, as at 1M
+    monkeypatch.setattr(nn.passes, "ROW_SPLIT_MIN_ROWS", 1000)
+    monkeypatch.setattr(nn.passes, "NORMS_BLOCK_ROWS", 512)
+    monkeypatch.setattr(nn.passes, "PROJ_MIN_LIMIT", 0)  # give up beyond n / 8 rows, as at 1M
     dataset = new_dataset(pg_settings)
     rng = np.random.default_rng(27)
     D = 64
