@@ -15,7 +15,9 @@ from typing import Any
 import click
 
 from cli.options import analysis_options, analysis_request
+from service.analysis.request import DEFAULTS, AnalysisRequest
 from service.config import get_settings
+from service.descriptors import DEFAULT_DESCRIPTORS
 from service.storage.db import ensure_schema, session_scope
 
 
@@ -43,9 +45,9 @@ def headline(results: dict[str, Any] | None) -> tuple[dict[str, float], Counter]
 
 
 def _params_text(params: dict[str, Any]) -> str:
-    names = params.get("descriptors") or ["HKS", "WKS"]
+    names = params.get("descriptors") or DEFAULT_DESCRIPTORS
     text = f"{'+'.join(names)} K={params.get('K')} T={params.get('T')} seed={params.get('seed')}"
-    text += f" n_boot={params.get('n_boot', 1000)}"
+    text += f" n_boot={params.get('n_boot', DEFAULTS.n_boot)}"
     return text + (f" primary={params['primary']}" if params.get("primary") else "")
 
 
@@ -57,7 +59,6 @@ def register(group: click.Group) -> None:
     @analysis_options
     def analyze(name: str, out_dir: str | None, quiet: bool, **options: Any) -> None:
         """Run the analysis of dataset NAME from the stored descriptors (progress: stage and fraction)."""
-        from service.analysis.request import AnalysisRequest
         from service.usecases import analyze_dataset, export_analysis
         from workers.dispatch import dispatcher
 

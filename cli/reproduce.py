@@ -48,7 +48,7 @@ def register(group: click.Group) -> None:
         started = time.perf_counter()
         policy = repair_choice(repair, weld_tolerance, min_component_share)
         policy = None if policy is ... else policy  # reproduce states its options: default the paper's path
-        laplacian = laplacian or "cotan"
+        laplacian = laplacian or DEFAULTS.laplacian
         request = AnalysisRequest(K=K, T=T, hks_c=hks_c, seed=seed, n_random=n_random, n_boot=n_boot,
                                   laplacian=laplacian)  # checked before anything is stored
         ingested = ingest_dataset(dataset_dir, dataset=dataset, settings=settings, repair=policy,

@@ -16,8 +16,9 @@ from typing import Any
 import numpy as np
 
 from service.analysis.request import DEFAULTS, AnalysisRequest
+from service.descriptors import KINDS
 
-BUILTIN = ("HKS", "WKS")  # names the suite treats as the paper's pooled sets (sensitivity, HKS+WKS, Table 6)
+BUILTIN = tuple(KINDS)  # names the suite treats as the paper's pooled sets (sensitivity, HKS+WKS, Table 6)
 
 
 @dataclass
