@@ -141,9 +141,7 @@ KNOWN_CYCLES: set[tuple[str, ...]] = {
     ("api", "api.limits"),
     ("api.web", "api.web.runs"),
 }
-KNOWN_LONG_MODULES: set[str] = {
-    "service/retrieval.py",
-}
+KNOWN_LONG_MODULES: set[str] = set()
 KNOWN_LONG_FUNCTIONS: set[str] = set()
 # A function here carries `# noqa: C901  (reason)` on its def line so that `ruff check .` passes: compiled kernels
 # only (a numba kernel cannot call helpers freely), each with its reason.
