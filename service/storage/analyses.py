@@ -11,8 +11,8 @@ from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
 from service.storage._common import _require
-from service.storage.datasets import bump_dataset_version
-from service.storage.models import Analysis, AnalysisBlock, Dataset, Figure
+from service.storage.datasets import delete_with_children
+from service.storage.models import Analysis, AnalysisBlock, Dataset, Figure, utcnow
 
 
 def create_analysis(session: Session, dataset: Dataset, parameters: Mapping[str, Any], *,
@@ -76,11 +76,7 @@ def latest_analysis(session: Session, dataset_id: int, parameters: Mapping[str, 
 def delete_analysis(session: Session, analysis_id: int) -> None:
     """Delete an analysis with its figures and block rows (its dataset's version is bumped: pages refresh)."""
     analysis = require_analysis(session, analysis_id)
-    bump_dataset_version(session, analysis.dataset_id)
-    session.execute(delete(Figure).where(Figure.analysis_id == analysis_id))
-    session.execute(delete(AnalysisBlock).where(AnalysisBlock.analysis_id == analysis_id))
-    session.delete(analysis)
-    session.flush()
+    delete_with_children(session, analysis, analysis.dataset_id, (Figure.analysis_id, AnalysisBlock.analysis_id))
 
 
 def set_analysis_progress(session: Session, analysis_id: int, *, stage: str | None = None,
@@ -94,6 +90,31 @@ def set_analysis_progress(session: Session, analysis_id: int, *, stage: str | No
         values["status"] = status
     if values:
         session.execute(update(Analysis).where(Analysis.id == analysis_id).values(**values))
+
+
+def start_analysis(session: Session, analysis_id: int, *, stage: str) -> Analysis:
+    """The analysis is ``running`` from now, at ``stage`` with no progress and no error; the row."""
+    analysis = require_analysis(session, analysis_id)
+    analysis.status, analysis.stage, analysis.progress = "running", stage, 0.0
+    analysis.started_at, analysis.error = utcnow(), None
+    return analysis
+
+
+def mark_analysis_failed(session: Session, analysis_id: int, error: str) -> None:
+    """The analysis ended ``failed`` with ``error`` (its reason, shown to the user)."""
+    analysis = require_analysis(session, analysis_id)
+    analysis.status, analysis.finished_at, analysis.error = "failed", utcnow(), error
+
+
+def finish_analysis(session: Session, analysis_id: int, *, results: Mapping[str, Any], report: str,
+                    timings: Mapping[str, float], figures: Mapping[str, bytes]) -> None:
+    """The analysis ended ``done``: its results document, report.md, timings and report files (replacing a
+    rerun's)."""
+    analysis = require_analysis(session, analysis_id)
+    analysis.results, analysis.report, analysis.timings = dict(results), report, dict(timings)
+    replace_figures(session, analysis_id, figures)
+    analysis.status, analysis.stage, analysis.progress = "done", "done", 1.0
+    analysis.finished_at = utcnow()
 
 
 def replace_figures(session: Session, analysis_id: int, figures: Mapping[str, bytes]) -> None:

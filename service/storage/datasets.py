@@ -229,6 +229,16 @@ def bump_dataset_version(session: Session, dataset_id: int) -> None:
     session.execute(update(Dataset).where(Dataset.id == dataset_id).values(version=Dataset.version + 1))
 
 
+def delete_with_children(session: Session, row: Any, dataset_id: int, children: Iterable[Any]) -> None:
+    """Delete ``row`` after the rows that point to it (``children``: each a foreign-key column, e.g.
+    ``Figure.analysis_id``), bumping its dataset's version in the same transaction (pages refresh)."""
+    bump_dataset_version(session, dataset_id)
+    for column in children:
+        session.execute(delete(column.class_).where(column == row.id))
+    session.delete(row)
+    session.flush()
+
+
 def dataset_version(session: Session, dataset_id: int) -> int | None:
     """The dataset's change counter (None when there is no such dataset)."""
     return session.scalar(select(Dataset.version).where(Dataset.id == dataset_id))

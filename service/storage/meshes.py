@@ -9,13 +9,13 @@ from collections.abc import Iterable, Sequence
 from datetime import datetime
 from typing import Any, NamedTuple
 
-from sqlalchemy import delete, false, func, select, text, true, update
+from sqlalchemy import false, func, select, text, true, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.errors import DuplicateMeshError, NotFoundError
 from service.storage._common import _bump_version_of_mesh, _is_postgresql, _require
-from service.storage.datasets import bump_dataset_version
+from service.storage.datasets import bump_dataset_version, delete_with_children
 from service.storage.models import MESH_STATUSES, Dataset, Descriptor, Mesh, Spectrum, utcnow
 
 
@@ -239,11 +239,7 @@ def mesh_ids(session: Session, dataset_id: int, *, statuses: Iterable[str] | Non
 def delete_mesh(session: Session, mesh_id: int) -> None:
     """Delete a mesh and everything derived from it (spectra, descriptors: ON DELETE CASCADE)."""
     mesh = require_mesh(session, mesh_id)
-    bump_dataset_version(session, mesh.dataset_id)
-    session.execute(delete(Descriptor).where(Descriptor.mesh_id == mesh_id))
-    session.execute(delete(Spectrum).where(Spectrum.mesh_id == mesh_id))
-    session.delete(mesh)
-    session.flush()
+    delete_with_children(session, mesh, mesh.dataset_id, (Descriptor.mesh_id, Spectrum.mesh_id))
 
 
 def set_mesh_label(session: Session, mesh_id: int, label: str | None) -> Mesh:
