@@ -217,7 +217,7 @@ def service_env(database_url: str, broker_url: str, queue: str, **extra: str) ->
 
 def all_queues(base: str) -> str:
     """``-Q`` of a worker that consumes every kind of task (mesh, analysis, blocks) of the base queue name."""
-    from workers.celery_app import queue_names
+    from workers.broker import queue_names
 
     return ",".join(queue_names(base).values())
 
@@ -472,7 +472,7 @@ def send_meshes(app, queue: str, mesh_ids: list[int]) -> None:
 
 
 def send_analysis(app, queue: str, analysis_id: int) -> None:
-    from workers.celery_app import queue_names
+    from workers.broker import queue_names
 
     app.send_task("scalescope.run_analysis", args=(analysis_id,), queue=queue_names(queue)["analysis"])
 

@@ -12,6 +12,7 @@ from cli.options import HKS_CONSTANTS, hks_option, n_boot_option  # noqa: F401  
 from service.config import get_settings
 from service.storage.db import backend_name, ensure_schema
 from service.usecases import LAPLACIANS, compute_dataset, ingest_dataset, repair_document
+from workers.broker import broker_kind
 from workers.dispatch import dispatcher
 
 _hks_option = hks_option  # the one declaration lives in cli/options.py (shared with the remote commands)
@@ -91,7 +92,7 @@ def register(group: click.Group) -> None:
     def worker(concurrency: int | None, loglevel: str | None, queues: str) -> None:
         """Start a Celery worker (prefork) on CELERY_BROKER_URL."""
         settings = get_settings()
-        if not settings.broker_url:
+        if broker_kind(settings) == "local":
             raise click.UsageError("CELERY_BROKER_URL is not set: without a broker the local pool needs no worker")
         from workers.celery_app import app, parse_queue_kinds
 

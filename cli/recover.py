@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from workers.broker import broker_kind
+
 
 def register(group: click.Group) -> None:
     group.add_command(recover)
@@ -20,12 +22,13 @@ def recover(dry_run: bool) -> None:
 
     settings = get_settings()
     ensure_schema(settings)
-    if not settings.broker_url:
+    if broker_kind(settings) == "local":
         _local(settings)
         return
+    from workers.celery_app import app
     from workers.reconcile import reconcile_once
 
-    report = reconcile_once(settings, dry_run=dry_run)
+    report = reconcile_once(settings, app=app, dry_run=dry_run)
     if report.skipped:
         raise click.ClickException("a worker's reconciler is looking right now (it holds the lock): try again")
     verb = "would send again" if dry_run else "sent again"

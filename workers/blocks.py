@@ -42,23 +42,23 @@ from collections.abc import Callable, Mapping, Sequence
 from datetime import timedelta
 from typing import Any
 
-from service.analysis.engine import Problem, compute_block, decode_block, encode_block
+from celery import group
+
+from service.analysis.engine import LocalRunner, Problem, compute_block, decode_block, encode_block
 from service.config import Settings, get_settings
 from service.errors import AnalysisError
 from service.storage import repository
 from service.storage.db import session_scope
 from service.storage.models import utcnow
+from workers.broker import visibility_timeout
+from workers.celery_app import app
+from workers.retry import MAX_RETRIES, TRANSIENT_ERRORS, AnalysisBusy, retry_delay
 
 log = logging.getLogger(__name__)
 POLL_SECONDS = 0.25
-MAX_RETRIES = 5
 _INPUT_ROUND = 0
 HEARTBEAT_SECONDS = 5.0
 LEASE_SECONDS = 30.0  # an input row beaten within this is a live caller: a second delivery of the analysis waits
-
-
-class AnalysisBusy(Exception):
-    """The analysis is being run by a live caller elsewhere (a duplicate delivery of its task)."""
 
 
 def _who() -> str:
@@ -153,8 +153,6 @@ def run_block(settings: Settings, analysis_id: int | None, run: str, round_: int
     done, _ = _round_state(settings, run, round_)
     if block in done:
         return "duplicate"  # delivered twice: the first result counts
-    from workers.tasks import TRANSIENT_ERRORS
-
     try:
         payload = encode_block(compute_block(_problem(settings, run), task))
     except TRANSIENT_ERRORS:
@@ -169,36 +167,22 @@ def run_block(settings: Settings, analysis_id: int | None, run: str, round_: int
     return "stored" if store_block(settings, analysis_id, run, round_, block, payload=payload) else "duplicate"
 
 
-def _register_task():
-    from workers.celery_app import app
-    from workers.tasks import TRANSIENT_ERRORS, _retry_delay
-
-    @app.task(bind=True, name="scalescope.analysis_block", acks_late=True, max_retries=MAX_RETRIES,
-              ignore_result=True)
-    def analysis_block_task(self, analysis_id: int | None, run: str, round_: int, block: int, task: dict) -> str:
-        try:
-            return run_block(get_settings(), analysis_id, run, round_, block, task)
-        except TRANSIENT_ERRORS as exc:
-            raise self.retry(exc=exc, countdown=_retry_delay(self.request.retries)) from exc
-
-    return analysis_block_task
-
-
-analysis_block_task = _register_task()
+@app.task(bind=True, name="scalescope.analysis_block", acks_late=True, max_retries=MAX_RETRIES, ignore_result=True)
+def analysis_block_task(self, analysis_id: int | None, run: str, round_: int, block: int, task: dict) -> str:
+    try:
+        return run_block(get_settings(), analysis_id, run, round_, block, task)
+    except TRANSIENT_ERRORS as exc:
+        raise self.retry(exc=exc, countdown=retry_delay(self.request.retries)) from exc
 
 
 def resend_after(settings: Settings) -> float:
     """Seconds without a stored block after which a non-helping caller re-sends the round's missing blocks: any
     message still held by a dead worker has been restored by then (visibility timeout plus kombu's sweep)."""
-    from workers.celery_app import visibility_timeout
-
     return 2.0 * visibility_timeout(settings)
 
 
 def _publish(analysis_id: int | None, run: str, round_: int, tasks: Sequence[Mapping[str, Any]],
              blocks: Sequence[int]) -> None:
-    from celery import group
-
     group(analysis_block_task.s(analysis_id, run, round_, b, dict(tasks[b])) for b in blocks).apply_async()
 
 
@@ -243,8 +227,6 @@ class CeleryRunner:
             progress: Callable[[str, float], None] | None = None) -> list[dict[str, Any]]:
         report = progress or (lambda s, f: None)
         if problem.n < self.local_below:
-            from service.analysis.engine import LocalRunner
-
             return LocalRunner(1).run(problem, tasks, stage, progress)
         if not self._input_written:
             if not claim_run(self.settings, self.analysis_id, self.run_id, problem.to_bytes(), leased=self.leased):

@@ -6,12 +6,9 @@ if its worker process dies (``task_reject_on_worker_lost``); each worker process
 task that is merely slow is never handed to a second worker while the first still runs, while a task whose
 worker was SIGKILLed is redelivered once the timeout passes.
 
-Queues: mesh, analysis and block tasks are routed to three queues, so that an analysis never waits
-behind thousands of queued meshes and workers can be dedicated to one kind of work (``scalescope worker --queues
-analysis``). Their names derive from ``SCALESCOPE_CELERY_QUEUE`` (default ``scalescope``; lets several deployments
-or test sessions share one Redis): meshes on ``<base>`` itself (messages queued before the split are still
-consumed), analyses on ``<base>.analysis``, query blocks on ``<base>.blocks``. A worker started without ``-Q``
-consumes all three. Every worker registers every task, so a message on any of them runs wherever it lands.
+Queues: one per kind of task (mesh, analysis, blocks; their names and the task -> kind map in workers/broker.py).
+A worker started without ``-Q`` consumes all three. Every worker registers every task, so a message on any of them
+runs wherever it lands.
 
 Recovery does not rest on the visibility timeout alone (72 minutes by default): each mesh and analysis job holds a
 lease in the database (workers/leases.py), and the main process of every worker runs the reconciler
@@ -20,34 +17,21 @@ lease in the database (workers/leases.py), and the main process of every worker 
 
 from __future__ import annotations
 
+import logging
 import os
 
 from celery import Celery
 from celery.signals import worker_init, worker_process_init, worker_ready, worker_shutdown
 from kombu import Exchange, Queue
+from threadpoolctl import threadpool_limits
 
 from service.config import Settings, get_settings
+from service.retrieval import warm_up
+from service.storage.db import dispose_engines
+from workers.broker import QUEUE_KINDS, TASK_KIND, broker_kind, queue_names, visibility_timeout
+from workers.reconcile import Reconciler
 
-
-def visibility_timeout(settings: Settings) -> int:
-    """Seconds before an unacknowledged message is redelivered: comfortably above the hard time limit."""
-    return int(settings.task_time_limit * 1.2) + 5
-
-
-def queue_name() -> str:
-    """The base queue name (``SCALESCOPE_CELERY_QUEUE``); the mesh queue is this name itself."""
-    return get_settings().celery_queue
-
-
-QUEUE_KINDS = ("mesh", "analysis", "blocks")
-TASK_KIND = {"scalescope.compute_mesh": "mesh", "scalescope.run_analysis": "analysis",
-             "scalescope.analysis_block": "blocks"}
-
-
-def queue_names(base: str | None = None) -> dict[str, str]:
-    """``{kind: queue}`` for the kinds mesh, analysis and blocks of the base queue name (default :func:`queue_name`)."""
-    base = base or queue_name()
-    return {"mesh": base, "analysis": f"{base}.analysis", "blocks": f"{base}.blocks"}
+log = logging.getLogger(__name__)
 
 
 def parse_queue_kinds(spec: str, base: str | None = None) -> list[str]:
@@ -121,18 +105,12 @@ app = configure(Celery("scalescope", include=["workers.tasks", "workers.blocks"]
 def _load_ranking_kernel(**_kwargs) -> None:
     """In the worker's main process, before the pool forks: every child inherits the compiled ranking kernel
     instead of paying numba's start-up (~1-3 s) inside its first analysis task's time limit."""
-    from service.retrieval import warm_up
-
     warm_up()
 
 
 @worker_process_init.connect
 def _one_blas_thread_per_process(**_kwargs) -> None:
     """Each prefork child: one BLAS thread (2 cores, N processes) and no DB connection inherited from the parent."""
-    from threadpoolctl import threadpool_limits
-
-    from service.storage.db import dispose_engines
-
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     os.environ["OMP_NUM_THREADS"] = "1"
     threadpool_limits(1)
@@ -146,15 +124,11 @@ _RECONCILER: list = []  # the one reconciler thread of this worker's main proces
 def _start_reconciler(**_kwargs) -> None:
     """The reconciler runs wherever a worker runs (``scalescope worker``, ``celery -A workers.celery_app worker``),
     in the main process, once the pool is up; ``SCALESCOPE_RECONCILE_SECONDS=0`` turns it off."""
-    import logging
-
-    from workers.reconcile import Reconciler
-
     settings = get_settings()
-    if settings.reconcile_seconds > 0 and settings.broker_url and not _RECONCILER:
+    if settings.reconcile_seconds > 0 and broker_kind(settings) == "celery" and not _RECONCILER:
         _RECONCILER.append(Reconciler(settings, app).start())
-        logging.getLogger(__name__).info("reconciler started: a look every %s s, leases of %s s",
-                                         settings.reconcile_seconds, settings.lease_seconds)
+        log.info("reconciler started: a look every %s s, leases of %s s", settings.reconcile_seconds,
+                 settings.lease_seconds)
 
 
 @worker_shutdown.connect

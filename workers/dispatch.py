@@ -1,4 +1,7 @@
-"""Where work runs: Celery when a broker is configured, else the embedded local pool (same job functions).
+"""Where work runs: Celery when a broker is configured, else the embedded local pool (the same jobs, workers/jobs).
+
+Each path's module is imported when that path is taken (workers.local: the numerical stack; workers.tasks:
+Celery), so the local path never imports Celery and a command that computes nothing loads neither.
 
 Callers (CLI, API) use only :func:`submit_meshes` and :func:`submit_analysis`. With ``wait=True`` both return
 when the work is finished, reading progress from the database (the single source of truth for both paths),
@@ -14,9 +17,13 @@ from dataclasses import dataclass
 from tqdm import tqdm
 
 from service.config import Settings, get_settings
+from service.errors import AnalysisError
 from service.storage import leases
 from service.storage import repository as repo
 from service.storage.db import session_scope
+from workers.broker import broker_kind, visibility_timeout
+from workers.jobs.progress import PROGRESS_LISTENERS
+from workers.retry import TRANSIENT_ERRORS
 
 POLL_SECONDS = 0.5
 
@@ -33,8 +40,6 @@ class CeleryOrLocal:
         return broker_kind(self.settings)
 
     def redelivery_seconds(self) -> int:
-        from workers.celery_app import visibility_timeout
-
         return visibility_timeout(self.settings)
 
     def submit_meshes(self, mesh_ids: Sequence[int], **options) -> dict[int, str]:
@@ -47,11 +52,6 @@ class CeleryOrLocal:
 def dispatcher(settings: Settings | None = None) -> CeleryOrLocal:
     """The dispatcher of ``settings`` (default: from the environment) for :mod:`service.usecases`."""
     return CeleryOrLocal(settings or get_settings())
-
-
-def broker_kind(settings: Settings | None = None) -> str:
-    """``"celery"`` or ``"local"``."""
-    return "celery" if (settings or get_settings()).broker_url else "local"
 
 
 def submit_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wait: bool = True,
@@ -85,8 +85,6 @@ def _mark_queued(ids: list[int], settings: Settings, *, attempts: int = 6) -> No
 
     A database restart must not leave a stored mesh without its message: the transaction is retried (0.5, 1, 2,
     4, 4 s) on a transient error before it is given up."""
-    from workers.tasks import TRANSIENT_ERRORS
-
     for attempt in range(attempts):
         try:
             with session_scope(settings) as session:
@@ -131,7 +129,6 @@ def submit_analysis(analysis_id: int, *, settings: Settings | None = None, wait:
     settings = settings or get_settings()
     if broker_kind(settings) == "local":
         from workers.local import run_analysis
-        from workers.tasks import PROGRESS_LISTENERS
 
         with tqdm(total=100, desc="analysis", unit="%", disable=not progress) as bar:
             def show(stage: str | None, fraction: float | None) -> None:
@@ -166,8 +163,6 @@ def submit_analysis(analysis_id: int, *, settings: Settings | None = None, wait:
             bar.update(int(round(100 * (fraction or 0.0))) - bar.n)
             if status in ("done", "failed"):
                 if status == "failed":
-                    from service.errors import AnalysisError
-
                     raise AnalysisError(f"analysis {analysis_id} failed: {error}")
                 return status
             if deadline is not None and time.monotonic() > deadline:

@@ -1,4 +1,5 @@
-"""The embedded default: the same job functions as the Celery tasks, in a local process pool.
+"""The embedded default: the same job functions as the Celery tasks (workers/jobs), in a local process pool; no
+Celery is imported on this path.
 
 ``compute_mesh_job`` is claim -> compute -> store; here the pool processes run the numerical ``compute_work``
 while this process claims and stores. One writer means no lock waits on SQLite (two processes committing
@@ -22,21 +23,26 @@ wall against fork's 38.8 / 52.7 / 122.1 / 68.7 s (every pair slower, +18-42%), C
 from __future__ import annotations
 
 import atexit
+import importlib
 import multiprocessing
+import multiprocessing.forkserver as forkserver
 import os
+import threading
 from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from service.config import Settings, get_settings
+from service.retrieval import warm_up
+from service.spectrum import cholmod_available
+from service.storage.db import dispose_engines
+from workers.jobs.analysis import run_analysis_job
+from workers.jobs.mesh import claim_mesh, claim_meshes, compute_work, store_outcome, store_outcomes
 
 
 def _init_worker() -> None:
-    from threadpoolctl import threadpool_limits
-
-    from service.storage.db import dispose_engines
-
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     os.environ["OMP_NUM_THREADS"] = "1"
     threadpool_limits(1)
@@ -44,18 +50,14 @@ def _init_worker() -> None:
 
 
 # Imported once by the fork server, inherited by every pool process it forks (the pool runs
-# workers.tasks.compute_work, so that module and what it imports are needed in every child anyway).
+# workers.jobs.mesh.compute_work, so that module and what it imports are needed in every child anyway).
 PRELOAD = ["numpy", "scipy.sparse.linalg", "scipy.linalg", "trimesh", "service.mesh", "service.laplacian",
-           "service.spectrum", "service.descriptors", "service.pipeline", "workers.tasks", "threadpoolctl"]
+           "service.spectrum", "service.descriptors", "service.pipeline", "workers.jobs.mesh", "threadpoolctl"]
 
 
 def _pool_context(threaded: bool | None = None) -> multiprocessing.context.BaseContext:
     """``fork`` for a single-threaded caller, else the ``forkserver`` context with :data:`PRELOAD` (and CHOLMOD
     when installed) preloaded by its server. ``threaded`` defaults to whether this process runs other threads."""
-    import threading
-
-    from service.spectrum import cholmod_available
-
     if not (threading.active_count() > 1 if threaded is None else threaded):
         _preload()  # import the heavy modules once here, not once per forked child
         return multiprocessing.get_context("fork")
@@ -71,8 +73,6 @@ _STOP_AT_EXIT: list[bool] = []
 
 
 def _preload() -> None:
-    import importlib
-
     for module in PRELOAD:
         importlib.import_module(module)
 
@@ -81,8 +81,6 @@ def _stop_forkserver() -> None:
     """At exit, stop and reap the fork server (it reaped the pool processes): their CPU time is then this
     process's children's (``time``, getrusage, bench/whole_job.py), and no orphaned server is left behind.
     Uses the standard library's own (private) stop method; without it the server exits by itself on EOF."""
-    import multiprocessing.forkserver as forkserver
-
     stop = getattr(getattr(forkserver, "_forkserver", None), "_stop", None)
     if stop is not None:
         try:
@@ -98,11 +96,6 @@ def run_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, wor
     ``options`` (hks_c, K, T) are those of ``compute_mesh_job``. A bad mesh is marked failed and the others
     go on; an infrastructure error (database down) propagates.
     """
-    from threadpoolctl import threadpool_limits
-
-    from service.storage.db import dispose_engines
-    from workers.tasks import claim_mesh, claim_meshes, compute_work, store_outcome, store_outcomes
-
     settings = settings or get_settings()
     ids = list(mesh_ids)
     statuses: dict[int, str] = {}
@@ -165,8 +158,5 @@ def run_analysis(analysis_id: int, *, settings: Settings | None = None) -> str:
     The compiled ranking kernel is loaded here first (as the Celery worker does at start-up): the engine forks a
     new pool for every round, and each of its processes would otherwise load numba and the kernel's cache itself
     (~0.5 s CPU each, 2 rounds x 2 processes on FAUST-5k)."""
-    from service.retrieval import warm_up
-    from workers.tasks import run_analysis_job
-
     warm_up()
     return run_analysis_job(analysis_id, settings=settings)

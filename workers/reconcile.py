@@ -35,6 +35,7 @@ from datetime import datetime, timedelta
 from service.config import Settings
 from service.storage import leases as sql
 from service.storage.db import session_scope
+from workers.broker import queue_names, visibility_timeout
 from workers.leases import holder_dead
 
 log = logging.getLogger(__name__)
@@ -62,9 +63,10 @@ class Report:
 
 
 def reconcile_once(settings: Settings, *, app=None, dry_run: bool = False) -> Report:
-    """One look (see the module doc); publishes through ``app`` (default the project's Celery app)."""
-    from workers.celery_app import visibility_timeout
-
+    """One look (see the module doc); publishes through ``app`` (the Celery app, ``workers.celery_app.app`` or a
+    producer of its own; only a dry run, which publishes nothing, goes without)."""
+    if app is None and not dry_run:
+        raise TypeError("reconcile_once: app (the Celery app to publish through) is required unless dry_run")
     report = Report()
     with session_scope(settings) as session:
         if not sql.try_reconcile_lock(session):
@@ -107,10 +109,6 @@ def _abandoned(session, kind: str, now: datetime, untouched_before: datetime, dr
 
 
 def _publish(settings: Settings, report: Report, app) -> int:
-    from workers.celery_app import queue_names
-
-    if app is None:
-        from workers.celery_app import app
     queues = queue_names(settings.celery_queue)
     errors = 0
     for kind in KINDS:
@@ -139,8 +137,6 @@ def broker_messages(settings: Settings, session=None) -> dict[str, set[int]] | N
     if not url.startswith(("redis://", "rediss://", "unix://")):
         return None
     import redis
-
-    from workers.celery_app import queue_names
 
     names = queue_names(settings.celery_queue)
     keys = {kind: [names[kind]] + [f"{names[kind]}{_PRIORITY_SEP}{p}" for p in _PRIORITY_STEPS] for kind in KINDS}
@@ -196,7 +192,7 @@ def _note(found: dict[str, set[int]], raw: bytes, *, unacked: bool = False) -> N
 class Reconciler:
     """:func:`reconcile_once` every ``settings.reconcile_seconds`` in a daemon thread (the first look at once)."""
 
-    def __init__(self, settings: Settings, app=None):
+    def __init__(self, settings: Settings, app):
         self.settings, self.app = settings, app
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True, name="scalescope-reconciler")
