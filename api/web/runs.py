@@ -21,6 +21,7 @@ from api.state import current_principal, db
 from api.web import bp
 from service import access
 from service.descriptors import DEFAULT_DESCRIPTORS
+from service.floats import finite_or_none
 from service.storage import repository as repo
 
 MAX_COMPARE = 8
@@ -44,7 +45,7 @@ def _primary(row: dict[str, Any]) -> str:
 
 def _metric(row: dict[str, Any], method: str, key: str = "mAP") -> float | None:
     value = ((row.get("retrieval") or {}).get(method) or {}).get(key)
-    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+    return finite_or_none(value) if isinstance(value, (int, float)) else None
 
 
 def summary(row: dict[str, Any], dataset_names: dict[int, str]) -> dict[str, Any]:
