@@ -64,10 +64,10 @@ def _builtin_matrices(session, dataset_id: int, keys: list[str], laplacian: str)
 
 
 def _named_set(session, dataset_id: int, dataset_name: str, name: str, request: AnalysisRequest):
-    # a bare SIHKS / ShapeDNA is stored with the family's own number of scales, not the analysis' T
-    T = stored_T(name, request.K) or request.T
+    # the analysis' T is the default: a bare SIHKS / ShapeDNA gets the family's own stored T (descriptors.resolve)
     try:
-        return repo.load_descriptor_set_matrix(session, dataset_id, name, K=request.K, T=T, hks_c=request.hks_c)
+        return repo.load_descriptor_set_matrix(session, dataset_id, name, K=request.K, hks_c=request.hks_c,
+                                               default_T=request.T)
     except repo.NotFoundError as exc:
         raise AnalysisError(f"dataset {dataset_name!r}: {exc.detail}") from exc
 
