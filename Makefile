@@ -11,7 +11,7 @@ LOCK_FLAGS := --python-version 3.11 --python-platform x86_64-unknown-linux-gnu -
 # FAST=1 (CI does): the dev environment with the fast extra too (CHOLMOD; needs libsuitesparse-dev).
 DEV_LOCK := requirements/dev$(if $(FAST),-fast).lock
 
-.PHONY: demo test install dev lock clean
+.PHONY: demo test test-unit install dev lock clean
 
 $(BIN)/activate:
 	$(PY) -m venv $(VENV)
@@ -47,6 +47,16 @@ test: dev
 	$(BIN)/ruff check .
 	bash .ci/services
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# The unit tier alone (tests/unit: no services, no worker processes; README "Tests"): the developer's loop, about a
+# minute on 2 cores. It reinstalls the dev environment only when the lock file or pyproject.toml changed since.
+test-unit: $(VENV)/.dev-$(notdir $(DEV_LOCK))
+	$(BIN)/ruff check .
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest tests/unit -m unit $(PYTEST_ARGS)
+
+$(VENV)/.dev-$(notdir $(DEV_LOCK)): $(DEV_LOCK) pyproject.toml
+	$(MAKE) dev
+	touch $@
 
 clean:
 	rm -rf $(VENV) $(DEMO) *.egg-info
