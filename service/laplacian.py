@@ -17,7 +17,7 @@ Two Laplacians (:data:`LAPLACIANS`, chosen by ``--laplacian`` / ``laplacian=``; 
   for a point cloud (no faces) the same on the union of local Delaunay triangulations of each point's
   ``ROBUST_NEIGHBORS`` nearest neighbours. Its mass is lumped (diagonal) too; on a clean manifold mesh with
   Delaunay triangles it equals the cotangent Laplacian, elsewhere its spectrum is close
-  (tests/test_robust_laplacian.py).
+  (tests/unit/test_robust_laplacian.py).
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ the block's rows only -- (S, q, C) for q rows of the block at a time, q chosen s
   the concatenated HKS+WKS and the sensitivity grid, exactly as the suite always computed them).
 
 The arithmetic of every kind is the one of the (T, N, N) implementation it replaces, element by element, so the
-numbers are the same to the last bits wherever both run (tests/test_analysis_engine_equality.py).
+numbers are the same to the last bits wherever both run (tests/integration/test_analysis_engine_equality.py).
 Flags on a variant: ``"metrics": 1`` (P@5 and Top-1 too), ``"pr": 1`` (per-query interpolated PR), ``"tier": 1``
 (first-tier confusion counts: for every query of class A, the classes of its |A| - 1 nearest shapes).
 """
