@@ -8,33 +8,14 @@ from __future__ import annotations
 
 import click
 
-from cli.options import HKS_CONSTANTS, hks_option, n_boot_option  # noqa: F401  (re-exported)
+from cli.options import HKS_CONSTANTS, hks_option, n_boot_option, repair_options  # noqa: F401  (re-exported)
 from service.config import get_settings
 from service.storage.db import backend_name, ensure_schema
-from service.usecases import LAPLACIANS, compute_dataset, ingest_dataset, repair_document
+from service.usecases import compute_dataset, ingest_dataset, repair_document
 from workers.broker import broker_kind
 from workers.dispatch import dispatcher
 
 _hks_option = hks_option  # the one declaration lives in cli/options.py (shared with the remote commands)
-
-
-def repair_options(f):
-    """``--repair/--no-repair``, ``--weld-tolerance``, ``--min-component-share``, ``--laplacian``."""
-    options = [
-        click.option("--repair/--no-repair", "repair", default=None,
-                     help="Repair each mesh before its spectrum (the stored file stays as it is); --no-repair: the "
-                          "paper's path. Default: the dataset's default."),
-        click.option("--weld-tolerance", type=float, default=None,
-                     help="With --repair: weld distance as a fraction of the bounding-box diagonal (default 1e-6)."),
-        click.option("--min-component-share", type=float, default=None,
-                     help="With --repair: drop components below this share of the area (default 0.01)."),
-        click.option("--laplacian", type=click.Choice(LAPLACIANS), default=None,
-                     help="cotan (the paper's) or robust (non-manifold meshes, point clouds). Default: the "
-                          "dataset's."),
-    ]
-    for option in reversed(options):
-        f = option(f)
-    return f
 
 
 def repair_choice(repair, weld_tolerance, min_component_share):

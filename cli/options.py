@@ -43,6 +43,28 @@ def hks_option(f: Callable) -> Callable:
                         help="HKS time-range constant: the paper's 4 pi^2 or Sun et al.'s 4 ln 10.")(f)
 
 
+REPAIR_HELP = ("Repair each mesh before its spectrum (the stored file stays as it is); --no-repair: the paper's "
+               "path. Default: the dataset's default.")
+
+
+def repair_options(f: Callable, *, repair_help: str = REPAIR_HELP) -> Callable:
+    """``--repair/--no-repair``, ``--weld-tolerance``, ``--min-component-share``, ``--laplacian`` (``ingest``,
+    ``compute``, ``reproduce``; ``upload`` sends them as form fields of every upload, with its own --repair help)."""
+    options = [
+        click.option("--repair/--no-repair", "repair", default=None, help=repair_help),
+        click.option("--weld-tolerance", type=float, default=None,
+                     help="With --repair: weld distance as a fraction of the bounding-box diagonal (default 1e-6)."),
+        click.option("--min-component-share", type=float, default=None,
+                     help="With --repair: drop components below this share of the area (default 0.01)."),
+        click.option("--laplacian", type=click.Choice(LAPLACIANS), default=None,
+                     help="cotan (the paper's) or robust (non-manifold meshes, point clouds). Default: the "
+                          "dataset's."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
 _ANALYSIS_OPTIONS = [
     click.option("--descriptor", "descriptors", multiple=True, metavar="NAME",
                  help="Descriptor NAME to audit (repeatable): HKS, WKS, SIHKS, ShapeDNA, a full key "

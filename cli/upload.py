@@ -18,6 +18,7 @@ from typing import Any
 import click
 from tqdm import tqdm
 
+from cli.options import repair_options
 from cli.remote import (
     RemoteError,
     call,
@@ -107,24 +108,12 @@ def upload_fields(repair: bool | None, weld_tolerance: float | None, min_compone
     return fields
 
 
-def repair_options(f):
-    """``--repair/--no-repair``, ``--weld-tolerance``, ``--min-component-share``, ``--laplacian`` (as on
-    ``scalescope ingest``; here sent as form fields of every upload)."""
-    options = [
-        click.option("--repair/--no-repair", "repair", default=None,
-                     help="Ask the server to repair each mesh before its spectrum (the stored file stays as it is); "
-                          "--no-repair: the paper's path. Default: the dataset's default."),
-        click.option("--weld-tolerance", type=float, default=None,
-                     help="With --repair: weld distance as a fraction of the bounding-box diagonal (default 1e-6)."),
-        click.option("--min-component-share", type=float, default=None,
-                     help="With --repair: drop components below this share of the area (default 0.01)."),
-        click.option("--laplacian", type=click.Choice(("cotan", "robust")), default=None,
-                     help="cotan (the paper's) or robust (non-manifold meshes, point clouds). Default: the "
-                          "dataset's."),
-    ]
-    for option in reversed(options):
-        f = option(f)
-    return f
+def upload_repair_options(f):
+    """The repair options of ``scalescope ingest`` (:func:`cli.options.repair_options`), here sent as form fields
+    of every upload."""
+    return repair_options(f, repair_help="Ask the server to repair each mesh before its spectrum (the stored file "
+                                         "stays as it is); --no-repair: the paper's path. Default: the dataset's "
+                                         "default.")
 
 
 @click.command("upload")
@@ -145,7 +134,7 @@ def repair_options(f):
 @click.option("--wait/--no-wait", default=False, help="Wait until every mesh is computed (done or failed).")
 @click.option("--timeout", type=float, default=3600.0, show_default=True, help="Seconds to wait with --wait.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-@repair_options
+@upload_repair_options
 def upload_command(
     folder: Path, url: str, key: str, dataset_name: str | None, labels_file: Path | None, jobs: int, batch: int,
     wait: bool, timeout: float, quiet: bool, repair: bool | None = None, weld_tolerance: float | None = None,
