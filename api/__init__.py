@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from flask import Flask, request
 
+from api.envelope import MULTIPART_OVERHEAD, upload_body_bytes
 from service.config import Settings, get_settings
 
 API_VERSION = "1.0"
-# Room for the multipart envelope (boundaries, part headers, the label field) around one file at the limit.
-MULTIPART_OVERHEAD = 64 * 1024
 
 
 def _description(settings: Settings) -> str:
@@ -56,7 +55,7 @@ def create_app(settings: Settings | None = None) -> Flask:
         OPENAPI_VERSION="3.0.3",
         OPENAPI_URL_PREFIX="/",
         OPENAPI_JSON_PATH="openapi.json",
-        MAX_CONTENT_LENGTH=settings.max_upload_bytes + MULTIPART_OVERHEAD,
+        MAX_CONTENT_LENGTH=upload_body_bytes(settings),
         JSON_SORT_KEYS=False,
         API_SPEC_OPTIONS={
             "info": {"description": _description(settings)},

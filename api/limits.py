@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from flask import Flask, current_app, request
 
-from api import MULTIPART_OVERHEAD
+from api.envelope import upload_body_bytes
 from api.problems import AUTH_FAILURES, Problem, is_page_request
 from api.state import db, settings, state
 from service.config import Settings
@@ -142,7 +142,7 @@ def body_limit(declared: int | None) -> int:
     cfg = settings()
     endpoint = request.endpoint or ""
     if endpoint in UPLOAD_ENDPOINTS:
-        return cfg.max_upload_bytes + MULTIPART_OVERHEAD
+        return upload_body_bytes(cfg)
     if endpoint == BATCH_ENDPOINT:
         limit = batch_bound(builtin_max_dims(cfg), cfg)
         if declared is None or declared > limit:  # an imported set of a larger D may need more

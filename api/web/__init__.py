@@ -23,80 +23,27 @@ import io
 import math
 
 import numpy as np
-from flask import Blueprint, Response, abort, render_template, request, url_for
-from jinja2.exceptions import UndefinedError
+from flask import Response, abort, render_template, request, url_for
 
 from api.caching import etag_of, immutable
-from api.state import current_caller, current_principal, db, settings
+from api.state import current_principal, db, settings
+from api.web import runs as _runs  # noqa: F401  (the /analyses and /analyses/compare pages, on this blueprint)
+from api.web.blueprint import bp, not_found, readable, saliency_curves
 from service import access, descriptors
-from service.errors import NotFoundError
 from service.report.html import figure_name, report_body_html, standalone_html
 from service.storage import repository as repo
 from service.storage.models import MESH_STATUSES
 
-bp = Blueprint("web", __name__, template_folder="templates", static_folder="static",
-               static_url_path="/assets")
-
-CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data: blob:; "
-       "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'; form-action 'self'")
 PER_PAGE = 50
-
-
-@bp.after_request
-def _headers(response: Response) -> Response:
-    response.headers["Content-Security-Policy"] = CSP
-    response.headers["X-Content-Type-Options"] = "nosniff"
-    response.headers["Referrer-Policy"] = "same-origin"
-    return response
-
-
-@bp.before_request
-def _keyed_reads():
-    """With keyed reads a page needs ``Authorization`` too; without one, the shell that fetches it with the key."""
-    if not settings().read_requires_key or request.endpoint == "web.static":
-        return None
-    if not request.headers.get("Authorization"):
-        return render_template("locked.html"), 401, {"WWW-Authenticate": 'Bearer realm="scalescope"'}
-    current_caller()  # a wrong key is the API's 401 problem
-    return None
-
-
-@bp.app_template_filter("pct")
-def _pct(value) -> str:
-    return f"{100.0 * float(value or 0.0):.0f}%"
-
-
-@bp.app_template_filter("num")
-def _num(value, digits: int = 3) -> str:
-    try:
-        x = float(value)
-    except (TypeError, ValueError, UndefinedError):  # a metric only one of two compared analyses has
-        return "n/a"
-    return "n/a" if not math.isfinite(x) else f"{x:.{digits}f}"
-
-
-def _not_found():
-    """404: the "key needed" shell for an anonymous viewer (the tab's key may see more), else the plain 404."""
-    if not request.headers.get("Authorization"):
-        return render_template("locked.html", missing=True), 404
-    abort(404)
-
-
-def _readable(session, principal, dataset_id: int) -> bool:
-    try:
-        access.require_dataset_access(session, principal, dataset_id)
-    except NotFoundError:
-        return False
-    return True
 
 
 def _page_of(session, get, row_id: int, principal):
     """``(row, its dataset, {dataset id: name}, finished analyses)`` for the page of one analysis or mesh (``get``:
-    the repository's getter; None when there is no such row or the viewer may not read it); names and
-    analyses of the datasets the viewer may read only."""
+    the repository's getter; :func:`not_found` when there is no such row or the viewer may not read it); names
+    and analyses of the datasets the viewer may read only."""
     row = get(session, row_id)
-    if row is None or not _readable(session, principal, row.dataset_id):
-        return None
+    if row is None or not readable(session, principal, row.dataset_id):
+        not_found()
     where = access.readable_clause(principal)
     return (row, repo.get_dataset_by_id(session, row.dataset_id), repo.dataset_names(session, where),
             repo.analysis_summaries(session, status="done", where=where))
@@ -127,8 +74,8 @@ def dataset_page(dataset_id: int):
     principal = current_principal()
     with db() as session:
         dataset = repo.get_dataset_by_id(session, dataset_id)
-        if dataset is None or not _readable(session, principal, dataset_id):
-            return _not_found()
+        if dataset is None or not readable(session, principal, dataset_id):
+            not_found()
         counts = repo.status_counts(session, [dataset_id])[dataset_id]
         quality = repo.quality_summary(session, dataset_id)
         flag = flag if flag in quality["counts"] else None
@@ -159,10 +106,7 @@ def analysis_page(analysis_id: int):
     compare_id = request.args.get("compare", type=int)
     principal = current_principal()
     with db() as session:
-        found = _page_of(session, repo.get_analysis, analysis_id, principal)
-        if found is None:
-            return _not_found()
-        analysis, dataset, names, done = found
+        analysis, dataset, names, done = _page_of(session, repo.get_analysis, analysis_id, principal)
         done = [r for r in done if r.id != analysis_id]
         figures = repo.figure_names(session, analysis_id)
         body = None
@@ -181,7 +125,7 @@ def analysis_page(analysis_id: int):
         if compare_id is not None and analysis.status == "done":
             row = repo.get_analysis(session, compare_id)
             if (row is not None and row.status == "done" and row.id != analysis_id
-                    and _readable(session, principal, row.dataset_id)):
+                    and readable(session, principal, row.dataset_id)):
                 other = {"id": row.id, "dataset": names.get(row.dataset_id), "parameters": row.parameters,
                          "retrieval": dict(_retrieval_rows(row.results))}
         doc = {"id": analysis.id, "dataset_id": analysis.dataset_id, "dataset": dataset.name if dataset else "",
@@ -194,14 +138,6 @@ def analysis_page(analysis_id: int):
         methods += [m for m in other["retrieval"] if m not in methods]
     return render_template("analysis.html", analysis=doc, body=body, done=done, dataset_names=names, other=other,
                            methods=methods, this_retrieval=dict(doc["retrieval"]))
-
-
-def _saliency(results: dict) -> dict[str, list[float]]:
-    out = {}
-    for kind, values in ((results or {}).get("saliency") or {}).items():
-        if isinstance(values, list) and values and all(isinstance(v, (int, float)) for v in values):
-            out[kind] = [float(v) for v in values]
-    return out
 
 
 def compare_saliency_png(a: tuple[str, dict], b: tuple[str, dict]) -> bytes:
@@ -231,12 +167,12 @@ def compare_png(analysis_id: int, other_id: int):
     principal = current_principal()
     with db() as session:
         rows = repo.analyses_by_id(session, [analysis_id, other_id])
-        if len(rows) != 2 or any(r.status != "done" or not _readable(session, principal, r.dataset_id)
+        if len(rows) != 2 or any(r.status != "done" or not readable(session, principal, r.dataset_id)
                                  for r in rows.values()):
             abort(404)
         a, b = rows[analysis_id], rows[other_id]
-        png = compare_saliency_png((f"analysis {a.id}", _saliency(a.results)),
-                                   (f"analysis {b.id}", _saliency(b.results)))
+        png = compare_saliency_png((f"analysis {a.id}", saliency_curves(a.results)),
+                                   (f"analysis {b.id}", saliency_curves(b.results)))
         etag = etag_of("compare", str(a.id), str(a.finished_at), str(b.id), str(b.finished_at))
     return immutable(Response(png, mimetype="image/png"), etag)
 
@@ -247,7 +183,7 @@ def analysis_report_html(analysis_id: int):
     principal = current_principal()
     with db() as session:
         analysis = repo.get_analysis(session, analysis_id)
-        if analysis is None or analysis.status != "done" or not _readable(session, principal, analysis.dataset_id):
+        if analysis is None or analysis.status != "done" or not readable(session, principal, analysis.dataset_id):
             abort(404)
         figures = {name: repo.figure_png(session, analysis_id, name)  # the PNGs: what report.md shows
                    for name in repo.figure_names(session, analysis_id) if "/" not in name
@@ -263,10 +199,7 @@ def mesh_page(mesh_id: int):
     cfg = settings()
     principal = current_principal()
     with db() as session:
-        found = _page_of(session, repo.get_mesh, mesh_id, principal)
-        if found is None:
-            return _not_found()
-        mesh, dataset, names, analyses = found
+        mesh, dataset, names, analyses = _page_of(session, repo.get_mesh, mesh_id, principal)
         analyses = [r for r in analyses if (r.parameters or {}).get("T", cfg.t) == cfg.t]
         n_spectra = repo.spectrum_count(session, mesh_id)
         info = {"id": mesh.id, "name": mesh.name, "label": mesh.label, "status": mesh.status, "error": mesh.error,
@@ -278,12 +211,3 @@ def mesh_page(mesh_id: int):
     return render_template("mesh.html", mesh=info, kinds=descriptors.KINDS, T=cfg.t, K=cfg.k, analyses=analyses,
                            dataset_names=names)
 
-
-@bp.app_context_processor
-def _template_globals() -> dict:
-    # a page fetched with a key (keyed reads, or a private dataset's page loaded by the "key needed" shell) loads
-    # its images with the key too
-    return {"config_read_requires_key": settings().read_requires_key or bool(request.headers.get("Authorization"))}
-
-
-from api.web import runs as _runs  # noqa: E402,F401  (the /analyses and /analyses/compare pages, on this blueprint)

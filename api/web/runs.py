@@ -18,7 +18,7 @@ import numpy as np
 from flask import abort, render_template, request
 
 from api.state import current_principal, db
-from api.web import bp
+from api.web.blueprint import bp, saliency_curves
 from service import access
 from service.descriptors import DEFAULT_DESCRIPTORS
 from service.floats import finite_or_none
@@ -132,11 +132,8 @@ def _compare_doc(session, ids: list[int]) -> dict[str, Any]:
         key = (row["dataset_id"], K)
         if key not in ratios:
             ratios[key] = _log_ratio(session, *key)
-        curves = {}
-        for kind, values in (row.get("saliency") or {}).items():
-            if isinstance(values, list) and values and all(isinstance(v, (int, float)) for v in values):
-                curves[kind] = {"values": [float(v) for v in values],
-                                "scale": scale_axes(kind, len(values), ratios[key])}
+        curves = {kind: {"values": values, "scale": scale_axes(kind, len(values), ratios[key])}
+                  for kind, values in saliency_curves(row).items()}
         runs.append({**summary(row, names), "parameters": row.get("parameters") or {}, "saliency": curves,
                      "claims": {str(c.get("id")): str(c.get("verdict")) for c in (row.get("claims") or [])
                                 if isinstance(c, dict)},

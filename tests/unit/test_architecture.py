@@ -137,10 +137,7 @@ GRAPH_PACKAGES = ("service", "workers", "api", "cli", "scalescope", "bench")
 # Folders whose modules the size rules skip (tests and migrations are exempt; the rest are not project code).
 NOT_PROJECT = {"tests", "migrations", ".venv", "build", "dist", "demo", "node_modules", "__pycache__"}
 
-KNOWN_CYCLES: set[tuple[str, ...]] = {
-    ("api", "api.limits"),
-    ("api.web", "api.web.runs"),
-}
+KNOWN_CYCLES: set[tuple[str, ...]] = set()
 KNOWN_LONG_MODULES: set[str] = set()
 KNOWN_LONG_FUNCTIONS: set[str] = set()
 # A function here carries `# noqa: C901  (reason)` on its def line so that `ruff check .` passes: compiled kernels
