@@ -344,3 +344,11 @@ def test_the_size_checks_see_nested_functions_and_long_modules(tmp_path):
     (tmp_path / "tests" / "t.py").write_text("x = 1\n" * 700)
     assert long_functions(tmp_path) == {"m.py::C.f", "m.py::C.f.g"}
     assert long_modules(tmp_path) == {"m.py"}
+
+
+def test_an_allowlist_fails_on_a_new_violation_and_on_a_stale_entry():
+    assert_exact({"a"}, {"a"}, "things", "fix them")
+    with pytest.raises(AssertionError, match="new things"):
+        assert_exact({"a", "b"}, {"a"}, "things", "fix them")
+    with pytest.raises(AssertionError, match="no longer there"):
+        assert_exact({"a"}, {"a", "b"}, "things", "fix them")
