@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
@@ -211,8 +212,6 @@ class CeleryRunner:
 
     def _start_heartbeat(self) -> None:
         """A daemon thread beats the input row every HEARTBEAT_SECONDS while this process computes or waits."""
-        import threading
-
         self._stop = threading.Event()
         threading.Thread(target=_heartbeat_loop, args=(self,), daemon=True, name="analysis-heartbeat").start()
 
