@@ -39,6 +39,7 @@ from service.analysis.claims_table import (
     claim_quantities,
 )
 from service.analysis.groups import group_slices
+from service.analysis.request import DEFAULT_N_BOOT
 from service.analysis.resampling import (
     ALPHA,
     LEVEL,
@@ -60,7 +61,6 @@ from service.floats import finite_or_none
 __all__ = ["DEFAULT_N_BOOT", "W_ROWS", "Resampler", "bootstrap_p", "bootstrap_rng", "confidence_section", "holm",
            "percentile_interval", "sign_changes"]
 
-DEFAULT_N_BOOT = 1000
 METRICS = ("AP", "P@5", "Top-1")
 RESULT_METRIC = {"AP": "mAP", "P@5": "P@5", "Top-1": "Top-1"}
 
