@@ -111,7 +111,7 @@ class Settings:
     # CPU at 600 shapes (+1.3-2.0 s of 5-7 s) and ~20 % at 2,000 (+4-6 s of 26-31 s), while only free worker
     # processes can divide the wall time: the break-even on 2 free processes lies between 600 and 2,000 shapes.
     distributed_min_shapes: int = setting("SCALESCOPE_DISTRIBUTED_MIN_SHAPES", 1000, parse_non_negative_int)
-    # neighbour index (service/neighbors.py): shared memory-mapped files, a per-process byte bound (LRU)
+    # neighbour index (service/neighbors/): shared memory-mapped files, a per-process byte bound (LRU)
     neighbors_cache_bytes: int = setting("SCALESCOPE_NEIGHBORS_CACHE_BYTES", 2 * 1024**3, parse_positive_int)
     neighbors_cache_dir: str = setting("SCALESCOPE_NEIGHBORS_CACHE_DIR",
                                        default_factory=lambda: default_neighbors_dir())

@@ -1,4 +1,4 @@
-"""Neighbour index: the row streams and look-ups of service/neighbors.py.
+"""Neighbour index: the row streams and look-ups of service/neighbors/.
 """
 
 from __future__ import annotations
