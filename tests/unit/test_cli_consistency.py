@@ -171,14 +171,14 @@ def test_the_analysis_progress_reaches_the_terminal(toy, sqlite_env):
     the local analyze/reproduce bar (workers/dispatch.py) shows each stage and fraction."""
     from service.storage import repository as repo
     from service.storage.db import session_scope
-    from workers.tasks import PROGRESS_LISTENERS, _ProgressWriter
+    from workers.jobs.progress import PROGRESS_LISTENERS, ProgressWriter
 
     with session_scope(sqlite_env) as session:
         analysis_id = repo.create_analysis(session, repo.require_dataset(session, toy), {"K": 100, "T": 32}).id
     heard = []
     PROGRESS_LISTENERS.append(lambda stage, fraction: heard.append((stage, fraction)))
     try:
-        write = _ProgressWriter(sqlite_env, analysis_id, (0.0, 0.5))
+        write = ProgressWriter(sqlite_env, analysis_id, (0.0, 0.5))
         write("blocks: saliency", 0.5)
         write("reduce", 1.0)
     finally:

@@ -147,6 +147,7 @@ def test_families_off_stores_the_paper_sets_and_turning_them_on_derives_them_fro
 
     from sqlalchemy import select
 
+    from service.analysis.request import AnalysisRequest
     from service.config import Settings
     from service.errors import AnalysisError
     from service.pipeline import compute_mesh, descriptor_grid, descriptor_keys
@@ -154,7 +155,8 @@ def test_families_off_stores_the_paper_sets_and_turning_them_on_derives_them_fro
     from service.storage.db import session_scope, upgrade
     from service.storage.models import Spectrum
     from service.usecases import analysis_parameters
-    from workers.tasks import _load_inputs, compute_mesh_job
+    from workers.jobs.inputs import load_inputs
+    from workers.jobs.mesh import compute_mesh_job
 
     on = Settings(database_url=f"sqlite:///{tmp_path / 'f.db'}", workers=1)
     off = replace(on, families=False)
@@ -165,21 +167,21 @@ def test_families_off_stores_the_paper_sets_and_turning_them_on_derives_them_fro
         ds = repo.get_or_create_dataset(session, "fam-off")
         ids = {n: repo.add_mesh(session, ds, data, name=n, fmt="off", label="a").id for n, data in files.items()}
     assert [compute_mesh_job(i, settings=off) for i in ids.values()] == ["done"] * 3
-    sihks = analysis_parameters(descriptors=["SIHKS"])
+    sihks = AnalysisRequest.from_params(analysis_parameters(descriptors=["SIHKS"]))
     with session_scope(on) as session:
         assert all(repo.descriptor_keys(session, i) == set(descriptor_keys(grid, "4pi2", families=False))
                    for i in ids.values())
         assert repo.meshes_to_compute(session, ds.id, descriptor_keys(grid, "4pi2", families=False)) == []
         assert sorted(repo.meshes_to_compute(session, ds.id, descriptor_keys(grid, "4pi2"))) == sorted(ids.values())
         with pytest.raises(AnalysisError, match="SCALESCOPE_FAMILIES"):
-            _load_inputs(session, ds.id, "fam-off", sihks)
+            load_inputs(session, ds.id, "fam-off", sihks)
         solved = {r.mesh_id: r.created_at for r in session.scalars(select(Spectrum))}
 
     assert [compute_mesh_job(i, settings=on) for i in ids.values()] == ["done"] * 3
     with session_scope(on) as session:
         assert {r.mesh_id: r.created_at for r in session.scalars(select(Spectrum))} == solved  # not solved again
         assert all(repo.descriptor_keys(session, i) == set(descriptor_keys(grid, "4pi2")) for i in ids.values())
-        matrices, _ = _load_inputs(session, ds.id, "fam-off", sihks)
+        matrices, _ = load_inputs(session, ds.id, "fam-off", sihks)
         stored = matrices.matrices["SIHKS"]
     fresh = np.stack([compute_mesh(files[n], "off", k_max=on.k_max, hks_c="4pi2", grid=grid).descriptors[
         DescriptorParams("SIHKS", on.k, D.SIHKS_T)] for n in matrices.names])
