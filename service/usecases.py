@@ -262,8 +262,7 @@ def export_analysis(analysis_id: int, out_dir: str | Path, *, settings: Settings
             raise AnalysisError(f"analysis {analysis_id} is {analysis.status}: {analysis.error or 'not finished'}")
         results = dict(analysis.results)
         if extra_timings:  # whole-pipeline timings (ingest, compute) belong to the stored document too
-            results["timings"] = {**results.get("timings", {}), **extra_timings}
-            analysis.results = results
+            results = repo.add_result_timings(session, analysis_id, extra_timings)
         report = analysis.report or ""
         figures = {name: repo.figure_png(session, analysis_id, name) for name in
                    repo.figure_names(session, analysis_id)}

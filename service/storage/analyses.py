@@ -117,6 +117,16 @@ def finish_analysis(session: Session, analysis_id: int, *, results: Mapping[str,
     analysis.finished_at = utcnow()
 
 
+def add_result_timings(session: Session, analysis_id: int, timings: Mapping[str, float]) -> dict[str, Any]:
+    """Merge ``timings`` (seconds by stage, e.g. the whole pipeline's ingest and compute) into the stored results
+    document's ``timings``; returns the document."""
+    analysis = require_analysis(session, analysis_id)
+    results = dict(analysis.results or {})
+    results["timings"] = {**results.get("timings", {}), **timings}
+    analysis.results = results
+    return results
+
+
 def replace_figures(session: Session, analysis_id: int, figures: Mapping[str, bytes]) -> None:
     """Delete-then-insert the figures of an analysis (a rerun leaves one set)."""
     session.execute(delete(Figure).where(Figure.analysis_id == analysis_id))

@@ -17,6 +17,7 @@ from service.errors import DuplicateMeshError, DuplicateNameError, NotFoundError
 from service.storage._common import IMPORT_KIND, _bump_version_of_mesh
 from service.storage.analyses import (
     ANALYSIS_SUMMARY_COLUMNS,
+    add_result_timings,
     analyses_by_id,
     analysis_parts,
     analysis_summaries,
@@ -197,6 +198,7 @@ __all__ = [
     "_bump_version_of_mesh",
     "add_block",
     "add_mesh",
+    "add_result_timings",
     "analyses_by_id",
     "analysis_parts",
     "analysis_summaries",
