@@ -10,10 +10,10 @@ from flask import Response, json
 from api import jobs, schemas
 from api.caching import etag_of, immutable
 from api.datasets import require_dataset
-from api.openapi import BEARER, Blueprint, error_responses, get
+from api.openapi import LOCATION, Blueprint, get, keyed
 from api.problems import Problem
 from api.serialize import analysis_doc
-from api.state import current_caller, current_principal, db, key_required, settings
+from api.state import current_caller, current_principal, db, settings
 from service import access
 from service.analysis.request import AnalysisRequest
 from service.errors import AnalysisError
@@ -41,12 +41,8 @@ def require_done(analysis: Analysis, what: str) -> None:
         raise Problem(409, f"{detail}: its {what} exists once it is done", code="analysis_not_done")
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>/analyses", methods=["POST"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.arguments(schemas.AnalysisCreate)
-@blp.response(202, schemas.Analysis, headers={"Location": {"schema": {"type": "string"}}})
-@error_responses(blp, 401, 403, 404, 409, 422)
+@keyed(blp, "POST", "/api/v1/datasets/<id:dataset_id>/analyses", schemas.Analysis, body=schemas.AnalysisCreate,
+       status=202, errors=(401, 403, 404, 409, 422), headers=LOCATION)
 def start_analysis(body, dataset_id: int):
     """Queue an analysis of the dataset's finished descriptors (K, T default to the server's settings).
 
@@ -97,11 +93,7 @@ def show_analysis(analysis_id: int):
         return analysis_doc(analysis, repo.figure_names(session, analysis_id))
 
 
-@blp.route("/api/v1/analyses/<id:analysis_id>", methods=["DELETE"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.response(204)
-@error_responses(blp, 401, 403, 404, 409)
+@keyed(blp, "DELETE", "/api/v1/analyses/<id:analysis_id>", status=204, errors=(401, 403, 404, 409))
 def delete_analysis(analysis_id: int):
     """Delete an analysis with its report and figures: the writers of its dataset (as for starting one). 409
     while it is queued or running."""

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from api import schemas
-from api.openapi import BEARER, Blueprint, error_responses, get
+from api.openapi import BEARER, LOCATION, Blueprint, get, keyed
 from api.paging import fetch_limit, keyset_links, keyset_page
 from api.problems import Problem
 from api.serialize import dataset_doc
-from api.state import current_caller, current_principal, db, key_required
+from api.state import current_caller, current_principal, db
 from service import access
 from service.storage import repository as repo
 
@@ -27,12 +27,8 @@ def _doc(session, dataset) -> dict:
     return dataset_doc(dataset, repo.status_counts(session, [dataset.id])[dataset.id], owner)
 
 
-@blp.route("/api/v1/datasets", methods=["POST"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.arguments(schemas.DatasetCreate)
-@blp.response(201, schemas.Dataset, headers={"Location": {"schema": {"type": "string"}}})
-@error_responses(blp, 401, 403, 409)
+@keyed(blp, "POST", "/api/v1/datasets", schemas.Dataset, body=schemas.DatasetCreate, status=201,
+       errors=(401, 403, 409), headers=LOCATION)
 def create_dataset(body):
     """Create an empty dataset owned by the caller's key (writers and admins; 403 for a reader); 409 if the name
     is taken. `visibility` is `team` until changed with `PATCH`."""
@@ -74,12 +70,8 @@ def show_dataset(dataset_id: int):
         return _doc(session, require_dataset(session, dataset_id))
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>", methods=["PATCH"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.arguments(schemas.DatasetPatch)
-@blp.response(200, schemas.Dataset)
-@error_responses(blp, 401, 403, 404)
+@keyed(blp, "PATCH", "/api/v1/datasets/<id:dataset_id>", schemas.Dataset, body=schemas.DatasetPatch,
+       errors=(401, 403, 404))
 def update_dataset(body, dataset_id: int):
     """Change the visibility (`team` | `private`): its owner or an admin (403 for others who may read it)."""
     with db() as session:
@@ -88,11 +80,7 @@ def update_dataset(body, dataset_id: int):
         return _doc(session, dataset)
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>", methods=["DELETE"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.response(204)
-@error_responses(blp, 401, 403, 404, 409)
+@keyed(blp, "DELETE", "/api/v1/datasets/<id:dataset_id>", status=204, errors=(401, 403, 404, 409))
 def delete_dataset(dataset_id: int):
     """Delete the dataset and everything in it (meshes, spectra, descriptors, analyses, figures): its owner or an
     admin. 409 while one of its analyses is queued or running."""
@@ -124,11 +112,7 @@ def _grantee(session, key_name: str):
     return row
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>/grants/<string:key_name>", methods=["PUT"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.response(204)
-@error_responses(blp, 401, 403, 404)
+@keyed(blp, "PUT", "/api/v1/datasets/<id:dataset_id>/grants/<string:key_name>", status=204, errors=(401, 403, 404))
 def grant(dataset_id: int, key_name: str):
     """Share the dataset with the key named `key_name`: it may read it (even when private) and, if it is a writer,
     write into it. Its owner or an admin; idempotent."""
@@ -138,11 +122,7 @@ def grant(dataset_id: int, key_name: str):
     return ""
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>/grants/<string:key_name>", methods=["DELETE"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.response(204)
-@error_responses(blp, 401, 403, 404)
+@keyed(blp, "DELETE", "/api/v1/datasets/<id:dataset_id>/grants/<string:key_name>", status=204, errors=(401, 403, 404))
 def ungrant(dataset_id: int, key_name: str):
     """Stop sharing the dataset with that key (its owner or an admin); 404 when it was not shared with it."""
     with db() as session:
@@ -155,12 +135,8 @@ def ungrant(dataset_id: int, key_name: str):
 # ---------------------------------------------------------------- mesh quality and the defaults of new uploads
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>/defaults", methods=["PATCH"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.arguments(schemas.DatasetUpdate)
-@blp.response(200, schemas.Dataset)
-@error_responses(blp, 400, 401, 403, 404)
+@keyed(blp, "PATCH", "/api/v1/datasets/<id:dataset_id>/defaults", schemas.Dataset, body=schemas.DatasetUpdate,
+       errors=(400, 401, 403, 404))
 def update_defaults(body, dataset_id: int):
     """Change the `repair` policy and/or `laplacian` that new uploads without those fields take (meshes stored
     already keep theirs: `scalescope compute --repair/--laplacian` recomputes them). Its writers."""

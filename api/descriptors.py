@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from api import schemas
 from api.datasets import require_dataset
-from api.openapi import BEARER, Blueprint, error_responses, get
-from api.state import db, key_required, rate_limit_uploads, settings
+from api.openapi import LOCATION, Blueprint, get, keyed
+from api.state import db, rate_limit_uploads, settings
 from service.descriptor_files import check_set_name, read_descriptor_file
 from service.storage import repository as repo
 
@@ -21,12 +21,9 @@ def descriptor_set_doc(row, stats: dict | None = None) -> dict:
     return doc
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>/descriptors", methods=["POST"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.arguments(schemas.DescriptorUpload, location="multipart")
-@blp.response(201, schemas.DescriptorImported, headers={"Location": {"schema": {"type": "string"}}})
-@error_responses(blp, 400, 401, 403, 404, 413, 422, 429)
+@keyed(blp, "POST", "/api/v1/datasets/<id:dataset_id>/descriptors", schemas.DescriptorImported,
+       body=schemas.DescriptorUpload, location="multipart", status=201, errors=(400, 401, 403, 404, 413, 422, 429),
+       headers=LOCATION)
 def import_descriptors(form, dataset_id: int):
     """Import a descriptor matrix (multipart `file` = .npz, `name` = NAME) into the dataset.
 

@@ -12,11 +12,11 @@ from flask import send_file
 from api import jobs, schemas
 from api.caching import etag_of, immutable
 from api.datasets import require_dataset
-from api.openapi import BEARER, Blueprint, error_responses, get
+from api.openapi import LOCATION, Blueprint, get, keyed
 from api.paging import fetch_limit, keyset_links, keyset_page, page_links
 from api.problems import Problem
 from api.serialize import mesh_doc
-from api.state import current_caller, current_principal, db, key_required, rate_limit_uploads, settings
+from api.state import current_caller, current_principal, db, rate_limit_uploads, settings
 from service import access
 from service.errors import MeshError
 from service.mesh import SUPPORTED_FORMATS, prepare_mesh, read_mesh_file
@@ -90,13 +90,9 @@ def read_upload(upload, *, max_vertices: int, min_vertices: int, repair: dict | 
     return name, fmt, data, mesh, quality
 
 
-@blp.route("/api/v1/datasets/<id:dataset_id>/meshes", methods=["POST"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.arguments(schemas.MeshUpload, location="multipart")
-@blp.response(202, schemas.UploadAccepted, headers={"Location": {"schema": {"type": "string"}}},
-              description="stored and queued: follow Location until status is done or failed")
-@error_responses(blp, 401, 403, 404, 409, 413, 415, 422, 429)
+@keyed(blp, "POST", "/api/v1/datasets/<id:dataset_id>/meshes", schemas.UploadAccepted, body=schemas.MeshUpload,
+       location="multipart", status=202, errors=(401, 403, 404, 409, 413, 415, 422, 429), headers=LOCATION,
+       description="stored and queued: follow Location until status is done or failed")
 def upload_meshes(form, dataset_id: int):
     """Upload one or more mesh files (multipart `file`, repeated for several) with an optional class `label`,
     `repair` policy and `laplacian` (both default to the dataset's; the stored file is never changed).
@@ -187,11 +183,7 @@ def show_mesh(mesh_id: int):
                         descriptors=repo.descriptor_keys_of(session, [mesh_id])[mesh_id])
 
 
-@blp.route("/api/v1/meshes/<id:mesh_id>", methods=["DELETE"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.response(204)
-@error_responses(blp, 401, 403, 404)
+@keyed(blp, "DELETE", "/api/v1/meshes/<id:mesh_id>", status=204, errors=(401, 403, 404))
 def delete_mesh(mesh_id: int):
     """Delete a mesh with its spectrum and descriptors (its dataset's neighbour cache is invalidated)."""
     with db() as session:
@@ -200,12 +192,7 @@ def delete_mesh(mesh_id: int):
     return ""
 
 
-@blp.route("/api/v1/meshes/<id:mesh_id>", methods=["PATCH"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.arguments(schemas.MeshPatch)
-@blp.response(200, schemas.Mesh)
-@error_responses(blp, 400, 401, 403, 404)
+@keyed(blp, "PATCH", "/api/v1/meshes/<id:mesh_id>", schemas.Mesh, body=schemas.MeshPatch, errors=(400, 401, 403, 404))
 def update_mesh(body, mesh_id: int):
     """Change the mesh's class `label` (null: unlabelled); later analyses and neighbour answers use it (its
     dataset's version is bumped, so caches refresh). Same rule as an upload: the dataset's writers."""

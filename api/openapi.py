@@ -18,8 +18,10 @@ from werkzeug.routing import BaseConverter, ValidationError
 
 from api import schemas
 from api.problems import PROBLEM_CONTENT_TYPE
+from api.state import key_required
 
 BEARER = [{"bearerAuth": []}]
+LOCATION = {"Location": {"schema": {"type": "string"}}}  # the header of a 201/202 answer
 
 
 class ApiParser(FlaskParser):
@@ -76,6 +78,26 @@ def get(blp: Blueprint, path: str, schema=None, *, query=None, errors: tuple[int
         if query is not None:
             func = blp.arguments(query, location="query")(func)
         return blp.route(path, methods=["GET"])(func)
+
+    return decorator
+
+
+def keyed(blp: Blueprint, method: str, path: str, schema=None, *, body=None, location: str = "json", query=None,
+          status: int = 200, errors: tuple[int, ...] = (), **response):
+    """An endpoint behind a key (writes, and the search that computes a spectrum): ``method path``, a valid key
+    before anything else (:func:`api.state.key_required`) documented as bearer security, its ``query`` and
+    ``body`` arguments (schemas, if any; the body from ``location``), the ``status`` response (``schema``, and
+    ``headers``/``description`` in ``response``) and the documented ``errors`` statuses, in the order flask-smorest
+    needs them (the same as stacking ``route``, ``key_required``, ``doc(security=BEARER)``, ``arguments``,
+    ``response``, ``error_responses``)."""
+
+    def decorator(func):
+        func = blp.response(status, schema, **response)(error_responses(blp, *errors)(func))
+        if body is not None:
+            func = blp.arguments(body, location=location)(func)
+        if query is not None:
+            func = blp.arguments(query, location="query")(func)
+        return blp.route(path, methods=[method])(key_required(blp.doc(security=BEARER)(func)))
 
     return decorator
 

@@ -10,6 +10,8 @@ from werkzeug.datastructures import FileStorage
 from service import descriptors as _descriptors
 from service.analysis.request import DEFAULTS as _REQUEST
 from service.analysis.request import MIN_N_BOOT
+from service.laplacian import LAPLACIANS
+from service.storage.models import MESH_STATUSES
 
 DESCRIPTOR_KINDS = tuple(_descriptors.KINDS)
 HKS_CONSTANTS = tuple(_descriptors.HKS_CONSTANTS)
@@ -57,7 +59,6 @@ class Problem(ma.Schema):
 
 
 # ---------------------------------------------------------------- datasets
-LAPLACIANS = ("cotan", "robust")
 _REPAIR_HELP = ("the repair policy: true (the default policy), false / null (the paper's path, no processing) or a "
                 "policy object {weld_tolerance (fraction of the bounding-box diagonal, default 1e-6), "
                 "min_component_share (drop components below this area share, default 0.01; 0 keeps all), "
@@ -133,12 +134,9 @@ class DatasetQuality(ma.Schema):
                          metadata={"description": "failed (refused) meshes per error code"})
 
 
-class StatusCounts(ma.Schema):
-    queued = fields.Integer(required=True)
-    computing = fields.Integer(required=True)
-    done = fields.Integer(required=True)
-    failed = fields.Integer(required=True)
-    total = fields.Integer(required=True)
+# meshes of a dataset by status (queued, computing, done, failed) and in all
+StatusCounts = ma.Schema.from_dict({name: fields.Integer(required=True) for name in (*MESH_STATUSES, "total")},
+                                   name="StatusCounts")
 
 
 class Dataset(ma.Schema):
@@ -180,9 +178,9 @@ class DatasetList(ma.Schema):
 class DatasetListQuery(ma.Schema):
     name = fields.String(validate=validate.Length(1, 200), metadata={"description": "only the dataset of this name"})
     after = Int(validate=validate.Range(min=0, max=2**31 - 1),
-                           metadata={"description": "keyset: datasets with id > after"})
+                metadata={"description": "keyset: datasets with id > after"})
     limit = Int(validate=validate.Range(min=1, max=500),
-                           metadata={"description": "keyset page size (datasets by id); without it every dataset"})
+                metadata={"description": "keyset page size (datasets by id); without it every dataset"})
 
 
 # ---------------------------------------------------------------- meshes

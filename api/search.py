@@ -9,22 +9,17 @@ import numpy as np
 from api import neighbors, schemas
 from api.datasets import require_dataset
 from api.meshes import read_and_validate, upload_k_max
-from api.openapi import BEARER, Blueprint, error_responses
+from api.openapi import Blueprint, keyed
 from api.problems import Problem
-from api.state import db, key_required, rate_limit_uploads, settings
+from api.state import db, rate_limit_uploads, settings
 from service.descriptors import KINDS
 from service.pipeline import compute_mesh
 
 blp = Blueprint("search", __name__, description="Query by an uploaded mesh (not stored)")
 
 
-@blp.route("/api/v1/search", methods=["POST"])
-@key_required
-@blp.doc(security=BEARER)
-@blp.arguments(schemas.SearchQuery, location="query")
-@blp.arguments(schemas.SearchUpload, location="multipart")
-@blp.response(200, schemas.Neighbors)
-@error_responses(blp, 401, 404, 409, 413, 415, 422, 429)
+@keyed(blp, "POST", "/api/v1/search", schemas.Neighbors, query=schemas.SearchQuery, body=schemas.SearchUpload,
+       location="multipart", errors=(401, 404, 409, 413, 415, 422, 429))
 def search(args, form):
     """The k nearest shapes of a dataset to an uploaded mesh, with the same parameters as `.../neighbors`.
 
