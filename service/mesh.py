@@ -95,11 +95,11 @@ class Mesh:
 
     @property
     def n_vertices(self) -> int:
-        return int(self.vertices.shape[0])
+        return len(self.vertices)
 
     @property
     def n_faces(self) -> int:
-        return int(self.faces.shape[0])
+        return len(self.faces)
 
     @cached_property
     def face_areas(self) -> np.ndarray:

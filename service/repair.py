@@ -39,18 +39,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from service import geometry
 from service.errors import MeshParseError, RepairPolicyError
-from service.geometry import (
-    check_face_indices,
-    corner_fans,
-    edge_table,
-    position_groups,
-    repeated_corners,
-    sorted_face_keys,
-    triangle_areas,
-    vertex_components,
-    zero_area,
-)
 
 REPAIR_STEPS = ("weld_exact", "weld_tolerance", "drop_zero_area_faces", "drop_duplicate_faces",
                 "split_non_manifold_edges", "split_non_manifold_vertices", "drop_small_components",
@@ -129,7 +119,7 @@ def repair_mesh_arrays(vertices: np.ndarray, faces: np.ndarray,
     F = np.asarray(faces, dtype=np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
         raise MeshParseError(f"repair needs vertices (n, 3) and faces (m, 3), got {V.shape} and {F.shape}")
-    check_face_indices(F, len(V))
+    geometry.check_face_indices(F, len(V))
     finite = V[np.isfinite(V).all(axis=1)]
     tolerance = float(policy.weld_tolerance * np.linalg.norm(np.ptp(finite, axis=0))) if len(finite) else 0.0
     log = {"policy": policy.to_dict(), "tolerance": tolerance, "steps": [],
@@ -167,9 +157,9 @@ def _merge(V: np.ndarray, F: np.ndarray, target: np.ndarray) -> tuple[np.ndarray
 def _boundary_vertices(F: np.ndarray, n: int) -> np.ndarray:
     """(n,) bool: vertices on an edge of exactly one face (faces with a repeated corner ignored)."""
     mask = np.zeros(n, dtype=bool)
-    proper = F[~repeated_corners(F)]
+    proper = F[~geometry.repeated_corners(F)]
     if len(proper):
-        edges, _, counts = edge_table(proper)
+        edges, _, counts = geometry.edge_table(proper)
         mask[edges[counts == 1].ravel()] = True
     return mask
 
@@ -182,7 +172,7 @@ def _weld(V: np.ndarray, F: np.ndarray, tolerance: float, cloud: bool) -> tuple[
     if index.size < 2:
         return V, F, 0
     if tolerance == 0.0:
-        first, rank = position_groups(V[index])
+        first, rank = geometry.position_groups(V[index])
         group_first = index[first][rank]  # the first candidate at each candidate's position
     else:
         pairs = cKDTree(V[index]).query_pairs(tolerance, output_type="ndarray")
@@ -206,12 +196,12 @@ def _drop_faces(V: np.ndarray, F: np.ndarray, drop: np.ndarray) -> tuple[np.ndar
 
 def _drop_zero_area(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     with np.errstate(invalid="ignore", over="ignore"):
-        bad = zero_area(V, F) | ~np.isfinite(V[F]).all(axis=(1, 2))
+        bad = geometry.zero_area(V, F) | ~np.isfinite(V[F]).all(axis=(1, 2))
     return _drop_faces(V, F, bad)
 
 
 def _drop_duplicates(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    _, first = np.unique(sorted_face_keys(F), return_index=True)
+    _, first = np.unique(geometry.sorted_face_keys(F), return_index=True)
     keep = np.zeros(len(F), dtype=bool)
     keep[first] = True
     return _drop_faces(V, F, ~keep)
@@ -221,8 +211,8 @@ def _split(V: np.ndarray, F: np.ndarray, *, edges_only: bool) -> tuple[np.ndarra
     """Give every fan but the first of the chosen vertices its own copy (see steps 5 and 6)."""
     added = 0
     for _ in range(_MAX_SPLIT_ROUNDS):
-        edges, edge_of, counts = edge_table(F)
-        fans = corner_fans(F, edge_of, counts)
+        edges, edge_of, counts = geometry.edge_table(F)
+        fans = geometry.corner_fans(F, edge_of, counts)
         flat = F.ravel()
         chosen = np.zeros(len(V), dtype=bool)
         if edges_only:
@@ -257,11 +247,11 @@ def _split(V: np.ndarray, F: np.ndarray, *, edges_only: bool) -> tuple[np.ndarra
 def _drop_components(V: np.ndarray, F: np.ndarray, share: float) -> tuple[np.ndarray, np.ndarray, int]:
     if share <= 0:
         return V, F, 0
-    count, labels = vertex_components(F, len(V))
+    count, labels = geometry.vertex_components(F, len(V))
     if count < 2:
         return V, F, 0
     face_label = labels[F[:, 0]]
-    areas = np.bincount(face_label, weights=triangle_areas(V, F), minlength=count)
+    areas = np.bincount(face_label, weights=geometry.triangle_areas(V, F), minlength=count)
     small = areas < share * areas.sum()
     small[np.argmax(areas)] = False
     dropped = int(np.count_nonzero(small & (np.bincount(face_label, minlength=count) > 0)))
