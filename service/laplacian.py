@@ -63,9 +63,11 @@ def laplacian_matrices(mesh, laplacian: str = "cotan") -> tuple[sp.csc_matrix, n
     return stiffness, mass, int(connected_components(stiffness, directed=False)[0])
 
 
-def robust_matrices(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
+def robust_matrices(vertices: np.ndarray, faces: np.ndarray, *, n_neighbors: int = ROBUST_NEIGHBORS
+                    ) -> tuple[sp.csc_matrix, np.ndarray]:
     """Sharp and Crane's robust Laplacian (stiffness (n, n) CSC, lumped mass (n,)); a point cloud when faces is
-    (0, 3). Same sign convention and units as :func:`cotangent_stiffness` / :func:`lumped_mass`."""
+    (0, 3), each point's local triangulation built from its ``n_neighbors`` nearest points. Same sign convention
+    and units as :func:`cotangent_stiffness` / :func:`lumped_mass`."""
     import robust_laplacian  # compiled extension, imported only where it is used
 
     try:
@@ -73,7 +75,7 @@ def robust_matrices(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csc_mat
             stiffness, mass = robust_laplacian.mesh_laplacian(vertices, faces, mollify_factor=ROBUST_MOLLIFY)
         else:
             stiffness, mass = robust_laplacian.point_cloud_laplacian(vertices, mollify_factor=ROBUST_MOLLIFY,
-                                                                     n_neighbors=ROBUST_NEIGHBORS)
+                                                                     n_neighbors=n_neighbors)
     except (RuntimeError, ValueError) as exc:  # geometry-central's assertions arrive as RuntimeError
         raise RobustLaplacianError(
             f"the robust Laplacian cannot be built on this {'mesh' if len(faces) else 'point cloud'} "
