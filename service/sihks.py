@@ -25,9 +25,8 @@ difference (:func:`difference_dft`). The fast path (:func:`sihks_sets`) evaluate
 - the middle, computed directly (one product and one log1p per vertex and sample).
 
 On FAUST-5k at K = 150 the head and the tail hold ~220 and ~170 of the 641 samples; the middle's log is
-log(1 + r) (absolute error <= 1.2e-16 per sample, 2.5x faster than log1p). family_sets (SI-HKS and ShapeDNA at
-K = 50, 100, 150) on FAUST-5k: 74 ms CPU against 125 ms for the definition without the constant mode and its
-floor, measured in one process; fast path and direct reference agree to ~1e-15.
+log(1 + r) (absolute error <= 1.2e-16 per sample; cheaper than log1p). The fast path and the direct definition
+(:func:`sihks_direct`) agree to ~1e-15; what it costs is in bench/README.md (item 9).
 """
 
 from __future__ import annotations
