@@ -15,8 +15,9 @@ PostgreSQL test database, Redis, real Celery workers and the API app.
 Every test lives in one tier, a folder that is also its marker (``-m unit``): ``tests/unit`` needs no service and
 runs no whole pipeline (pure functions and fakes, about a minute in all; ``tests/unit/conftest.py`` refuses the
 fixtures above and connections to PostgreSQL and Redis), ``tests/integration`` PostgreSQL and/or Redis, or a whole
-in-process pipeline (the analysis suite, report rendering, many meshes computed), ``tests/system`` other processes:
-real Celery workers, local worker pools, the CLI or pip in a subprocess, gunicorn, a browser, compose, faults.
+in-process pipeline (the analysis suite, report rendering, many meshes computed), ``tests/system`` a whole job
+(workers/jobs) or other processes: real Celery workers, local worker pools, the CLI or pip in a subprocess,
+gunicorn, a browser, compose, faults.
 """
 
 from __future__ import annotations

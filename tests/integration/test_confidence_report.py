@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from service.report import write_report
 from service.report.claims import CLAIM_IDS
+from tests.unit import test_confidence as unit
+
+suites = unit.suites  # the fixture: the suite run on the help and hurt cases
 
 
 def test_the_report_opens_with_the_summary_and_lists_every_claim(suites, tmp_path):
