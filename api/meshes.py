@@ -123,15 +123,13 @@ def upload_meshes(form, dataset_id: int):
 
     with db() as session:
         dataset = require_dataset(session, dataset_id, "write")
-        stored = []
-        for name, fmt, data, mesh, quality in parsed:
-            try:
-                stored.append(repo.add_mesh(session, dataset, data, name=name, fmt=fmt, label=form.get("label"),
-                                            n_vertices=mesh.n_vertices, n_faces=mesh.n_faces,
-                                            area=float(mesh.area), quality=quality, repair=repair,
-                                            laplacian=laplacian))
-            except repo.DuplicateMeshError as exc:
-                raise Problem(409, exc.detail, code="duplicate_mesh", existing_id=exc.existing_id) from exc
+        files = [repo.NewMesh(data, name, fmt, label=form.get("label"), n_vertices=mesh.n_vertices,
+                              n_faces=mesh.n_faces, area=float(mesh.area), quality=quality, repair=repair,
+                              laplacian=laplacian) for name, fmt, data, mesh, quality in parsed]
+        try:
+            stored = repo.add_meshes(session, dataset, files)
+        except repo.DuplicateMeshError as exc:
+            raise Problem(409, exc.detail, code="duplicate_mesh", existing_id=exc.existing_id) from exc
         session.flush()
         docs = [mesh_doc(m) for m in stored]
     ids = [d["id"] for d in docs]

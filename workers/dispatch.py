@@ -68,14 +68,23 @@ def submit_meshes(mesh_ids: Sequence[int], *, settings: Settings | None = None, 
 
         return run_meshes(ids, settings=settings, progress=progress, **options)
 
-    from workers.tasks import compute_mesh_task
-
     _mark_queued(ids, settings)
-    for mesh_id in ids:
-        compute_mesh_task.apply_async(args=(mesh_id,), kwargs=options)
+    _send_mesh_tasks(ids, options)
     if not wait:
         return dict.fromkeys(ids, "queued")
     return wait_for_meshes(ids, settings=settings, progress=progress, timeout=timeout)
+
+
+def _send_mesh_tasks(ids: list[int], options: dict) -> None:
+    """One ``scalescope.compute_mesh`` message per mesh, sent by task name over one producer: the sender (the
+    API, ``scalescope compute``) needs the Celery app only, not the task modules and the numerical stack they
+    import; routing, time limits and retries come from the app's configuration and the worker's task."""
+    from workers.celery_app import app
+    from workers.reconcile import TASKS
+
+    with app.producer_or_acquire() as producer:
+        for mesh_id in ids:
+            app.send_task(TASKS["mesh"], args=(mesh_id,), kwargs=options, producer=producer)
 
 
 def _mark_queued(ids: list[int], settings: Settings, *, attempts: int = 6) -> None:
@@ -88,12 +97,7 @@ def _mark_queued(ids: list[int], settings: Settings, *, attempts: int = 6) -> No
     for attempt in range(attempts):
         try:
             with session_scope(settings) as session:
-                sent_again = []
-                for mesh_id in ids:
-                    if repo.require_mesh(session, mesh_id).status != "computing":
-                        repo.set_mesh_status(session, mesh_id, "queued")
-                        sent_again.append(mesh_id)
-                repo.reset_attempts(session, sent_again)
+                repo.reset_attempts(session, repo.queue_meshes(session, ids))
                 # the reconciler's clock: a queued mesh whose message is in no broker queue this long after it
                 # was sent is sent again (workers/reconcile.py)
                 leases.mark_enqueued(session, "mesh", ids)

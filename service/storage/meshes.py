@@ -14,7 +14,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.errors import DuplicateMeshError, NotFoundError
-from service.storage._common import _bump_version_of_mesh, _is_postgresql, _require
+from service.storage._common import _bump_version_of_mesh, _id_in, _is_postgresql, _require
 from service.storage.datasets import bump_dataset_version, delete_with_children
 from service.storage.models import MESH_STATUSES, Dataset, Descriptor, Mesh, Spectrum, utcnow
 
@@ -102,6 +102,65 @@ def add_mesh(
                 raise
     bump_dataset_version(session, dataset.id)
     return mesh
+
+
+class NewMesh(NamedTuple):
+    """One file for :func:`add_meshes` (the keyword arguments of :func:`add_mesh`)."""
+
+    data: bytes
+    name: str
+    fmt: str
+    label: str | None = None
+    n_vertices: int | None = None
+    n_faces: int | None = None
+    area: float | None = None
+    quality: dict | None = None
+    repair: dict | None = None
+    laplacian: str = "cotan"
+
+
+def add_meshes(session: Session, dataset: Dataset, files: Sequence[NewMesh]) -> list[Mesh]:
+    """Store several files as :func:`add_mesh` stores each, in order (consecutive positions in ``files``'
+    order), with one duplicate look-up, one dataset lock, one position query and one version bump for all.
+
+    Same refusals as :func:`add_mesh` (empty file, bytes already in the dataset: the first such file in order).
+    Bytes repeated within ``files`` are the caller's to refuse. A lost race for the positions (another writer
+    without the lock) falls back to :func:`add_mesh` file by file, which retries it."""
+    files = list(files)
+    if not files:
+        return []
+    for item in files:
+        if not item.data:
+            from service.errors import EmptyFileError
+
+            raise EmptyFileError(f"{item.name}: the file is empty; refusing to store it")
+    digests = [sha256_hex(item.data) for item in files]
+    existing = {m.sha256: m for m in session.scalars(
+        select(Mesh).where(Mesh.dataset_id == dataset.id, Mesh.sha256.in_(digests)))}
+    for item, digest in zip(files, digests, strict=True):
+        if digest in existing:
+            found = existing[digest]
+            raise DuplicateMeshError(
+                f"{item.name!r} has the same content (sha256 {digest[:12]}...) as mesh {found.id} "
+                f"{found.name!r} in dataset {dataset.name!r}",
+                found.id,
+            )
+    session.execute(select(Dataset.id).where(Dataset.id == dataset.id).with_for_update())
+    try:
+        with session.begin_nested():
+            first = session.scalar(
+                select(func.coalesce(func.max(Mesh.position) + 1, 0)).where(Mesh.dataset_id == dataset.id))
+            meshes = [Mesh(dataset_id=dataset.id, name=item.name, label=item.label, sha256=digest,
+                           format=item.fmt.lower().lstrip("."), n_vertices=item.n_vertices, n_faces=item.n_faces,
+                           area=item.area, data=item.data, status="queued", position=first + i,
+                           quality=item.quality, repair=item.repair, laplacian=item.laplacian)
+                      for i, (item, digest) in enumerate(zip(files, digests, strict=True))]
+            session.add_all(meshes)
+    except IntegrityError:
+        return [add_mesh(session, dataset, item.data, **{k: v for k, v in item._asdict().items() if k != "data"})
+                for item in files]
+    bump_dataset_version(session, dataset.id)
+    return meshes
 
 
 def get_mesh(session: Session, mesh_id: int) -> Mesh | None:
@@ -265,6 +324,30 @@ def set_mesh_status(session: Session, mesh_id: int, status: str, *, error: str |
         .values(status=status, error=error, error_code=error_code, updated_at=utcnow(), **lease)
     )
     _bump_version_of_mesh(session, mesh_id)
+
+
+def queue_meshes(session: Session, mesh_ids: Sequence[int]) -> list[int]:
+    """Set these meshes ``queued`` (as :func:`set_mesh_status`; ``computing`` ones are left alone) in one
+    statement, bumping each dataset's version once; the ids set, in the given order. ``mesh_not_found`` if one
+    does not exist."""
+    ids = list(mesh_ids)
+    if not ids:
+        return []
+    found = {row.id: row.dataset_id for row in session.execute(
+        select(Mesh.id, Mesh.dataset_id).where(_id_in(session, Mesh.id, ids)))}
+    for mesh_id in ids:
+        if mesh_id not in found:
+            raise NotFoundError(f"mesh {mesh_id} does not exist", kind="mesh")
+    queued = set(session.scalars(
+        update(Mesh)
+        .where(_id_in(session, Mesh.id, ids), Mesh.status != "computing")
+        .values(status="queued", error=None, error_code=None, updated_at=utcnow(), worker=None,
+                lease_expires_at=None)
+        .returning(Mesh.id)
+        .execution_options(synchronize_session=False)))
+    for dataset_id in sorted({found[mesh_id] for mesh_id in queued}):
+        bump_dataset_version(session, dataset_id)
+    return [mesh_id for mesh_id in ids if mesh_id in queued]
 
 
 def count_attempt(session: Session, mesh_id: int) -> int:
