@@ -7,8 +7,11 @@ queued, only the upload is measured).
 
 The baseline is the client of commit ``--baseline-rev`` (default 2429059, before concurrent uploads), loaded
 from git into a module of its own, run through click exactly as ``scalescope upload`` ran it. Each run uploads the
-same files into a new dataset; runs alternate (baseline, new, baseline, new, ...) ``--rounds`` times. Prints one
-JSON document: wall and client CPU seconds of every run, the medians and the ratio baseline / new.
+same files into a new dataset; runs alternate (baseline, new, baseline, new, ...) ``--rounds`` times, after
+``--warmup`` untimed rounds of both (each gunicorn worker pays its first requests' one-time costs, e.g. lazy imports
+and SQLAlchemy's statement cache, before anything is timed: the arm that happened to meet a cold worker would carry
+them). Prints one JSON document: wall and client CPU seconds of every run (warm-up runs listed apart), the medians
+and the ratio baseline / new.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from bench import faultkit  # noqa: E402 - throwaway databases and free ports, s
 
 
 def make_meshes(folder: Path, n: int, classes: int = 6) -> Path:
-    """``n`` distinct 642-vertex OFF files (~17 KB each) in ``classes`` classes, with labels.csv (class-major)."""
+    """``n`` distinct 642-vertex OFF files (~34 KB each) in ``classes`` classes, with labels.csv (class-major)."""
     import numpy as np
     import trimesh
 
@@ -147,6 +150,7 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=4)
     parser.add_argument("--workers", type=int, default=2, help="gunicorn worker processes")
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--warmup", type=int, default=1, help="untimed rounds of both clients first")
     parser.add_argument("--baseline-rev", default="2429059")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
@@ -157,18 +161,21 @@ def main() -> None:
     baseline = baseline_command(args.baseline_rev)
     key = "ss_bench-uploads-" + uuid.uuid4().hex
     runs: dict[str, list[dict]] = {"baseline": [], "new": []}
+    warmup: dict[str, list[dict]] = {"baseline": [], "new": []}
     with tempfile.TemporaryDirectory(prefix="bench-uploads-") as tmp:
         folder = make_meshes(Path(tmp) / "pool", args.meshes)
         with server(args.workers, key, Path(tmp) / "api.log") as url:
             common = [str(folder), "--url", url, "--key", key, "--quiet"]
-            for r in range(args.rounds):
-                runs["baseline"].append(timed(baseline, common + ["--dataset", f"base-{r}"]))
-                runs["new"].append(timed(upload_command, common + ["--dataset", f"new-{r}", "--jobs",
+            for r in range(-args.warmup, args.rounds):
+                into, tag = (runs, str(r)) if r >= 0 else (warmup, f"warmup{-r}")
+                into["baseline"].append(timed(baseline, common + ["--dataset", f"base-{tag}"]))
+                into["new"].append(timed(upload_command, common + ["--dataset", f"new-{tag}", "--jobs",
                                                                    str(args.jobs)]))
     med = {k: statistics.median(run["wall_s"] for run in v) for k, v in runs.items()}
     doc = {"machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}, "
                       f"load {os.getloadavg()[0]:.1f}",
-           "meshes": args.meshes, "jobs": args.jobs, "gunicorn_workers": args.workers, "runs": runs,
+           "meshes": args.meshes, "jobs": args.jobs, "gunicorn_workers": args.workers, "warmup_runs": warmup,
+           "runs": runs,
            "median_wall_s": med, "ratio_baseline_over_new": round(med["baseline"] / med["new"], 2)}
     print(json.dumps(doc, indent=2))
     if args.out:
