@@ -5,22 +5,34 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import cache
 from typing import Any
 
 import click
 
-from service.analysis.request import DEFAULT_EXACT_BUDGET, DEFAULTS, MIN_N_BOOT
-from service.descriptors import DEFAULT_DESCRIPTORS
-from service.descriptors import HKS_CONSTANTS as _HKS_CONSTANTS
-from service.laplacian import LAPLACIANS
-
-HKS_CONSTANTS = tuple(_HKS_CONSTANTS)
-_BUDGET_TEXT = f"{DEFAULT_EXACT_BUDGET:.0e}".replace("e+", "e")  # 2e10
+# The Laplacians a spectrum can be computed with: :data:`service.laplacian.LAPLACIANS`, repeated here so that the
+# commands that only talk to a server (upload, remote) load no NumPy/SciPy to declare --laplacian
+# (tests/unit/test_cli_start.py checks the two are equal).
+LAPLACIANS: tuple[str, ...] = ("cotan", "robust")
 # -h beside --help on every command (the group passes it down to every subcommand)
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
 
 
+def __getattr__(name: str) -> Any:
+    """``HKS_CONSTANTS`` and ``n_boot_option`` are built on first use, from the analysis core (SciPy): importing
+    this module stays light for the commands that do not analyse."""
+    if name == "HKS_CONSTANTS":
+        from service.descriptors import HKS_CONSTANTS
+
+        return tuple(HKS_CONSTANTS)
+    if name == "n_boot_option":
+        return _n_boot_option()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def _check_n_boot(ctx, param, value: int) -> int:
+    from service.analysis.request import MIN_N_BOOT
+
     if value != 0 and value < MIN_N_BOOT:
         raise click.BadParameter(f"must be 0 (no intervals) or at least {MIN_N_BOOT}")
     return value
@@ -32,13 +44,20 @@ def _check_budget(ctx, param, value: float | None) -> float | None:
     return value
 
 
-n_boot_option = click.option(
-    "--n-boot", "n_boot", type=int, default=DEFAULTS.n_boot, show_default=True, callback=_check_n_boot,
-    help="Bootstrap resamples for the intervals and three-way claim verdicts (seeded from --seed; 0: none).")
+@cache
+def _n_boot_option() -> Callable:
+    from service.analysis.request import DEFAULTS
+
+    return click.option(
+        "--n-boot", "n_boot", type=int, default=DEFAULTS.n_boot, show_default=True, callback=_check_n_boot,
+        help="Bootstrap resamples for the intervals and three-way claim verdicts (seeded from --seed; 0: none).")
 
 
 def hks_option(f: Callable) -> Callable:
-    return click.option("--hks-c", "hks_c", type=click.Choice(HKS_CONSTANTS), default=DEFAULTS.hks_c,
+    from service.analysis.request import DEFAULTS
+    from service.descriptors import HKS_CONSTANTS
+
+    return click.option("--hks-c", "hks_c", type=click.Choice(tuple(HKS_CONSTANTS)), default=DEFAULTS.hks_c,
                         show_default=True,
                         help="HKS time-range constant: the paper's 4 pi^2 or Sun et al.'s 4 ln 10.")(f)
 
@@ -65,33 +84,42 @@ def repair_options(f: Callable, *, repair_help: str = REPAIR_HELP) -> Callable:
     return f
 
 
-_ANALYSIS_OPTIONS = [
-    click.option("--descriptor", "descriptors", multiple=True, metavar="NAME",
-                 help="Descriptor NAME to audit (repeatable): HKS, WKS, SIHKS, ShapeDNA, a full key "
-                      f"(SIHKS/K100/T16) or an imported set. Default: {' and '.join(DEFAULT_DESCRIPTORS)}."),
-    click.option("--primary", default=None, metavar="NAME",
-                 help="The descriptor that gets fingerprints, overlap, robustness, interactions, Shapley "
-                      "(default: WKS when listed, else the last --descriptor)."),
-    click.option("--K", "K", type=int, default=None, help="Eigenpairs (default SCALESCOPE_K, the server's)."),
-    click.option("--T", "T", type=int, default=None, help="Scales (default SCALESCOPE_T, the server's)."),
-    hks_option,
-    click.option("--seed", type=int, default=DEFAULTS.seed, show_default=True),
-    click.option("--n-random", type=int, default=DEFAULTS.n_random, show_default=True,
-                 help="Random weight vectors (Table 5)."),
-    n_boot_option,
-    click.option("--exact-budget", type=float, default=None, callback=_check_budget,
-                 help="Query x gallery x variant units up to which interactions and Shapley are exact "
-                      f"(beyond: estimated on a seeded query sample, with standard errors). Default {_BUDGET_TEXT}."),
-    click.option("--use-finished", is_flag=True, help="Analyse the finished meshes even if others still compute."),
-    click.option("--laplacian", type=click.Choice(LAPLACIANS), default=None,
-                 help=f"Analyse the descriptors of this Laplacian (default {DEFAULTS.laplacian}, the paper's)."),
-    click.option("--quiet", is_flag=True, help="No progress bar."),
-]
+@cache
+def _analysis_options() -> tuple[Callable, ...]:
+    """Every option of an analysis, in ``--help`` order (defaults: :data:`service.analysis.request.DEFAULTS`)."""
+    from service.analysis.request import DEFAULT_EXACT_BUDGET, DEFAULTS
+    from service.descriptors import DEFAULT_DESCRIPTORS
+
+    budget_text = f"{DEFAULT_EXACT_BUDGET:.0e}".replace("e+", "e")  # 2e10
+    return (
+        click.option("--descriptor", "descriptors", multiple=True, metavar="NAME",
+                     help="Descriptor NAME to audit (repeatable): HKS, WKS, SIHKS, ShapeDNA, a full key "
+                          f"(SIHKS/K100/T16) or an imported set. Default: {' and '.join(DEFAULT_DESCRIPTORS)}."),
+        click.option("--primary", default=None, metavar="NAME",
+                     help="The descriptor that gets fingerprints, overlap, robustness, interactions, Shapley "
+                          "(default: WKS when listed, else the last --descriptor)."),
+        click.option("--K", "K", type=int, default=None, help="Eigenpairs (default SCALESCOPE_K, the server's)."),
+        click.option("--T", "T", type=int, default=None, help="Scales (default SCALESCOPE_T, the server's)."),
+        hks_option,
+        click.option("--seed", type=int, default=DEFAULTS.seed, show_default=True),
+        click.option("--n-random", type=int, default=DEFAULTS.n_random, show_default=True,
+                     help="Random weight vectors (Table 5)."),
+        _n_boot_option(),
+        click.option("--exact-budget", type=float, default=None, callback=_check_budget,
+                     help="Query x gallery x variant units up to which interactions and Shapley are exact "
+                          "(beyond: estimated on a seeded query sample, with standard errors). "
+                          f"Default {budget_text}."),
+        click.option("--use-finished", is_flag=True,
+                     help="Analyse the finished meshes even if others still compute."),
+        click.option("--laplacian", type=click.Choice(LAPLACIANS), default=None,
+                     help=f"Analyse the descriptors of this Laplacian (default {DEFAULTS.laplacian}, the paper's)."),
+        click.option("--quiet", is_flag=True, help="No progress bar."),
+    )
 
 
 def analysis_options(f: Callable) -> Callable:
-    """Every option of an analysis (see :data:`_ANALYSIS_OPTIONS`), in ``--help`` order."""
-    for option in reversed(_ANALYSIS_OPTIONS):
+    """Every option of an analysis (see :func:`_analysis_options`), in ``--help`` order."""
+    for option in reversed(_analysis_options()):
         f = option(f)
     return f
 
@@ -99,6 +127,8 @@ def analysis_options(f: Callable) -> Callable:
 def analysis_request(options: dict[str, Any]) -> dict[str, Any]:
     """The options of :func:`analysis_options` as keyword arguments of an analysis (service.usecases
     ``analyze_dataset`` and the API's ``AnalysisCreate``: the same names), ``quiet`` left out."""
+    from service.descriptors import DEFAULT_DESCRIPTORS
+
     out = {k: v for k, v in options.items() if k != "quiet"}
     out["descriptors"] = list(out.get("descriptors") or []) or None
     if out.get("laplacian") is None:  # the default (cotan) is the callee's

@@ -12,9 +12,9 @@ from pathlib import Path
 from typing import Any
 
 import click
-from tqdm import tqdm
 
-from cli.options import CONTEXT_SETTINGS, analysis_options, analysis_request
+from cli.lazy import Lazy, LazyGroup
+from cli.options import CONTEXT_SETTINGS
 from scalescope.client import DEFAULT_JOBS, Client, ClientError
 
 # ---- what every command that talks to a server shares (cli/upload.py too) --------------------------------------
@@ -52,33 +52,51 @@ jobs_option = click.option("--jobs", type=click.IntRange(min=1, max=32), default
                            help="Requests in flight (1: one after the other, the dataset in exact file order).")
 
 
-@click.group("remote", context_settings=CONTEXT_SETTINGS)
+# ``remote analyze`` declares the analysis options (their defaults come from the analysis core, SciPy): it is
+# registered when it is looked up, so ``remote --help``, ``remote report`` and ``upload`` do without that core.
+REMOTE_COMMANDS = {
+    "analyze": Lazy(("cli.remote:register_analyze",),
+                    "Start an analysis of dataset NAME; print its id (and, with --wait, follow it to the end)."),
+}
+
+
+@click.group("remote", cls=LazyGroup, lazy=REMOTE_COMMANDS, context_settings=CONTEXT_SETTINGS)
 def remote_group() -> None:
     """Start analyses and read results and reports on a ScaleScope server over its REST API."""
 
 
-@remote_group.command("analyze")
-@click.argument("name")
-@url_option
-@write_key_option
-@analysis_options
-@click.option("--wait/--no-wait", default=True, show_default=True, help="Follow the analysis until it ends.")
-@click.option("--timeout", type=float, default=3600.0, show_default=True)
-def remote_analyze(name: str, url: str, key: str, wait: bool, timeout: float, quiet: bool, **options: Any) -> None:
-    """Start an analysis of dataset NAME; print its id (and, with --wait, follow it to the end)."""
-    client = client_for(url, key)
-    analysis = call(client.analyze, name, **analysis_request(options))
-    click.echo(f"analysis {analysis['id']} started on dataset {name!r}")
-    if not wait:
-        return
-    final = _follow(client, analysis["id"], timeout, progress=not quiet)
-    if final.get("status") != "done":
-        raise RemoteError(f"analysis {analysis['id']} {final.get('status')}: {final.get('error')}")
-    click.echo(f"analysis {analysis['id']} done: scalescope remote report {analysis['id']} --url {client.base} "
-               "--out DIR")
+def register(group: click.Group) -> None:
+    group.add_command(remote_group)
+
+
+def register_analyze(group: click.Group) -> None:
+    from cli.options import analysis_options, analysis_request
+
+    @group.command("analyze")
+    @click.argument("name")
+    @url_option
+    @write_key_option
+    @analysis_options
+    @click.option("--wait/--no-wait", default=True, show_default=True, help="Follow the analysis until it ends.")
+    @click.option("--timeout", type=float, default=3600.0, show_default=True)
+    def remote_analyze(name: str, url: str, key: str, wait: bool, timeout: float, quiet: bool,
+                       **options: Any) -> None:
+        """Start an analysis of dataset NAME; print its id (and, with --wait, follow it to the end)."""
+        client = client_for(url, key)
+        analysis = call(client.analyze, name, **analysis_request(options))
+        click.echo(f"analysis {analysis['id']} started on dataset {name!r}")
+        if not wait:
+            return
+        final = _follow(client, analysis["id"], timeout, progress=not quiet)
+        if final.get("status") != "done":
+            raise RemoteError(f"analysis {analysis['id']} {final.get('status')}: {final.get('error')}")
+        click.echo(f"analysis {analysis['id']} done: scalescope remote report {analysis['id']} --url {client.base} "
+                   "--out DIR")
 
 
 def _follow(client, analysis_id: Any, timeout: float, *, progress: bool) -> dict[str, Any]:
+    from tqdm import tqdm
+
     with tqdm(total=100, desc="analysis", unit="%", disable=not progress) as bar:
         def show(state: dict[str, Any]) -> None:
             fraction = float(state.get("progress") or 0.0)

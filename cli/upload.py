@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import click
-from tqdm import tqdm
 
 from cli.options import repair_options
 from cli.remote import (
@@ -24,7 +23,6 @@ from cli.remote import (
     call,
     client_for,
     jobs_option,
-    remote_group,
     url_option,
     write_key_option,
 )
@@ -44,6 +42,8 @@ def local_meshes(folder: Path, labels_file: Path | None) -> list[LocalMesh]:
 
 def upload_with_progress(client: Client, dataset_id: Any, files: list[LocalMesh], *, jobs: int, batch: int,
                          fields: dict[str, str], progress: bool) -> UploadSummary:
+    from tqdm import tqdm
+
     bar = tqdm(total=len(files), desc="upload", unit="mesh", disable=not progress)
     counts: Counter = Counter()
 
@@ -65,6 +65,8 @@ def wait_for_meshes(client: Client, dataset_id: Any, hashes: set[str], *, timeou
     Each poll lists only the dataset's unfinished meshes (``status=queued`` and ``status=computing``), so it gets
     cheaper as the work proceeds instead of re-reading the whole dataset every second.
     """
+    from tqdm import tqdm
+
     deadline = time.monotonic() + timeout
     bar = tqdm(total=len(hashes), desc="compute", unit="mesh", disable=not progress)
     try:
@@ -175,4 +177,3 @@ def upload_command(
 
 def register(group: click.Group) -> None:
     group.add_command(upload_command)
-    group.add_command(remote_group)
