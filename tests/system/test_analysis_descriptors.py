@@ -92,7 +92,9 @@ def test_unknown_descriptor_and_primary_are_refused(files, tmp_path):
     res = runner.invoke(cli, ["analyze", "audit", "--descriptor", "NOPE"], env=env)
     assert res.exit_code != 0 and "no descriptor 'NOPE'" in res.output + str(res.exception)
     res = runner.invoke(cli, ["analyze", "audit", "--descriptor", "MINE", "--primary", "OTHER"], env=env)
-    assert res.exit_code != 0 and "--primary 'OTHER'" in res.output + str(res.exception)
+    # the request's own wording, the same from the CLI and the API (service.analysis.request)
+    assert res.exit_code != 0
+    assert "primary 'OTHER' is not among the descriptors (MINE)" in res.output + str(res.exception)
 
 
 def test_every_reported_mean_is_the_nanmean_of_its_per_query_vector():
