@@ -11,7 +11,8 @@ same files into a new dataset; runs alternate (baseline, new, baseline, new, ...
 ``--warmup`` untimed rounds of both (each gunicorn worker pays its first requests' one-time costs, e.g. lazy imports
 and SQLAlchemy's statement cache, before anything is timed: the arm that happened to meet a cold worker would carry
 them). Prints one JSON document: wall and client CPU seconds of every run (warm-up runs listed apart), the medians
-and the ratio baseline / new, and the same ratio with a new process's start (``cli_start_s``) added to both.
+and the ratio baseline / new, the same ratio with a new process's start (``cli_start_s``) added to both, and with
+each client's own start (``baseline_cli_start_s``: the baseline commit's ``upload --help``) added to its runs.
 """
 
 from __future__ import annotations
@@ -144,14 +145,22 @@ def timed(command, args: list[str]) -> dict:
                                                             cpu0.ru_stime, 3), "output": result.output.strip()}
 
 
-def cli_start_seconds(repeat: int = 3) -> float:
+def cli_start_seconds(repeat: int = 3, rev: str | None = None) -> float:
     """Median wall of ``scalescope upload --help`` in a new process: the interpreter start and imports that a real
-    ``scalescope upload`` pays before its first request, the same for both clients and outside the timed runs
-    (they run the click command in this process)."""
+    ``scalescope upload`` pays before its first request, outside the timed runs (they run the click command in
+    this process). ``rev``: the same command of that commit's whole tree (``git archive`` into a temporary folder,
+    run as ``python -c "from cli import main; main()"``), today's client's own start."""
+    command, cwd, env = [str(BIN / "scalescope"), "upload", "--help"], None, None
+    if rev is not None:
+        cwd = tempfile.mkdtemp(prefix="bench-uploads-start-")
+        archive = subprocess.run(["git", "archive", rev], cwd=REPO, check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", cwd], input=archive, check=True)
+        command, env = [sys.executable, "-c", "from cli import main; main()", "upload", "--help"], \
+            {**os.environ, "PYTHONPATH": cwd}
     walls = []
     for _ in range(repeat):
         start = time.perf_counter()
-        subprocess.run([str(BIN / "scalescope"), "upload", "--help"], check=True, capture_output=True, timeout=120)
+        subprocess.run(command, cwd=cwd, env=env, check=True, capture_output=True, timeout=120)
         walls.append(time.perf_counter() - start)
     return round(statistics.median(walls), 3)
 
@@ -184,13 +193,15 @@ def main() -> None:
                 into["new"].append(timed(upload_command, common + ["--dataset", f"new-{tag}", "--jobs",
                                                                    str(args.jobs)]))
     med = {k: statistics.median(run["wall_s"] for run in v) for k, v in runs.items()}
-    start = cli_start_seconds()
+    start, baseline_start = cli_start_seconds(), cli_start_seconds(rev=args.baseline_rev)
     doc = {"machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.python_version()}, "
                       f"load {os.getloadavg()[0]:.1f}",
            "meshes": args.meshes, "jobs": args.jobs, "gunicorn_workers": args.workers, "warmup_runs": warmup,
            "runs": runs,
            "median_wall_s": med, "ratio_baseline_over_new": round(med["baseline"] / med["new"], 2),
-           "cli_start_s": start, "ratio_with_cli_start": round((med["baseline"] + start) / (med["new"] + start), 2)}
+           "cli_start_s": start, "ratio_with_cli_start": round((med["baseline"] + start) / (med["new"] + start), 2),
+           "baseline_cli_start_s": baseline_start,
+           "ratio_each_with_its_start": round((med["baseline"] + baseline_start) / (med["new"] + start), 2)}
     print(json.dumps(doc, indent=2))
     if args.out:
         write_result(args.out, doc)
