@@ -11,9 +11,8 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from service.analysis import Collection, run_analysis
 from service.analysis.engine import LocalRunner
 from service.analysis.request import AnalysisRequest
 from service.config import Settings, get_settings
@@ -26,6 +25,9 @@ from workers.jobs.inputs import load_inputs
 from workers.jobs.progress import ProgressWriter
 from workers.jobs.report import config_document, quality_document, render_report
 from workers.retry import TRANSIENT_ERRORS, AnalysisBusy
+
+if TYPE_CHECKING:
+    from service.analysis import Collection
 
 log = logging.getLogger(__name__)
 
@@ -128,6 +130,8 @@ def _load(settings: Settings, analysis_id: int) -> Inputs:
 def _analyse(settings: Settings, analysis_id: int, inputs: Inputs, runner: Any) -> tuple[Collection, dict[str, Any]]:
     """The collection and the suite's results document (every results.json key but quality, config, timings'
     job part), its blocks on ``runner``; progress 0-85 %."""
+    from service.analysis import Collection, run_analysis  # loaded when an analysis runs (see jobs/report.py)
+
     bulk = inputs.bulk
     collection = Collection(names=bulk.names, labels=bulk.labels, descriptors=bulk.matrices, order=bulk.positions,
                             scales=inputs.scales)

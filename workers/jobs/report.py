@@ -7,21 +7,20 @@ import tempfile
 from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from service.analysis import Collection
-from service.analysis.quality import quality_section
 from service.analysis.request import AnalysisRequest
-from service.analysis.suite import resolve_descriptors
 from service.config import Settings
 from service.descriptors import DescriptorParams, per_vertex
 from service.mesh import load_mesh
-from service.report import report_files, write_report
 from service.retrieval import evaluate
 from service.storage import repository as repo
 from service.storage.db import backend_name, session_scope
 from service.usecases import repair_policy
 from workers.broker import broker_kind
+
+if TYPE_CHECKING:
+    from service.analysis import Collection
 
 VERSIONS_OF = ("scalescope", "numpy", "scipy", "trimesh", "sqlalchemy", "celery")  # results["config"]["versions"]
 
@@ -29,6 +28,11 @@ VERSIONS_OF = ("scalescope", "numpy", "scipy", "trimesh", "sqlalchemy", "celery"
 def quality_document(settings: Settings, collection: Collection, bulk: repo.DescriptorMatrices,
                      request: AnalysisRequest) -> dict:
     """results["quality"] of the analysed shapes (service.analysis.quality), for the primary descriptor."""
+    # the analysis stack (SciPy's stats) and the report (matplotlib) load when an analysis runs, not with every
+    # worker and CLI process that imports the jobs
+    from service.analysis.quality import quality_section
+    from service.analysis.suite import resolve_descriptors
+
     _, primary, matrices, _ = resolve_descriptors(collection, request.descriptors, request.primary, K=request.K,
                                                   T=request.T, hks_c=request.hks_c)
     with session_scope(settings) as session:
@@ -74,6 +78,8 @@ def config_document(settings: Settings, dataset_name: str, request: AnalysisRequ
 def render_report(results: dict, settings: Settings, dataset_id: int) -> tuple[str, dict[str, bytes]]:
     """``write_report`` into a temp dir; returns (report.md text, {stored name: bytes}): the figures in every
     format and the tables (names as ``service.report.report_files`` gives them)."""
+    from service.report import report_files, write_report  # see quality_document
+
     with tempfile.TemporaryDirectory(prefix="scalescope-report-") as tmp:
         config = results.get("config") or {}
         provider = make_mesh_provider(settings, dataset_id, K=config.get("K"), T=config.get("T"))
