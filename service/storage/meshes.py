@@ -52,18 +52,12 @@ def add_mesh(
     measurement of the file (``service.quality.measure_quality``); ``repair``: the requested repair policy
     (``RepairPolicy.to_dict()``, None = the paper's path); ``laplacian``: ``cotan`` or ``robust``.
     """
-    if not data:
-        from service.errors import EmptyFileError
-
-        raise EmptyFileError(f"{name}: the file is empty; refusing to store it")
+    item = NewMesh(data, name, fmt, label, n_vertices, n_faces, area, quality, repair, laplacian)
+    _refuse_empty(item)
     digest = sha256_hex(data)
     existing = find_mesh_by_sha(session, dataset.id, digest)
     if existing is not None:
-        raise DuplicateMeshError(
-            f"{name!r} has the same content (sha256 {digest[:12]}...) as mesh {existing.id} "
-            f"{existing.name!r} in dataset {dataset.name!r}",
-            existing.id,
-        )
+        raise _duplicate(item, digest, existing, dataset)
     # Concurrent uploads into one dataset must not take the same position: on PostgreSQL the dataset row is
     # locked until this transaction ends (SQLite serialises writers anyway); a lost race on the unique
     # (dataset, position) index is retried with the next free position.
@@ -71,25 +65,7 @@ def add_mesh(
     for attempt in range(POSITION_ATTEMPTS):
         try:
             with session.begin_nested():
-                position = session.scalar(
-                    select(func.coalesce(func.max(Mesh.position) + 1, 0)).where(Mesh.dataset_id == dataset.id)
-                )
-                mesh = Mesh(
-                    dataset_id=dataset.id,
-                    name=name,
-                    label=label,
-                    sha256=digest,
-                    format=fmt.lower().lstrip("."),
-                    n_vertices=n_vertices,
-                    n_faces=n_faces,
-                    area=area,
-                    data=data,
-                    status="queued",
-                    position=position,
-                    quality=quality,
-                    repair=repair,
-                    laplacian=laplacian,
-                )
+                mesh = _row(dataset, item, digest, _next_position(session, dataset.id))
                 session.add(mesh)
             break
         except IntegrityError as exc:  # a concurrent upload of the same bytes (or the same position) won
@@ -130,30 +106,18 @@ def add_meshes(session: Session, dataset: Dataset, files: Sequence[NewMesh]) -> 
     if not files:
         return []
     for item in files:
-        if not item.data:
-            from service.errors import EmptyFileError
-
-            raise EmptyFileError(f"{item.name}: the file is empty; refusing to store it")
+        _refuse_empty(item)
     digests = [sha256_hex(item.data) for item in files]
     existing = {m.sha256: m for m in session.scalars(
         select(Mesh).where(Mesh.dataset_id == dataset.id, Mesh.sha256.in_(digests)))}
     for item, digest in zip(files, digests, strict=True):
         if digest in existing:
-            found = existing[digest]
-            raise DuplicateMeshError(
-                f"{item.name!r} has the same content (sha256 {digest[:12]}...) as mesh {found.id} "
-                f"{found.name!r} in dataset {dataset.name!r}",
-                found.id,
-            )
+            raise _duplicate(item, digest, existing[digest], dataset)
     session.execute(select(Dataset.id).where(Dataset.id == dataset.id).with_for_update())
     try:
         with session.begin_nested():
-            first = session.scalar(
-                select(func.coalesce(func.max(Mesh.position) + 1, 0)).where(Mesh.dataset_id == dataset.id))
-            meshes = [Mesh(dataset_id=dataset.id, name=item.name, label=item.label, sha256=digest,
-                           format=item.fmt.lower().lstrip("."), n_vertices=item.n_vertices, n_faces=item.n_faces,
-                           area=item.area, data=item.data, status="queued", position=first + i,
-                           quality=item.quality, repair=item.repair, laplacian=item.laplacian)
+            first = _next_position(session, dataset.id)
+            meshes = [_row(dataset, item, digest, first + i)
                       for i, (item, digest) in enumerate(zip(files, digests, strict=True))]
             session.add_all(meshes)
     except IntegrityError:
@@ -161,6 +125,31 @@ def add_meshes(session: Session, dataset: Dataset, files: Sequence[NewMesh]) -> 
                 for item in files]
     bump_dataset_version(session, dataset.id)
     return meshes
+
+
+def _refuse_empty(item: NewMesh) -> None:
+    if not item.data:
+        from service.errors import EmptyFileError
+
+        raise EmptyFileError(f"{item.name}: the file is empty; refusing to store it")
+
+
+def _duplicate(item: NewMesh, digest: str, found: Mesh, dataset: Dataset) -> DuplicateMeshError:
+    return DuplicateMeshError(f"{item.name!r} has the same content (sha256 {digest[:12]}...) as mesh {found.id} "
+                              f"{found.name!r} in dataset {dataset.name!r}", found.id)
+
+
+def _next_position(session: Session, dataset_id: int) -> int:
+    """The dataset's next upload position (0 when it holds no mesh)."""
+    return session.scalar(select(func.coalesce(func.max(Mesh.position) + 1, 0)).where(Mesh.dataset_id == dataset_id))
+
+
+def _row(dataset: Dataset, item: NewMesh, digest: str, position: int) -> Mesh:
+    """The ``queued`` row of one file at ``position``."""
+    return Mesh(dataset_id=dataset.id, name=item.name, label=item.label, sha256=digest,
+                format=item.fmt.lower().lstrip("."), n_vertices=item.n_vertices, n_faces=item.n_faces,
+                area=item.area, data=item.data, status="queued", position=position, quality=item.quality,
+                repair=item.repair, laplacian=item.laplacian)
 
 
 def get_mesh(session: Session, mesh_id: int) -> Mesh | None:
