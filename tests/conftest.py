@@ -23,6 +23,7 @@ gunicorn, a browser, compose, faults.
 from __future__ import annotations
 
 import os
+import threading
 import uuid
 from dataclasses import replace
 from pathlib import Path
@@ -62,6 +63,15 @@ def pytest_collection_modifyitems(config, items):
             outside.append(item.nodeid)
     if outside:
         raise pytest.UsageError(f"tests outside tests/{{{','.join(TIERS)}}}/ (put each in its tier): {outside[:5]}")
+
+
+@pytest.fixture(autouse=True)
+def _no_heartbeat_outlives_its_test():
+    """A CeleryRunner left open keeps beating its heartbeat into every later test (into the unit tier, where the
+    beats fail and log tracebacks from a second thread): the test that left it fails here instead."""
+    yield
+    left = [t for t in threading.enumerate() if t.name == "analysis-heartbeat" and t.is_alive()]
+    assert not left, f"{len(left)} analysis heartbeat thread(s) still running: close the CeleryRunner (close())"
 
 
 @pytest.fixture(scope="session")

@@ -208,19 +208,32 @@ class CeleryRunner:
         self.round = _INPUT_ROUND
         self.computed_by: dict[str, int] = {}
         self._input_written = False
-        self._stop = None
+        self._stop: threading.Event | None = None
+        self._heart: threading.Thread | None = None
+
+    def __enter__(self) -> CeleryRunner:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
 
     def _start_heartbeat(self) -> None:
         """A daemon thread beats the input row every HEARTBEAT_SECONDS while this process computes or waits."""
         self._stop = threading.Event()
-        threading.Thread(target=_heartbeat_loop, args=(self,), daemon=True, name="analysis-heartbeat").start()
+        self._heart = threading.Thread(target=_heartbeat_loop, args=(self, self._stop), daemon=True,
+                                       name="analysis-heartbeat")
+        self._heart.start()
 
     def close(self) -> None:
-        """Stop the heartbeat and drop this run's rows (only this run's: a live duplicate's stay)."""
+        """Stop the heartbeat and drop this run's rows (only this run's: a live duplicate's stay). Waits for the
+        heartbeat thread, so that no beat of this run outlives it (a beat in flight finishes first)."""
         if self._stop is not None:
             self._stop.set()
+            self._heart.join()
+            self._stop = self._heart = None
         if self._input_written:
             delete_run(self.settings, self.run_id)
+            self._input_written = False
 
     def run(self, problem: Problem, tasks: Sequence[Mapping[str, Any]], stage: str,
             progress: Callable[[str, float], None] | None = None) -> list[dict[str, Any]]:
@@ -268,8 +281,8 @@ class CeleryRunner:
         return _iter_round(self.settings, self.run_id, r, n)  # one payload in memory at a time
 
 
-def _heartbeat_loop(runner: CeleryRunner) -> None:
-    while not runner._stop.wait(HEARTBEAT_SECONDS):
+def _heartbeat_loop(runner: CeleryRunner, stop: threading.Event) -> None:
+    while not stop.wait(HEARTBEAT_SECONDS):
         try:
             _beat(runner.settings, runner.run_id)
         except Exception:  # a missed beat only shortens the lease; the caller's own errors surface elsewhere

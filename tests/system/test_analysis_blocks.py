@@ -22,6 +22,22 @@ from tests.unit.test_analysis_data import make_collection
 pytestmark = pytest.mark.services
 
 
+@pytest.fixture()
+def runner_for(celery_env):
+    """CeleryRunner(celery_env.settings, **options), closed when the test ends (its heartbeat thread stopped)."""
+    from workers.blocks import CeleryRunner
+
+    made = []
+
+    def make(**options):
+        made.append(CeleryRunner(celery_env.settings, **options))
+        return made[-1]
+
+    yield make
+    for runner in made:
+        runner.close()
+
+
 def _doc(suite) -> dict:
     doc = json.loads(json.dumps(suite.doc))
     doc.pop("timings")
@@ -35,14 +51,14 @@ def _rows(settings, run: str) -> list[tuple[int, int]]:
                                ).all()
 
 
-def test_blocks_on_workers_equal_the_in_process_suite(celery_env, start_worker):
-    from workers.blocks import CeleryRunner, worker_counts
+def test_blocks_on_workers_equal_the_in_process_suite(celery_env, start_worker, runner_for):
+    from workers.blocks import worker_counts
 
     coll = make_collection(n_classes=6, per_class=10, T=6, seed=7, noise=0.8)
     options = {"T": 6, "n_random": 4, "n_shapley": 8, "block_rows": 8}
     local = run_suite(coll, **options)
     start_worker(concurrency=2)
-    runner = CeleryRunner(celery_env.settings, help=False)
+    runner = runner_for(help=False)
     seen = []
     remote = run_suite(coll, runner=runner, progress=lambda stage, fraction: seen.append((stage, fraction)), **options)
     assert _doc(remote) == _doc(local)  # bit-identical: the same block function, another process
@@ -57,10 +73,10 @@ def test_blocks_on_workers_equal_the_in_process_suite(celery_env, start_worker):
 
 
 @pytest.mark.timeout(120)  # a misrouted block would leave the round waiting
-def test_a_worker_on_the_blocks_queue_alone_computes_the_blocks(celery_env, start_worker):
+def test_a_worker_on_the_blocks_queue_alone_computes_the_blocks(celery_env, start_worker, runner_for):
     """Block tasks travel on ``<base>.blocks``: a worker dedicated to that queue (``--queues blocks``) completes a
     round that nobody else helps with."""
-    from workers.blocks import CeleryRunner, worker_counts
+    from workers.blocks import worker_counts
     from workers.celery_app import queue_names
 
     coll = make_collection(n_classes=4, per_class=6, T=6, seed=3)
@@ -68,20 +84,20 @@ def test_a_worker_on_the_blocks_queue_alone_computes_the_blocks(celery_env, star
     tasks = [{"descriptor": "WKS", "rows": list(range(s, s + 6)), "variants": [{"name": "full", "full": 1}]}
              for s in range(0, 24, 6)]
     start_worker(concurrency=1, queues=queue_names(celery_env.queue)["blocks"])
-    runner = CeleryRunner(celery_env.settings, help=False, stall_seconds=600)
+    runner = runner_for(help=False, stall_seconds=600)
     blocks = runner.run(problem, tasks, "test")
     assert len(list(blocks)) == 4 and sum(worker_counts(celery_env.settings, runner.run_id).values()) == 4
 
 
-def test_a_block_delivered_twice_is_stored_and_counted_once(celery_env, start_worker):
-    from workers.blocks import CeleryRunner, analysis_block_task, run_block
+def test_a_block_delivered_twice_is_stored_and_counted_once(celery_env, start_worker, runner_for):
+    from workers.blocks import analysis_block_task, run_block
 
     coll = make_collection(n_classes=4, per_class=6, T=6, seed=2)
     X = coll.get("WKS", T=6)
     problem = Problem({"WKS": X}, {"WKS": pooled_scale_map(12)}, coll.codes)
     tasks = [{"descriptor": "WKS", "rows": list(range(s, s + 6)), "variants": [{"name": "full", "full": 1}]}
              for s in range(0, 24, 6)]
-    runner = CeleryRunner(celery_env.settings, help=True)  # no worker yet: the caller computes every block
+    runner = runner_for(help=True)  # no worker yet: the caller computes every block
     first = runner.run(problem, tasks, "test")
     assert runner.computed_by == {"caller": 4}
     # The same block delivered again, in this process and through a real worker: nothing new is stored.
@@ -97,20 +113,18 @@ def test_a_block_delivered_twice_is_stored_and_counted_once(celery_env, start_wo
     np.testing.assert_array_equal(ap, evaluate(X, coll.labels).ap)
 
 
-def test_a_real_error_in_a_block_fails_the_round_at_once(celery_env, start_worker):
-    from workers.blocks import CeleryRunner
-
+def test_a_real_error_in_a_block_fails_the_round_at_once(celery_env, start_worker, runner_for):
     coll = make_collection(n_classes=4, per_class=6, T=6, seed=2)
     problem = Problem({"WKS": coll.get("WKS", T=6)}, {"WKS": pooled_scale_map(12)}, coll.codes)
     tasks = [{"descriptor": "WKS", "rows": list(range(24)), "variants": [{"name": "bad", "bogus": 1}]}]
     start_worker(concurrency=1)
     started = time.monotonic()
     with pytest.raises(AnalysisError, match=r"query block 0 of round 1 \(test\) failed: unknown variant"):
-        CeleryRunner(celery_env.settings, help=False).run(problem, tasks, "test")
+        runner_for(help=False).run(problem, tasks, "test")
     assert time.monotonic() - started < 30  # at once, not at a timeout
 
 
-def test_block_messages_lost_by_the_broker_are_sent_again(celery_env, start_worker):
+def test_block_messages_lost_by_the_broker_are_sent_again(celery_env, start_worker, runner_for):
     """Two block messages vanish from the queue before any worker reads them (what a worker SIGKILLed between
     kombu's BRPOP and its unacked record leaves: the message is in neither place, and no redelivery comes). A
     caller that does not help sends exactly those again once the round stalls; the suite ends with the
@@ -120,13 +134,12 @@ def test_block_messages_lost_by_the_broker_are_sent_again(celery_env, start_work
     import redis
 
     from tests.helpers import REDIS_HOST, REDIS_PORT
-    from workers.blocks import CeleryRunner
     from workers.celery_app import queue_names
 
     coll = make_collection(n_classes=6, per_class=10, T=6, seed=7, noise=0.8)
     options = {"T": 6, "n_random": 4, "n_shapley": 8, "block_rows": 8}
     local = run_suite(coll, **options)
-    runner = CeleryRunner(celery_env.settings, help=False, stall_seconds=10)
+    runner = runner_for(help=False, stall_seconds=10)
     client = redis.Redis(host=REDIS_HOST, port=REDIS_PORT, db=celery_env.redis_db)
     lost: list[int] = []
 
@@ -147,12 +160,12 @@ def test_block_messages_lost_by_the_broker_are_sent_again(celery_env, start_work
 
 
 @pytest.mark.slow
-def test_a_worker_sigkilled_mid_block_costs_only_that_block(celery_env, start_worker):
+def test_a_worker_sigkilled_mid_block_costs_only_that_block(celery_env, start_worker, runner_for):
     """Worker A is SIGKILLed (with its pool child) while it computes a block; its message is redelivered after
     the visibility timeout to worker B; the caller does not help, so the redelivery alone completes the round (or,
     when the kill fell between kombu's pop and its unacked record, the caller's re-send after the stall).
     The results equal the undisturbed in-process run and every block is stored exactly once."""
-    from workers.blocks import CeleryRunner, worker_counts
+    from workers.blocks import worker_counts
 
     coll = synthetic_collection(1500, 20, seed=15)
     coll = type(coll)(coll.names, coll.labels, {"MINE": coll.get("WKS", 100, 16)}, order=coll.order)
@@ -160,7 +173,7 @@ def test_a_worker_sigkilled_mid_block_costs_only_that_block(celery_env, start_wo
     reference = run_suite(coll, runner=LocalRunner(1), **options)
     a = start_worker(concurrency=1)
     b = start_worker(concurrency=1)
-    runner = CeleryRunner(celery_env.settings, help=False)
+    runner = runner_for(help=False)
     killed = {}
 
     def progress(stage: str, fraction: float) -> None:
