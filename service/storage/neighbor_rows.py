@@ -9,7 +9,7 @@ import numpy as np
 from sqlalchemy import func, select, text
 from sqlalchemy.orm import Session
 
-from service.storage._common import _F64, _PGCOPY_HEADER, _PGCOPY_TRAILER, _id_in
+from service.storage._common import _F64, _PGCOPY_HEADER, _PGCOPY_TRAILER, _driver_connection, _id_in, _is_postgresql
 from service.storage.models import Dataset, Descriptor, DescriptorSet, Mesh
 
 
@@ -164,6 +164,8 @@ def neighbor_live_rows(session: Session, descriptor_ids: Sequence[int]) -> dict[
     ids = sorted({int(i) for i in descriptor_ids})
     if not ids:
         return {}
+    if _is_postgresql(session):
+        return _live_rows_pg(session, ids)
     # Two primary-key look-ups, status checked here: joined (or filtered on status) in SQL, the statistics of a
     # fresh import (meshes estimated at a few hundred rows) made the planner hash all 1M meshes (0.9 s).
     mesh_of = dict(session.execute(
@@ -172,6 +174,30 @@ def neighbor_live_rows(session: Session, descriptor_ids: Sequence[int]) -> dict[
         return {}
     rows = session.execute(select(Mesh.id, Mesh.name, Mesh.label, Mesh.status)
                            .where(_id_in(session, Mesh.id, sorted(set(mesh_of.values())))))
+    meshes = {m: (name, label) for m, name, label, status in rows if status == "done"}
+    return {int(d): (int(m), *meshes[m]) for d, m in mesh_of.items() if m in meshes}
+
+
+# Every neighbours request runs these; on PostgreSQL they go through the driver as fixed SQL (psycopg prepares
+# them after a few uses): building, cache-keying and compiling the SQLAlchemy statements cost more CPU than the
+# look-ups themselves (~1.5 ms of a request's ~4 ms beside the search). Same statements, same plans.
+_LIVE_DESCRIPTORS_SQL = "SELECT id, mesh_id FROM descriptors WHERE id = ANY(%s)"
+_LIVE_MESHES_SQL = "SELECT id, name, label, status FROM meshes WHERE id = ANY(%s)"
+_REQUEST_SQL = (
+    "SELECT m.dataset_id, m.name, m.label, m.status, d.vector, ds.version, ds.created_at, s.n_dims, s.n_scales, "
+    "s.scales FROM meshes m JOIN datasets ds ON ds.id = m.dataset_id "
+    "LEFT OUTER JOIN descriptors d ON d.mesh_id = m.id AND d.key = %(key)s "
+    "LEFT OUTER JOIN descriptor_sets s ON s.dataset_id = m.dataset_id AND s.name = %(set)s "
+    "WHERE m.id = %(mesh)s")
+
+
+def _live_rows_pg(session: Session, ids: list[int]) -> dict[int, tuple[int, str, str | None]]:
+    """:func:`neighbor_live_rows` on PostgreSQL: the same two primary-key look-ups through the driver."""
+    with _driver_connection(session).cursor() as cursor:
+        mesh_of = dict(cursor.execute(_LIVE_DESCRIPTORS_SQL, (ids,)).fetchall())
+        if not mesh_of:
+            return {}
+        rows = cursor.execute(_LIVE_MESHES_SQL, (sorted(set(mesh_of.values())),)).fetchall()
     meshes = {m: (name, label) for m, name, label, status in rows if status == "done"}
     return {int(d): (int(m), *meshes[m]) for d, m in mesh_of.items() if m in meshes}
 
@@ -206,19 +232,24 @@ def neighbor_request(session: Session, mesh_id: int, key: str, set_name: str | N
     label, status), its ``key`` descriptor vector (or None), its dataset's ``(version, created_us)`` and, when
     ``set_name`` is given, that imported set's ``(n_dims, n_scales, scales)`` (None when there is no such set)."""
 
-    query = (
-        select(Mesh.dataset_id, Mesh.name, Mesh.label, Mesh.status, Descriptor.vector, Dataset.version,
-               Dataset.created_at, DescriptorSet.n_dims, DescriptorSet.n_scales, DescriptorSet.scales)
-        .join(Dataset, Dataset.id == Mesh.dataset_id)
-        .outerjoin(Descriptor, (Descriptor.mesh_id == Mesh.id) & (Descriptor.key == key))
-        .outerjoin(DescriptorSet, (DescriptorSet.dataset_id == Mesh.dataset_id)
-                   & (DescriptorSet.name == (set_name if set_name is not None else None)))
-        .where(Mesh.id == mesh_id)
-    )
-    row = session.execute(query).first()
+    if _is_postgresql(session):
+        with _driver_connection(session).cursor() as cursor:
+            row = cursor.execute(_REQUEST_SQL, {"key": key, "set": set_name, "mesh": int(mesh_id)}).fetchone()
+    else:
+        query = (
+            select(Mesh.dataset_id, Mesh.name, Mesh.label, Mesh.status, Descriptor.vector, Dataset.version,
+                   Dataset.created_at, DescriptorSet.n_dims, DescriptorSet.n_scales, DescriptorSet.scales)
+            .join(Dataset, Dataset.id == Mesh.dataset_id)
+            .outerjoin(Descriptor, (Descriptor.mesh_id == Mesh.id) & (Descriptor.key == key))
+            .outerjoin(DescriptorSet, (DescriptorSet.dataset_id == Mesh.dataset_id)
+                       & (DescriptorSet.name == (set_name if set_name is not None else None)))
+            .where(Mesh.id == mesh_id)
+        )
+        row = session.execute(query).first()
     if row is None:
         return None
-    created = int(round(row.created_at.timestamp() * 1e6)) if row.created_at is not None else 0
-    return {"dataset_id": row.dataset_id, "name": row.name, "label": row.label, "status": row.status,
-            "vector": row.vector, "state": (int(row.version or 0), created),
-            "set": None if row.n_dims is None else (int(row.n_dims), int(row.n_scales), list(row.scales))}
+    dataset_id, name, label, status, vector, version, created_at, n_dims, n_scales, scales = row
+    created = int(round(created_at.timestamp() * 1e6)) if created_at is not None else 0
+    return {"dataset_id": dataset_id, "name": name, "label": label, "status": status,
+            "vector": None if vector is None else bytes(vector), "state": (int(version or 0), created),
+            "set": None if n_dims is None else (int(n_dims), int(n_scales), list(scales))}
