@@ -31,6 +31,7 @@ from service.report.claims import (
     vector,
 )
 from service.report.meshfig import MeshProvider, Skip, draw_mesh, fig6_draw, fig6_meshes, percentile_normalise
+from service.report.pdffont import lean_font_subsets
 
 __all__ = ["FORMATS", "FigureOutcome", "MeshProvider", "draw_mesh", "percentile_normalise", "render_figures"]
 
@@ -94,8 +95,9 @@ def _save(fig: Figure, path: Path) -> None:
     rgb = np.asarray(canvas.buffer_rgba())[:, :, :3]
     # zlib level 1: a third of the default's encoding time for PNGs a few percent larger
     Image.fromarray(np.ascontiguousarray(rgb)).save(path.with_suffix(".png"), dpi=(DPI, DPI), compress_level=1)
-    for ext in FORMATS[1:]:
-        fig.savefig(path.with_suffix(f".{ext}"), format=ext, dpi=DPI, facecolor="white", metadata=_NO_DATE[ext])
+    with lean_font_subsets():  # Type 42 fonts, subset without their layout tables and cached (pdffont.py)
+        for ext in FORMATS[1:]:
+            fig.savefig(path.with_suffix(f".{ext}"), format=ext, dpi=DPI, facecolor="white", metadata=_NO_DATE[ext])
 
 
 def class_order(results: Mapping[str, Any]) -> list[str]:
