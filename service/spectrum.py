@@ -14,9 +14,10 @@ Solvers (``solver=``):
 - ``"superlu"``: the same Lanczos with SciPy's SuperLU factor (pure-SciPy fallback, when qdldl cannot be imported).
 - ``"scipy-default"``: ``eigsh(L, k, M, sigma=-0.01)`` exactly as pyFM and LaPy call it (the baseline).
 
-The Lanczos (:func:`_full_lanczos`): the zero modes (constant per component) are projected out instead of computed,
-and the others come from one unrestarted Lanczos run with full reorthogonalisation (one Gram-Schmidt pass per step,
-the Ritz vectors by one GEMM instead of ARPACK's implicit restarts), stopping on ARPACK's criterion and on the
+The Lanczos (:func:`service.lanczos.full_lanczos`, each step one compiled call): the zero modes (constant per
+component) are projected out instead of computed, and the others come from one unrestarted Lanczos run with full
+reorthogonalisation (one Gram-Schmidt pass per step, the Ritz vectors by one GEMM instead of ARPACK's implicit
+restarts), stopping on ARPACK's criterion and on the
 certificate's own residual (``LANCZOS_RESIDUAL``); ARPACK's restarted Lanczos is only the fallback past a step
 budget (``LANCZOS_MAX_STEPS_PER_MODE``). The first attempt shifts into the wanted band (:func:`_interior_attempt`:
 fewer steps, accepted only when the inertia of its LDL^T confirms it found every eigenvalue below the shift);
@@ -40,7 +41,6 @@ is raised when no attempt passes (a dense or ``scipy-default`` solve has no retr
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -51,6 +51,8 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sla
 
 from service.errors import SolverError, TooFewVerticesError
+from service.lanczos import LANCZOS_RESIDUAL, LANCZOS_TOL  # noqa: F401
+from service.lanczos import full_lanczos as _full_lanczos
 from service.laplacian import check_laplacian, cotangent_stiffness, laplacian_matrices, lumped_mass  # noqa: F401
 from service.mesh import Mesh
 
@@ -61,10 +63,6 @@ from service.mesh import Mesh
 DENSE_VERTICES_PER_MODE = 6
 DENSE_MAX_VERTICES = DENSE_VERTICES_PER_MODE * 151
 
-LANCZOS_TOL = 1e-8
-# Stopping test on the certificate's own quantity: every Ritz pair's ||A psi - lambda psi|| / lambda_K (exact from the
-# Lanczos relation, see _full_lanczos) at most this, 100x inside RESIDUAL_BOUND.
-LANCZOS_RESIDUAL = 1e-8
 # Step budget of the unrestarted Lanczos per wanted mode (it needs ~2.4); past it ARPACK's restarted one runs. Memory:
 # one basis row of n doubles per step taken (allocated for the whole budget, touched only as it grows).
 LANCZOS_MAX_STEPS_PER_MODE = 4
@@ -441,70 +439,6 @@ def _null_basis(stiffness: sp.spmatrix, sqrt_mass: np.ndarray) -> np.ndarray:
     scale = abs(stiffness).sum(axis=1).max() / sqrt_mass.min() ** 2  # ~ |A|, the row-sum bound
     residual = np.linalg.norm(_symmetric_apply(stiffness, sqrt_mass, basis), axis=0)
     return basis[:, residual <= 1e-10 * scale]
-
-
-def _full_lanczos(
-    apply, k: int, null: np.ndarray, v0: np.ndarray, max_steps: int, *, absolute: bool = False, residual=None
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """The k eigenpairs of largest theta (largest |theta| if ``absolute``) of the symmetric x -> apply(x) on the
-    complement of ``null`` (n, c), by Lanczos without restarts and with full reorthogonalisation.
-
-    One classical Gram-Schmidt pass against all previous vectors per step (a second only on heavy cancellation,
-    never seen) keeps the basis orthonormal to ~1e-15, so the Ritz vectors need no further orthogonalisation
-    (without it the basis loses orthogonality within a few steps; partial reorthogonalisation was measured and not
-    kept: bench/README.md, section 5). Against ARPACK this drops the implicit restarts (BLAS-2 V Q updates of
-    n x ncv x k each) and the Ritz vector computation becomes one GEMM. Converged when every wanted Ritz pair has
-    residual |beta_m s_mi| <= LANCZOS_TOL |theta_i| (ARPACK's criterion) and, when ``residual`` = (s, x -> (A - s) x)
-    is given (apply = (A - s)^-1), the eigenpair lambda_i = s + 1 / theta_i of A has ||A psi_i - lambda_i psi_i|| <=
-    LANCZOS_RESIDUAL max_i |lambda_i|: from apply(psi_i) = theta_i psi_i + beta_m s_mi v_{m+1}, that norm is exactly
-    |beta_m s_mi| ||(A - s) v_{m+1}|| / |theta_i| (one product with A per check). Returns (theta (k,), psi (n, k)), or
-    None when ``max_steps`` (memory: max_steps x n doubles, touched only as used) is reached or the space is invariant.
-    """
-    n = v0.size
-    max_steps = min(max_steps, n - null.shape[1])
-    if max_steps <= k:
-        return None
-    basis = np.empty((max_steps + 1, n))  # rows are the Lanczos vectors (contiguous for the GEMVs)
-    alpha, beta = np.empty(max_steps), np.empty(max_steps)
-    v = v0 - null @ (v0 @ null)
-    basis[0] = v / np.linalg.norm(v)
-    # Convergence takes ~1.8-2 k steps with the interior shift (~2.4 k below the spectrum), the last pairs about one
-    # per 1.5 steps; a check (tridiagonal eigh) costs about two late steps, so the first comes at 1.75 k and the next
-    # after 1.5 steps per pair still unconverged (3 .. ``every`` steps).
-    check, every = min(max_steps, -(-7 * k // 4)), max(5, k // 10)
-    for j in range(max_steps):
-        w = apply(basis[j])
-        w -= null @ (w @ null)
-        if j:
-            w -= beta[j - 1] * basis[j - 1]
-        alpha[j] = basis[j] @ w
-        w -= alpha[j] * basis[j]
-        before = math.sqrt(w @ w)
-        for _ in range(2):
-            w -= (basis[: j + 1] @ w) @ basis[: j + 1]
-            beta[j] = math.sqrt(w @ w)
-            if beta[j] > 0.5 * before:  # little cancellation: one pass reached rounding level
-                break
-            before = beta[j]
-        invariant = beta[j] <= 1e-13 * np.abs(alpha[: j + 1]).max()
-        if j + 1 >= check or invariant:
-            theta, s = la.eigh_tridiagonal(alpha[: j + 1], beta[:j])
-            top = np.argsort(np.abs(theta) if absolute else theta)[::-1][:k]
-            ritz = np.abs(beta[j] * s[-1, top])
-            converged = ritz <= LANCZOS_TOL * np.abs(theta[top])
-            if residual is not None and not invariant:
-                shift, shifted = residual
-                next_residual = shifted(w / beta[j])
-                amplification = math.sqrt(next_residual @ next_residual)
-                converged &= ritz * amplification <= (LANCZOS_RESIDUAL * np.abs(shift + 1.0 / theta[top]).max()
-                                                      * np.abs(theta[top]))
-            if top.size == k and np.all(converged):
-                return theta[top], (s[:, top].T @ basis[: j + 1]).T
-            if invariant:
-                return None
-            check = j + 1 + min(every, max(3, -(-3 * (k - int(converged.sum())) // 2)))
-        basis[j + 1] = w / beta[j]
-    return None
 
 
 def _lanczos(apply, n: int, k: int, ncv: int, rng: np.random.Generator, deflate: np.ndarray | None,
