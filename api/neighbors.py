@@ -25,6 +25,7 @@ from service import descriptors as _descriptors
 from service import neighbors as nn
 from service.analysis.saliency import saliency_weights
 from service.descriptors import DescriptorParams
+from service.errors import NotFoundError
 from service.pipeline import descriptor_grid
 from service.storage import repository as repo
 
@@ -54,11 +55,12 @@ class Choice:
     n_scales: int
 
 
-def parse_weights(spec: str, *, T: int, kind: str, session: Session) -> Weights:
+def parse_weights(spec: str, *, T: int, kind: str, session: Session, readable: int | None = None) -> Weights:
     """``uniform`` | ``saliency:<analysis id>`` | ``w0,w1,...`` (exactly T = number of scales, finite, >= 0).
     Saliency weights are :func:`service.analysis.saliency.saliency_weights` (uniform 1/S when no scale is positive).
 
-    ``kind`` names the descriptor's saliency in the analysis' results (``HKS``, ``WKS`` or an imported NAME).
+    ``kind`` names the descriptor's saliency in the analysis' results (``HKS``, ``WKS`` or an imported NAME);
+    ``readable``: a dataset this request's caller was already found to read (its standing is not asked again).
     """
     spec = spec.strip()
     if spec == "uniform":
@@ -68,18 +70,7 @@ def parse_weights(spec: str, *, T: int, kind: str, session: Session) -> Weights:
         if not raw_id.isdigit() or not 0 < int(raw_id) < 2**31:
             raise Problem(400, f"weights={spec!r}: expected saliency:<analysis id>, e.g. saliency:3",
                           code="invalid_weights")
-        # 404 analysis_not_found also for an analysis of someone else's private dataset
-        analysis = access.require_analysis(session, current_principal(), int(raw_id))
-        if analysis.status != "done" or not analysis.results:
-            raise Problem(409, f"analysis {raw_id} has no results yet (status {analysis.status})",
-                          code="analysis_not_done")
-        saliency = (analysis.results.get("saliency") or {}).get(kind)
-        if saliency is None:
-            raise Problem(409, f"analysis {raw_id} has no {kind} saliency", code="saliency_missing")
-        if len(saliency) != T:
-            raise Problem(409, f"analysis {raw_id} has a {kind} saliency over {len(saliency)} scales, "
-                               f"the descriptor has T={T}: pass T={len(saliency)}", code="saliency_mismatch")
-        return Weights("saliency", saliency_weights(saliency), int(raw_id))
+        return saliency_of(session, int(raw_id), T=T, kind=kind, readable=readable)
     parts = spec.split(",")
     try:
         values = np.array([float(p) for p in parts], dtype=np.float64)
@@ -94,6 +85,26 @@ def parse_weights(spec: str, *, T: int, kind: str, session: Session) -> Weights:
     if not values.sum() > 0:
         raise Problem(400, "weights must not all be zero (every distance would be 0)", code="invalid_weights")
     return Weights("explicit", values)
+
+
+def saliency_of(session: Session, analysis_id: int, *, T: int, kind: str, readable: int | None) -> Weights:
+    """The ``saliency:<analysis_id>`` weights (:func:`parse_weights`): one row and one vector of its results read,
+    not the whole document; 404 ``analysis_not_found`` also for an analysis of someone else's private dataset."""
+    found = repo.neighbor_saliency(session, analysis_id, kind)
+    missing = NotFoundError(f"analysis {analysis_id} does not exist", kind="analysis")  # as service.access says it
+    if found is None:
+        raise missing
+    dataset_id, status, has_results, saliency = found
+    if dataset_id != readable:
+        access.require_dataset_access(session, current_principal(), dataset_id, not_found=missing)
+    if status != "done" or not has_results:
+        raise Problem(409, f"analysis {analysis_id} has no results yet (status {status})", code="analysis_not_done")
+    if saliency is None:
+        raise Problem(409, f"analysis {analysis_id} has no {kind} saliency", code="saliency_missing")
+    if len(saliency) != T:
+        raise Problem(409, f"analysis {analysis_id} has a {kind} saliency over {len(saliency)} scales, "
+                           f"the descriptor has T={T}: pass T={len(saliency)}", code="saliency_mismatch")
+    return Weights("saliency", saliency_weights(saliency), analysis_id)
 
 
 def builtin_choice(args: dict) -> Choice | None:
@@ -216,7 +227,8 @@ def mesh_neighbors(args, mesh_id: int):
         access.require_mesh_dataset(session, current_principal(), mesh_id, None if row is None else row["dataset_id"])
         dataset_id = row["dataset_id"]
         choice = builtin or imported_choice(dataset_id, key, row["set"])
-        weights = parse_weights(args["weights"], T=choice.n_scales, kind=choice.name, session=session)
+        weights = parse_weights(args["weights"], T=choice.n_scales, kind=choice.name, session=session,
+                                readable=dataset_id)
         if row["vector"] is None or row["status"] != "done":
             raise descriptor_missing(mesh_id, row["status"], choice)
         q = np.frombuffer(row["vector"], dtype="<f8")[None, :]
@@ -250,7 +262,8 @@ def batch_neighbors(body, dataset_id: int):
         reads_only(session)
         require_dataset(session, dataset_id)
         choice = resolve_descriptor(session, dataset_id, body)
-        weights = parse_weights(body["weights"], T=choice.n_scales, kind=choice.name, session=session)
+        weights = parse_weights(body["weights"], T=choice.n_scales, kind=choice.name, session=session,
+                                readable=dataset_id)
         Q = np.empty((len(queries), choice.D), dtype=np.float64)
         exclude: list[int | None] = [None] * len(queries)
         ids = [q["id"] for q in queries if "id" in q]

@@ -10,7 +10,7 @@ from sqlalchemy import func, select, text
 from sqlalchemy.orm import Session
 
 from service.storage._common import _F64, _PGCOPY_HEADER, _PGCOPY_TRAILER, _driver_connection, _id_in, _is_postgresql
-from service.storage.models import Dataset, Descriptor, DescriptorSet, Mesh
+from service.storage.models import Analysis, Dataset, Descriptor, DescriptorSet, Mesh
 
 
 def neighbor_rows_after(session: Session, dataset_id: int, key: str, after_descriptor_id: int, *,
@@ -253,3 +253,23 @@ def neighbor_request(session: Session, mesh_id: int, key: str, set_name: str | N
     return {"dataset_id": dataset_id, "name": name, "label": label, "status": status,
             "vector": None if vector is None else bytes(vector), "state": (int(version or 0), created),
             "set": None if n_dims is None else (int(n_dims), int(n_scales), list(scales))}
+
+
+_SALIENCY_SQL = (
+    "SELECT dataset_id, status, coalesce(results <> 'null'::jsonb AND results <> '{}'::jsonb, false), "
+    "results -> 'saliency' -> %(kind)s FROM analyses WHERE id = %(id)s")
+
+
+def neighbor_saliency(session: Session, analysis_id: int, kind: str
+                      ) -> tuple[int, str, bool, list | None] | None:
+    """``(dataset id, status, whether it has results, its saliency of ``kind`` or None)`` of an analysis, without
+    reading the rest of its results document (a ``saliency:<id>`` request needs one vector of it); None: no such
+    analysis."""
+    if _is_postgresql(session):
+        with _driver_connection(session).cursor() as cursor:
+            return cursor.execute(_SALIENCY_SQL, {"kind": kind, "id": int(analysis_id)}).fetchone()
+    analysis = session.get(Analysis, analysis_id)
+    if analysis is None:
+        return None
+    results = analysis.results or {}
+    return analysis.dataset_id, analysis.status, bool(results), (results.get("saliency") or {}).get(kind)

@@ -160,6 +160,7 @@ from service.storage.neighbor_rows import (
     neighbor_request,
     neighbor_row_count,
     neighbor_rows_after,
+    neighbor_saliency,
 )
 from service.storage.read_models import descriptor_keys_of, eigen_summaries, status_counts
 from service.storage.reuse import copy_computation, reusable_source, reuse_computations
@@ -285,6 +286,7 @@ __all__ = [
     "neighbor_request",
     "neighbor_row_count",
     "neighbor_rows_after",
+    "neighbor_saliency",
     "ping",
     "quality_summary",
     "readable_datasets_clause",
