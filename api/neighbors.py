@@ -204,7 +204,7 @@ def descriptor_missing(mesh_id: int, status: str, choice: Choice) -> Problem:
 
 
 @blp.route("/api/v1/meshes/<id:mesh_id>/neighbors", methods=["GET"])
-@blp.arguments(schemas.NeighborsQuery, location="query")
+@blp.arguments(schemas.NeighborsQuery(), location="query")  # one instance: not built per request
 @blp.response(200, schemas.Neighbors)
 @error_responses(blp, 404, 409, 429)
 def mesh_neighbors(args, mesh_id: int):
@@ -239,7 +239,7 @@ def mesh_neighbors(args, mesh_id: int):
 
 
 @blp.route("/api/v1/datasets/<id:dataset_id>/neighbors", methods=["POST"])
-@blp.arguments(schemas.NeighborsBatch, location="json")
+@blp.arguments(schemas.NeighborsBatch(), location="json")  # one instance: not built per request
 @blp.response(200, schemas.NeighborsBatchResult)
 @error_responses(blp, 400, 404, 409, 422, 429)
 def batch_neighbors(body, dataset_id: int):
