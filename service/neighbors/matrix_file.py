@@ -95,22 +95,25 @@ class SharedMatrix:
         return self.sections["x64"][0]
 
     def read_rows64(self, rows: np.ndarray) -> np.ndarray:
-        """Float64 rows (m, D) by ``pread`` (sorted for locality; page cache, not this process's memory)."""
+        """Float64 rows (m, D) by ``pread`` (sorted for locality; page cache, not this process's memory).
+
+        Each run of consecutive distinct rows is one ``preadv`` straight into its place in a buffer of the distinct
+        rows, which is then indexed back to ``rows``' order and repeats: a re-rank can read thousands of scattered
+        rows (replicated data keeps every copy of a shape), and per-row bytes objects and fancy-index stores cost
+        ~5x the system calls."""
         rows = np.asarray(rows, dtype=np.int64)
-        out = np.empty((rows.shape[0], self.D), dtype=np.float64)
         if rows.size == 0:
-            return out
+            return np.empty((0, self.D), dtype=np.float64)
         width = 8 * self.D
-        order = np.argsort(rows, kind="stable")
-        sorted_rows = rows[order]
-        # runs of consecutive (or repeated) rows are read in one call
-        starts = np.concatenate([[0], np.flatnonzero(np.diff(sorted_rows) > 1) + 1, [sorted_rows.size]])
-        for i, j in zip(starts[:-1].tolist(), starts[1:].tolist(), strict=True):
-            start, stop = int(sorted_rows[i]), int(sorted_rows[j - 1]) + 1
-            block = np.frombuffer(os.pread(self.fd, width * (stop - start), self.x64_offset + width * start),
-                                  dtype="<f8").reshape(stop - start, self.D)
-            out[order[i:j]] = block[sorted_rows[i:j] - start]
-        return out
+        distinct, inverse = np.unique(rows, return_inverse=True)
+        buf = np.empty((distinct.size, self.D), dtype="<f8")
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(distinct) > 1) + 1, [distinct.size]]).tolist()
+        first = distinct[starts[:-1]].tolist()
+        for i, j, row in zip(starts[:-1], starts[1:], first, strict=True):
+            got = os.preadv(self.fd, [memoryview(buf[i:j]).cast("B")], self.x64_offset + width * row)
+            if got != width * (j - i):
+                raise NeighborError(f"{self.path}: short read of rows {row}..{row + j - i - 1}")
+        return np.asarray(buf[inverse.reshape(-1)], dtype=np.float64)
 
     def write_rows(self, start: int, desc_ids, mesh_ids, positions, X64: np.ndarray) -> None:
         """Rows [start, start + m) (the caller holds the build lock and publishes n afterwards)."""
