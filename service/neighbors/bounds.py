@@ -41,6 +41,27 @@ def bounds32(X: np.ndarray, qw32: np.ndarray, wd: np.ndarray, A: float) -> tuple
     return low, upper_bound(low, A, Blow, kap)
 
 
+def near_bounds(X32: np.ndarray, q: np.ndarray, wd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds (float64 (r,)) of the reference distance :func:`exact_distances` (q, x) of the rows
+    whose float32 copies are X32 (r, D), for one float64 query q (D,).
+
+    d~ = sum wd (x32 - q)^2 in float64. Rounding x to x32 moves sqrt(d) by at most rho = ||x - x32||_w <= u ||x||_w
+    + 2^-150 sqrt(sum wd) (triangle inequality in the w-norm; the absolute term covers subnormals), with ||x||_w <=
+    ||x32||_w / (1 - u); d~ and the reference each err by at most (D + 4) 2^-53 relative (D terms, all >= 0), as do
+    the square roots and squares here, all inside eps = (2 D + 32) 2^-53. Unlike a -+ E their width is relative to
+    the distance, not to the rows' norms: rows far from the origin but close to the query (replicated or jittered
+    shapes) are told apart without reading their float64 rows.
+    """
+    D = X32.shape[1]
+    X = X32.astype(np.float64)
+    dt = np.square(X - q) @ wd
+    rho = (U32 / (1 - U32)) * np.sqrt(np.square(X) @ wd) * (1 + 2.0**-40) + 2.0**-149 * np.sqrt(wd.sum())
+    eps = (2 * D + 32) * 2.0**-53
+    low = np.square(np.maximum(np.sqrt(dt * (1 - eps)) - rho, 0.0)) * (1 - eps)
+    up = np.square(np.sqrt(dt * (1 + eps)) + rho) * (1 + eps)
+    return low, up
+
+
 def normalised_weights(wd: np.ndarray) -> tuple[np.ndarray, int]:
     """(wd 2^-e, e): rankings do not change when every weight is multiplied by one number, so the index ranks with
     weights whose largest is in (2^-16, 1] (1e39 overflows float32, 1e-45 underflows it) and multiplies the

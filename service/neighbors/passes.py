@@ -21,6 +21,7 @@ from service.neighbors.bounds import (
     bounds32,
     exact_distances,
     kappa,
+    near_bounds,
     upper_bound,
 )
 from service.neighbors.cache import Attached, projection_of
@@ -167,6 +168,7 @@ class RankingPasses:
                                         norms)
                 for j, c in zip(rest, full, strict=True):
                     candidates[j] = c
+            candidates = [_narrow(m.X32, c, Q[j], wd, kk) for j, c in enumerate(candidates)]
         union = np.unique(np.concatenate(candidates)) if B > 1 else candidates[0]
         X64 = m.read_rows64(union)
         out_rows, out_d = [], []
@@ -387,6 +389,17 @@ class RankingPasses:
         if not found_r:
             return (np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.float32), np.empty(0, np.float32))
         return tuple(np.concatenate(x) for x in (found_r, found_c, found_low, found_b))
+
+
+def _narrow(X32: np.ndarray, rows: np.ndarray, q: np.ndarray, wd: np.ndarray, kk: int) -> np.ndarray:
+    """The candidate ``rows`` of query q (D,) that can still be among its top kk, by :func:`near_bounds` of their
+    float32 rows (every row with d <= d_kk is a candidate, so d_kk <= the kk-th smallest upper bound, and such a
+    row's lower bound is <= d <= d_kk): fewer float64 rows to read where the float32 pass's a -+ E, which is
+    relative to the norms, cannot separate them."""
+    if rows.size <= kk:
+        return rows
+    low, up = near_bounds(X32[rows], q, wd)
+    return rows[low <= np.partition(up, kk - 1)[kk - 1]]
 
 
 def _filter_tau0(f: _Filtered, srows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:

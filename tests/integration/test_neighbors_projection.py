@@ -278,3 +278,42 @@ def test_a_weight_vector_that_keeps_falling_back_skips_the_filter_and_stays_exac
             assert ans.mesh_ids == [ids[r] for r in ref], (name, j)
     assert index.projected <= 10 and 2 * 30 <= index.filter_skipped < 2 * 41, (index.projected, index.filter_skipped)
     index.close()
+
+
+def test_replicated_rows_far_from_the_origin_read_few_float64_rows_and_stay_exact(pg_settings, tmp_path,
+                                                                                  monkeypatch):
+    """100 jittered copies of each of 30 shapes around 1e3 (a real collection replicated): the float32 pass's
+    a -+ E is relative to the norms (~1e7 here) and keeps every copy; the float32 rows' own bounds (relative to the
+    distance) leave about k for the float64 re-rank. Jitter 1e-2 (well apart) and 3e-5 (within a few float32
+    roundings of 1e3: the bounds must widen, not cut), and exact duplicates (ties by position)."""
+    dataset = new_dataset(pg_settings)
+    rng = np.random.default_rng(29)
+    D, copies = 16, 100
+    base = 1e3 + smooth(rng, 30, D)
+    X = np.repeat(base, copies, axis=0)
+    X[:1500] += 1e-2 * rng.standard_normal((1500, D))
+    X[1500:] += 3e-5 * rng.standard_normal((1500, D))
+    X[40:45] = X[39]
+    X[1540:1545] = X[1539]
+    ids = add_shapes(pg_settings, dataset, X)
+    live = np.ones(len(ids), bool)
+    read = []
+    original = nn.SharedMatrix.read_rows64
+    monkeypatch.setattr(nn.SharedMatrix, "read_rows64", lambda self, rows: read.append(len(rows))
+                        or original(self, rows))
+    index = projected_index(tmp_path)
+    for name, wd in weight_kinds(rng, D).items():
+        for qrow in (39, 42, 0, 777, 1539, 1541, 2999, int(rng.integers(3000))):
+            read.clear()
+            (ans,) = index_search(index, pg_settings, dataset, X, X[qrow][None], wd, 10, [ids[qrow]], name)
+            rows, d = reference(X, live, X[qrow], wd, 10, qrow)
+            assert ans.mesh_ids == [ids[r] for r in rows], (name, qrow)
+            np.testing.assert_allclose(ans.distances, d, rtol=1e-12, atol=1e-15)
+            if qrow < 1500:  # the copies are far apart next to float32's resolution: about k rows re-ranked
+                assert sum(read) <= 20, (name, qrow, read)
+
+
+def index_search(index, settings, dataset_id, X, Q, wd, k, exclude, name):
+    with session_scope(settings) as session:
+        return index.search(session, dataset_id, "NNTEST", X.shape[1], Q, wd, k, exclude,
+                            reuse=name != "explicit")[0]
