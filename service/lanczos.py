@@ -23,8 +23,8 @@ LANCZOS_TOL = 1e-8
 # Stopping test on the certificate's own quantity: every Ritz pair's ||A psi - lambda psi|| / lambda_K (exact from the
 # Lanczos relation, see full_lanczos) at most this, 100x inside service.spectrum.RESIDUAL_BOUND.
 LANCZOS_RESIDUAL = 1e-8
-# "blas": the two-GEMV step (the default: the compiled one measured 1.16-1.20x faster, under the 1.3x asked to
-# change the default; bench/README.md section 1); "compiled": the numba step. Same recurrence, same eigenpairs.
+# "blas": the two-GEMV step (the default: the compiled one took 0.83x its CPU on FAUST-5k, K = 150, 1 and 2
+# processes, under the 1.3x speed-up asked to switch; bench/README.md section 1); "compiled": the numba step.
 GRAM_SCHMIDT = "blas"
 
 
