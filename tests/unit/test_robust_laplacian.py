@@ -112,3 +112,19 @@ def test_hostile_point_clouds_are_refused_with_their_own_code(tmp_path):
     assert welded.quality["coincident_vertices"] == 2 * len(V)
     assert welded.repair_log["steps"][0] == {"step": "weld_exact", "changed": len(V)}
     np.testing.assert_allclose(welded.spectrum.eigenvalues, single.eigenvalues, rtol=1e-10)
+
+
+@pytest.mark.parametrize(("level", "neighbors"), [(3, 12), (3, 30), (4, 30)])
+def test_where_the_local_triangulations_reproduce_the_mesh_the_cloud_laplacian_is_its_cotangent_one(level,
+                                                                                                   neighbors):
+    # The mechanism behind bench/README.md item 13b: a point cloud's Laplacian is the cotangent Laplacian of the
+    # union of its points' local Delaunay triangulations (each triangle counted from its three corners, then / 3).
+    # Where those triangulations are the mesh's own triangles (an icosphere; FAUST's coarsely sampled body) the
+    # two Laplacians are equal to rounding, so what the cloud loses comes only from where they are not (FAUST's
+    # densely sampled, curved hands, feet and face, whose neighbourhoods reach other fingers and toes).
+    from service.laplacian import cotangent_stiffness, lumped_mass, robust_matrices
+
+    V, F = icosphere(level)
+    stiffness, mass = robust_matrices(V, np.empty((0, 3), np.int64), n_neighbors=neighbors)
+    assert abs(stiffness - cotangent_stiffness(V, F)).max() < 1e-12
+    np.testing.assert_allclose(mass, lumped_mass(V, F), rtol=1e-12)
