@@ -77,6 +77,24 @@ def _canonical(name: str) -> str:
 FIG4_MAX_ROWS = 100  # class rows of Figure 4's heatmap (the hardest and easiest halves beyond)
 
 
+def _panel(ax, letter: str, pad: float = 6.0) -> None:
+    """The panel letter above ``ax``'s left corner. Its height is given (y = 1, the axes top: no tick labels sit
+    above any of these axes), so matplotlib does not re-measure every tick label of the y axis to place it at
+    each draw."""
+    ax.set_title(letter, loc="left", pad=pad, y=1.0)
+
+
+def _freeze_labels(fig: Figure) -> None:
+    """Keep each axis label where the first draw put it (in axes coordinates, so at any dpi): later draws then
+    skip measuring every tick label again to place it."""
+    for ax in fig.axes:
+        for axis in (ax.xaxis, ax.yaxis):
+            label = axis.label
+            if label.get_text() and label.get_visible():
+                anchor = label.get_transform().transform(label.get_position())
+                axis.set_label_coords(*ax.transAxes.inverted().transform(anchor))
+
+
 def _save(fig: Figure, path: Path) -> None:
     """``path`` (``….png``) and its PDF and SVG twins; no creation date inside, so equal results give equal files.
 
@@ -92,6 +110,7 @@ def _save(fig: Figure, path: Path) -> None:
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
     fig.set_layout_engine("none")  # keep the positions just solved: the vector formats draw the same picture
+    _freeze_labels(fig)
     rgb = np.asarray(canvas.buffer_rgba())[:, :, :3]
     # zlib level 1: a third of the default's encoding time for PNGs a few percent larger
     Image.fromarray(np.ascontiguousarray(rgb)).save(path.with_suffix(".png"), dpi=(DPI, DPI), compress_level=1)
@@ -231,7 +250,7 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
                   color=colour, label=f"{desc} (primary)" if desc == primary and len(saliency) > 1 else desc)
     ax_a.axhline(0, color="0.2", lw=0.8)
     ax_a.set(xlim=(-0.5, T - 0.5), xlabel="Scale index i", ylabel="Saliency s_i = mAP_full - mAP_mask_i")
-    ax_a.set_title("(a)", loc="left", pad=16)
+    _panel(ax_a, "(a)", pad=16)
     ax_a.legend(loc="best")
     ax_a.grid(alpha=0.3, axis="y")
 
@@ -254,7 +273,7 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
         drew_bars = True
     ax_b.set_xticks(x, [f"{g} only" if g != "full" else "full" for g in paper.GROUPS])
     ax_b.set(ylim=(0, 1.05), ylabel="mAP")
-    ax_b.set_title("(b)", loc="left", pad=16)
+    _panel(ax_b, "(b)", pad=16)
     if drew_bars:
         ax_b.legend(loc="upper right", fontsize=8.5)
     else:
@@ -293,13 +312,14 @@ def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
     fig = Figure(figsize=(13, max(4.5, 0.27 * shown.size + 1.8)), layout="constrained")
     ax_a, ax_b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.25, 1]})
     vmax, clipped = robust_limit(F[shown])
-    im = ax_a.imshow(F[shown], aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest",
-                     rasterized=True)
+    # interpolation "none": PDF and SVG embed the (rows, T) cells themselves, drawn as sharp blocks, not a
+    # raster of the whole panel at the figure's dpi
+    im = ax_a.imshow(F[shown], aspect="auto", cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="none")
     ax_a.set_yticks(np.arange(shown.size), [label(order[i]) for i in shown])
     half = shown.size // 2
     what = "" if shown.size == n else f" Rows: the {half} hardest and {half} easiest of {n} classes."
     ax_a.set(xlabel="Scale index i", ylabel=f"Class ({P} mAP), hardest at top")
-    ax_a.set_title("(a)", loc="left")
+    _panel(ax_a, "(a)")
     if shown.size < n:
         ax_a.axhline(shown.size // 2 - 0.5, color="black", lw=1.5)
     cbar = fig.colorbar(im, ax=ax_a, fraction=0.05, pad=0.02, extend="both" if clipped else "neither")
@@ -314,7 +334,7 @@ def fig4_fingerprints(results: Mapping[str, Any], path: Path) -> str:
         ax_b.plot(np.arange(T), F[order.index(c)], lw=1.8, ls="--", color=cool[j], label=f"easy: {label(c)}")
     ax_b.axhline(0, color="0.2", lw=0.8)
     ax_b.set(xlim=(-0.5, T - 0.5), xlabel="Scale index i", ylabel="F_c(i)")
-    ax_b.set_title("(b)", loc="left")
+    _panel(ax_b, "(b)")
     ax_b.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     ax_b.grid(alpha=0.3)
     _save(fig, path)
@@ -342,6 +362,12 @@ def quartile_confusions(distance: np.ndarray, confusion: np.ndarray) -> tuple[fl
     order = np.argsort(distance, kind="stable")
     q = max(1, len(order) // 4)
     return float(confusion[order[:q]].mean()), float(confusion[order[-q:]].mean())
+
+
+# A straight leader from the label's left middle to the point, not clipped to the text box or shrunk (matplotlib
+# splits the path's Bezier segments for either, once per format)
+_LEADER = {"arrowstyle": "-", "color": "0.5", "lw": 0.7, "relpos": (0.0, 0.5), "patchA": None, "shrinkA": 0,
+           "shrinkB": 0}
 
 
 def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
@@ -373,13 +399,14 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
         colours[order[:q]] = "#d7301f"
         colours[order[-q:]] = "#2b8cbe"
         what = f"{distance.size} class pairs"
+    # Vector markers (one marker path, reused) up to a few thousand pairs; a raster beyond, where it is smaller
     ax_a.scatter(distance, confusion, s=18 if distance.size <= 20_000 else 4, c=list(colours), alpha=0.8,
-                 edgecolor="none", rasterized=True)
+                 edgecolor="none", rasterized=distance.size > 5_000)
     # Name the most confused pairs, as Table 4 does; labels stacked in a free column so they never overlap.
     for k, idx in enumerate(np.argsort(-confusion, kind="stable")[:4]):
         ax_a.annotate(f"{names[idx][0]} / {names[idx][1]} ({confusion[idx]:.2f})", (distance[idx], confusion[idx]),
                       xytext=(0.42, 0.95 - 0.075 * k), textcoords="axes fraction", fontsize=9, va="top",
-                      arrowprops={"arrowstyle": "-", "color": "0.5", "lw": 0.7})
+                      arrowprops=_LEADER)
     stats = []
     for key, sym in (("pearson", "r"), ("spearman", "rho")):
         try:
@@ -387,7 +414,7 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
         except MissingResult:
             pass
     ax_a.set(xlabel="Distance between unit-norm class-mean descriptors", ylabel="Confusion rate")
-    ax_a.set_title("(a)", loc="left")
+    _panel(ax_a, "(a)")
     ax_a.scatter([], [], c="#d7301f", s=18, label="25% closest")
     ax_a.scatter([], [], c="#2b8cbe", s=18, label="25% farthest")
     ax_a.legend(loc="upper right")
@@ -405,7 +432,7 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
                       fontsize=9)
     ax_b.set_xticks(x, ["25% most similar", "25% least similar"])
     ax_b.set(ylabel="Mean confusion rate", ylim=(0, max(max(measured), max(ref)) * 1.2 or 1.0))
-    ax_b.set_title("(b)", loc="left")
+    _panel(ax_b, "(b)")
     ax_b.legend(loc="upper right")
     ax_b.grid(alpha=0.3, axis="y")
     _save(fig, path)
@@ -457,7 +484,7 @@ def _draw(num: int, results: Mapping[str, Any], fig_dir: Path, fig6: Any = None)
             if num == 6:
                 if isinstance(fig6, Exception):
                     raise fig6
-                extra = fig6_draw(*fig6, target, _save)
+                extra = fig6_draw(*fig6, target, _save, dpi=DPI)
             else:
                 extra = {2: fig2_pr, 3: fig3_saliency, 4: fig4_fingerprints, 5: fig5_overlap}[num](results, target)
     except MissingResult as exc:

@@ -111,24 +111,35 @@ def _vertex_light(p: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.abs(vn[:, 2]) / np.where(length > 0, length, 1.0)
 
 
+def shaded_triangles(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, cmap, *,
+                     upright: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The Gouraud-shaded view of a mesh: triangles (m, 3, 2) on screen, farthest first, their corner colours
+    (m, 3, 4) from per-vertex ``values`` (n,) in [0, 1] dimmed by per-vertex light, and the screen box lo, hi (2,)."""
+    p = project(vertices, upright=upright)
+    tri = p[faces]  # (m, 3, 3)
+    order = np.argsort(tri[:, :, 2].mean(axis=1), kind="stable")  # farthest first, nearest painted last
+    rgba = cmap(values)  # (n, 4)
+    rgba[:, :3] *= (0.55 + 0.45 * _vertex_light(p, faces))[:, None]  # depth cue; hue still encodes the value
+    return tri[order][:, :, :2], rgba[faces[order]], p[:, :2].min(axis=0), p[:, :2].max(axis=0)
+
+
 def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, cmap, *,
               upright: bool = False, smooth: bool = False) -> None:
     """Painter's-algorithm orthographic render of a mesh, coloured by per-vertex ``values`` (n,) in [0, 1].
 
     ``smooth``: Gouraud shading (colours and light interpolated across faces); else one colour per face.
     """
-    p = project(vertices, upright=upright)
-    tri = p[faces]  # (m, 3, 3)
-    order = np.argsort(tri[:, :, 2].mean(axis=1), kind="stable")  # farthest first, nearest painted last
-    lo, hi = p[:, :2].min(axis=0), p[:, :2].max(axis=0)
     if smooth:
-        rgba = cmap(values)  # (n, 4)
-        rgba[:, :3] *= (0.55 + 0.45 * _vertex_light(p, faces))[:, None]  # depth cue; hue still encodes the value
+        triangles, colours, lo, hi = shaded_triangles(vertices, faces, values, cmap, upright=upright)
         # Shaded once into an image shown by imshow: PNG, PDF and SVG then embed the same pixels instead of
         # rasterising thousands of gradient triangles once per format.
-        image = raster_mesh(tri[order][:, :, :2], rgba[faces[order]], lo, hi)
+        image = raster_mesh(triangles, colours, lo, hi)
         ax.imshow(image, extent=(lo[0], hi[0], lo[1], hi[1]), origin="upper", interpolation="antialiased")
     else:
+        p = project(vertices, upright=upright)
+        tri = p[faces]  # (m, 3, 3)
+        order = np.argsort(tri[:, :, 2].mean(axis=1), kind="stable")  # farthest first, nearest painted last
+        lo, hi = p[:, :2].min(axis=0), p[:, :2].max(axis=0)
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         lengths = np.linalg.norm(normals, axis=1)
         facing = np.abs(normals[:, 2]) / np.where(lengths > 0, lengths, 1.0)
@@ -200,26 +211,66 @@ def fig6_meshes(results: Mapping[str, Any], mesh_provider: MeshProvider | None, 
     return meshes, notes
 
 
+CELL_INCHES = (2.4, 3.2)  # (w, h) of one Figure 6 mesh: the size each panel had as an Axes of its own
+
+
+def mesh_grid_image(cells: list[list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]],
+                    cell: tuple[int, int], pad: float = 0.03) -> np.ndarray:
+    """One RGB image (rows * h, cols * w, 3) uint8 on white of a grid of shaded meshes.
+
+    ``cells[r][c]``: (triangles (m, 3, 2), corner colours (m, 3, 4), lo (2,), hi (2,)) as from
+    :func:`shaded_triangles`; each mesh is scaled to fit its (w, h) cell with equal aspect and a ``pad`` margin,
+    centred. All are painted in one Agg pass (meshes never overlap, each keeps its own far-to-near order).
+    """
+    w, h = cell
+    rows, cols = len(cells), max(len(row) for row in cells)
+    triangles, colours = [], []
+    for r, row in enumerate(cells):
+        for c, (tri, rgba, lo, hi) in enumerate(row):
+            span = np.maximum(hi - lo, 1e-12)
+            scale = (1 - 2 * pad) * min(w / span[0], h / span[1])
+            centre = np.array([(c + 0.5) * w, (rows - r - 0.5) * h])  # y up in the raster, row 0 at the top
+            triangles.append((tri - (lo + hi) / 2) * scale + centre)
+            colours.append(rgba)
+    image = raster_mesh(np.concatenate(triangles), np.concatenate(colours), np.zeros(2),
+                        np.array([cols * w, rows * h], dtype=float), pixels=max(cols * w, rows * h))
+    alpha = image[:, :, 3:4].astype(np.float32) / 255.0  # flattened onto the figure's white: no mask to store
+    return (image[:, :, :3] * alpha + 255.0 * (1.0 - alpha) + 0.5).astype(np.uint8)
+
+
 def fig6_draw(meshes: list[Fig6Mesh], notes: list[str], scales: tuple[int, ...], path: Path,
-              save: Callable[[Figure, Path], None]) -> str:
-    """Draw Figure 6: one row per mesh, one column per scale index in ``scales``; returns the caption's tail."""
+              save: Callable[[Figure, Path], None], dpi: float = 130) -> str:
+    """Draw Figure 6: one row per mesh, one column per scale index in ``scales``; returns the caption's tail.
+
+    The grid is one image in one Axes (rows and columns named by its tick labels), not an Axes per mesh: the
+    meshes are shaded together once at ``dpi``, and the figure is laid out around the image in fixed inches, so
+    the image maps 1:1 onto the PNG's pixels and PDF and SVG embed it as it is (interpolation "none").
+    """
     if any(m[5].shape[1] <= max(scales) for m in meshes):
         raise Skip(f"per-vertex WKS has fewer than {max(scales) + 1} scales")
     import matplotlib  # the colormap registry; no backend is touched
 
     cmap = matplotlib.colormaps["viridis"]
-    fig = Figure(figsize=(2.5 * len(scales) + 1.0, 3.3 * len(meshes) + 0.4), layout="constrained")
-    axes = np.atleast_2d(fig.subplots(len(meshes), len(scales), squeeze=False))
-    for r, (role, cls, info, vertices, faces, wks) in enumerate(meshes):
-        for c, (i, group) in enumerate(zip(scales, ("short", "mid", "long"), strict=False)):
-            ax = axes[r, c]
-            draw_mesh(ax, vertices, faces, percentile_normalise(wks[:, i]), cmap, upright=True, smooth=True)
-            if r == 0:
-                ax.set_title(f"{group} (i = {i})", fontsize=10)
-            if c == 0:
-                ax.set_ylabel(f"{role}:\n{cls} ({info})", fontsize=9)
+    cells = [[shaded_triangles(vertices, faces, percentile_normalise(wks[:, i]), cmap, upright=True)
+              for i in scales] for _, _, _, vertices, faces, wks in meshes]
+    rows, cols = len(meshes), len(scales)
+    w, h = (int(round(x * dpi)) for x in CELL_INCHES)
+    left, right, top, bottom = 0.55, 1.45, 0.35, 0.1  # inches: row labels, colour bar, column titles
+    width, height = cols * w / dpi, rows * h / dpi
+    fig = Figure(figsize=(left + width + right, bottom + height + top))
+    W, H = fig.get_size_inches()
+    ax = fig.add_axes((left / W, bottom / H, width / W, height / H))
+    ax.imshow(mesh_grid_image(cells, (w, h)), extent=(0, cols, rows, 0), aspect="auto", interpolation="none")
+    ax.set_xticks(np.arange(cols) + 0.5, [f"{g} (i = {i})" for i, g in zip(scales, ("short", "mid", "long"),
+                                                                             strict=False)], fontsize=10)
+    ax.set_yticks(np.arange(rows) + 0.5, [f"{role}:\n{cls} ({info})" for role, cls, info, *_ in meshes],
+                  fontsize=9, rotation=90, va="center", multialignment="center")
+    ax.tick_params(length=0, top=True, labeltop=True, bottom=False, labelbottom=False)
+    for spine in ax.spines.values():
+        spine.set_visible(False)
+    cax = fig.add_axes(((left + width + 0.15) / W, (bottom + 0.275 * height) / H, 0.2 / W, 0.45 * height / H))
     sm = matplotlib.cm.ScalarMappable(norm=Normalize(0, 1), cmap=cmap)
-    cbar = fig.colorbar(sm, ax=axes, fraction=0.05, pad=0.02, shrink=0.45)
+    cbar = fig.colorbar(sm, cax=cax)
     cbar.set_ticks([0, 1], labels=["≤ 5th pct", "≥ 95th pct"])
     cbar.set_label("WKS, normalised per mesh and scale")
     save(fig, path)
