@@ -337,18 +337,21 @@ class Asker:
         return dt, r.json()
 
 
-def cold_start(n: int, port: int, genv: dict, work: Path, ask: Asker, out: dict):
-    """gunicorn as deployed (docker-compose.yml: 2 workers, --timeout=120) up to its first answers; the server."""
+def cold_start(n: int, port: int, genv: dict, work: Path, ask: Asker, out: dict, root: Path = ROOT,
+               key: str = "cold_start"):
+    """gunicorn as deployed (docker-compose.yml: 2 workers, --timeout=120) up to its first answers; the server
+    (``root``: the code it serves, this checkout or a baseline's ``git archive``)."""
     started = time.perf_counter()
     server = faultkit.started(faultkit.Service(
         [str(ROOT / ".venv/bin/gunicorn"), "-w", "2", "--timeout", "120", "-b", f"127.0.0.1:{port}",
-         "api.wsgi:app"], work / f"gunicorn-{n}.log", genv, cwd=ROOT), faultkit.http_ok(ask.base, "/healthz"))
+         "api.wsgi:app"], work / f"gunicorn-{n}.log", {**genv, "PYTHONPATH": str(root)}, cwd=root),
+        faultkit.http_ok(ask.base, "/healthz"))
     up = time.perf_counter() - started
     first, body = ask({})
     cold = time.perf_counter() - started
-    assert body["collection_size"] == n
+    assert body["collection_size"] >= n  # the baseline server comes after the uploads stage
     firsts = [ask({})[0] for _ in range(6)]  # the other worker attaches to the file on its first request
-    out["cold_start"] = {"seconds_to_first_answer": round(cold, 2), "gunicorn_ready_s": round(up, 2),
+    out[key] = {"seconds_to_first_answer": round(cold, 2), "gunicorn_ready_s": round(up, 2),
                          "first_answer_s": round(first, 2), "next_6_ms": [round(x * 1e3, 1) for x in firsts],
                          "load_1m": load()}
     print(f"[{n}] cold start {cold:.1f} s (first answer {first:.1f} s), load {load()}", flush=True)
@@ -428,6 +431,16 @@ def in_process(n: int, X32: np.ndarray, sal: np.ndarray, work: Path, shape: str,
     print(f"[{n}] baselines {b}", flush=True)
 
 
+def baseline_root(commit: str, work: Path) -> Path:
+    """``git archive`` of ``commit`` in ``work`` (made once): the code a baseline server runs."""
+    root = work / f"baseline-{commit}"
+    if not root.exists():
+        archive = subprocess.run(["git", "archive", commit], cwd=ROOT, check=True, capture_output=True).stdout
+        root.mkdir()
+        subprocess.run(["tar", "-x", "-C", str(root)], input=archive, check=True)
+    return root
+
+
 def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:
     from service.config import Settings
     from service.storage.db import upgrade
@@ -467,6 +480,12 @@ def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:
               flush=True)
         server.stop()
         server = None
+        if args.baseline:  # the baseline's server on the same database and index file, right after
+            server = cold_start(n, port, genv, work, ask, out, baseline_root(args.baseline, work),
+                                "baseline_cold_start")
+            out["baseline_latency"] = latency(n, ask, analysis_id, gunicorn_pids(server.proc.pid), args)
+            server.stop()
+            server = None
         shutil.rmtree(cache, ignore_errors=True)
         in_process(n, X32, sal, work, shape, out)
         return out
@@ -491,6 +510,8 @@ def main() -> None:
                         help="data shapes, comma-separated: clustered (the default), smooth (HKS-like low rank), "
                              "isotropic (50,000 classes of 20 at 1M, means on 8 of 64 dimensions), real (the "
                              "SHREC'11 HKS/WKS vectors replicated with 1 %% jitter)")
+    parser.add_argument("--baseline", help="also serve this commit (git archive) on the same database and index "
+                                           "file after this code, and measure its latencies the same way")
     parser.add_argument("--out", default=str(ROOT / "bench/results/neighbors.json"))
     parser.add_argument("--quick", action="store_true", help="600 shapes, 30 requests")
     args = parser.parse_args()
