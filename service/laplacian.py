@@ -30,7 +30,10 @@ from service.geometry import triangle_areas, vertex_components
 
 LAPLACIANS: tuple[str, ...] = ("cotan", "robust")
 ROBUST_MOLLIFY = 1e-5  # robust_laplacian's default mollify_factor (relative to the mean edge length)
-ROBUST_NEIGHBORS = 30  # robust_laplacian.point_cloud_laplacian's default n_neighbors
+# robust_laplacian.point_cloud_laplacian's default n_neighbors. Kept although 12 retrieves better on FAUST-5k clouds
+# (HKS 0.95 of the mesh's against 0.74; WKS 0.40 against 0.37, bench/README.md item 13b): with 12 the local
+# triangulations of a clean 2,562-point icosphere are not its own triangles (stiffness 36 % off), with 30 they are.
+ROBUST_NEIGHBORS = 30
 
 
 def check_laplacian(laplacian: object) -> str:
