@@ -120,6 +120,7 @@ def main() -> None:
     if not (DATA / "labels.csv").is_file():
         sys.exit(f"needs the shared SHREC'11 set at {DATA}")
     inputs = build_inputs(args.cache)
+    load_start = os.getloadavg()[0]
     runs: dict[str, list[dict]] = {"baseline": [], "current": []}
     with tempfile.TemporaryDirectory() as tmp:
         trees = {"baseline": export_tree(args.baseline, Path(tmp) / "baseline"), "current": ROOT}
@@ -127,19 +128,22 @@ def main() -> None:
             for name, tree in trees.items():
                 runs[name].append(time_once(tree, inputs))
     doc = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                       "load_avg_1min": os.getloadavg()[0]},
+                       "load_avg_1min": os.getloadavg()[0], "load_avg_1min_start": load_start},
            "baseline_commit": args.baseline, "repeats": args.repeats, "n_shapes": 600}
     for name, items in runs.items():
         doc[name] = {"wall_s": round(median([r["wall"] for r in items]), 3),
                      "cpu_s": round(median([r["cpu"] for r in items]), 3),
-                     "wall_all": [round(r["wall"], 3) for r in items], "files": items[0]["files"]}
+                     "wall_all": [round(r["wall"], 3) for r in items],
+                     "cpu_all": [round(r["cpu"], 3) for r in items], "files": items[0]["files"]}
     doc["wall_ratio_current_over_baseline"] = round(doc["current"]["wall_s"] / doc["baseline"]["wall_s"], 3)
+    doc["cpu_ratio_current_over_baseline"] = round(doc["current"]["cpu_s"] / doc["baseline"]["cpu_s"], 3)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2) + "\n")
     for name in runs:
         print(f"{name:9s} wall {doc[name]['wall_s']:.2f} s  cpu {doc[name]['cpu_s']:.2f} s  "
               f"files {len(doc[name]['files'])}  (all walls {doc[name]['wall_all']})")
-    print(f"ratio current/baseline (wall) {doc['wall_ratio_current_over_baseline']}")
+    print(f"ratio current/baseline: wall {doc['wall_ratio_current_over_baseline']}, "
+          f"cpu {doc['cpu_ratio_current_over_baseline']}  (load {load_start:.2f} -> {os.getloadavg()[0]:.2f})")
 
 
 if __name__ == "__main__":

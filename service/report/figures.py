@@ -20,7 +20,7 @@ import numpy as np
 from matplotlib import rc_context
 from matplotlib.figure import Figure
 
-from service.report import paper
+from service.report import paper, pdffont
 from service.report.claims import (
     MissingResult,
     confidence_part,
@@ -47,6 +47,9 @@ STYLE = {
     "pdf.fonttype": 42,  # TrueType in the PDF: text a journal's production can edit and search
     "svg.fonttype": "none",  # text as text in the SVG (smaller, selectable), not glyph paths
     "svg.hashsalt": "scalescope",  # stable element ids: the same results give the same SVG bytes
+    # Unhinted glyphs, as PDF and SVG draw them: text is measured and rasterised ~30 % faster (FreeType's hinting
+    # pass per glyph and per measure), and the PNG's text lays out as the vector formats' does
+    "text.hinting": "no_hinting",
 }
 FORMATS = ("png", "pdf", "svg")  # every figure in each; the PNG is the one report.md and the dashboard show
 _NO_DATE = {"pdf": {"CreationDate": None}, "svg": {"Date": None}, "png": {}}
@@ -84,6 +87,12 @@ def _panel(ax, letter: str, pad: float = 6.0) -> None:
     ax.set_title(letter, loc="left", pad=pad, y=1.0)
 
 
+def _inside(artist):
+    """``artist`` (a legend, a label) lies inside its axes, so the layout need not measure it: it takes no margin."""
+    artist.set_in_layout(False)
+    return artist
+
+
 def _freeze_labels(fig: Figure) -> None:
     """Keep each axis label where the first draw put it (in axes coordinates, so at any dpi): later draws then
     skip measuring every tick label again to place it."""
@@ -111,9 +120,10 @@ def _save(fig: Figure, path: Path) -> None:
     canvas.draw()
     fig.set_layout_engine("none")  # keep the positions just solved: the vector formats draw the same picture
     _freeze_labels(fig)
-    rgb = np.asarray(canvas.buffer_rgba())[:, :, :3]
+    rgba = canvas.buffer_rgba()
+    rgb = Image.frombuffer("RGBA", (rgba.shape[1], rgba.shape[0]), rgba, "raw", "RGBA", 0, 1).convert("RGB")
     # zlib level 1: a third of the default's encoding time for PNGs a few percent larger
-    Image.fromarray(np.ascontiguousarray(rgb)).save(path.with_suffix(".png"), dpi=(DPI, DPI), compress_level=1)
+    rgb.save(path.with_suffix(".png"), dpi=(DPI, DPI), compress_level=1)
     with lean_font_subsets():  # Type 42 fonts, subset without their layout tables and cached (pdffont.py)
         for ext in FORMATS[1:]:
             fig.savefig(path.with_suffix(f".{ext}"), format=ext, dpi=DPI, facecolor="white", metadata=_NO_DATE[ext])
@@ -200,7 +210,7 @@ def fig2_pr(results: Mapping[str, Any], path: Path) -> str:
         raise MissingResult("pr_curves.<method>.{recall, precision}")
     ax.set(xlim=(0, 1), ylim=(0, 1.02), xlabel="Recall", ylabel="Precision")
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower left")
+    _inside(ax.legend(loc="lower left"))
     _save(fig, path)
     missing = [m for m in methods if m not in drawn]
     shown = "" if methods == PR_METHODS else f" This analysis' curves: {', '.join(drawn)}."
@@ -251,7 +261,7 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
     ax_a.axhline(0, color="0.2", lw=0.8)
     ax_a.set(xlim=(-0.5, T - 0.5), xlabel="Scale index i", ylabel="Saliency s_i = mAP_full - mAP_mask_i")
     _panel(ax_a, "(a)", pad=16)
-    ax_a.legend(loc="best")
+    _inside(ax_a.legend(loc="best"))
     ax_a.grid(alpha=0.3, axis="y")
 
     x = np.arange(len(paper.GROUPS))
@@ -275,7 +285,7 @@ def fig3_saliency(results: Mapping[str, Any], path: Path) -> str:
     ax_b.set(ylim=(0, 1.05), ylabel="mAP")
     _panel(ax_b, "(b)", pad=16)
     if drew_bars:
-        ax_b.legend(loc="upper right", fontsize=8.5)
+        _inside(ax_b.legend(loc="upper right", fontsize=8.5))
     else:
         ax_b.text(0.5, 0.5, "no scale_groups in results", ha="center", va="center", transform=ax_b.transAxes)
     ax_b.grid(alpha=0.3, axis="y")
@@ -404,9 +414,10 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
                  edgecolor="none", rasterized=distance.size > 5_000)
     # Name the most confused pairs, as Table 4 does; labels stacked in a free column so they never overlap.
     for k, idx in enumerate(np.argsort(-confusion, kind="stable")[:4]):
-        ax_a.annotate(f"{names[idx][0]} / {names[idx][1]} ({confusion[idx]:.2f})", (distance[idx], confusion[idx]),
+        _inside(ax_a.annotate(f"{names[idx][0]} / {names[idx][1]} ({confusion[idx]:.2f})",
+                              (distance[idx], confusion[idx]),
                       xytext=(0.42, 0.95 - 0.075 * k), textcoords="axes fraction", fontsize=9, va="top",
-                      arrowprops=_LEADER)
+                              arrowprops=_LEADER))
     stats = []
     for key, sym in (("pearson", "r"), ("spearman", "rho")):
         try:
@@ -417,7 +428,7 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
     _panel(ax_a, "(a)")
     ax_a.scatter([], [], c="#d7301f", s=18, label="25% closest")
     ax_a.scatter([], [], c="#2b8cbe", s=18, label="25% farthest")
-    ax_a.legend(loc="upper right")
+    _inside(ax_a.legend(loc="upper right"))
     ax_a.grid(alpha=0.3)
 
     x = np.arange(2)
@@ -428,12 +439,12 @@ def fig5_overlap(results: Mapping[str, Any], path: Path) -> str:
     bars_p = ax_b.bar(x + width / 2, ref, width, color="#bdbdbd", edgecolor="black", label="paper")
     for bars, values in ((bars_m, measured), (bars_p, ref)):
         for bar, v in zip(bars, values, strict=False):
-            ax_b.text(bar.get_x() + bar.get_width() / 2, bar.get_height(), f"{v:.4f}", ha="center", va="bottom",
-                      fontsize=9)
+            _inside(ax_b.text(bar.get_x() + bar.get_width() / 2, bar.get_height(), f"{v:.4f}", ha="center",
+                              va="bottom", fontsize=9))
     ax_b.set_xticks(x, ["25% most similar", "25% least similar"])
     ax_b.set(ylabel="Mean confusion rate", ylim=(0, max(max(measured), max(ref)) * 1.2 or 1.0))
     _panel(ax_b, "(b)")
-    ax_b.legend(loc="upper right")
+    _inside(ax_b.legend(loc="upper right"))
     ax_b.grid(alpha=0.3, axis="y")
     _save(fig, path)
     return f" Panel (a): {what}" + (f"; {', '.join(stats)}." if stats else ".")
@@ -511,6 +522,25 @@ def _fig6_inputs(results: Mapping[str, Any], mesh_provider: MeshProvider | None)
 
 
 _FORKED: tuple[Mapping[str, Any], Path] | None = None  # what a forked renderer draws from (never pickled)
+_WARM = False
+
+
+def _warm_up() -> None:
+    """Once per process, before the pool forks: import the three backends, PIL's PNG codec and fontTools, and
+    cache the font and its base PDF subset. Each forked child then starts with them (they had cost every child
+    ~0.3 s at every report)."""
+    global _WARM
+    if _WARM:
+        return
+    import matplotlib.backends.backend_agg
+    import matplotlib.backends.backend_pdf
+    import matplotlib.backends.backend_svg  # noqa: F401
+    from matplotlib import font_manager
+    from PIL import PngImagePlugin  # noqa: F401
+
+    with rc_context(STYLE):
+        pdffont.warm(font_manager.get_font(font_manager.findfont(font_manager.FontProperties())))
+    _WARM = True
 
 
 def _draw_forked(num: int, fig6: Any = None) -> FigureOutcome:
@@ -530,6 +560,7 @@ def render_figures(results: Mapping[str, Any], fig_dir: Path, *, mesh_provider: 
     global _FORKED
     fig_dir.mkdir(parents=True, exist_ok=True)
     pool = None
+    _warm_up()
     if processes > 1:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -537,7 +568,7 @@ def render_figures(results: Mapping[str, Any], fig_dir: Path, *, mesh_provider: 
         try:
             _FORKED = (results, fig_dir)
             pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("fork"))
-            futures = {n: pool.submit(_draw_forked, n) for n in (4, 3, 5, 2)}  # the slowest first
+            futures = {n: pool.submit(_draw_forked, n) for n in (4, 3)}  # the slowest first
         except (OSError, ValueError, AssertionError, RuntimeError):
             if pool is not None:
                 pool.shutdown(cancel_futures=True)
@@ -549,7 +580,8 @@ def render_figures(results: Mapping[str, Any], fig_dir: Path, *, mesh_provider: 
         from concurrent.futures.process import BrokenProcessPool
 
         try:
-            futures[6] = pool.submit(_draw_forked, 6, fig6)
+            futures[6] = pool.submit(_draw_forked, 6, fig6)  # queued before the two lightest: balances the two
+            futures.update({n: pool.submit(_draw_forked, n) for n in (5, 2)})
             return [futures[n].result() for n in FILES]
         except BrokenProcessPool:  # a child died (killed, out of memory): draw them here rather than fail
             return [_draw(n, results, fig_dir, fig6 if n == 6 else None) for n in FILES]

@@ -21,7 +21,7 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
-__all__ = ["lean_font_subsets"]
+__all__ = ["lean_font_subsets", "warm"]
 
 # Tables a PDF viewer never reads from an embedded TrueType font (layout is already done in the content stream).
 LAYOUT_TABLES = ["GSUB", "GPOS", "GDEF", "kern", "JSTF", "BASE", "MATH"]
@@ -86,6 +86,19 @@ def _cached_subset(results_type: type, fontfile: Any, glyphs: Iterable[int]) -> 
         _CACHE[key] = _subset(fontfile, key[1])
     data, index_map = _CACHE[key]
     return results_type(_FontBytes(data), dict(index_map))._as_cm()
+
+
+def warm(font: Any) -> None:
+    """Compute the base subset of ``font`` (an ``FT2Font``) now, in this process: processes forked after it (the
+    report's figure pool) start with it cached."""
+    from matplotlib.backends import _backend_pdf_ps as pdf_ps
+    from matplotlib.font_manager import FontPath
+
+    if hasattr(pdf_ps, "SubsetResults"):
+        fontfile = FontPath(font.fname, font.face_index)
+        key = (fontfile, _base_glyphs(fontfile))
+        if key not in _CACHE:
+            _CACHE[key] = _subset(fontfile, key[1])
 
 
 @contextmanager
