@@ -267,7 +267,7 @@ def main() -> None:
     load_before, started, cpu_started = os.getloadavg()[0], time.perf_counter(), time.process_time()
     rows, probe, size = faust_rows(args.dataset, args.poses, counts, args.probe) if args.poses > 0 else ([], [], {})
     if args.shrec_per_class > 0:
-        rows += shrec_rows(args.shrec, args.shrec_per_class, counts[:1] + counts[-1:])
+        rows += shrec_rows(args.shrec, args.shrec_per_class, list(dict.fromkeys(counts[:1] + counts[-1:])))
     path = write_result(args.out, {"benchmark": "cloud_laplacian", **size, "K": K, "T": T,
                                    "dense_rule": f"mesh lumped mass < {DENSE} x the mean vertex area",
                                    "load_1min_before": load_before, "load_1min_after": os.getloadavg()[0],

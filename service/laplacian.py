@@ -30,9 +30,11 @@ from service.geometry import triangle_areas, vertex_components
 
 LAPLACIANS: tuple[str, ...] = ("cotan", "robust")
 ROBUST_MOLLIFY = 1e-5  # robust_laplacian's default mollify_factor (relative to the mean edge length)
-# robust_laplacian.point_cloud_laplacian's default n_neighbors. Kept although 12 retrieves better on FAUST-5k clouds
-# (HKS 0.95 of the mesh's against 0.74; WKS 0.40 against 0.37, bench/README.md item 13b): with 12 the local
-# triangulations of a clean 2,562-point icosphere are not its own triangles (stiffness 36 % off), with 30 they are.
+# robust_laplacian.point_cloud_laplacian's default n_neighbors. Kept although fewer retrieve better on FAUST-5k clouds
+# (HKS 0.95 / 0.87 / 0.74 of the mesh's with 12 / 16 / 30, WKS 0.40 / 0.43 / 0.37; bench/README.md item 13b): with
+# 11-13 the local triangulations of a clean 2,562-point icosphere are not its own triangles (stiffness 36 % off
+# with 12), with 16 and 30 they are (tests/unit/test_robust_laplacian.py). A change would also alter every stored
+# robust spectrum of a cloud under the same key (the count is not part of it).
 ROBUST_NEIGHBORS = 30
 
 

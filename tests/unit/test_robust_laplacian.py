@@ -114,7 +114,7 @@ def test_hostile_point_clouds_are_refused_with_their_own_code(tmp_path):
     np.testing.assert_allclose(welded.spectrum.eigenvalues, single.eigenvalues, rtol=1e-10)
 
 
-@pytest.mark.parametrize(("level", "neighbors"), [(3, 12), (3, 30), (4, 30)])
+@pytest.mark.parametrize(("level", "neighbors"), [(3, 12), (3, 30), (4, 16), (4, 30)])
 def test_where_the_local_triangulations_reproduce_the_mesh_the_cloud_laplacian_is_its_cotangent_one(level,
                                                                                                    neighbors):
     # The mechanism behind bench/README.md item 13b: a point cloud's Laplacian is the cotangent Laplacian of the
