@@ -10,10 +10,8 @@ from typing import Any
 
 import click
 
-# The Laplacians a spectrum can be computed with: :data:`service.laplacian.LAPLACIANS`, repeated here so that the
-# commands that only talk to a server (upload, remote) load no NumPy/SciPy to declare --laplacian
-# (tests/unit/test_cli_start.py checks the two are equal).
-LAPLACIANS: tuple[str, ...] = ("cotan", "robust")
+from service.laplacian_names import LAPLACIANS  # light: upload and remote load no NumPy/SciPy to declare it
+
 # -h beside --help on every command (the group passes it down to every subcommand)
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
 

@@ -33,6 +33,8 @@ from sqlalchemy import (
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from service.laplacian_names import LAPLACIANS
+
 # Stable constraint names so that migrations can refer to (and later drop) them on both backends.
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -43,7 +45,7 @@ NAMING_CONVENTION = {
 }
 
 MESH_STATUSES = ("queued", "computing", "done", "failed")
-LAPLACIANS = ("cotan", "robust")  # cotan = the paper's; robust = Sharp & Crane 2020 (non-manifold, point clouds)
+_LAPLACIAN_CHECK = f"laplacian IN ({', '.join(map(repr, LAPLACIANS))})"  # "laplacian IN ('cotan', 'robust')"
 ROLES = ("reader", "writer", "admin")
 VISIBILITIES = ("team", "private")
 ANALYSIS_STATUSES = ("queued", "running", "done", "failed")
@@ -77,7 +79,7 @@ class Dataset(Base):
     __tablename__ = "datasets"
     __table_args__ = (
         CheckConstraint("visibility IN ('team', 'private')", name="visibility"),
-        CheckConstraint("laplacian IN ('cotan', 'robust')", name="laplacian"),
+        CheckConstraint(_LAPLACIAN_CHECK, name="laplacian"),
     )
 
     id: Mapped[IntPk]
@@ -105,7 +107,7 @@ class Mesh(Base):
         UniqueConstraint("dataset_id", "sha256", name="uq_meshes_dataset_sha256"),
         UniqueConstraint("dataset_id", "position", name="uq_meshes_dataset_position"),
         CheckConstraint("status IN ('queued', 'computing', 'done', 'failed')", name="status"),
-        CheckConstraint("laplacian IN ('cotan', 'robust')", name="laplacian"),
+        CheckConstraint(_LAPLACIAN_CHECK, name="laplacian"),
         Index("ix_meshes_dataset_status", "dataset_id", "status"),
     )
 

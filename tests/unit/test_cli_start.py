@@ -46,8 +46,13 @@ def test_the_registry_names_every_command_and_its_one_line_help():
                 assert stated.get_short_help_str(limit) == commands[name].get_short_help_str(limit), (name, limit)
 
 
-def test_the_cli_laplacians_are_the_cores():
-    from cli.options import LAPLACIANS
-    from service.laplacian import LAPLACIANS as CORE
+def test_the_laplacian_names_load_no_numerical_module():
+    """cli/options.py, service/storage/models.py and service/laplacian.py share service/laplacian_names.py, which
+    must stay light (the CLI's server-only commands import it)."""
+    probe = "import sys, service.laplacian_names\nprint('numpy' in sys.modules, 'scipy' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.split() == ["False", "False"], done.stderr
+    from service.laplacian import LAPLACIANS
+    from service.laplacian_names import LAPLACIANS as NAMES
 
-    assert LAPLACIANS == CORE
+    assert LAPLACIANS is NAMES == ("cotan", "robust")
