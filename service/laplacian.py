@@ -29,7 +29,6 @@ from service.errors import LaplacianError, RobustLaplacianError
 from service.geometry import triangle_areas, vertex_components
 from service.laplacian_names import LAPLACIANS
 
-__all__ = ["LAPLACIANS", "ROBUST_MOLLIFY", "ROBUST_NEIGHBORS", "check_laplacian", "laplacian_matrices"]
 ROBUST_MOLLIFY = 1e-5  # robust_laplacian's default mollify_factor (relative to the mean edge length)
 # robust_laplacian.point_cloud_laplacian's default n_neighbors. Kept although fewer retrieve better on FAUST-5k clouds
 # (HKS 0.95 / 0.87 / 0.74 of the mesh's with 12 / 16 / 30, WKS 0.40 / 0.43 / 0.37; bench/README.md item 13b): with
