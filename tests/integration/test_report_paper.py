@@ -17,7 +17,7 @@ import pytest
 
 from service.report import write_report
 from service.report.figures import FILES
-from tests.unit.test_report import make_results, sphere_provider
+from tests.unit.test_report import T, make_results, sphere_provider
 
 FORMATS = ("png", "pdf", "svg")
 
@@ -78,6 +78,31 @@ def test_fig6_is_upright_and_smoothly_shaded(paper_report):
     assert len(np.unique(inside, axis=0)) > 100  # interpolated colours, not one flat face colour
     assert img[2, -3, 3] == 0  # outside the triangle: transparent
 
+
+def test_fig6_grid_is_one_image_with_each_mesh_in_its_cell():
+    from service.report.meshfig import mesh_grid_image
+
+    tri = np.array([[[0, 0], [1, 0], [0.5, 1]]], dtype=float)
+    red, blue = (np.tile(np.array(c, dtype=float), (1, 3, 1)) for c in ([1, 0, 0, 1], [0, 0, 1, 1]))
+    cell = lambda rgba: (tri, rgba, tri[0].min(axis=0), tri[0].max(axis=0))  # noqa: E731
+    img = mesh_grid_image([[cell(red), cell(blue)], [cell(blue), cell(red)]], (40, 50))
+    assert img.shape == (100, 80, 3) and img.dtype == np.uint8
+    assert tuple(img[0, 0]) == (255, 255, 255)  # outside every mesh: the figure's white, no alpha channel
+    for (r, c), colour in {(0, 0): (255, 0, 0), (0, 1): (0, 0, 255), (1, 0): (0, 0, 255), (1, 1): (255, 0, 0)}.items():
+        centre = img[r * 50 + 30, c * 40 + 20]  # row 0 at the top of the image
+        assert tuple(centre) == colour, (r, c, tuple(centre))
+
+
+def test_heatmap_and_mesh_grid_are_embedded_unresampled(paper_report):
+    """Figure 4's PDF holds its (classes x T) cells as the image, Figure 6's one image of the grid (not a raster of
+    the panel at the figure's dpi, and not one image per mesh)."""
+    out, _ = paper_report
+    fig4 = (out / "figures" / "fig4_fingerprints.pdf").read_bytes()
+    sizes = re.findall(rb"/Subtype /Image /Width (\d+) /Height (\d+)", fig4)
+    assert (str(T).encode(), b"6") in [(w, h) for w, h in sizes]  # 6 classes x T = 32 scales
+    fig6 = (out / "figures" / "fig6_wks_vertices.pdf").read_bytes()
+    widths = sorted(int(w) for w, _ in re.findall(rb"/Subtype /Image /Width (\d+) /Height (\d+)", fig6))
+    assert len(widths) == 2 and widths[-1] > 500  # the grid and the colour bar
 
 # ---- tables -----------------------------------------------------------------------------------------------------
 def test_every_table_as_booktabs_latex_and_csv(paper_report):
