@@ -310,6 +310,8 @@ class RankingPasses:
         w32 = (wd * (1 - kap)).astype(np.float32)  # Blow = (1 - kappa) B(x) in float32
         Qw = (Q * wd).astype(np.float32)  # (B, D)
         X32 = m.X32[:n]
+        if norms is not None and B == 1:
+            return [self._one_known_norms(X32, n, Qw[0], float(A[0]), kk, alive, split_rows, norms[:n], kap)]
         up_scale = (1 + kap) / (1 - kap)
         # 1. tau0 from a strided sample (all rows when small)
         stride = SAMPLE_STRIDE if n >= SAMPLE_STRIDE * kk * 4 else 1
@@ -353,6 +355,46 @@ class RankingPasses:
                 idx = idx[low[idx] <= tau1 * (1 + 4 * U32)]
             out.append(np.sort(r[idx]))
         return out
+
+    def _one_known_norms(self, X32: np.ndarray, n: int, qw: np.ndarray, A: float, kk: int, alive: np.ndarray | None,
+                         split_rows: bool, norms: np.ndarray, kap: float) -> np.ndarray:
+        """:meth:`_candidates` of one query whose rows' norms are known: a - E - A (1 - kappa) of every row in one
+        float32 buffer (n,) (one GEMV per block, over ``batch_threads`` row ranges), tau0 from every
+        SAMPLE_STRIDE-th entry of that buffer (no second read of the matrix for the sample), then one threshold."""
+        low = self._scratch("lows", (n,))
+        qm2 = qw * np.float32(-2.0)  # exact (a power of two)
+
+        def rows(a: int, b: int) -> None:
+            for s in range(a, b, NORMS_BLOCK_ROWS):
+                e = min(b, s + NORMS_BLOCK_ROWS)
+                np.add(np.matmul(X32[s:e], qm2, out=low[s:e]), norms[s:e], out=low[s:e])
+
+        parts = self.batch_threads if split_rows and n >= ROW_SPLIT_MIN_ROWS else 1
+        edges = [n * i // parts // NORMS_BLOCK_ROWS * NORMS_BLOCK_ROWS for i in range(parts)] + [n]
+        scans = [self._executor().submit(self._pooled, rows, a, b) for a, b in zip(edges[1:-1], edges[2:], strict=True)]
+        try:
+            rows(0, edges[1])
+        finally:
+            wait(scans)
+        for f in scans:
+            f.result()
+        if alive is not None:
+            low[alive[:n] == 0] = np.nan  # never <= any threshold
+        # 1. tau0: the kk-th smallest upper bound a + E among every SAMPLE_STRIDE-th live row
+        stride = SAMPLE_STRIDE if n >= SAMPLE_STRIDE * kk * 4 else 1
+        ls, bs = low[::stride], norms[::stride]
+        ok = ~np.isnan(ls)
+        ls64 = ls[ok].astype(np.float64) + A * (1 - kap) - ABS_MARGIN
+        up = upper_bound(ls64, A, bs[ok], kap)
+        tau0 = np.partition(up, kk - 1)[kk - 1] if up.size >= kk else np.inf
+        # 2. rows with a - E <= tau0, then tau1 = the kk-th smallest upper bound among them (as _candidates)
+        thr = np.nextafter(np.float32(tau0 - A * (1 - kap) + ABS_MARGIN), np.float32(np.inf))
+        r = np.flatnonzero(low <= thr)
+        lowc = low[r].astype(np.float64) + A * (1 - kap) - ABS_MARGIN
+        if r.size > kk:
+            tau1 = np.partition(upper_bound(lowc, A, norms[r], kap), kk - 1)[kk - 1]
+            r = r[lowc <= tau1 * (1 + 4 * U32)]
+        return r
 
     def _scan(self, X32: np.ndarray, start: int, stop: int, block: int, w32: np.ndarray, Qw: np.ndarray,
               thr: np.ndarray, alive: np.ndarray | None, norms: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
