@@ -20,7 +20,10 @@ kappa = (4 D + 32) u, so a(x) - E(x) <= d(x) <= a(x) + E(x) for every row. Then:
 2. candidates = rows with a - E <= tau0, then tau1 = the k-th smallest upper bound among them, candidates with
    a - E <= tau1. Every row with d <= d_k (the true top k, and every row tied with the k-th) is a candidate,
    because a - E <= d <= d_k <= tau1;
-3. the candidates' float64 rows are read and ranked by :func:`exact_distances`, ties by position.
+3. candidates beyond k are first narrowed by bounds from their float32 rows whose width is relative to the
+   distance, not to the norms (:func:`~service.neighbors.bounds.near_bounds`: rows far from the origin but close
+   to the query, such as replicated shapes); the rest's float64 rows are read and ranked by
+   :func:`exact_distances`, ties by position.
 
 No fallback is ever needed for correctness (the bound always holds); when float32 cannot represent the data
 (|x| > 1e18, where squares would overflow) the index scans the float64 rows instead (``float32_safe`` = 0).
