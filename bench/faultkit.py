@@ -1,5 +1,6 @@
 """Helpers of the benchmarks and the fault tests: PRIVATE PostgreSQL and Redis servers, process groups, RSS,
-waiting, and scratch databases on the local PostgreSQL (:func:`create_database`, :func:`drop_database`).
+waiting, scratch databases on the local PostgreSQL (:func:`create_database`, :func:`drop_database`), and a
+baseline commit's code for benchmarks that measure it beside this checkout (:func:`commit_tree`).
 
 Fault tests restart or kill servers; doing that to the machine's shared PostgreSQL (5432) or Redis (6379) would
 break every other test and colleague. So each fault test gets its own servers on free loopback ports:
@@ -475,6 +476,17 @@ def send_analysis(app, queue: str, analysis_id: int) -> None:
     from workers.broker import queue_names
 
     app.send_task("scalescope.run_analysis", args=(analysis_id,), queue=queue_names(queue)["analysis"])
+
+
+def commit_tree(commit: str, root: Path, *paths: str) -> Path:
+    """``root`` holding ``paths`` (default: everything) of ``commit``, extracted with ``git archive`` once (an
+    existing ``root`` is reused): a baseline's code, importable with ``root`` on ``sys.path``/``PYTHONPATH``."""
+    if not root.exists():
+        repo = Path(__file__).resolve().parents[1]
+        archive = subprocess.run(["git", "archive", commit, *paths], cwd=repo, check=True, capture_output=True).stdout
+        root.mkdir(parents=True)
+        subprocess.run(["tar", "-x", "-C", str(root)], input=archive, check=True)
+    return root
 
 
 def create_database(name: str, *, drop_first: bool = False) -> str:

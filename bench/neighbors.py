@@ -433,12 +433,7 @@ def in_process(n: int, X32: np.ndarray, sal: np.ndarray, work: Path, shape: str,
 
 def baseline_root(commit: str, work: Path) -> Path:
     """``git archive`` of ``commit`` in ``work`` (made once): the code a baseline server runs."""
-    root = work / f"baseline-{commit}"
-    if not root.exists():
-        archive = subprocess.run(["git", "archive", commit], cwd=ROOT, check=True, capture_output=True).stdout
-        root.mkdir()
-        subprocess.run(["tar", "-x", "-C", str(root)], input=archive, check=True)
-    return root
+    return faultkit.commit_tree(commit, work / f"baseline-{commit}")
 
 
 def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:

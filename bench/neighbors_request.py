@@ -122,11 +122,10 @@ def main() -> None:
         return worker(args)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    base = work / f"base-{args.baseline}"
-    if not base.exists():
-        base.mkdir()
-        archive = subprocess.run(["git", "archive", args.baseline], cwd=ROOT, check=True, capture_output=True).stdout
-        subprocess.run(["tar", "-x", "-C", str(base)], input=archive, check=True)
+    sys.path.insert(0, str(ROOT / "bench"))
+    import faultkit
+
+    base = faultkit.commit_tree(args.baseline, work / f"base-{args.baseline}")
     setup(args.db, work)
     out = {"command": " ".join(sys.argv), "baseline": args.baseline, "load_start": round(os.getloadavg()[0], 2)}
     for weights in ("uniform", "saliency"):

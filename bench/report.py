@@ -23,7 +23,6 @@ import platform
 import resource
 import subprocess
 import sys
-import tarfile
 import tempfile
 from pathlib import Path
 
@@ -88,15 +87,6 @@ def build_inputs(cache: Path) -> Path:
     return cache
 
 
-def export_tree(commit: str, dest: Path) -> Path:
-    """The ``service/`` folder of ``commit`` under ``dest`` (importable as ``service``)."""
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "service"], check=True,
-                             capture_output=True).stdout
-    with tarfile.open(fileobj=__import__("io").BytesIO(archive)) as tar:
-        tar.extractall(dest, filter="data")
-    return dest
-
-
 def time_once(tree: Path, inputs: Path) -> dict:
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(tree)}
     out = subprocess.run([sys.executable, "-c", _TIMER, str(tree), str(inputs)], check=True, capture_output=True,
@@ -122,8 +112,11 @@ def main() -> None:
     inputs = build_inputs(args.cache)
     load_start = os.getloadavg()[0]
     runs: dict[str, list[dict]] = {"baseline": [], "current": []}
-    with tempfile.TemporaryDirectory() as tmp:
-        trees = {"baseline": export_tree(args.baseline, Path(tmp) / "baseline"), "current": ROOT}
+    sys.path.insert(0, str(ROOT))
+    from bench import faultkit
+
+    with tempfile.TemporaryDirectory() as tmp:  # the baseline's service/ folder, importable as ``service``
+        trees = {"baseline": faultkit.commit_tree(args.baseline, Path(tmp) / "baseline", "service"), "current": ROOT}
         for _ in range(args.repeats):  # alternating, so machine load falls on both alike
             for name, tree in trees.items():
                 runs[name].append(time_once(tree, inputs))

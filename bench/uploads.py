@@ -152,9 +152,7 @@ def cli_start_seconds(repeat: int = 3, rev: str | None = None) -> float:
     run as ``python -c "from cli import main; main()"``), today's client's own start."""
     command, cwd, env = [str(BIN / "scalescope"), "upload", "--help"], None, None
     if rev is not None:
-        cwd = tempfile.mkdtemp(prefix="bench-uploads-start-")
-        archive = subprocess.run(["git", "archive", rev], cwd=REPO, check=True, capture_output=True).stdout
-        subprocess.run(["tar", "-x", "-C", cwd], input=archive, check=True)
+        cwd = str(faultkit.commit_tree(rev, Path(tempfile.mkdtemp(prefix="bench-uploads-start-")) / rev))
         command, env = [sys.executable, "-c", "from cli import main; main()", "upload", "--help"], \
             {**os.environ, "PYTHONPATH": cwd}
     walls = []
