@@ -332,15 +332,8 @@ class RankingPasses:
         # lows: <= 4 MB; with known norms no block is read twice, so larger blocks (fewer NumPy calls per row)
         block = min(FUSED_BLOCK_ROWS if norms is None else NORMS_BLOCK_ROWS,
                     max(1024, PROJ_BLOCK_ELEMENTS // max(B, 1)))
-        parts = self.batch_threads if split_rows and n >= ROW_SPLIT_MIN_ROWS else 1
-        edges = [n * i // parts // block * block for i in range(parts)] + [n]  # whole blocks per part
-        scans = [self._executor().submit(self._pooled, self._scan, X32, a, b, block, w32, Qw, thr, alive, norms)
-                 for a, b in zip(edges[1:-1], edges[2:], strict=True)]
-        try:
-            found = [self._scan(X32, 0, edges[1], block, w32, Qw, thr, alive, norms)]
-        finally:
-            wait(scans)
-        found += [f.result() for f in scans]  # in row order: each query's rows stay ascending
+        found = self._over_row_ranges(lambda a, b: self._scan(X32, a, b, block, w32, Qw, thr, alive, norms), n,
+                                      block, split_rows)  # in row order: each query's rows stay ascending
         r, c, low, b = (np.concatenate(x) for x in zip(*found, strict=True))
         low = low.astype(np.float64) + A[c] * (1 - kap) - ABS_MARGIN  # a - E per candidate
         # tau1: the k-th smallest upper bound among each query's candidates; keep those with a - E <= tau1
@@ -350,10 +343,7 @@ class RankingPasses:
         bounds = np.searchsorted(c[order], np.arange(B + 1))
         for j in range(B):
             idx = order[bounds[j]:bounds[j + 1]]
-            if idx.size > kk:
-                tau1 = np.partition(upper[idx], kk - 1)[kk - 1]
-                idx = idx[low[idx] <= tau1 * (1 + 4 * U32)]
-            out.append(np.sort(r[idx]))
+            out.append(np.sort(r[idx[_within_tau1(low[idx], upper[idx], kk)]]))
         return out
 
     def _one_known_norms(self, X32: np.ndarray, n: int, qw: np.ndarray, A: float, kk: int, alive: np.ndarray | None,
@@ -369,15 +359,7 @@ class RankingPasses:
                 e = min(b, s + NORMS_BLOCK_ROWS)
                 np.add(np.matmul(X32[s:e], qm2, out=low[s:e]), norms[s:e], out=low[s:e])
 
-        parts = self.batch_threads if split_rows and n >= ROW_SPLIT_MIN_ROWS else 1
-        edges = [n * i // parts // NORMS_BLOCK_ROWS * NORMS_BLOCK_ROWS for i in range(parts)] + [n]
-        scans = [self._executor().submit(self._pooled, rows, a, b) for a, b in zip(edges[1:-1], edges[2:], strict=True)]
-        try:
-            rows(0, edges[1])
-        finally:
-            wait(scans)
-        for f in scans:
-            f.result()
+        self._over_row_ranges(rows, n, NORMS_BLOCK_ROWS, split_rows)
         if alive is not None:
             low[alive[:n] == 0] = np.nan  # never <= any threshold
         # 1. tau0: the kk-th smallest upper bound a + E among every SAMPLE_STRIDE-th live row
@@ -391,10 +373,20 @@ class RankingPasses:
         thr = np.nextafter(np.float32(tau0 - A * (1 - kap) + ABS_MARGIN), np.float32(np.inf))
         r = np.flatnonzero(low <= thr)
         lowc = low[r].astype(np.float64) + A * (1 - kap) - ABS_MARGIN
-        if r.size > kk:
-            tau1 = np.partition(upper_bound(lowc, A, norms[r], kap), kk - 1)[kk - 1]
-            r = r[lowc <= tau1 * (1 + 4 * U32)]
-        return r
+        return r[_within_tau1(lowc, upper_bound(lowc, A, norms[r], kap), kk)]
+
+    def _over_row_ranges(self, fn, n: int, block: int, split_rows: bool) -> list:
+        """``[fn(a, b)]`` over row ranges [a, b) of whole ``block``s covering [0, n), in row order: with
+        ``split_rows`` and n >= ROW_SPLIT_MIN_ROWS, ``batch_threads`` ranges at once (the first in this thread, the
+        others in the pool), else one range."""
+        parts = self.batch_threads if split_rows and n >= ROW_SPLIT_MIN_ROWS else 1
+        edges = [n * i // parts // block * block for i in range(parts)] + [n]
+        scans = [self._executor().submit(self._pooled, fn, a, b) for a, b in zip(edges[1:-1], edges[2:], strict=True)]
+        try:
+            first = fn(0, edges[1])
+        finally:
+            wait(scans)
+        return [first] + [f.result() for f in scans]
 
     def _scan(self, X32: np.ndarray, start: int, stop: int, block: int, w32: np.ndarray, Qw: np.ndarray,
               thr: np.ndarray, alive: np.ndarray | None, norms: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
@@ -431,6 +423,14 @@ class RankingPasses:
         if not found_r:
             return (np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.float32), np.empty(0, np.float32))
         return tuple(np.concatenate(x) for x in (found_r, found_c, found_low, found_b))
+
+
+def _within_tau1(low: np.ndarray, upper: np.ndarray, kk: int) -> np.ndarray:
+    """Mask (r,) of one query's candidates whose lower bound a - E is within tau1, the kk-th smallest of their
+    upper bounds (float32 rounding of a - E covered by 4 u); all of them when there are at most kk."""
+    if low.size <= kk:
+        return np.ones(low.size, dtype=bool)
+    return low <= np.partition(upper, kk - 1)[kk - 1] * (1 + 4 * U32)
 
 
 def _narrow(X32: np.ndarray, rows: np.ndarray, q: np.ndarray, wd: np.ndarray, kk: int) -> np.ndarray:
