@@ -78,13 +78,17 @@ def _subset(fontfile: Any, glyphs: frozenset[int]) -> tuple[bytes, dict[int, int
     return out.getvalue(), dict(subsetter.glyph_index_map)
 
 
-def _cached_subset(results_type: type, fontfile: Any, glyphs: Iterable[int]) -> Any:
-    """matplotlib's subsetting call, answered from the per-process cache (computed on a miss)."""
-    wanted = frozenset(int(g) for g in glyphs)
-    key = (fontfile, _base_glyphs(fontfile) | wanted)
+def _cached(fontfile: Any, glyphs: Iterable[int]) -> tuple[bytes, dict[int, int]]:
+    """:func:`_subset` of the base set plus ``glyphs``, from the per-process cache (computed on a miss)."""
+    key = (fontfile, _base_glyphs(fontfile) | frozenset(int(g) for g in glyphs))
     if key not in _CACHE:
         _CACHE[key] = _subset(fontfile, key[1])
-    data, index_map = _CACHE[key]
+    return _CACHE[key]
+
+
+def _cached_subset(results_type: type, fontfile: Any, glyphs: Iterable[int]) -> Any:
+    """matplotlib's subsetting call, answered by :func:`_cached`."""
+    data, index_map = _cached(fontfile, glyphs)
     return results_type(_FontBytes(data), dict(index_map))._as_cm()
 
 
@@ -95,10 +99,7 @@ def warm(font: Any) -> None:
     from matplotlib.font_manager import FontPath
 
     if hasattr(pdf_ps, "SubsetResults"):
-        fontfile = FontPath(font.fname, font.face_index)
-        key = (fontfile, _base_glyphs(fontfile))
-        if key not in _CACHE:
-            _CACHE[key] = _subset(fontfile, key[1])
+        _cached(FontPath(font.fname, font.face_index), ())
 
 
 @contextmanager
