@@ -303,16 +303,17 @@ def set_mesh_label(session: Session, mesh_id: int, label: str | None) -> Mesh:
 
 def set_mesh_status(session: Session, mesh_id: int, status: str, *, error: str | None = None,
                     error_code: str | None = None) -> None:
+    session.execute(update(Mesh).where(Mesh.id == mesh_id).values(**_status_values(status, error, error_code)))
+    _bump_version_of_mesh(session, mesh_id)
+
+
+def _status_values(status: str, error: str | None = None, error_code: str | None = None) -> dict[str, Any]:
+    """The columns a change of a mesh's status sets."""
     if status not in MESH_STATUSES:
         raise ValueError(f"unknown mesh status {status!r}")
     # a lease (service/storage/leases.py) exists only while the mesh computes: any other status drops it
     lease = {} if status == "computing" else {"worker": None, "lease_expires_at": None}
-    session.execute(
-        update(Mesh)
-        .where(Mesh.id == mesh_id)
-        .values(status=status, error=error, error_code=error_code, updated_at=utcnow(), **lease)
-    )
-    _bump_version_of_mesh(session, mesh_id)
+    return {"status": status, "error": error, "error_code": error_code, "updated_at": utcnow(), **lease}
 
 
 def queue_meshes(session: Session, mesh_ids: Sequence[int]) -> list[int]:
@@ -330,8 +331,7 @@ def queue_meshes(session: Session, mesh_ids: Sequence[int]) -> list[int]:
     queued = set(session.scalars(
         update(Mesh)
         .where(_id_in(session, Mesh.id, ids), Mesh.status != "computing")
-        .values(status="queued", error=None, error_code=None, updated_at=utcnow(), worker=None,
-                lease_expires_at=None)
+        .values(**_status_values("queued"))
         .returning(Mesh.id)
         .execution_options(synchronize_session=False)))
     for dataset_id in sorted({found[mesh_id] for mesh_id in queued}):
