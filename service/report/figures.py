@@ -50,6 +50,9 @@ STYLE = {
     # Unhinted glyphs, as PDF and SVG draw them: text is measured and rasterised ~30 % faster (FreeType's hinting
     # pass per glyph and per measure), and the PNG's text lays out as the vector formats' does
     "text.hinting": "no_hinting",
+    # No layout engine unless a figure asks for one (set_layout_engine(None) in _save must leave none)
+    "figure.autolayout": False,
+    "figure.constrained_layout.use": False,
 }
 FORMATS = ("png", "pdf", "svg")  # every figure in each; the PNG is the one report.md and the dashboard show
 _NO_DATE = {"pdf": {"CreationDate": None}, "svg": {"Date": None}, "png": {}}
@@ -118,7 +121,10 @@ def _save(fig: Figure, path: Path) -> None:
     fig.set_facecolor("white")
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
-    fig.set_layout_engine("none")  # keep the positions just solved: the vector formats draw the same picture
+    # Keep the positions just solved: the vector formats draw the same picture. No engine at all, not "none"
+    # (a placeholder engine): with any engine, savefig draws the whole figure once more, measuring every text,
+    # before it draws it into the file
+    fig.set_layout_engine(None)
     _freeze_labels(fig)
     rgba = canvas.buffer_rgba()
     rgb = Image.frombuffer("RGBA", (rgba.shape[1], rgba.shape[0]), rgba, "raw", "RGBA", 0, 1).convert("RGB")
