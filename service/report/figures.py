@@ -32,6 +32,7 @@ from service.report.claims import (
 )
 from service.report.meshfig import MeshProvider, Skip, draw_mesh, fig6_draw, fig6_meshes, percentile_normalise
 from service.report.pdffont import lean_font_subsets
+from service.report.pngfast import encode_png, fast_png_images
 
 __all__ = ["FORMATS", "FigureOutcome", "MeshProvider", "draw_mesh", "percentile_normalise", "render_figures"]
 
@@ -115,7 +116,6 @@ def _save(fig: Figure, path: Path) -> None:
     positions.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from PIL import Image
 
     fig.set_dpi(DPI)
     fig.set_facecolor("white")
@@ -126,11 +126,10 @@ def _save(fig: Figure, path: Path) -> None:
     # before it draws it into the file
     fig.set_layout_engine(None)
     _freeze_labels(fig)
-    rgba = canvas.buffer_rgba()
-    rgb = Image.frombuffer("RGBA", (rgba.shape[1], rgba.shape[0]), rgba, "raw", "RGBA", 0, 1).convert("RGB")
-    # zlib level 1: a third of the default's encoding time for PNGs a few percent larger
-    rgb.save(path.with_suffix(".png"), dpi=(DPI, DPI), compress_level=1)
-    with lean_font_subsets():  # Type 42 fonts, subset without their layout tables and cached (pdffont.py)
+    # The raster without its alpha (the figure is opaque white), encoded by pngfast (a third of Pillow's time)
+    path.with_suffix(".png").write_bytes(encode_png(np.asarray(canvas.buffer_rgba())[:, :, :3], dpi=DPI))
+    # Type 42 fonts, subset without their layout tables and cached (pdffont.py); embedded images as the PNG's
+    with lean_font_subsets(), fast_png_images():
         for ext in FORMATS[1:]:
             fig.savefig(path.with_suffix(f".{ext}"), format=ext, dpi=DPI, facecolor="white", metadata=_NO_DATE[ext])
 
