@@ -208,7 +208,9 @@ def pruning(X32: np.ndarray, sal: np.ndarray, work: Path, queries: int = 30, thr
         p = projection_of(entry, wd, n)
         build = time.perf_counter() - t
         kept, fast, full, fast_cpu, full_cpu = [], [], [], [], []
-        skipped0 = index.filter_skipped
+        skipped0, coded0 = index.filter_skipped, getattr(index, "coded", 0)
+        if getattr(nn.passes, "kernel", None) is not None:
+            nn.passes.kernel(wait=True)  # the int8 code pass's kernels (loaded in the background on first use)
         for qi in rng.integers(0, n, queries):
             q = X32[qi:qi + 1].astype(np.float64)
             A = (np.square(q) * wd).sum(axis=1)
@@ -223,6 +225,7 @@ def pruning(X32: np.ndarray, sal: np.ndarray, work: Path, queries: int = 30, thr
         out[kind] = {"projection_build_s": round(build, 2), "rows_kept_median": int(np.median(kept)),
                      "rows_kept_max": int(max(kept)), "fell_back": int(sum(k < 0 for k in kept)),
                      "filter_skipped": index.filter_skipped - skipped0,
+                     "coded": getattr(index, "coded", 0) - coded0,
                      "core_reused_weights": {**summary(fast), "cpu_p50_ms": pct(fast_cpu, 50)},
                      "core_fused_full_pass": {**summary(full), "cpu_p50_ms": pct(full_cpu, 50)}}
     entry.close()
@@ -351,6 +354,9 @@ def cold_start(n: int, port: int, genv: dict, work: Path, ask: Asker, out: dict,
     cold = time.perf_counter() - started
     assert body["collection_size"] >= n  # the baseline server comes after the uploads stage
     firsts = [ask({})[0] for _ in range(6)]  # the other worker attaches to the file on its first request
+    # a worker whose first queries fell back loads the int8 code pass's kernels in a background thread (numba:
+    # ~0.5-1 s, the full pass answers meanwhile); the timed stages measure the steady state after it
+    time.sleep(2)
     out[key] = {"seconds_to_first_answer": round(cold, 2), "gunicorn_ready_s": round(up, 2),
                          "first_answer_s": round(first, 2), "next_6_ms": [round(x * 1e3, 1) for x in firsts],
                          "load_1m": load()}
@@ -372,7 +378,9 @@ def latency(n: int, ask: Asker, analysis_id: int, pids, args) -> dict:
         for _ in range(args.requests):
             t_all.append(ask(params())[0])
         cpu = cpu_seconds(pids) - cpu0
+        slowest = np.argsort(t_all)[::-1][:6]  # where the tail sits in the sequence (periodic? early? random?)
         out[name] = {**summary(t_all), "server_cpu_ms_per_request": round(cpu / len(t_all) * 1e3, 2),
+                     "slowest_ms_at_request": [[int(i), round(t_all[i] * 1e3, 1)] for i in sorted(slowest)],
                      "load_1m": load()}
         print(f"[{n}] {name}: {out[name]}", flush=True)
     return out

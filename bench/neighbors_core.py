@@ -5,7 +5,8 @@ For each data shape of ``bench/neighbors.py`` (clustered, smooth, isotropic, rea
 baseline (``git archive <commit> service`` into ``--work``) and of this checkout, attach it and time, per weights
 kind (uniform, a saliency vector), ``--queries`` stored queries (k + 1 = 11, as a mesh request asks) through
 ``RankingPasses._rank`` (the request's core, no HTTP, no database) with ``--threads`` threads, after 8 untimed
-queries (the filter's fall-back rate settles), and one single-threaded float32 GEMV ``X32 @ q`` over the whole
+queries (the filter's fall-back rate settles; the int8 code pass's kernels, loaded in the background on first
+use, are waited for), and one single-threaded float32 GEMV ``X32 @ q`` over the whole
 matrix per query (the floor). Wall and CPU (process time: all threads) per query; the answers of both codes are
 compared query by query, and this checkout's against a float64 brute force on 3 queries per kind.
 
@@ -80,8 +81,11 @@ def worker(args) -> None:
         wd, _ = nn.normalised_weights(wd)
         for qi in rng.integers(0, n, 8):  # untimed: projection file, norms, fall-back rate
             index._rank(entry, n, m.read_rows64(np.array([qi])), wd, K + 1, True)  # noqa: SLF001
+        codes = getattr(nn.passes, "kernel", None)  # the int8 code pass's kernels load in the background
+        if codes is not None:
+            codes(wait=True)
         wall, cpu, gemv, gemv_cpu, answers = [], [], [], [], []
-        skipped0 = index.filter_skipped
+        skipped0, coded0 = index.filter_skipped, getattr(index, "coded", 0)
         for qi in rng.integers(0, n, args.queries):
             q = m.read_rows64(np.array([qi]))
             t, c = time.perf_counter(), time.process_time()
@@ -95,7 +99,8 @@ def worker(args) -> None:
         ms = lambda v, p: round(float(np.percentile(v, p)) * 1e3, 2)  # noqa: E731
         out[kind] = {"wall_p50_ms": ms(wall, 50), "wall_p99_ms": ms(wall, 99), "cpu_p50_ms": ms(cpu, 50),
                      "gemv_wall_p50_ms": ms(gemv, 50), "gemv_cpu_p50_ms": ms(gemv_cpu, 50),
-                     "filter_skipped": index.filter_skipped - skipped0, "answers": answers}
+                     "filter_skipped": index.filter_skipped - skipped0,
+                     "coded": getattr(index, "coded", 0) - coded0, "answers": answers}
     out["load_1m"] = load()
     entry.close()
     print(json.dumps(out))
@@ -170,7 +175,7 @@ def main() -> None:
                     med = lambda key: round(float(np.median([r[kind][key] for r in rs])), 2)  # noqa: B023,E731
                     summary[f"{code}_{kind}"] = {key: med(key) for key in (
                         "wall_p50_ms", "wall_p99_ms", "cpu_p50_ms", "gemv_wall_p50_ms", "gemv_cpu_p50_ms",
-                        "filter_skipped")}
+                        "filter_skipped", "coded")}
                 summary[f"{code}_load"] = [r["load_1m"] for r in rs]
             rows[f"threads_{threads}"] = summary
             print(shape, threads, json.dumps(summary), flush=True)

@@ -60,12 +60,17 @@ Uniform weights and ``saliency:<id>`` are asked again and again; for them (``reu
 below, with a rigorous float32 margin, so one GEMV (a GEMM for a batch) over 17 float32 per row instead of 64
 finds every row that can be within the k-th distance; those rows' float32 bounds and float64 rows finish as
 above. How much it prunes depends on the data: smooth, correlated descriptors (HKS/WKS) keep ~k rows;
-structureless ones keep most rows, and then the query takes the full pass (the answer is exact either way).
+structureless ones keep most rows. Such a query (one of a single request's few) then takes a pass over the rows'
+int8 codes, held in the same file (:mod:`~service.neighbors.codes`: y = sqrt(wd) (x - mu) quantised per dimension,
+each row with its own distance to its code, so L <= d <= U row by row; a compiled pass reads D bytes per row, a
+quarter of the float32 matrix), and only what that cannot narrow to n / 8 rows (or a batch) takes the full float32
+pass. The answer is exact either way.
 
 Per process, attached matrices and their projection files are bounded in bytes (LRU).
 
 Modules: :mod:`~service.neighbors.bounds` (the distance, its float32 bounds, the reference ranking),
-:mod:`~service.neighbors.matrix_file` and :mod:`~service.neighbors.projection` (the two shared-file formats),
+:mod:`~service.neighbors.matrix_file` and :mod:`~service.neighbors.projection` (the two shared-file formats;
+the projection's int8 row codes: :mod:`~service.neighbors.codes`, compiled in ``_code_kernel``),
 :mod:`~service.neighbors.passes` (the ranking passes), :mod:`~service.neighbors.index` (the index: attach, build
 (:mod:`~service.neighbors.build`), locks (:mod:`~service.neighbors.locks`), the LRU (:mod:`~service.neighbors.cache`),
 reconciliation (:mod:`~service.neighbors.reconcile`), search), :mod:`~service.neighbors.heap` (glibc heap calls).

@@ -19,7 +19,7 @@ import numpy as np
 
 from service.neighbors.locks import exclusive, release
 from service.neighbors.matrix_file import SharedMatrix
-from service.neighbors.projection import P_N, Projection, create_projection
+from service.neighbors.projection import P_N, PROJ_MAGIC, Projection, create_projection
 
 log = logging.getLogger("service.neighbors")
 
@@ -117,7 +117,9 @@ def projection_of(entry: Attached, wd: np.ndarray, n: int) -> Projection:
             entry.projections.move_to_end(wkey)
     if p is None:
         inode = os.fstat(m.fd).st_ino  # a rebuilt index file is another inode: its projections are new
-        path = m.path.with_name(f"{m.path.name}.{inode}.{hashlib.sha256(wkey).hexdigest()[:16]}.proj")
+        # the format in the name: a file of another format (PROJ_MAGIC) is another weight key's, never opened
+        digest = hashlib.sha256(wkey + PROJ_MAGIC.to_bytes(8, "little")).hexdigest()[:16]
+        path = m.path.with_name(f"{m.path.name}.{inode}.{digest}.proj")
         if not path.exists():
             fd = exclusive(path)
             try:

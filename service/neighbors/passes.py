@@ -25,6 +25,7 @@ from service.neighbors.bounds import (
     upper_bound,
 )
 from service.neighbors.cache import Attached, projection_of
+from service.neighbors.codes import CodedQuery, kernel, kth
 from service.neighbors.heap import share_main_heap
 from service.neighbors.matrix_file import H_DEAD, H_F32SAFE
 from service.neighbors.projection import P_S, PROJ_SAMPLE_ROWS, Projection, projected_threshold, sample_rows
@@ -42,6 +43,9 @@ PROJ_SKIP_RATE = 0.5  # a weight vector whose recent queries fell back more ofte
 PROJ_RETRY_EVERY = 16  # ... except every 16th request, which tries it again (the data may have changed)
 BATCH_SPLIT_QUERIES = 16  # a batch is divided over threads only into parts of at least this many queries
 ROW_SPLIT_MIN_ROWS = 262_144  # an undivided request's full float32 pass is divided over threads from this many rows
+CODED_MAX_QUERIES = 4  # up to this many queries the filter cannot narrow take the int8 code pass (one each); more
+# share one float32 GEMM over the matrix instead (its cost grows slower with the queries than one pass each)
+CODED_BLOCK_ROWS = 4096  # row ranges of the code pass are whole multiples of this
 
 
 @dataclass
@@ -86,6 +90,7 @@ class RankingPasses:
         self._local = threading.local()  # per-thread scratch buffers
         self.projected = 0  # queries answered through a projection file
         self.full_passes = 0  # queries answered by the full float32 pass
+        self.coded = 0  # queries answered by the pass over a projection's int8 row codes
         self.filter_skipped = 0  # requests of a reused weight vector that went straight to the full pass
 
     def _close_pool(self) -> None:
@@ -142,7 +147,6 @@ class RankingPasses:
         if kk == 0 or n == 0:
             return [np.empty(0, np.int64)] * B, [np.empty(0)] * B
         alive = m.alive[:n]
-        has_dead = bool(m.header[H_DEAD])
         with np.errstate(over="ignore"):  # only the float32 path uses A, and only for |q| < 1e18
             A = (np.square(Q) * wd).sum(axis=1)  # (B,) float64
         safe = (bool(m.header[H_F32SAFE]) and bool(np.all(np.abs(Q) < FLOAT32_SAFE_ABS))
@@ -150,24 +154,7 @@ class RankingPasses:
         if not safe:
             candidates = [np.flatnonzero(alive == 1)] * B
         else:
-            candidates: list[np.ndarray | None] = [None] * B
-            p = projection_of(entry, wd, n) if reuse and n >= self.projection_min_rows else None
-            filtered = p is not None and self._worth_filtering(p)
-            if filtered:
-                candidates = self._projected_candidates(entry, p, n, Q, wd, A, kk, alive if has_dead else None)
-            rest = [j for j in range(B) if candidates[j] is None]
-            if filtered:  # the weight vector's measured fall-back rate decides whether the next ones try it
-                p.fallback_rate = 0.75 * p.fallback_rate + 0.25 * (len(rest) / B)
-            with self._lock:  # batch parts count from several threads
-                self.filter_skipped += p is not None and not filtered
-                self.projected += B - len(rest)
-                self.full_passes += len(rest)
-            if rest:
-                norms = self._norms(entry, p, wd, n) if p is not None else None
-                full = self._candidates(entry, n, Q[rest], wd, A[rest], kk, alive if has_dead else None, split_rows,
-                                        norms)
-                for j, c in zip(rest, full, strict=True):
-                    candidates[j] = c
+            candidates = self._float32_candidates(entry, n, Q, wd, A, kk, reuse, split_rows)
             candidates = [_narrow(m.X32, c, Q[j], wd, kk) for j, c in enumerate(candidates)]
         union = np.unique(np.concatenate(candidates)) if B > 1 else candidates[0]
         X64 = m.read_rows64(union)
@@ -180,6 +167,66 @@ class RankingPasses:
             order = np.lexsort((positions[cand], d))[:kk]
             out_rows.append(cand[order]), out_d.append(d[order])
         return out_rows, out_d
+
+    def _float32_candidates(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, A: np.ndarray, kk: int,
+                            reuse: bool, split_rows: bool) -> list[np.ndarray]:
+        """Every query's candidate rows (a superset of its top kk and their ties) from the float32 rows: a reused
+        weight vector's projection filter, then for the queries it cannot narrow (a single request's few) the
+        pass over the rows' int8 codes, and the full float32 pass for what is left."""
+        m = entry.matrix
+        B = Q.shape[0]
+        alive = m.alive[:n] if m.header[H_DEAD] else None
+        candidates: list[np.ndarray | None] = [None] * B
+        p = projection_of(entry, wd, n) if reuse and n >= self.projection_min_rows else None
+        filtered = p is not None and self._worth_filtering(p)
+        if filtered:
+            candidates = self._projected_candidates(entry, p, n, Q, wd, A, kk, alive)
+        rest = [j for j in range(B) if candidates[j] is None]
+        if filtered:  # the weight vector's measured fall-back rate decides whether the next ones try it
+            p.fallback_rate = 0.75 * p.fallback_rate + 0.25 * (len(rest) / B)
+        coded = 0
+        if p is not None and 0 < len(rest) <= CODED_MAX_QUERIES:
+            for j in rest:
+                candidates[j] = self._coded_candidates(entry, p, n, Q[j], kk, split_rows)
+            coded = len(rest)
+            rest = [j for j in rest if candidates[j] is None]
+            coded -= len(rest)
+        with self._lock:  # batch parts count from several threads
+            self.filter_skipped += p is not None and not filtered
+            self.projected += B - len(rest) - coded
+            self.coded += coded
+            self.full_passes += len(rest)
+        if rest:
+            norms = self._norms(entry, p, wd, n) if p is not None else None
+            full = self._candidates(entry, n, Q[rest], wd, A[rest], kk, alive, split_rows, norms)
+            for j, c in zip(rest, full, strict=True):
+                candidates[j] = c
+        return candidates
+
+    def _coded_candidates(self, entry: Attached, p: Projection, n: int, q: np.ndarray, kk: int, split_rows: bool
+                          ) -> np.ndarray | None:
+        """Candidate rows of query q (D,) from the pass over the projection's int8 row codes (steps and bounds:
+        :mod:`service.neighbors.codes`), over ``batch_threads`` row ranges with ``split_rows``; None when a range
+        would keep more than max(PROJ_MIN_LIMIT, n / 8) rows, or while the compiled passes are still loading (the
+        full float32 pass answers)."""
+        codes, info, alive = p.codes, p.cinfo, entry.matrix.alive
+        if kernel() is None:  # still loading (this process's first use)
+            return None
+        cq = CodedQuery(p.mu, p.sw, p.scale, q)
+        stride = SAMPLE_STRIDE if n >= SAMPLE_STRIDE * kk * 4 else 1
+        srows = np.arange(0, n, stride)
+        srows = srows[alive[srows] == 1]
+        tau0 = kth(cq.bounds(codes, info, srows)[1], kk)
+        limit = max(PROJ_MIN_LIMIT, n // 8)
+        found = self._over_row_ranges(lambda a, b: cq.scan(codes, info, alive, tau0, a, b, limit), n,
+                                      CODED_BLOCK_ROWS, split_rows)
+        if any(f is None for f in found):
+            return None
+        rows = np.concatenate(found)
+        if rows.size > kk:  # tau1: the kk-th smallest upper bound among them
+            low, up = cq.bounds(codes, info, rows)
+            rows = rows[low <= kth(up, kk)]
+        return rows
 
     # ---- the projection filter of a reused weight vector
     @staticmethod

@@ -14,10 +14,13 @@ from pathlib import Path
 import numpy as np
 
 from service.neighbors.bounds import ABS_MARGIN, U32, kappa
+from service.neighbors.codes import code_scale, quantise
 from service.neighbors.matrix_file import NeighborError, SharedMatrix
 
-PROJ_MAGIC = 0x5353_4E50_0001  # "SSNP" + format 1
+PROJ_MAGIC = 0x5353_4E50_0002  # "SSNP" + format 2 (format 1 had no row codes)
 PROJ_DIMS = 16  # projected coordinates m: (m + 1) float32 per row, 68 MB per million rows
+# (and the rows' int8 codes, D + 8 bytes per row: 72 MB per million rows at D = 64, read only where the filter
+# gives up; see service.neighbors.codes)
 PROJ_SAMPLE_ROWS = 65_536  # rows the principal axes are estimated from
 # (p_h slots)
 (P_MAGIC, P_D, P_M, P_CAP, P_N) = range(5)
@@ -26,7 +29,8 @@ PROJ_SAMPLE_ROWS = 65_536  # rows the principal axes are estimated from
 
 def _proj_layout(D: int, m: int, cap: int) -> dict[str, tuple[int, int]]:
     sections, offset = {}, 4096
-    for name, nbytes in (("mu", 8 * D), ("sw", 8 * D), ("basis", 8 * m * D), ("P", 4 * cap * (m + 1))):
+    for name, nbytes in (("mu", 8 * D), ("sw", 8 * D), ("basis", 8 * m * D), ("P", 4 * cap * (m + 1)),
+                         ("scale", 8 * D), ("codes", cap * D), ("cinfo", 8 * cap)):
         sections[name] = (offset, nbytes)
         offset = (offset + nbytes + 4095) // 4096 * 4096
     sections["end"] = (offset, 0)
@@ -46,6 +50,9 @@ class Projection:
     2 |p|^2). So a row with d_w <= tau has g <= thr(tau) := (s sqrt(tau) + delta)^2 + E - |p_q|^2, with
     E = 2 kappa_{m+1} s^2 (1 + 4u) (A_c + b_c). Rows appended later are projected on the same axes (still a
     bound; a rebuilt index file gets new axes).
+
+    The file also holds every row's int8 codes in the same y coordinates (``codes`` (cap, D), ``cinfo`` (cap, 2):
+    :mod:`service.neighbors.codes`), the full pass of the queries the projections cannot narrow.
     """
 
     def __init__(self, path: Path):
@@ -74,6 +81,9 @@ class Projection:
         self.sw = view("sw", "<f8", (self.D,))
         self.basis = view("basis", "<f8", (self.m, self.D))
         self.PT = view("P", "<f4", (self.m + 1, self.cap))  # coordinate-major: a GEMV streams m + 1 rows
+        self.scale = view("scale", "<f8", (self.D,))
+        self.codes = view("codes", np.int8, (self.cap, self.D))
+        self.cinfo = view("cinfo", "<f4", (self.cap, 2))
         # process-local: the rows' (1 - kappa) B(x) for this weight vector (float32 (n,), 4 MB per million rows),
         # so a full pass is one GEMV per block; and the filter's recent fall-back rate (see RankingPasses._rank_part)
         self.norms = np.empty(0, dtype=np.float32)
@@ -100,6 +110,7 @@ class Projection:
             cols = slice(start + s, start + s + p.shape[0])
             self.PT[:self.m, cols] = p.T
             self.PT[self.m, cols] = np.square(p.astype(np.float64)).sum(axis=1)
+            self.codes[cols], self.cinfo[cols] = quantise(X, Y, self.sw, self.scale)
             self.meta[P_BUNC] = max(self.meta[P_BUNC], b_unc * (1 + 8 * U32))
             self.meta[P_BC] = max(self.meta[P_BC], b_c * (1 + 8 * U32))
 
@@ -140,8 +151,9 @@ def sample_rows(n: int, size: int, run: int = 512) -> np.ndarray:
 
 
 def principal_axes(X32: np.ndarray, alive: np.ndarray, wd: np.ndarray, m: int
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(mu (D,), sqrt(wd) (D,), basis (m, D)): the top m principal axes of the weighted live rows (a sample)."""
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(mu (D,), sqrt(wd) (D,), basis (m, D), Y (s, D)): the top m principal axes of the weighted live rows (a
+    sample), and the sample's y coordinates (the codes' scale is taken from them)."""
     live = np.flatnonzero(alive)
     if live.size > PROJ_SAMPLE_ROWS:
         live = live[np.linspace(0, live.size - 1, PROJ_SAMPLE_ROWS).astype(np.int64)]
@@ -150,13 +162,13 @@ def principal_axes(X32: np.ndarray, alive: np.ndarray, wd: np.ndarray, m: int
     sw = np.sqrt(wd)
     Y = (X - mu) * sw
     _, vectors = np.linalg.eigh(Y.T @ Y)
-    return mu, sw, np.ascontiguousarray(vectors[:, ::-1][:, :m].T)
+    return mu, sw, np.ascontiguousarray(vectors[:, ::-1][:, :m].T), Y
 
 
 def create_projection(path: Path, m: SharedMatrix, wd: np.ndarray, n: int) -> None:
     """Build the projection file of rows [0, n) of ``m`` for ``wd`` into a temporary file, then rename it."""
     dims = min(PROJ_DIMS, m.D)
-    mu, sw, basis = principal_axes(m.X32[:n], m.alive[:n] == 1, wd, dims)
+    mu, sw, basis, Ys = principal_axes(m.X32[:n], m.alive[:n] == 1, wd, dims)
     sections = _proj_layout(m.D, dims, m.cap)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
     with open(tmp, "wb") as f:
@@ -169,6 +181,7 @@ def create_projection(path: Path, m: SharedMatrix, wd: np.ndarray, n: int) -> No
         p = Projection(tmp)
         try:
             p.mu[:], p.sw[:], p.basis[:] = mu, sw, basis
+            p.scale[:] = code_scale(Ys)
             p.meta[P_S] = float(np.linalg.norm(basis, 2)) * (1 + 1e-9)
             p.write(m.X32[:n], 0)
             p.header[P_N] = n

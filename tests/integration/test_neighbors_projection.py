@@ -5,8 +5,10 @@ the threshold, growth and shrinkage, and its rounding margin checked row by row 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from service import neighbors as nn
+from service.neighbors.codes import CodedQuery, kernel
 from service.storage import repository as repo
 from service.storage.db import session_scope
 from tests.helpers import unique_name
@@ -93,7 +95,7 @@ def test_a_batch_divided_over_threads_answers_exactly_and_in_order(pg_settings, 
     qrows = np.concatenate([rng.integers(5000, size=60), np.arange(299, 309)])
     Q = X[qrows]
     for name, wd in weight_kinds(rng, D).items():
-        before = index.projected + index.full_passes
+        before = index.projected + index.full_passes + index.coded
         with session_scope(pg_settings) as session:
             answers, _ = index.search(session, dataset, "NNTEST", D, Q, wd, 12, [ids[r] for r in qrows],
                                       reuse=name != "explicit")
@@ -102,7 +104,7 @@ def test_a_batch_divided_over_threads_answers_exactly_and_in_order(pg_settings, 
             rows, d = reference(X, live, Q[j], wd, 12, qrows[j])
             assert ans.mesh_ids == [ids[r] for r in rows], (name, j)
             np.testing.assert_allclose(ans.distances, d, rtol=1e-12, atol=1e-15)
-        assert index.projected + index.full_passes == before + len(qrows)
+        assert index.projected + index.full_passes + index.coded == before + len(qrows)
     assert index._pool is not None and index._pool._max_workers == 2  # noqa: SLF001 - the parts ran in the pool
     index.close()
 
@@ -156,22 +158,34 @@ def test_ties_exactly_at_the_threshold_with_different_projections(pg_settings, t
     assert index.projected == 1 and index.full_passes == 0
 
 
-def test_isotropic_data_falls_back_to_the_full_pass_exactly(pg_settings, tmp_path):
+@pytest.mark.parametrize("mode", ["coded", "disabled", "loading"])
+def test_isotropic_data_falls_back_to_the_codes_or_the_full_pass_exactly(pg_settings, tmp_path, monkeypatch, mode):
+    """No structure: 16 of 64 principal axes bound little, the filter would keep most rows and gives up; the
+    queries then take the pass over the int8 codes (or, with it disabled or its kernels still loading in the
+    background, the full float32 pass), exactly."""
+    coded = mode == "coded"
+    if coded:
+        kernel(wait=True)
+    elif mode == "disabled":
+        monkeypatch.setattr(nn.passes, "CODED_MAX_QUERIES", 0)
+    else:
+        monkeypatch.setattr(nn.passes, "kernel", lambda: None)
     dataset = new_dataset(pg_settings)
-    """No structure: 16 of 64 principal axes bound little, the filter would keep most rows and gives up."""
     rng = np.random.default_rng(23)
     D = 64
     X = rng.standard_normal((6000, D))
+    X[10:20] = X[9]  # ties, ranked by position
     ids = add_shapes(pg_settings, dataset, X)
     live = np.ones(len(ids), bool)
     index = projected_index(tmp_path)
     wd = np.ones(D)
-    Q = rng.standard_normal((4, D))
-    answers = search(index, pg_settings, dataset, X, Q, wd, 10)
-    assert index.full_passes >= 1
+    Q = np.vstack([rng.standard_normal((3, D)), X[9:10] + 1e-9])
+    answers = [search(index, pg_settings, dataset, X, Q[j:j + 1], wd, 10)[0] for j in range(Q.shape[0])]
+    assert (index.coded >= 1 and index.full_passes == 0) if coded else (index.coded == 0 and index.full_passes >= 1)
     for j, ans in enumerate(answers):
-        rows, _ = reference(X, live, Q[j], wd, 10)
+        rows, d = reference(X, live, Q[j], wd, 10)
         assert ans.mesh_ids == [ids[r] for r in rows]
+        np.testing.assert_allclose(ans.distances, d, rtol=1e-12, atol=1e-15)
 
 
 def test_projection_follows_growth_and_shrinkage(pg_settings, tmp_path):
@@ -233,14 +247,55 @@ def test_projection_margin_holds_row_by_row_on_adversarial_norms(tmp_path):
     m.close()
 
 
+def test_code_bounds_hold_row_by_row_on_adversarial_norms_and_clipped_rows(tmp_path):
+    """L <= d <= U of the int8 codes (service/neighbors/codes.py) for every row, and the compiled pass keeps every
+    row with L <= tau: rows of norms 1e-6 .. 1e6 around a large common offset, near-duplicates of the query, zero
+    weights, and rows appended after the scale was fixed that lie far outside it (clipped codes)."""
+    kernel(wait=True)
+    rng = np.random.default_rng(31)
+    D, n, extra = 32, 20000, 500
+    X = rng.standard_normal((n + extra, D)) * rng.choice([1e-6, 1e-3, 1.0, 1e3, 1e6], (n + extra, 1)) + 5e3
+    X[:n:9] = X[4] + 1e-6 * rng.standard_normal((len(X[:n:9]), D))
+    X[n:] = 1e9 * rng.standard_normal((extra, D))  # beyond every sampled row: clipped
+    path = tmp_path / "m.idx"
+    nn.create_file(path, D, n + extra, 1, 0)
+    m = nn.SharedMatrix(path)
+    m.write_rows(0, np.arange(1, n + extra + 1), np.arange(1, n + extra + 1), np.arange(n + extra), X)
+    m.header[nn.H_N] = n
+    X64 = m.read_rows64(np.arange(n + extra))
+    for wd in (np.ones(D), rng.uniform(0, 3, D) * (rng.random(D) > 0.3)):
+        proj_path = tmp_path / f"w{int(wd.sum())}.proj"
+        nn.create_projection(proj_path, m, wd, n)
+        p = nn.Projection(proj_path)
+        p.write(m.X32[n:n + extra], n)
+        assert np.abs(p.codes[n:n + extra]).max() == 127
+        for q in (X[4] + 1e-7, X[5], rng.standard_normal(D) * 1e3, X[n + 3] * 1.001):
+            cq = CodedQuery(p.mu, p.sw, p.scale, q)
+            low, up = cq.bounds(p.codes, p.cinfo, np.arange(n + extra))
+            d = nn.exact_distances(q[None], X64, wd)[0]
+            assert np.all(low <= d) and np.all(d <= up)
+            for tau in (np.min(d) * 1.5, np.median(d), np.inf):
+                kept = cq.scan(p.codes, p.cinfo, m.alive, tau, 0, n + extra, n + extra)
+                assert set(np.flatnonzero(low <= tau)) <= set(kept.tolist())
+            assert cq.scan(p.codes, p.cinfo, m.alive, np.inf, 0, n + extra, 10) is None  # over the limit
+        p.close()
+    m.close()
+
+
+@pytest.mark.parametrize("coded", [True, False])
 def test_a_weight_vector_that_keeps_falling_back_skips_the_filter_and_stays_exact(pg_settings, tmp_path,
-                                                                                   monkeypatch):
+                                                                                   monkeypatch, coded):
     """Structureless rows (i.i.d. Gaussian in 64 dimensions): after a few
-    queries fall back, the weight vector goes straight to the full pass with its stored norms (every 16th
-    request tries the filter again); answers stay exact across appended and deleted rows, in batches and split
-    row ranges too."""
+    queries fall back, the weight vector goes straight to the pass over its int8 codes (``coded``; else the full
+    pass with its stored norms) (every 16th request tries the filter again); answers stay exact across appended
+    and deleted rows, in batches and split row ranges too."""
     monkeypatch.setattr(nn.passes, "ROW_SPLIT_MIN_ROWS", 1000)
     monkeypatch.setattr(nn.passes, "NORMS_BLOCK_ROWS", 512)
+    monkeypatch.setattr(nn.passes, "CODED_BLOCK_ROWS", 512)
+    if coded:
+        kernel(wait=True)
+    else:
+        monkeypatch.setattr(nn.passes, "CODED_MAX_QUERIES", 0)
     monkeypatch.setattr(nn.passes, "PROJ_MIN_LIMIT", 0)  # give up beyond n / 8 rows, as at 1M
     dataset = new_dataset(pg_settings)
     rng = np.random.default_rng(27)
@@ -277,6 +332,7 @@ def test_a_weight_vector_that_keeps_falling_back_skips_the_filter_and_stays_exac
             ref, _ = reference(X, live, Q[j], wd, 10)
             assert ans.mesh_ids == [ids[r] for r in ref], (name, j)
     assert index.projected <= 10 and 2 * 30 <= index.filter_skipped < 2 * 41, (index.projected, index.filter_skipped)
+    assert (index.coded >= 2 * 30) if coded else (index.coded == 0), (index.coded, index.full_passes)
     index.close()
 
 
