@@ -41,11 +41,15 @@ PROJ_BLOCK_ELEMENTS = 1 << 20  # queries x rows of projected values per GEMM blo
 PROJ_MIN_LIMIT = 4096  # the filter gives up on a query when it would keep more than max(this, n / 8) rows
 PROJ_SKIP_RATE = 0.5  # a weight vector whose recent queries fell back more often than this skips the filter ...
 PROJ_RETRY_EVERY = 16  # ... except every 16th request, which tries it again (the data may have changed)
+PROJ_SAMPLE_FIRST_RATE = 0.05  # from this fall-back rate a single query's sample product comes first (see below)
 BATCH_SPLIT_QUERIES = 16  # a batch is divided over threads only into parts of at least this many queries
 ROW_SPLIT_MIN_ROWS = 262_144  # an undivided request's full float32 pass is divided over threads from this many rows
 CODED_MAX_QUERIES = 4  # up to this many queries the filter cannot narrow take the int8 code pass (one each); more
 # share one float32 GEMM over the matrix instead (its cost grows slower with the queries than one pass each)
 CODED_BLOCK_ROWS = 4096  # row ranges of the code pass are whole multiples of this
+CODED_MIN_FALLBACK = 0.4  # ... for a weight vector whose filter fell back this often (two in a row): data the filter
+# narrows (a rare query falls back) takes the full float32 pass as before, without mapping the codes' D bytes a row
+# or loading numba in the process (~45 MB each); structureless data falls back every time and takes the codes
 
 
 @dataclass
@@ -171,8 +175,9 @@ class RankingPasses:
     def _float32_candidates(self, entry: Attached, n: int, Q: np.ndarray, wd: np.ndarray, A: np.ndarray, kk: int,
                             reuse: bool, split_rows: bool) -> list[np.ndarray]:
         """Every query's candidate rows (a superset of its top kk and their ties) from the float32 rows: a reused
-        weight vector's projection filter, then for the queries it cannot narrow (a single request's few) the
-        pass over the rows' int8 codes, and the full float32 pass for what is left."""
+        weight vector's projection filter, then for the queries it cannot narrow (a single request's few, of a
+        weight vector whose filter keeps falling back) the pass over the rows' int8 codes, and the full float32
+        pass for what is left."""
         m = entry.matrix
         B = Q.shape[0]
         alive = m.alive[:n] if m.header[H_DEAD] else None
@@ -185,7 +190,7 @@ class RankingPasses:
         if filtered:  # the weight vector's measured fall-back rate decides whether the next ones try it
             p.fallback_rate = 0.75 * p.fallback_rate + 0.25 * (len(rest) / B)
         coded = 0
-        if p is not None and 0 < len(rest) <= CODED_MAX_QUERIES:
+        if p is not None and 0 < len(rest) <= CODED_MAX_QUERIES and p.fallback_rate >= CODED_MIN_FALLBACK:
             for j in rest:
                 candidates[j] = self._coded_candidates(entry, p, n, Q[j], kk, split_rows)
             coded = len(rest)
@@ -279,14 +284,17 @@ class RankingPasses:
         if alive is not None:
             srows = srows[alive[srows] == 1]
         # a few queries: their g for every row at once (the sample read from it); a large batch: the sample's
-        # product first, then row blocks that stay in cache
-        if B * n <= PROJ_FULL_ELEMENTS:
-            f.G = self._scratch("g", (B, n))
-            if B == 1:  # a GEMV proper (BLAS takes the (1, m + 1) x (m + 1, n) product slower)
-                np.matmul(operand[:, 0], f.PT, out=f.G[0])
-            else:
-                np.matmul(operand.T, f.PT, out=f.G)
+        # product first, then row blocks that stay in cache. A weight vector's first request and one that fell
+        # back lately: the sample's product first too, so that a hopeless query reads 1/16 of the projections,
+        # not all of them (structureless data would otherwise keep every page of the file resident for nothing)
+        whole = B * n <= PROJ_FULL_ELEMENTS
+        if whole and not (p.asked <= 1 or p.fallback_rate >= PROJ_SAMPLE_FIRST_RATE):
+            self._whole_g(f, operand, B, n)
         tau0, hopeless = _filter_tau0(f, srows, n)
+        if hopeless.all():
+            return [None] * B
+        if whole and f.G is None:
+            self._whole_g(f, operand, B, n)
         r, c_, gv, counts = self._filter_pass(f, tau0, hopeless, alive, n)
         order = np.argsort(c_, kind="stable")  # by query, rows ascending within each (blocks in order)
         bounds = np.searchsorted(c_[order], np.arange(B + 1))
@@ -298,6 +306,14 @@ class RankingPasses:
             idx = order[bounds[j]:bounds[j + 1]]
             out.append(_filter_refine(f, j, r[idx], gv[idx], tau0[j]))
         return out
+
+    def _whole_g(self, f: _Filtered, operand: np.ndarray, B: int, n: int) -> None:
+        """Every projected value g of the B queries at once, into ``f.G`` (B, n) (a scratch buffer)."""
+        f.G = self._scratch("g", (B, n))
+        if B == 1:  # a GEMV proper (BLAS takes the (1, m + 1) x (m + 1, n) product slower)
+            np.matmul(operand[:, 0], f.PT, out=f.G[0])
+        else:
+            np.matmul(operand.T, f.PT, out=f.G)
 
     def _filter_pass(self, f: _Filtered, tau0: np.ndarray, hopeless: np.ndarray, alive: np.ndarray | None, n: int
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

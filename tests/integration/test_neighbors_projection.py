@@ -181,7 +181,8 @@ def test_isotropic_data_falls_back_to_the_codes_or_the_full_pass_exactly(pg_sett
     wd = np.ones(D)
     Q = np.vstack([rng.standard_normal((3, D)), X[9:10] + 1e-9])
     answers = [search(index, pg_settings, dataset, X, Q[j:j + 1], wd, 10)[0] for j in range(Q.shape[0])]
-    assert (index.coded >= 1 and index.full_passes == 0) if coded else (index.coded == 0 and index.full_passes >= 1)
+    # the first query's fall-back is not yet a pattern (CODED_MIN_FALLBACK): the full pass; the next ones the codes
+    assert (index.coded >= 2 and index.full_passes == 1) if coded else (index.coded == 0 and index.full_passes >= 1)
     for j, ans in enumerate(answers):
         rows, d = reference(X, live, Q[j], wd, 10)
         assert ans.mesh_ids == [ids[r] for r in rows]
