@@ -33,6 +33,7 @@ from service.report.claims import (
 from service.report.meshfig import MeshProvider, Skip, draw_mesh, fig6_draw, fig6_meshes, percentile_normalise
 from service.report.pdffont import lean_font_subsets
 from service.report.pngfast import encode_png, fast_png_images
+from service.report.textlayout import shared_text_layout
 
 __all__ = ["FORMATS", "FigureOutcome", "MeshProvider", "draw_mesh", "percentile_normalise", "render_figures"]
 
@@ -119,19 +120,21 @@ def _save(fig: Figure, path: Path) -> None:
 
     fig.set_dpi(DPI)
     fig.set_facecolor("white")
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
-    # Keep the positions just solved: the vector formats draw the same picture. No engine at all, not "none"
-    # (a placeholder engine): with any engine, savefig draws the whole figure once more, measuring every text,
-    # before it draws it into the file
-    fig.set_layout_engine(None)
-    _freeze_labels(fig)
-    # The raster without its alpha (the figure is opaque white), encoded by pngfast (a third of Pillow's time)
-    path.with_suffix(".png").write_bytes(encode_png(np.asarray(canvas.buffer_rgba())[:, :, :3], dpi=DPI))
-    # Type 42 fonts, subset without their layout tables and cached (pdffont.py); embedded images as the PNG's
-    with lean_font_subsets(), fast_png_images():
-        for ext in FORMATS[1:]:
-            fig.savefig(path.with_suffix(f".{ext}"), format=ext, dpi=DPI, facecolor="white", metadata=_NO_DATE[ext])
+    with shared_text_layout():  # each text laid out once per renderer kind (textlayout.py)
+        canvas = FigureCanvasAgg(fig)
+        canvas.draw()
+        # Keep the positions just solved: the vector formats draw the same picture. No engine at all, not "none"
+        # (a placeholder engine): with any engine, savefig draws the whole figure once more, measuring every
+        # text, before it draws it into the file
+        fig.set_layout_engine(None)
+        _freeze_labels(fig)
+        # The raster without its alpha (the figure is opaque white), encoded by pngfast (a third of Pillow's time)
+        path.with_suffix(".png").write_bytes(encode_png(np.asarray(canvas.buffer_rgba())[:, :, :3], dpi=DPI))
+        # Type 42 fonts, subset without their layout tables and cached (pdffont.py); embedded images as the PNG's
+        with lean_font_subsets(), fast_png_images():
+            for ext in FORMATS[1:]:
+                fig.savefig(path.with_suffix(f".{ext}"), format=ext, dpi=DPI, facecolor="white",
+                            metadata=_NO_DATE[ext])
 
 
 def class_order(results: Mapping[str, Any]) -> list[str]:
