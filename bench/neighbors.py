@@ -352,7 +352,7 @@ def cold_start(n: int, port: int, genv: dict, work: Path, ask: Asker, out: dict,
     up = time.perf_counter() - started
     first, body = ask({})
     cold = time.perf_counter() - started
-    assert body["collection_size"] >= n  # the baseline server comes after the uploads stage
+    assert body["collection_size"] >= n  # a baseline server after the uploads stage sees them too
     firsts = [ask({})[0] for _ in range(6)]  # the other worker attaches to the file on its first request
     # a worker whose first queries fell back loads the int8 code pass's kernels in a background thread (numba:
     # ~0.5-1 s, the full pass answers meanwhile); the timed stages measure the steady state after it
@@ -444,6 +444,16 @@ def baseline_root(commit: str, work: Path) -> Path:
     return faultkit.commit_tree(commit, work / f"baseline-{commit}")
 
 
+def serve_baseline(n: int, port: int, genv: dict, work: Path, ask: Asker, out: dict, analysis_id: int, args
+                   ) -> None:
+    """The baseline commit's server on the same database and index folder: its cold start and latencies."""
+    server = cold_start(n, port, genv, work, ask, out, baseline_root(args.baseline, work), "baseline_cold_start")
+    try:
+        out["baseline_latency"] = latency(n, ask, analysis_id, gunicorn_pids(server.proc.pid), args)
+    finally:
+        server.stop()
+
+
 def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:
     from service.config import Settings
     from service.storage.db import upgrade
@@ -468,6 +478,8 @@ def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:
                 "SCALESCOPE_NEIGHBORS_BATCH_THREADS": str(args.batch_threads),
                 "SCALESCOPE_READ_RATE_PER_MINUTE": str(10**9), "SCALESCOPE_LOG_LEVEL": "WARNING"}
         ask = Asker(f"http://127.0.0.1:{port}", np.random.default_rng(3), mesh_ids, work / f"gunicorn-{n}.log")
+        if args.baseline and args.baseline_first:  # the order's own bias (a fresh import settling) on the baseline
+            serve_baseline(n, port, genv, work, ask, out, analysis_id, args)
         server = cold_start(n, port, genv, work, ask, out)
         pids = gunicorn_pids(server.proc.pid)
         out["pss_after_cold_start"] = pss_bytes(pids)
@@ -483,12 +495,8 @@ def run_size(n: int, args, work: Path, shape: str = "clustered") -> dict:
               flush=True)
         server.stop()
         server = None
-        if args.baseline:  # the baseline's server on the same database and index file, right after
-            server = cold_start(n, port, genv, work, ask, out, baseline_root(args.baseline, work),
-                                "baseline_cold_start")
-            out["baseline_latency"] = latency(n, ask, analysis_id, gunicorn_pids(server.proc.pid), args)
-            server.stop()
-            server = None
+        if args.baseline and not args.baseline_first:  # the baseline's server on the same database, right after
+            serve_baseline(n, port, genv, work, ask, out, analysis_id, args)
         shutil.rmtree(cache, ignore_errors=True)
         in_process(n, X32, sal, work, shape, out)
         return out
@@ -515,6 +523,9 @@ def main() -> None:
                              "SHREC'11 HKS/WKS vectors replicated with 1 %% jitter)")
     parser.add_argument("--baseline", help="also serve this commit (git archive) on the same database and index "
                                            "file after this code, and measure its latencies the same way")
+    parser.add_argument("--baseline-first", action="store_true",
+                        help="serve the baseline before this code, not after (each order's servers: the first runs "
+                             "while the fresh import's database and files settle)")
     parser.add_argument("--out", default=str(ROOT / "bench/results/neighbors.json"))
     parser.add_argument("--quick", action="store_true", help="600 shapes, 30 requests")
     args = parser.parse_args()

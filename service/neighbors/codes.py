@@ -48,18 +48,23 @@ def code_scale(Y: np.ndarray) -> np.ndarray:
 
 def quantise(X: np.ndarray, Y: np.ndarray, sw: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Codes (r, D) int8 and (b, rho) (r, 2) float32 of float32 rows X (r, D) (as float64) with y coordinates
-    Y (r, D): b = ||scale c||^2 (nearest float32; E covers it), rho rounded up (see the module docstring)."""
-    C = np.clip(np.rint(Y / scale), -CODE_MAX, CODE_MAX)
-    Yh = C * scale
+    Y (r, D): b = ||scale c||^2 (nearest float32; E covers it), rho rounded up (see the module docstring). Any
+    integer code would do (rho is measured, not assumed), so the codes are rounded from Y times 1 / scale."""
+    ones = np.ones(Y.shape[1])
+    C = np.rint(Y * (1.0 / scale))
+    np.clip(C, -CODE_MAX, CODE_MAX, out=C)
+    codes = C.astype(np.int8)
+    C *= scale  # y^ = scale c
     info = np.empty((X.shape[0], 2), dtype=np.float32)
-    info[:, 0] = np.square(Yh).sum(axis=1)
-    resid = np.sqrt(np.square(Y - Yh).sum(axis=1)) * (1 + 2.0**-40)
+    info[:, 0] = np.square(C) @ ones
+    np.subtract(Y, C, out=C)
+    resid = np.sqrt(np.square(C, out=C) @ ones) * (1 + 2.0**-40)
     norm_w = np.sqrt(np.square(X) @ np.square(sw))  # ||sqrt(wd) x32||
     # x -> x32, the float64 rounding of Y = (x - mu) sw (<= 2^-51 (|x| + |mu|) sw per element, loosely), subnormals
-    rho = resid + (U32 / (1 - U32)) * norm_w * (1 + 2.0**-40) + 2.0**-48 * (norm_w + np.sqrt(np.square(Y).sum(axis=1)))
+    rho = resid + (U32 / (1 - U32)) * norm_w * (1 + 2.0**-40) + 2.0**-48 * (norm_w + np.sqrt(np.square(Y) @ ones))
     rho += 2.0**-149 * float(np.sqrt(np.square(sw).sum()))
     info[:, 1] = np.nextafter(rho.astype(np.float32), np.float32(np.inf))
-    return C.astype(np.int8), info
+    return codes, info
 
 
 _kernel = None  # the compiled module once loaded in this process
