@@ -42,11 +42,16 @@ demo: install
 	OPENBLAS_NUM_THREADS=1 $(BIN)/scalescope dataset synthetic $(DEMO)/synthetic
 	OPENBLAS_NUM_THREADS=1 $(BIN)/scalescope reproduce $(DEMO)/synthetic --out $(DEMO)/results
 
-# Lint (ruff, configured in pyproject.toml), then the whole test suite (starts PostgreSQL/Redis if they are down).
+# Lint (ruff, configured in pyproject.toml), then the whole test suite (starts PostgreSQL/Redis if they are down) on
+# TEST_WORKERS pytest-xdist workers: a test file to a worker (its module fixtures built once), in the order
+# tests/conftest.py gives them (the system tier's long files first), each worker with its own database and Redis
+# database. The suite mostly waits (workers starting, leases, timeouts, subprocesses), so more workers than cores
+# pay off (README "Tests"); TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= 2
 test: dev
 	$(BIN)/ruff check .
 	bash .ci/services
-	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder) $(PYTEST_ARGS)
 
 # The unit tier alone (tests/unit: no services, no worker processes; README "Tests"): the developer's loop, about a
 # minute on 2 cores. It reinstalls the dev environment only when the lock file or pyproject.toml changed since.

@@ -2,9 +2,9 @@
 PostgreSQL test database, Redis, real Celery workers and the API app.
 
 - ``shared_datasets``: ``../shared/datasets`` beside the repo (or ``$SCALESCOPE_SHARED``), skipping when absent.
-- ``pg_url``: a dedicated database (``scalescope_test`` unless ``SCALESCOPE_TEST_DATABASE`` names another), dropped
-  and created anew through the ``postgres`` database and migrated with ``alembic upgrade head`` once per session
-  (two sessions at once need two names).
+- ``pg_url``: a dedicated database (``scalescope_test`` unless ``SCALESCOPE_TEST_DATABASE`` names another, with
+  ``_gw0``, ``_gw1``, ... appended under pytest-xdist), dropped and created anew through the ``postgres`` database
+  and migrated with ``alembic upgrade head`` once per session (two sessions at once need two names).
 - ``db_session``: a session joined to an outer transaction that is rolled back after the test (SQLAlchemy's
   "joining a session into an external transaction" recipe): tests may commit, nothing persists.
 - ``celery_env`` / ``start_worker``: real ``celery -A workers.celery_app worker --pool prefork`` subprocesses on a
@@ -36,8 +36,10 @@ from tests.helpers import (
     REPO,
     TEST_DATABASE,
     TEST_TASK_TIME_LIMIT,
+    XDIST_WORKER,
     CeleryEnv,
     WorkerProcess,
+    celery_redis_db,
     create_database,
     create_key,
     pg_unavailable,
@@ -53,16 +55,26 @@ def pytest_collection_modifyitems(config, items):
     """Mark every test with its tier (the first folder under tests/); a test outside the tiers is an error."""
     outside = []
     for item in items:
-        try:
-            tier = item.path.resolve().relative_to(TESTS).parts[0]
-        except ValueError:  # a test collected from elsewhere (e.g. a path given on the command line)
-            continue
+        tier = _tier(item)
         if tier in TIERS:
             item.add_marker(getattr(pytest.mark, tier))
-        else:
+        elif tier is not None:
             outside.append(item.nodeid)
     if outside:
         raise pytest.UsageError(f"tests outside tests/{{{','.join(TIERS)}}}/ (put each in its tier): {outside[:5]}")
+    if XDIST_WORKER:
+        # xdist hands out test files in collection order: the system tier's long files first and the unit tier's
+        # short ones last, so that both workers finish at about the same time (longest first). The sort is stable.
+        items.sort(key=lambda item: -TIERS.index(_tier(item)) if _tier(item) in TIERS else 0)
+
+
+def _tier(item: pytest.Item) -> str | None:
+    """The first folder of ``item`` under tests/; None for a test collected from elsewhere (a path given on the
+    command line)."""
+    try:
+        return item.path.resolve().relative_to(TESTS).parts[0]
+    except ValueError:
+        return None
 
 
 @pytest.fixture(autouse=True)
@@ -139,7 +151,7 @@ def celery_env(pg_url, tmp_path_factory) -> CeleryEnv:
 
     from service.config import Settings
 
-    redis_db = 8 + os.getpid() % 8  # 8..15: away from db 0 that a developer's own stack uses
+    redis_db = celery_redis_db()
     queue = f"scalescope-test-{uuid.uuid4().hex[:8]}"
     broker = f"redis://{REDIS_HOST}:{REDIS_PORT}/{redis_db}"
     env = {
