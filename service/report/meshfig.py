@@ -17,6 +17,8 @@ from matplotlib.artist import Artist, allow_rasterization
 from matplotlib.collections import PolyCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
+from matplotlib.image import AxesImage
+from matplotlib.transforms import IdentityTransform
 
 from service.errors import ScaleScopeError
 
@@ -211,6 +213,27 @@ def fig6_meshes(results: Mapping[str, Any], mesh_provider: MeshProvider | None, 
     return meshes, notes
 
 
+class PixelImage(AxesImage):
+    """An RGB uint8 image (h, w, 3) laid out to cover exactly h x w raster pixels: the raster draws its pixels as
+    they are (an AxesImage would turn them into floats, add an alpha plane, resample 1:1 and convert back, ~0.1 s
+    for Figure 6's image); PDF and SVG embed it unsampled, as an AxesImage with interpolation "none" does."""
+
+    def __init__(self, ax, rgb: np.ndarray, **kwargs: Any) -> None:
+        super().__init__(ax, interpolation="none", **kwargs)
+        self.set_data(rgb)
+        self._rgba = np.empty((*rgb.shape[:2], 4), np.uint8)  # (h, w, 4), opaque, bottom row first as Agg takes it
+        self._rgba[:, :, :3], self._rgba[:, :, 3] = rgb[::-1], 255
+        self.set_clip_path(ax.patch)  # as imshow does
+
+    def make_image(self, renderer, magnification=1.0, unsampled=False):
+        box = self.get_window_extent(renderer)
+        h, w = self._rgba.shape[:2]
+        if unsampled or magnification != 1.0 or abs(box.width - w) > 0.5 or abs(box.height - h) > 0.5:
+            return super().make_image(renderer, magnification, unsampled)  # not 1:1: matplotlib's resampling
+        # whole pixels, as the 1:1 resampling placed them (a half-pixel offset would be rounded up by Agg)
+        return self._rgba, float(np.floor(box.x0)), float(np.floor(box.y0)), IdentityTransform()
+
+
 CELL_INCHES = (2.4, 3.2)  # (w, h) of one Figure 6 mesh: the size each panel had as an Axes of its own
 
 
@@ -260,7 +283,9 @@ def fig6_draw(meshes: list[Fig6Mesh], notes: list[str], scales: tuple[int, ...],
     fig = Figure(figsize=(left + width + right, bottom + height + top))
     W, H = fig.get_size_inches()
     ax = fig.add_axes((left / W, bottom / H, width / W, height / H))
-    ax.imshow(mesh_grid_image(cells, (w, h)), extent=(0, cols, rows, 0), aspect="auto", interpolation="none")
+    image = PixelImage(ax, mesh_grid_image(cells, (w, h)), extent=(0, cols, rows, 0))
+    ax.add_image(image)
+    ax.set(xlim=(0, cols), ylim=(rows, 0))
     ax.set_xticks(np.arange(cols) + 0.5, [f"{g} (i = {i})" for i, g in zip(scales, ("short", "mid", "long"),
                                                                              strict=False)], fontsize=10)
     ax.set_yticks(np.arange(rows) + 0.5, [f"{role}:\n{cls} ({info})" for role, cls, info, *_ in meshes],

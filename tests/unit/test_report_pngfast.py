@@ -1,6 +1,7 @@
 """The report's own PNG encoder (service/report/pngfast.py): files Pillow decodes to the very pixels given, with
 the pixel density Pillow writes; inside ``fast_png_images`` the images matplotlib embeds in a PDF or an SVG keep
-their pixels, and matplotlib's own encoders are back after the block."""
+their pixels, and matplotlib's own encoders are back after the block. Figure 6's PixelImage rasterises to the
+pixels imshow (interpolation "none") gives at 1:1, at whole and half-pixel offsets."""
 
 from __future__ import annotations
 
@@ -73,3 +74,26 @@ def test_svg_images_keep_their_pixels():
     fast, plain = _svg_images(pixels, True), _svg_images(pixels, False)
     assert len(fast) == len(plain) == 1
     assert np.array_equal(fast[0], plain[0])
+
+
+@pytest.mark.parametrize("left", [0.5, 0.505])  # whole and half-pixel offsets at 100 dpi
+def test_fig6_pixel_image_draws_what_imshow_draws(left):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from service.report.meshfig import PixelImage
+
+    rgb = RNG.integers(0, 256, size=(120, 90, 3), dtype=np.uint8)
+
+    def raster(pixel: bool) -> np.ndarray:
+        fig = Figure(figsize=(2, 2), dpi=100)
+        ax = fig.add_axes((left / 2, 0.2, 0.9 / 2, 1.2 / 2))  # 90 x 120 pixels
+        if pixel:
+            ax.add_image(PixelImage(ax, rgb, extent=(0, 3, 4, 0)))
+            ax.set(xlim=(0, 3), ylim=(4, 0))
+        else:
+            ax.imshow(rgb, extent=(0, 3, 4, 0), aspect="auto", interpolation="none")
+        canvas = FigureCanvasAgg(fig)
+        canvas.draw()
+        return np.asarray(canvas.buffer_rgba()).copy()
+
+    assert np.array_equal(raster(True), raster(False))
