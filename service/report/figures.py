@@ -576,7 +576,8 @@ def render_figures(results: Mapping[str, Any], fig_dir: Path, *, mesh_provider: 
         try:
             _FORKED = (results, fig_dir)
             pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("fork"))
-            futures = {n: pool.submit(_draw_forked, n) for n in (4, 3)}  # the slowest first
+            # Longest first (CPU s 4: 0.58, 5: 0.39, 3: 0.34, 6: 0.33, 2: 0.15): children 4 + 6 and 5 + 3 + 2
+            futures = {n: pool.submit(_draw_forked, n) for n in (4, 5)}
         except (OSError, ValueError, AssertionError, RuntimeError):
             if pool is not None:
                 pool.shutdown(cancel_futures=True)
@@ -588,8 +589,7 @@ def render_figures(results: Mapping[str, Any], fig_dir: Path, *, mesh_provider: 
         from concurrent.futures.process import BrokenProcessPool
 
         try:
-            futures[6] = pool.submit(_draw_forked, 6, fig6)  # queued before the two lightest: balances the two
-            futures.update({n: pool.submit(_draw_forked, n) for n in (5, 2)})
+            futures.update({n: pool.submit(_draw_forked, n, fig6 if n == 6 else None) for n in (3, 6, 2)})
             return [futures[n].result() for n in FILES]
         except BrokenProcessPool:  # a child died (killed, out of memory): draw them here rather than fail
             return [_draw(n, results, fig_dir, fig6 if n == 6 else None) for n in FILES]
