@@ -99,6 +99,9 @@ def worker(args) -> None:
         ms = lambda v, p: round(float(np.percentile(v, p)) * 1e3, 2)  # noqa: E731
         out[kind] = {"wall_p50_ms": ms(wall, 50), "wall_p99_ms": ms(wall, 99), "cpu_p50_ms": ms(cpu, 50),
                      "gemv_wall_p50_ms": ms(gemv, 50), "gemv_cpu_p50_ms": ms(gemv_cpu, 50),
+                     # the slowest queries' wall beside their own CPU: more work, or waiting for a core?
+                     "slowest_at_wall_cpu_ms": [[int(i), round(wall[i] * 1e3, 1), round(cpu[i] * 1e3, 1)]
+                                                for i in np.argsort(wall)[::-1][:3]],
                      "filter_skipped": index.filter_skipped - skipped0,
                      "coded": getattr(index, "coded", 0) - coded0, "answers": answers}
     out["load_1m"] = load()
@@ -169,6 +172,8 @@ def main() -> None:
                                                                              strict=True) for k in ("uniform",
                                                                                                      "saliency"))
             summary = {"answers_equal_baseline": same,
+                       "new_slowest_at_wall_cpu_ms": {k: runs["new"][0][k].get("slowest_at_wall_cpu_ms")
+                                                   for k in ("uniform", "saliency")},
                        "brute_force_checked": brute_check(idx, runs["new"][0]) if threads == 2 else 0}
             for code, rs in runs.items():
                 for kind in ("uniform", "saliency"):
