@@ -119,7 +119,7 @@ def main() -> None:
         trees = {"baseline": faultkit.commit_tree(args.baseline, Path(tmp) / "baseline", "service"), "current": ROOT}
         for _ in range(args.repeats):  # alternating, so machine load falls on both alike
             for name, tree in trees.items():
-                runs[name].append(time_once(tree, inputs))
+                runs[name].append({**time_once(tree, inputs), "load": os.getloadavg()[0]})
     doc = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "load_avg_1min": os.getloadavg()[0], "load_avg_1min_start": load_start},
            "baseline_commit": args.baseline, "repeats": args.repeats, "n_shapes": 600}
@@ -127,7 +127,8 @@ def main() -> None:
         doc[name] = {"wall_s": round(median([r["wall"] for r in items]), 3),
                      "cpu_s": round(median([r["cpu"] for r in items]), 3),
                      "wall_all": [round(r["wall"], 3) for r in items],
-                     "cpu_all": [round(r["cpu"], 3) for r in items], "files": items[0]["files"]}
+                     "cpu_all": [round(r["cpu"], 3) for r in items],
+                     "load_1min_after_each": [round(r["load"], 2) for r in items], "files": items[0]["files"]}
     doc["wall_ratio_current_over_baseline"] = round(doc["current"]["wall_s"] / doc["baseline"]["wall_s"], 3)
     doc["cpu_ratio_current_over_baseline"] = round(doc["current"]["cpu_s"] / doc["baseline"]["cpu_s"], 3)
     args.out.parent.mkdir(parents=True, exist_ok=True)
