@@ -47,7 +47,7 @@ demo: install
 # tests/conftest.py gives them (the system tier's long files first), each worker with its own database and Redis
 # database. The suite mostly waits (workers starting, leases, timeouts, subprocesses), so more workers than cores
 # pay off (README "Tests"); TEST_WORKERS=0 runs it in one process.
-TEST_WORKERS ?= 2
+TEST_WORKERS ?= 3
 test: dev
 	$(BIN)/ruff check .
 	bash .ci/services
