@@ -65,7 +65,7 @@ def pytest_collection_modifyitems(config, items):
     if XDIST_WORKER:
         # xdist hands out test files in collection order: the system tier's long files first and the unit tier's
         # short ones last, so that both workers finish at about the same time (longest first). The sort is stable.
-        items.sort(key=lambda item: -TIERS.index(_tier(item)) if _tier(item) in TIERS else 0)
+        items.sort(key=lambda item: -TIERS.index(tier) if (tier := _tier(item)) in TIERS else 0)
 
 
 def _tier(item: pytest.Item) -> str | None:

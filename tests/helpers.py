@@ -29,8 +29,9 @@ from bench.faultkit import create_database as create_database  # re-exported: th
 from bench.faultkit import drop_database as drop_database
 
 REPO = Path(__file__).resolve().parents[1]
-# pytest-xdist runs one session per worker ("gw0", "gw1", ...; `make test` runs two): each gets its own database
-# and Redis database number, so the workers never see each other's rows, queues or rate-limit counters.
+REDIS_HOST, REDIS_PORT = "127.0.0.1", 6379
+# pytest-xdist runs one session per worker ("gw0", "gw1", ...; `make test` runs TEST_WORKERS of them): each gets its
+# own database and Redis database number, so the workers never see each other's rows, queues or rate-limit counters.
 XDIST_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
 TEST_DATABASE = os.environ.get("SCALESCOPE_TEST_DATABASE", "scalescope_test") + (f"_{XDIST_WORKER}" if XDIST_WORKER
                                                                                   else "")
@@ -41,7 +42,6 @@ def celery_redis_db() -> int:
     1-7 belong to tests/system/test_deploy.py's throwaway claims): one per xdist worker, else one per process."""
     index = int(XDIST_WORKER[2:]) if XDIST_WORKER.startswith("gw") else os.getpid()
     return 8 + index % 8
-REDIS_HOST, REDIS_PORT = "127.0.0.1", 6379
 
 
 def shared_root() -> Path:
